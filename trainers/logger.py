@@ -1,0 +1,164 @@
+"""Run folders and the logging facade in front of TensorBoard.
+
+A run lives in ``<logdir>/<experiment>/<YYYYmmdd-HHMMSS>_<controller>_s<seed>/`` and holds the
+TensorBoard event file, ``config.json``, ``metrics.json`` and checkpoints. Tags follow one scheme:
+
+=================  ==========================================================
+prefix             what
+=================  ==========================================================
+``weights/``       ``weights/model_<j>``: the weight of bank model j
+``tracking/``      set points, outputs and their errors (P and Q)
+``model/``         the mismatch E(k) and per-model innovations
+``plant/``         slip, terminal voltage, Vdc, wind speed
+``train/``         gradient norm, skipped updates
+=================  ==========================================================
+
+:class:`RunLogger` buffers ``record(tag, value)`` calls and writes them with ``dump(step)``
+(``step`` is the control-sample index; the simulated time is logged as wall time so TensorBoard's
+"relative" axis shows seconds of simulated time). ``add_scalars`` is never used: it makes one run
+directory per key.
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any, Mapping
+
+TAG_PREFIXES = ("weights/", "tracking/", "model/", "plant/", "train/")
+
+
+def run_dir(logdir: str | Path, experiment: str, controller: str, seed: int, stamp: str | None = None) -> Path:
+    """The folder of one run, ``<logdir>/<experiment>/<stamp>_<controller>_s<seed>``, created.
+
+    If the folder already exists (two runs in the same second), a suffix ``-2``, ``-3``... is added.
+    """
+    stamp = stamp or time.strftime("%Y%m%d-%H%M%S")
+    base = Path(logdir) / experiment / f"{stamp}_{controller}_s{seed}"
+    path, k = base, 1
+    while path.exists():
+        k += 1
+        path = base.with_name(f"{base.name}-{k}")
+    path.mkdir(parents=True)
+    return path
+
+
+def custom_scalars_layout(n_models: int | None = None) -> dict:
+    """The TensorBoard custom-scalars layout: all model weights on one chart, set point vs output."""
+    return {
+        "ADM-MPC": {
+            "model weights": ["Multiline", [r"weights/model_\d+"]],
+            "active power: set point vs output": ["Multiline", [r"tracking/p_(ref|out)$"]],
+            "reactive power: set point vs output": ["Multiline", [r"tracking/q_(ref|out)$"]],
+            "tracking errors": ["Multiline", [r"tracking/.*_err$"]],
+            "model mismatch": ["Multiline", [r"model/.*"]],
+        },
+        "plant": {
+            "slip and speed": ["Multiline", [r"plant/(slip|omega).*"]],
+            "voltages": ["Multiline", [r"plant/v.*"]],
+        },
+    }
+
+
+class RunLogger:
+    """Logging facade: ``record`` scalars, ``dump`` them at a step, ``close`` at the end.
+
+    Parameters
+    ----------
+    path:
+        The run folder (see :func:`run_dir`).
+    tensorboard:
+        Write TensorBoard events (default True). With False only ``metrics.json`` and the
+        in-memory history are kept (useful in tests).
+    """
+
+    def __init__(self, path: str | Path, tensorboard: bool = True, flush_secs: int = 10):
+        self.path = Path(path)
+        self.path.mkdir(parents=True, exist_ok=True)
+        self._pending: dict[str, float] = {}
+        self._writer = None
+        self._closed = False
+        if tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._writer = SummaryWriter(log_dir=str(self.path), flush_secs=flush_secs)
+            self._writer.add_custom_scalars(custom_scalars_layout())
+
+    # -- scalars -------------------------------------------------------------------------------
+    def record(self, tag: str, value: float) -> None:
+        """Buffer one scalar; the tag must start with one of :data:`TAG_PREFIXES`."""
+        if not tag.startswith(TAG_PREFIXES):
+            raise ValueError(f"tag {tag!r} does not follow the scheme; it must start with one of {TAG_PREFIXES}")
+        self._pending[tag] = float(value)
+
+    def record_many(self, values: Mapping[str, float]) -> None:
+        for tag, value in values.items():
+            self.record(tag, value)
+
+    def dump(self, step: int, sim_time: float | None = None) -> None:
+        """Write the buffered scalars at ``step``; non-finite values are written as NaN, not dropped."""
+        if self._writer is not None:
+            walltime = None if sim_time is None else float(sim_time)
+            for tag, value in self._pending.items():
+                self._writer.add_scalar(tag, value if math.isfinite(value) else float("nan"), step, walltime=walltime)
+        self._pending.clear()
+
+    # -- text, figures, metrics ----------------------------------------------------------------
+    def text(self, tag: str, markdown: str) -> None:
+        if self._writer is not None:
+            self._writer.add_text(tag, markdown, 0)
+
+    def figure(self, tag: str, fig: Any, step: int = 0) -> None:
+        """Add a matplotlib figure as an image (and close it)."""
+        if self._writer is not None:
+            self._writer.add_figure(tag, fig, step, close=True)
+
+    def write_json(self, name: str, data: Mapping[str, Any]) -> Path:
+        """Write ``data`` as JSON into the run folder atomically (temp file then rename)."""
+        target = self.path / name
+        tmp = target.with_suffix(target.suffix + ".tmp")
+        tmp.write_text(json.dumps(_jsonable(data), indent=2, sort_keys=True) + "\n")
+        tmp.replace(target)
+        return target
+
+    def flush(self) -> None:
+        if self._writer is not None:
+            self._writer.flush()
+
+    def close(self) -> None:
+        """Flush and close the event file; safe to call twice."""
+        if not self._closed:
+            self._pending.clear()
+            if self._writer is not None:
+                self._writer.flush()
+                self._writer.close()
+            self._closed = True
+
+    def __enter__(self) -> "RunLogger":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _jsonable(obj: Any) -> Any:
+    """Convert numpy/torch scalars and arrays, tuples and non-finite floats for JSON."""
+    if isinstance(obj, Mapping):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if hasattr(obj, "tolist"):
+        return _jsonable(obj.tolist())
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def read_scalars(path: str | Path) -> dict[str, list[tuple[int, float]]]:
+    """Read every scalar of a run folder back: ``{tag: [(step, value), ...]}`` (all points kept)."""
+    from tensorboard.backend.event_processing.event_accumulator import SCALARS, EventAccumulator
+
+    acc = EventAccumulator(str(path), size_guidance={SCALARS: 0})
+    acc.Reload()
+    return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
