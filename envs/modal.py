@@ -1,0 +1,368 @@
+"""Modal analysis of a linear(ised) system: eigenvalues, damping, participation, dominant mode.
+
+Definitions (Kundur, *Power System Stability and Control*, Sec. 12.2; the same as ANDES/PSAT):
+
+- For ``dx/dt = A x`` with eigenvalues ``lambda_i = sigma_i + j omega_i``, right eigenvectors
+  ``A v_i = lambda_i v_i`` (columns of ``V``) and left eigenvectors ``w_i A = lambda_i w_i``
+  (rows of ``W``), normalised so that ``W V = I`` (``W = V^{-1}``).
+- Damping ratio ``zeta_i = -sigma_i / |lambda_i|`` (1 for a real negative eigenvalue, negative
+  for an unstable one, undefined -- NaN here -- for an eigenvalue that is exactly zero).
+- Frequency ``f_i = |omega_i| / (2 pi)`` in Hz.
+- Participation factor of state ``k`` in mode ``i``: ``p_ki = V[k, i] * W[i, k]`` (complex). With
+  ``W V = I`` every mode's participations sum to exactly 1, and ``p_ki = d lambda_i / d A[k, k]``
+  (the eigenvalue sensitivity to the k-th diagonal entry), which is what the tests check. For
+  ranking states we use the normalised magnitudes ``|p_ki| / sum_k |p_ki|`` (also summing to 1).
+- **Dominant mode** (the rule of this project, used by ``torchmpc eig`` and the experiments):
+  the least-damped *oscillatory* mode (``Im lambda > 0``, one of each conjugate pair) whose
+  frequency lies in the electromechanical band ``band_hz = (0.1, 3.0)`` Hz by default; ties on the
+  damping ratio are broken by the larger real part. ``band_hz=None`` considers every oscillatory
+  mode. If no oscillatory mode lies in the band the dominant mode is ``None`` (never a silent
+  fallback to a mode outside the band).
+- **Discrete-time closed loops**: an eigenvalue ``z`` of ``x+ = F x`` with sample time ``Ts`` maps
+  to ``s = ln(z) / Ts`` (principal branch, so ``|Im s| <= pi / Ts``); ``z = 0`` (a dead-beat mode)
+  has no finite image and raises.
+"""
+from __future__ import annotations
+
+import json
+import math
+import sys
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import scipy.linalg
+
+#: The default electromechanical band for the dominant mode, in Hz.
+ELECTROMECHANICAL_BAND_HZ: tuple[float, float] = (0.1, 3.0)
+
+
+def _check_square(A: np.ndarray, name: str = "A") -> np.ndarray:
+    A = np.asarray(A)
+    if A.ndim != 2 or A.shape[0] != A.shape[1] or A.shape[0] == 0:
+        raise ValueError(f"{name} must be a non-empty square matrix, got shape {A.shape}")
+    if not np.all(np.isfinite(A)):
+        bad = np.argwhere(~np.isfinite(A))[0]
+        raise ValueError(f"{name} has a non-finite entry at {tuple(int(b) for b in bad)}: {A[tuple(bad)]}")
+    return A
+
+
+def damping_ratio(eigenvalues: np.ndarray) -> np.ndarray:
+    """Damping ratios ``-Re(lambda)/|lambda|``; NaN where ``lambda == 0`` exactly.
+
+    Parameters
+    ----------
+    eigenvalues : array_like of complex, any shape
+
+    Returns
+    -------
+    numpy.ndarray of float, same shape
+    """
+    lam = np.asarray(eigenvalues, dtype=complex)
+    mag = np.abs(lam)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        zeta = np.where(mag > 0.0, -lam.real / np.where(mag > 0.0, mag, 1.0), np.nan)
+    return zeta
+
+
+def frequency_hz(eigenvalues: np.ndarray) -> np.ndarray:
+    """Oscillation frequencies ``|Im(lambda)| / (2 pi)`` in Hz."""
+    return np.abs(np.asarray(eigenvalues, dtype=complex).imag) / (2.0 * math.pi)
+
+
+def discrete_to_continuous(z: np.ndarray, Ts: float) -> np.ndarray:
+    """Map discrete-time eigenvalues to the s-plane: ``s = ln(z) / Ts`` (principal branch).
+
+    Parameters
+    ----------
+    z : array_like of complex
+        Eigenvalues of the discrete-time closed loop ``x(k+1) = F x(k)``.
+    Ts : float
+        Sample time in s, > 0.
+
+    Raises
+    ------
+    ValueError
+        If ``Ts`` is not a positive finite number, or some ``z`` is zero or non-finite.
+    """
+    if not (isinstance(Ts, (int, float, np.floating)) and math.isfinite(Ts) and Ts > 0):
+        raise ValueError(f"Ts must be a positive finite sample time in s, got {Ts!r}")
+    z = np.asarray(z, dtype=complex)
+    if not np.all(np.isfinite(z)):
+        raise ValueError("discrete eigenvalues must be finite")
+    if np.any(z == 0):
+        raise ValueError("a discrete eigenvalue z = 0 (dead-beat mode) has no image s = ln(z)/Ts")
+    return np.log(z) / Ts
+
+
+@dataclass(frozen=True)
+class Mode:
+    """One mode of a :class:`ModalAnalysis`.
+
+    Attributes
+    ----------
+    index : int
+        Position in ``ModalAnalysis.eigenvalues``.
+    eigenvalue : complex
+        In 1/s.
+    damping : float
+        Damping ratio (dimensionless; NaN for an exact zero eigenvalue).
+    frequency_hz : float
+        ``|Im lambda| / 2 pi`` in Hz.
+    participation : tuple of (str, float)
+        The states with the largest normalised participation magnitudes, largest first.
+    """
+
+    index: int
+    eigenvalue: complex
+    damping: float
+    frequency_hz: float
+    participation: tuple[tuple[str, float], ...]
+
+    def to_json(self) -> dict:
+        """A JSON-serialisable dict (eigenvalue as an ``[re, im]`` pair)."""
+        return {
+            "index": self.index,
+            "eigenvalue": [float(self.eigenvalue.real), float(self.eigenvalue.imag)],
+            "damping": None if not math.isfinite(self.damping) else float(self.damping),
+            "frequency_hz": float(self.frequency_hz),
+            "participation": [[name, float(p)] for name, p in self.participation],
+        }
+
+
+@dataclass(frozen=True)
+class ModalAnalysis:
+    """Eigen-decomposition of a continuous-time state matrix with modal quantities.
+
+    Attributes
+    ----------
+    A : numpy.ndarray, shape (n, n)
+        The analysed state matrix (1/s).
+    eigenvalues : numpy.ndarray of complex, shape (n,)
+        Sorted by real part, largest (least stable) first; conjugate pairs adjacent.
+    right : numpy.ndarray of complex, shape (n, n)
+        Right eigenvectors, column ``i`` for eigenvalue ``i``, unit 2-norm.
+    left : numpy.ndarray of complex, shape (n, n)
+        Left eigenvectors, row ``i`` for eigenvalue ``i``, with ``left @ right = I``.
+    damping : numpy.ndarray, shape (n,)
+        Damping ratios.
+    frequency_hz : numpy.ndarray, shape (n,)
+        Frequencies in Hz.
+    participation : numpy.ndarray of complex, shape (n_states, n_modes)
+        ``P[k, i] = right[k, i] * left[i, k]``; each column sums to 1.
+    participation_abs : numpy.ndarray, shape (n_states, n_modes)
+        ``|P| `` normalised so each column sums to 1 (for ranking states).
+    state_names : tuple of str, length n
+    """
+
+    A: np.ndarray
+    eigenvalues: np.ndarray
+    right: np.ndarray
+    left: np.ndarray
+    damping: np.ndarray
+    frequency_hz: np.ndarray
+    participation: np.ndarray
+    participation_abs: np.ndarray
+    state_names: tuple[str, ...]
+
+    @property
+    def n(self) -> int:
+        """Number of states (= modes)."""
+        return int(self.eigenvalues.shape[0])
+
+    def mode(self, index: int, top: int = 4) -> Mode:
+        """Mode ``index`` with its ``top`` most participating states."""
+        if not (0 <= int(index) < self.n):
+            raise IndexError(f"mode index {index} out of range 0..{self.n - 1}")
+        i = int(index)
+        p = self.participation_abs[:, i]
+        order = np.argsort(-p, kind="stable")[: max(1, int(top))]
+        return Mode(
+            index=i,
+            eigenvalue=complex(self.eigenvalues[i]),
+            damping=float(self.damping[i]),
+            frequency_hz=float(self.frequency_hz[i]),
+            participation=tuple((self.state_names[k], float(p[k])) for k in order),
+        )
+
+    def oscillatory(self, band_hz: tuple[float, float] | None = None, min_imag: float = 1e-9) -> np.ndarray:
+        """Indices of oscillatory modes (``Im lambda > min_imag``), optionally within ``band_hz``."""
+        lam = self.eigenvalues
+        sel = lam.imag > min_imag
+        if band_hz is not None:
+            lo, hi = _check_band(band_hz)
+            sel &= (self.frequency_hz >= lo) & (self.frequency_hz <= hi)
+        return np.flatnonzero(sel)
+
+    def dominant(self, band_hz: tuple[float, float] | None = ELECTROMECHANICAL_BAND_HZ, top: int = 4) -> Mode | None:
+        """The dominant mode: least damped oscillatory mode in ``band_hz`` (see module docstring).
+
+        Returns None if no oscillatory mode lies in the band.
+        """
+        idx = self.oscillatory(band_hz)
+        if idx.size == 0:
+            return None
+        # least damping; ties -> larger real part
+        keys = sorted(idx, key=lambda i: (float(self.damping[i]), -float(self.eigenvalues[i].real)))
+        return self.mode(int(keys[0]), top=top)
+
+    def least_damped(self, count: int = 10, top: int = 4, min_imag: float = 1e-9) -> list[Mode]:
+        """The ``count`` oscillatory modes (one per conjugate pair) of smallest damping ratio."""
+        idx = self.oscillatory(None, min_imag=min_imag)
+        keys = sorted(idx, key=lambda i: (float(self.damping[i]), -float(self.eigenvalues[i].real)))
+        return [self.mode(int(i), top=top) for i in keys[: int(count)]]
+
+    def to_json(self, band_hz: tuple[float, float] | None = ELECTROMECHANICAL_BAND_HZ, top: int = 4) -> dict:
+        """JSON-serialisable summary: eigenvalues as [re, im], damping, frequencies, dominant mode."""
+        dom = self.dominant(band_hz, top=top)
+        return {
+            "n_states": self.n,
+            "state_names": list(self.state_names),
+            "eigenvalues": [[float(l.real), float(l.imag)] for l in self.eigenvalues],
+            "damping": [None if not math.isfinite(z) else float(z) for z in self.damping],
+            "frequency_hz": [float(f) for f in self.frequency_hz],
+            "band_hz": None if band_hz is None else [float(band_hz[0]), float(band_hz[1])],
+            "dominant": None if dom is None else dom.to_json(),
+        }
+
+
+def _check_band(band_hz) -> tuple[float, float]:
+    try:
+        lo, hi = (float(b) for b in band_hz)
+    except (TypeError, ValueError):
+        raise ValueError(f"band_hz must be a pair (f_min, f_max) in Hz, got {band_hz!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi) and 0.0 <= lo <= hi):
+        raise ValueError(f"band_hz must satisfy 0 <= f_min <= f_max (finite), got {band_hz!r}")
+    return lo, hi
+
+
+def modal_analysis(A: np.ndarray, state_names: Sequence[str] | None = None) -> ModalAnalysis:
+    """Eigenvalues, eigenvectors, damping, frequencies and participation factors of ``A``.
+
+    Parameters
+    ----------
+    A : array_like, shape (n, n)
+        Continuous-time state matrix, finite real (or complex) entries, in 1/s.
+    state_names : sequence of str, optional
+        Names of the n states (default ``x0, x1, ...``).
+
+    Returns
+    -------
+    ModalAnalysis
+
+    Raises
+    ------
+    ValueError
+        Non-square, empty or non-finite ``A``; wrong number of names.
+    numpy.linalg.LinAlgError
+        If the eigenvector matrix is singular (a defective ``A``): participation factors are then
+        undefined.
+    """
+    A = _check_square(A)
+    n = A.shape[0]
+    if state_names is None:
+        names = tuple(f"x{k}" for k in range(n))
+    else:
+        names = tuple(str(s) for s in state_names)
+        if len(names) != n:
+            raise ValueError(f"state_names has {len(names)} names for a {n}-state matrix")
+    lam, V = scipy.linalg.eig(A, right=True, left=False)
+    # Sort: largest real part first, then positive imaginary part first within a pair.
+    order = np.lexsort((-lam.imag, -np.round(lam.real, 12)))
+    lam = lam[order]
+    V = V[:, order]
+    V = V / np.linalg.norm(V, axis=0, keepdims=True)
+    cond = np.linalg.cond(V)
+    if not np.isfinite(cond) or cond > 1e12:
+        raise np.linalg.LinAlgError(
+            f"the eigenvector matrix is (nearly) singular (cond {cond:.3g}): A is defective, "
+            "participation factors are undefined"
+        )
+    W = np.linalg.solve(V, np.eye(n))
+    P = V * W.T  # P[k, i] = V[k, i] * W[i, k]
+    Pabs = np.abs(P)
+    Pabs = Pabs / Pabs.sum(axis=0, keepdims=True)
+    return ModalAnalysis(
+        A=np.array(A, copy=True),
+        eigenvalues=lam,
+        right=V,
+        left=W,
+        damping=damping_ratio(lam),
+        frequency_hz=frequency_hz(lam),
+        participation=P,
+        participation_abs=Pabs,
+        state_names=names,
+    )
+
+
+def format_table(ma: ModalAnalysis, count: int = 10, top: int = 3,
+                 band_hz: tuple[float, float] | None = ELECTROMECHANICAL_BAND_HZ) -> str:
+    """A plain-text table of the least-damped oscillatory modes and the dominant mode."""
+    lines = [f"{'#':>4} {'real (1/s)':>12} {'imag (rad/s)':>13} {'f (Hz)':>8} {'damping':>8}  top participating states"]
+    for m in ma.least_damped(count=count, top=top):
+        parts = ", ".join(f"{name} {p:.2f}" for name, p in m.participation)
+        lines.append(f"{m.index:>4} {m.eigenvalue.real:>12.4f} {m.eigenvalue.imag:>13.4f} "
+                     f"{m.frequency_hz:>8.3f} {m.damping:>8.4f}  {parts}")
+    dom = ma.dominant(band_hz, top=top)
+    n_unstable = int(np.sum(ma.eigenvalues.real > 1e-9))
+    lines.append(f"states: {ma.n}; eigenvalues with Re > 1e-9: {n_unstable}; "
+                 f"max real part {float(ma.eigenvalues.real.max()):.4g}")
+    if dom is None:
+        lines.append(f"dominant mode: none (no oscillatory mode in {band_hz} Hz)")
+    else:
+        lines.append(f"dominant mode (least-damped in {band_hz} Hz): #{dom.index} "
+                     f"{dom.eigenvalue.real:.4f} {dom.eigenvalue.imag:+.4f}j, f {dom.frequency_hz:.3f} Hz, "
+                     f"damping {dom.damping:.4f}")
+    return "\n".join(lines)
+
+
+def cli_eig(args) -> int:
+    """``torchmpc eig --case NAME --slip S --json FILE``: table on stdout, JSON to FILE.
+
+    The whole-system state matrix (plant with its built-in controls, numerical Jacobian) from
+    :func:`envs.linearize.linearize`. Errors print one line on stderr and return 1.
+    """
+    try:
+        from envs.linearize import linearize
+
+        slip = getattr(args, "slip", None)
+        if slip is not None and not math.isfinite(float(slip)):
+            raise ValueError(f"--slip must be a finite number, got {slip!r}")
+        model = linearize(getattr(args, "case", "rps"), slip=slip)
+        ma = modal_analysis(model.A_full, model.state_names_full)
+        print(f"case {getattr(args, 'case', 'rps')}, slip {model.slip}")
+        print("whole system (numerical Jacobian of the plant with its controls):")
+        print(format_table(ma))
+        ma_m = modal_analysis(model.A_sys, model.state_names_machine)
+        dom_m = ma_m.dominant()
+        if dom_m is not None:
+            print(f"machine-only model A1 + A2 M (Eq. 12 + 18): dominant {dom_m.eigenvalue.real:.4f} "
+                  f"{dom_m.eigenvalue.imag:+.4f}j, damping {dom_m.damping:.4f}")
+        out = getattr(args, "json", None)
+        if out:
+            doc = {
+                "case": str(getattr(args, "case", "rps")),
+                "slip": None if model.slip is None else [float(s) for s in np.atleast_1d(model.slip)],
+                "whole_system": ma.to_json(),
+                "machine_only": ma_m.to_json(),
+            }
+            with open(out, "w", encoding="utf-8") as fh:
+                json.dump(doc, fh, indent=1)
+            print(f"wrote {out}")
+        return 0
+    except Exception as exc:  # the CLI boundary: one clear line, exit 1
+        print(f"torchmpc eig: error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+
+
+__all__ = [
+    "ELECTROMECHANICAL_BAND_HZ",
+    "Mode",
+    "ModalAnalysis",
+    "cli_eig",
+    "damping_ratio",
+    "discrete_to_continuous",
+    "format_table",
+    "frequency_hz",
+    "modal_analysis",
+]

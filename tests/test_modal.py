@@ -1,0 +1,148 @@
+"""Modal analysis (envs/modal.py) on systems with known answers."""
+import json
+import math
+
+import numpy as np
+import pytest
+import scipy.linalg
+
+from envs.modal import (
+    ModalAnalysis,
+    damping_ratio,
+    discrete_to_continuous,
+    format_table,
+    frequency_hz,
+    modal_analysis,
+)
+
+
+def second_order(wn, zeta):
+    """x = [position, velocity] of x'' + 2 zeta wn x' + wn^2 x = 0."""
+    return np.array([[0.0, 1.0], [-wn * wn, -2.0 * zeta * wn]])
+
+
+@pytest.mark.parametrize("wn, zeta", [(2 * math.pi * 0.8, 0.05), (7.0, 0.3), (1.3, 0.9)])
+def test_second_order_system_gives_back_wn_and_zeta(wn, zeta):
+    ma = modal_analysis(second_order(wn, zeta), ["pos", "vel"])
+    i = ma.oscillatory()[0]
+    lam = ma.eigenvalues[i]
+    # closed form: lambda = -zeta wn + j wn sqrt(1 - zeta^2)
+    assert lam.real == pytest.approx(-zeta * wn, rel=1e-12)
+    assert lam.imag == pytest.approx(wn * math.sqrt(1 - zeta**2), rel=1e-12)
+    assert ma.damping[i] == pytest.approx(zeta, rel=1e-12)
+    assert ma.frequency_hz[i] == pytest.approx(wn * math.sqrt(1 - zeta**2) / (2 * math.pi), rel=1e-12)
+    assert abs(lam) == pytest.approx(wn, rel=1e-12)
+
+
+def random_matrix(n, seed):
+    rng = np.random.default_rng(seed)
+    return rng.standard_normal((n, n)) - 1.0 * np.eye(n)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_eigenvectors_and_participation_sum_to_one(seed):
+    A = random_matrix(7, seed)
+    ma = modal_analysis(A)
+    # right and left eigenvectors satisfy their defining equations
+    np.testing.assert_allclose(A @ ma.right, ma.right * ma.eigenvalues, atol=1e-10)
+    np.testing.assert_allclose(ma.left @ A, ma.eigenvalues[:, None] * ma.left, atol=1e-10)
+    np.testing.assert_allclose(ma.left @ ma.right, np.eye(7), atol=1e-10)
+    np.testing.assert_allclose(ma.participation.sum(axis=0), np.ones(7), atol=1e-10)
+    np.testing.assert_allclose(ma.participation_abs.sum(axis=0), np.ones(7), atol=1e-12)
+    # eigenvalues agree with an independent solver
+    ref = np.sort_complex(scipy.linalg.eigvals(A))
+    np.testing.assert_allclose(np.sort_complex(ma.eigenvalues), ref, atol=1e-10)
+
+
+def test_participation_is_eigenvalue_sensitivity_to_the_diagonal():
+    """p_ki = d lambda_i / d A_kk (independent check by finite differences)."""
+    rng = np.random.default_rng(5)
+    lam_true = np.array([-0.5 + 6j, -0.5 - 6j, -1.0 + 2j, -1.0 - 2j, -3.0, -7.0])
+    # real matrix with these (well separated) eigenvalues: real block form, random similarity
+    D = scipy.linalg.block_diag([[-0.5, 6.0], [-6.0, -0.5]], [[-1.0, 2.0], [-2.0, -1.0]], [[-3.0]], [[-7.0]])
+    S = rng.standard_normal((6, 6)) + 3 * np.eye(6)
+    A = S @ D @ np.linalg.inv(S)
+    ma = modal_analysis(A)
+    np.testing.assert_allclose(np.sort_complex(ma.eigenvalues), np.sort_complex(lam_true), atol=1e-9)
+    eps = 1e-6
+    for k in range(6):
+        Ap, Am = A.copy(), A.copy()
+        Ap[k, k] += eps
+        Am[k, k] -= eps
+        lp, lm = scipy.linalg.eigvals(Ap), scipy.linalg.eigvals(Am)
+        for i, lam in enumerate(ma.eigenvalues):
+            sens = (lp[np.argmin(np.abs(lp - lam))] - lm[np.argmin(np.abs(lm - lam))]) / (2 * eps)
+            assert sens == pytest.approx(ma.participation[k, i], abs=1e-6 * max(1.0, abs(sens)))
+
+
+def test_participation_names_the_right_states():
+    """Two decoupled oscillators: each mode belongs entirely to its own pair of states."""
+    A = scipy.linalg.block_diag(second_order(3.0, 0.1), second_order(10.0, 0.4), [[-5.0]])
+    ma = modal_analysis(A, ["a_pos", "a_vel", "b_pos", "b_vel", "c"])
+    dom = ma.dominant(band_hz=None)
+    assert dom.frequency_hz == pytest.approx(3.0 * math.sqrt(1 - 0.01) / (2 * math.pi))
+    assert {n for n, _ in dom.participation[:2]} == {"a_pos", "a_vel"}
+    assert sum(p for _, p in dom.participation) == pytest.approx(1.0)
+    i = ma.oscillatory()[1] if ma.oscillatory()[0] == dom.index else ma.oscillatory()[0]
+    assert ma.participation_abs[:2, i] == pytest.approx([0.0, 0.0], abs=1e-12)
+
+
+def test_dominant_mode_respects_the_band():
+    # a 0.05 Hz poorly damped mode (outside the default band), a 1 Hz mode, a 5 Hz mode
+    A = scipy.linalg.block_diag(
+        second_order(2 * math.pi * 0.05, 0.01),
+        second_order(2 * math.pi * 1.0, 0.08),
+        second_order(2 * math.pi * 5.0, 0.02),
+    )
+    ma = modal_analysis(A)
+    assert ma.dominant().damping == pytest.approx(0.08)
+    assert ma.dominant(band_hz=None).damping == pytest.approx(0.01)
+    assert ma.dominant(band_hz=(3.0, 10.0)).damping == pytest.approx(0.02)
+    assert ma.dominant(band_hz=(10.0, 20.0)) is None
+    with pytest.raises(ValueError, match="band_hz"):
+        ma.dominant(band_hz=(3.0, 1.0))
+
+
+def test_damping_and_frequency_helpers():
+    lam = np.array([-1 + 2j, 0.5 + 1j, -3.0, 0.0])
+    z = damping_ratio(lam)
+    assert z[0] == pytest.approx(1 / math.sqrt(5))
+    assert z[1] < 0
+    assert z[2] == pytest.approx(1.0)
+    assert math.isnan(z[3])
+    assert frequency_hz(lam)[0] == pytest.approx(2 / (2 * math.pi))
+
+
+def test_discrete_mapping_inverts_the_exact_discretisation():
+    A = scipy.linalg.block_diag(second_order(4.0, 0.15), [[-2.0]])
+    Ts = 0.02
+    F = scipy.linalg.expm(A * Ts)
+    s = discrete_to_continuous(scipy.linalg.eigvals(F), Ts)
+    np.testing.assert_allclose(np.sort_complex(s), np.sort_complex(scipy.linalg.eigvals(A)), atol=1e-9)
+    with pytest.raises(ValueError, match="dead-beat"):
+        discrete_to_continuous([0.0, 0.5], Ts)
+    with pytest.raises(ValueError, match="Ts"):
+        discrete_to_continuous([0.5], -1.0)
+
+
+def test_bad_input_raises_clear_errors():
+    with pytest.raises(ValueError, match="square"):
+        modal_analysis(np.zeros((2, 3)))
+    with pytest.raises(ValueError, match="non-finite"):
+        modal_analysis(np.array([[1.0, np.nan], [0.0, 1.0]]))
+    with pytest.raises(ValueError, match="names"):
+        modal_analysis(np.eye(2), ["a"])
+    with pytest.raises(np.linalg.LinAlgError, match="defective"):
+        modal_analysis(np.array([[0.0, 1.0], [0.0, 0.0]]))
+
+
+def test_json_and_table_round_trip():
+    A = scipy.linalg.block_diag(second_order(2 * math.pi * 1.0, 0.08), [[-1.0]])
+    ma = modal_analysis(A, ["p", "v", "r"])
+    doc = json.loads(json.dumps(ma.to_json()))
+    assert len(doc["eigenvalues"]) == 3 and all(len(e) == 2 for e in doc["eigenvalues"])
+    assert doc["dominant"]["damping"] == pytest.approx(0.08)
+    lam = complex(*doc["eigenvalues"][doc["dominant"]["index"]])
+    assert lam == pytest.approx(complex(*doc["dominant"]["eigenvalue"]))
+    text = format_table(ma)
+    assert "dominant mode" in text and "0.0800" in text
