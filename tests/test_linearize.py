@@ -1,0 +1,183 @@
+"""Small-signal model (envs/linearize.py): analytic network blocks (Eq. 14-18) against numerical
+derivatives of the exact stator-network solve, on a synthetic network and on the real cases."""
+import math
+
+import numpy as np
+import pytest
+
+from envs.errors import SingularNetworkError
+from envs.integrate import numerical_jacobian
+from envs.linearize import (
+    J_ROT,
+    block_diag_2,
+    network_blocks,
+    real_network,
+    rotation,
+    rotation_derivative,
+    selection_matrices,
+    stator_network_solve,
+)
+
+
+def rel_err(a, b):
+    return float(np.linalg.norm(np.asarray(a) - np.asarray(b)) / max(np.linalg.norm(b), 1e-300))
+
+
+# ----------------------------------------------------------------------------- synthetic network
+def synthetic_system(seed=0):
+    """One DFIG (100 MVA farm... on its own base) and two SGs on a meshed 3-terminal network."""
+    rng = np.random.default_rng(seed)
+    n = 3
+    Y = np.zeros((n, n), dtype=complex)
+    for i, k in [(0, 1), (1, 2), (0, 2)]:
+        z = complex(rng.uniform(0.002, 0.01), rng.uniform(0.03, 0.1))
+        y = 1 / z
+        Y[i, i] += y
+        Y[k, k] += y
+        Y[i, k] -= y
+        Y[k, i] -= y
+    Y += np.diag(rng.uniform(0.5, 2.0, n) - 1j * rng.uniform(0.1, 0.5, n))  # constant-admittance loads
+    Z_dq = np.array([
+        [[0.023, 0.332], [-0.332, 0.023]],  # DFIG, generator convention (envs/README.md)
+        [[0.0, 0.3], [-1.7, 0.0]],           # SG, one-axis: [[0, X'd], [-Xq, 0]]
+        [[0.0, 0.3], [-1.7, 0.0]],
+    ])
+    s_ratio = np.array([1.0, 9.0, 9.0])
+    E = np.array([[0.9, 0.25], [1.1, 0.0], [1.05, 0.0]])
+    theta = np.array([0.0, 0.35, 0.2])
+    has_angle = np.array([False, True, True])
+    return Y, Z_dq, s_ratio, E, theta, has_angle
+
+
+def test_rotation_is_its_own_inverse_and_its_derivative_is_minus_T_J():
+    for th in (0.0, 0.3, -2.1):
+        T = rotation(th)
+        np.testing.assert_allclose(T @ T, np.eye(2), atol=1e-15)
+        num = (rotation(th + 1e-6) - rotation(th - 1e-6)) / 2e-6
+        np.testing.assert_allclose(rotation_derivative(th), num, atol=1e-9)
+        np.testing.assert_allclose(rotation_derivative(th), -T @ J_ROT, atol=1e-15)
+
+
+def test_real_network_layout_is_the_complex_product():
+    rng = np.random.default_rng(3)
+    Y = rng.standard_normal((3, 3)) + 1j * rng.standard_normal((3, 3))
+    V = rng.standard_normal(3) + 1j * rng.standard_normal(3)
+    I = Y @ V
+    Vr = np.column_stack([V.real, V.imag]).reshape(-1)
+    Ir = real_network(Y) @ Vr
+    np.testing.assert_allclose(Ir[0::2], I.real, atol=1e-12)
+    np.testing.assert_allclose(Ir[1::2], I.imag, atol=1e-12)
+
+
+def test_exact_solve_satisfies_stator_and_network_equations():
+    Y, Z_dq, s, E, theta, _ = synthetic_system()
+    I_T, V_T = stator_network_solve(Y, E, theta, Z_dq, s)
+    # Eq. 10 per machine
+    for i in range(3):
+        np.testing.assert_allclose(E[i], V_T[i] + Z_dq[i] @ I_T[i], atol=1e-12)
+    # the network in XY, complex form, system base: I_sys = Y V
+    V_c = np.array([complex(*(rotation(theta[i]) @ V_T[i])) for i in range(3)])
+    I_c = np.array([complex(*(rotation(theta[i]) @ I_T[i])) * s[i] for i in range(3)])
+    np.testing.assert_allclose(I_c, Y @ V_c, atol=1e-12)
+
+
+def _blocks_at(seed=0):
+    Y, Z_dq, s, E, theta, has_angle = synthetic_system(seed)
+    I_T0, V_T0 = stator_network_solve(Y, E, theta, Z_dq, s)
+    nb = network_blocks(Y, theta, V_T0, I_T0, Z_dq, s, has_angle)
+    return Y, Z_dq, s, E, theta, has_angle, I_T0, V_T0, nb
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_Zt_and_KZ_equal_the_numerical_derivative_of_the_network(seed):
+    """Eq. 15: V_T(I_T, theta) = T(theta) Z_F s T(theta) I_T, differentiated numerically."""
+    Y, Z_dq, s, E, theta, has_angle, I_T0, V_T0, nb = _blocks_at(seed)
+    Z_F = np.linalg.inv(real_network(Y))
+
+    def v_of(z):
+        I = z[:6].reshape(3, 2)
+        th = theta.copy()
+        th[has_angle] = z[6:]
+        I_xy = np.concatenate([rotation(th[i]) @ I[i] * s[i] for i in range(3)])
+        V_xy = Z_F @ I_xy
+        return np.concatenate([rotation(th[i]) @ V_xy[2 * i:2 * i + 2] for i in range(3)])
+
+    z0 = np.concatenate([I_T0.reshape(-1), theta[has_angle]])
+    np.testing.assert_allclose(v_of(z0), V_T0.reshape(-1), atol=1e-12)
+    Jn = numerical_jacobian(v_of, z0)
+    assert rel_err(nb.Z_t, Jn[:, :6]) < 1e-6
+    assert rel_err(nb.K_Z[:, has_angle], Jn[:, 6:]) < 1e-6
+    assert np.all(nb.K_Z[:, ~has_angle] == 0.0)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_M1_M2_equal_the_numerical_derivative_of_the_exact_current_solve(seed):
+    """Eq. 16: I_T(E', delta) from the exact stator-network solve, differentiated numerically."""
+    Y, Z_dq, s, E, theta, has_angle, I_T0, V_T0, nb = _blocks_at(seed)
+
+    def i_of(z):
+        th = theta.copy()
+        th[has_angle] = z[6:]
+        return stator_network_solve(Y, z[:6].reshape(3, 2), th, Z_dq, s)[0].reshape(-1)
+
+    z0 = np.concatenate([E.reshape(-1), theta[has_angle]])
+    Jn = numerical_jacobian(i_of, z0)
+    assert rel_err(nb.M1, Jn[:, :6]) < 1e-6
+    assert rel_err(nb.M2[:, has_angle], Jn[:, 6:]) < 1e-6
+    # the two algebraic forms of Eq. 16 agree: (Z_t + Z_dq)^-1 without / with Y_red^-1
+    Zdq = block_diag_2(list(Z_dq))
+    M1_paper = np.linalg.inv(nb.Z_t + Zdq)
+    assert rel_err(nb.M1, M1_paper) < 1e-10
+    assert rel_err(nb.M2, -M1_paper @ nb.K_Z) < 1e-10
+
+
+def test_a_wrong_frame_sign_is_detected():
+    """The check above can fail: flipping J (the sign of the angle derivative) breaks M2."""
+    Y, Z_dq, s, E, theta, has_angle, I_T0, V_T0, nb = _blocks_at(0)
+    bad = network_blocks(Y, theta, V_T0, I_T0, Z_dq, s, has_angle)
+    M2_flipped = -np.linalg.solve(np.eye(6) + bad.Y_t @ block_diag_2(list(Z_dq)),
+                                  bad.Y_t @ (-bad.V_D0) + bad.I_D0)
+
+    def i_of(d):
+        th = theta.copy()
+        th[has_angle] = d
+        return stator_network_solve(Y, E, th, Z_dq, s)[0].reshape(-1)
+
+    Jn = numerical_jacobian(i_of, theta[has_angle])
+    assert rel_err(M2_flipped[:, has_angle], Jn) > 0.1
+
+
+def test_MX_equals_the_linearised_current_change_for_random_perturbations():
+    """Eq. 17-18 with DFIG x = [omega_r, E'q, E'd] and SG x = [delta, E'q, omega]."""
+    Y, Z_dq, s, E, theta, has_angle, I_T0, V_T0, nb = _blocks_at(0)
+    M3, M4 = selection_matrices([3, 3, 3], [1, 1, 1], [2, None, None], [None, 0, 0])
+    M = nb.M1 @ M3 + nb.M2 @ M4
+    x0 = np.array([1.1, E[0, 0], E[0, 1], theta[1], E[1, 0], 1.0, theta[2], E[2, 0], 1.0])
+
+    def currents(x):
+        E_ = np.array([[x[1], x[2]], [x[4], 0.0], [x[7], 0.0]])
+        th = np.array([0.0, x[3], x[6]])
+        return stator_network_solve(Y, E_, th, Z_dq, s)[0].reshape(-1)
+
+    np.testing.assert_allclose(currents(x0), I_T0.reshape(-1), atol=1e-12)
+    rng = np.random.default_rng(7)
+    for _ in range(5):
+        dx = 1e-5 * rng.standard_normal(9)
+        dI = (currents(x0 + dx) - currents(x0 - dx)) / 2.0  # central: O(|dx|^3) error
+        assert rel_err(M @ dx, dI) < 1e-6
+    # speed states do not enter the currents
+    assert np.all(M[:, [0, 5, 8]] == 0.0)
+
+
+def test_singular_network_and_bad_shapes_raise():
+    Y, Z_dq, s, E, theta, has_angle = synthetic_system()
+    I_T0, V_T0 = stator_network_solve(Y, E, theta, Z_dq, s)
+    Ysing = np.ones((3, 3), dtype=complex)
+    with pytest.raises(SingularNetworkError, match="singular"):
+        network_blocks(Ysing, theta, V_T0, I_T0, Z_dq, s, has_angle)
+    with pytest.raises(ValueError, match="theta"):
+        network_blocks(Y, theta[:2], V_T0, I_T0, Z_dq, s, has_angle)
+    with pytest.raises(ValueError, match="non-finite"):
+        stator_network_solve(Y, E, np.array([0.0, np.nan, 0.1]), Z_dq, s)
+    with pytest.raises(ValueError, match="s_ratio"):
+        stator_network_solve(Y, E, theta, Z_dq, -s)
