@@ -57,6 +57,7 @@ __all__ = [
     "max_stable_step",
     "segment_grid",
     "integrate",
+    "reference_solve",
 ]
 
 Rhs = Callable[[float, np.ndarray], np.ndarray]
@@ -286,3 +287,32 @@ def integrate(rhs_for_segment: Callable[[float, float], Rhs], x0: np.ndarray, t0
         if stop:
             break
     return np.asarray(ts), np.asarray(xs)
+
+
+def reference_solve(rhs_for_segment: Callable[[float, float], Rhs], x0: np.ndarray, t0: float, t_end: float,
+                    t_eval: np.ndarray, breakpoints: Sequence[float] = (), method: str = "Radau",
+                    rtol: float = 1e-10, atol: float = 1e-12) -> np.ndarray:
+    """An adaptive ``scipy.integrate.solve_ivp`` solution of the same piecewise system.
+
+    The run is restarted at every breakpoint (each segment with its own right-hand side from
+    ``rhs_for_segment``), so the adaptive solver never steps across a discontinuity. Returns the
+    states at ``t_eval`` (sorted, within ``[t0, t_end]``), shape ``(len(t_eval), n)``; a time equal
+    to a breakpoint gets the value at the end of the segment before it (the state is continuous).
+    """
+    from scipy.integrate import solve_ivp
+
+    t_eval = np.asarray(t_eval, dtype=float)
+    if np.any(np.diff(t_eval) < 0) or t_eval.min() < t0 - 1e-12 or t_eval.max() > t_end + 1e-12:
+        raise ValueError("t_eval must be sorted and inside [t0, t_end]")
+    out = np.empty((t_eval.size, np.size(x0)))
+    x = np.array(x0, dtype=float)
+    for a, b, _ in segment_grid(t0, t_end, max(t_end - t0, 1e-300), breakpoints):
+        f = rhs_for_segment(a, b)
+        sel = np.flatnonzero((t_eval >= a - 1e-12) & (t_eval <= b + 1e-12))
+        sol = solve_ivp(f, (a, b), x, method=method, rtol=rtol, atol=atol, dense_output=True)
+        if not sol.success:
+            raise SimulationError(f"the reference solver failed on [{a:g}, {b:g}] s: {sol.message}")
+        if sel.size:
+            out[sel] = sol.sol(np.clip(t_eval[sel], a, b)).T
+        x = sol.y[:, -1]
+    return out

@@ -9,6 +9,7 @@ from envs.integrate import (
     integrate,
     max_stable_step,
     numerical_jacobian,
+    reference_solve,
     rk4_amplification,
     rk4_step,
     segment_grid,
@@ -108,3 +109,13 @@ def test_callback_stops_the_run():
     ts, xs = integrate(lambda a, b: (lambda t, x: np.ones(1)), np.zeros(1), 0.0, 1.0, 0.01,
                        callback=lambda t, x: x[0] >= 0.25)
     assert abs(ts[-1] - 0.25) < 1e-12 and len(ts) == 26
+
+
+def test_reference_solve_restarts_at_breakpoints_and_agrees_with_rk4():
+    def rhs_for(a, b):
+        k = 1.0 if 0.5 * (a + b) < 0.3 else 3.0
+        return lambda t, x: np.array([x[1], -k * np.sin(x[0])])
+
+    ts, xs = integrate(rhs_for, np.array([0.5, 0.0]), 0.0, 1.0, 1e-3, breakpoints=[0.3])
+    ref = reference_solve(rhs_for, np.array([0.5, 0.0]), 0.0, 1.0, ts, breakpoints=[0.3])
+    assert np.max(np.abs(xs - ref)) < 1e-9  # Radau at rtol 1e-10 is the larger error here
