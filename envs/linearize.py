@@ -127,10 +127,10 @@ def _check_gen_arrays(Y_xy, theta, Z_dq, s_ratio):
 
 
 def stator_network_solve(Y_red: np.ndarray, E_qd: np.ndarray, theta: np.ndarray, Z_dq: np.ndarray,
-                         s_ratio: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                         s_ratio: np.ndarray, i_src_xy: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Exact stator + network solve (``envs/README.md``): machine currents and terminal voltages.
 
-    Solves ``(1 + Y_red Z_XY) I_XY = Y_red E'_XY`` on the system base with
+    Solves ``(1 + Y_red Z_XY) I_XY = Y_red E'_XY - I_src`` on the system base with
     ``E'_XY,i = T(theta_i) E'_i`` and ``Z_XY,i = T(theta_i) Z_dq,i T(theta_i) / s_i``, then maps
     back: ``I_T,i = T(theta_i) I_XY,i / s_i`` (machine base), ``V_T,i = E'_i - Z_dq,i I_T,i``.
 
@@ -146,6 +146,10 @@ def stator_network_solve(Y_red: np.ndarray, E_qd: np.ndarray, theta: np.ndarray,
         Stator impedances on the machine bases (Eq. 10).
     s_ratio : (N,)
         ``S_mach / S_BASE``.
+    i_src_xy : (2N,), optional
+        Extra current injected at the terminals in XY, system base (the DFIG grid-side converter,
+        ``envs/system.py`` Eq. S1); zero if omitted. In the small-signal model it is held at its
+        operating value (its dynamics belong to the whole-system Jacobian).
 
     Returns
     -------
@@ -160,8 +164,14 @@ def stator_network_solve(Y_red: np.ndarray, E_qd: np.ndarray, theta: np.ndarray,
     E_xy = np.concatenate([Ts[i] @ E_qd[i] for i in range(n)])
     Z_xy = block_diag_2([Ts[i] @ Z_dq[i] @ Ts[i] / s_ratio[i] for i in range(n)])
     Amat = np.eye(2 * n) + Yx @ Z_xy
+    rhs = Yx @ E_xy
+    if i_src_xy is not None:
+        i_src_xy = np.asarray(i_src_xy, dtype=float).reshape(-1)
+        if i_src_xy.shape != (2 * n,) or not np.all(np.isfinite(i_src_xy)):
+            raise ValueError(f"i_src_xy must be a finite ({2 * n},) vector, got shape {i_src_xy.shape}")
+        rhs = rhs - i_src_xy
     try:
-        I_xy = np.linalg.solve(Amat, Yx @ E_xy)
+        I_xy = np.linalg.solve(Amat, rhs)
     except np.linalg.LinAlgError as exc:
         raise SingularNetworkError(f"the stator-network matrix (1 + Y_red Z_XY) is singular: {exc}") from exc
     I_T = np.stack([Ts[i] @ I_xy[2 * i:2 * i + 2] / s_ratio[i] for i in range(n)])
@@ -298,3 +308,269 @@ def selection_matrices(n_states: Sequence[int], eq_index: Sequence[int | None], 
                 raise ValueError(f"generator {i}: angle index {angle_index[i]} outside its {n_states[i]} states")
             M4[i, offsets[i] + angle_index[i]] = 1.0
     return M3, M4
+
+
+# ----------------------------------------------------------------------------- the model
+@dataclass(frozen=True)
+class MachineBlocks:
+    """One generator's small-signal blocks and operating point (input to :func:`assemble`).
+
+    Attributes
+    ----------
+    name : str
+        Generator name (case order).
+    kind : str
+        ``"dfig"`` or ``"sg"``.
+    s_mach : float
+        Machine (or aggregated farm) rating in MVA; the base of its currents.
+    A1, A2, B, C1, C2, Z_dq : numpy.ndarray
+        Eq. 9-10 on the machine's own base and frame, shapes ``(nx, nx), (nx, 2), (nx, nu),
+        (ny, nx), (ny, 2), (2, 2)``; time in s.
+    x0, u0, y0 : numpy.ndarray
+        Operating state, input and output (absolute values, machine units).
+    I_T0, V_T0 : numpy.ndarray, shape (2,)
+        Operating stator current ``[Iq, Id]`` (machine base) and terminal voltage ``[Vq, Vd]``.
+    delta0 : float
+        Frame angle in rad (``delta`` for an SG, 0 for a DFIG).
+    state_names : tuple of str
+        Names of the nx machine states, e.g. ``("DFIG1.omega_r", "DFIG1.Eq", "DFIG1.Ed")``.
+    eq_index, ed_index, angle_index : int or None
+        Local indices of ``E'q``, ``E'd`` and the rotor angle in ``x`` (None where absent).
+    """
+
+    name: str
+    kind: str
+    s_mach: float
+    A1: np.ndarray
+    A2: np.ndarray
+    B: np.ndarray
+    C1: np.ndarray
+    C2: np.ndarray
+    Z_dq: np.ndarray
+    x0: np.ndarray
+    u0: np.ndarray
+    y0: np.ndarray
+    I_T0: np.ndarray
+    V_T0: np.ndarray
+    delta0: float
+    state_names: tuple
+    eq_index: int | None
+    ed_index: int | None
+    angle_index: int | None
+
+
+@dataclass(frozen=True)
+class SmallSignalModel:
+    """Small-signal model of the whole system at one operating point (Eq. 9-18).
+
+    Every array is a plain float64 numpy array. Deviations are from the operating point stored
+    here. Frames: each machine's own [q, d] frame (``envs/README.md``); bases: each machine's
+    own MVA (``s_mach``) for currents, pu voltages; angles in rad, time in s.
+
+    Attributes
+    ----------
+    case : str
+        Case name (or file).
+    slip : float or None
+        The DFIG operating slip requested (None: the case dispatch).
+    gen_names, kinds : tuple of str, length N
+        Generators in case order and ``"dfig"`` / ``"sg"``.
+    s_mach : (N,)
+        Machine ratings in MVA.
+    A1_ii, A2_ii, B_ii, C1_ii, C2_ii, Z_dq_i : tuple of N arrays
+        Per-machine blocks of Eq. 9-10 (from ``envs/dfig.py`` / ``envs/sg.py``).
+    x0, u0, y0 : tuple of N arrays
+        Per-machine operating state / input / output.
+    I_T0, V_T0 : (N, 2)
+        Operating stator currents (machine base) and terminal voltages, ``[q, d]``.
+    delta0 : (N,)
+        Frame angles (rad), 0 for DFIGs.
+    x_offsets : (N + 1,) int
+        Machine ``i``'s states are ``X[x_offsets[i]:x_offsets[i+1]]``.
+    A1, A2, B, C1, C2, Z_dq : block-diagonal stacks (Eq. 12-13)
+        ``(nX, nX), (nX, 2N), (nX, nU), (nY, nX), (nY, 2N), (2N, 2N)``.
+    Y_t, Z_t : (2N, 2N)
+        Network in machine frames/bases (Eq. 15): ``dV_T = Z_t dI_T + K_Z ddelta``.
+    K_Z : (2N, N)
+        Angle sensitivity of the terminal voltages (pu/rad); DFIG columns zero.
+    M1 : (2N, 2N), M2 : (2N, N)
+        Eq. 16: ``dI_T = M1 dE' + M2 ddelta``.
+    M3 : (2N, nX), M4 : (N, nX)
+        Eq. 17 selections: ``dE' = M3 X``, ``ddelta = M4 X``.
+    M : (2N, nX)
+        Eq. 18: ``dI_T = M X`` (machine-base currents).
+    A_sys : (nX, nX)
+        Machine-only state matrix ``A1 + A2 M`` (Eq. 12 + 18; inputs u held, I_src held).
+    eig_sys : (nX,) complex
+        Its eigenvalues.
+    state_names_machine : tuple of str, length nX
+    A_full : (n, n) or None
+        Whole-system state matrix (every control, converter, turbine): central-difference
+        Jacobian of the plant right-hand side at ``x_full0``.
+    x_full0 : (n,) or None
+        The plant's equilibrium state.
+    state_names_full : tuple of str
+    eig_full : (n,) complex or None
+    jacobian_rel_step : float
+        Relative step of the central differences (component ``j`` moves by
+        ``rel_step * max(1, |x_j|)``).
+    """
+
+    case: str
+    slip: float | None
+    gen_names: tuple
+    kinds: tuple
+    s_mach: np.ndarray
+    A1_ii: tuple
+    A2_ii: tuple
+    B_ii: tuple
+    C1_ii: tuple
+    C2_ii: tuple
+    Z_dq_i: tuple
+    x0: tuple
+    u0: tuple
+    y0: tuple
+    I_T0: np.ndarray
+    V_T0: np.ndarray
+    delta0: np.ndarray
+    x_offsets: np.ndarray
+    A1: np.ndarray
+    A2: np.ndarray
+    B: np.ndarray
+    C1: np.ndarray
+    C2: np.ndarray
+    Z_dq: np.ndarray
+    Y_t: np.ndarray
+    Z_t: np.ndarray
+    K_Z: np.ndarray
+    M1: np.ndarray
+    M2: np.ndarray
+    M3: np.ndarray
+    M4: np.ndarray
+    M: np.ndarray
+    A_sys: np.ndarray
+    eig_sys: np.ndarray
+    state_names_machine: tuple
+    A_full: np.ndarray | None = None
+    x_full0: np.ndarray | None = None
+    state_names_full: tuple = ()
+    eig_full: np.ndarray | None = None
+    jacobian_rel_step: float = 1e-6
+
+    @property
+    def n_gen(self) -> int:
+        """Number of generators N."""
+        return len(self.gen_names)
+
+    def _index(self, i) -> int:
+        if isinstance(i, str):
+            if i not in self.gen_names:
+                from envs.errors import UnknownNameError
+                raise UnknownNameError(f"unknown generator {i!r}; known: {list(self.gen_names)}")
+            return self.gen_names.index(i)
+        if not isinstance(i, (int, np.integer)) or not 0 <= int(i) < self.n_gen:
+            raise IndexError(f"generator index {i!r} out of range 0..{self.n_gen - 1}")
+        return int(i)
+
+    def M_row(self, i) -> np.ndarray:
+        """Row block ``i`` of Eq. 19: ``dI_Ti = M_row(i) @ X``, shape ``(2, nX)``."""
+        k = self._index(i)
+        return self.M[2 * k:2 * k + 2, :].copy()
+
+    def local(self, i) -> dict:
+        """Generator ``i``'s blocks for the interaction model (Eq. 21-23).
+
+        Returns
+        -------
+        dict with ``A1, A2, B, C1, C2`` (Eq. 9), ``M_ii`` (the diagonal block of Eq. 19, shape
+        ``(2, nx_i)``), ``x0, u0, y0, I_T0`` (operating point), plus ``name``, ``kind``,
+        ``s_mach`` and ``state_names``. Pass to ``torchmpc.interaction.InteractionModel.from_blocks``.
+        """
+        k = self._index(i)
+        a, b = int(self.x_offsets[k]), int(self.x_offsets[k + 1])
+        return {
+            "name": self.gen_names[k],
+            "kind": self.kinds[k],
+            "s_mach": float(self.s_mach[k]),
+            "A1": self.A1_ii[k].copy(),
+            "A2": self.A2_ii[k].copy(),
+            "B": self.B_ii[k].copy(),
+            "C1": self.C1_ii[k].copy(),
+            "C2": self.C2_ii[k].copy(),
+            "M_ii": self.M[2 * k:2 * k + 2, a:b].copy(),
+            "x0": self.x0[k].copy(),
+            "u0": self.u0[k].copy(),
+            "y0": self.y0[k].copy(),
+            "I_T0": self.I_T0[k].copy(),
+            "state_names": self.state_names_machine[a:b],
+        }
+
+
+def assemble(machines: Sequence[MachineBlocks], Y_red: np.ndarray, *, case: str = "", slip: float | None = None,
+             A_full: np.ndarray | None = None, x_full0: np.ndarray | None = None,
+             state_names_full: Sequence[str] = (), jacobian_rel_step: float = 1e-6) -> SmallSignalModel:
+    """Stack per-machine blocks (Eq. 12-13), add the network (Eq. 14-18), form ``A1 + A2 M``.
+
+    Parameters
+    ----------
+    machines : sequence of MachineBlocks, in the order of ``Y_red``'s rows
+    Y_red : (N, N) complex or (2N, 2N) real
+        Kron-reduced network admittance on S_BASE.
+    case, slip, A_full, x_full0, state_names_full, jacobian_rel_step
+        Stored as given (see :class:`SmallSignalModel`).
+    """
+    from envs.constants import S_BASE
+
+    machines = list(machines)
+    if not machines:
+        raise ValueError("assemble needs at least one machine")
+    n = len(machines)
+    f = lambda a: np.asarray(a, dtype=float)  # noqa: E731
+    for m in machines:
+        nx = f(m.A1).shape[0]
+        shapes = {"A1": (nx, nx), "A2": (nx, 2), "C2": (f(m.C1).shape[0], 2), "Z_dq": (2, 2), "I_T0": (2,), "V_T0": (2,)}
+        for key, shp in shapes.items():
+            arr = f(getattr(m, key))
+            if arr.shape != shp or not np.all(np.isfinite(arr)):
+                raise ValueError(f"machine {m.name}: {key} must be a finite array of shape {shp}, got {arr.shape}")
+        if f(m.B).shape[0] != nx or f(m.C1).shape[1] != nx or f(m.x0).shape != (nx,):
+            raise ValueError(f"machine {m.name}: B, C1 and x0 must match its {nx} states")
+    s_ratio = np.array([m.s_mach / S_BASE for m in machines])
+    theta0 = np.array([float(m.delta0) for m in machines])
+    has_angle = np.array([m.angle_index is not None for m in machines])
+    I_T0 = np.stack([f(m.I_T0) for m in machines])
+    V_T0 = np.stack([f(m.V_T0) for m in machines])
+    Z_dq_i = tuple(f(m.Z_dq) for m in machines)
+    nb = network_blocks(Y_red, theta0, V_T0, I_T0, np.stack(Z_dq_i), s_ratio, has_angle)
+    n_states = [f(m.A1).shape[0] for m in machines]
+    M3, M4 = selection_matrices(n_states, [m.eq_index for m in machines], [m.ed_index for m in machines],
+                                [m.angle_index for m in machines])
+    M = nb.M1 @ M3 + nb.M2 @ M4
+    A1 = block_diag_2([m.A1 for m in machines])
+    A2 = block_diag_2([m.A2 for m in machines])
+    A_sys = A1 + A2 @ M
+    names = tuple(s for m in machines for s in m.state_names)
+    if len(names) != A1.shape[0]:
+        raise ValueError("state_names must name every machine state")
+    return SmallSignalModel(
+        case=str(case), slip=slip,
+        gen_names=tuple(m.name for m in machines), kinds=tuple(m.kind for m in machines),
+        s_mach=np.array([float(m.s_mach) for m in machines]),
+        A1_ii=tuple(f(m.A1) for m in machines), A2_ii=tuple(f(m.A2) for m in machines),
+        B_ii=tuple(f(m.B) for m in machines), C1_ii=tuple(f(m.C1) for m in machines),
+        C2_ii=tuple(f(m.C2) for m in machines), Z_dq_i=Z_dq_i,
+        x0=tuple(f(m.x0) for m in machines), u0=tuple(f(m.u0) for m in machines),
+        y0=tuple(f(m.y0) for m in machines),
+        I_T0=I_T0, V_T0=V_T0, delta0=theta0,
+        x_offsets=np.concatenate([[0], np.cumsum(n_states)]).astype(int),
+        A1=A1, A2=A2, B=block_diag_2([m.B for m in machines]),
+        C1=block_diag_2([m.C1 for m in machines]), C2=block_diag_2([m.C2 for m in machines]),
+        Z_dq=block_diag_2(list(Z_dq_i)),
+        Y_t=nb.Y_t, Z_t=nb.Z_t, K_Z=nb.K_Z, M1=nb.M1, M2=nb.M2, M3=M3, M4=M4, M=M,
+        A_sys=A_sys, eig_sys=np.linalg.eigvals(A_sys), state_names_machine=names,
+        A_full=None if A_full is None else f(A_full),
+        x_full0=None if x_full0 is None else f(x_full0),
+        state_names_full=tuple(state_names_full),
+        eig_full=None if A_full is None else np.linalg.eigvals(f(A_full)),
+        jacobian_rel_step=float(jacobian_rel_step),
+    )
