@@ -295,6 +295,91 @@ def modal_analysis(A: np.ndarray, state_names: Sequence[str] | None = None) -> M
     )
 
 
+@dataclass(frozen=True)
+class PencilFit:
+    """Exponential modes fitted to a uniformly sampled signal by the matrix pencil method.
+
+    ``y(t) ~ sum_m Re-part-free sum of a_m exp(s_m (t - t0))`` (complex amplitudes, conjugate
+    pairs for a real signal).
+
+    Attributes
+    ----------
+    s : numpy.ndarray of complex, shape (order,)
+        Fitted continuous-time exponents in 1/s.
+    amplitude : numpy.ndarray of complex, shape (order,)
+        Complex amplitudes at ``t0``.
+    residual_rms : float
+        RMS of ``y - fit`` over the window.
+    signal_rms : float
+        RMS of ``y`` over the window.
+    """
+
+    s: np.ndarray
+    amplitude: np.ndarray
+    residual_rms: float
+    signal_rms: float
+
+    def strongest(self, band_hz: tuple[float, float] | None = None) -> int:
+        """Index of the oscillatory exponent (Im s > 0) with the largest amplitude, in ``band_hz``."""
+        f = frequency_hz(self.s)
+        sel = self.s.imag > 0
+        if band_hz is not None:
+            lo, hi = _check_band(band_hz)
+            sel &= (f >= lo) & (f <= hi)
+        idx = np.flatnonzero(sel)
+        if idx.size == 0:
+            raise ValueError(f"no oscillatory exponent was fitted in the band {band_hz} Hz")
+        return int(idx[np.argmax(np.abs(self.amplitude[idx]))])
+
+
+def matrix_pencil(t: np.ndarray, y: np.ndarray, order: int, pencil: int | None = None) -> PencilFit:
+    """Fit ``order`` complex exponentials to a uniformly sampled signal (matrix pencil method).
+
+    Hua & Sarkar (1990): with samples ``y_k`` (``k = 0..N-1``) and pencil parameter ``L``
+    (default ``N // 3``), form the Hankel matrix ``H[r, c] = y_{r + c}`` (``N - L`` x ``L + 1``),
+    take its rank-``order`` SVD ``U S V^H``, and the eigenvalues ``z`` of
+    ``pinv(V1^H) V2^H`` (``V1``/``V2``: ``V`` without its last/first row) are the discrete poles;
+    ``s = ln(z) / dt``. The amplitudes follow by linear least squares on the Vandermonde matrix.
+
+    Parameters
+    ----------
+    t : (N,) uniformly spaced times in s
+    y : (N,) real samples (subtract the final value first if the signal has an offset, or add
+        one to ``order`` for a constant)
+    order : number of exponentials (2 per oscillatory mode, 1 per real one)
+    pencil : pencil parameter L, ``order <= L <= N - order``
+
+    Returns
+    -------
+    PencilFit
+    """
+    t = np.asarray(t, dtype=float).reshape(-1)
+    y = np.asarray(y, dtype=float).reshape(-1)
+    if t.shape != y.shape or t.size < 4:
+        raise ValueError(f"t and y must be 1-d arrays of equal length >= 4, got {t.shape} and {y.shape}")
+    if not (np.all(np.isfinite(t)) and np.all(np.isfinite(y))):
+        raise ValueError("t and y must be finite")
+    dt = np.diff(t)
+    if np.any(dt <= 0) or np.ptp(dt) > 1e-6 * dt.mean():
+        raise ValueError("t must be uniformly spaced and increasing")
+    n = y.size
+    L = n // 3 if pencil is None else int(pencil)
+    if not (1 <= int(order) <= L <= n - int(order)):
+        raise ValueError(f"need 1 <= order ({order}) <= pencil ({L}) <= N - order ({n - int(order)})")
+    H = np.lib.stride_tricks.sliding_window_view(y, L + 1)  # (n - L, L + 1), H[r, c] = y[r + c]
+    _, _, Vh = np.linalg.svd(H, full_matrices=False)
+    V = Vh[: int(order)].conj().T  # (L + 1, order)
+    V1 = V[:-1]
+    V2 = V[1:]
+    z = np.linalg.eigvals(np.linalg.pinv(V1) @ V2)
+    s = np.log(z.astype(complex)) / dt.mean()
+    Z = np.exp(np.outer(t - t[0], s))
+    amp, *_ = np.linalg.lstsq(Z, y.astype(complex), rcond=None)
+    fit = (Z @ amp).real
+    return PencilFit(s=s, amplitude=amp, residual_rms=float(np.sqrt(np.mean((y - fit) ** 2))),
+                     signal_rms=float(np.sqrt(np.mean(y ** 2))))
+
+
 def format_table(ma: ModalAnalysis, count: int = 10, top: int = 3,
                  band_hz: tuple[float, float] | None = ELECTROMECHANICAL_BAND_HZ) -> str:
     """A plain-text table of the least-damped oscillatory modes and the dominant mode."""
@@ -364,5 +449,7 @@ __all__ = [
     "discrete_to_continuous",
     "format_table",
     "frequency_hz",
+    "matrix_pencil",
     "modal_analysis",
+    "PencilFit",
 ]

@@ -146,3 +146,21 @@ def test_json_and_table_round_trip():
     assert lam == pytest.approx(complex(*doc["dominant"]["eigenvalue"]))
     text = format_table(ma)
     assert "dominant mode" in text and "0.0800" in text
+
+
+def test_matrix_pencil_recovers_two_damped_modes_from_a_noisy_signal():
+    from envs.modal import matrix_pencil
+
+    t = np.arange(0.0, 10.0, 0.01)
+    s1, s2 = complex(-0.5, 2 * math.pi * 0.9), complex(-2.0, 2 * math.pi * 2.5)
+    y = 1.0 * np.exp(s1.real * t) * np.cos(s1.imag * t + 0.3) + 0.4 * np.exp(s2.real * t) * np.cos(s2.imag * t)
+    y += 1e-4 * np.random.default_rng(0).standard_normal(t.size)
+    fit = matrix_pencil(t, y, order=4)
+    i = fit.strongest()
+    assert fit.s[i].real == pytest.approx(s1.real, rel=1e-2)
+    assert fit.s[i].imag == pytest.approx(s1.imag, rel=1e-3)
+    j = fit.strongest(band_hz=(2.0, 3.0))
+    assert fit.s[j] == pytest.approx(s2, rel=1e-2)
+    assert fit.residual_rms < 3e-4
+    with pytest.raises(ValueError, match="uniformly"):
+        matrix_pencil(t[[0, 1, 3, 4, 5, 6]], y[:6], order=2)
