@@ -462,6 +462,11 @@ class SmallSignalModel:
         """Number of generators N."""
         return len(self.gen_names)
 
+    @property
+    def C_sys(self) -> np.ndarray:
+        """Machine-only output matrix ``C1 + C2 M`` (Eq. 12 + 18), ``(nY, nX)``."""
+        return self.C1 + self.C2 @ self.M
+
     def _index(self, i) -> int:
         if isinstance(i, str):
             if i not in self.gen_names:
@@ -574,3 +579,98 @@ def assemble(machines: Sequence[MachineBlocks], Y_red: np.ndarray, *, case: str 
         eig_full=None if A_full is None else np.linalg.eigvals(f(A_full)),
         jacobian_rel_step=float(jacobian_rel_step),
     )
+
+
+# ----------------------------------------------------------------------------- machine-only nonlinear model
+@dataclass(frozen=True)
+class MachineFunctions:
+    """The nonlinear machine equations of one generator with its inputs frozen.
+
+    Used to build the machine-only nonlinear model (machines + exact stator-network solve, inputs
+    ``u`` and mechanical torque held) whose numerical Jacobian checks ``A1 + A2 M``.
+
+    Attributes
+    ----------
+    derivatives : callable ``(x, i_t) -> dx/dt``
+        Machine state derivatives (1/s) given the stator current (machine base).
+    outputs : callable ``(x, i_t) -> y``
+        Machine outputs (e.g. ``[P, Q]``).
+    emf : callable ``x -> [E'q, E'd]``
+    angle : callable ``x -> theta`` (rad; constant 0 for a DFIG)
+    z_dq : (2, 2)
+    s_mach : float, MVA
+    """
+
+    derivatives: object
+    outputs: object
+    emf: object
+    angle: object
+    z_dq: np.ndarray
+    s_mach: float
+
+
+def machine_only_model(machines: Sequence[MachineFunctions], Y_red: np.ndarray, x_offsets: Sequence[int],
+                       i_src_xy: np.ndarray | None = None):
+    """The machine-only nonlinear model ``X -> (dX/dt, Y, I_T)`` with the exact network solve.
+
+    Parameters
+    ----------
+    machines : per generator, :class:`MachineFunctions`
+    Y_red : reduced network (system base)
+    x_offsets : (N + 1,) state offsets
+    i_src_xy : optional constant extra terminal injection (XY, system base), e.g. the GSC current
+
+    Returns
+    -------
+    callable ``f(X) -> (dXdt (nX,), Y (nY,), I_T (N, 2))``
+    """
+    from envs.constants import S_BASE
+
+    Yx = real_network(Y_red)
+    z = np.stack([np.asarray(m.z_dq, dtype=float) for m in machines])
+    s = np.array([m.s_mach / S_BASE for m in machines])
+    off = [int(o) for o in x_offsets]
+
+    def f(X):
+        X = np.asarray(X, dtype=float)
+        xs = [X[off[i]:off[i + 1]] for i in range(len(machines))]
+        E = np.stack([np.asarray(m.emf(x), dtype=float) for m, x in zip(machines, xs)])
+        th = np.array([float(m.angle(x)) for m, x in zip(machines, xs)])
+        I_T, _ = stator_network_solve(Yx, E, th, z, s, i_src_xy)
+        dx = np.concatenate([np.asarray(m.derivatives(x, I_T[i]), dtype=float) for i, (m, x) in enumerate(zip(machines, xs))])
+        y = np.concatenate([np.asarray(m.outputs(x, I_T[i]), dtype=float) for i, (m, x) in enumerate(zip(machines, xs))])
+        return dx, y, I_T
+
+    return f
+
+
+def dfig_machine(p, x0, i0, u0, tm0: float, name: str = "DFIG", delta0: float = 0.0):
+    """DFIG adapter: ``(MachineBlocks, MachineFunctions)`` from ``envs.dfig`` at ``(x0, I_T0, u0)``.
+
+    The rotor voltage ``u`` and the mechanical torque ``Tm`` are held at ``u0`` and ``tm0`` in
+    the machine functions (the machine-only model).
+    """
+    from envs import dfig
+
+    x0 = np.asarray(x0, dtype=float)
+    i0 = np.asarray(i0, dtype=float)
+    u0 = np.asarray(u0, dtype=float)
+    blk = dfig.dfig_small_signal(x0, i0, u0, p)
+    z = np.asarray(blk.Z_dq, dtype=float)
+    v0 = x0[1:3] - z @ i0
+    mb = MachineBlocks(
+        name=name, kind="dfig", s_mach=float(p.s_mva),
+        A1=blk.A1, A2=blk.A2, B=blk.B, C1=blk.C1, C2=blk.C2, Z_dq=z,
+        x0=x0, u0=u0, y0=np.asarray(dfig.dfig_outputs(x0, i0, p), dtype=float),
+        I_T0=i0, V_T0=v0, delta0=0.0,
+        state_names=(f"{name}.omega_r", f"{name}.Eq", f"{name}.Ed"),
+        eq_index=1, ed_index=2, angle_index=None,
+    )
+    mf = MachineFunctions(
+        derivatives=lambda x, i: dfig.dfig_derivatives(x, i, u0, tm0, p),
+        outputs=lambda x, i: dfig.dfig_outputs(x, i, p),
+        emf=lambda x: np.asarray(x)[1:3],
+        angle=lambda x: 0.0,
+        z_dq=z, s_mach=float(p.s_mva),
+    )
+    return mb, mf

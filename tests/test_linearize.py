@@ -181,3 +181,40 @@ def test_singular_network_and_bad_shapes_raise():
         stator_network_solve(Y, E, np.array([0.0, np.nan, 0.1]), Z_dq, s)
     with pytest.raises(ValueError, match="s_ratio"):
         stator_network_solve(Y, E, theta, Z_dq, -s)
+
+
+# ----------------------------------------------------------------------------- machine-only model
+def test_machine_only_A_sys_equals_the_jacobian_of_dfigs_on_a_synthetic_network():
+    """A1 + A2 M (Eq. 12 + 18) and C1 + C2 M against the numerical Jacobian of the machine
+    equations (envs/dfig.py) closed through the exact stator-network solve. Not an equilibrium:
+    the Jacobian identity holds at any point."""
+    from envs.dfig import DFIGParams
+    from envs.linearize import assemble, dfig_machine, machine_only_model
+
+    Y, _, _, _, _, _ = synthetic_system(2)
+    params = [DFIGParams(n_turbines=60), DFIGParams(n_turbines=300, h=4.0), DFIGParams(n_turbines=120, rs=0.01)]
+    X0 = np.array([1.1, 0.9, 0.25, 0.95, 0.85, 0.3, 1.2, 1.0, 0.1])
+    # currents at X0 from the exact solve (any u0, tm0)
+    z = np.stack([np.array([[p.rs, p.xp], [-p.xp, p.rs]]) for p in params])
+    s = np.array([p.s_mva / 100.0 for p in params])
+    I0, _ = stator_network_solve(Y, X0.reshape(3, 3)[:, 1:3], np.zeros(3), z, s)
+    pairs = [dfig_machine(p, X0[3 * i:3 * i + 3], I0[i], np.array([0.01, -0.04]), 0.6, name=f"W{i}")
+             for i, p in enumerate(params)]
+    model = assemble([mb for mb, _ in pairs], Y, case="synthetic")
+    f = machine_only_model([mf for _, mf in pairs], Y, model.x_offsets)
+    J_x = numerical_jacobian(lambda X: f(X)[0], X0)
+    J_y = numerical_jacobian(lambda X: f(X)[1], X0)
+    J_i = numerical_jacobian(lambda X: f(X)[2].reshape(-1), X0)
+    assert rel_err(model.M, J_i) < 1e-6
+    assert rel_err(model.A_sys, J_x) < 1e-6
+    assert rel_err(model.C_sys, J_y) < 1e-6
+    # the local accessor returns the blocks of Eq. 21-23
+    loc = model.local(1)
+    np.testing.assert_array_equal(loc["M_ii"], model.M[2:4, 3:6])
+    np.testing.assert_array_equal(model.M_row("W1"), model.M[2:4, :])
+    A_ii = loc["A1"] + loc["A2"] @ loc["M_ii"]
+    np.testing.assert_allclose(A_ii, model.A_sys[3:6, 3:6], atol=1e-12)
+    with pytest.raises(KeyError, match="unknown generator"):
+        model.local("nope")
+    with pytest.raises(IndexError):
+        model.local(3)
