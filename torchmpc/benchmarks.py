@@ -1,0 +1,185 @@
+"""Speed benchmarks of the MPC layer and the online controller (``python -m torchmpc.benchmarks``).
+
+Also provides :func:`synthetic_bank`, a small, self-contained random bank of disturbance-augmented
+affine models with its prediction matrices built by explicit loops (used by the benchmarks and as
+an independent construction in the tests). Problem size by default as reference-data.md section 8:
+5 augmented states, 2 inputs, 2 outputs, Np = 10, Nu = 3, n = 5 models.
+
+All timings are medians of repeated calls on one thread (``torch.set_num_threads(1)``), float64.
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from types import SimpleNamespace
+
+import numpy as np
+import torch
+
+__all__ = ["synthetic_bank", "prediction_matrices", "main"]
+
+
+def prediction_matrices(F, G, E, f, H, g, Np: int, Nu: int):
+    """Prediction matrices of one affine model by explicit summation (independent of ``bank.py``).
+
+    Model: ``x+ = F x + G u + E h_x + f``, ``y = H x + g + h_y``; outputs stacked p = 1..Np;
+    ``u(k+i) = u_prev + sum_{l <= min(i, Nu-1)} du_l``.
+
+    Returns
+    -------
+    Phi (Np*ny, nxa), Theta (Np*ny, Nu*nu), Lam (Np*ny, nu), Psi (Np*ny, nxa), c (Np*ny,)
+    """
+    nxa, nu = G.shape
+    ny = H.shape[0]
+    Fp = [np.linalg.matrix_power(F, i) for i in range(Np + 1)]
+    Phi = np.zeros((Np * ny, nxa))
+    Theta = np.zeros((Np * ny, Nu * nu))
+    Lam = np.zeros((Np * ny, nu))
+    Psi = np.zeros((Np * ny, nxa))
+    c = np.zeros(Np * ny)
+    for p in range(1, Np + 1):
+        rows = slice((p - 1) * ny, p * ny)
+        Phi[rows] = H @ Fp[p]
+        S = sum(Fp[i] for i in range(p))          # sum_{i<p} F^i
+        Lam[rows] = H @ S @ G
+        Psi[rows] = H @ S
+        c[rows] = H @ S @ f + g
+        for l in range(Nu):
+            # du_l acts on u(k+i) for i >= l; x(k+p) gets F^(p-1-i) G u(k+i)
+            acc = sum((Fp[p - 1 - i] for i in range(l, p)), np.zeros((nxa, nxa)))
+            Theta[rows, l * nu:(l + 1) * nu] = H @ acc @ G
+    return Phi, Theta, Lam, Psi, c
+
+
+def synthetic_bank(n: int = 5, nx: int = 3, nd: int = 2, nu: int = 2, ny: int = 2, Np: int = 10,
+                   Nu: int = 3, dt: float = 0.02, seed: int = 0, spread: float = 0.3):
+    """A random, stable, disturbance-augmented bank of ``n`` affine models with a common sign pattern.
+
+    The models are ``A_j = A0 + spread * s_j * dA`` (``s_j`` evenly spaced in [-1, 1]) discretised
+    by Euler with ``dt``; ``nd`` output-disturbance integrator states augment each model
+    (``nxa = nx + nd``; ``H = [C, I_nd-ish]``). Returns a namespace following the bank contract:
+    ``F, G, E, f, H, g, Phi, Theta, Lam, Psi, c, Np, Nu, dt, slips`` (``slips`` = the ``s_j``).
+    """
+    rng = np.random.default_rng(seed)
+    nxa = nx + nd
+    A0 = -np.eye(nx) * 2.0 + 0.5 * rng.standard_normal((nx, nx))
+    A0 -= np.eye(nx) * max(0.0, np.linalg.eigvals(A0).real.max() + 1.0)
+    dA = rng.standard_normal((nx, nx))
+    dA /= np.abs(np.linalg.eigvals(dA)).max()
+    B0 = rng.standard_normal((nx, nu)) + 2.0 * np.eye(nx, nu)
+    C0 = rng.standard_normal((ny, nx)) + 2.0 * np.eye(ny, nx)
+    s = np.linspace(-1.0, 1.0, n)
+    out = {k: [] for k in ("F", "G", "E", "f", "H", "g", "Phi", "Theta", "Lam", "Psi", "c")}
+    for j in range(n):
+        A = A0 + spread * s[j] * dA
+        F = np.zeros((nxa, nxa))
+        F[:nx, :nx] = np.eye(nx) + dt * A
+        F[nx:, nx:] = np.eye(nd)
+        G = np.zeros((nxa, nu))
+        G[:nx] = dt * B0 * (1.0 + 0.2 * spread * s[j])
+        E = np.zeros((nxa, nx))
+        E[:nx] = dt * np.eye(nx)
+        f = np.zeros(nxa)
+        f[:nx] = dt * 0.1 * s[j] * np.ones(nx)
+        H = np.zeros((ny, nxa))
+        H[:, :nx] = C0
+        H[:, nx:] = np.eye(ny, nd)
+        g = 0.05 * s[j] * np.ones(ny)
+        mats = prediction_matrices(F, G, E, f, H, g, Np, Nu)
+        for k, v in zip(("F", "G", "E", "f", "H", "g"), (F, G, E, f, H, g)):
+            out[k].append(v)
+        for k, v in zip(("Phi", "Theta", "Lam", "Psi", "c"), mats):
+            out[k].append(v)
+    ns = {k: torch.tensor(np.stack(v), dtype=torch.float64) for k, v in out.items()}
+    return SimpleNamespace(**ns, Np=Np, Nu=Nu, dt=dt, slips=torch.tensor(s), n=n, nx=nx, nxa=nxa,
+                           nu=nu, ny=ny)
+
+
+def _median_us(fn, reps: int, warmup: int = 20) -> float:
+    for _ in range(warmup):
+        fn()
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts) * 1e6
+
+
+def bench_mpc(batches=(1, 64, 1024), reps: int = 200):
+    """Median microseconds of the MPC layer forward and forward+backward per batch size."""
+    from .mpc import MultipleModelMPC
+
+    bank = synthetic_bank()
+    mpc = MultipleModelMPC.from_bank(bank, W_y=[1.0, 1.0], W_u=[0.1, 0.1])
+    rows = []
+    for B in batches:
+        g = torch.Generator().manual_seed(B)
+        w = torch.softmax(torch.randn(B, bank.n, generator=g, dtype=torch.float64), 1)
+        x = torch.randn(B, bank.n, bank.nxa, generator=g, dtype=torch.float64)
+        up = torch.randn(B, bank.nu, generator=g, dtype=torch.float64)
+        hx = 0.1 * torch.randn(B, bank.n, bank.nx, generator=g, dtype=torch.float64)
+        hy = 0.1 * torch.randn(B, bank.n, bank.ny, generator=g, dtype=torch.float64)
+        r = torch.randn(B, bank.Np, bank.ny, generator=g, dtype=torch.float64)
+        r_ = max(20, reps // max(1, B // 64))
+
+        def fwd():
+            with torch.no_grad():
+                mpc(w, x, up, hx, hy, r)
+
+        wg = w.clone().requires_grad_(True)
+
+        def fwdbwd():
+            res = mpc(wg, x, up, hx, hy, r)
+            (res.u.sum() + res.y_bar.sum()).backward()
+
+        tf = _median_us(fwd, r_)
+        tb = _median_us(fwdbwd, r_)
+        rows.append((B, tf, tb))
+    return rows
+
+
+def bench_controller(turbines=(1, 100), reps: int = 200):
+    """Median microseconds of one full online controller step (estimation, weighting, MPC, update)."""
+    from .controller import ADMMPC, synthetic_controller_inputs
+
+    rows = []
+    for N in turbines:
+        ctrl, plant_step, inputs = synthetic_controller_inputs(N)
+        y = inputs["y"]
+
+        def step():
+            ctrl.step(y, inputs["i_T"], inputs["r"], slip=inputs["slip"])
+
+        t = _median_us(step, max(50, reps // max(1, N // 20)))
+        rows.append((N, t))
+    return rows
+
+
+def main(argv=None) -> None:
+    """Print the benchmark table (one thread, float64)."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--reps", type=int, default=300)
+    ap.add_argument("--threads", type=int, default=1)
+    a = ap.parse_args(argv)
+    torch.set_num_threads(a.threads)
+    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, float64; "
+          "5 augmented states, 2 inputs, 2 outputs, Np=10, Nu=3, n=5 models; median of repeats")
+    print("| MPC layer | batch | forward total (us) | per problem (us) | fwd+bwd total (us) | per problem (us) |")
+    print("|---|---|---|---|---|---|")
+    for B, tf, tb in bench_mpc(reps=a.reps):
+        print(f"| unconstrained | {B} | {tf:.1f} | {tf / B:.2f} | {tb:.1f} | {tb / B:.2f} |")
+    try:
+        rows = bench_controller(reps=a.reps)
+    except ImportError as exc:  # controller pieces not available
+        print(f"controller benchmark skipped: {exc}")
+        return
+    print("| online controller step (Kalman bank, network, MPC, update) | turbines | total (us) | per turbine (us) |")
+    print("|---|---|---|---|")
+    for N, t in rows:
+        print(f"| ADMMPC.step | {N} | {t:.1f} | {t / N:.2f} |")
+
+
+if __name__ == "__main__":
+    main()

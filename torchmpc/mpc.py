@@ -1,0 +1,450 @@
+"""Multiple-model MPC layer (paper Sec. 3.2.3, Eq. 29-31, Appendix B), batched and differentiable.
+
+Prediction (Eq. 29, Appendix B)
+-------------------------------
+Every bank model ``j`` predicts the stacked outputs ``Y_j = [y(k+1|k); ...; y(k+Np|k)]``
+(``P = Np*ny`` entries, output index inner) from its own state estimate ``x_j = x_j(k|k)``
+(augmented with the disturbance state, ``nxa`` entries), the previous input ``u_prev = u(k-1)``,
+its coupling terms ``h_x,j`` and ``h_y,j`` (held over the horizon) and the moves
+``dU = [du(k); ...; du(k+Nu-1)]`` (``m = Nu*nu`` entries; moves after ``Nu`` are zero)::
+
+    Y_j = Phi_j x_j + Lam_j u_prev + Theta_j dU + Psi_j (E_j h_x,j) + c_j + (1_Np kron h_y,j)
+
+with the precomputed prediction matrices of the bank (``torchmpc.bank``): ``Phi_j`` (block p:
+``H F^p``), ``Lam_j`` (response to holding ``u_prev``), ``Theta_j`` (response to the moves through
+the cumulative move matrix ``Se``), ``Psi_j`` (response to a constant additive state term),
+``c_j`` (affine operating-point terms). The MPC averages the models' *predictions* with the
+weights ``w`` (Eq. 29), never the models' matrices::
+
+    Ybar = sum_j w_j Y_j = Yfree_bar + Theta_bar dU,
+    Theta_bar = sum_j w_j Theta_j,     Yfree_bar = sum_j w_j (Y_j at dU = 0).
+
+Correspondence with the paper's Appendix B (Eq. A4), ``Ybar = Sx + Sc Se dU + Sc U0 + S_hx + S_d
++ S_hy``:
+
+* ``Sx   = sum_j w_j Phi_j x_j``                 (state free response),
+* ``Sc Se = Theta_bar`` with ``Se`` the (Np x Nu block) cumulative move matrix (``I`` on and
+  below the block diagonal; its last block row repeats, i.e. moves after ``Nu`` are zero),
+* ``Sc U0 = sum_j w_j Lam_j u_prev``            (holding the previous input),
+* ``S_hx = sum_j w_j Psi_j E_j h_x,j``           (network coupling through the state),
+* ``S_d``: the wind-disturbance prediction. Here the disturbance is a state of the augmented
+  model (inside ``x_j``, so inside ``Sx``); the driving noise ``n_d`` is zero mean, so its
+  prediction ``S_d`` over the horizon is zero,
+* ``S_hy = sum_j w_j (1_Np kron h_y,j)``         (network coupling in the output),
+* ``c_bar = sum_j w_j c_j``: the affine terms of models linearised at different operating
+  points (absolute coordinates, see design.md); the paper's deviation form has none.
+
+Solution (Eq. 30-31)
+--------------------
+``J = (R - Ybar)' Wy (R - Ybar) + dU' Wu dU`` (Eq. 30), ``Wy = diag(1_Np kron W_y)``,
+``Wu = diag(1_Nu kron W_u)``. Setting the gradient to zero::
+
+    dU = (Theta_bar' Wy Theta_bar + Wu)^-1 Theta_bar' Wy (R - Yfree_bar)
+
+which is the paper's Eq. 31, ``dU = (Se'Sc'WySc Se + Wu)^-1 Se'Sc'Wy (R - Sx - Sc U0) - G_i`` with
+``G_i = (...)^-1 Se'Sc'Wy (S_hx + S_d + S_hy)`` (the "coordination" term: the network coupling's
+effect on the control law), and with ``c_bar`` added to the free response. The applied input is
+``u(k) = u(k-1) + du(k)`` (Eq. A2). The Hessian ``K = Theta_bar' Wy Theta_bar + Wu`` is factored
+by Cholesky; a failed factorisation (e.g. zero move weights with a rank-deficient
+``Theta_bar``) raises :class:`~torchmpc.errors.SingularProblemError`.
+
+Input bounds (beyond the paper)
+-------------------------------
+Optional box bounds ``u_min <= u(k+i) <= u_max`` on the cumulative inputs of all ``Nu`` moves
+(rotor-voltage limits). In the variables ``v = Cs dU + 1_Nu kron u_prev`` (the cumulative
+inputs, ``Cs`` the lower block-triangular ones matrix) the constraint is a box, and the QP
+``min 1/2 v'Qv - q'v, lb <= v <= ub`` with ``Q = D'KD``, ``q = D'b + Q v0``, ``D = Cs^-1`` is
+solved by a batched projected Newton method (Bertsekas 1982): at each iterate the
+epsilon-binding set (variables at a bound whose gradient pushes outward) is fixed, the reduced
+equality-constrained problem is solved exactly, and the candidate is accepted when it satisfies
+the KKT conditions exactly (feasible free variables, multipliers ``mu = q - Q v`` of the right
+sign on the bounds); otherwise a step along the projection arc ``P(v + alpha d)`` with the best
+``alpha`` in ``{1, 1/2, ..., 2^-39}`` is taken (monotone descent, so the active set cannot
+cycle; a primal-dual active-set iteration was tried first and cycled on these non-M-matrix
+Hessians). The iterations run without autograd; one final differentiable solve of the equality-constrained problem on the converged
+active set ``A`` (``v_A`` = its bounds, ``v_I = Q_II^-1 (q_I - Q_IA v_A)``) carries the gradient.
+
+Gradient, exactly: where no bound is active (in the whole batch) the unconstrained solution is
+returned, so its gradient is the unconstrained one. Where bounds are active the gradient is that
+of the equality-constrained problem on the active set, i.e. the derivative of the solution map
+with the active set held fixed (the bounds are constants: their derivative is zero). This is the
+true derivative wherever the active set is locally constant (strict complementarity); at a
+point where a multiplier is exactly zero the solution map is not differentiable and this is one
+of its one-sided derivatives.
+
+Conventions: float64 by default; batch first; cost weights are the diagonals of ``Wy`` (per
+output) and ``Wu`` (per input move), each tiled over its horizon.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple, Optional
+
+import torch
+from torch import Tensor, nn
+from torch.autograd.function import once_differentiable
+
+from .errors import NonFiniteError, ShapeError, SingularProblemError
+
+__all__ = ["MultipleModelMPC", "MPCResult", "QPNotConvergedError", "spd_solve"]
+
+
+class QPNotConvergedError(RuntimeError):
+    """The box-constrained QP's active-set iteration did not settle within ``qp_max_iter``."""
+
+
+def _raise_not_pd(info: Tensor) -> None:
+    bad = torch.nonzero(info).flatten().tolist()
+    raise SingularProblemError(
+        "MPC Hessian Theta_bar' Wy Theta_bar + Wu is not positive definite for batch entries "
+        f"{bad[:10]} (zero move weights with a rank-deficient Theta_bar, or negative weights); "
+        "expected a symmetric positive definite matrix")
+
+
+class _SPDSolve(torch.autograd.Function):
+    """``x = K^-1 b`` for symmetric positive definite ``K`` (batched), by Cholesky.
+
+    Hand-written backward (4 ops instead of the generic Cholesky backward):
+    ``grad_b = K^-1 grad_x``, ``grad_K = -grad_b x'``. The latter is the derivative with all
+    entries of ``K`` treated as independent; for a ``K`` built symmetrically it gives the same
+    total derivative as the symmetrised form.
+    """
+
+    @staticmethod
+    def forward(ctx, K: Tensor, b: Tensor) -> Tensor:  # noqa: D401
+        L, info = torch.linalg.cholesky_ex(K)
+        if info.any():
+            _raise_not_pd(info)
+        x = torch.cholesky_solve(b, L)
+        ctx.save_for_backward(L, x)
+        return x
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, gx: Tensor):
+        L, x = ctx.saved_tensors
+        gb = torch.cholesky_solve(gx, L)
+        gK = -gb @ x.transpose(-1, -2) if ctx.needs_input_grad[0] else None
+        return gK, gb
+
+
+def spd_solve(K: Tensor, b: Tensor) -> Tensor:
+    """Solve ``K x = b`` for batched SPD ``K`` (..., m, m), ``b`` (..., m, r); differentiable.
+
+    Raises
+    ------
+    SingularProblemError
+        If the Cholesky factorisation fails for any batch entry.
+    """
+    return _SPDSolve.apply(K, b)
+
+
+class MPCResult(NamedTuple):
+    """Result of one multiple-model MPC solve (batch first).
+
+    Attributes
+    ----------
+    dU : Tensor (B, Nu, nu)
+        Optimal moves ``du(k), ..., du(k+Nu-1)`` (Eq. 31).
+    u : Tensor (B, nu)
+        Applied input ``u(k) = u(k-1) + du(k)`` (Eq. A2).
+    y_bar : Tensor (B, Np, ny)
+        Weighted-average predicted outputs ``ybar(k+p|k)``, p = 1..Np (Eq. 29) under ``dU``.
+    y_free : Tensor (B, Np, ny)
+        Weighted-average free response (``dU = 0``).
+    y_models : Tensor (B, n, Np, ny) or None
+        Each model's own prediction under ``dU`` (only if requested with ``models=True``).
+    active : Tensor (B, Nu, nu) of int8 or None
+        -1 / +1 where the lower / upper input bound is active, 0 elsewhere (``None`` without
+        bounds).
+    """
+
+    dU: Tensor
+    u: Tensor
+    y_bar: Tensor
+    y_free: Tensor
+    y_models: Optional[Tensor] = None
+    active: Optional[Tensor] = None
+
+
+def _shape(name: str, t: Tensor, shape: tuple) -> None:
+    if tuple(t.shape) != shape:
+        raise ShapeError(f"{name}: expected shape {shape}, got {tuple(t.shape)}")
+
+
+class MultipleModelMPC(nn.Module):
+    """Weighted multiple-model MPC with the analytic solution of Eq. 31 (see module docstring).
+
+    Parameters
+    ----------
+    Phi, Theta, Lam, Psi, c, E : array-like
+        Bank prediction matrices: ``Phi (n, Np*ny, nxa)``, ``Theta (n, Np*ny, Nu*nu)``,
+        ``Lam (n, Np*ny, nu)``, ``Psi (n, Np*ny, nxa)``, ``c (n, Np*ny)``, ``E (n, nxa, nx)``.
+    Np, Nu : int
+        Prediction and control horizons (steps).
+    W_y : array-like (ny,)
+        Output weights (diagonal of ``Wy`` per output, tiled over ``Np``), >= 0.
+    W_u : array-like (nu,)
+        Move weights (diagonal of ``Wu`` per input, tiled over ``Nu``), >= 0.
+    u_min, u_max : array-like (nu,), optional
+        Box bounds on every cumulative input ``u(k+i)``, i < Nu (``-inf`` / ``inf`` allowed).
+    learn_cost : bool
+        If True, ``W_y`` and ``W_u`` are ``nn.Parameter`` (differentiable); else buffers.
+    qp_max_iter : int
+        Maximum active-set iterations of the bounded solve.
+    dtype : torch.dtype
+        float64 by default.
+    """
+
+    def __init__(self, Phi, Theta, Lam, Psi, c, E, *, Np: int, Nu: int, W_y, W_u,
+                 u_min=None, u_max=None, learn_cost: bool = False, qp_max_iter: int = 50,
+                 dtype: torch.dtype = torch.float64):
+        super().__init__()
+        t = lambda a: torch.as_tensor(a, dtype=dtype).detach().clone()  # noqa: E731
+        Phi, Theta, Lam, Psi, c, E = map(t, (Phi, Theta, Lam, Psi, c, E))
+        if Phi.dim() != 3:
+            raise ShapeError(f"Phi: expected (n, Np*ny, nxa), got {tuple(Phi.shape)}")
+        n, P, nxa = Phi.shape
+        if Np < 1 or Nu < 1 or Nu > Np or P % Np:
+            raise ShapeError(f"horizons: need 1 <= Nu <= Np and Np dividing Phi's rows; got "
+                             f"Np={Np}, Nu={Nu}, rows={P}")
+        ny = P // Np
+        if Lam.dim() != 3 or Lam.shape[:2] != (n, P):
+            raise ShapeError(f"Lam: expected (n={n}, {P}, nu), got {tuple(Lam.shape)}")
+        nu = Lam.shape[2]
+        m = Nu * nu
+        _shape("Theta", Theta, (n, P, m))
+        _shape("Psi", Psi, (n, P, nxa))
+        _shape("c", c, (n, P))
+        if E.dim() != 3 or E.shape[:2] != (n, nxa):
+            raise ShapeError(f"E: expected (n={n}, nxa={nxa}, nx), got {tuple(E.shape)}")
+        nx = E.shape[2]
+        for name, a in (("Phi", Phi), ("Theta", Theta), ("Lam", Lam), ("Psi", Psi), ("c", c), ("E", E)):
+            if not torch.isfinite(a).all():
+                raise NonFiniteError(f"{name} contains NaN or infinity")
+        self.n, self.P, self.nxa, self.nx, self.ny, self.nu = n, P, nxa, nx, ny, nu
+        self.Np, self.Nu, self.m = int(Np), int(Nu), m
+        self.qp_max_iter = int(qp_max_iter)
+        # Free-response operator on z = [x_j, u_prev, h_x,j, h_y,j]: one einsum per call.
+        Ty = torch.eye(ny, dtype=dtype).repeat(Np, 1).expand(n, P, ny)
+        Z = torch.cat((Phi, Lam, Psi @ E, Ty), dim=2)
+        self.nz = Z.shape[2] + 1
+        self.register_buffer("Z", Z.contiguous())
+        self.register_buffer("c", c.contiguous())
+        # Zc (1, n*nz, P): row j*nz + k holds [Z_j, c_j][:, k]; used with w_j z_j stacked.
+        self.register_buffer("Zc", torch.cat((Z, c.unsqueeze(2)), 2).transpose(1, 2).reshape(1, n * self.nz, P).contiguous())
+        self.register_buffer("_one", torch.ones(1, 1, 1, dtype=dtype))
+        self.register_buffer("Theta", Theta.contiguous())
+        self.register_buffer("Theta_flat", Theta.reshape(1, n, P * m).contiguous())
+        W_y, W_u = t(W_y), t(W_u)
+        _shape("W_y", W_y, (ny,))
+        _shape("W_u", W_u, (nu,))
+        self._check_cost(W_y, W_u)
+        if learn_cost:
+            self.W_y = nn.Parameter(W_y)
+            self.W_u = nn.Parameter(W_u)
+        else:
+            self.register_buffer("W_y", W_y)
+            self.register_buffer("W_u", W_u)
+            self.register_buffer("_wy_full", W_y.repeat(Np).unsqueeze(1))
+            self.register_buffer("_Wu_diag", torch.diag(W_u.repeat(Nu)))
+        self.learn_cost = bool(learn_cost)
+        self._rank_check = bool((W_u == 0).any())
+        # Bounds.
+        self.bounded = u_min is not None or u_max is not None
+        if self.bounded:
+            lo = t(u_min) if u_min is not None else torch.full((nu,), -torch.inf, dtype=dtype)
+            hi = t(u_max) if u_max is not None else torch.full((nu,), torch.inf, dtype=dtype)
+            _shape("u_min", lo, (nu,))
+            _shape("u_max", hi, (nu,))
+            if torch.isnan(lo).any() or torch.isnan(hi).any() or (lo > hi).any():
+                raise ShapeError(f"bounds: expected u_min <= u_max without NaN, got {lo.tolist()}, {hi.tolist()}")
+            self.register_buffer("lb", lo.repeat(Nu))
+            self.register_buffer("ub", hi.repeat(Nu))
+            Cs = torch.kron(torch.tril(torch.ones(Nu, Nu, dtype=dtype)), torch.eye(nu, dtype=dtype))
+            self.register_buffer("Cs", Cs)
+            self.register_buffer("D", torch.linalg.inv(Cs).round())  # exact difference matrix
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_bank(cls, bank, W_y, W_u, **kwargs) -> "MultipleModelMPC":
+        """Build from a model bank exposing ``Phi, Theta, Lam, Psi, c, E, Np, Nu`` (``torchmpc.bank.ModelBank``)."""
+        return cls(bank.Phi, bank.Theta, bank.Lam, bank.Psi, bank.c, bank.E,
+                   Np=int(bank.Np), Nu=int(bank.Nu), W_y=W_y, W_u=W_u, **kwargs)
+
+    @staticmethod
+    def _check_cost(W_y: Tensor, W_u: Tensor) -> None:
+        if not (torch.isfinite(W_y).all() and torch.isfinite(W_u).all()):
+            raise NonFiniteError("cost weights W_y, W_u contain NaN or infinity")
+        if (W_y < 0).any() or (W_u < 0).any():
+            raise SingularProblemError(f"cost weights must be >= 0; got W_y={W_y.tolist()}, W_u={W_u.tolist()}")
+
+    # ------------------------------------------------------------------ pieces
+    def free_response(self, x: Tensor, u_prev: Tensor, h_x: Tensor, h_y: Tensor) -> Tensor:
+        """Each model's free response (``dU = 0``), shape (B, n, Np*ny)."""
+        B = x.shape[0]
+        z = torch.cat((x, u_prev.unsqueeze(1).expand(B, self.n, self.nu), h_x, h_y), dim=2)
+        return torch.einsum("npz,bnz->bnp", self.Z, z) + self.c
+
+    def one_step_gain(self) -> Tensor:
+        """Each model's one-step input-output gain ``d y(k+1|k) / d u(k) = H_j G_j``, shape (n, ny, nu)."""
+        return self.Theta[:, : self.ny, : self.nu]
+
+    # ------------------------------------------------------------------ forward
+    def forward(self, weights: Tensor, x: Tensor, u_prev: Tensor, h_x: Tensor, h_y: Tensor,
+                r: Tensor, *, W_y: Optional[Tensor] = None, W_u: Optional[Tensor] = None,
+                models: bool = False) -> MPCResult:
+        """Solve Eq. 30 for a batch.
+
+        Parameters
+        ----------
+        weights : (B, n)   model weights ``w_j`` (Eq. 29); not required to sum to one.
+        x : (B, n, nxa)     each model's state estimate ``x_j(k|k)`` (with disturbance state).
+        u_prev : (B, nu)    previous input ``u(k-1)``.
+        h_x : (B, n, nx)    each model's state coupling term (Eq. 23).
+        h_y : (B, n, ny)    each model's output coupling term (Eq. 23).
+        r : (B, Np, ny) or (B, ny)   references over the horizon (a (B, ny) reference is held).
+        W_y, W_u : optional (ny,) / (nu,) or (B, ny) / (B, nu)
+            Cost weights overriding the module's (differentiable if they require grad).
+        models : bool
+            Also return each model's prediction under ``dU`` (``y_models``).
+
+        Returns
+        -------
+        MPCResult
+        """
+        B = weights.shape[0]
+        n, P, m, nu = self.n, self.P, self.m, self.nu
+        if weights.dim() != 2 or weights.shape[1] != n:
+            raise ShapeError(f"weights: expected (B, n={n}), got {tuple(weights.shape)}")
+        _shape("x", x, (B, n, self.nxa))
+        _shape("u_prev", u_prev, (B, nu))
+        _shape("h_x", h_x, (B, n, self.nx))
+        _shape("h_y", h_y, (B, n, self.ny))
+        if r.dim() == 2:
+            _shape("r", r, (B, self.ny))
+            R = r.repeat(1, self.Np)
+        else:
+            _shape("r", r, (B, self.Np, self.ny))
+            R = r.reshape(B, P)
+        # cost weights
+        if W_y is None and W_u is None and not self.learn_cost:
+            wy, Wu, rank_check = self._wy_full, self._Wu_diag, self._rank_check
+        else:
+            W_y = self.W_y if W_y is None else W_y
+            W_u = self.W_u if W_u is None else W_u
+            wy = W_y.repeat(self.Np).unsqueeze(1) if W_y.dim() == 1 else W_y.repeat(1, self.Np).unsqueeze(2)
+            Wu = torch.diag_embed(W_u.repeat(self.Nu) if W_u.dim() == 1 else W_u.repeat(1, self.Nu))
+            rank_check = bool((W_u.detach() == 0).any())
+        # Weighted free response in one product: yf = sum_j w_j (Z_j z_j + c_j) with
+        # z_j = [x_j, u_prev, h_x,j, h_y,j, 1] and the bank's operators stacked in Zc.
+        z = torch.cat((x, u_prev.unsqueeze(1).expand(B, n, nu), h_x, h_y, self._one.expand(B, n, 1)), 2)
+        yf = torch.bmm((weights.unsqueeze(2) * z).view(1, B, n * self.nz), self.Zc).view(B, P)
+        Th = torch.bmm(weights.unsqueeze(0), self.Theta_flat).view(B, P, m)     # Theta_bar
+        WTh = wy * Th                                                           # Wy Theta_bar
+        K = torch.baddbmm(Wu, Th.transpose(1, 2), WTh)                          # (B, m, m)
+        b = torch.bmm(WTh.transpose(1, 2), (R - yf).unsqueeze(2))               # (B, m, 1)
+        if rank_check:
+            self._check_rank(K)
+        if K.requires_grad or b.requires_grad:
+            dU = _SPDSolve.apply(K, b)                                          # (B, m, 1)
+        else:
+            L, info = torch.linalg.cholesky_ex(K)
+            if (info.item() if B == 1 else info.any()):
+                _raise_not_pd(info)
+            dU = torch.cholesky_solve(b, L)
+        active = None
+        if self.bounded:
+            dU, active = self._bounded(K, b, dU, u_prev)
+        y_bar = torch.baddbmm(yf.unsqueeze(2), Th, dU).view(B, self.Np, self.ny)
+        dU = dU.view(B, self.Nu, nu)
+        u = u_prev + dU[:, 0]
+        y_models = None
+        if models:
+            Yf = self.free_response(x, u_prev, h_x, h_y)
+            y_models = (Yf + torch.einsum("npm,bm->bnp", self.Theta, dU.reshape(B, m))).view(B, n, self.Np, self.ny)
+        return MPCResult(dU=dU, u=u, y_bar=y_bar, y_free=yf.view(B, self.Np, self.ny),
+                         y_models=y_models, active=active)
+
+    @staticmethod
+    def _check_rank(K: Tensor) -> None:
+        """Relative eigenvalue test when some move weight is zero (Cholesky may pass on rounding)."""
+        with torch.no_grad():
+            ev = torch.linalg.eigvalsh(K)
+            bad = ev[:, 0] <= 1e-12 * ev[:, -1].clamp_min(torch.finfo(K.dtype).tiny)
+            if bad.any():
+                raise SingularProblemError(
+                    "MPC Hessian is singular (zero move weights with a rank-deficient Theta_bar) for "
+                    f"batch entries {torch.nonzero(bad).flatten().tolist()[:10]}: smallest/largest "
+                    f"eigenvalue {float((ev[:, 0] / ev[:, -1]).min()):.3g}; expected > 1e-12")
+
+    def _bounded(self, K: Tensor, b: Tensor, dU: Tensor, u_prev: Tensor):
+        """Primal-dual active-set solve of the box QP in the cumulative inputs (module docstring)."""
+        B, m = K.shape[0], self.m
+        lb, ub = self.lb, self.ub
+        v0 = u_prev.repeat(1, self.Nu)                                       # (B, m)
+        with torch.no_grad():
+            v = (self.Cs @ dU.detach()).squeeze(2) + v0.detach()
+            if not ((v > ub).any() or (v < lb).any()):
+                return dU, torch.zeros(B, self.Nu, self.nu, dtype=torch.int8, device=K.device)
+            D = self.D
+            Q = D.T @ K.detach() @ D
+            q = (D.T @ b.detach()).squeeze(2) + (Q @ v0.detach().unsqueeze(2)).squeeze(2)
+            eye = torch.eye(m, dtype=K.dtype, device=K.device)
+            alphas = 0.5 ** torch.arange(40, dtype=K.dtype, device=K.device)        # (na,)
+            v = torch.minimum(torch.maximum(v, lb), ub)
+            done = torch.zeros(B, dtype=torch.bool, device=K.device)
+
+            def fval(V):  # 1/2 v'Qv - q'v for V (B, k, m)
+                return 0.5 * ((V @ Q) * V).sum(-1) - (q.unsqueeze(1) * V).sum(-1)
+
+            for _ in range(self.qp_max_iter):
+                g = (Q @ v.unsqueeze(2)).squeeze(2) - q
+                w_k = (v - torch.minimum(torch.maximum(v - g, lb), ub)).abs().amax(1, keepdim=True)
+                eps = torch.clamp(w_k, max=1e-3)
+                act_l = (v <= lb + eps) & (g > 0)
+                act_u = (v >= ub - eps) & (g < 0)
+                A = act_u | act_l
+                In = ~A
+                vb = torch.where(act_u, ub, torch.where(act_l, lb, torch.zeros_like(v)))
+                M = Q * (In.unsqueeze(2) & In.unsqueeze(1)) + eye * A.unsqueeze(2)
+                rhs = torch.where(In, q - (Q @ vb.unsqueeze(2)).squeeze(2), vb)
+                L, info = torch.linalg.cholesky_ex(M)
+                if info.any():
+                    _raise_not_pd(info)
+                vs = torch.cholesky_solve(rhs.unsqueeze(2), L).squeeze(2)      # equality solution on A
+                mu = q - (Q @ vs.unsqueeze(2)).squeeze(2)
+                tol = 1e-12 * (1.0 + vs.abs())
+                kkt = (((vs >= lb - tol) & (vs <= ub + tol)) | A).all(1) & \
+                      ((mu >= 0) | ~act_u).all(1) & ((mu <= 0) | ~act_l).all(1)
+                done = done | kkt
+                v = torch.where(kkt.unsqueeze(1), vs, v)
+                if done.all():
+                    break
+                # projected Newton step (Bertsekas 1982) with a batched search over alphas
+                d = torch.where(In, vs - v, torch.zeros_like(v))
+                V = torch.minimum(torch.maximum(v.unsqueeze(1) + alphas[:, None] * d.unsqueeze(1), lb), ub)
+                fV = fval(V)                                                    # (B, na)
+                best = fV.argmin(1)
+                v_new = V[torch.arange(B, device=K.device), best]
+                v = torch.where(done.unsqueeze(1), v, v_new)
+            else:
+                raise QPNotConvergedError(
+                    f"box-constrained MPC QP: no KKT point after {self.qp_max_iter} projected-Newton "
+                    "iterations; expected convergence (increase qp_max_iter)")
+            # the converged active set: bounds with multipliers of the right sign
+            act_u = A & act_u & done.unsqueeze(1)
+            act_l = A & act_l & done.unsqueeze(1)
+        # One differentiable solve on the converged active set.
+        A = act_u | act_l
+        In = ~A
+        vb = torch.where(act_u, ub, torch.where(act_l, lb, torch.zeros_like(v)))
+        D = self.D
+        Q = D.T @ K @ D
+        q = (D.T @ b).squeeze(2) + (Q @ v0.unsqueeze(2)).squeeze(2)
+        eye = torch.eye(m, dtype=K.dtype, device=K.device)
+        M = Q * (In.unsqueeze(2) & In.unsqueeze(1)) + eye * A.unsqueeze(2)
+        rhs = torch.where(In, q - (Q @ vb.unsqueeze(2)).squeeze(2), vb)
+        v = spd_solve(M, rhs.unsqueeze(2))                                   # (B, m, 1)
+        dU = D @ (v - v0.unsqueeze(2))
+        active = (act_u.to(torch.int8) - act_l.to(torch.int8)).view(B, self.Nu, self.nu)
+        return dU, active
