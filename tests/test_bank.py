@@ -215,3 +215,14 @@ def test_bad_inputs_raise_typed_errors(models, bank):
         bank.predict_stack(x[:, :3], u_prev, dU, h_x, h_y)
     with pytest.raises(NonFiniteError):
         InteractionModel.from_blocks(np.full((3, 3), np.nan), *[np.zeros(s) for s in ((3, 2), (3, 2), (2, 3), (2, 2), (2, 3))])
+
+
+def test_sg_sized_bank_single_input():
+    """The same code serves synchronous machines: nx 3, nu 1, ny 2, ni 2."""
+    rng = np.random.default_rng(8)
+    ms = [random_model(rng, nu=1) for _ in range(2)]
+    bank = ModelBank.from_continuous(ms, 0.02, 5, 5, slips=[0.0, 1.0])
+    x, u_prev, dU, h_x, h_y = _rng_inputs(bank, 2, 4)
+    U = u_prev[:, None, :] + torch.cumsum(dU.reshape(2, 5, 1), dim=1)  # Nu = Np: every step moves
+    torch.testing.assert_close(bank.predict_stack(x, u_prev, dU, h_x, h_y),
+                               bank.rollout(x, U, h_x, h_y).reshape(2, 2, -1), rtol=0, atol=1e-12)

@@ -1,0 +1,194 @@
+"""Kalman bank (Eq. 28) against filterpy's KalmanFilter run model by model on the same data."""
+import numpy as np
+import pytest
+import torch
+from filterpy.kalman import KalmanFilter
+from scipy.stats import multivariate_normal
+
+from torchmpc.bank import DisturbanceModel, ModelBank
+from torchmpc.errors import ModelBankError, NonFiniteError, ShapeError
+from torchmpc.estimation import KalmanBank, NoiseModel, steady_state_gains
+from torchmpc.interaction import InteractionModel
+
+
+
+def random_model(rng, nx=3, nu=2, ny=2, ni=2):
+    """A random interaction model with Hurwitz A = A1 + A2 M_ii and a random operating point."""
+    A1 = rng.normal(size=(nx, nx))
+    A2 = rng.normal(size=(nx, ni))
+    M_ii = 0.3 * rng.normal(size=(ni, nx))
+    A1 = A1 - (np.max(np.linalg.eigvals(A1 + A2 @ M_ii).real) + 1.0) * np.eye(nx)
+    return InteractionModel.from_blocks(
+        A1, A2, rng.normal(size=(nx, nu)), rng.normal(size=(ny, nx)), rng.normal(size=(ny, ni)), M_ii,
+        x_op=rng.normal(size=nx), u_op=rng.normal(size=nu), y_op=rng.normal(size=ny),
+        i_op=rng.normal(size=ni), Bd=rng.normal(size=(nx, 1)))
+
+
+@pytest.fixture(scope="module")
+def bank():
+    rng = np.random.default_rng(11)
+    models = [random_model(rng) for _ in range(5)]
+    return ModelBank.from_continuous(models, dt=0.05, Np=6, Nu=2,
+                                     disturbance=DisturbanceModel(torque=True, output=(1,)))
+
+
+def simulate_data(bank, steps, batch, seed, true_model=2):
+    """Noisy data from member ``true_model`` with random inputs and coupling terms."""
+    rng = np.random.default_rng(seed)
+    j = true_model
+    F, G, E, f, H, g = (getattr(bank, k)[j].numpy() for k in ("F", "G", "E", "f", "H", "g"))
+    x = np.tile(bank.initial_state(1)[0, j].numpy(), (batch, 1)) + 0.1 * rng.normal(size=(batch, bank.nxa))
+    U = bank.u_op[j].numpy() + 0.2 * rng.normal(size=(steps, batch, bank.nu))
+    HX = 0.1 * rng.normal(size=(steps, batch, bank.n, bank.nx))
+    HY = 0.1 * rng.normal(size=(steps, batch, bank.n, bank.ny))
+    Y = np.zeros((steps, batch, bank.ny))
+    for k in range(steps):  # u[k], h_x[k] drive k -> k+1; y[k] is measured at k+1
+        x = x @ F.T + U[k] @ G.T + HX[k, :, j] @ E.T + f + 1e-3 * rng.normal(size=x.shape)
+        Y[k] = x @ H.T + g + HY[k, :, j] + 1e-3 * rng.normal(size=(batch, bank.ny))
+    return U, HX, HY, Y
+
+
+def run_filterpy(bank, kb, j, b, U, HX, HY, Y, P0):
+    """filterpy KalmanFilter for member j, controller b; affine and h terms as control input."""
+    kf = KalmanFilter(dim_x=bank.nxa, dim_z=bank.ny, dim_u=bank.nu + bank.nx + 1)
+    kf.F = bank.F[j].numpy().copy()
+    kf.B = np.hstack([bank.G[j].numpy(), bank.E[j].numpy(), bank.f[j].numpy()[:, None]])
+    kf.H = bank.H[j].numpy().copy()
+    kf.Q = kb.Q[j].numpy().copy()
+    kf.R = kb.R[j].numpy().copy()
+    kf.x = kb.x_post[b, j].numpy().copy()[:, None]
+    kf.P = P0.copy()
+    xs, es, lls = [], [], []
+    for k in range(len(Y)):
+        kf.predict(u=np.concatenate([U[k, b], HX[k, b, j], [1.0]])[:, None])
+        kf.update((Y[k, b] - bank.g[j].numpy() - HY[k, b, j])[:, None])
+        xs.append(kf.x[:, 0].copy())
+        es.append(kf.y[:, 0].copy())
+        lls.append(kf.log_likelihood)
+    return np.array(xs), np.array(es), np.array(lls), kf
+
+
+def run_bank(kb, U, HX, HY, Y):
+    xs, es, lls = [], [], []
+    for k in range(len(Y)):
+        kb.step(torch.tensor(Y[k]), torch.tensor(U[k]), torch.tensor(HX[k]), torch.tensor(HY[k]))
+        xs.append(kb.x_post.numpy().copy())
+        es.append(kb.e.numpy().copy())
+        lls.append(kb.loglik.numpy().copy())
+    return np.array(xs), np.array(es), np.array(lls)
+
+
+def test_gain_solves_the_filtering_riccati_equation(bank):
+    """Independent check: iterate the Riccati recursion to its fixed point and compare."""
+    kb = KalmanBank(bank)
+    for j in range(bank.n):
+        F, H, Q, R = (t[j].numpy() for t in (kb.F, kb.H, kb.Q, kb.R))
+        P = np.eye(bank.nxa)
+        for _ in range(20000):
+            S = H @ P @ H.T + R
+            P_new = F @ P @ F.T - F @ P @ H.T @ np.linalg.solve(S, H @ P @ F.T) + Q
+            if np.max(np.abs(P_new - P)) < 1e-15:
+                break
+            P = P_new
+        np.testing.assert_allclose(kb.P[j].numpy(), P, rtol=1e-7, atol=1e-12)
+        S = H @ P @ H.T + R
+        np.testing.assert_allclose(kb.S[j].numpy(), S, rtol=1e-7)
+        np.testing.assert_allclose(kb.L[j].numpy(), P @ H.T @ np.linalg.inv(S), rtol=1e-6, atol=1e-10)
+        # the steady-state estimator error dynamics are stable
+        assert np.max(np.abs(np.linalg.eigvals((np.eye(bank.nxa) - kb.L[j].numpy() @ H) @ F))) < 1.0
+
+
+def test_bank_equals_filterpy_from_the_steady_state_covariance(bank):
+    steps, batch = 60, 2
+    U, HX, HY, Y = simulate_data(bank, steps, batch, seed=0)
+    kb = KalmanBank(bank, batch=batch)
+    x0 = kb.x_post.clone()
+    X, Ebank, LL = run_bank(kb, U, HX, HY, Y)
+    kb.reset(x0)
+    for j in range(bank.n):
+        for b in range(batch):
+            xs, es, lls, kf = run_filterpy(bank, kb, j, b, U, HX, HY, Y, P0=kb.P_post[j].numpy())
+            np.testing.assert_allclose(X[:, b, j], xs, rtol=0, atol=1e-9)
+            np.testing.assert_allclose(Ebank[:, b, j], es, rtol=0, atol=1e-9)
+            np.testing.assert_allclose(LL[:, b, j], lls, rtol=1e-9, atol=1e-9)
+            np.testing.assert_allclose(kf.P, kb.P_post[j].numpy(), rtol=1e-7, atol=1e-12)
+
+
+def test_bank_and_filterpy_from_a_different_p0_converge(bank):
+    steps = 1500
+    U, HX, HY, Y = simulate_data(bank, steps, 1, seed=1)
+    kb = KalmanBank(bank, batch=1)
+    X, _, _ = run_bank(kb, U, HX, HY, Y)
+    kb.reset()
+    for j in range(bank.n):
+        xs, _, _, kf = run_filterpy(bank, kb, j, 0, U, HX, HY, Y, P0=0.1 * np.eye(bank.nxa))
+        diff = np.max(np.abs(X[:, 0, j] - xs), axis=1)
+        assert diff[0] > 1e-4  # a transient: the time-varying filter differs at first
+        assert diff[-1] < 1e-9  # and converges to the steady-state filter
+        np.testing.assert_allclose(kf.P, kb.P_post[j].numpy(), rtol=1e-6, atol=1e-12)
+
+
+def test_log_likelihood_is_the_gaussian_density(bank):
+    kb = KalmanBank(bank, batch=3)
+    e = torch.randn(3, bank.n, bank.ny, dtype=torch.float64, generator=torch.Generator().manual_seed(0)) * 1e-3
+    ll = kb.log_likelihood(e)
+    for j in range(bank.n):
+        ref = multivariate_normal(mean=np.zeros(bank.ny), cov=kb.S[j].numpy()).logpdf(e[:, j].numpy())
+        np.testing.assert_allclose(ll[:, j].numpy(), ref, rtol=1e-12)
+
+
+def test_true_member_has_the_smallest_innovations(bank):
+    U, HX, HY, Y = simulate_data(bank, 400, 1, seed=3, true_model=2)
+    kb = KalmanBank(bank)
+    _, _, LL = run_bank(kb, U, HX, HY, Y)
+    assert int(np.argmax(LL[100:, 0].sum(0))) == 2
+
+
+def test_state_dict_checkpoint_resumes_exactly(bank):
+    U, HX, HY, Y = simulate_data(bank, 40, 2, seed=4)
+    kb = KalmanBank(bank, batch=2)
+    run_bank(kb, U[:20], HX[:20], HY[:20], Y[:20])
+    sd = {k: v.clone() for k, v in kb.state_dict().items()}
+    X_cont, _, _ = run_bank(kb, U[20:], HX[20:], HY[20:], Y[20:])
+    kb2 = KalmanBank(bank, batch=2)
+    kb2.load_state_dict(sd)
+    assert int(kb2.steps) == 20
+    X_res, _, _ = run_bank(kb2, U[20:], HX[20:], HY[20:], Y[20:])
+    np.testing.assert_array_equal(X_cont, X_res)
+
+
+def test_float32_bank_runs_close_to_float64(bank):
+    U, HX, HY, Y = simulate_data(bank, 30, 1, seed=5)
+    X64, _, _ = run_bank(KalmanBank(bank), U, HX, HY, Y)
+    kb32 = KalmanBank(bank.to(torch.float32))
+    xs = []
+    for k in range(30):
+        kb32.step(torch.tensor(Y[k]).float(), torch.tensor(U[k]).float(), torch.tensor(HX[k]).float(),
+                  torch.tensor(HY[k]).float())
+        xs.append(kb32.x_post.double().numpy())
+    np.testing.assert_allclose(np.array(xs), X64, rtol=0, atol=1e-4)
+
+
+def test_bad_input_raises_typed_errors(bank):
+    kb = KalmanBank(bank, batch=2)
+    y = torch.zeros(2, bank.ny, dtype=torch.float64)
+    u = torch.zeros(2, bank.nu, dtype=torch.float64)
+    with pytest.raises(NonFiniteError, match="y"):
+        kb.step(torch.tensor([[np.nan, 0.0], [0.0, 0.0]], dtype=torch.float64), u)
+    with pytest.raises(ShapeError, match=r"y: expected shape \(2, 2\), got \(3, 2\)"):
+        kb.correct(torch.zeros(3, 2, dtype=torch.float64))
+    with pytest.raises(ShapeError, match="u_prev"):
+        kb.predict(torch.zeros(2, 3, dtype=torch.float64))
+    with pytest.raises(ShapeError, match="h_x"):
+        kb.predict(u, torch.zeros(2, bank.n, 2, dtype=torch.float64))
+    with pytest.raises(ShapeError, match="h_y"):
+        kb.correct(y, torch.zeros(2, 1, bank.ny, dtype=torch.float64))
+    with pytest.raises(ShapeError, match="Q"):
+        KalmanBank(bank, Q=np.eye(3))
+    with pytest.raises(NonFiniteError, match="R"):
+        KalmanBank(bank, R=np.full((2, 2), np.nan))
+    with pytest.raises(ModelBankError, match="NoiseModel.r"):
+        KalmanBank(bank, noise=NoiseModel(r=0.0))
+    with pytest.raises(ModelBankError, match="DARE"):
+        # an unobservable unstable mode: x2 grows and never reaches y
+        steady_state_gains(np.diag([0.5, 1.1]), np.array([[1.0, 0.0]]), np.eye(2), np.eye(1))
