@@ -1,0 +1,128 @@
+"""One-axis synchronous machine (Eq. 4-6): blocks vs numerical Jacobian, init, errors."""
+import math
+
+import numpy as np
+import pytest
+
+from envs.constants import OMEGA0
+from envs.errors import CaseError
+from envs.sg import (SGParams, sg_derivatives, sg_emf, sg_initialise, sg_outputs, sg_pm_column,
+                     sg_small_signal, sg_terminal_voltage, sg_z_dq)
+from envs.dfig import stator_power
+
+P = SGParams()
+
+
+def num_jac(f, x0, h=1e-6):
+    x0 = np.asarray(x0, float)
+    f0 = np.asarray(f(x0))
+    J = np.zeros((f0.size, x0.size))
+    for j in range(x0.size):
+        e = np.zeros_like(x0)
+        e[j] = h * max(1.0, abs(x0[j]))
+        J[:, j] = (np.asarray(f(x0 + e)) - np.asarray(f(x0 - e))) / (2 * e[j])
+    return J
+
+
+def rel_err(a, b):
+    return np.max(np.abs(a - b)) / max(np.max(np.abs(b)), 1e-12)
+
+
+# Kundur-like dispatch: 700 MW, 185 Mvar on 900 MVA at 1.03 pu, angle 20 degrees
+V = 1.03 * np.array([math.cos(math.radians(20.0)), math.sin(math.radians(20.0))])
+OPS = [(V, 700 / 900, 185 / 900), (np.array([1.0, 0.0]), 0.5, -0.1), (np.array([0.98, -0.3]), 0.9, 0.3)]
+
+
+@pytest.mark.parametrize("v,pe,qe", OPS)
+def test_initialisation_is_a_steady_state(v, pe, qe):
+    op = sg_initialise(v, pe, qe, P)
+    dx = sg_derivatives(op.x, op.i_t, op.u, op.pm, P)
+    assert np.max(np.abs(dx)) < 1e-10
+    assert np.allclose(sg_outputs(op.x, op.i_t, P), [pe, qe], atol=1e-12)
+    assert np.allclose(stator_power(op.v_t, op.i_t), [pe, qe], atol=1e-12)
+    assert np.allclose(sg_terminal_voltage(op.x, op.i_t, P), op.v_t, atol=1e-12)
+    # Eq. 10 with E'd = 0
+    assert np.allclose(sg_emf(op.x), op.v_t + sg_z_dq(P) @ op.i_t, atol=1e-12)
+    # independent phasor check: q-axis EMF behind Xq is aligned with the q axis
+    vc = complex(*v)
+    ic = ((pe + 1j * qe) / vc).conjugate()
+    eQ = vc + 1j * P.xq * ic
+    assert op.x[0] == pytest.approx(math.atan2(eQ.imag, eQ.real))
+    # back to XY with the README's T(delta): the same voltage phasor
+    c, s = math.cos(op.x[0]), math.sin(op.x[0])
+    T = np.array([[c, s], [s, -c]])
+    assert np.allclose(T @ op.v_t, v, atol=1e-12)
+    # steady field voltage: Efd = E_Q magnitude + (Xd - Xq) Id (classical phasor result)
+    assert op.u[0] == pytest.approx(abs(eQ) + (P.xd - P.xq) * op.i_t[1], abs=1e-12)
+
+
+@pytest.mark.parametrize("v,pe,qe", OPS)
+def test_analytic_blocks_equal_numerical_jacobian(v, pe, qe):
+    op = sg_initialise(v, pe, qe, P)
+    x0 = op.x + np.array([0.0, 0.0, 0.01])  # off-nominal speed so D and omega terms are exercised
+    Pd = SGParams(d=2.0)
+    blk = sg_small_signal(x0, op.i_t, op.u, Pd)
+    A1 = num_jac(lambda x: sg_derivatives(x, op.i_t, op.u, op.pm, Pd), x0)
+    A2 = num_jac(lambda i: sg_derivatives(x0, i, op.u, op.pm, Pd), op.i_t)
+    B = num_jac(lambda u: sg_derivatives(x0, op.i_t, u, op.pm, Pd), op.u)
+    E = num_jac(lambda t: sg_derivatives(x0, op.i_t, op.u, t[0], Pd), [op.pm])
+    C1 = num_jac(lambda x: sg_outputs(x, op.i_t, Pd), x0)
+    C2 = num_jac(lambda i: stator_power(sg_terminal_voltage(x0, i, Pd), i), op.i_t)
+    for name, ana, num in [("A1", blk.A1, A1), ("A2", blk.A2, A2), ("B", blk.B, B),
+                           ("C1", blk.C1, C1), ("C2", blk.C2, C2), ("E", sg_pm_column(Pd), E)]:
+        assert rel_err(ana, num) < 1e-6, name
+    assert rel_err(blk.Z_dq, -num_jac(lambda i: sg_terminal_voltage(x0, i, Pd), op.i_t)) < 1e-8
+
+
+def test_smib_synchronising_torque_positive():
+    """Classical check: on an infinite bus through X_e, the A1 + A2 M system has an electromechanical
+    pair with frequency close to sqrt(OMEGA0 K1 / (2H)), K1 the synchronising coefficient."""
+    xe = 0.5
+    op = sg_initialise(np.array([1.0, 0.0]), 0.7, 0.1, P)  # terminal = bus; recompute with Vinf
+    # infinite bus behind xe: Vinf = Vt - j xe I
+    vt = complex(*(np.array([[math.cos(op.x[0]), math.sin(op.x[0])],
+                             [math.sin(op.x[0]), -math.cos(op.x[0])]]) @ op.v_t))
+    it = ((0.7 + 0.1j) / vt).conjugate()
+    vinf = vt - 1j * xe * it
+
+    def currents(x):
+        # solve E' = V + Z I with V = T(delta)(Vinf + j xe I_XY) in the rotor frame
+        d = x[0]
+        c, s = math.cos(d), math.sin(d)
+        T = np.array([[c, s], [s, -c]])
+        Zxy = np.array([[0.0, -xe], [xe, 0.0]])  # j xe in real form
+        # V_dq = T (Vinf_xy + Zxy T I_dq)  => (Z_dq + T Zxy T) I = E' - T Vinf_xy
+        M = sg_z_dq(P) + T @ Zxy @ T
+        return np.linalg.solve(M, sg_emf(x) - T @ np.array([vinf.real, vinf.imag]))
+
+    i0 = currents(op.x)
+    assert np.allclose(i0, op.i_t, atol=1e-10)
+    f = lambda x: sg_derivatives(x, currents(x), op.u, op.pm, P)
+    A = num_jac(f, op.x)
+    blk = sg_small_signal(op.x, op.i_t, op.u, P)
+    Mx = num_jac(currents, op.x)
+    assert rel_err(blk.A1 + blk.A2 @ Mx, A) < 1e-6
+    ev = np.linalg.eigvals(A)
+    osc = ev[np.abs(ev.imag) > 1.0]
+    assert osc.size == 2
+    # K1 = dPe/ddelta at constant E'q (numerical), independent of the blocks
+    pe = lambda dl: sg_outputs(np.array([dl, op.x[1], 1.0]), currents(np.array([dl, op.x[1], 1.0])), P)[0]
+    k1 = (pe(op.x[0] + 1e-6) - pe(op.x[0] - 1e-6)) / 2e-6
+    assert k1 > 0
+    assert abs(osc[0].imag) == pytest.approx(math.sqrt(OMEGA0 * k1 / (2 * P.h)), rel=0.05)
+
+
+@pytest.mark.parametrize("field,value", [("xd", -1.0), ("xdp", float("nan")), ("h", 0.0),
+                                         ("d", -1.0), ("xdp", 2.0)])
+def test_bad_parameters_raise(field, value):
+    with pytest.raises(CaseError, match=field):
+        SGParams(**{field: value})
+
+
+def test_bad_inputs_raise():
+    with pytest.raises(ValueError, match="v_xy"):
+        sg_initialise([1.0, float("inf")], 0.5, 0.0, P)
+    with pytest.raises(ValueError, match="non-zero"):
+        sg_initialise([0.0, 0.0], 0.5, 0.0, P)
+    with pytest.raises(ValueError, match="pe"):
+        sg_initialise([1.0, 0.0], "a", 0.0, P)
