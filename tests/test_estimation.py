@@ -1,11 +1,13 @@
 """Kalman bank (Eq. 28) against filterpy's KalmanFilter run model by model on the same data."""
+import warnings
+
 import numpy as np
 import pytest
 import torch
 from filterpy.kalman import KalmanFilter
 from scipy.stats import multivariate_normal
 
-from torchmpc.bank import DisturbanceModel, ModelBank
+from torchmpc.bank import DEFAULT_SLIPS, DisturbanceModel, ModelBank, ModelBankWarning
 from torchmpc.errors import ModelBankError, NonFiniteError, ShapeError
 from torchmpc.estimation import KalmanBank, NoiseModel, steady_state_gains
 from torchmpc.interaction import InteractionModel
@@ -192,3 +194,77 @@ def test_bad_input_raises_typed_errors(bank):
     with pytest.raises(ModelBankError, match="DARE"):
         # an unobservable unstable mode: x2 grows and never reaches y
         steady_state_gains(np.diag([0.5, 1.1]), np.array([[1.0, 0.0]]), np.eye(2), np.eye(1))
+
+
+# ---------------------------------------------------------------------------------------------
+# End to end on a real machine: a DFIG (envs/dfig.py, GE 1.5 MW data) on an infinite bus behind
+# a line, linearised at the paper's five bank slips. Single machine: dI_T = M_ii X exactly, so
+# h = 0 and the interaction model is the whole system.
+
+def _smib_dfig_models():
+    from envs.dfig import DFIGParams, dfig_initialise, dfig_small_signal, dfig_torque_column
+
+    p = DFIGParams()
+    Zl = np.array([[0.01, 0.3], [-0.3, 0.01]])  # line R + jX in the DFIG [q, d] frame
+    out = []
+    for S in DEFAULT_SLIPS:
+        op = dfig_initialise(np.array([1.0, 0.0]), 0.6 - 2.0 * S, 0.0, 1.0 - S, p)
+        blk = dfig_small_signal(op.x, op.i_t, op.u, p)
+        # dE' = dV_T + Z_dq dI = (Zl + Z_dq) dI with dE' = x[1:3]  ->  dI = M_ii dx
+        M_ii = np.linalg.solve(Zl + blk.Z_dq, np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]))
+        m = InteractionModel.from_blocks(blk.A1, blk.A2, blk.B, blk.C1, blk.C2, M_ii, x_op=op.x, u_op=op.u,
+                                         y_op=[op.ps, op.qs], i_op=op.i_t, Bd=dfig_torque_column(p))
+        out.append(dict(model=m, op=op, p=p, Zl=Zl, v_inf=op.v_t - Zl @ op.i_t))
+    return out
+
+
+def test_dfig_smib_bank_matches_the_nonlinear_machine_to_first_order():
+    from scipy.integrate import solve_ivp
+
+    from envs.dfig import dfig_derivatives, dfig_outputs, dfig_z_dq
+
+    cases = _smib_dfig_models()
+    models = [c["model"] for c in cases]
+    dt = 0.01
+    with warnings.catch_warnings(record=True) as rec:
+        warnings.simplefilter("always")
+        bank = ModelBank.from_continuous(models, dt, 10, 3)
+    warned = sorted(int(str(w.message).split()[1]) for w in rec if issubclass(w.category, ModelBankWarning))
+    # warned exactly for the members whose continuous A_ii has an eigenvalue in the right half plane
+    assert warned == [j for j, m in enumerate(models) if np.linalg.eigvals(m.A.numpy()).real.max() > 0]
+    rng = np.random.default_rng(0)
+    for j, c in enumerate(cases):
+        p, op, Zl, v_inf = c["p"], c["op"], c["Zl"], c["v_inf"]
+        Zs = Zl + dfig_z_dq(p)
+        current = lambda x: np.linalg.solve(Zs, x[1:3] - v_inf)  # E' = V_inf + (Zl + Z_dq) I
+        dx, du, dtm = rng.normal(size=3), rng.normal(size=2), rng.normal()
+        errs = []
+        for eps in (1e-3, 1e-4):
+            x0, u0, tm = op.x + eps * dx, op.u + eps * du, op.tm + eps * dtm
+            sol = solve_ivp(lambda t, x: dfig_derivatives(x, current(x), u0, tm, p), (0, dt), x0,
+                            method="DOP853", rtol=1e-13, atol=1e-14)
+            x_nl = sol.y[:, -1]
+            xa = torch.zeros(1, bank.n, bank.nxa, dtype=torch.float64)
+            xa[0, j, :3] = torch.tensor(x0)
+            xa[0, j, 3] = eps * dtm  # the torque-disturbance state, pu
+            u = torch.tensor(u0)[None]
+            x_lin = bank.step(xa, u)[0, j].numpy()
+            y_lin = bank.output(xa)[0, j].numpy()
+            assert x_lin[3] == pytest.approx(eps * dtm, abs=1e-18)
+            errs.append((np.max(np.abs(x_lin[:3] - x_nl)), np.max(np.abs(y_lin - dfig_outputs(x0, current(x0), p))),
+                         np.max(np.abs(x_nl - op.x))))
+        (ex1, ey1, mv1), (ex2, ey2, mv2) = errs
+        assert ex1 < 1e-2 * mv1  # linear part dominates
+        assert 50 < ex1 / ex2 < 200 and 50 < ey1 / ey2 < 200  # remainder is second order in eps
+
+
+def test_dfig_smib_kalman_bank_is_stabilising_for_both_disturbance_options():
+    models = [c["model"] for c in _smib_dfig_models()]
+    for dist in (DisturbanceModel(), DisturbanceModel(torque=True, output=(1,))):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ModelBankWarning)
+            bank = ModelBank.from_continuous(models, 0.01, 10, 3, disturbance=dist)
+        kb = KalmanBank(bank)
+        for j in range(bank.n):
+            F, H, L = bank.F[j].numpy(), bank.H[j].numpy(), kb.L[j].numpy()
+            assert np.max(np.abs(np.linalg.eigvals((np.eye(bank.nxa) - L @ H) @ F))) < 1.0
