@@ -226,3 +226,13 @@ def test_sg_sized_bank_single_input():
     U = u_prev[:, None, :] + torch.cumsum(dU.reshape(2, 5, 1), dim=1)  # Nu = Np: every step moves
     torch.testing.assert_close(bank.predict_stack(x, u_prev, dU, h_x, h_y),
                                bank.rollout(x, U, h_x, h_y).reshape(2, 2, -1), rtol=0, atol=1e-12)
+
+
+def test_gains_one_step_and_dc(models, bank):
+    torch.testing.assert_close(bank.gain("one_step"), bank.Gam[:, :bank.ny, :bank.nu], rtol=0, atol=1e-14)
+    dc = bank.gain("dc")
+    for j, m in enumerate(models):  # continuous steady state: 0 = A x + B u  ->  y = -C A^-1 B u
+        ref = -m.C.numpy() @ np.linalg.solve(m.A.numpy(), m.B.numpy())
+        np.testing.assert_allclose(dc[j].numpy(), ref, rtol=1e-9, atol=1e-12)
+    with pytest.raises(UnknownOptionError):
+        bank.gain("static")

@@ -268,3 +268,15 @@ def test_dfig_smib_kalman_bank_is_stabilising_for_both_disturbance_options():
         for j in range(bank.n):
             F, H, L = bank.F[j].numpy(), bank.H[j].numpy(), kb.L[j].numpy()
             assert np.max(np.abs(np.linalg.eigvals((np.eye(bank.nxa) - L @ H) @ F))) < 1.0
+
+
+def test_filter_is_detached_and_batch_can_change(bank):
+    kb = KalmanBank(bank, batch=2)
+    u = torch.zeros(2, bank.nu, dtype=torch.float64, requires_grad=True)
+    kb.step(torch.zeros(2, bank.ny, dtype=torch.float64), u * 2.0)
+    assert not kb.x_hat.requires_grad and kb.x_hat is kb.x_post
+    kb.reset(batch=3)
+    assert kb.x_post.shape == (3, bank.n, bank.nxa) and kb.e.shape == (3, bank.n, bank.ny)
+    torch.testing.assert_close(kb.x_post, bank.initial_state(3), rtol=0, atol=0)
+    with pytest.raises(ShapeError, match="batch"):
+        kb.reset(batch=0)

@@ -517,6 +517,38 @@ class ModelBank:
         _, h_y = self._h(None, h_y, x.shape[0])
         return torch.einsum("nya,Bna->Bny", self.H, x) + self.g + h_y
 
+    def gain(self, kind: str = "one_step") -> Tensor:
+        """Input-output gain of every member, ``(n, ny, nu)``, e.g. for the sign matrix of Eq. 36.
+
+        Parameters
+        ----------
+        kind : {"one_step", "dc"}
+            ``"one_step"``: ``dy_{k+1}/du_k = H G`` (the first block of ``Gam``). ``"dc"``: the
+            steady-state gain of the machine part with the disturbance states held,
+            ``H_x (I - F_x)^-1 G_x`` (equal to ``-C A^-1 B`` of the continuous member).
+
+        Raises
+        ------
+        UnknownOptionError
+            Unknown ``kind``.
+        ModelBankError
+            ``"dc"`` for a member with an eigenvalue of ``F_x`` at 1 (no finite DC gain).
+        """
+        from .errors import UnknownOptionError
+
+        if kind == "one_step":
+            return self.H @ self.G
+        if kind == "dc":
+            nx = self.nx
+            Fx = self.F[:, :nx, :nx].double()
+            I = torch.eye(nx, dtype=torch.float64)
+            cond = torch.linalg.cond(I - Fx)
+            if not torch.isfinite(cond).all() or (cond > 1e12).any():
+                raise ModelBankError(f"dc gain: I - F_x is singular for some member (cond {cond.tolist()})")
+            X = torch.linalg.solve(I - Fx, self.G[:, :nx].double())
+            return (self.H[:, :, :nx].double() @ X).to(self.dtype)
+        raise UnknownOptionError(f"kind: expected 'one_step' or 'dc', got {kind!r}")
+
     def predict_stack(self, x: Tensor, u_prev: Tensor, dU: Tensor, h_x: Optional[Tensor] = None,
                       h_y: Optional[Tensor] = None) -> Tensor:
         """Every member's stacked prediction ``Y_j`` over ``p = 1..Np`` (Appendix B).

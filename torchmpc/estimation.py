@@ -32,7 +32,9 @@ class). All are per-step variances in (per unit)^2.
 
 All members are filtered in one batched pass: the filter state is ``(batch, n, nxa)``. The module
 keeps its whole state in buffers, so ``state_dict()`` / ``load_state_dict()`` checkpoint and
-resume a run exactly.
+resume a run exactly. The filter is *not* part of any autograd graph: every run-time input is
+detached (the paper's gradient chain, Eq. 36, does not pass through the estimator, and a long run
+would otherwise chain every step's graph into the next).
 """
 from __future__ import annotations
 
@@ -204,10 +206,26 @@ class KalmanBank(torch.nn.Module):
             raise ShapeError(f"{name}: expected shape {(b,) + tuple(tail)}, got {tuple(t.shape)}")
         if not torch.isfinite(t).all():
             raise NonFiniteError(f"{name} contains NaN or infinity")
-        return t.to(self.x_post.dtype)
+        return t.detach().to(self.x_post.dtype)
 
-    def reset(self, x0: Optional[Tensor] = None) -> None:
-        """Reset the estimates (posterior = prior = ``x0``; default the operating points)."""
+    @property
+    def x_hat(self) -> Tensor:
+        """The latest corrected estimates ``x_{k|k}`` (batch, n, nxa) (alias of ``x_post``)."""
+        return self.x_post
+
+    def reset(self, x0: Optional[Tensor] = None, batch: Optional[int] = None) -> None:
+        """Reset the estimates (posterior = prior = ``x0``; default the operating points).
+
+        ``batch`` changes the number of controllers (the state buffers are reallocated).
+        """
+        if batch is not None:
+            if not (isinstance(batch, int) and batch >= 1):
+                raise ShapeError(f"batch: expected a positive int, got {batch!r}")
+            dtype = self.x_post.dtype
+            self.x_post = torch.zeros(batch, self.n, self.nxa, dtype=dtype)
+            self.x_prior = torch.zeros(batch, self.n, self.nxa, dtype=dtype)
+            self.e = torch.zeros(batch, self.n, self.ny, dtype=dtype)
+            self.loglik = torch.zeros(batch, self.n, dtype=dtype)
         b = self.x_post.shape[0]
         if x0 is None:
             x = torch.zeros_like(self.x_post)
