@@ -1,0 +1,188 @@
+"""Online learning of the weighting network (paper Eq. 34-36) and its gradient paths.
+
+Performance index (Eq. 34), per generator::
+
+    E(k) = 1/2 || y(k) - ybar(k|k-1) ||^2,     ybar(k|k-1) = sum_j w_j(k-1) yhat_j(k|k-1)
+
+where ``ybar(k|k-1)`` is the MPC's first predicted output (Eq. 29) made at step ``k-1`` with the
+weights ``w(k-1)`` = network output and the applied input ``u(k-1) = u(k-2) + du(k-1)``, itself a
+function of the weights through Eq. 31. Update (Eq. 35), per parameter::
+
+    dW(k) = -eta dE(k)/dW + alpha dW(k-1),   dW(0) = 0,   W <- W + dW(k)
+
+which is exactly ``torch.optim.SGD(lr=eta, momentum=alpha, dampening=0, nesterov=False)``
+(:func:`momentum_sgd`; verified by hand in ``tests/test_learning.py``).
+
+Gradient paths (Eq. 36)
+-----------------------
+Write ``theta`` for the network parameters, ``w(theta)`` the weights, ``u(theta)`` the applied
+input (Eq. 31 through ``w``), ``yhat_j(u)`` model j's one-step prediction (affine in ``u`` with
+gain ``H_j G_j``) and ``S`` the sign matrix of the plant Jacobian ``dy/du`` (``ny x nu``, see
+:func:`jacobian_sign`). The full derivative of E has three paths: (a) through the weights inside
+``ybar = sum_j w_j yhat_j``; (b) through the models' dependence on the applied input,
+``dybar/du = sum_j w_j H_j G_j``; (c) through the plant output's dependence on the applied input,
+``dy/du``, unknown and replaced by ``S``. Each named path is the exact gradient of one defined
+scalar function, computed by one autograd call (straight-through surrogates: value = the actual
+signal, derivative = ``S``):
+
+``"paper"`` (default) -- the paper's printed chain ``dE/dybar * dybar/du * du/dO * dO/dW`` with
+    ``dybar/du`` ("the Jacobian matrix of DFIG") replaced by its sign ``S``::
+
+        dE/dtheta = (ybar - y)' S du/dtheta
+
+    = the gradient of ``1/2 || y - ybar_st ||^2`` with ``ybar_st = ybar.detach() + S (u - u.detach())``.
+    This is the template of the BP-PID with the sign-of-Jacobian trick (reference-data.md sec. 6)
+    with the model output in place of the plant output and the plant output in place of the
+    reference: the network is taught to move ``u`` so that the *model* output approaches the
+    measurement. Path (a) is not part of the printed chain.
+
+``"model"`` -- model matching: only path (a), the outputs ``yhat_j`` held fixed::
+
+        dE/dtheta = -(y - ybar)' sum_l yhat_l dw_l/dtheta
+
+``"plant"`` -- only path (c), with the plant-Jacobian surrogate
+    ``y_st = y.detach() + S (u - u.detach())`` and ``ybar`` held fixed::
+
+        dE/dtheta = (y - ybar)' S du/dtheta          (the opposite sign of "paper")
+
+``"full"`` -- all three paths, ``dy/du`` replaced by ``S``::
+
+        dE/dtheta = (y - ybar)' (S du/dtheta - dybar/dtheta),
+        dybar/dtheta = sum_l yhat_l dw_l/dtheta + (sum_j w_j H_j G_j) du/dtheta
+
+    = the gradient of ``1/2 || y_st - ybar ||^2`` with the surrogate above.
+
+Note the sign: "paper" and "plant" use the same factors but opposite signs, because the printed
+chain differentiates the error through ``ybar`` while the plant path differentiates it through
+``y``. We implement the printed chain literally as the default and offer the others by name.
+"""
+from __future__ import annotations
+
+import warnings
+from typing import Optional
+
+import torch
+from torch import Tensor
+
+from .errors import ModelBankError, ShapeError, UnknownOptionError
+
+__all__ = ["GRADIENT_PATHS", "prediction_loss", "jacobian_sign", "one_step_gains", "momentum_sgd",
+           "SignPatternWarning"]
+
+GRADIENT_PATHS = ("paper", "model", "plant", "full")
+
+
+class SignPatternWarning(UserWarning):
+    """The bank models' input-output gains do not share one sign pattern."""
+
+
+def momentum_sgd(params, eta: float, alpha: float) -> torch.optim.SGD:
+    """Eq. 35 as an optimiser: ``SGD(lr=eta, momentum=alpha, dampening=0, nesterov=False)``.
+
+    torch's momentum buffer ``b(k) = alpha b(k-1) + g(k)`` and step ``W -= eta b(k)`` give
+    ``dW(k) = -eta g(k) + alpha dW(k-1)`` with ``dW(0) = 0``, Eq. 35 exactly.
+    """
+    if eta <= 0 or not 0 <= alpha < 1:
+        raise ValueError(f"learning rate eta > 0 and momentum 0 <= alpha < 1 expected; got {eta}, {alpha}")
+    return torch.optim.SGD(params, lr=eta, momentum=alpha, dampening=0.0, nesterov=False, weight_decay=0.0)
+
+
+def one_step_gains(bank, kind: str = "one_step") -> Tensor:
+    """Each model's input-output gain (n, ny, nu) from its prediction matrices.
+
+    ``kind="one_step"`` (default): ``d y(k+1|k) / d u(k) = H_j G_j`` (first block of ``Theta``).
+    This is the Jacobian the learning rule needs: E(k) depends on ``u(k-1)`` only through the
+    one-step response. ``kind="horizon"``: the response ``y(k+Np)`` to an input step held over
+    the horizon (last block of ``Lam``), a DC-gain proxy that stays defined with the bank's
+    integrating disturbance states (for which ``(I - F)`` is singular, so the augmented model's DC
+    gain does not exist).
+    """
+    ny, nu = int(bank.ny), int(bank.nu)
+    if kind == "one_step":
+        return bank.Theta[:, :ny, :nu]
+    if kind == "horizon":
+        return bank.Lam[:, -ny:, :]
+    raise UnknownOptionError(f"gain kind: expected 'one_step' or 'horizon', got {kind!r}")
+
+
+def jacobian_sign(gains: Tensor, weights: Optional[Tensor] = None, *, rtol: float = 1e-9,
+                  on_mismatch: str = "raise") -> Tensor:
+    """The sign matrix ``S`` of the plant Jacobian from the bank's gains, with a consistency check.
+
+    Parameters
+    ----------
+    gains : Tensor (n, ny, nu)
+        Each model's gain (:func:`one_step_gains`).
+    weights : Tensor (B, n), optional
+        If given, the sign of the *weighted* gain ``sum_j w_j gains_j`` per batch entry is
+        returned (B, ny, nu); otherwise the common pattern (ny, nu).
+    rtol : float
+        Entries with ``|gain| <= rtol * max|gain_j|`` count as zero.
+    on_mismatch : {"raise", "warn"}
+        What to do if the models do not all share the same sign pattern (then the sign trick is
+        ill-founded somewhere in the operating range).
+
+    Raises
+    ------
+    ModelBankError
+        If the sign patterns differ and ``on_mismatch="raise"``.
+    """
+    if on_mismatch not in ("raise", "warn"):
+        raise UnknownOptionError(f"on_mismatch: expected 'raise' or 'warn', got {on_mismatch!r}")
+    if gains.dim() != 3:
+        raise ShapeError(f"gains: expected (n, ny, nu), got {tuple(gains.shape)}")
+    scale = gains.abs().amax(dim=(1, 2), keepdim=True)
+    s = torch.where(gains.abs() <= rtol * scale, torch.zeros_like(gains), torch.sign(gains))
+    if not (s == s[:1]).all():
+        bad = torch.nonzero((s != s[:1]).any(0)).tolist()
+        msg = (f"the bank models' gains do not share one sign pattern (entries [output, input] {bad} "
+               f"differ); patterns per model: {s.tolist()}; expected identical patterns")
+        if on_mismatch == "raise":
+            raise ModelBankError(msg)
+        warnings.warn(msg, SignPatternWarning, stacklevel=2)
+    if weights is None:
+        return s[0].clone()
+    return torch.sign(torch.einsum("bn,nyu->byu", weights, gains))
+
+
+def prediction_loss(y_meas: Tensor, y_bar: Tensor, u: Tensor, J_sign: Tensor, path: str = "paper", *,
+                    weights: Optional[Tensor] = None, y_models: Optional[Tensor] = None) -> Tensor:
+    """The per-generator loss ``E(k)`` (Eq. 34) whose gradient is the named path (module docstring).
+
+    Parameters
+    ----------
+    y_meas : Tensor (B, ny)
+        Measured output ``y(k)`` (treated as data: detached).
+    y_bar : Tensor (B, ny)
+        The weighted prediction ``ybar(k|k-1)`` with its graph to the network parameters.
+    u : Tensor (B, nu)
+        The applied input ``u(k-1)`` with its graph.
+    J_sign : Tensor (ny, nu) or (B, ny, nu)
+        Sign matrix ``S`` of the plant Jacobian.
+    path : {"paper", "model", "plant", "full"}
+    weights : Tensor (B, n), required for ``"model"``
+        The weights ``w(k-1)`` with their graph.
+    y_models : Tensor (B, n, ny), required for ``"model"``
+        Each model's one-step prediction ``yhat_j(k|k-1)`` (detached here).
+
+    Returns
+    -------
+    Tensor (B,)
+        ``E(k)`` per generator; its value is ``1/2 ||y - ybar||^2`` for every path. Sum it before
+        ``backward()``; with one network per generator each gets its own gradient.
+    """
+    if path not in GRADIENT_PATHS:
+        raise UnknownOptionError(f"gradient path: expected one of {GRADIENT_PATHS}, got {path!r}")
+    y = y_meas.detach()
+    if path == "model":
+        if weights is None or y_models is None:
+            raise ShapeError("path 'model' needs weights (B, n) and y_models (B, n, ny)")
+        yb = torch.bmm(weights.unsqueeze(1), y_models.detach()).squeeze(1)
+        return 0.5 * ((y - yb) ** 2).sum(1)
+    du = u - u.detach()                                   # value 0, derivative du/dtheta
+    Sdu = (J_sign @ du.unsqueeze(2)).squeeze(2)           # value 0, derivative S du/dtheta
+    if path == "paper":
+        return 0.5 * ((y - (y_bar.detach() + Sdu)) ** 2).sum(1)
+    if path == "plant":
+        return 0.5 * ((y + Sdu - y_bar.detach()) ** 2).sum(1)
+    return 0.5 * ((y + Sdu - y_bar) ** 2).sum(1)          # "full"
