@@ -236,3 +236,14 @@ def test_gains_one_step_and_dc(models, bank):
         np.testing.assert_allclose(dc[j].numpy(), ref, rtol=1e-9, atol=1e-12)
     with pytest.raises(UnknownOptionError):
         bank.gain("static")
+
+
+def test_agrees_with_the_mpc_sides_independent_prediction_matrices(bank):
+    """Contract check with helper MPC's explicit-summation construction (torchmpc.benchmarks)."""
+    from torchmpc.benchmarks import prediction_matrices
+
+    for j in range(bank.n):
+        ref = prediction_matrices(*(getattr(bank, k)[j].numpy() for k in ("F", "G", "E", "f", "H", "g")),
+                                  bank.Np, bank.Nu)
+        for name, r in zip(("Phi", "Theta", "Lam", "Psi", "c"), ref):
+            np.testing.assert_allclose(getattr(bank, name)[j].numpy(), r, rtol=0, atol=1e-12, err_msg=name)
