@@ -674,3 +674,34 @@ def dfig_machine(p, x0, i0, u0, tm0: float, name: str = "DFIG", delta0: float = 
         z_dq=z, s_mach=float(p.s_mva),
     )
     return mb, mf
+
+
+def sg_machine(p, x0, i0, u0, pm0: float, name: str = "SG"):
+    """SG adapter: ``(MachineBlocks, MachineFunctions)`` from ``envs.sg`` at ``(x0, I_T0, u0)``.
+
+    ``Efd`` and ``Pm`` are held at ``u0`` and ``pm0`` in the machine functions.
+    """
+    from envs import sg
+
+    x0 = np.asarray(x0, dtype=float)
+    i0 = np.asarray(i0, dtype=float)
+    u0 = np.asarray(u0, dtype=float).reshape(-1)
+    blk = sg.sg_small_signal(x0, i0, u0, p)
+    z = np.asarray(blk.Z_dq, dtype=float)
+    v0 = np.asarray(sg.sg_emf(x0, p), dtype=float) - z @ i0
+    mb = MachineBlocks(
+        name=name, kind="sg", s_mach=float(p.s_mva),
+        A1=blk.A1, A2=blk.A2, B=blk.B, C1=blk.C1, C2=blk.C2, Z_dq=z,
+        x0=x0, u0=u0, y0=np.asarray(sg.sg_outputs(x0, i0, p), dtype=float),
+        I_T0=i0, V_T0=v0, delta0=float(x0[0]),
+        state_names=(f"{name}.delta", f"{name}.Eq", f"{name}.omega"),
+        eq_index=1, ed_index=None, angle_index=0,
+    )
+    mf = MachineFunctions(
+        derivatives=lambda x, i: sg.sg_derivatives(x, i, u0, pm0, p),
+        outputs=lambda x, i: sg.sg_outputs(x, i, p),
+        emf=lambda x: sg.sg_emf(np.asarray(x), p),
+        angle=lambda x: float(np.asarray(x)[0]),
+        z_dq=z, s_mach=float(p.s_mva),
+    )
+    return mb, mf
