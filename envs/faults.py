@@ -238,7 +238,7 @@ def _describe(active: Sequence, tripped: Sequence[str]) -> str:
     return "; ".join(parts) if parts else "pre-fault"
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class NetworkSchedule:
     """Piecewise-constant reduced network over time.
 

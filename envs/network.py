@@ -193,7 +193,7 @@ def kron_reduce(Y: np.ndarray, keep_idx: Sequence[int]) -> np.ndarray:
     return Y[np.ix_(keep, keep)] - Y[np.ix_(keep, elim)] @ X
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class ReducedNetwork:
     """The network reduced to the generator terminal buses.
 

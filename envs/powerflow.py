@@ -37,7 +37,7 @@ from envs.errors import CaseError, PowerFlowError, UnknownNameError
 from envs.network import build_ybus
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class PowerFlowResult:
     """A converged power flow.
 
