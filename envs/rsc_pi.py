@@ -1,0 +1,250 @@
+"""Rotor-side converter PI control: the paper's baseline (Sec. 3.2, Fig. 2 with PI in place of MPC).
+
+A standard cascade in the stator-voltage-oriented frame: outer PI loops on the stator active and
+reactive power give rotor-current references, inner PI loops on the rotor current give the rotor
+voltage ``u = [Vqr, Vdr]`` of ``envs/dfig.py``. The paper's stator reference
+``Psref = Pref - Pr`` (``Pref`` from the MPPT characteristic, ``Pr`` the rotor power measured
+through a first-order filter, which also breaks the algebraic loop Pr(u)). Reactive modes:
+
+* ``"pf"``: constant power factor, ``Qs_ref = tan(phi) Pref`` (``phi = acos(power_factor)``;
+  unity by default: ``Qs_ref = 0``; the GSC runs at unity power factor, so Qs is the total Q).
+* ``"voltage"``: terminal-voltage regulation with droop, ``Qs_ref = Kp_v e_v + Ki_v xi_v``,
+  ``e_v = V_ref - |V| - X_droop Qs``.
+
+Frames. ``e_p = [Vq, Vd]/|V|`` and ``e_n = [-Vd, Vq]/|V|`` in [q, d] components (the measured
+terminal voltage plays the PLL). For a stiff terminal (``psi_s`` constant, Rs neglected) the
+flux relations of ``envs/dfig.py`` give, with the rotor current ``i_r`` (into the rotor)::
+
+    Ps = (Xm/Xss) |V| i_rp,     Qs = (Xm/Xss) |V| i_rn - |V|^2/Xss,     i_rp = i_r . e_p, ...
+    (sigma Xrr / OMEGA0) di_r/dt = v_r - Rr i_r - j S psi_r,   sigma Xrr = Xrr - Xm^2/Xss
+
+The slip term ``j S psi_r = S (Xrr/Xm) [E'q, E'd]`` (exact in the third-order model) is fed
+forward, so the inner plant is ``1/(L s + R)`` with ``L = sigma Xrr/OMEGA0``, ``R = Rr``.
+
+Tuning (internal-model control, Harnefors & Nee 1998; documented, not hand-picked)::
+
+    inner:  Kp_i = alpha_i L,  Ki_i = alpha_i R            -> i_r/i_r* = alpha_i/(s + alpha_i)
+    outer:  Kp_o = alpha_o/(k_o alpha_i),  Ki_o = alpha_o/k_o,  k_o = Xm |V_design|/Xss
+            -> open loop alpha_o/s, P/P* = alpha_o/(s + alpha_o)
+    voltage: Kp_v = 0, Ki_v = alpha_v/(X_th + X_droop)     (dV ~ X_th dQ)
+
+Closed-loop eigenvalues of the linear cascade: ``-R/L`` (the inner PI zero cancels the plant
+pole, which stays as a mode), ``-alpha_i``, ``-alpha_o``. Defaults: ``alpha_i = 100 rad/s``
+(well below OMEGA0, where the third-order model's neglect of stator transients holds),
+``alpha_o = alpha_i/10``, ``alpha_v = alpha_o/5``, Pr filter ``T_pr = 1/(alpha_i)``.
+
+State ``w = [xi_p, xi_q, xi_v, xi_ip, xi_in, pr_f]`` (six entries in every mode; xi_v is frozen in
+``"pf"`` mode).
+
+Public API
+----------
+``RSCPIParams``, ``rsc_pi_gains(dp, p)``, ``rsc_pi_evaluate(w, x, i_t, v_t, p_ref, v_ref, dp, p)
+-> (u, dw)``, ``rsc_pi_output(...) -> u``, ``rsc_pi_derivatives(...) -> dw``,
+``rsc_pi_initialise(op, dp, p) -> RSCPIInit``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import NamedTuple
+
+import numpy as np
+
+from envs.constants import OMEGA0
+from envs.dfig import DFIGOperatingPoint, DFIGParams, dfig_rotor_current, dfig_rotor_power
+from envs.errors import CaseError
+
+__all__ = ["RSCPIParams", "RSCPIGains", "RSCPIInit", "rsc_pi_gains", "rsc_pi_evaluate",
+           "rsc_pi_output", "rsc_pi_derivatives", "rsc_pi_initialise", "N_STATES"]
+
+N_STATES = 6
+MODES = ("pf", "voltage")
+
+
+@dataclass(frozen=True)
+class RSCPIParams:
+    """Rotor-side PI cascade: bandwidths (the gains follow from :func:`rsc_pi_gains`)."""
+
+    alpha_i: float = 100.0
+    """Inner rotor-current loop bandwidth (rad/s)."""
+    alpha_o: float = 10.0
+    """Outer power loop bandwidth (rad/s): a decade below the inner loop."""
+    alpha_v: float = 2.0
+    """Voltage loop bandwidth (rad/s), voltage mode only."""
+    mode: str = "pf"
+    """Reactive mode: ``"pf"`` (constant power factor) or ``"voltage"`` (voltage regulation)."""
+    power_factor: float = 1.0
+    """Power factor in ``"pf"`` mode, in (0, 1]; Q has the sign of ``pf_sign``."""
+    pf_sign: float = 1.0
+    """+1: deliver Q (lagging); -1: absorb."""
+    x_droop: float = 0.02
+    """Voltage droop (pu V per pu Q), voltage mode. GE demo value 0.02."""
+    x_th: float = 0.25
+    """Assumed Thevenin reactance seen from the terminal (machine pu), for the voltage-loop gain
+    only; *chosen* (the T1 transformer plus a stiff grid)."""
+    v_design: float = 1.0
+    """Terminal-voltage magnitude used in the outer-loop gain (pu)."""
+    t_pr: float = 0.01
+    """Time constant of the rotor-power measurement filter (s)."""
+
+    def __post_init__(self):
+        for name in ["alpha_i", "alpha_o", "alpha_v", "x_th", "v_design", "t_pr"]:
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+                raise CaseError(f"RSCPIParams.{name} must be a finite number > 0, got {v!r}")
+        if not (isinstance(self.x_droop, (int, float)) and math.isfinite(self.x_droop) and self.x_droop >= 0):
+            raise CaseError(f"RSCPIParams.x_droop must be finite and >= 0, got {self.x_droop!r}")
+        if self.mode not in MODES:
+            raise CaseError(f"RSCPIParams.mode must be one of {MODES}, got {self.mode!r}")
+        if not (0.0 < self.power_factor <= 1.0):
+            raise CaseError(f"RSCPIParams.power_factor must lie in (0, 1], got {self.power_factor!r}")
+        if self.pf_sign not in (1.0, -1.0, 1, -1):
+            raise CaseError(f"RSCPIParams.pf_sign must be +1 or -1, got {self.pf_sign!r}")
+
+    @property
+    def tan_phi(self) -> float:
+        return self.pf_sign * math.tan(math.acos(self.power_factor))
+
+
+class RSCPIGains(NamedTuple):
+    kp_i: float
+    ki_i: float
+    kp_o: float
+    ki_o: float
+    kp_v: float
+    ki_v: float
+    l_i: float
+    """Inner plant inductance sigma Xrr / OMEGA0 (pu s)."""
+    r_i: float
+    """Inner plant resistance Rr (pu)."""
+    k_o: float
+    """Outer plant gain Xm |V|/Xss."""
+
+
+def rsc_pi_gains(dp: DFIGParams, p: RSCPIParams) -> RSCPIGains:
+    """The IMC gains of the module docstring."""
+    sig_xrr = dp.xrr - dp.xm ** 2 / dp.xss
+    l_i = sig_xrr / OMEGA0
+    r_i = dp.rr
+    k_o = dp.xm * p.v_design / dp.xss
+    return RSCPIGains(kp_i=p.alpha_i * l_i, ki_i=p.alpha_i * r_i,
+                      kp_o=p.alpha_o / (k_o * p.alpha_i), ki_o=p.alpha_o / k_o,
+                      kp_v=0.0, ki_v=p.alpha_v / (p.x_th + p.x_droop),
+                      l_i=l_i, r_i=r_i, k_o=k_o)
+
+
+@lru_cache(maxsize=64)
+def _gains(dp, p):
+    return rsc_pi_gains(dp, p)
+
+
+def rsc_pi_evaluate(w, x, i_t, v_t, p_ref, v_ref, dp: DFIGParams, p: RSCPIParams):
+    """Rotor voltage and controller derivatives in one pass.
+
+    Parameters
+    ----------
+    w : (..., 6) controller state ``[xi_p, xi_q, xi_v, xi_ip, xi_in, pr_f]``.
+    x, i_t, v_t : DFIG state (..., 3), stator current (..., 2) and terminal voltage (..., 2),
+        machine pu, DFIG [q, d] frame (the measurements).
+    p_ref : float or (...) total power set point Pref (machine pu), e.g. ``mppt_power(omega_r)``.
+    v_ref : float or (...) terminal-voltage reference (voltage mode); ignored (may be None) in
+        ``"pf"`` mode.
+
+    Returns
+    -------
+    u : (..., 2) ``[Vqr, Vdr]``; dw : (..., 6) ``dw/dt``.
+    """
+    g = _gains(dp, p)
+    w = np.asarray(w, dtype=float)
+    x = np.asarray(x, dtype=float)
+    i_t = np.asarray(i_t, dtype=float)
+    v_t = np.asarray(v_t, dtype=float)
+    vq, vd = v_t[..., 0], v_t[..., 1]
+    iq, id_ = i_t[..., 0], i_t[..., 1]
+    vm = np.sqrt(vq * vq + vd * vd)
+    cq, cd = vq / vm, vd / vm            # e_p = [cq, cd], e_n = [-cd, cq]
+    ps = vq * iq + vd * id_
+    qs = vq * id_ - vd * iq
+    ps_ref = p_ref - w[..., 5]
+    if p.mode == "pf":
+        qs_ref = p.tan_phi * p_ref
+        e_v = np.zeros_like(ps)
+    else:
+        e_v = v_ref - vm - p.x_droop * qs
+        qs_ref = g.kp_v * e_v + g.ki_v * w[..., 2]
+    e_p = ps_ref - ps
+    e_q = qs_ref - qs
+    irp_ref = g.kp_o * e_p + g.ki_o * w[..., 0]
+    irn_ref = g.kp_o * e_q + g.ki_o * w[..., 1]
+    ir = dfig_rotor_current(x, i_t, dp)
+    irp = ir[..., 0] * cq + ir[..., 1] * cd
+    irn = -ir[..., 0] * cd + ir[..., 1] * cq
+    s = 1.0 - x[..., 0]
+    kff = s * dp.xrr / dp.xm
+    ffq, ffd = kff * x[..., 1], kff * x[..., 2]
+    e_ip = irp_ref - irp
+    e_in = irn_ref - irn
+    vrp = g.kp_i * e_ip + g.ki_i * w[..., 3]
+    vrn = g.kp_i * e_in + g.ki_i * w[..., 4]
+    u = np.stack([vrp * cq - vrn * cd + ffq, vrp * cd + vrn * cq + ffd], axis=-1)
+    pr = dfig_rotor_power(x, i_t, u, dp)
+    dw = np.stack([e_p, e_q, e_v, e_ip, e_in, (pr - w[..., 5]) / p.t_pr], axis=-1)
+    return u, dw
+
+
+def rsc_pi_output(w, x, i_t, v_t, p_ref, v_ref, dp: DFIGParams, p: RSCPIParams):
+    """Rotor voltage ``u = [Vqr, Vdr]`` (see :func:`rsc_pi_evaluate`)."""
+    return rsc_pi_evaluate(w, x, i_t, v_t, p_ref, v_ref, dp, p)[0]
+
+
+def rsc_pi_derivatives(w, x, i_t, v_t, p_ref, v_ref, dp: DFIGParams, p: RSCPIParams):
+    """``dw/dt`` (see :func:`rsc_pi_evaluate`)."""
+    return rsc_pi_evaluate(w, x, i_t, v_t, p_ref, v_ref, dp, p)[1]
+
+
+class RSCPIInit(NamedTuple):
+    w: np.ndarray
+    """(6,) controller state consistent with the operating point."""
+    p_ref: float
+    """The power set point that holds it: ``Ps0 + Pr0``."""
+    qs_ref: float
+    """The stator reactive power reference implied (pf mode: must equal Qs0 for a steady state)."""
+    v_ref: float
+    """Voltage reference that holds it (voltage mode: ``|V0| + X_droop Qs0``; pf mode: ``|V0|``)."""
+
+
+def rsc_pi_initialise(op: DFIGOperatingPoint, dp: DFIGParams, p: RSCPIParams) -> RSCPIInit:
+    """Integrator states for a steady operating point (``envs.dfig.dfig_initialise``): all errors
+    zero, outputs equal to ``op.u``.
+
+    ``xi_p = i_rp0/Ki_o``, ``xi_q = i_rn0/Ki_o``, ``xi_v = Qs0/Ki_v`` (voltage mode, else 0),
+    ``xi_ip = (v_rp0 - ff_p0)/Ki_i``, ``xi_in = (v_rn0 - ff_n0)/Ki_i``, ``pr_f = Pr0``.
+    In ``"pf"`` mode the point is steady only if ``Qs0 = tan(phi) (Ps0 + Pr0)``; a mismatch raises
+    ``ValueError`` (set the power-flow Q of the DFIG bus accordingly).
+    """
+    g = rsc_pi_gains(dp, p)
+    v = np.asarray(op.v_t, float)
+    vm = math.hypot(v[0], v[1])
+    cq, cd = v[0] / vm, v[1] / vm
+    ir = dfig_rotor_current(op.x, op.i_t, dp)
+    irp = ir[0] * cq + ir[1] * cd
+    irn = -ir[0] * cd + ir[1] * cq
+    s = 1.0 - op.x[0]
+    ff = s * dp.xrr / dp.xm * op.x[1:3]
+    du = op.u - ff
+    vrp = du[0] * cq + du[1] * cd
+    vrn = -du[0] * cd + du[1] * cq
+    p_ref = op.ps + op.pr
+    if p.mode == "pf":
+        qs_ref = p.tan_phi * p_ref
+        if abs(qs_ref - op.qs) > 1e-9:
+            raise ValueError(f"pf mode with power factor {p.power_factor}: the operating point needs "
+                             f"Qs = {qs_ref:.6g}, got {op.qs:.6g}")
+        xi_v, v_ref = 0.0, vm
+    else:
+        qs_ref = op.qs
+        xi_v = op.qs / g.ki_v
+        v_ref = vm + p.x_droop * op.qs
+    w = np.array([irp / g.ki_o, irn / g.ki_o, xi_v, vrp / g.ki_i, vrn / g.ki_i, op.pr])
+    return RSCPIInit(w=w, p_ref=p_ref, qs_ref=qs_ref, v_ref=v_ref)
