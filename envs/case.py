@@ -248,6 +248,11 @@ class Generator:
     turbine_mva: float | None = None
     wind_ms: float | None = None
 
+    def __hash__(self) -> int:  # params is a read-only mapping: hash its items
+        return hash((self.name, self.kind, self.bus, self.mva, self.p_mw, self.v_pu, self.q_mode,
+                     self.pf, self.control, tuple(sorted(self.params.items())), self.n_turbines,
+                     self.turbine_mva, self.wind_ms))
+
     @property
     def p_pu(self) -> float:
         """Dispatch in pu on S_BASE."""

@@ -171,3 +171,22 @@ def test_fault_errors(rps):
         network_schedule(case, pf, [BusFault("G1", 0.0, t_on=0, t_clear=0.1)])
     with pytest.raises(TypeError):
         network_schedule(case, pf, ["L3-1"])
+
+
+def test_reconstructed_voltages_under_fault_equal_full_solve(rps):
+    """During a resistive mid-line fault: impose the generator voltages on the split-line network
+    (independent construction), solve it whole, compare every node voltage and the currents."""
+    from test_network import full_solve_currents
+
+    case, pf = rps
+    R = 0.02
+    during = network_schedule(case, pf, [LineFault("L3-1", 0.5, R, t_on=0, t_clear=1)]).at(0.5)
+    split = split_line_case(case, "L3-1", 0.5)
+    Y = build_ybus(split) + np.diag(loads_from(split, pf, list(split.bus_names)))
+    m = split.bus_index("M")
+    Y[m, m] += 1 / R
+    I_full, V_full = full_solve_currents(Y, split.gen_bus_idx, pf.V_gen)
+    V = during.reconstruct_voltages(pf.V_gen)
+    assert np.max(np.abs(V[: case.n_bus] - V_full[: case.n_bus])) < 1e-10
+    assert abs(V[during.node_names.index("@L3-1:0.5")] - V_full[m]) < 1e-10
+    assert np.max(np.abs(during.currents(pf.V_gen) - I_full)) < 1e-9

@@ -119,3 +119,28 @@ def test_singular_network_raises():
         kron_reduce(Y, [0])
     with pytest.raises(ValueError, match="distinct"):
         kron_reduce(Y, [0, 0])
+
+
+def test_rps_farm_with_zero_cables_is_the_rps_farm_in_parallel():
+    """With zero-length cables the N units behind their unit transformers and the split T1 are
+    the aggregated farm behind the rps T1: equal unit voltages give the rps currents (the SGs'
+    unchanged, the units' summing to the farm's) and the same power flow."""
+    rps = load_case("rps")
+    farm = load_case("rps-farm", n_dfig=6, n_per_string=3, section_km=0.0, feeder_km=0.0)
+    pf_a, pf_b = solve_power_flow(rps), solve_power_flow(farm)
+    assert np.max(np.abs(pf_a.S_gen[:2] - pf_b.S_gen[:2])) < 1e-10
+    red_a, red_b = reduce_network(rps, pf_a), reduce_network(farm, pf_b)
+    rng = np.random.default_rng(2)
+    V = rng.normal(size=3) + 1j * rng.normal(size=3)
+    I_a = red_a.Y_red @ V
+    I_b = red_b.Y_red @ np.concatenate([V[:2], np.full(6, V[2])])
+    assert np.max(np.abs(I_b[:2] - I_a[:2])) < 1e-9
+    assert abs(np.sum(I_b[2:]) - I_a[2]) < 1e-9
+
+
+def test_ordering_of_reduced_network_is_generator_order(solved):
+    case, pf = solved
+    red = reduce_network(case, pf)
+    assert red.gen_nodes == case.gen_bus_idx
+    assert red.node_names[: case.n_bus] == case.bus_names
+    assert red.Y_red.shape == (case.n_gen, case.n_gen) and red.Y_xy.shape == (2 * case.n_gen,) * 2
