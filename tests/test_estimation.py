@@ -8,7 +8,7 @@ from filterpy.kalman import KalmanFilter
 from scipy.stats import multivariate_normal
 
 from torchmpc.bank import DEFAULT_SLIPS, DisturbanceModel, ModelBank, ModelBankWarning
-from torchmpc.errors import ModelBankError, NonFiniteError, ShapeError
+from torchmpc.errors import ModelBankError, NonFiniteError, ShapeError, UnknownOptionError
 from torchmpc.estimation import KalmanBank, NoiseModel, steady_state_gains
 from torchmpc.interaction import InteractionModel
 
@@ -82,7 +82,7 @@ def run_bank(kb, U, HX, HY, Y):
 
 def test_gain_solves_the_filtering_riccati_equation(bank):
     """Independent check: iterate the Riccati recursion to its fixed point and compare."""
-    kb = KalmanBank(bank)
+    kb = KalmanBank(bank, gain_model="interaction")
     for j in range(bank.n):
         F, H, Q, R = (t[j].numpy() for t in (kb.F, kb.H, kb.Q, kb.R))
         P = np.eye(bank.nxa)
@@ -103,7 +103,7 @@ def test_gain_solves_the_filtering_riccati_equation(bank):
 def test_bank_equals_filterpy_from_the_steady_state_covariance(bank):
     steps, batch = 60, 2
     U, HX, HY, Y = simulate_data(bank, steps, batch, seed=0)
-    kb = KalmanBank(bank, batch=batch)
+    kb = KalmanBank(bank, batch=batch, gain_model="interaction")
     x0 = kb.x_post.clone()
     X, Ebank, LL = run_bank(kb, U, HX, HY, Y)
     kb.reset(x0)
@@ -119,7 +119,7 @@ def test_bank_equals_filterpy_from_the_steady_state_covariance(bank):
 def test_bank_and_filterpy_from_a_different_p0_converge(bank):
     steps = 1500
     U, HX, HY, Y = simulate_data(bank, steps, 1, seed=1)
-    kb = KalmanBank(bank, batch=1)
+    kb = KalmanBank(bank, batch=1, gain_model="interaction")
     X, _, _ = run_bank(kb, U, HX, HY, Y)
     kb.reset()
     for j in range(bank.n):
@@ -141,18 +141,18 @@ def test_log_likelihood_is_the_gaussian_density(bank):
 
 def test_true_member_has_the_smallest_innovations(bank):
     U, HX, HY, Y = simulate_data(bank, 400, 1, seed=3, true_model=2)
-    kb = KalmanBank(bank)
+    kb = KalmanBank(bank, gain_model="interaction")
     _, _, LL = run_bank(kb, U, HX, HY, Y)
     assert int(np.argmax(LL[100:, 0].sum(0))) == 2
 
 
 def test_state_dict_checkpoint_resumes_exactly(bank):
     U, HX, HY, Y = simulate_data(bank, 40, 2, seed=4)
-    kb = KalmanBank(bank, batch=2)
+    kb = KalmanBank(bank, batch=2, gain_model="interaction")
     run_bank(kb, U[:20], HX[:20], HY[:20], Y[:20])
     sd = {k: v.clone() for k, v in kb.state_dict().items()}
     X_cont, _, _ = run_bank(kb, U[20:], HX[20:], HY[20:], Y[20:])
-    kb2 = KalmanBank(bank, batch=2)
+    kb2 = KalmanBank(bank, batch=2, gain_model="interaction")
     kb2.load_state_dict(sd)
     assert int(kb2.steps) == 20
     X_res, _, _ = run_bank(kb2, U[20:], HX[20:], HY[20:], Y[20:])
@@ -161,8 +161,8 @@ def test_state_dict_checkpoint_resumes_exactly(bank):
 
 def test_float32_bank_runs_close_to_float64(bank):
     U, HX, HY, Y = simulate_data(bank, 30, 1, seed=5)
-    X64, _, _ = run_bank(KalmanBank(bank), U, HX, HY, Y)
-    kb32 = KalmanBank(bank.to(torch.float32))
+    X64, _, _ = run_bank(KalmanBank(bank, gain_model="interaction"), U, HX, HY, Y)
+    kb32 = KalmanBank(bank.to(torch.float32), gain_model="interaction")
     xs = []
     for k in range(30):
         kb32.step(torch.tensor(Y[k]).float(), torch.tensor(U[k]).float(), torch.tensor(HX[k]).float(),
@@ -172,7 +172,7 @@ def test_float32_bank_runs_close_to_float64(bank):
 
 
 def test_bad_input_raises_typed_errors(bank):
-    kb = KalmanBank(bank, batch=2)
+    kb = KalmanBank(bank, batch=2, gain_model="interaction")
     y = torch.zeros(2, bank.ny, dtype=torch.float64)
     u = torch.zeros(2, bank.nu, dtype=torch.float64)
     with pytest.raises(NonFiniteError, match="y"):
@@ -258,20 +258,125 @@ def test_dfig_smib_bank_matches_the_nonlinear_machine_to_first_order():
         assert 50 < ex1 / ex2 < 200 and 50 < ey1 / ey2 < 200  # remainder is second order in eps
 
 
-def test_dfig_smib_kalman_bank_is_stabilising_for_both_disturbance_options():
+def _smib_bank(dist):
     models = [c["model"] for c in _smib_dfig_models()]
-    for dist in (DisturbanceModel(), DisturbanceModel(torque=True, output=(1,))):
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", ModelBankWarning)
-            bank = ModelBank.from_continuous(models, 0.01, 10, 3, disturbance=dist)
-        kb = KalmanBank(bank)
-        for j in range(bank.n):
-            F, H, L = bank.F[j].numpy(), bank.H[j].numpy(), kb.L[j].numpy()
-            assert np.max(np.abs(np.linalg.eigvals((np.eye(bank.nxa) - L @ H) @ F))) < 1.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ModelBankWarning)
+        return models, ModelBank.from_continuous(models, 0.01, 10, 3, disturbance=dist)
+
+
+def _error_dynamics_radius(bank, kb, j, effective):
+    """Spectral radius of the estimation-error map (I - L H_e) F_e for the pair the loop really has."""
+    F, H = bank.F[j].numpy(), bank.H[j].numpy()
+    if effective:  # h from the filter's own estimate: error sees F - E A2 M_ii S_x, H - C2 M_ii S_x
+        nx = bank.nx
+        A2M = bank.A2[j].numpy() @ bank.M_ii[j].numpy()
+        C2M = bank.C2[j].numpy() @ bank.M_ii[j].numpy()
+        F, H = F.copy(), H.copy()
+        F[:, :nx] -= bank.E[j].numpy() @ A2M
+        H[:, :nx] -= C2M
+    return np.max(np.abs(np.linalg.eigvals((np.eye(bank.nxa) - kb.L[j].numpy() @ H) @ F)))
+
+
+@pytest.mark.parametrize("dist", [DisturbanceModel(), DisturbanceModel(torque=True, output=(1,))])
+def test_dfig_smib_gain_must_match_how_h_is_computed(dist):
+    """Each gain is stabilising for the loop it is designed for; the literal Eq. 28 gain is not
+    when h is computed from the filter's own estimate (the decentralised use)."""
+    _, bank = _smib_bank(dist)
+    kb_int = KalmanBank(bank, gain_model="interaction")
+    kb_mc = KalmanBank(bank)  # default "measured_current"
+    radii_wrong = []
+    for j in range(bank.n):
+        assert _error_dynamics_radius(bank, kb_int, j, effective=False) < 1.0  # h exogenous
+        assert _error_dynamics_radius(bank, kb_mc, j, effective=True) < 1.0  # h from own estimate
+        radii_wrong.append(_error_dynamics_radius(bank, kb_int, j, effective=True))
+    assert max(radii_wrong) > 1.0
+
+
+def test_dfig_smib_decentralised_filter_converges_on_the_linear_plant():
+    """Noise-free linear SMIB plant (member 3, S = -0.1); the filter starts 1e-2 off and computes h
+    from the measured current and its own estimate (step_measured). With the measured-current
+    gain the error vanishes; with the literal Eq. 28 gain it grows."""
+    _, bank = _smib_bank(DisturbanceModel())
+    j = 3
+    F, G, f, H, g = (getattr(bank, k)[j].numpy() for k in ("F", "G", "f", "H", "g"))
+    M_ii, x_op, i_op = bank.M_ii[j].numpy(), bank.x_op[j].numpy(), bank.i_op[j].numpy()
+    rng = np.random.default_rng(0)
+    final = {}
+    for gm, steps in (("measured_current", 1500), ("interaction", 100)):
+        kb = KalmanBank(bank, gain_model=gm)
+        x = bank.initial_state(1)[0, j].numpy().copy()
+        x[:3] += 1e-2 * rng.normal(size=3)
+        x[3] = 1e-3  # a torque offset to be found
+        i_prev = i_op + M_ii @ (x[:3] - x_op)  # single machine: dI = M_ii dx exactly
+        err0 = np.abs(kb.x_post[0, j].numpy() - x).max()
+        for k in range(steps):  # the slowest error mode of the right gain is 0.99 per step
+            u = bank.u_op[j].numpy() + 1e-3 * np.sin(0.1 * k) * np.ones(2)
+            x = F @ x + G @ u + f  # the true linear plant (no other machine: h = 0)
+            i_now = i_op + M_ii @ (x[:3] - x_op)
+            y = H @ x + g
+            kb.step_measured(torch.tensor(y)[None], torch.tensor(u)[None], torch.tensor(i_prev)[None],
+                             torch.tensor(i_now)[None])
+            i_prev = i_now
+        final[gm] = np.abs(kb.x_post[0, j].numpy() - x).max() / err0
+    assert final["measured_current"] < 1e-4
+    assert final["interaction"] > 1.0
+
+
+def test_step_measured_equals_filterpy_on_the_local_eq9_form(bank):
+    """step_measured = a filterpy KalmanFilter on Eq. 9 with the current as a measured input:
+    x+ = F_e x + G u + (E A2) dI + (f + E A2 M_ii x_op), y - g - C2 M_ii x_op - C2 dI = H_e x,
+    with F_e, H_e written out here by hand."""
+    steps, batch = 40, 2
+    rng = np.random.default_rng(7)
+    U = bank.u_op[0].numpy() + 0.1 * rng.normal(size=(steps, batch, bank.nu))
+    I = bank.i_op[0].numpy() + 0.1 * rng.normal(size=(steps + 1, batch, bank.ni))
+    Y = bank.y_op[0].numpy() + 0.1 * rng.normal(size=(steps, batch, bank.ny))
+    kb = KalmanBank(bank, batch=batch)
+    x0 = kb.x_post.clone()
+    X = []
+    for k in range(steps):
+        kb.step_measured(torch.tensor(Y[k]), torch.tensor(U[k]), torch.tensor(I[k]), torch.tensor(I[k + 1]))
+        X.append(kb.x_post.numpy().copy())
+    X = np.array(X)
+    nx = bank.nx
+    for j in range(bank.n):
+        F, G, E, f, H, g = (getattr(bank, k)[j].numpy() for k in ("F", "G", "E", "f", "H", "g"))
+        A2, C2, M, x_op, i_op = (getattr(bank, k)[j].numpy() for k in ("A2", "C2", "M_ii", "x_op", "i_op"))
+        Sx = np.hstack([np.eye(nx), np.zeros((nx, bank.nxa - nx))])
+        Fe, He = F - E @ A2 @ M @ Sx, H - C2 @ M @ Sx
+        for b in range(batch):
+            kf = KalmanFilter(dim_x=bank.nxa, dim_z=bank.ny, dim_u=bank.ni + bank.nu + 1)
+            kf.F, kf.H = Fe, He
+            kf.B = np.hstack([G, E @ A2, (f + E @ A2 @ M @ x_op)[:, None]])
+            kf.Q, kf.R = kb.Q[j].numpy(), kb.R[j].numpy()
+            kf.x = x0[b, j].numpy().copy()[:, None]
+            kf.P = kb.P_post[j].numpy().copy()
+            for k in range(steps):
+                kf.predict(u=np.concatenate([U[k, b], I[k, b] - i_op, [1.0]])[:, None])
+                kf.update((Y[k, b] - g - C2 @ M @ x_op - C2 @ (I[k + 1, b] - i_op))[:, None])
+                np.testing.assert_allclose(X[k, b, j], kf.x[:, 0], rtol=0, atol=1e-9)
+
+
+def test_step_measured_equals_predict_correct_with_coupling(bank):
+    rng = np.random.default_rng(8)
+    kb1 = KalmanBank(bank, batch=2)
+    kb2 = KalmanBank(bank, batch=2)
+    for k in range(5):
+        y, u = torch.tensor(rng.normal(size=(2, bank.ny))), torch.tensor(rng.normal(size=(2, bank.nu)))
+        i0, i1 = torch.tensor(rng.normal(size=(2, bank.ni))), torch.tensor(rng.normal(size=(2, bank.ni)))
+        kb1.step_measured(y, u, i0, i1)
+        h_x, _ = bank.coupling(i0, kb2.x_post)
+        kb2.predict(u, h_x)
+        _, h_y = bank.coupling(i1, kb2.x_prior)
+        kb2.correct(y, h_y)
+        torch.testing.assert_close(kb1.x_post, kb2.x_post, rtol=0, atol=1e-14)
+    with pytest.raises(UnknownOptionError):
+        KalmanBank(bank, gain_model="paper")
 
 
 def test_filter_is_detached_and_batch_can_change(bank):
-    kb = KalmanBank(bank, batch=2)
+    kb = KalmanBank(bank, batch=2, gain_model="interaction")
     u = torch.zeros(2, bank.nu, dtype=torch.float64, requires_grad=True)
     kb.step(torch.zeros(2, bank.ny, dtype=torch.float64), u * 2.0)
     assert not kb.x_hat.requires_grad and kb.x_hat is kb.x_post

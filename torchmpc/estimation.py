@@ -24,6 +24,16 @@ The paper's Eq. 28 writes ``y_k - H x_{k|k-1}``; the output offset ``g`` of the 
 the coupling term ``h_y`` belong to the predicted output and are included here (otherwise the
 innovation of a member linearised away from zero would never vanish).
 
+Which pair the gain is designed on (``gain_model``). In the decentralised controller the coupling
+terms are computed from the measured stator current and the filter's *own* estimate (Eq. 23 with
+``X_i`` = its estimate; :meth:`KalmanBank.step_measured`). The estimation error then does not
+evolve with ``(F, H)`` but with ``(F - E A2 M_ii S_x, H - C2 M_ii S_x)``: the generator's Eq. 9
+with the current as a measured input (:func:`estimator_pair`). Default ``"measured_current"``
+designs the DARE gain on that pair; ``"interaction"`` uses ``(F, H)`` (the literal Eq. 28; right
+when ``h`` is exogenous). The difference matters: for a DFIG on an infinite bus the
+``"interaction"`` gain used with estimate-based ``h`` gives unstable error dynamics at four of
+the five bank slips (spectral radius up to 1.68), the ``"measured_current"`` gain is stable at all.
+
 Noise covariances (defaults of :class:`NoiseModel`, *assumptions*, tunable): small process noise
 on the machine states (the models are trusted over one step), larger on the disturbance states
 (they are the estimator's way to absorb the unknown wind torque and model mismatch), measurement
@@ -48,9 +58,13 @@ import torch
 from torch import Tensor
 
 from .bank import ModelBank
-from .errors import ModelBankError, NonFiniteError, ShapeError
+from .errors import ModelBankError, NonFiniteError, ShapeError, UnknownOptionError
+from .interaction import coupling_terms
 
-__all__ = ["NoiseModel", "KalmanBank", "steady_state_gains"]
+__all__ = ["GAIN_MODELS", "NoiseModel", "KalmanBank", "estimator_pair", "steady_state_gains"]
+
+#: Which pair (F, H) the steady-state gain is designed on (see :func:`estimator_pair`).
+GAIN_MODELS = ("measured_current", "interaction")
 
 
 @dataclass(frozen=True)
@@ -125,6 +139,42 @@ def steady_state_gains(F: np.ndarray, H: np.ndarray, Q: np.ndarray, R: np.ndarra
     return P, 0.5 * (P_post + P_post.T), L, S
 
 
+def estimator_pair(bank: ModelBank, gain_model: str = "measured_current") -> tuple[np.ndarray, np.ndarray]:
+    """The pair ``(F_est, H_est)`` (n, nxa, nxa), (n, ny, nxa) on which the Kalman gain is designed.
+
+    ``"interaction"``: the bank's ``(F, H)``, the literal reading of Eq. 28; right when ``h_x, h_y``
+    are exogenous (do not depend on the filter's estimate).
+
+    ``"measured_current"`` (default): in the decentralised controller ``h`` is computed from the
+    measured current and the filter's *own* estimate (Eq. 23 with ``X_i`` its estimate,
+    :meth:`KalmanBank.step_measured`). Then ``E h_x = E A2 dI - E A2 M_ii S_x x + const`` and
+    ``h_y = C2 dI - C2 M_ii S_x x + const`` (``S_x`` selects the machine states), so the estimation
+    error evolves with::
+
+        F_est = F - E A2 M_ii S_x,      H_est = H - C2 M_ii S_x  (= [C1, 0, S_y])
+
+    i.e. the generator's own Eq. 9 with the stator current as a measured input. A gain designed on
+    ``(F, H)`` but used this way can give unstable error dynamics (it does at four of the five
+    bank slips of a DFIG on an infinite bus, ``tests/test_estimation.py``); the gain designed on
+    this pair is the optimal steady-state filter of that loop.
+    """
+    if gain_model not in GAIN_MODELS:
+        raise UnknownOptionError(f"gain_model: expected one of {GAIN_MODELS}, got {gain_model!r}")
+    F = bank.F.double().numpy()
+    H = bank.H.double().numpy()
+    if gain_model == "interaction":
+        return F, H
+    nx = bank.nx
+    E = bank.E.double().numpy()
+    A2M = bank.A2.double().numpy() @ bank.M_ii.double().numpy()  # (n, nx, nx)
+    C2M = bank.C2.double().numpy() @ bank.M_ii.double().numpy()  # (n, ny, nx)
+    F_est = F.copy()
+    H_est = H.copy()
+    F_est[:, :, :nx] -= E @ A2M
+    H_est[:, :, :nx] -= C2M
+    return F_est, H_est
+
+
 class KalmanBank(torch.nn.Module):
     """Bank of steady-state Kalman filters, one per bank model, batched over ``(batch, n)`` (Eq. 28).
 
@@ -142,9 +192,15 @@ class KalmanBank(torch.nn.Module):
         Measurement-noise covariance (overrides ``noise``).
     x0 : Tensor (batch, n, nxa) or (n, nxa), optional
         Initial posterior estimate; default each member's operating point with zero disturbances.
+    gain_model : {"measured_current", "interaction"}
+        Pair the steady-state gain is designed on (:func:`estimator_pair`). Use
+        ``"measured_current"`` (default) when ``h`` is computed from the filter's own estimate
+        (:meth:`step_measured`, or :meth:`coupling` fed to predict / correct); ``"interaction"``
+        when ``h`` is exogenous.
 
     Attributes (buffers)
     --------------------
+    F_est, H_est : (n, nxa, nxa), (n, ny, nxa)   pair the gain was designed on
     P, P_post : (n, nxa, nxa)   steady-state a-priori / a-posteriori covariances
     L : (n, nxa, ny)            steady-state Kalman gain (Eq. 28's ``L``)
     S : (n, ny, ny)             innovation covariance
@@ -155,8 +211,12 @@ class KalmanBank(torch.nn.Module):
     """
 
     def __init__(self, bank: ModelBank, batch: int = 1, noise: NoiseModel = NoiseModel(), *,
-                 Q=None, R=None, x0: Optional[Tensor] = None) -> None:
+                 Q=None, R=None, x0: Optional[Tensor] = None,
+                 gain_model: str = "measured_current") -> None:
         super().__init__()
+        if gain_model not in GAIN_MODELS:
+            raise UnknownOptionError(f"gain_model: expected one of {GAIN_MODELS}, got {gain_model!r}")
+        self.gain_model = gain_model
         if not isinstance(bank, ModelBank):
             raise ModelBankError(f"bank: expected a ModelBank, got {type(bank).__name__}")
         if not (isinstance(batch, int) and batch >= 1):
@@ -167,19 +227,21 @@ class KalmanBank(torch.nn.Module):
         Qd, Rd = noise.matrices(nx, nxa, ny)
         Qn = _per_model("Q", Qd if Q is None else Q, n, (nxa, nxa))
         Rn = _per_model("R", Rd if R is None else R, n, (ny, ny))
-        F = bank.F.double().numpy()
-        H = bank.H.double().numpy()
+        F_est, H_est = estimator_pair(bank, gain_model)
         out = []
         for j in range(n):
             try:
-                out.append(steady_state_gains(F[j], H[j], Qn[j], Rn[j]))
+                out.append(steady_state_gains(F_est[j], H_est[j], Qn[j], Rn[j]))
             except ModelBankError as exc:
                 raise ModelBankError(f"model {j} (slip {float(bank.slips[j])}): {exc}") from exc
         P, P_post, L, S = (np.stack(a) for a in zip(*out))
         T = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=dtype)
         for name, t in (("F", bank.F), ("G", bank.G), ("E", bank.E), ("f", bank.f), ("H", bank.H),
-                        ("g", bank.g), ("x_op", bank.x_op)):
+                        ("g", bank.g), ("x_op", bank.x_op), ("i_op", bank.i_op), ("A2", bank.A2),
+                        ("C2", bank.C2), ("M_ii", bank.M_ii)):
             self.register_buffer(name, t.clone())
+        self.register_buffer("F_est", T(F_est))
+        self.register_buffer("H_est", T(H_est))
         S_chol = np.linalg.cholesky(S)
         logdet = 2.0 * np.log(np.diagonal(S_chol, axis1=1, axis2=2)).sum(-1)
         for name, a in (("Q", Qn), ("R", Rn), ("P", P), ("P_post", P_post), ("L", L), ("S", S),
@@ -276,6 +338,41 @@ class KalmanBank(torch.nn.Module):
              h_y: Optional[Tensor] = None) -> Tensor:
         """``predict(u_prev, h_x)`` then ``correct(y, h_y)``; returns ``x_post`` (batch, n, nxa)."""
         self.predict(u_prev, h_x)
+        return self.correct(y, h_y)
+
+    def coupling(self, i_meas: Tensor, posterior: bool = True) -> tuple[Tensor, Tensor]:
+        """Eq. 23 from the measured current and the filter's own estimate, for every member.
+
+        ``i_meas`` (batch, ni) absolute stator current; uses ``x_post`` (or ``x_prior``).
+        Returns ``h_x`` (batch, n, nx), ``h_y`` (batch, n, ny).
+        """
+        i = self._check("i_meas", i_meas, (self.i_op.shape[1],))
+        x = self.x_post if posterior else self.x_prior
+        return coupling_terms(self.A2, self.C2, self.M_ii, i.unsqueeze(1) - self.i_op,
+                              x[..., :self.nx] - self.x_op)
+
+    def step_measured(self, y: Tensor, u_prev: Tensor, i_prev: Tensor, i_meas: Tensor) -> Tensor:
+        """One decentralised filter step with ``h`` from local signals (Eq. 23 + Eq. 28).
+
+        ``h_x,k-1`` from the current ``i_prev`` measured at k-1 and ``x_{k-1|k-1}``;
+        ``h_y,k`` from the current ``i_meas`` measured at k and ``x_{k|k-1}``. Pair it with
+        ``gain_model="measured_current"``.
+
+        Parameters
+        ----------
+        y : Tensor (batch, ny)
+        u_prev : Tensor (batch, nu)
+        i_prev, i_meas : Tensor (batch, ni)
+            Absolute stator currents at k-1 and k.
+
+        Returns
+        -------
+        Tensor (batch, n, nxa)
+            ``x_post``.
+        """
+        h_x, _ = self.coupling(i_prev, posterior=True)
+        self.predict(u_prev, h_x)
+        _, h_y = self.coupling(i_meas, posterior=False)
         return self.correct(y, h_y)
 
     def log_likelihood(self, e: Tensor) -> Tensor:
