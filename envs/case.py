@@ -232,6 +232,9 @@ class Generator:
     wind_ms : float or None
         DFIG only, optional: the wind speed in m/s the dispatch corresponds to (informational;
         the power flow always uses ``p_mw``).
+    q_min_mvar, q_max_mvar : float or None
+        Optional reactive limits of a voltage-regulating generator in Mvar, enforced by
+        ``solve_power_flow(..., enforce_q_limits=True)`` (PV -> PQ switching).
     """
 
     name: str
@@ -247,11 +250,13 @@ class Generator:
     n_turbines: int | None = None
     turbine_mva: float | None = None
     wind_ms: float | None = None
+    q_min_mvar: float | None = None
+    q_max_mvar: float | None = None
 
     def __hash__(self) -> int:  # params is a read-only mapping: hash its items
         return hash((self.name, self.kind, self.bus, self.mva, self.p_mw, self.v_pu, self.q_mode,
                      self.pf, self.control, tuple(sorted(self.params.items())), self.n_turbines,
-                     self.turbine_mva, self.wind_ms))
+                     self.turbine_mva, self.wind_ms, self.q_min_mvar, self.q_max_mvar))
 
     @property
     def p_pu(self) -> float:
@@ -395,7 +400,7 @@ class Case:
                 f"unknown generator {name!r}; known generators: {', '.join(self.generator_names)}")
         disp = g.setdefault("dispatch", {})
         for key, value in changes.items():
-            if key in ("p_mw", "p_pu", "v_pu", "q_mode", "pf", "wind_ms"):
+            if key in _DISPATCH_KEYS:
                 if key == "p_mw":
                     disp.pop("p_pu", None)
                 if key == "p_pu":
@@ -514,7 +519,7 @@ _LOAD_KEYS = {"name", "bus", "mw", "mvar", "notes"}
 _SHUNT_KEYS = {"name", "bus", "mvar", "mw", "notes"}
 _GEN_KEYS = {"name", "kind", "bus", "mva", "n_turbines", "turbine_mva", "dispatch", "control",
              "params", "notes"}
-_DISPATCH_KEYS = {"p_mw", "p_pu", "v_pu", "q_mode", "pf", "wind_ms"}
+_DISPATCH_KEYS = {"p_mw", "p_pu", "v_pu", "q_mode", "pf", "wind_ms", "q_min_mvar", "q_max_mvar"}
 
 
 def case_from_dict(d: Mapping[str, Any], *, name: str | None = None) -> Case:
@@ -628,8 +633,14 @@ def case_from_dict(d: Mapping[str, Any], *, name: str | None = None) -> Case:
         wind = _num(disp, "wind_ms", pd, kind="positive", default=None)
         if wind is not None and kind != "dfig":
             raise CaseError(f"{pd}.wind_ms: only a dfig has a wind speed")
+        q_min = _num(disp, "q_min_mvar", pd, default=None)
+        q_max = _num(disp, "q_max_mvar", pd, default=None)
+        if (q_min is not None or q_max is not None) and q_mode != "voltage":
+            raise CaseError(f"{pd}.q_min_mvar: reactive limits apply to a voltage-regulating generator only")
+        if q_min is not None and q_max is not None and not q_min < q_max:
+            raise CaseError(f"{pd}.q_max_mvar: expected q_max_mvar > q_min_mvar = {q_min:g}, got {q_max:g}")
         gens.append(Generator(gname, kind, gbus, mva, p_mw, v_pu, q_mode, pf, control,
-                              MappingProxyType(params), n_turb, t_mva, wind))
+                              MappingProxyType(params), n_turb, t_mva, wind, q_min, q_max))
         gen_mva[gname] = mva
         gen_on_bus[gbus] = gname
 

@@ -15,8 +15,9 @@ buses and the magnitudes of the PQ buses; the slack bus holds ``|V| = v_pu``, an
 hold ``|V| = v_pu``. Newton step ``J dx = [dP; dQ]`` with the analytic Jacobian
 ``dS/dtheta = j diag(V) conj(diag(I) - Y diag(V))``,
 ``dS/d|V| = diag(V) conj(Y diag(V/|V|)) + conj(diag(I)) diag(V/|V|)``, ``I = Y V``.
-Converged when ``max(|dP|, |dQ|) <= tol`` (pu on 100 MVA). Reactive limits of PV generators are
-not enforced (documented in ``envs/cases/README.md``).
+Converged when ``max(|dP|, |dQ|) <= tol`` (pu on 100 MVA). Reactive limits of PV generators
+(``q_min_mvar`` / ``q_max_mvar``) are enforced only with ``enforce_q_limits=True`` (PV -> PQ
+switching, no switching back).
 
 Results are in system pu on 100 MVA, with MW/Mvar copies; generator convention (P, Q leave the
 generator). Branch flows ``S_from`` / ``S_to`` are the complex powers *entering* the branch at its
@@ -59,6 +60,8 @@ class PowerFlowResult:
         Newton iterations taken.
     max_mismatch : float
         Final ``max(|dP|, |dQ|)`` in pu.
+    q_limited : tuple[str, ...]
+        Generators held at a reactive limit (``enforce_q_limits=True`` only).
     """
 
     case: Case = field(repr=False)
@@ -71,6 +74,7 @@ class PowerFlowResult:
     S_to: np.ndarray
     iterations: int
     max_mismatch: float
+    q_limited: tuple[str, ...] = ()
 
     # ---- convenient views -------------------------------------------------------------------
     @property
@@ -199,40 +203,13 @@ def _specified(case: Case) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return P - S_load.real, Q - S_load.imag, vset, S_load
 
 
-def solve_power_flow(case: Case, tol: float = 1e-10, max_iter: int = 30) -> PowerFlowResult:
-    """Solve the power flow of ``case`` by Newton-Raphson in polar coordinates.
-
-    Parameters
-    ----------
-    case : Case
-    tol : float
-        Convergence tolerance on the largest active/reactive mismatch, pu on 100 MVA.
-    max_iter : int
-        Maximum number of Newton iterations.
-
-    Returns
-    -------
-    PowerFlowResult
-
-    Raises
-    ------
-    PowerFlowError
-        No convergence within ``max_iter`` (message gives the iterations and the mismatch), a
-        non-finite iterate or a singular Jacobian (voltage collapse).
-    """
-    if not (isinstance(tol, (int, float)) and tol > 0):
-        raise ValueError(f"tol: expected a positive number, got {tol!r}")
-    if not (isinstance(max_iter, int) and max_iter >= 1):
-        raise ValueError(f"max_iter: expected a positive integer, got {max_iter!r}")
-    Y = build_ybus(case)
-    P_spec, Q_spec, vset, S_load = _specified(case)
-    types = [b.type for b in case.buses]
+def _newton(case: Case, Y, types, P_spec, Q_spec, vm, va, tol, max_iter, it0=0):
+    """Newton-Raphson iterations from (vm, va); returns (V, iterations, mismatch)."""
     pv = [k for k, t in enumerate(types) if t == "PV"]
     pq = [k for k, t in enumerate(types) if t == "PQ"]
     pvpq = pv + pq
     npvpq, npq = len(pvpq), len(pq)
-    vm = np.where([t != "PQ" for t in types], vset, 1.0)
-    va = np.zeros(case.n_bus)
+    vm, va = vm.copy(), va.copy()
     V = vm * np.exp(1j * va)
 
     def mismatch(V):
@@ -241,9 +218,9 @@ def solve_power_flow(case: Case, tol: float = 1e-10, max_iter: int = 30) -> Powe
 
     F = mismatch(V)
     err = float(np.max(np.abs(F))) if F.size else 0.0
-    it = 0
+    it = it0
     while err > tol:
-        if it >= max_iter:
+        if it - it0 >= max_iter:
             raise PowerFlowError(f"power flow of case {case.name!r} did not converge in {it} "
                                  f"iterations: max mismatch {err:.3e} pu (tolerance {tol:.1e}); "
                                  "the case may be overloaded or infeasible")
@@ -267,6 +244,66 @@ def solve_power_flow(case: Case, tol: float = 1e-10, max_iter: int = 30) -> Powe
         if not np.isfinite(err) or np.any(vm <= 0):
             raise PowerFlowError(f"power flow of case {case.name!r} diverged at iteration {it} "
                                  f"(max mismatch {err:.3e} pu)")
+    return V, it, err
+
+
+def solve_power_flow(case: Case, tol: float = 1e-10, max_iter: int = 30, *,
+                     enforce_q_limits: bool = False) -> PowerFlowResult:
+    """Solve the power flow of ``case`` by Newton-Raphson in polar coordinates.
+
+    Parameters
+    ----------
+    case : Case
+    tol : float
+        Convergence tolerance on the largest active/reactive mismatch, pu on 100 MVA.
+    max_iter : int
+        Maximum number of Newton iterations (per solve when limits switch buses).
+    enforce_q_limits : bool
+        If True, a PV generator whose reactive output leaves ``[q_min_mvar, q_max_mvar]`` is
+        fixed at the violated limit (its bus becomes PQ) and the flow is solved again, until no
+        PV generator violates its limits (buses are not switched back). The slack generator's
+        limits are not enforced. Generators at a limit are listed in ``result.q_limited``.
+
+    Returns
+    -------
+    PowerFlowResult
+
+    Raises
+    ------
+    PowerFlowError
+        No convergence within ``max_iter`` (message gives the iterations and the mismatch), a
+        non-finite iterate or a singular Jacobian (voltage collapse).
+    """
+    if not (isinstance(tol, (int, float)) and tol > 0):
+        raise ValueError(f"tol: expected a positive number, got {tol!r}")
+    if not (isinstance(max_iter, int) and max_iter >= 1):
+        raise ValueError(f"max_iter: expected a positive integer, got {max_iter!r}")
+    Y = build_ybus(case)
+    P_spec, Q_spec, vset, S_load = _specified(case)
+    types = [b.type for b in case.buses]
+    vm = np.where([t != "PQ" for t in types], vset, 1.0)
+    va = np.zeros(case.n_bus)
+    V, it, err = _newton(case, Y, types, P_spec, Q_spec, vm, va, tol, max_iter)
+    limited: list[str] = []
+    while enforce_q_limits:
+        S = V * np.conj(Y @ V)
+        switched = False
+        for g in case.generators:
+            k = case.bus_index(g.bus)
+            if types[k] != "PV":
+                continue
+            q_mvar = (S[k].imag + S_load[k].imag) * S_BASE
+            for lim, bad in ((g.q_max_mvar, lambda q, l: q > l + tol * S_BASE),
+                             (g.q_min_mvar, lambda q, l: q < l - tol * S_BASE)):
+                if lim is not None and bad(q_mvar, lim):
+                    types[k] = "PQ"
+                    Q_spec[k] = lim / S_BASE - S_load[k].imag
+                    limited.append(g.name)
+                    switched = True
+                    break
+        if not switched:
+            break
+        V, it, err = _newton(case, Y, types, P_spec, Q_spec, np.abs(V), np.angle(V), tol, max_iter, it)
 
     S_bus = V * np.conj(Y @ V)
     S_gen = np.empty(case.n_gen, dtype=complex)
@@ -282,7 +319,7 @@ def solve_power_flow(case: Case, tol: float = 1e-10, max_iter: int = 30) -> Powe
     I_f = (y / t**2 + 0.5j * bc) * Vf - y / t * Vt
     I_t = (y + 0.5j * bc) * Vt - y / t * Vf
     return PowerFlowResult(case, V, S_bus, S_load, S_gen, tuple(br.name for br in case.branches),
-                           Vf * np.conj(I_f), Vt * np.conj(I_t), it, err)
+                           Vf * np.conj(I_f), Vt * np.conj(I_t), it, err, tuple(limited))
 
 
 def cli_pflow(args) -> int:

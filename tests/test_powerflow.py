@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from envs.case import case_from_dict, load_case
-from envs.errors import PowerFlowError
+from envs.errors import CaseError, PowerFlowError
 from envs.powerflow import solve_power_flow
 from trainers.cli import main
 
@@ -171,3 +171,27 @@ def test_cli_non_convergence_exits_1(tmp_path, capsys):
     path.write_text(json.dumps(d))
     assert main(["pflow", "--case", str(path)]) == 1
     assert "power flow" in capsys.readouterr().err
+
+
+def test_reactive_limit_switches_pv_to_pq_closed_form():
+    """A PV generator that would need more Q than q_max is held at q_max; its bus voltage then
+    solves the PQ closed form with the generator as a negative load -(P + j q_max)."""
+    X, P, V1, V2, qmax = 0.25, 2.0, 1.0, 1.08, 30.0
+    case = two_bus(complex(0.01, X), pv=(P, V2), v1=V1)
+    free = solve_power_flow(case)
+    assert free.q_gen_mvar[1] > qmax  # the limit binds
+    d = case.to_dict()
+    d["generators"][1]["dispatch"]["q_max_mvar"] = qmax
+    lim_case = case_from_dict(d)
+    assert solve_power_flow(lim_case).q_gen_mvar[1] == pytest.approx(free.q_gen_mvar[1])  # off by default
+    pf = solve_power_flow(lim_case, enforce_q_limits=True)
+    assert pf.q_limited == ("H",)
+    assert pf.q_gen_mvar[1] == pytest.approx(qmax, abs=1e-8)
+    s = -complex(P, qmax / 100)
+    R = 0.01
+    bq = 2 * (s.real * R + s.imag * X) - V1 * V1
+    v2 = math.sqrt((-bq + math.sqrt(bq * bq - 4 * abs(s) ** 2 * (R * R + X * X))) / 2)
+    assert abs(pf.V[1]) == pytest.approx(v2, rel=1e-10) and abs(pf.V[1]) < V2
+    d["generators"][1]["dispatch"]["q_min_mvar"] = 40.0
+    with pytest.raises(CaseError, match="q_max_mvar"):
+        case_from_dict(d)
