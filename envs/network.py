@@ -207,8 +207,11 @@ class ReducedNetwork:
         ``(2 n_gen, 2 n_gen)`` real form of ``Y_red`` on ``[X1, Y1, X2, Y2, ...]``, blocks
         ``[[G, -B], [B, G]]``.
     Z_F : np.ndarray or None
-        ``inv(Y_xy)`` (the paper's Eq. 7-8 impedance form, ``V_xy = Z_F I_xy``), None when
-        ``Y_xy`` is singular (e.g. a generator bus shorted to ground).
+        ``inv(Y_xy)``: the paper's Eq. 7-8 impedance form ``V_F = Z_F I_F`` with 2x2 blocks
+        ``[[R_ij, -X_ij], [X_ij, R_ij]]`` of ``Z = inv(Y_red) = R + jX`` (the real form of the
+        complex inverse). None when ``Y_xy`` is singular to working precision. Note: the paper
+        lists the DFIG nodes first (1..N1) and the SGs after; here the order is always the case
+        generator order (``rps``: SG1, SG2, WF).
     Y_full : np.ndarray
         The unreduced nodal matrix (all nodes, including fault nodes; grounded nodes removed
         from the solve but kept in the numbering).

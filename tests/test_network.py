@@ -144,3 +144,14 @@ def test_ordering_of_reduced_network_is_generator_order(solved):
     assert red.gen_nodes == case.gen_bus_idx
     assert red.node_names[: case.n_bus] == case.bus_names
     assert red.Y_red.shape == (case.n_gen, case.n_gen) and red.Y_xy.shape == (2 * case.n_gen,) * 2
+
+
+def test_impedance_form_is_the_real_form_of_the_complex_inverse(solved):
+    """Eq. 7-8: Z_F has blocks [[R, -X], [X, R]] of Z = inv(Y_red) = R + jX."""
+    case, pf = solved
+    red = reduce_network(case, pf)
+    Z = np.linalg.inv(red.Y_red)
+    assert np.max(np.abs(red.Z_F - complex_to_real(Z))) < 1e-9 * np.max(np.abs(Z))
+    # V = Z_F I recovers the terminal voltages from the power-flow currents
+    x = red.Z_F @ complex_vec_to_real(pf.I_gen)
+    assert np.max(np.abs(real_to_complex_vec(x) - pf.V_gen)) < 1e-9
