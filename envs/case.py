@@ -432,13 +432,10 @@ def _is_number(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
-def _num(d: Mapping, key: str, path: str, *, kind: str = "any", default: Any = ...,
-         allow_none: bool = False) -> Any:
+def _num(d: Mapping, key: str, path: str, *, kind: str = "any", default: Any = ...) -> Any:
     """Read the number ``d[key]``; ``kind`` in any / positive / nonneg. ``default=...`` means
     required."""
-    if key not in d or (d[key] is None and allow_none):
-        if key in d:
-            return None
+    if key not in d:
         if default is ...:
             raise CaseError(f"{path}.{key}: missing (expected a number)")
         return default
@@ -727,14 +724,14 @@ def case_from_dict(d: Mapping[str, Any], *, name: str | None = None) -> Case:
         raw = _obj(raw, p)
         _check_keys(raw, _LOAD_KEYS, p)
         loads.append(Load(bus_ref(raw, "bus", p), _num(raw, "mw", p), _num(raw, "mvar", p, default=0.0),
-                          raw.get("name", f"load{i}") if isinstance(raw.get("name", ""), str) else f"load{i}"))
+                          _str(raw, "name", p, default=f"load{i}")))
     shunts = []
     for i, raw in enumerate(_list(d, "shunts", required=False)):
         p = f"shunts[{i}]"
         raw = _obj(raw, p)
         _check_keys(raw, _SHUNT_KEYS, p)
         shunts.append(Shunt(bus_ref(raw, "bus", p), _num(raw, "mvar", p), _num(raw, "mw", p, default=0.0),
-                            raw.get("name", f"shunt{i}") if isinstance(raw.get("name", ""), str) else f"shunt{i}"))
+                            _str(raw, "name", p, default=f"shunt{i}")))
     if not gens:
         raise CaseError("generators: expected at least one generator, got an empty list")
 
@@ -874,10 +871,10 @@ def make_farm_case(n_dfig: int = 20, *, n_per_string: int = 5, turbines_per_dfig
 # The paper's T1 (Appendix A): 230 kV side R1 = 3.674 ohm, L1 = 0.292 H; 575 V side
 # R2 = 6.89e-5 ohm, L2 = 5.482e-6 H; 60 Hz. In pu on the 100 MVA base (Zb = 529 ohm and
 # 3.306e-3 ohm): r1 = 0.006945, x1 = 0.2081, r2 = 0.02084, x2 = 0.6250. Total x = 0.833 pu on
-# 100 MVA = 0.0833 pu on 10 MVA, the rating that makes it a standard ~8 % transformer and that
-# matches 6 turbines x 1/0.6 MVA... (6 x 1.6667 MVA = 10 MVA, the 9 MW demo farm). We therefore
-# take the paper's T1 as rated T1_REF_MVA = 10 MVA and keep its per-unit values on its own
-# rating when the farm (and T1's rating) is scaled.
+# 100 MVA = 0.0833 pu on 10 MVA: the rating that makes it a standard ~8 % transformer and the
+# rating of 6 turbines of 1.6667 MVA (the 9 MW MATLAB demo farm). We therefore take the paper's
+# T1 as rated T1_REF_MVA = 10 MVA and keep its per-unit values on its own rating when the farm
+# (and T1's rating) is scaled.
 T1_REF_MVA = 10.0
 _ZB_HV = 230.0 ** 2 / S_BASE
 _ZB_LV = 0.575 ** 2 / S_BASE

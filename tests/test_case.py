@@ -184,6 +184,10 @@ def test_negative_reactance_names_the_field():
     (lambda d: d["buses"][0].update(type="PV"), "expected exactly one slack bus, got 0"),
     (lambda d: d["branches"][0].update(colour="red"), "branches[0].colour: unknown field"),
     (lambda d: d.update(buses={}), "buses: expected a list"),
+    (lambda d: d["loads"][0].update(name=3), "loads[0].name: expected a non-empty string"),
+    (lambda d: d["generators"][2]["dispatch"].update(p_mw=300), "generators[2].dispatch.p_pu: give p_mw or p_pu"),
+    (lambda d: d["generators"][0]["params"].update(H="big") if "params" in d["generators"][0]
+     else d["generators"][0].update(params={"H": "big"}), "generators[0].params.H: expected a number"),
 ])
 def test_bad_fields_raise_case_error_naming_them(mutate, field):
     assert field in _bad(mutate)
