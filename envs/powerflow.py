@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import sys
 from dataclasses import dataclass, field
 
@@ -332,7 +333,6 @@ def cli_pflow(args) -> int:
     except (CaseError, UnknownNameError, PowerFlowError) as exc:
         print(f"torchmpc pflow: error: {exc}", file=sys.stderr)
         return 1
-    print(pf.report())
     if getattr(args, "json", None):
         try:
             with open(args.json, "w") as fh:
@@ -340,4 +340,10 @@ def cli_pflow(args) -> int:
         except OSError as exc:
             print(f"torchmpc pflow: error: cannot write {args.json}: {exc.strerror or exc}", file=sys.stderr)
             return 1
+    try:
+        print(pf.report())
+        sys.stdout.flush()
+    except BrokenPipeError:  # e.g. piped into `head`: the reader left, nothing to report
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
     return 0
