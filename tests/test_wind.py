@@ -42,12 +42,14 @@ def test_variance_matches_design_within_sampling_error():
     sv = [np.mean(effective_turbulence(duration, v, TP, rng)[1] ** 2) for _ in range(M)]
     assert abs(np.mean(sv) - var_design) < 4 * se
     # the filtered variance is the Kaimal variance reduced by the rotor filter: an independent
-    # quadrature of S(f)/(1 + (2 pi f tau)^2) over the synthesised band
+    # quadrature of S(f)/(1 + (2 pi f tau)^2) over the synthesised band [f_1 - df/2, f_K + df/2]
+    # (the design sum is its midpoint rule; 0.4 % apart at df = 1/600 Hz)
     sigma = TP.intensity * v
+    df = f[1] - f[0]
     band, _ = quad(lambda x: kaimal_psd(x, sigma, v, TP.length_scale)
-                   / (1 + (2 * math.pi * x * TP.rotor_tau) ** 2), f[0] - (f[1] - f[0]) / 2,
-                   f[-1], limit=1000)
-    assert var_design == pytest.approx(band, rel=0.02)
+                   / (1 + (2 * math.pi * x * TP.rotor_tau) ** 2), f[0] - df / 2, f[-1] + df / 2,
+                   limit=2000, points=np.linspace(f[0], f[0] + 0.05, 20))
+    assert var_design == pytest.approx(band, rel=0.01)
     assert var_design < sigma ** 2
     # zero mean (no DC component)
     assert abs(np.mean(effective_turbulence(duration, v, TP, rng)[1])) < 1e-12
