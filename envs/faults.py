@@ -47,7 +47,6 @@ from typing import Sequence
 import numpy as np
 
 from envs.case import Case
-from envs.errors import UnknownNameError
 from envs.network import (ReducedNetwork, SeriesElement, assemble_ybus, case_elements,
                           reduce_nodal, shunt_vector)
 
