@@ -169,9 +169,11 @@ def _solve(A: np.ndarray, B: np.ndarray, what: str) -> np.ndarray:
     except np.linalg.LinAlgError:
         raise SingularNetworkError(f"{what} is singular (an island without a path to ground or "
                                    "a generator?)") from None
-    cond = np.linalg.cond(A)
-    if not np.isfinite(cond) or cond > 1e14:
-        raise SingularNetworkError(f"{what} is singular to working precision (condition {cond:.3g})")
+    # near-singular: the solve returns garbage; a residual check is cheaper than cond() (an SVD)
+    res = np.max(np.abs(A @ X - B)) if X.size else 0.0
+    scale = np.max(np.abs(A)) * (np.max(np.abs(X)) if X.size else 0.0) + np.max(np.abs(B), initial=0.0)
+    if not np.all(np.isfinite(X)) or res > 1e-8 * max(scale, 1e-300):
+        raise SingularNetworkError(f"{what} is singular to working precision (residual {res:.3g})")
     return X
 
 
@@ -298,8 +300,10 @@ def reduce_nodal(Y_full: np.ndarray, gen_nodes: Sequence[int], node_names: Seque
     Y_red = Y_full[np.ix_(keep, keep)] + Y_full[np.ix_(keep, elim)] @ W
     Y_xy = complex_to_real(Y_red)
     try:
-        cond = np.linalg.cond(Y_xy)
-        Z_F = np.linalg.inv(Y_xy) if np.isfinite(cond) and cond < 1e14 else None
+        Z_F = np.linalg.inv(Y_xy)
+        err = np.max(np.abs(Z_F @ Y_xy - np.eye(Y_xy.shape[0])))
+        if not np.isfinite(err) or err > 1e-6:
+            Z_F = None  # singular to working precision
     except np.linalg.LinAlgError:
         Z_F = None
     return ReducedNetwork(Y_red, Y_xy, Z_F, Y_full, gen_nodes, tuple(node_names), grounded,

@@ -227,8 +227,9 @@ def _newton(case: Case, Y, types, P_spec, Q_spec, vm, va, tol, max_iter, it0=0):
         it += 1
         I = Y @ V
         Vn = V / np.abs(V)
-        dS_dVa = 1j * np.diag(V) @ np.conj(np.diag(I) - Y @ np.diag(V))
-        dS_dVm = np.diag(V) @ np.conj(Y @ np.diag(Vn)) + np.diag(np.conj(I)) @ np.diag(Vn)
+        # diag(a) @ M == a[:, None] * M and M @ diag(a) == M * a[None, :] (no dense products)
+        dS_dVa = 1j * V[:, None] * np.conj(np.diag(I) - Y * V[None, :])
+        dS_dVm = V[:, None] * np.conj(Y * Vn[None, :]) + np.diag(np.conj(I) * Vn)
         J = np.block([[dS_dVa.real[np.ix_(pvpq, pvpq)], dS_dVm.real[np.ix_(pvpq, pq)]],
                       [dS_dVa.imag[np.ix_(pq, pvpq)], dS_dVm.imag[np.ix_(pq, pq)]]])
         try:
