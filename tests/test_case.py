@@ -215,3 +215,11 @@ def test_unknown_override_and_lookup_errors():
         case.line("L9")
     with pytest.raises(UnknownNameError, match="B3-1"):
         case.bus_index("B9")
+
+
+def test_default_farm_dispatch_is_the_mppt_power_at_slip_minus_0_1():
+    """rps.json documents its farm dispatch as the tracking characteristic at omega_r = 1.1."""
+    turbine = pytest.importorskip("envs.turbine")
+    wf = load_case("rps").generator("WF")
+    assert wf.p_own_pu == pytest.approx(turbine.mppt_power(1.1), rel=1e-9)
+    assert load_case("cps").generator("SG3").p_mw == pytest.approx(wf.p_mw, rel=1e-12)
