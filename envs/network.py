@@ -327,9 +327,9 @@ def reduce_network(case: Case, pf, *, faults: Sequence = (), tripped: Sequence[s
     description : str
         Stored in the result.
     """
-    from envs.faults import faulted_nodal_matrix  # the fault geometry lives there
+    from envs.faults import _describe, faulted_nodal_matrix  # the fault geometry lives there
 
     Y_full, names, grounded = faulted_nodal_matrix(case, pf, faults=faults, tripped=tripped)
     if not description:
-        description = "pre-fault" if not faults and not tripped else ""
+        description = _describe(tuple(faults), tuple(tripped))
     return reduce_nodal(Y_full, case.gen_bus_idx, names, grounded=grounded, description=description)
