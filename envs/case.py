@@ -388,8 +388,9 @@ class Case:
         ``changes`` are keys of the generator's JSON entry (``mva``, ``n_turbines``, ``p_mw``,
         ``p_pu``, ``v_pu``, ``q_mode``, ``pf``, ``control``, ``params``, ``kind``, ``bus``,
         ``wind_ms``, ...). Setting ``p_mw`` drops a ``p_pu`` dispatch and vice versa; a DFIG's
-        ``n_turbines`` rescales its rating and every transformer rated by ``mva_of`` it. The
-        result is validated like a file.
+        ``n_turbines`` rescales its rating and every transformer rated by ``mva_of`` it; changing
+        ``q_mode`` also switches its (non-slack) terminal bus between PV (``"voltage"``) and PQ
+        (``"pf"``). The result is validated like a file.
         """
         d = self.to_dict()
         for g in d["generators"]:
@@ -416,6 +417,10 @@ class Case:
                 g.pop(key, None)
             else:
                 g[key] = value
+        if "q_mode" in changes:  # keep the terminal bus type consistent with the new mode
+            for b in d["buses"]:
+                if b.get("name") == g.get("bus") and b.get("type") != "slack":
+                    b["type"] = "PV" if changes["q_mode"] == "voltage" else "PQ"
         return case_from_dict(d)
 
     def replace(self, **changes: Any) -> "Case":

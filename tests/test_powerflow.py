@@ -195,3 +195,23 @@ def test_reactive_limit_switches_pv_to_pq_closed_form():
     d["generators"][1]["dispatch"]["q_min_mvar"] = 40.0
     with pytest.raises(CaseError, match="q_max_mvar"):
         case_from_dict(d)
+
+
+@pytest.mark.parametrize("pf_value", [0.95, -0.9])
+def test_dfig_power_factor_mode(pf_value):
+    case = load_case("rps").replace_generator("WF", pf=pf_value)
+    pf = solve_power_flow(case)
+    p, q = pf.p_gen[2], pf.q_gen[2]
+    assert p == pytest.approx(case.generator("WF").p_mw / 100, abs=1e-10)
+    assert p / math.hypot(p, q) == pytest.approx(abs(pf_value), abs=1e-10)
+    assert np.sign(q) == np.sign(pf_value)
+
+
+def test_dfig_voltage_mode_on_a_pv_bus():
+    case = load_case("rps").replace_generator("WF", q_mode="voltage", v_pu=1.0)
+    assert case.bus("WF").type == "PV"
+    pf = solve_power_flow(case)
+    assert abs(pf.V[case.bus_index("WF")]) == pytest.approx(1.0, abs=1e-12)
+    S = pf.V * np.conj(independent_ybus(case) @ pf.V)
+    P, _ = specified_injections(case)
+    assert np.max(np.abs(S.real - P)[1:]) < 1e-9
