@@ -919,15 +919,15 @@ def _apply_n_turbines(d: dict, n_turbines: Any) -> None:
         raise CaseError("n_turbines: the case has no aggregated DFIG (a dfig generator with n_turbines)")
 
 
-def load_case(name_or_path: str | Path | Mapping[str, Any], **overrides: Any) -> Case:
+def load_case(name_or_path: "str | Path | Mapping[str, Any] | Case", **overrides: Any) -> Case:
     """Load and validate a case.
 
     Parameters
     ----------
-    name_or_path : str, Path or dict
+    name_or_path : str, Path, dict or Case
         A built-in name (``list_cases()``: ``rps``, ``cps``, ``rps-farm``), a path to a JSON file
-        (anything ending in ``.json`` or containing a path separator is taken as a path), or a
-        case dictionary.
+        (anything ending in ``.json`` or containing a path separator is taken as a path), a
+        case dictionary, or an already loaded :class:`Case` (returned as is without overrides).
     **overrides
         ``n_turbines`` (all cases with an aggregated DFIG): turbines of every aggregated DFIG.
         ``rps-farm`` only: the keyword arguments of :func:`make_farm_case` (``n_dfig``,
@@ -946,6 +946,10 @@ def load_case(name_or_path: str | Path | Mapping[str, Any], **overrides: Any) ->
     TypeError
         Unknown override keyword.
     """
+    if isinstance(name_or_path, Case):
+        if not overrides:
+            return name_or_path
+        return load_case(name_or_path.to_dict(), **overrides)
     if isinstance(name_or_path, Mapping):
         d = copy.deepcopy(dict(name_or_path))
         name = d.get("name", "case") if isinstance(d.get("name", "case"), str) else "case"

@@ -223,3 +223,9 @@ def test_default_farm_dispatch_is_the_mppt_power_at_slip_minus_0_1():
     wf = load_case("rps").generator("WF")
     assert wf.p_own_pu == pytest.approx(turbine.mppt_power(1.1), rel=1e-9)
     assert load_case("cps").generator("SG3").p_mw == pytest.approx(wf.p_mw, rel=1e-12)
+
+
+def test_load_case_accepts_a_case():
+    case = load_case("rps")
+    assert load_case(case) is case
+    assert load_case(case, n_turbines=100).generator("WF").n_turbines == 100
