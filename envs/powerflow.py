@@ -184,8 +184,8 @@ class PowerFlowResult:
         return "\n".join(out)
 
 
-def _specified(case: Case) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Specified net injections (pu) and the voltage set points per bus."""
+def _specified(case: Case) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Specified net injections P, Q (pu), voltage set points and load per bus."""
     n = case.n_bus
     P = np.zeros(n)
     Q = np.zeros(n)
