@@ -47,7 +47,7 @@ from functools import cached_property
 
 import numpy as np
 
-from envs.dfig import _check_positive, _finite_scalar, _finite_vec
+from envs.dfig import _check_positive, _finite_scalar, _finite_vec, _flt, _one, _out
 from envs.errors import CaseError
 
 __all__ = ["ConverterParams", "converter_derivatives", "gsc_current", "gsc_power", "gsc_dc_power",
@@ -128,6 +128,20 @@ def gsc_dc_power(z, v_t, p: ConverterParams):
     return v_t[..., 0] * iq + v_t[..., 1] * id_ + p.r_choke * (iq * iq + id_ * id_)
 
 
+def _conv_core(vdc, xi, iq, id_, vq, vd, pr, p):
+    vm = (vq * vq + vd * vd) ** 0.5
+    e = vdc - p.vdc_ref
+    ip = p.kp * e + p.ki * xi
+    if p.feedforward:
+        ip = ip + pr / vm
+    ir = p.q_current
+    iq_ref = (ip * vq - ir * vd) / vm
+    id_ref = (ip * vd + ir * vq) / vm
+    pc = vq * iq + vd * id_ + p.r_choke * (iq * iq + id_ * id_)
+    return ((pr - pc) / (2.0 * p.h_dc * vdc), e, (iq_ref - iq) / p.t_current,
+            (id_ref - id_) / p.t_current)
+
+
 def converter_derivatives(z, v_t, pr, p: ConverterParams):
     """``dz/dt`` for ``z = [vdc, xi, igq, igd]``.
 
@@ -137,21 +151,14 @@ def converter_derivatives(z, v_t, pr, p: ConverterParams):
     v_t : (..., 2) terminal voltage ``[Vq, Vd]`` (DFIG frame).
     pr : float or (...) rotor power into the DC link (machine pu), ``envs.dfig.dfig_rotor_power``.
     """
-    z = np.asarray(z)
-    v_t = np.asarray(v_t)
-    vdc, xi, iq, id_ = z[..., 0], z[..., 1], z[..., 2], z[..., 3]
-    vq, vd = v_t[..., 0], v_t[..., 1]
-    vm = np.sqrt(vq * vq + vd * vd)
-    e = vdc - p.vdc_ref
-    ip = p.kp * e + p.ki * xi
-    if p.feedforward:
-        ip = ip + pr / vm
-    ir = p.q_current
-    iq_ref = (ip * vq - ir * vd) / vm
-    id_ref = (ip * vd + ir * vq) / vm
-    pc = vq * iq + vd * id_ + p.r_choke * (iq * iq + id_ * id_)
-    dvdc = (pr - pc) / (2.0 * p.h_dc * vdc)
-    return np.stack([dvdc, e, (iq_ref - iq) / p.t_current, (id_ref - id_) / p.t_current], axis=-1)
+    z = np.asarray(z, dtype=float)
+    v_t = np.asarray(v_t, dtype=float)
+    if _one(z) and _one(v_t) and np.size(pr) == 1:
+        vdc, xi, iq, id_ = z.ravel().tolist()
+        vq, vd = v_t.ravel().tolist()
+        return _out(_conv_core(vdc, xi, iq, id_, vq, vd, _flt(pr), p), z.shape[:-1], True)
+    return _out(_conv_core(z[..., 0], z[..., 1], z[..., 2], z[..., 3], v_t[..., 0], v_t[..., 1],
+                           np.asarray(pr, dtype=float), p), None, False)
 
 
 def converter_initialise(v_t, pr, p: ConverterParams) -> np.ndarray:

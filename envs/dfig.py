@@ -209,14 +209,43 @@ def dfig_emf(x: np.ndarray, p: DFIGParams | None = None) -> np.ndarray:
     return np.asarray(x)[..., 1:3]
 
 
+# Hot-path helpers. Every hot function has one arithmetic core that works on Python floats and on
+# numpy arrays alike; a single machine (one leading element) is evaluated on floats (about five
+# times faster than numpy on tiny arrays), a batch on the columns. Tests check both paths agree.
+def _one(a: np.ndarray) -> bool:
+    return a.ndim == 0 or a.size == a.shape[-1]
+
+
+def _flt(v) -> float:
+    return v if isinstance(v, float) else float(np.asarray(v, dtype=float).ravel()[0])
+
+
+def _out(vals, lead_shape, single):
+    """Pack the core's results: a tuple -> (..., k) array; a single value -> (...) array/scalar."""
+    if single:
+        if isinstance(vals, tuple):
+            return np.array(vals).reshape(tuple(lead_shape) + (len(vals),))
+        return np.float64(vals) if len(lead_shape) == 0 else np.full(lead_shape, vals)
+    return np.stack(vals, axis=-1) if isinstance(vals, tuple) else vals
+
+
+def _tv_core(eq, ed, iq, id_, rs, xp):
+    return (eq - rs * iq - xp * id_, ed + xp * iq - rs * id_)
+
+
 def dfig_terminal_voltage(x: np.ndarray, i_t: np.ndarray, p: DFIGParams) -> np.ndarray:
     """Stator voltage ``V_T = E' - Z_dq I_T`` (Eq. 2), shape (..., 2)."""
-    x = np.asarray(x)
-    i_t = np.asarray(i_t)
-    iq, id_ = i_t[..., 0], i_t[..., 1]
-    vq = x[..., 1] - p.rs * iq - p.xp * id_
-    vd = x[..., 2] + p.xp * iq - p.rs * id_
-    return np.stack([vq, vd], axis=-1)
+    x = np.asarray(x, dtype=float)
+    i_t = np.asarray(i_t, dtype=float)
+    if _one(x) and _one(i_t):
+        _, eq, ed = x.ravel().tolist()
+        iq, id_ = i_t.ravel().tolist()
+        return _out(_tv_core(eq, ed, iq, id_, p.rs, p.xp), x.shape[:-1], True)
+    return _out(_tv_core(x[..., 1], x[..., 2], i_t[..., 0], i_t[..., 1], p.rs, p.xp), None, False)
+
+
+def _sp_core(vq, vd, iq, id_):
+    return (vq * iq + vd * id_, vq * id_ - vd * iq)
 
 
 def stator_power(v_t: np.ndarray, i_t: np.ndarray) -> np.ndarray:
@@ -224,11 +253,18 @@ def stator_power(v_t: np.ndarray, i_t: np.ndarray) -> np.ndarray:
 
     Valid for any machine or converter terminal in a [q, d] frame.
     """
-    v_t = np.asarray(v_t)
-    i_t = np.asarray(i_t)
-    vq, vd = v_t[..., 0], v_t[..., 1]
-    iq, id_ = i_t[..., 0], i_t[..., 1]
-    return np.stack([vq * iq + vd * id_, vq * id_ - vd * iq], axis=-1)
+    v_t = np.asarray(v_t, dtype=float)
+    i_t = np.asarray(i_t, dtype=float)
+    if _one(v_t) and _one(i_t):
+        vq, vd = v_t.ravel().tolist()
+        iq, id_ = i_t.ravel().tolist()
+        return _out(_sp_core(vq, vd, iq, id_), v_t.shape[:-1], True)
+    return _out(_sp_core(v_t[..., 0], v_t[..., 1], i_t[..., 0], i_t[..., 1]), None, False)
+
+
+def _y_core(eq, ed, iq, id_, rs, xp):
+    i2 = iq * iq + id_ * id_
+    return (eq * iq + ed * id_ - rs * i2, eq * id_ - ed * iq - xp * i2)
 
 
 def dfig_outputs(x: np.ndarray, i_t: np.ndarray, p: DFIGParams) -> np.ndarray:
@@ -237,12 +273,13 @@ def dfig_outputs(x: np.ndarray, i_t: np.ndarray, p: DFIGParams) -> np.ndarray:
         Ps = E'q Iq + E'd Id - Rs (Iq^2 + Id^2)
         Qs = E'q Id - E'd Iq - X' (Iq^2 + Id^2)
     """
-    x = np.asarray(x)
-    i_t = np.asarray(i_t)
-    iq, id_ = i_t[..., 0], i_t[..., 1]
-    eq, ed = x[..., 1], x[..., 2]
-    i2 = iq * iq + id_ * id_
-    return np.stack([eq * iq + ed * id_ - p.rs * i2, eq * id_ - ed * iq - p.xp * i2], axis=-1)
+    x = np.asarray(x, dtype=float)
+    i_t = np.asarray(i_t, dtype=float)
+    if _one(x) and _one(i_t):
+        _, eq, ed = x.ravel().tolist()
+        iq, id_ = i_t.ravel().tolist()
+        return _out(_y_core(eq, ed, iq, id_, p.rs, p.xp), x.shape[:-1], True)
+    return _out(_y_core(x[..., 1], x[..., 2], i_t[..., 0], i_t[..., 1], p.rs, p.xp), None, False)
 
 
 def dfig_electrical_torque(x: np.ndarray, i_t: np.ndarray) -> np.ndarray:
@@ -250,6 +287,14 @@ def dfig_electrical_torque(x: np.ndarray, i_t: np.ndarray) -> np.ndarray:
     x = np.asarray(x)
     i_t = np.asarray(i_t)
     return x[..., 1] * i_t[..., 0] + x[..., 2] * i_t[..., 1]
+
+
+def _rhs_core(w, eq, ed, iq, id_, vqr, vdr, tm, c):
+    a, xd, k, inv2h, f, _, _ = c
+    s0 = (1.0 - w) * OMEGA0
+    return ((tm - eq * iq - ed * id_ - f * w) * inv2h,
+            -a * (eq + xd * id_) - s0 * ed + k * vdr,
+            -a * (ed - xd * iq) + s0 * eq - k * vqr)
 
 
 def dfig_derivatives(x: np.ndarray, i_t: np.ndarray, u: np.ndarray, tm, p: DFIGParams) -> np.ndarray:
@@ -267,17 +312,20 @@ def dfig_derivatives(x: np.ndarray, i_t: np.ndarray, u: np.ndarray, tm, p: DFIGP
     -------
     (..., 3) array ``[domega_r/dt, dE'q/dt, dE'd/dt]``.
     """
-    a, xd, k, inv2h, f, _, _ = p._c
-    x = np.asarray(x)
-    i_t = np.asarray(i_t)
-    u = np.asarray(u)
-    w, eq, ed = x[..., 0], x[..., 1], x[..., 2]
-    iq, id_ = i_t[..., 0], i_t[..., 1]
-    s0 = (1.0 - w) * OMEGA0
-    dw = (tm - eq * iq - ed * id_ - f * w) * inv2h
-    deq = -a * (eq + xd * id_) - s0 * ed + k * u[..., 1]
-    ded = -a * (ed - xd * iq) + s0 * eq - k * u[..., 0]
-    return np.stack([dw, deq, ded], axis=-1)
+    x = np.asarray(x, dtype=float)
+    i_t = np.asarray(i_t, dtype=float)
+    u = np.asarray(u, dtype=float)
+    if _one(x) and _one(i_t) and _one(u) and np.size(tm) == 1:
+        w, eq, ed = x.ravel().tolist()
+        iq, id_ = i_t.ravel().tolist()
+        vqr, vdr = u.ravel().tolist()
+        return _out(_rhs_core(w, eq, ed, iq, id_, vqr, vdr, _flt(tm), p._c), x.shape[:-1], True)
+    return _out(_rhs_core(x[..., 0], x[..., 1], x[..., 2], i_t[..., 0], i_t[..., 1], u[..., 0],
+                          u[..., 1], np.asarray(tm, dtype=float), p._c), None, False)
+
+
+def _ir_core(eq, ed, iq, id_, xm, g):
+    return (-ed / xm + g * iq, eq / xm + g * id_)
 
 
 def dfig_rotor_current(x: np.ndarray, i_t: np.ndarray, p: DFIGParams) -> np.ndarray:
@@ -285,18 +333,34 @@ def dfig_rotor_current(x: np.ndarray, i_t: np.ndarray, p: DFIGParams) -> np.ndar
 
     ``iqr = -E'd/Xm + (Xm/Xrr) Iq``, ``idr = E'q/Xm + (Xm/Xrr) Id`` (from the flux relations).
     """
-    x = np.asarray(x)
-    i_t = np.asarray(i_t)
+    x = np.asarray(x, dtype=float)
+    i_t = np.asarray(i_t, dtype=float)
     g = p.xm / p.xrr
-    return np.stack([-x[..., 2] / p.xm + g * i_t[..., 0], x[..., 1] / p.xm + g * i_t[..., 1]], axis=-1)
+    if _one(x) and _one(i_t):
+        _, eq, ed = x.ravel().tolist()
+        iq, id_ = i_t.ravel().tolist()
+        return _out(_ir_core(eq, ed, iq, id_, p.xm, g), x.shape[:-1], True)
+    return _out(_ir_core(x[..., 1], x[..., 2], i_t[..., 0], i_t[..., 1], p.xm, g), None, False)
+
+
+def _pr_core(eq, ed, iq, id_, vqr, vdr, xm, g):
+    iqr, idr = _ir_core(eq, ed, iq, id_, xm, g)
+    return -(vqr * iqr + vdr * idr)
 
 
 def dfig_rotor_power(x: np.ndarray, i_t: np.ndarray, u: np.ndarray, p: DFIGParams) -> np.ndarray:
     """Rotor power delivered by the rotor to the rotor-side converter,
     ``Pr = -(Vqr iqr + Vdr idr)`` (pu). Negative when sub-synchronous (the rotor absorbs)."""
-    ir = dfig_rotor_current(x, i_t, p)
-    u = np.asarray(u)
-    return -(u[..., 0] * ir[..., 0] + u[..., 1] * ir[..., 1])
+    x = np.asarray(x, dtype=float)
+    i_t = np.asarray(i_t, dtype=float)
+    u = np.asarray(u, dtype=float)
+    g = p.xm / p.xrr
+    if _one(x) and _one(i_t) and _one(u):
+        _, eq, ed = x.ravel().tolist()
+        iq, id_ = i_t.ravel().tolist()
+        vqr, vdr = u.ravel().tolist()
+        return _out(_pr_core(eq, ed, iq, id_, vqr, vdr, p.xm, g), x.shape[:-1], True)
+    return _pr_core(x[..., 1], x[..., 2], i_t[..., 0], i_t[..., 1], u[..., 0], u[..., 1], p.xm, g)
 
 
 def _finite_vec(name, v, n):

@@ -46,13 +46,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import lru_cache
 from typing import NamedTuple
 
 import numpy as np
 
 from envs.constants import OMEGA0
-from envs.dfig import DFIGOperatingPoint, DFIGParams, dfig_rotor_current, dfig_rotor_power
+from envs.dfig import DFIGOperatingPoint, DFIGParams, _flt, _one, _out, dfig_rotor_current
 from envs.errors import CaseError
 
 __all__ = ["RSCPIParams", "RSCPIGains", "RSCPIInit", "rsc_pi_gains", "rsc_pi_evaluate",
@@ -134,9 +133,19 @@ def rsc_pi_gains(dp: DFIGParams, p: RSCPIParams) -> RSCPIGains:
                       l_i=l_i, r_i=r_i, k_o=k_o)
 
 
-@lru_cache(maxsize=64)
+_GAINS: dict = {}
+
+
 def _gains(dp, p):
-    return rsc_pi_gains(dp, p)
+    """``rsc_pi_gains`` memoised by object identity (cheaper than hashing two dataclasses)."""
+    hit = _GAINS.get((id(dp), id(p)))
+    if hit is not None and hit[0] is dp and hit[1] is p:
+        return hit[2]
+    if len(_GAINS) > 256:
+        _GAINS.clear()
+    g = rsc_pi_gains(dp, p)
+    _GAINS[(id(dp), id(p))] = (dp, p, g)
+    return g
 
 
 def rsc_pi_evaluate(w, x, i_t, v_t, p_ref, v_ref, dp: DFIGParams, p: RSCPIParams):
@@ -160,37 +169,54 @@ def rsc_pi_evaluate(w, x, i_t, v_t, p_ref, v_ref, dp: DFIGParams, p: RSCPIParams
     x = np.asarray(x, dtype=float)
     i_t = np.asarray(i_t, dtype=float)
     v_t = np.asarray(v_t, dtype=float)
-    vq, vd = v_t[..., 0], v_t[..., 1]
-    iq, id_ = i_t[..., 0], i_t[..., 1]
-    vm = np.sqrt(vq * vq + vd * vd)
+    if _one(w) and _one(x) and _one(i_t) and _one(v_t) and np.size(p_ref) == 1:
+        xi_p, xi_q, xi_v, xi_ip, xi_in, pr_f = w.ravel().tolist()
+        om, eq, ed = x.ravel().tolist()
+        iq, id_ = i_t.ravel().tolist()
+        vq, vd = v_t.ravel().tolist()
+        vr = None if (v_ref is None or p.mode == "pf") else _flt(v_ref)
+        u, dw = _rsc_core(xi_p, xi_q, xi_v, xi_ip, xi_in, pr_f, om, eq, ed, iq, id_, vq, vd,
+                          _flt(p_ref), vr, g, dp, p)
+        lead = x.shape[:-1]
+        return _out(u, lead, True), _out(dw, lead, True)
+    u, dw = _rsc_core(w[..., 0], w[..., 1], w[..., 2], w[..., 3], w[..., 4], w[..., 5],
+                      x[..., 0], x[..., 1], x[..., 2], i_t[..., 0], i_t[..., 1], v_t[..., 0],
+                      v_t[..., 1], np.asarray(p_ref, dtype=float),
+                      None if p.mode == "pf" else np.asarray(v_ref, dtype=float), g, dp, p)
+    return _out(u, None, False), _out(dw, None, False)
+
+
+def _rsc_core(xi_p, xi_q, xi_v, xi_ip, xi_in, pr_f, om, eq, ed, iq, id_, vq, vd, p_ref, v_ref,
+              g, dp, p):
+    vm = (vq * vq + vd * vd) ** 0.5
     cq, cd = vq / vm, vd / vm            # e_p = [cq, cd], e_n = [-cd, cq]
     ps = vq * iq + vd * id_
     qs = vq * id_ - vd * iq
-    ps_ref = p_ref - w[..., 5]
+    ps_ref = p_ref - pr_f
     if p.mode == "pf":
         qs_ref = p.tan_phi * p_ref
-        e_v = np.zeros_like(ps)
+        e_v = 0.0 * ps
     else:
         e_v = v_ref - vm - p.x_droop * qs
-        qs_ref = g.kp_v * e_v + g.ki_v * w[..., 2]
+        qs_ref = g.kp_v * e_v + g.ki_v * xi_v
     e_p = ps_ref - ps
     e_q = qs_ref - qs
-    irp_ref = g.kp_o * e_p + g.ki_o * w[..., 0]
-    irn_ref = g.kp_o * e_q + g.ki_o * w[..., 1]
-    ir = dfig_rotor_current(x, i_t, dp)
-    irp = ir[..., 0] * cq + ir[..., 1] * cd
-    irn = -ir[..., 0] * cd + ir[..., 1] * cq
-    s = 1.0 - x[..., 0]
-    kff = s * dp.xrr / dp.xm
-    ffq, ffd = kff * x[..., 1], kff * x[..., 2]
+    irp_ref = g.kp_o * e_p + g.ki_o * xi_p
+    irn_ref = g.kp_o * e_q + g.ki_o * xi_q
+    gx = dp.xm / dp.xrr
+    iqr = -ed / dp.xm + gx * iq
+    idr = eq / dp.xm + gx * id_
+    irp = iqr * cq + idr * cd
+    irn = -iqr * cd + idr * cq
+    kff = (1.0 - om) * dp.xrr / dp.xm
     e_ip = irp_ref - irp
     e_in = irn_ref - irn
-    vrp = g.kp_i * e_ip + g.ki_i * w[..., 3]
-    vrn = g.kp_i * e_in + g.ki_i * w[..., 4]
-    u = np.stack([vrp * cq - vrn * cd + ffq, vrp * cd + vrn * cq + ffd], axis=-1)
-    pr = dfig_rotor_power(x, i_t, u, dp)
-    dw = np.stack([e_p, e_q, e_v, e_ip, e_in, (pr - w[..., 5]) / p.t_pr], axis=-1)
-    return u, dw
+    vrp = g.kp_i * e_ip + g.ki_i * xi_ip
+    vrn = g.kp_i * e_in + g.ki_i * xi_in
+    vqr = vrp * cq - vrn * cd + kff * eq
+    vdr = vrp * cd + vrn * cq + kff * ed
+    pr = -(vqr * iqr + vdr * idr)
+    return (vqr, vdr), (e_p, e_q, e_v, e_ip, e_in, (pr - pr_f) / p.t_pr)
 
 
 def rsc_pi_output(w, x, i_t, v_t, p_ref, v_ref, dp: DFIGParams, p: RSCPIParams):

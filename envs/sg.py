@@ -48,7 +48,7 @@ from typing import NamedTuple
 import numpy as np
 
 from envs.constants import OMEGA0
-from envs.dfig import SmallSignalBlocks, _check_positive, _finite_scalar, _finite_vec
+from envs.dfig import SmallSignalBlocks, _check_positive, _finite_scalar, _finite_vec, _flt, _one, _out
 from envs.errors import CaseError
 
 __all__ = ["SGParams", "SGOperatingPoint", "sg_emf", "sg_z_dq", "sg_derivatives",
@@ -122,20 +122,34 @@ def sg_emf(x: np.ndarray, p: SGParams | None = None) -> np.ndarray:
 
 def sg_terminal_voltage(x: np.ndarray, i_t: np.ndarray, p: SGParams) -> np.ndarray:
     """``V_T = E' - Z_dq I_T``: ``Vq = E'q - X'd Id``, ``Vd = Xq Iq`` (Eq. 5)."""
-    x = np.asarray(x)
-    i_t = np.asarray(i_t)
+    x = np.asarray(x, dtype=float)
+    i_t = np.asarray(i_t, dtype=float)
+    if _one(x) and _one(i_t):
+        eq = x.ravel().tolist()[1]
+        iq, id_ = i_t.ravel().tolist()
+        return _out((eq - p.xdp * id_, p.xq * iq), x.shape[:-1], True)
     return np.stack([x[..., 1] - p.xdp * i_t[..., 1], p.xq * i_t[..., 0]], axis=-1)
+
+
+def _sgy_core(eq, iq, id_, xdp, xq):
+    return ((eq + (xq - xdp) * id_) * iq, eq * id_ - xdp * id_ * id_ - xq * iq * iq)
 
 
 def sg_outputs(x: np.ndarray, i_t: np.ndarray, p: SGParams) -> np.ndarray:
     """``y = [Pe, Qe]`` (Eq. 6 in our sign convention), shape (..., 2)."""
-    x = np.asarray(x)
-    i_t = np.asarray(i_t)
-    iq, id_ = i_t[..., 0], i_t[..., 1]
-    eq = x[..., 1]
-    pe = (eq + (p.xq - p.xdp) * id_) * iq
-    qe = eq * id_ - p.xdp * id_ * id_ - p.xq * iq * iq
-    return np.stack([pe, qe], axis=-1)
+    x = np.asarray(x, dtype=float)
+    i_t = np.asarray(i_t, dtype=float)
+    if _one(x) and _one(i_t):
+        eq = x.ravel().tolist()[1]
+        iq, id_ = i_t.ravel().tolist()
+        return _out(_sgy_core(eq, iq, id_, p.xdp, p.xq), x.shape[:-1], True)
+    return _out(_sgy_core(x[..., 1], i_t[..., 0], i_t[..., 1], p.xdp, p.xq), None, False)
+
+
+def _sgrhs_core(eq, w, iq, id_, efd, pm, c):
+    a, xdd, xqd, inv2h, d, _, _ = c
+    pe = (eq + xqd * id_) * iq
+    return (OMEGA0 * (w - 1.0), (efd - eq - xdd * id_) * a, (pm - pe - d * (w - 1.0)) * inv2h)
 
 
 def sg_derivatives(x: np.ndarray, i_t: np.ndarray, u, pm, p: SGParams) -> np.ndarray:
@@ -148,18 +162,16 @@ def sg_derivatives(x: np.ndarray, i_t: np.ndarray, u, pm, p: SGParams) -> np.nda
     u : (..., 1) array ``[Efd]`` (or a plain float Efd).
     pm : float or (...) mechanical power (pu).
     """
-    a, xdd, xqd, inv2h, d, _, _ = p._c
-    x = np.asarray(x)
-    i_t = np.asarray(i_t)
-    u = np.asarray(u)
+    x = np.asarray(x, dtype=float)
+    i_t = np.asarray(i_t, dtype=float)
+    u = np.asarray(u, dtype=float)
+    if _one(x) and _one(i_t) and u.size == 1 and np.size(pm) == 1:
+        _, eq, w = x.ravel().tolist()
+        iq, id_ = i_t.ravel().tolist()
+        return _out(_sgrhs_core(eq, w, iq, id_, _flt(u), _flt(pm), p._c), x.shape[:-1], True)
     efd = u[..., 0] if u.ndim else u
-    eq, w = x[..., 1], x[..., 2]
-    iq, id_ = i_t[..., 0], i_t[..., 1]
-    pe = (eq + xqd * id_) * iq
-    ddelta = OMEGA0 * (w - 1.0)
-    deq = (efd - eq - xdd * id_) * a
-    dw = (pm - pe - d * (w - 1.0)) * inv2h
-    return np.stack([ddelta, deq, dw], axis=-1)
+    return _out(_sgrhs_core(x[..., 1], x[..., 2], i_t[..., 0], i_t[..., 1], efd,
+                            np.asarray(pm, dtype=float), p._c), None, False)
 
 
 def sg_initialise(v_xy, pe, qe, p: SGParams) -> SGOperatingPoint:

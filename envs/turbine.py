@@ -61,6 +61,7 @@ from typing import NamedTuple
 import numpy as np
 from scipy.optimize import brentq, minimize_scalar
 
+from envs.dfig import _flt
 from envs.errors import CaseError
 
 __all__ = ["TurbineParams", "cp", "cp_partials", "cp_max", "tip_speed_ratio", "aero_power",
@@ -166,6 +167,16 @@ def aero_power(omega, v, beta, p: TurbineParams = TurbineParams()):
 
 def aero_torque(omega, v, beta, p: TurbineParams = TurbineParams()):
     """Mechanical torque on the generator shaft ``Tm = P_aero/omega_r`` (pu, machine base)."""
+    if np.size(omega) == 1 and np.size(v) == 1 and np.size(beta) == 1:
+        # one turbine: the same formula on Python floats (the plant's hot path)
+        w, vv, b = _flt(omega), _flt(v), _flt(beta)
+        lam_n, cp_n = cp_max(p)
+        c1, c2, c3, c4, c5, c6 = p.c
+        lam = lam_n * (w / p.omega_base) * (p.v_base / vv)
+        inv_li = 1.0 / (lam + 0.08 * b) - 0.035 / (b ** 3 + 1.0)
+        cpv = c1 * (c2 * inv_li - c3 * b - c4) * math.exp(-c5 * inv_li) + c6 * lam
+        t = p.p_rated_mach * p.p_base_wind * (cpv / cp_n) * (vv / p.v_base) ** 3 / w
+        return np.full(np.shape(omega), t) if np.ndim(omega) else t
     return aero_power(omega, v, beta, p) / np.asarray(omega, float)
 
 
@@ -198,10 +209,28 @@ def _char(omega, p: TurbineParams):
     return out
 
 
+def _char1(w: float, p: TurbineParams) -> float:
+    k = p.k_opt
+    if w < p.speed_a:
+        return 0.0
+    if w < p.speed_b:
+        return k * p.speed_b ** 3 * (w - p.speed_a) / (p.speed_b - p.speed_a)
+    if w < p.speed_c:
+        return k * w ** 3
+    if w < p.speed_d:
+        pc = k * p.speed_c ** 3
+        return pc + (p.power_d - pc) * (w - p.speed_c) / (p.speed_d - p.speed_c)
+    return p.power_d
+
+
 def mppt_power(omega, p: TurbineParams = TurbineParams()):
-    """Tracking characteristic ``Pref(omega_r)`` (machine pu): the set point for Ps + Pr."""
-    r = p.p_rated_mach * _char(omega, p)
-    return float(r) if np.ndim(r) == 0 else r
+    """Tracking characteristic ``Pref(omega_r)`` (machine pu): the set point for Ps + Pr.
+
+    A float for a float (or 0-d) input, else an array of the input's shape."""
+    if np.size(omega) == 1:
+        r = p.p_rated_mach * _char1(_flt(omega), p)
+        return np.full(np.shape(omega), r) if np.ndim(omega) else r
+    return p.p_rated_mach * _char(omega, p)
 
 
 def mppt_power_slope(omega, p: TurbineParams = TurbineParams()):
@@ -388,6 +417,14 @@ def pitch_derivatives(z, omega, p: PitchParams):
     (conditional integration); ``dbeta/dt = clip((beta_cmd - beta)/T_servo, +-rate_max)``.
     """
     z = np.asarray(z, dtype=float)
+    if z.size == 2 and np.size(omega) == 1:
+        beta, xi = z.ravel().tolist()
+        e1 = _flt(omega) - p.omega_ref
+        raw1 = p.kp * e1 + xi
+        hold1 = (raw1 >= p.beta_max and e1 > 0) or (raw1 <= 0.0 and e1 < 0)
+        cmd1 = min(max(raw1, 0.0), p.beta_max)
+        db = min(max((cmd1 - beta) / p.t_servo, -p.rate_max), p.rate_max)
+        return np.array([db, 0.0 if hold1 else p.ki * e1]).reshape(z.shape)
     e = np.asarray(omega, dtype=float) - p.omega_ref
     raw = p.kp * e + z[..., 1]
     hold = ((raw >= p.beta_max) & (e > 0)) | ((raw <= 0.0) & (e < 0))

@@ -103,3 +103,16 @@ def test_bad_parameters_and_inputs():
         converter_initialise([0.0, 0.0], 0.1, CP)
     with pytest.raises(ValueError, match="pr"):
         converter_initialise(V, float("nan"), CP)
+
+
+def test_float_and_batch_paths_agree():
+    for ff in (False, True):
+        p = ConverterParams(feedforward=ff, q_current=0.03)
+        V2 = np.array([[1.0, 0.0], [0.98, -0.1], [1.03, 0.2]])
+        PR = np.array([-0.1, 0.05, 0.2])
+        Z = np.stack([converter_initialise(v, pr, p) for v, pr in zip(V2, PR)]) + 0.01
+        D = converter_derivatives(Z, V2, PR, p)
+        for k in range(3):
+            for sl in (np.s_[k], np.s_[k:k + 1]):
+                d = converter_derivatives(Z[sl], V2[sl], PR[sl], p)
+                assert d.shape == D[sl].shape and np.allclose(d, D[sl], rtol=1e-14, atol=1e-14)

@@ -118,14 +118,29 @@ def test_rotor_current_from_flux_relations():
 
 
 def test_batched_evaluation_matches_loop():
+    """The float path (one machine) and the numpy path (a batch) of every hot function agree."""
     ops = [op_at_slip(s) for s in SLIPS]
-    X = np.stack([o.x for o in ops]); I = np.stack([o.i_t for o in ops]); U = np.stack([o.u for o in ops])
+    X = np.stack([o.x for o in ops]) + 0.01
+    I = np.stack([o.i_t for o in ops]); U = np.stack([o.u for o in ops])
     TM = np.array([o.tm for o in ops])
-    dx = dfig_derivatives(X + 0.01, I, U, TM, P)
-    for k, o in enumerate(ops):
-        assert np.allclose(dx[k], dfig_derivatives(o.x + 0.01, o.i_t, o.u, o.tm, P))
-    assert dfig_outputs(X, I, P).shape == (5, 2)
-    assert dfig_rotor_power(X, I, U, P).shape == (5,)
+    V = dfig_terminal_voltage(X, I, P)
+    batched = {
+        "deriv": dfig_derivatives(X, I, U, TM, P), "vt": V, "y": dfig_outputs(X, I, P),
+        "ir": dfig_rotor_current(X, I, P), "pr": dfig_rotor_power(X, I, U, P),
+        "sp": stator_power(V, I), "te": dfig_electrical_torque(X, I)}
+    assert batched["deriv"].shape == (5, 3) and batched["pr"].shape == (5,)
+    for k in range(5):
+        for sl in (np.s_[k], np.s_[k:k + 1]):          # shape (3,) and (1, 3)
+            x, i, u, tm = X[sl], I[sl], U[sl], TM[sl]
+            single = {"deriv": dfig_derivatives(x, i, u, tm, P), "vt": dfig_terminal_voltage(x, i, P),
+                      "y": dfig_outputs(x, i, P), "ir": dfig_rotor_current(x, i, P),
+                      "pr": dfig_rotor_power(x, i, u, P), "sp": stator_power(V[sl], i),
+                      "te": dfig_electrical_torque(x, i)}
+            for name, val in single.items():
+                assert np.shape(val) == np.shape(batched[name][sl]), name
+                assert np.allclose(val, batched[name][sl], rtol=1e-14, atol=1e-15), name
+    # a plain-float torque with a (3,) state
+    assert np.allclose(dfig_derivatives(X[0], I[0], U[0], float(TM[0]), P), batched["deriv"][0])
 
 
 def test_initialise_total_meets_total_power():

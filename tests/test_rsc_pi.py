@@ -159,3 +159,25 @@ def test_bad_parameters():
         RSCPIParams(alpha_i=-1.0)
     with pytest.raises(CaseError, match="power_factor"):
         RSCPIParams(power_factor=1.5)
+
+
+@pytest.mark.parametrize("mode", ["pf", "voltage"])
+def test_float_and_batch_paths_agree(mode):
+    p = RSCPIParams(mode=mode)
+    ops = [_op(s, qs=0.0 if mode == "pf" else 0.1) for s in (0.2, 0.0, -0.15)]
+    inis = [rsc_pi_initialise(o, DP, p) for o in ops]
+    W = np.stack([i.w for i in inis]) + 0.01
+    X = np.stack([o.x for o in ops]) + 0.005
+    I = np.stack([o.i_t for o in ops]); V = np.stack([o.v_t for o in ops])
+    PREF = np.array([i.p_ref for i in inis]); VREF = np.array([i.v_ref for i in inis])
+    U, DW = rsc_pi_evaluate(W, X, I, V, PREF, VREF, DP, p)
+    assert U.shape == (3, 2) and DW.shape == (3, 6)
+    for k in range(3):
+        for sl in (np.s_[k], np.s_[k:k + 1]):
+            u, dw = rsc_pi_evaluate(W[sl], X[sl], I[sl], V[sl], PREF[sl], VREF[sl], DP, p)
+            assert u.shape == U[sl].shape and dw.shape == DW[sl].shape
+            assert np.allclose(u, U[sl], rtol=1e-13, atol=1e-14)
+            assert np.allclose(dw, DW[sl], rtol=1e-13, atol=1e-14)
+    # the rotor power fed to the filter is the DFIG's own rotor power of the output voltage
+    pr = dfig_rotor_power(X, I, U, DP)
+    assert np.allclose(DW[:, 5], (pr - W[:, 5]) / p.t_pr, rtol=1e-12)

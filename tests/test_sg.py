@@ -126,3 +126,17 @@ def test_bad_inputs_raise():
         sg_initialise([0.0, 0.0], 0.5, 0.0, P)
     with pytest.raises(ValueError, match="pe"):
         sg_initialise([1.0, 0.0], "a", 0.0, P)
+
+
+def test_float_and_batch_paths_agree():
+    ops = [sg_initialise(v, pe, qe, P) for v, pe, qe in OPS]
+    X = np.stack([o.x for o in ops]) + np.array([0.01, 0.02, 0.003])
+    I = np.stack([o.i_t for o in ops]); U = np.stack([o.u for o in ops]); PM = np.array([o.pm for o in ops])
+    D = sg_derivatives(X, I, U, PM, P); Y = sg_outputs(X, I, P); V = sg_terminal_voltage(X, I, P)
+    for k in range(len(ops)):
+        for sl in (np.s_[k], np.s_[k:k + 1]):
+            assert np.allclose(sg_derivatives(X[sl], I[sl], U[sl], PM[sl], P), D[sl], rtol=1e-14, atol=1e-15)
+            assert np.allclose(sg_outputs(X[sl], I[sl], P), Y[sl], rtol=1e-14, atol=1e-15)
+            assert np.allclose(sg_terminal_voltage(X[sl], I[sl], P), V[sl], rtol=1e-14, atol=1e-15)
+            assert sg_derivatives(X[sl], I[sl], U[sl], PM[sl], P).shape == D[sl].shape
+    assert np.allclose(sg_derivatives(X[0], I[0], float(U[0, 0]), float(PM[0]), P), D[0])

@@ -141,3 +141,22 @@ def test_bad_parameters_raise():
         wind_for_slip(float("nan"))
     with pytest.raises(ValueError, match="power set point"):
         wind_for_power(0.95)
+
+
+def test_float_and_batch_paths_agree():
+    W = np.array([0.65, 0.705, 0.9, 1.1, 1.205, 1.25])
+    Vw = np.array([6.0, 7.5, 9.0, 11.0, 14.0, 16.0])
+    B = np.array([0.0, 0.0, 1.0, 0.0, 2.0, 5.0])
+    T = aero_torque(W, Vw, B); Pm = mppt_power(W)
+    pp = PitchParams()
+    Z = np.array([[0.0, 0.0], [1.0, 2.0], [45.0, 45.0], [3.0, -1.0], [0.5, 0.4], [2.0, 2.0]])
+    Om = np.array([1.1, 1.22, 1.3, 1.2, 1.21, 1.25])
+    D = pitch_derivatives(Z, Om, pp)
+    for k in range(W.size):
+        assert aero_torque(W[k], Vw[k], B[k]) == pytest.approx(T[k], rel=1e-14)
+        assert aero_torque(float(W[k]), float(Vw[k]), float(B[k])) == pytest.approx(T[k], rel=1e-14)
+        assert np.shape(aero_torque(W[k:k + 1], Vw[k:k + 1], B[k:k + 1])) == (1,)
+        assert mppt_power(W[k]) == pytest.approx(Pm[k], rel=1e-14, abs=1e-15)
+        assert np.shape(mppt_power(W[k:k + 1])) == (1,)
+        assert np.allclose(pitch_derivatives(Z[k], Om[k], pp), D[k], rtol=1e-14)
+        assert pitch_derivatives(Z[k:k + 1], Om[k:k + 1], pp).shape == (1, 2)
