@@ -705,3 +705,112 @@ def sg_machine(p, x0, i0, u0, pm0: float, name: str = "SG"):
         z_dq=z, s_mach=float(p.s_mva),
     )
     return mb, mf
+
+
+# ----------------------------------------------------------------------------- the plant
+def _plant_from(case_or_plant, slip):
+    from envs.system import Plant
+
+    if isinstance(case_or_plant, Plant):
+        if slip is not None:
+            raise ValueError("slip applies when building the plant from a case; a Plant is already at its operating point")
+        return case_or_plant
+    if slip is not None:
+        s = np.atleast_1d(np.asarray(slip, dtype=float))
+        if not np.all(np.isfinite(s)):
+            raise ValueError(f"slip must be finite, got {slip!r}")
+    return Plant.from_case(case_or_plant, slip=slip)
+
+
+def plant_machines(plant, x=None):
+    """Per generator ``(MachineBlocks, MachineFunctions)`` of a plant at state ``x`` (default its
+    operating point ``plant.x0``), pre-fault network, plus the GSC injection ``i_src_xy``.
+
+    The machine inputs are the plant's operating-point values (``dfig_op[j].u``, ``tm``;
+    ``sg_op[j].u``, ``pm``): the machine-only model holds them (Eq. 9 with ``U = 0``).
+    The stator currents are solved from ``x`` with :func:`stator_network_solve` (independent of the
+    plant's own solver; the tests compare the two).
+    """
+    from envs.constants import S_BASE
+
+    x = plant.x0 if x is None else np.asarray(x, dtype=float)
+    L = plant.layout
+    net = plant.schedule.pre
+    n = plant.n_gen
+    E = np.zeros((n, 2))
+    th = np.zeros(n)
+    z = np.zeros((n, 2, 2))
+    s = plant.s_mach / S_BASE
+    i_src = np.zeros(2 * n)
+    for j, name in enumerate(plant.dfig_names):
+        k = int(plant.dfig_pos[j])
+        p = plant.dfig_params[j]
+        E[k] = [x[L.index(f"{name}.Eq")], x[L.index(f"{name}.Ed")]]
+        z[k] = [[p.rs, p.xp], [-p.xp, p.rs]]
+        i_src[2 * k] = x[L.index(f"{name}.igq")] * s[k]
+        i_src[2 * k + 1] = -x[L.index(f"{name}.igd")] * s[k]
+    for j, name in enumerate(plant.sg_names):
+        k = int(plant.sg_pos[j])
+        p = plant.sg_params[j]
+        E[k] = [x[L.index(f"{name}.Eq")], 0.0]
+        th[k] = x[L.index(f"{name}.delta")]
+        z[k] = [[0.0, p.xdp], [-p.xq, 0.0]]
+    I_T, _ = stator_network_solve(net.Y_red, E, th, z, s, i_src)
+    out = [None] * n
+    for j, name in enumerate(plant.dfig_names):
+        k = int(plant.dfig_pos[j])
+        op = plant.dfig_op[j]
+        xi = x[L.block(f"{name}/dfig")]
+        out[k] = dfig_machine(plant.dfig_params[j], xi, I_T[k], op.u, float(op.tm), name=name)
+    for j, name in enumerate(plant.sg_names):
+        k = int(plant.sg_pos[j])
+        op = plant.sg_op[j]
+        xi = x[L.block(f"{name}/sg")]
+        out[k] = sg_machine(plant.sg_params[j], xi, I_T[k], op.u, float(op.pm), name=name)
+    return out, i_src
+
+
+def linearize(case_or_plant="rps", slip=None, *, rel_step: float = 1e-6, full: bool = True) -> SmallSignalModel:
+    """The small-signal model of a case (or plant) at its operating point.
+
+    Parameters
+    ----------
+    case_or_plant : str, path, Case or envs.system.Plant
+        A built-in case name (``rps``, ``cps``, ``rps-farm``), a JSON path, a loaded case, or a
+        built plant (then ``slip`` must be None).
+    slip : float or sequence of float, optional
+        DFIG operating slip ``S = 1 - omega_r``: the plant is built with
+        ``Plant.from_case(case, slip=slip)``, which dispatches each DFIG at the MPPT power of that
+        speed and solves for the wind speed that holds it there.
+    rel_step : float
+        Relative central-difference step for the whole-system Jacobian (state ``j`` moves by
+        ``rel_step * max(1, |x_j|)``; truncation ``O(h^2)``, rounding ``O(eps/h)``).
+    full : bool
+        Also compute the whole-system Jacobian (``A_full``); False skips it.
+
+    Returns
+    -------
+    SmallSignalModel
+        Machine-level blocks (Eq. 9-18) with ``A_sys = A1 + A2 M``, and ``A_full``: the
+        Jacobian of ``plant.rhs`` (every control, converter, turbine) at ``plant.x0`` on the
+        pre-fault network, with the plant's state names.
+
+    Raises
+    ------
+    envs.errors.UnknownNameError
+        Unknown case name.
+    ValueError
+        A non-finite or out-of-range slip, or a Plant together with a slip.
+    envs.errors.PowerFlowError, envs.errors.SingularNetworkError
+        From the power flow / network.
+    """
+    plant = _plant_from(case_or_plant, slip)
+    pairs, _ = plant_machines(plant)
+    A_full = None
+    if full:
+        A_full = plant.jacobian(plant.x0, t=0.0 if not plant.switching_times else min(0.0, plant.switching_times[0] - 1.0),
+                                rel_step=rel_step)
+    return assemble([mb for mb, _ in pairs], plant.schedule.pre.Y_red, case=str(getattr(plant.case, "name", case_or_plant)),
+                    slip=None if slip is None else (float(slip) if np.ndim(slip) == 0 else tuple(float(v) for v in slip)),
+                    A_full=A_full, x_full0=plant.x0.copy(), state_names_full=plant.layout.names,
+                    jacobian_rel_step=rel_step)

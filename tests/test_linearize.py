@@ -252,3 +252,94 @@ def test_machine_only_A_sys_equals_the_jacobian_with_dfig_and_sgs():
     # the SG rows of M4 pick delta, the DFIG row is zero (Eq. 14: no DFIG angle deviation)
     np.testing.assert_array_equal(model.M4[0], np.zeros(9))
     assert model.M4[1, 3] == 1.0 and model.M4[2, 6] == 1.0
+
+
+# ----------------------------------------------------------------------------- the real cases
+@pytest.fixture(scope="module")
+def rps_model():
+    from envs.linearize import linearize
+
+    return linearize("rps", slip=0.1)
+
+
+@pytest.fixture(scope="module")
+def rps_plant():
+    from envs.system import Plant
+
+    return Plant.from_case("rps", slip=0.1)
+
+
+def _plant_currents(plant, x):
+    """Stator currents [Iq, Id] per generator from the PLANT's own solver (envs/system.py)."""
+    meas = plant.measure(0.0, x)
+    return np.array([[meas[g]["Iq"], meas[g]["Id"]] for g in plant.gen_names]).reshape(-1)
+
+
+def test_operating_point_currents_agree_with_the_plant_solver(rps_model, rps_plant):
+    np.testing.assert_allclose(rps_model.I_T0.reshape(-1), _plant_currents(rps_plant, rps_plant.x0), atol=1e-10)
+    # the plant is at rest there
+    assert np.max(np.abs(rps_plant.rhs(0.0, rps_plant.x0))) < 1e-8
+
+
+def test_M_equals_the_plant_current_sensitivity(rps_model, rps_plant):
+    """Eq. 18 on the real case: dI_T/dX by central differences of the plant's own network solve
+    (controls, GSC current and every non-machine state held)."""
+    L = rps_plant.layout
+    idx = [L.index(n) for n in rps_model.state_names_machine]
+    x0 = rps_plant.x0
+
+    def currents(X):
+        x = x0.copy()
+        x[idx] = X
+        return _plant_currents(rps_plant, x)
+
+    Jn = numerical_jacobian(currents, x0[idx])
+    assert rel_err(rps_model.M, Jn) < 1e-6
+    rng = np.random.default_rng(11)
+    for _ in range(3):
+        dX = 1e-5 * rng.standard_normal(len(idx))
+        dI = (currents(x0[idx] + dX) - currents(x0[idx] - dX)) / 2.0
+        assert rel_err(rps_model.M @ dX, dI) < 1e-6
+
+
+def test_A_sys_equals_the_machine_only_jacobian_of_the_case(rps_model, rps_plant):
+    from envs.linearize import machine_only_model, plant_machines
+
+    pairs, i_src = plant_machines(rps_plant)
+    f = machine_only_model([mf for _, mf in pairs], rps_plant.schedule.pre.Y_red, rps_model.x_offsets, i_src_xy=i_src)
+    X0 = np.concatenate(rps_model.x0)
+    np.testing.assert_allclose(f(X0)[0], 0.0, atol=1e-8)  # the machines are at rest at u0, Tm0
+    assert rel_err(rps_model.A_sys, numerical_jacobian(lambda X: f(X)[0], X0)) < 1e-6
+    assert rel_err(rps_model.C_sys, numerical_jacobian(lambda X: f(X)[1], X0)) < 1e-6
+    # and the machine rows of the plant's Jacobian with the controls' states excluded agree on
+    # the SG rows (an SG here has no control that feeds back its own states)
+    L = rps_plant.layout
+    for g in ("SG1", "SG2"):
+        rows = [L.index(f"{g}.{s}") for s in ("delta", "Eq", "omega")]
+        cols = [L.index(n) for n in rps_model.state_names_machine]
+        k = rps_model.gen_names.index(g)
+        a = rps_model.x_offsets[k]
+        if not any(n.startswith(f"{g}.") and n.split(".")[1] not in ("delta", "Eq", "omega") for n in L.names):
+            assert rel_err(rps_model.A_full[np.ix_(rows, cols)], rps_model.A_sys[a:a + 3]) < 1e-6
+
+
+def test_local_blocks_of_the_case(rps_model):
+    loc = rps_model.local("WF")
+    assert loc["kind"] == "dfig" and loc["A1"].shape == (3, 3) and loc["M_ii"].shape == (2, 3)
+    assert loc["x0"][0] == pytest.approx(0.9, abs=1e-4)  # slip 0.1
+    k = rps_model.gen_names.index("WF")
+    np.testing.assert_array_equal(rps_model.M_row("WF"), rps_model.M[2 * k:2 * k + 2])
+    a, b = rps_model.x_offsets[k], rps_model.x_offsets[k + 1]
+    np.testing.assert_array_equal(loc["M_ii"], rps_model.M[2 * k:2 * k + 2, a:b])
+
+
+def test_bad_input_raises_typed_errors():
+    from envs.errors import UnknownNameError
+    from envs.linearize import linearize
+
+    with pytest.raises(UnknownNameError):
+        linearize("no-such-case")
+    with pytest.raises(ValueError, match="finite"):
+        linearize("rps", slip=float("nan"))
+    with pytest.raises(ValueError):
+        linearize("rps", slip=0.9)  # outside the MPPT speed range
