@@ -49,7 +49,9 @@ Public API
 ``wind_for_power(P, p, p_loss=0)``, ``wind_for_slip(S, p, p_loss=0)``,
 ``pitch_for_power(omega, v, p_target, p)``, ``turbine_operating_point(v, p, p_loss=0)``,
 ``PitchParams``, ``pitch_derivatives(z, omega, p)``, ``pitch_initialise(beta0, omega0, p)``,
-``pitch_gains(tp, v_design, omega_n, zeta, h)``.
+``pitch_gains(tp, v_design, omega_n, zeta, h)``; optional two-mass drive train:
+``TwoMassParams``, ``shaft_torque(z, omega_r, p)``, ``two_mass_derivatives(z, omega_r, t_aero, p)``,
+``two_mass_initialise(omega_r, tm, p)``.
 """
 from __future__ import annotations
 
@@ -68,7 +70,8 @@ __all__ = ["TurbineParams", "cp", "cp_partials", "cp_max", "tip_speed_ratio", "a
            "aero_torque", "aero_torque_partials", "mppt_power", "mppt_power_slope",
            "mppt_speed", "wind_for_power", "wind_for_slip", "pitch_for_power",
            "TurbineOperatingPoint", "turbine_operating_point", "PitchParams",
-           "pitch_derivatives", "pitch_initialise", "pitch_command", "pitch_gains"]
+           "pitch_derivatives", "pitch_initialise", "pitch_command", "pitch_gains",
+           "TwoMassParams", "shaft_torque", "two_mass_derivatives", "two_mass_initialise"]
 
 HEIER_C = (0.5176, 116.0, 0.4, 5.0, 21.0, 0.0068)
 
@@ -443,3 +446,61 @@ def pitch_initialise(beta0: float, omega0: float, p: PitchParams) -> np.ndarray:
     if beta0 == 0.0:
         return np.array([0.0, min(0.0, -p.kp * (omega0 - p.omega_ref))])
     return np.array([beta0, beta0 - p.kp * (omega0 - p.omega_ref)])
+
+
+# --------------------------------------------------------------------------- two-mass drive train
+@dataclass(frozen=True)
+class TwoMassParams:
+    """Optional two-mass drive train (turbine rotor - flexible shaft - generator), machine base.
+
+    Use with ``DFIGParams(h=h_gen)`` so the DFIG's swing equation is the generator mass alone and
+    pass the shaft torque as the DFIG's ``tm``::
+
+        2 H_t domega_t/dt = T_aero(omega_t) - T_sh,   T_sh = K theta + D (omega_t - omega_r)
+        dtheta/dt = OMEGA0 (omega_t - omega_r)                  (twist, electrical rad)
+        2 H_g domega_r/dt = T_sh - Te - F omega_r               (envs.dfig with h = H_g)
+
+    GE demo data (*unverified*, ``reference-data.md`` section 3): H_t 4.32 s, H_g 0.685 s,
+    K 1.11 pu torque/rad, D 1.5 pu torque/pu speed. Torsional mode
+    ``s^2 + D (1/(2H_t) + 1/(2H_g)) s + OMEGA0 K (1/(2H_t) + 1/(2H_g)) = 0`` (about 3 Hz).
+    """
+
+    h_turbine: float = 4.32
+    """Turbine-rotor inertia constant (s)."""
+    h_gen: float = 0.685
+    """Generator inertia constant (s); set ``DFIGParams.h`` to this."""
+    k_shaft: float = 1.11
+    """Shaft stiffness (pu torque per electrical rad)."""
+    d_shaft: float = 1.5
+    """Shaft mutual damping (pu torque per pu speed difference)."""
+
+    def __post_init__(self):
+        for name in ["h_turbine", "h_gen", "k_shaft"]:
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+                raise CaseError(f"TwoMassParams.{name} must be a finite number > 0, got {v!r}")
+        if not (math.isfinite(self.d_shaft) and self.d_shaft >= 0):
+            raise CaseError(f"TwoMassParams.d_shaft must be finite and >= 0, got {self.d_shaft!r}")
+
+
+def shaft_torque(z, omega_r, p: TwoMassParams):
+    """``T_sh = K theta + D (omega_t - omega_r)``; ``z = [omega_t, theta]``. Pass it as the DFIG's tm."""
+    z = np.asarray(z, dtype=float)
+    return p.k_shaft * z[..., 1] + p.d_shaft * (z[..., 0] - np.asarray(omega_r))
+
+
+def two_mass_derivatives(z, omega_r, t_aero, p: TwoMassParams):
+    """``d[omega_t, theta]/dt``; ``t_aero`` = :func:`aero_torque` at ``omega_t`` (pu)."""
+    from envs.constants import OMEGA0
+
+    z = np.asarray(z, dtype=float)
+    tsh = shaft_torque(z, omega_r, p)
+    return np.stack([(np.asarray(t_aero) - tsh) / (2.0 * p.h_turbine),
+                     OMEGA0 * (z[..., 0] - np.asarray(omega_r))], axis=-1)
+
+
+def two_mass_initialise(omega_r: float, tm: float, p: TwoMassParams) -> np.ndarray:
+    """Steady state ``[omega_t, theta] = [omega_r, Tm/K]`` (shaft carries the steady torque Tm)."""
+    if not (math.isfinite(omega_r) and math.isfinite(tm)):
+        raise ValueError(f"omega_r and tm must be finite, got {omega_r}, {tm}")
+    return np.array([float(omega_r), float(tm) / p.k_shaft])

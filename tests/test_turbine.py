@@ -160,3 +160,37 @@ def test_float_and_batch_paths_agree():
         assert np.shape(mppt_power(W[k:k + 1])) == (1,)
         assert np.allclose(pitch_derivatives(Z[k], Om[k], pp), D[k], rtol=1e-14)
         assert pitch_derivatives(Z[k:k + 1], Om[k:k + 1], pp).shape == (1, 2)
+
+
+def test_two_mass_drive_train():
+    from envs.constants import OMEGA0
+    from envs.dfig import DFIGParams, dfig_derivatives, dfig_initialise
+    from envs.turbine import TwoMassParams, shaft_torque, two_mass_derivatives, two_mass_initialise
+    tm2 = TwoMassParams()
+    dp = DFIGParams(h=tm2.h_gen)
+    # a steady DFIG state at omega 0.9 with the aero torque as Tm (losses included by Tm itself)
+    op = dfig_initialise(np.array([1.0, 0.0]), 0.3, 0.0, 0.9, dp)
+    z = two_mass_initialise(0.9, op.tm, tm2)
+    tsh = shaft_torque(z, 0.9, tm2)
+    assert tsh == pytest.approx(op.tm)
+    assert np.allclose(two_mass_derivatives(z, 0.9, op.tm, tm2), 0.0)
+    assert np.allclose(dfig_derivatives(op.x, op.i_t, op.u, tsh, dp), 0.0, atol=1e-10)
+    # torsional mode with constant Te and constant T_aero: states [omega_t, theta, omega_r]
+
+    def f(s):
+        zt, wr = s[:2], s[2]
+        d = two_mass_derivatives(zt, wr, op.tm, tm2)
+        dwr = (shaft_torque(zt, wr, tm2) - op.tm) / (2 * tm2.h_gen)
+        return np.r_[d, dwr]
+
+    s0 = np.r_[z, 0.9]
+    J = np.zeros((3, 3))
+    for j in range(3):
+        e = np.zeros(3); e[j] = 1e-6
+        J[:, j] = (f(s0 + e) - f(s0 - e)) / 2e-6
+    ev = np.linalg.eigvals(J)
+    osc = np.sort_complex(ev[np.abs(ev.imag) > 1e-6])
+    m = 1 / (2 * tm2.h_turbine) + 1 / (2 * tm2.h_gen)
+    ref = np.sort_complex(np.roots([1.0, tm2.d_shaft * m, OMEGA0 * tm2.k_shaft * m]))
+    assert np.allclose(osc, ref, rtol=1e-6)
+    assert abs(ref[0].imag) / (2 * math.pi) == pytest.approx(3.0, abs=0.2)
