@@ -181,3 +181,29 @@ def test_float_and_batch_paths_agree(mode):
     # the rotor power fed to the filter is the DFIG's own rotor power of the output voltage
     pr = dfig_rotor_power(X, I, U, DP)
     assert np.allclose(DW[:, 5], (pr - W[:, 5]) / p.t_pr, rtol=1e-12)
+
+
+@pytest.mark.parametrize("s", [0.2, 0.1, 0.01, -0.1, -0.2])
+def test_voltage_mode_on_thevenin_bus_is_stable(s):
+    """Voltage regulation through X_th = 0.25 (the design value of x_th): steady init and a stable
+    closed loop (the MPPT cubic reference holds the speed mode)."""
+    p = RSCPIParams(mode="voltage")
+    zth = np.array([[0.0, 0.25], [-0.25, 0.0]])   # V_T = V_inf + Zth I (generator convention)
+    Z = dfig_z_dq(DP)
+    op = _op(s, qs=0.1)
+    vinf = op.v_t - zth @ op.i_t
+    ini = rsc_pi_initialise(op, DP, p)
+    assert ini.v_ref == pytest.approx(np.hypot(*op.v_t) + p.x_droop * op.qs)
+
+    def f(z, vinf=vinf):
+        x, w = z[:3], z[3:]
+        i = np.linalg.solve(Z + zth, x[1:] - vinf)
+        v = x[1:] - Z @ i
+        pref = ini.p_ref * (x[0] / op.x[0]) ** 3
+        u, dw = rsc_pi_evaluate(w, x, i, v, pref, ini.v_ref, DP, p)
+        return np.r_[dfig_derivatives(x, i, u, op.tm, DP), dw]
+
+    z0 = np.r_[op.x, ini.w]
+    assert np.max(np.abs(f(z0))) < 1e-10
+    ev = np.linalg.eigvals(num_jac(f, z0))
+    assert np.all(ev.real < 0)
