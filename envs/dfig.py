@@ -113,9 +113,10 @@ class DFIGParams:
     xm: float = 2.9
     """Magnetising reactance Xm (pu). GE demo (Lm 2.9 pu)."""
     h: float = 0.685 + 4.32
-    """Inertia constant H of generator + turbine, single-mass drive train (s, on the machine
-    base). GE demo: generator 0.685 s, turbine 4.32 s (turbine H is quoted on the turbine's
-    1.5 MW base in the demo; we add the two on the machine base, an approximation of 10 %)."""
+    """Inertia constant H of generator + turbine, single-mass drive train (s, machine base).
+    GE demo: generator 0.685 s, turbine 4.32 s, added as given. If the demo's turbine H is on the
+    1.5 MW mechanical base (its shaft data are in "pu of nominal mechanical torque"), the
+    machine-base sum would be 0.685 + 0.9 * 4.32 = 4.573 s (9 % lower); *unverified*."""
     f: float = 0.01
     """Friction coefficient F, friction torque F omega_r (pu torque / pu speed). GE demo,
     *unverified*."""
