@@ -137,7 +137,7 @@ def test_autograd_equals_product_of_factors_and_finite_differences(setup, path):
     w = net(feat)
     res = mpc(w, x, up, hx, hy, r, models=True)
     E = prediction_loss(y, res.y_bar[:, 0], res.u, S, path, weights=w, y_models=res.y_models[:, :, 0])
-    grads = dict(zip(names, torch.autograd.grad(E.sum(), params, allow_unused=True)))
+    grads = net.unflatten(torch.autograd.grad(E.sum(), net.theta)[0])
     # hand-written factors
     P = [p[0].detach().numpy() for p in params]
     args = (feat[0].numpy(), x[0].numpy(), up[0].numpy(), hx[0].numpy(), hy[0].numpy(), r[0].numpy())
@@ -174,7 +174,7 @@ def test_paper_and_plant_paths_have_opposite_signs(setup):
         w = net(feat)
         res = mpc(w, x, up, hx, hy, r)
         E = prediction_loss(y, res.y_bar[:, 0], res.u, S, path)
-        gs[path] = torch.autograd.grad(E.sum(), net.W_O)[0]
+        gs[path] = torch.autograd.grad(E.sum(), net.theta)[0]
     torch.testing.assert_close(gs["paper"], -gs["plant"], rtol=0, atol=1e-15)
 
 
@@ -189,8 +189,9 @@ def test_per_generator_networks_learn_from_their_own_error(setup):
     w = net2(cat(feat))
     res = mpc(w, cat(x), cat(up), cat(hx), cat(hy), cat(r), models=True)
     E = prediction_loss(cat(y), res.y_bar[:, 0], res.u, S, "full")
-    g2 = torch.autograd.grad(E.sum(), net2.W_O)[0]
+    g2 = net2.unflatten(torch.autograd.grad(E.sum(), net2.theta)[0])["W_O"]
     w1 = net(feat)
     res1 = mpc(w1, x, up, hx, hy, r)
-    g1 = torch.autograd.grad(prediction_loss(y, res1.y_bar[:, 0], res1.u, S, "full").sum(), net.W_O)[0]
+    g1 = net.unflatten(torch.autograd.grad(prediction_loss(y, res1.y_bar[:, 0], res1.u, S, "full").sum(),
+                                           net.theta)[0])["W_O"]
     torch.testing.assert_close(g2[0], g1[0], rtol=0, atol=1e-13)

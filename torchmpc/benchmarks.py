@@ -17,7 +17,8 @@ from types import SimpleNamespace
 import numpy as np
 import torch
 
-__all__ = ["synthetic_bank", "prediction_matrices", "main"]
+__all__ = ["synthetic_bank", "prediction_matrices", "synthetic_model_bank", "AffinePlant",
+           "synthetic_controller_inputs", "main"]
 
 
 def prediction_matrices(F, G, E, f, H, g, Np: int, Nu: int):
@@ -96,6 +97,93 @@ def synthetic_bank(n: int = 5, nx: int = 3, nd: int = 2, nu: int = 2, ny: int = 
                            nu=nu, ny=ny)
 
 
+def synthetic_model_bank(n: int = 5, dt: float = 0.01, Np: int = 10, Nu: int = 3, seed: int = 0,
+                         slips=(0.2, 0.1, 0.01, -0.1, -0.2)):
+    """A :class:`torchmpc.bank.ModelBank` of ``n`` random DFIG-sized interaction models.
+
+    nx = 3, nu = 2, ny = 2, ni = 2, one torque disturbance and one output disturbance on output 2
+    (nxa = 5). Member j has ``A1 = A0 + 3 s_j dA`` (s_j its slip label), slip-dependent operating
+    points and random (small) coupling blocks ``A2, C2, M_ii``. Returns ``(bank, models)``.
+    """
+    from .bank import DisturbanceModel, ModelBank
+    from .interaction import InteractionModel
+
+    rng = np.random.default_rng(seed)
+    nx, nu, ny, ni = 3, 2, 2, 2
+    A0 = np.array([[-2.0, 0.5, 0.3], [0.4, -5.0, 1.0], [-0.3, -1.0, -4.0]])
+    dA = rng.standard_normal((nx, nx))
+    B0 = np.array([[0.2, 0.1], [2.0, 0.3], [-0.4, 1.5]])
+    C0 = np.array([[0.5, 1.2, 0.2], [0.1, -0.3, 1.1]])
+    A2 = 0.2 * rng.standard_normal((nx, ni))
+    C2 = 0.1 * rng.standard_normal((ny, ni))
+    Mii = 0.2 * rng.standard_normal((ni, nx))
+    models = []
+    for s in slips[:n]:
+        models.append(InteractionModel.from_blocks(
+            A0 + 3.0 * s * dA - A2 @ Mii, A2, B0 * (1 + s), C0 - C2 @ Mii, C2, Mii,
+            x_op=np.array([1 - s, 0.8 + 0.5 * s, 0.3 - s]), u_op=np.array([0.1 * s, 0.05 - 0.1 * s]),
+            y_op=np.array([0.5 - s, 0.1 + 0.2 * s]), i_op=np.array([0.6 - s, -0.2 + 0.3 * s]),
+            Bd=np.array([[1.0], [0.0], [0.0]])))
+    bank = ModelBank.from_continuous(models, dt, Np, Nu, slips=list(slips[:n]),
+                                     disturbance=DisturbanceModel(torque=True, output=(1,)))
+    return bank, models
+
+
+class AffinePlant:
+    """A synthetic plant made of the bank members' discrete models blended with weights ``v``.
+
+    ``x+ = F_v x + G_v u + E_v A2_v delta + f_v``, ``y = H_v x + g_v + C2_v delta`` with
+    ``(.)_v = sum_j v_j (.)_j`` (``v`` one-hot: the plant *is* bank member j), a constant torque
+    disturbance ``d0`` in the disturbance state, and a stator-current measurement
+    ``i_T = i_op_v + M_ii,v (x - x_op_v) + delta(t)`` with ``delta`` a small sinusoid (the other
+    machines' contribution, so the coupling terms are non-zero). Batched over ``B`` copies.
+    """
+
+    def __init__(self, bank, v, batch: int = 1, d0: float = 0.02, delta_amp: float = 0.01, x0=None):
+        v = torch.as_tensor(v, dtype=bank.dtype)
+        mix = lambda a: torch.einsum("j,j...->...", v, a)  # noqa: E731
+        self.F, self.G, self.E, self.f, self.H, self.g = (mix(getattr(bank, k)) for k in ("F", "G", "E", "f", "H", "g"))
+        self.A2, self.C2, self.M, self.i_op, self.x_op = (mix(getattr(bank, k)) for k in ("A2", "C2", "M_ii", "i_op", "x_op"))
+        self.slip = float(v @ bank.slips)
+        self.nx, self.dt, self.B, self.amp = bank.nx, bank.dt, batch, delta_amp
+        x = torch.zeros(batch, bank.nxa, dtype=bank.dtype)
+        x[:, :bank.nx] = self.x_op
+        x[:, bank.nx] = d0
+        self.x = x if x0 is None else x0.clone()
+        self.t = 0
+
+    def _delta(self):
+        t = self.t * self.dt
+        return self.amp * torch.tensor([[torch.sin(torch.tensor(3.0 * t)), torch.cos(torch.tensor(2.0 * t))]],
+                                       dtype=self.x.dtype).expand(self.B, 2)
+
+    def measure(self):
+        """``(y, i_T, slip)`` at the current step."""
+        d = self._delta()
+        y = self.x @ self.H.T + self.g + d @ self.C2.T
+        i_T = self.i_op + (self.x[:, :self.nx] - self.x_op) @ self.M.T + d
+        return y, i_T, torch.full((self.B,), self.slip, dtype=self.x.dtype)
+
+    def step(self, u):
+        """Advance one sampling period with input ``u`` (B, nu)."""
+        d = self._delta()
+        self.x = self.x @ self.F.T + u @ self.G.T + (d @ self.A2.T) @ self.E.T + self.f
+        self.t += 1
+
+
+def synthetic_controller_inputs(N: int, config=None):
+    """An :class:`~torchmpc.controller.ADMMPC` for ``N`` turbines on :func:`synthetic_model_bank`,
+    a member plant, and one step's inputs (for benchmarks)."""
+    from .controller import ADMMPC, ControllerConfig
+
+    bank, _ = synthetic_model_bank()
+    ctrl = ADMMPC(bank, batch=N, config=config or ControllerConfig())
+    plant = AffinePlant(bank, [0, 0, 1.0, 0, 0], batch=N)
+    y, i_T, slip = plant.measure()
+    r = y + 0.05
+    return ctrl, plant, dict(y=y, i_T=i_T, r=r, slip=slip)
+
+
 def _median_us(fn, reps: int, warmup: int = 20) -> float:
     for _ in range(warmup):
         fn()
@@ -142,8 +230,6 @@ def bench_mpc(batches=(1, 64, 1024), reps: int = 200):
 
 def bench_controller(turbines=(1, 100), reps: int = 200):
     """Median microseconds of one full online controller step (estimation, weighting, MPC, update)."""
-    from .controller import ADMMPC, synthetic_controller_inputs
-
     rows = []
     for N in turbines:
         ctrl, plant_step, inputs = synthetic_controller_inputs(N)

@@ -138,6 +138,89 @@ def spd_solve(K: Tensor, b: Tensor) -> Tensor:
     return _SPDSolve.apply(K, b)
 
 
+def _core(weights, z, R, wy, Wu, Zc, Theta_flat, m: int):
+    """Forward arithmetic of the unconstrained solve (no autograd). Shapes in :class:`_MPCSolve`."""
+    B, n, nz = z.shape
+    P = R.shape[1]
+    yf = torch.bmm((weights.unsqueeze(2) * z).view(1, B, n * nz), Zc).view(B, P)
+    Th = torch.bmm(weights.unsqueeze(0), Theta_flat).view(B, P, m)             # Theta_bar
+    WTh = wy * Th                                                               # Wy Theta_bar
+    K = torch.baddbmm(Wu, Th.transpose(1, 2), WTh)                              # (B, m, m)
+    b = torch.bmm(WTh.transpose(1, 2), (R - yf).unsqueeze(2))                   # (B, m, 1)
+    L, info = torch.linalg.cholesky_ex(K)
+    if (info.item() if B == 1 else info.any()):
+        _raise_not_pd(info)
+    dU = torch.cholesky_solve(b, L)                                             # (B, m, 1)
+    ybar = torch.baddbmm(yf.unsqueeze(2), Th, dU).squeeze(2)                    # (B, P)
+    return dU, ybar, yf, Th, L, K
+
+
+class _MPCSolve(torch.autograd.Function):
+    """The unconstrained multiple-model MPC solve as ONE autograd node with a hand-written backward.
+
+    Inputs: ``weights (B, n)``, ``z (B, n, nz)`` (each model's ``[x_j, u_prev, h_x,j, h_y,j, 1]``),
+    ``R (B, P)``, ``wy (P, 1)`` or ``(B, P, 1)``, ``Wu (m, m)`` or ``(B, m, m)``, constants ``Zc``,
+    ``Theta_flat``. Outputs ``dU (B, m)``, ``ybar (B, P)``, ``yf (B, P)``.
+
+    Backward, with upstream ``gdU, gybar, gyf`` and ``e = R - ybar``, derived from
+    ``K dU = Th' W (R - yf)``, ``ybar = yf + Th dU``, ``K = Th' W Th + Wu``::
+
+        lam   = K^-1 (gdU + Th' gybar)
+        gR    = W Th lam,               gyf_total = gybar + gyf - W Th lam
+        gTh   = (gybar - W Th lam) dU' + W e lam'
+        gw_j  = <Theta_j, gTh> + <Zc_j z_j, gyf_total>,    gz_j = w_j Zc_j' gyf_total
+        gwy   = (Th lam) * e,           gWu = -lam dU'
+
+    (tested against the plain autograd composition and by ``gradcheck``).
+    """
+
+    @staticmethod
+    def forward(ctx, weights, z, R, wy, Wu, Zc, Theta_flat):  # noqa: D401
+        m = Wu.shape[-1]
+        dU, ybar, yf, Th, L, _ = _core(weights, z, R, wy, Wu, Zc, Theta_flat, m)
+        ctx.save_for_backward(weights, z, R, wy, Zc, Theta_flat, dU, ybar, Th, L)
+        ctx.wy_batched = wy.dim() == 3
+        ctx.Wu_batched = Wu.dim() == 3
+        return dU.squeeze(2), ybar, yf
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, gdU, gybar, gyf):
+        weights, z, R, wy, Zc, Theta_flat, dU, ybar, Th, L = ctx.saved_tensors
+        B, n, nz = z.shape
+        P = R.shape[1]
+        need = ctx.needs_input_grad
+        gdU = torch.zeros_like(dU.squeeze(2)) if gdU is None else gdU
+        gybar = torch.zeros_like(ybar) if gybar is None else gybar
+        g1 = torch.baddbmm(gdU.unsqueeze(2), Th.transpose(1, 2), gybar.unsqueeze(2))
+        lam = torch.cholesky_solve(g1, L)                                       # (B, m, 1)
+        Thl = torch.bmm(Th, lam)                                                # (B, P, 1)
+        WThl = wy * Thl
+        gR = WThl.squeeze(2)
+        gyf_t = gybar - gR if gyf is None else gybar + gyf - gR
+        gw = gz = gwy = gWu = None
+        e = None
+        if need[0] or need[3]:
+            e = (R - ybar).unsqueeze(2)                                         # (B, P, 1)
+        if need[0] or need[1]:
+            G = torch.bmm(gyf_t.view(1, B, P), Zc.transpose(1, 2)).view(B, n, nz)   # Zc_j' gyf
+            if need[1]:
+                gz = weights.unsqueeze(2) * G
+        if need[0]:
+            gTh = torch.baddbmm(torch.bmm(gybar.unsqueeze(2) - WThl, dU.transpose(1, 2)),
+                                wy * e, lam.transpose(1, 2))                    # (B, P, m)
+            gw = torch.bmm(gTh.view(1, B, -1), Theta_flat.transpose(1, 2)).view(B, n) + (G * z).sum(2)
+        if need[3]:
+            gwy = Thl * e
+            if not ctx.wy_batched:
+                gwy = gwy.sum(0)
+        if need[4]:
+            gWu = -lam @ dU.transpose(1, 2)
+            if not ctx.Wu_batched:
+                gWu = gWu.sum(0)
+        return gw, gz, (gR if need[2] else None), gwy, gWu, None, None
+
+
 class MPCResult(NamedTuple):
     """Result of one multiple-model MPC solve (batch first).
 
@@ -248,6 +331,8 @@ class MultipleModelMPC(nn.Module):
             self.register_buffer("_wy_full", W_y.repeat(Np).unsqueeze(1))
             self.register_buffer("_Wu_diag", torch.diag(W_u.repeat(Nu)))
         self.learn_cost = bool(learn_cost)
+        #: use the single-node solve with the hand-written backward (False: plain autograd ops)
+        self.fused = True
         self._rank_check = bool((W_u == 0).any())
         # Bounds.
         self.bounded = u_min is not None or u_max is not None
@@ -335,24 +420,37 @@ class MultipleModelMPC(nn.Module):
             wy = W_y.repeat(self.Np).unsqueeze(1) if W_y.dim() == 1 else W_y.repeat(1, self.Np).unsqueeze(2)
             Wu = torch.diag_embed(W_u.repeat(self.Nu) if W_u.dim() == 1 else W_u.repeat(1, self.Nu))
             rank_check = bool((W_u.detach() == 0).any())
-        # Weighted free response in one product: yf = sum_j w_j (Z_j z_j + c_j) with
-        # z_j = [x_j, u_prev, h_x,j, h_y,j, 1] and the bank's operators stacked in Zc.
         z = torch.cat((x, u_prev.unsqueeze(1).expand(B, n, nu), h_x, h_y, self._one.expand(B, n, 1)), 2)
+        if rank_check:
+            with torch.no_grad():
+                Th0 = torch.bmm(weights.detach().unsqueeze(0), self.Theta_flat).view(B, P, m)
+                self._check_rank(torch.baddbmm(Wu.detach(), Th0.transpose(1, 2), wy.detach() * Th0))
+        active = None
+        if self.fused and not self.bounded:
+            grad = torch.is_grad_enabled() and (weights.requires_grad or z.requires_grad or R.requires_grad
+                                                or wy.requires_grad or Wu.requires_grad)
+            if grad:
+                dU, yb, yf = _MPCSolve.apply(weights, z, R, wy, Wu, self.Zc, self.Theta_flat)
+            else:
+                dU, yb, yf = _core(weights, z, R, wy, Wu, self.Zc, self.Theta_flat, m)[:3]
+                dU = dU.squeeze(2)
+            dU = dU.view(B, self.Nu, nu)
+            y_bar = yb.view(B, self.Np, self.ny)
+            u = u_prev + dU[:, 0]
+            y_models = None
+            if models:
+                Yf = self.free_response(x, u_prev, h_x, h_y)
+                y_models = (Yf + torch.einsum("npm,bm->bnp", self.Theta, dU.reshape(B, m))).view(B, n, self.Np, self.ny)
+            return MPCResult(dU=dU, u=u, y_bar=y_bar, y_free=yf.view(B, self.Np, self.ny), y_models=y_models,
+                             active=None)
+        # Plain autograd composition (bounded inputs, or fused=False). Weighted free response in
+        # one product: yf = sum_j w_j (Z_j z_j + c_j) with z_j = [x_j, u_prev, h_x,j, h_y,j, 1].
         yf = torch.bmm((weights.unsqueeze(2) * z).view(1, B, n * self.nz), self.Zc).view(B, P)
         Th = torch.bmm(weights.unsqueeze(0), self.Theta_flat).view(B, P, m)     # Theta_bar
         WTh = wy * Th                                                           # Wy Theta_bar
         K = torch.baddbmm(Wu, Th.transpose(1, 2), WTh)                          # (B, m, m)
         b = torch.bmm(WTh.transpose(1, 2), (R - yf).unsqueeze(2))               # (B, m, 1)
-        if rank_check:
-            self._check_rank(K)
-        if K.requires_grad or b.requires_grad:
-            dU = _SPDSolve.apply(K, b)                                          # (B, m, 1)
-        else:
-            L, info = torch.linalg.cholesky_ex(K)
-            if (info.item() if B == 1 else info.any()):
-                _raise_not_pd(info)
-            dU = torch.cholesky_solve(b, L)
-        active = None
+        dU = _SPDSolve.apply(K, b)                                              # (B, m, 1)
         if self.bounded:
             dU, active = self._bounded(K, b, dU, u_prev)
         y_bar = torch.baddbmm(yf.unsqueeze(2), Th, dU).view(B, self.Np, self.ny)

@@ -17,6 +17,7 @@ from typing import Optional, Sequence
 
 import torch
 from torch import Tensor, nn
+from torch.autograd.function import once_differentiable
 
 from .errors import NonFiniteError, ShapeError, UnknownOptionError
 
@@ -159,35 +160,83 @@ class BPWeightingNetwork(nn.Module):
         def U(*shape, fan):
             return (torch.rand(*shape, generator=g, dtype=dtype) * 2 - 1) * init_scale / math.sqrt(fan)
 
-        N = self.N
-        self.W_H = nn.Parameter(U(N, self.Q, self.M, fan=self.M))
-        self.W_O = nn.Parameter(U(N, self.n, self.Q, fan=self.Q))
+        N, Q, M, n = self.N, self.Q, self.M, self.n
+        parts = [U(N, Q, M, fan=M), U(N, n, Q, fan=Q)]
         if bias:
-            self.b_H = nn.Parameter(U(N, self.Q, fan=self.M))
-            self.b_O = nn.Parameter(torch.zeros(N, self.n, dtype=dtype))
-        else:
-            self.register_parameter("b_H", None)
-            self.register_parameter("b_O", None)
+            parts += [U(N, Q, fan=M), torch.zeros(N, n, dtype=dtype)]
+        self.bias = bool(bias)
+        # All parameters live in ONE flat tensor (N, P): one optimiser tensor, one finiteness
+        # check, one momentum buffer (per-op overhead dominates at these sizes). W_H, b_H, W_O,
+        # b_O are views into it.
+        self.theta = nn.Parameter(torch.cat([t.reshape(N, -1) for t in parts], 1))
+        self.fused = True
+        shapes = [("W_H", (Q, M)), ("W_O", (n, Q))] + ([("b_H", (Q,)), ("b_O", (n,))] if bias else [])
+        self._layout, off = [], 0
+        for name, shp in shapes:
+            size = math.prod(shp)
+            self._layout.append((name, off, size, shp))
+            off += size
+
+    def unflatten(self, flat: Tensor) -> dict:
+        """Split a (N, P) tensor laid out like ``theta`` (e.g. its gradient) into named views."""
+        out = {name: flat[:, o:o + s].view(flat.shape[0], *shp) for name, o, s, shp in self._layout}
+        if not self.bias:
+            out["b_H"] = out["b_O"] = None
+        return out
+
+    @property
+    def W_H(self) -> Tensor:
+        """Hidden-layer weights ``w^H`` (N, Q, M) (a view of ``theta``)."""
+        return self.unflatten(self.theta)["W_H"]
+
+    @property
+    def W_O(self) -> Tensor:
+        """Output-layer weights ``w^O`` (N, n, Q) (a view of ``theta``)."""
+        return self.unflatten(self.theta)["W_O"]
+
+    @property
+    def b_H(self) -> Optional[Tensor]:
+        """Hidden biases (N, Q) or None."""
+        return self.unflatten(self.theta)["b_H"]
+
+    @property
+    def b_O(self) -> Optional[Tensor]:
+        """Output biases (N, n) or None."""
+        return self.unflatten(self.theta)["b_O"]
 
     @property
     def on_simplex(self) -> bool:
         """True if the outputs are guaranteed to be on the probability simplex."""
         return self.output != "raw_g"
 
-    def layers(self, x: Tensor):
-        """Return ``(net^H, O^H, net^O, w)`` for inputs ``x`` (B, M) (Eq. 32-33)."""
+    def layers(self, x: Tensor, theta: Optional[Tensor] = None):
+        """Return ``(net^H, O^H, net^O, w)`` for inputs ``x`` (B, M) (Eq. 32-33).
+
+        ``theta`` (N, P) replaces the module's parameters if given.
+        """
         if x.dim() != 2 or x.shape[1] != self.M or (self.N != 1 and x.shape[0] != self.N):
             raise ShapeError(f"network input: expected (B, M={self.M})"
                              + (f" with B = n_networks = {self.N}" if self.N != 1 else "")
                              + f", got {tuple(x.shape)}")
-        xs = x.unsqueeze(2)
-        net_h = (self.W_H @ xs).squeeze(2)
-        if self.b_H is not None:
-            net_h = net_h + self.b_H
-        o_h = self._f(net_h)
-        net_o = (self.W_O @ o_h.unsqueeze(2)).squeeze(2)
-        if self.b_O is not None:
-            net_o = net_o + self.b_O
+        P = self.unflatten(self.theta if theta is None else theta)
+        if self.N == 1:      # one network for the whole batch: plain (B, .) matrix products
+            WH, WO = P["W_H"][0], P["W_O"][0]
+            if self.bias:
+                net_h = torch.addmm(P["b_H"], x, WH.T)
+                o_h = self._f(net_h)
+                net_o = torch.addmm(P["b_O"], o_h, WO.T)
+            else:
+                net_h = x @ WH.T
+                o_h = self._f(net_h)
+                net_o = o_h @ WO.T
+        elif self.bias:
+            net_h = torch.baddbmm(P["b_H"].unsqueeze(2), P["W_H"], x.unsqueeze(2)).squeeze(2)
+            o_h = self._f(net_h)
+            net_o = torch.baddbmm(P["b_O"].unsqueeze(2), P["W_O"], o_h.unsqueeze(2)).squeeze(2)
+        else:
+            net_h = torch.matmul(P["W_H"], x.unsqueeze(2)).squeeze(2)
+            o_h = self._f(net_h)
+            net_o = torch.matmul(P["W_O"], o_h.unsqueeze(2)).squeeze(2)
         if self.output == "softmax":
             w = torch.softmax(net_o, 1)
         else:
@@ -199,7 +248,16 @@ class BPWeightingNetwork(nn.Module):
         return net_h, o_h, net_o, w
 
     def forward(self, x: Tensor) -> Tensor:
-        """Model weights (B, n) for features ``x`` (B, M)."""
+        """Model weights (B, n) for features ``x`` (B, M).
+
+        With ``self.fused`` (default) and autograd recording, the whole network is ONE autograd
+        node with the hand-written back-propagation of Eq. 32 (:class:`_BPNetFunction`; tested
+        equal to the plain autograd graph of :meth:`layers`).
+        """
+        if self.fused and torch.is_grad_enabled() and (self.theta.requires_grad or x.requires_grad):
+            if x.dim() != 2 or x.shape[1] != self.M or (self.N != 1 and x.shape[0] != self.N):
+                self.layers(x)  # raises the ShapeError
+            return _BPNetFunction.apply(self.theta, x, self)
         return self.layers(x)[3]
 
     def weigh(self, features=None, innovations=None, slip=None) -> Tensor:
@@ -215,9 +273,9 @@ class BPWeightingNetwork(nn.Module):
         (small random) values, so the hidden layer still receives gradient. The prior must be
         inside the reachable set: each entry > ``w_min`` (and < 1 for ``raw_g``).
         """
-        if self.b_O is None:
+        if not self.bias:
             raise UnknownOptionError("init_from_prior needs bias=True")
-        prior = torch.as_tensor(prior, dtype=self.W_O.dtype)
+        prior = torch.as_tensor(prior, dtype=self.theta.dtype)
         if prior.dim() == 1:
             prior = prior.unsqueeze(0)
         p = (prior - self.w_min) / (1.0 - self.n * self.w_min)
@@ -232,9 +290,70 @@ class BPWeightingNetwork(nn.Module):
             if (p >= 1).any():
                 raise ValueError("raw_g prior entries must be < 1")
             target = torch.logit(p)
-        self.b_O.zero_()
-        net_o = self.layers(torch.as_tensor(x0, dtype=self.W_O.dtype).reshape(-1, self.M))[2]
-        self.b_O.copy_((target - net_o).expand_as(self.b_O))
+        b_O = self.b_O                      # a view of theta: in-place edits reach theta
+        b_O.zero_()
+        net_o = self.layers(torch.as_tensor(x0, dtype=self.theta.dtype).reshape(-1, self.M))[2]
+        b_O.copy_((target - net_o).expand_as(b_O))
+
+
+class _BPNetFunction(torch.autograd.Function):
+    """The BP network as one autograd node; backward = the back-propagation formulas of Eq. 32.
+
+    With ``g_w`` the upstream gradient of the weights::
+
+        g_w'   = (1 - n w_min) g_w
+        g_neto = O (g_w' - <g_w', O>)                     softmax, O = softmax(net^O)
+               = s (1 - s) (g_w' - <g_w', w'>) / sum(s)   normalized_g, s = sigmoid(net^O)
+               = s (1 - s) g_w'                           raw_g
+        g_W^O  = g_neto O^H',   g_b^O = g_neto,   g_O^H = W^O' g_neto
+        g_neth = g_O^H f'(net^H)   (tanh: 1 - O^H^2; sigmoid: O^H (1 - O^H))
+        g_W^H  = g_neth x',     g_b^H = g_neth,   g_x = W^H' g_neth
+
+    summed over the batch when one network serves the whole batch.
+    """
+
+    @staticmethod
+    def forward(ctx, theta, x, net):  # noqa: D401
+        _, o_h, net_o, w = net.layers(x, theta)
+        ctx.net = net
+        s = torch.softmax(net_o, 1) if net.output == "softmax" else torch.sigmoid(net_o)
+        ctx.save_for_backward(theta, x, o_h, s)
+        return w
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, gw):
+        theta, x, o_h, s = ctx.saved_tensors
+        net = ctx.net
+        P = net.unflatten(theta)
+        g = gw * (1.0 - net.n * net.w_min) if net.w_min else gw
+        if net.output == "softmax":
+            g_neto = s * (g - (g * s).sum(1, keepdim=True))
+        elif net.output == "normalized_g":
+            S = s.sum(1, keepdim=True)
+            wp = s / S
+            g_neto = s * (1 - s) * (g - (g * wp).sum(1, keepdim=True)) / S
+        else:
+            g_neto = s * (1 - s) * g
+        dfdn = 1 - o_h * o_h if net.hidden == "tanh" else o_h * (1 - o_h)
+        if net.N == 1:
+            g_oh = g_neto @ P["W_O"][0]
+            g_neth = g_oh * dfdn
+            parts = [g_neth.T @ x, g_neto.T @ o_h]
+            if net.bias:
+                parts += [g_neth.sum(0), g_neto.sum(0)]
+            gtheta = torch.cat([p.reshape(1, -1) for p in parts], 1)
+            gx = g_neth @ P["W_H"][0] if ctx.needs_input_grad[1] else None
+        else:
+            g_oh = torch.bmm(g_neto.unsqueeze(1), P["W_O"]).squeeze(1)
+            g_neth = g_oh * dfdn
+            B = x.shape[0]
+            parts = [g_neth.unsqueeze(2) * x.unsqueeze(1), g_neto.unsqueeze(2) * o_h.unsqueeze(1)]
+            if net.bias:
+                parts += [g_neth, g_neto]
+            gtheta = torch.cat([p.reshape(B, -1) for p in parts], 1)
+            gx = torch.bmm(g_neth.unsqueeze(1), P["W_H"]).squeeze(1) if ctx.needs_input_grad[1] else None
+        return gtheta, gx, None
 
 
 # ---------------------------------------------------------------------- Bayesian

@@ -1,0 +1,142 @@
+"""The composed controllers (ADM-MPC, BDM-MPC) in closed loop on synthetic plants built from a bank."""
+import numpy as np
+import pytest
+import torch
+
+from torchmpc.benchmarks import AffinePlant, synthetic_model_bank
+from torchmpc.controller import ADMMPC, BDMMPC, ControllerConfig
+from torchmpc.errors import NonFiniteError, ShapeError
+
+DT = torch.float64
+
+
+@pytest.fixture(scope="module")
+def bank():
+    return synthetic_model_bank()[0]
+
+
+def square_reference(k, B, amp=0.1, period=50):
+    ph = (k // (period // 2)) % 2
+    return torch.tensor([[0.5 + amp * ph, 0.1 + amp * (1 - ph)]], dtype=DT).expand(B, 2)
+
+
+def run(ctrl, plant, T, ref=square_reference, learn=True, record=None):
+    out = []
+    for k in range(T):
+        y, i_T, slip = plant.measure()
+        res = ctrl.step(y, i_T, ref(k, plant.B), slip=slip, learn=learn)
+        out.append((y.clone(), res))
+        plant.step(res.u)
+    return out
+
+
+def test_fused_estimation_equals_kalman_and_bank_methods(bank):
+    a = ADMMPC(bank, batch=2)
+    b = ADMMPC(bank, batch=2)
+    b.fused = False
+    pa, pb = AffinePlant(bank, [0, 0.3, 0.7, 0, 0], batch=2), AffinePlant(bank, [0, 0.3, 0.7, 0, 0], batch=2)
+    for k in range(15):
+        ya, ia, sa = pa.measure()
+        yb, ib, sb = pb.measure()
+        ra, rb = a.step(ya, ia, square_reference(k, 2), slip=sa), b.step(yb, ib, square_reference(k, 2), slip=sb)
+        torch.testing.assert_close(ra.innovations, rb.innovations, rtol=0, atol=1e-13)
+        torch.testing.assert_close(a.kalman.x_post, b.kalman.x_post, rtol=0, atol=1e-13)
+        torch.testing.assert_close(ra.u, rb.u, rtol=0, atol=1e-11)
+        pa.step(ra.u)
+        pb.step(rb.u)
+
+
+@pytest.mark.parametrize("cls", [ADMMPC, BDMMPC])
+@pytest.mark.parametrize("v", [[1, 0, 0, 0, 0], [0, 0, 0.5, 0.5, 0]])
+def test_closed_loop_tracking_converges(bank, cls, v):
+    """Offset-free tracking of a constant reference (integrating disturbance states in the bank)."""
+    B = 2
+    ctrl = cls(bank, batch=B)
+    plant = AffinePlant(bank, v, batch=B)
+    r = torch.tensor([[0.55, 0.15]], dtype=DT).expand(B, 2)
+    out = run(ctrl, plant, 300, ref=lambda k, B: r)
+    y0 = out[0][0]
+    err_end = torch.stack([(y - r).abs().max() for y, _ in out[-30:]]).max()
+    step = (y0 - r).abs().max()
+    assert step > 0.02                     # there was something to track
+    assert err_end < 0.01 * step, f"tracking error {float(err_end):.3g} after 300 steps vs step {float(step):.3g}"
+
+
+@pytest.mark.parametrize("path", ["model", "full"])
+def test_online_learning_moves_weights_to_the_data_generating_model(bank, path):
+    """Plant = bank member 0; learning (vs the same run with frozen weights) lowers E(k) on average
+    and puts the largest weight on member 0."""
+    cfg = ControllerConfig(path=path, eta=100.0, alpha=0.5)
+    Es = {}
+    for learn in (False, True):
+        ctrl = ADMMPC(bank, batch=1, config=cfg)
+        plant = AffinePlant(bank, [1, 0, 0, 0, 0], batch=1)
+        out = run(ctrl, plant, 500, learn=learn)
+        preds = [res.y_pred for _, res in out]
+        E = [0.5 * float(((out[k][0] - preds[k - 1]) ** 2).sum()) for k in range(1, len(out))]
+        Es[learn] = np.mean(E[len(E) // 2:])
+        w_end = out[-1][1].weights[0]
+        w_start = out[0][1].weights[0]
+        if learn:
+            assert int(w_end.argmax()) == 0
+            assert w_end[0] > w_start[0] + 0.3
+            losses = [res.loss for _, res in out if res.loss is not None]
+            assert len(losses) == len(out) - 1
+    assert Es[True] < 0.5 * Es[False], Es
+
+
+def test_checkpoint_resume_is_bit_identical(bank):
+    cfg = ControllerConfig(path="full", eta=50.0, alpha=0.7)
+    B = 3
+    ref = ADMMPC(bank, batch=B, config=cfg)
+    plant = AffinePlant(bank, [0, 0.2, 0.8, 0, 0], batch=B)
+    run(ref, plant, 20)
+    ckpt = ref.checkpoint()
+    plant_x, plant_t = plant.x.clone(), plant.t
+    cont = run(ref, plant, 20)
+    # fresh controller (different seed: its initial parameters differ), restored from the checkpoint
+    new = ADMMPC(bank, batch=B, config=ControllerConfig(path="full", eta=50.0, alpha=0.7, seed=99))
+    new.restore(ckpt)
+    plant.x, plant.t = plant_x, plant_t
+    resumed = run(new, plant, 20)
+    for (ya, ra), (yb, rb) in zip(cont, resumed):
+        assert torch.equal(ya, yb)
+        for k in ("u", "y_pred", "weights", "innovations", "dU", "loss"):
+            assert torch.equal(getattr(ra, k), getattr(rb, k)), k
+    assert torch.equal(ref.network.theta, new.network.theta)
+    assert torch.equal(ref.optimizer.state[ref.network.theta]["momentum_buffer"],
+                       new.optimizer.state[new.network.theta]["momentum_buffer"])
+
+
+def test_bdm_checkpoint_includes_probabilities(bank):
+    a = BDMMPC(bank, batch=1)
+    plant = AffinePlant(bank, [0, 0, 0, 1, 0], batch=1)
+    run(a, plant, 10)
+    ck = a.checkpoint()
+    assert "weighting.log_p" in ck["module"] and "kalman.x_post" in ck["module"]
+    b = BDMMPC(bank, batch=1)
+    b.restore(ck)
+    y, i_T, s = plant.measure()
+    ra, rb = a.step(y, i_T, square_reference(0, 1)), b.step(y, i_T, square_reference(0, 1))
+    assert torch.equal(ra.u, rb.u) and torch.equal(ra.weights, rb.weights)
+
+
+def test_bad_measurements_raise_typed_errors(bank):
+    c = ADMMPC(bank, batch=2)
+    y = torch.full((2, 2), 0.5, dtype=DT)
+    i_T = torch.zeros(2, 2, dtype=DT)
+    r = torch.zeros(2, 2, dtype=DT)
+    s = torch.zeros(2, dtype=DT)
+    bad = y.clone()
+    bad[1, 0] = float("nan")
+    with pytest.raises(NonFiniteError, match="y"):
+        c.step(bad, i_T, r, slip=s)
+    with pytest.raises(ShapeError):
+        c.step(y[:1], i_T, r, slip=s)
+    with pytest.raises(ShapeError):
+        c.step(y, i_T[:, :1], r, slip=s)
+    with pytest.raises(ShapeError):
+        c.step(y, i_T, r, slip=None)          # ADM-MPC needs the slip for its features
+    with pytest.raises(NonFiniteError):
+        c.learn(bad)
+    c.step(y, i_T, r, slip=s)                 # a good step still works afterwards

@@ -1,0 +1,414 @@
+"""The per-generator controllers: ADM-MPC (ANN weights, Eq. 32-36) and BDM-MPC (Bayesian weights).
+
+One call per sampling step composes, batched over ``B`` generators (a wind farm of ``B``
+turbines is one call with batch ``B``)::
+
+    y(k), I_T(k), r, slip                       local measurements and references
+      -> [learn]  E(k) = 1/2 ||y(k) - ybar(k|k-1)||^2, one optimiser step (Eq. 34-36)   (ADM-MPC)
+      -> Kalman bank: predict x_j(k|k-1) with u(k-1), h_x(k-1)   (Eq. 28, torchmpc.estimation)
+      -> coupling h_x,j(k), h_y,j(k) from I_T(k) and x_j(k|k-1)   (Eq. 23, ModelBank.coupling)
+      -> correct with y(k): x_j(k|k), innovations e_j(k)          (Eq. 28)
+      -> weights w(k): network(features) (ADM) or Bayesian(e) (BDM)   (Eq. 32-33 / sec. 6)
+      -> MPC: dU, u(k) = u(k-1) + du(k), ybar(k+1|k)              (Eq. 29-31, torchmpc.mpc)
+
+Timing choices (the paper leaves them open): the coupling terms of step ``k`` are evaluated with
+the *prior* estimates ``x_j(k|k-1)`` (they are needed for the correction, whose output includes
+``h_y``) and reused by the MPC and by the next prediction (held over the horizon, Appendix B).
+Learning happens at the start of the next step, when ``y(k)`` is known; the graph from the
+network parameters to ``ybar(k|k-1)`` and ``u(k-1)`` is kept from the previous step, or rebuilt
+from the stored inputs after :meth:`restore` (bit-identical: same operations on the same inputs).
+
+Checkpointing: :meth:`checkpoint` returns a dict with the module state (network parameters,
+filter states, previous input and coupling term, the stored inputs of the last prediction, the
+step counter) and the optimiser state (momentum buffers); :meth:`restore` loads it, after which
+the run continues bit for bit as if uninterrupted.
+"""
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+from typing import NamedTuple, Optional
+
+import torch
+from torch import Tensor, nn
+
+from .bank import ModelBank
+from .errors import NonFiniteError, ShapeError, UnknownOptionError
+from .estimation import KalmanBank, NoiseModel
+from .learning import GRADIENT_PATHS, jacobian_sign, momentum_sgd, momentum_step, one_step_gains, prediction_loss
+from .mpc import MultipleModelMPC
+from .weighting import (BayesianWeighting, BPWeightingNetwork, n_weighting_features, slip_prior,
+                        weighting_features)
+
+__all__ = ["ControllerConfig", "StepResult", "ADMMPC", "BDMMPC"]
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Configuration of :class:`ADMMPC` / :class:`BDMMPC`.
+
+    Attributes
+    ----------
+    W_y : tuple of float
+        Output weights per output (``Wy`` diagonal, per unit^-2). Default (1, 1).
+    W_u : tuple of float
+        Move weights per input (``Wu`` diagonal, per unit^-2 of rotor voltage). Default (0.1, 0.1).
+    u_min, u_max : tuple of float or None
+        Box bounds on the inputs over the control horizon (pu); None = unbounded.
+    eta : float
+        Learning rate of Eq. 35 (per unit^-2 of output error). Default 100: on the synthetic bank
+        (``benchmarks.synthetic_model_bank``) the one-step prediction errors are ~1e-3 pu, so
+        E(k) ~ 1e-6 and smaller rates barely move the weights; retune on the plant.
+    alpha : float
+        Momentum factor of Eq. 35.
+    path : str
+        Gradient path (``torchmpc.learning``): "paper" (default), "model", "plant", "full".
+    n_hidden : int
+        Hidden units ``Q`` of the weighting network.
+    hidden, output : str
+        Activations of the network (``torchmpc.weighting.BPWeightingNetwork``).
+    w_min : float
+        Minimum model weight of the network.
+    per_generator_networks : bool
+        One network per generator (decentralised; default) or one shared by the batch.
+    gain_kind : str
+        Gain whose sign is the plant-Jacobian sign matrix: "one_step" (H G, default), "horizon"
+        or "dc" (``torchmpc.learning.one_step_gains``).
+    slip_scale, y_scale, innovation_scale : float
+        Feature normalisation (``weighting_features``), in pu.
+    bayes_K : float
+        Convergence factor of the Bayesian weights (BDM-MPC), per unit^-2.
+    bayes_delta : float
+        Probability floor of the Bayesian weights.
+    seed : int
+        Seed of the network's initial parameters.
+    """
+
+    W_y: tuple = (1.0, 1.0)
+    W_u: tuple = (0.1, 0.1)
+    u_min: Optional[tuple] = None
+    u_max: Optional[tuple] = None
+    eta: float = 100.0
+    alpha: float = 0.5
+    path: str = "paper"
+    n_hidden: int = 8
+    hidden: str = "tanh"
+    output: str = "softmax"
+    w_min: float = 0.0
+    per_generator_networks: bool = True
+    gain_kind: str = "one_step"
+    slip_scale: float = 0.2
+    y_scale: float = 1.0
+    innovation_scale: float = 0.05
+    bayes_K: float = 100.0
+    bayes_delta: float = 1e-3
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.path not in GRADIENT_PATHS:
+            raise UnknownOptionError(f"path: expected one of {GRADIENT_PATHS}, got {self.path!r}")
+
+
+class StepResult(NamedTuple):
+    """What one controller step returns (all detached, batch first).
+
+    u : (B, nu) the input to apply now, ``u(k)``.
+    y_pred : (B, ny) ``ybar(k+1|k)``, the weighted prediction of the next output.
+    weights : (B, n) the model weights used, ``w(k)``.
+    innovations : (B, n, ny) each model's innovation ``y(k) - yhat_j(k|k-1)``.
+    dU : (B, Nu, nu) the optimal moves.
+    y_bar : (B, Np, ny) the predicted outputs over the horizon.
+    loss : (B,) or None, ``E(k)`` of the learning update made in this step (None if none).
+    """
+
+    u: Tensor
+    y_pred: Tensor
+    weights: Tensor
+    innovations: Tensor
+    dU: Tensor
+    y_bar: Tensor
+    loss: Optional[Tensor]
+
+
+class _BankController(nn.Module):
+    """Shared structure of ADM-MPC and BDM-MPC (module docstring)."""
+
+    learns = False
+
+    def __init__(self, bank: ModelBank, batch: int = 1, config: ControllerConfig = ControllerConfig(),
+                 *, noise: NoiseModel = NoiseModel(), u0: Optional[Tensor] = None):
+        super().__init__()
+        if not isinstance(batch, int) or batch < 1:
+            raise ShapeError(f"batch: expected a positive int, got {batch!r}")
+        self.bank, self.config, self.B = bank, config, batch
+        self.n, self.nu, self.ny, self.ni, self.Np = bank.n, bank.nu, bank.ny, bank.ni, int(bank.Np)
+        self.mpc = MultipleModelMPC.from_bank(bank, W_y=config.W_y, W_u=config.W_u,
+                                              u_min=config.u_min, u_max=config.u_max)
+        self.kalman = KalmanBank(bank, batch=batch, noise=noise)
+        dt = bank.dtype
+        u0 = bank.u_op.mean(0).expand(batch, -1) if u0 is None else torch.as_tensor(u0, dtype=dt).expand(batch, self.nu)
+        self.register_buffer("u_prev", u0.clone())
+        self.register_buffer("h_x_prev", torch.zeros(batch, self.n, bank.nx, dtype=dt))
+        self.register_buffer("k", torch.zeros((), dtype=torch.int64))
+        # Fused operators for the estimation step (same arithmetic as KalmanBank.predict,
+        # ModelBank.coupling and KalmanBank.correct, in 3 batched products; tested equal).
+        kb = self.kalman
+        nx, nxa, ni, ny = bank.nx, bank.nxa, self.ni, self.ny
+        self.register_buffer("_Kp", torch.cat((kb.F, kb.G, kb.E, kb.f.unsqueeze(2)), 2).contiguous())
+        A2C2 = torch.cat((bank.A2, bank.C2), 1)                                   # (n, nx+ny, ni)
+        c0 = -(bank.i_op - (bank.M_ii @ bank.x_op.unsqueeze(2)).squeeze(2))      # (n, ni)
+        Hc = A2C2 @ torch.cat((torch.eye(ni, dtype=dt).expand(self.n, ni, ni), -bank.M_ii, c0.unsqueeze(2)), 2)
+        self.register_buffer("_Hc", Hc.contiguous())                              # (n, nx+ny, ni+nx+1)
+        self.register_buffer("_one", torch.ones(1, 1, 1, dtype=dt))
+        self.fused = True
+
+    # ------------------------------------------------------------------ checks
+    def _shape(self, name: str, t, tail: tuple) -> Tensor:
+        if not isinstance(t, Tensor):
+            t = torch.as_tensor(t, dtype=self.u_prev.dtype)
+        if tuple(t.shape) != (self.B,) + tail:
+            raise ShapeError(f"{name}: expected shape {(self.B,) + tail}, got {tuple(t.shape)}")
+        if t.dtype != self.u_prev.dtype:
+            t = t.to(self.u_prev.dtype)
+        return t.detach()
+
+    def _inputs(self, y, i_T, r, slip):
+        y = self._shape("y", y, (self.ny,))
+        i_T = self._shape("i_T", i_T, (self.ni,))
+        r2 = isinstance(r, Tensor) and r.dim() == 2
+        r = self._shape("r", r, (self.ny,) if r2 else (self.Np, self.ny))
+        parts = [y, i_T, r.reshape(self.B, -1)]
+        if slip is not None:
+            slip = self._shape("slip", slip, ())
+            parts.append(slip.unsqueeze(1))
+        if not bool(torch.isfinite(torch.cat(parts, 1)).all()):      # one check for all inputs
+            for name, t in zip(("y", "i_T", "r", "slip"), parts):
+                if not bool(torch.isfinite(t).all()):
+                    raise NonFiniteError(f"{name} contains NaN or infinity (measurements and references "
+                                         "must be finite)")
+        R = r.unsqueeze(1).expand(self.B, self.Np, self.ny) if r2 else r
+        return y, i_T, R, slip
+
+    # ------------------------------------------------------------------ estimation
+    def _estimate(self, y: Tensor, i_T: Tensor):
+        """Kalman predict (Eq. 28), coupling terms (Eq. 23), Kalman correct (Eq. 28).
+
+        With ``self.fused`` (default) the same arithmetic as ``KalmanBank.predict``,
+        ``ModelBank.coupling`` and ``KalmanBank.correct`` runs as three batched products on the
+        Kalman bank's own matrices, and the Kalman bank's state buffers (``x_prior``, ``x_post``,
+        ``e``, ``steps``) are updated; its ``loglik`` is then not updated (no weighting here uses
+        it). ``self.fused = False`` calls the Kalman bank's and model bank's methods instead.
+        """
+        kb = self.kalman
+        if not self.fused:
+            if int(self.k) > 0:
+                kb.predict(self.u_prev, self.h_x_prev)
+            h_x, h_y = self.bank.coupling(i_T, kb.x_prior)
+            kb.correct(y, h_y)
+            return h_x, h_y, kb.x_post, kb.e
+        B, n, nx = self.B, self.n, self.bank.nx
+        one = self._one.expand(B, n, 1)
+        if int(self.k) > 0:
+            z = torch.cat((kb.x_post, self.u_prev.unsqueeze(1).expand(B, n, self.nu), self.h_x_prev, one), 2)
+            x_prior = torch.matmul(self._Kp, z.unsqueeze(3)).squeeze(3)
+            kb.x_prior = x_prior
+        else:
+            x_prior = kb.x_prior
+        zc = torch.cat((i_T.unsqueeze(1).expand(B, n, self.ni), x_prior[:, :, :nx], one), 2)
+        h = torch.matmul(self._Hc, zc.unsqueeze(3)).squeeze(3)
+        h_x, h_y = h[:, :, :nx], h[:, :, nx:]
+        e = y.unsqueeze(1) - torch.matmul(kb.H, x_prior.unsqueeze(3)).squeeze(3) - kb.g - h_y
+        x_post = x_prior + torch.matmul(kb.L, e.unsqueeze(3)).squeeze(3)
+        kb.e, kb.x_post = e, x_post
+        kb.steps += 1
+        return h_x, h_y, x_post, e
+
+    def _weights(self, y, R, slip, e):  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _after(self, w, res, feat, x, h_x, h_y, R):
+        pass
+
+    def step(self, y, i_T, r, slip=None, *, learn: bool = True) -> StepResult:
+        """One sampling step (module docstring).
+
+        Parameters
+        ----------
+        y : (B, ny)    measured outputs ``y(k)`` ([Ps, Qs], pu, absolute).
+        i_T : (B, ni)  measured stator current ``I_T(k)`` ([Iq, Id], pu, absolute).
+        r : (B, ny) or (B, Np, ny)   references (held over the horizon if (B, ny)).
+        slip : (B,)    rotor slip (features of the ADM network; optional for BDM-MPC).
+        learn : bool   ADM-MPC: take the online learning step with ``y(k)`` first.
+
+        Raises
+        ------
+        ShapeError, NonFiniteError
+            Wrong shapes; NaN or infinite measurements.
+        """
+        y, i_T, R, slip = self._inputs(y, i_T, r, slip)
+        loss = self._learn(y) if (learn and self.learns) else None
+        h_x, h_y, x, e = self._estimate(y, i_T)
+        w, feat, res = self._decide(y, R, slip, e, x, h_x, h_y)
+        self.u_prev = res.u.detach()
+        self.h_x_prev = h_x.detach()
+        self.k += 1
+        return StepResult(u=self.u_prev, y_pred=res.y_bar[:, 0].detach(), weights=w.detach(),
+                          innovations=e.clone(), dU=res.dU.detach(), y_bar=res.y_bar.detach(), loss=loss)
+
+    def learn(self, y: Tensor) -> Optional[Tensor]:
+        """Online update with ``y(k)`` (ADM-MPC); BDM-MPC has none and returns None."""
+        return None
+
+    # ------------------------------------------------------------------ checkpoint
+    def _optimizers(self):
+        return {}
+
+    def checkpoint(self) -> dict:
+        """Everything needed to resume exactly: module state (incl. filters) and optimiser state."""
+        return {"module": {k: v.clone() for k, v in self.state_dict().items()},
+                "optimizers": {k: copy.deepcopy(o.state_dict()) for k, o in self._optimizers().items()}}
+
+    def restore(self, ckpt: dict) -> None:
+        """Load a :meth:`checkpoint` (same bank, batch and configuration)."""
+        self.load_state_dict(ckpt["module"])
+        for k, o in self._optimizers().items():
+            o.load_state_dict(copy.deepcopy(ckpt["optimizers"][k]))
+        self._graph = None
+
+
+class ADMMPC(_BankController):
+    """ADM-MPC: multiple-model MPC with ANN weights learned online (Eq. 29-36).
+
+    Submodules: ``network`` (:class:`~torchmpc.weighting.BPWeightingNetwork`), ``mpc``
+    (:class:`~torchmpc.mpc.MultipleModelMPC`), ``kalman`` (:class:`~torchmpc.estimation.KalmanBank`).
+    The optimiser is Eq. 35 (``torch.optim.SGD`` with momentum) on the network's parameters.
+
+    Parameters
+    ----------
+    bank : ModelBank
+    batch : int
+        Number of generators controlled in one call.
+    config : ControllerConfig
+    noise : NoiseModel
+        Kalman bank noise model.
+    u0 : (nu,) or (B, nu), optional
+        Initial previous input (default: mean of the bank's operating inputs).
+    """
+
+    learns = True
+
+    def __init__(self, bank: ModelBank, batch: int = 1, config: ControllerConfig = ControllerConfig(), *,
+                 noise: NoiseModel = NoiseModel(), u0: Optional[Tensor] = None):
+        super().__init__(bank, batch, config, noise=noise, u0=u0)
+        M = n_weighting_features(self.ny, self.n)
+        self.network = BPWeightingNetwork(M, config.n_hidden, self.n, hidden=config.hidden, output=config.output,
+                                          w_min=config.w_min, n_networks=batch if config.per_generator_networks else 1,
+                                          seed=config.seed, dtype=bank.dtype)
+        gains = one_step_gains(bank, config.gain_kind)
+        self.register_buffer("J_sign", jacobian_sign(gains))
+        self.optimizer = momentum_sgd(self.network.parameters(), config.eta, config.alpha)
+        dt = bank.dtype
+        B, n = batch, self.n
+        # stored inputs of the last prediction (to rebuild its graph after restore)
+        self.register_buffer("p_feat", torch.zeros(B, M, dtype=dt))
+        self.register_buffer("p_x", torch.zeros(B, n, bank.nxa, dtype=dt))
+        self.register_buffer("p_up", torch.zeros(B, self.nu, dtype=dt))
+        self.register_buffer("p_hx", torch.zeros(B, n, bank.nx, dtype=dt))
+        self.register_buffer("p_hy", torch.zeros(B, n, self.ny, dtype=dt))
+        self.register_buffer("p_R", torch.zeros(B, self.Np, self.ny, dtype=dt))
+        self.register_buffer("p_valid", torch.zeros((), dtype=torch.bool))
+        self._true, self._false = torch.ones((), dtype=torch.bool), torch.zeros((), dtype=torch.bool)
+        self._graph = None
+
+    def _optimizers(self):
+        return {"network": self.optimizer}
+
+    def features(self, y: Tensor, R: Tensor, slip: Tensor, e: Tensor) -> Tensor:
+        """The network inputs (``weighting_features`` with the configured scales)."""
+        if slip is None:
+            raise ShapeError("slip: ADM-MPC needs the rotor slip (B,) for its network features")
+        c = self.config
+        return weighting_features(slip, y, R[:, 0], e, slip_scale=c.slip_scale, y_scale=c.y_scale,
+                                  innovation_scale=c.innovation_scale)
+
+    def init_weights_from_slip(self, slip, y, r, *, kind: str = "linear", mix: float = 0.05) -> None:
+        """Initialise the network so that its weights at the operating point equal a slip prior.
+
+        The prior is ``(1 - mix) slip_prior(slip) + mix / n`` (kept inside the reachable set),
+        evaluated with the features at ``y``, ``r`` and zero innovations.
+        """
+        slip = torch.as_tensor(slip, dtype=self.u_prev.dtype).reshape(-1).expand(self.B)
+        y = torch.as_tensor(y, dtype=self.u_prev.dtype).expand(self.B, self.ny)
+        r = torch.as_tensor(r, dtype=self.u_prev.dtype).expand(self.B, self.ny)
+        prior = (1 - mix) * slip_prior(slip, self.bank.slips, kind) + mix / self.n
+        prior = self.config.w_min + (1 - self.n * self.config.w_min) * prior
+        x0 = self.features(y, r.unsqueeze(1), slip, torch.zeros(self.B, self.n, self.ny, dtype=y.dtype))
+        if self.network.N == 1:
+            x0, prior = x0[:1], prior[:1]
+        self.network.init_from_prior(x0, prior)
+
+    def _predict(self, feat, x, up, hx, hy, R):
+        w = self.network(feat)
+        res = self.mpc(w, x, up, hx, hy, R, models=self.config.path == "model")
+        return w, res
+
+    def _decide(self, y, R, slip, e, x, h_x, h_y):
+        feat = self.features(y, R, slip, e)
+        with torch.enable_grad():
+            w, res = self._predict(feat, x, self.u_prev, h_x, h_y, R)
+        self._graph = (w, res)
+        # stored by reference: none of these tensors is modified in place afterwards
+        self.p_feat, self.p_x, self.p_up, self.p_hx, self.p_hy = feat, x, self.u_prev, h_x, h_y
+        self.p_R = R.clone()              # the caller's reference tensor may be changed in place
+        self.p_valid = self._true
+        return w, feat, res
+
+    def learn(self, y: Tensor) -> Optional[Tensor]:
+        """Eq. 34-35 through the configured gradient path: one optimiser step; returns E(k) (B,).
+
+        Uses the prediction ``ybar(k|k-1)`` of the previous step (None before the first step).
+        """
+        y = self._shape("y", y, (self.ny,))
+        if not bool(torch.isfinite(y).all()):
+            raise NonFiniteError("y contains NaN or infinity (measurements must be finite)")
+        return self._learn(y)
+
+    def _learn(self, y: Tensor) -> Optional[Tensor]:
+        if not bool(self.p_valid):
+            return None
+        if self._graph is None:  # after restore: rebuild the graph from the stored inputs
+            with torch.enable_grad():
+                self._graph = self._predict(self.p_feat, self.p_x, self.p_up, self.p_hx, self.p_hy, self.p_R)
+        w, res = self._graph
+        self._graph = None
+        with torch.enable_grad():
+            E = prediction_loss(y, res.y_bar[:, 0], res.u, self.J_sign, self.config.path, weights=w,
+                                y_models=None if res.y_models is None else res.y_models[:, :, 0])
+            theta = self.network.theta
+            (grad,) = torch.autograd.grad(E.sum(), theta)
+        if not bool(torch.isfinite(grad).all()):
+            raise NonFiniteError("online learning produced a non-finite gradient; update skipped")
+        theta.grad = grad
+        momentum_step(self.optimizer)     # == self.optimizer.step(), bit for bit (tested)
+        self.p_valid = self._false
+        return E.detach()
+
+
+class BDMMPC(_BankController):
+    """BDM-MPC: the same structure with Bayesian model weights (reference-data.md section 6).
+
+    The probabilities are updated each step with the Kalman innovations (convergence factor
+    ``config.bayes_K``, floor ``config.bayes_delta``); no online learning.
+    """
+
+    def __init__(self, bank: ModelBank, batch: int = 1, config: ControllerConfig = ControllerConfig(), *,
+                 noise: NoiseModel = NoiseModel(), u0: Optional[Tensor] = None):
+        super().__init__(bank, batch, config, noise=noise, u0=u0)
+        self.weighting = BayesianWeighting(self.n, K=config.bayes_K, delta=config.bayes_delta, batch=batch,
+                                           dtype=bank.dtype)
+
+    def _decide(self, y, R, slip, e, x, h_x, h_y):
+        w = self.weighting.update(e)
+        with torch.no_grad():
+            res = self.mpc(w, x, self.u_prev, h_x, h_y, R)
+        return w, None, res
