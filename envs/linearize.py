@@ -722,12 +722,30 @@ def _plant_from(case_or_plant, slip):
     return Plant.from_case(case_or_plant, slip=slip)
 
 
+def _plant_units(plant):
+    """``[(kind, name, pos, params, op), ...]`` in case generator order, for both layouts of
+    ``envs.system.Plant`` (per-unit objects ``dfig_units``/``sg_units`` with ``.p``/``.op``, or
+    the parallel lists ``dfig_params``/``dfig_op``)."""
+    out = []
+    if hasattr(plant, "dfig_units"):
+        for u in plant.dfig_units:
+            out.append(("dfig", u.name, int(u.pos), u.p, u.op))
+        for u in plant.sg_units:
+            out.append(("sg", u.name, int(u.pos), u.p, u.op))
+    else:
+        for j, name in enumerate(plant.dfig_names):
+            out.append(("dfig", name, int(plant.dfig_pos[j]), plant.dfig_params[j], plant.dfig_op[j]))
+        for j, name in enumerate(plant.sg_names):
+            out.append(("sg", name, int(plant.sg_pos[j]), plant.sg_params[j], plant.sg_op[j]))
+    return sorted(out, key=lambda r: r[2])
+
+
 def plant_machines(plant, x=None):
     """Per generator ``(MachineBlocks, MachineFunctions)`` of a plant at state ``x`` (default its
     operating point ``plant.x0``), pre-fault network, plus the GSC injection ``i_src_xy``.
 
-    The machine inputs are the plant's operating-point values (``dfig_op[j].u``, ``tm``;
-    ``sg_op[j].u``, ``pm``): the machine-only model holds them (Eq. 9 with ``U = 0``).
+    The machine inputs are the plant's operating-point values (DFIG ``op.u`` and ``op.tm``; SG
+    ``op.u`` = Efd and ``op.pm``): the machine-only model holds them (Eq. 9 with ``U = 0``).
     The stator currents are solved from ``x`` with :func:`stator_network_solve` (independent of the
     plant's own solver; the tests compare the two).
     """
@@ -737,36 +755,30 @@ def plant_machines(plant, x=None):
     L = plant.layout
     net = plant.schedule.pre
     n = plant.n_gen
+    units = _plant_units(plant)
     E = np.zeros((n, 2))
     th = np.zeros(n)
     z = np.zeros((n, 2, 2))
-    s = plant.s_mach / S_BASE
+    s = np.asarray(plant.s_mach, dtype=float) / S_BASE
     i_src = np.zeros(2 * n)
-    for j, name in enumerate(plant.dfig_names):
-        k = int(plant.dfig_pos[j])
-        p = plant.dfig_params[j]
-        E[k] = [x[L.index(f"{name}.Eq")], x[L.index(f"{name}.Ed")]]
-        z[k] = [[p.rs, p.xp], [-p.xp, p.rs]]
-        i_src[2 * k] = x[L.index(f"{name}.igq")] * s[k]
-        i_src[2 * k + 1] = -x[L.index(f"{name}.igd")] * s[k]
-    for j, name in enumerate(plant.sg_names):
-        k = int(plant.sg_pos[j])
-        p = plant.sg_params[j]
-        E[k] = [x[L.index(f"{name}.Eq")], 0.0]
-        th[k] = x[L.index(f"{name}.delta")]
-        z[k] = [[0.0, p.xdp], [-p.xq, 0.0]]
+    for kind, name, k, p, _ in units:
+        if kind == "dfig":
+            E[k] = [x[L.index(f"{name}.Eq")], x[L.index(f"{name}.Ed")]]
+            z[k] = [[p.rs, p.xp], [-p.xp, p.rs]]
+            # GSC current [igq, igd] (machine base, DFIG frame = T(0)) -> XY system base
+            i_src[2 * k] = x[L.index(f"{name}.igq")] * s[k]
+            i_src[2 * k + 1] = -x[L.index(f"{name}.igd")] * s[k]
+        else:
+            E[k] = [x[L.index(f"{name}.Eq")], 0.0]
+            th[k] = x[L.index(f"{name}.delta")]
+            z[k] = [[0.0, p.xdp], [-p.xq, 0.0]]
     I_T, _ = stator_network_solve(net.Y_red, E, th, z, s, i_src)
     out = [None] * n
-    for j, name in enumerate(plant.dfig_names):
-        k = int(plant.dfig_pos[j])
-        op = plant.dfig_op[j]
-        xi = x[L.block(f"{name}/dfig")]
-        out[k] = dfig_machine(plant.dfig_params[j], xi, I_T[k], op.u, float(op.tm), name=name)
-    for j, name in enumerate(plant.sg_names):
-        k = int(plant.sg_pos[j])
-        op = plant.sg_op[j]
-        xi = x[L.block(f"{name}/sg")]
-        out[k] = sg_machine(plant.sg_params[j], xi, I_T[k], op.u, float(op.pm), name=name)
+    for kind, name, k, p, op in units:
+        if kind == "dfig":
+            out[k] = dfig_machine(p, x[L.block(f"{name}/dfig")], I_T[k], op.u, float(op.tm), name=name)
+        else:
+            out[k] = sg_machine(p, x[L.block(f"{name}/sg")], I_T[k], op.u, float(op.pm), name=name)
     return out, i_src
 
 

@@ -164,3 +164,58 @@ def test_matrix_pencil_recovers_two_damped_modes_from_a_noisy_signal():
     assert fit.residual_rms < 3e-4
     with pytest.raises(ValueError, match="uniformly"):
         matrix_pencil(t[[0, 1, 3, 4, 5, 6]], y[:6], order=2)
+
+
+# ----------------------------------------------------------------------------- plant ring-down
+def _ring_down(case, slip, signal, perturb, eps, duration=12.0, dt=0.005):
+    """Simulate the nonlinear plant after a small perturbation of one state; return t, signal."""
+    from envs.integrate import integrate
+    from envs.system import Plant
+
+    plant = Plant.from_case(case, slip=slip)
+    L = plant.layout
+    x0 = plant.x0.copy()
+    x0[L.index(perturb)] += eps
+    ts, xs = integrate(lambda a, b: plant.segment_rhs(a, b), x0, 0.0, duration, dt, save_every=4)
+    a, b = signal
+    y = xs[:, L.index(a)] - xs[:, L.index(b)]
+    return plant, ts, y
+
+
+def test_dominant_eigenvalue_matches_a_simulated_ring_down():
+    """The dominant eigenvalue of the whole-system Jacobian (rps, slip 0.1, built-in controls)
+    against the decay rate and frequency fitted to the nonlinear plant's response.
+
+    A 1e-4 pu kick of SG1's speed; the signal is the SG speed difference (it cancels the common
+    frequency mode). The matrix-pencil fit is repeated on two windows and three model orders; the
+    tolerance is three times the spread of those fits plus 0.5 %, and must stay below 5 % so the
+    check separates the true eigenvalue from one 20 % off.
+    """
+    from envs.linearize import linearize
+    from envs.modal import matrix_pencil
+
+    model = linearize("rps", slip=0.1)
+    dom = modal_analysis(model.A_full, model.state_names_full).dominant()
+    assert dom is not None
+    plant, t, y = _ring_down("rps", 0.1, ("SG1.omega", "SG2.omega"), "SG1.omega", 1e-4)
+    fits = []
+    for t_start in (1.0, 2.0):
+        sel = t >= t_start
+        for order in (6, 8, 10):
+            fit = matrix_pencil(t[sel], y[sel], order=order)
+            i = fit.strongest(band_hz=(0.1, 3.0))
+            fits.append(fit.s[i])
+    fits = np.array(fits)
+    s_hat = np.median(fits.real) + 1j * np.median(fits.imag)
+    spread_re = float(np.ptp(fits.real) / abs(s_hat.real))
+    spread_im = float(np.ptp(fits.imag) / abs(s_hat.imag))
+    tol_re = 3 * spread_re + 0.005
+    tol_im = 3 * spread_im + 0.005
+    assert tol_re < 0.05 and tol_im < 0.05, (fits, tol_re, tol_im)
+    lam = dom.eigenvalue
+    assert abs(s_hat.real - lam.real) / abs(lam.real) < tol_re, (s_hat, lam, tol_re)
+    assert abs(s_hat.imag - lam.imag) / abs(lam.imag) < tol_im, (s_hat, lam, tol_im)
+    # the same check rejects an eigenvalue 20 % off in either part
+    for wrong in (complex(1.2 * lam.real, lam.imag), complex(lam.real, 0.8 * lam.imag)):
+        assert (abs(s_hat.real - wrong.real) / abs(wrong.real) >= tol_re
+                or abs(s_hat.imag - wrong.imag) / abs(wrong.imag) >= tol_im)
