@@ -59,8 +59,8 @@ Public API
 ``dfig_outputs(x, i_t, p)``, ``stator_power(v_t, i_t)``, ``dfig_rotor_current(x, i_t, p)``,
 ``dfig_rotor_power(x, i_t, u, p)``, ``dfig_electrical_torque(x, i_t)``,
 ``dfig_initialise(v_qd, ps, qs, omega_r, p)``,
-``dfig_initialise_total(v_qd, p_total, qs, omega_r, p)``, ``dfig_small_signal(x0, i0, u0, p)``,
-``dfig_torque_column(p)``. Every array argument may carry leading batch dimensions
+``dfig_initialise_total(v_qd, p_total, qs, omega_r, p)``, ``dfig_losses(op)``,
+``dfig_small_signal(x0, i0, u0, p)``, ``dfig_torque_column(p)``. Every array argument may carry leading batch dimensions
 (``x (..., 3)``, ``i_t (..., 2)``, ``u (..., 2)``), except the initialisation and small-signal
 functions, which are per machine.
 """
@@ -80,7 +80,8 @@ __all__ = [
     "DFIGParams", "DFIGOperatingPoint", "SmallSignalBlocks",
     "dfig_emf", "dfig_z_dq", "dfig_derivatives", "dfig_terminal_voltage", "dfig_outputs",
     "stator_power", "dfig_rotor_current", "dfig_rotor_power", "dfig_electrical_torque",
-    "dfig_initialise", "dfig_initialise_total", "dfig_small_signal", "dfig_torque_column",
+    "dfig_initialise", "dfig_initialise_total", "dfig_losses", "dfig_small_signal",
+    "dfig_torque_column",
 ]
 
 
@@ -456,6 +457,13 @@ def dfig_initialise_total(v_qd, p_total, qs, omega_r, p: DFIGParams, tol: float 
         x0, x1, r0 = x1, x1 - r1 * (x1 - x0) / (r1 - r0), r1
     raise PowerFlowError(f"dfig_initialise_total: Ps + Pr = {pt} not met after {max_iter} secant "
                          f"iterations (last residual {r1:.3e})")
+
+
+def dfig_losses(op: DFIGOperatingPoint) -> float:
+    """Steady-state losses the turbine must cover beyond the electrical output,
+    ``Tm omega_r - (Ps + Pr) = F omega_r^2 + Rs |I|^2 + Rr |i_r|^2`` (machine pu; Section 1.4 of
+    ``envs/components.md``). Pass it as ``p_loss`` to the MPPT inverses of ``envs.turbine``."""
+    return float(op.tm * op.x[0] - op.ps - op.pr)
 
 
 def dfig_torque_column(p: DFIGParams) -> np.ndarray:

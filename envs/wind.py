@@ -22,7 +22,9 @@ a stationary Gaussian process with the discretised filtered spectrum; its varian
 The paper's profile (Table 1). Six plateaus whose MPPT set points are the Table-1 values
 0.2484, 0.4134, 0.5304, 0.5501, 0.8981, 0.2769 pu at t = 100, 200, ..., 600 s. The plateau wind
 speeds are computed by inverting the MPPT characteristic (``envs.turbine.wind_for_power``), not
-hard-coded; plateau k holds from the end of ramp k-1 to t = 100 k + 5 s, then a 20 s half-cosine
+hard-coded, with the DFIG's steady losses at each set point if given (``p_loss``: without them
+the closed loop settles 0.013-0.038 pu below Table 1, because the turbine must also supply
+F omega^2 + Rs |I|^2 + Rr |i_r|^2); plateau k holds from the end of ramp k-1 to t = 100 k + 5 s, then a 20 s half-cosine
 ramp (C1-continuous) leads to plateau k+1, leaving 75 s of settling before each sample time.
 
 Public API
@@ -30,7 +32,7 @@ Public API
 ``TurbulenceParams``, ``kaimal_psd(f, sigma, v_mean, length_scale)``,
 ``turbulence_amplitudes(n, dt, v_mean, p)``, ``effective_turbulence(duration, v_mean, p, rng)``,
 ``WindSeries`` (callable ``v(t)``), ``turbulent_wind(duration, v_mean, p, rng, mean=None)``,
-``PaperWindProfile`` (callable ``v(t)``), ``paper_wind_profile(tp, p_loss)``,
+``PaperWindProfile`` (callable ``v(t)``), ``paper_wind_profile(tp, p_loss, ramp, lead)``,
 ``TABLE1_TIMES``, ``TABLE1_SETPOINTS``.
 """
 from __future__ import annotations
@@ -160,13 +162,16 @@ class PaperWindProfile:
         return float(v) if v.ndim == 0 else v
 
 
-def paper_wind_profile(tp: TurbineParams = TurbineParams(), p_loss: float = 0.0,
+def paper_wind_profile(tp: TurbineParams = TurbineParams(), p_loss: float | Callable = 0.0,
                        ramp: float = 20.0, lead: float = 5.0) -> PaperWindProfile:
     """The profile whose MPPT set points at ``TABLE1_TIMES`` are ``TABLE1_SETPOINTS``.
 
-    Plateau k's wind is ``wind_for_power(TABLE1_SETPOINTS[k], tp, p_loss)``; ramp k runs from
-    ``TABLE1_TIMES[k] + lead`` for ``ramp`` seconds.
+    Plateau k's wind is ``wind_for_power(P_k, tp, loss_k)`` with ``loss_k = p_loss`` (a float) or
+    ``p_loss(P_k)`` (a callable, e.g. the DFIG's steady losses at that set point via
+    ``envs.dfig.dfig_losses``; the speed on the characteristic depends on P_k only, so no iteration
+    is needed); ramp k runs from ``TABLE1_TIMES[k] + lead`` for ``ramp`` seconds.
     """
-    plateaus = [wind_for_power(pk, tp, p_loss) for pk in TABLE1_SETPOINTS]
+    plateaus = [wind_for_power(pk, tp, float(p_loss(pk)) if callable(p_loss) else p_loss)
+                for pk in TABLE1_SETPOINTS]
     starts = [tk + lead for tk in TABLE1_TIMES[:-1]]
     return PaperWindProfile(plateaus, starts, ramp)

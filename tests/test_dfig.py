@@ -174,3 +174,11 @@ def test_bad_inputs_raise():
         dfig_initialise([0.0, 0.0], 0.5, 0.0, 1.0, P)
     with pytest.raises(ValueError, match="x0"):
         dfig_small_signal([1.0, 1.0], [0, 0], [0, 0], P)
+
+
+def test_losses_helper():
+    from envs.dfig import dfig_losses
+    op = op_at_slip(0.1)
+    ir = dfig_rotor_current(op.x, op.i_t, P)
+    w = op.x[0]
+    assert dfig_losses(op) == pytest.approx(P.f * w ** 2 + P.rs * op.i_t @ op.i_t + P.rr * ir @ ir, abs=1e-12)

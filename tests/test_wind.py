@@ -111,3 +111,62 @@ def test_bad_inputs():
         effective_turbulence(10.0, -1.0, TP, np.random.default_rng(0))
     with pytest.raises(CaseError, match="intensity"):
         TurbulenceParams(intensity=-0.1)
+
+
+def _stiff_bus_mppt_plant():
+    """DFIG + RSC PI + DC link/GSC + pitch + aerodynamics on a stiff bus V = 1 (components only)."""
+    from envs.converter import ConverterParams, converter_derivatives, converter_initialise
+    from envs.dfig import (DFIGParams, dfig_derivatives, dfig_initialise_total, dfig_losses,
+                           dfig_rotor_power, dfig_z_dq)
+    from envs.rsc_pi import RSCPIParams, rsc_pi_evaluate, rsc_pi_initialise
+    from envs.turbine import (PitchParams, aero_torque, mppt_power, pitch_derivatives,
+                              pitch_initialise)
+    dp, rp, cp_, pp, tp = DFIGParams(), RSCPIParams(), ConverterParams(), PitchParams(), TurbineParams()
+    V = np.array([1.0, 0.0])
+    Z = dfig_z_dq(dp)
+    from envs.turbine import _speed_for_pref
+
+    def op_at(pref):
+        return dfig_initialise_total(V, pref, 0.0, _speed_for_pref(pref, tp), dp)
+
+    def loss(pref):
+        return dfig_losses(op_at(pref))
+
+    def f(t, s, wind):
+        x, w, zc, zp = s[:3], s[3:9], s[9:13], s[13:15]
+        i = np.linalg.solve(Z, x[1:] - V)
+        u, dw = rsc_pi_evaluate(w, x, i, V, mppt_power(x[0], tp), None, dp, rp)
+        pr = dfig_rotor_power(x, i, u, dp)
+        tm = aero_torque(x[0], wind(t), zp[0], tp)
+        return np.r_[dfig_derivatives(x, i, u, tm, dp), dw,
+                     converter_derivatives(zc, V, pr, cp_), pitch_derivatives(zp, x[0], pp)]
+
+    def state0(pref):
+        op = op_at(pref)
+        return np.r_[op.x, rsc_pi_initialise(op, dp, rp).w, converter_initialise(V, op.pr, cp_),
+                     pitch_initialise(0.0, op.x[0], pp)]
+
+    def p_elec(s):
+        x = s[:3]
+        i = np.linalg.solve(Z, x[1:] - V)
+        u, _ = rsc_pi_evaluate(s[3:9], x, i, V, mppt_power(x[0], tp), None, dp, rp)
+        return (V @ i) + dfig_rotor_power(x, i, u, dp)  # Ps + Pr (V = [1, 0])
+
+    return f, state0, loss, p_elec
+
+
+def test_closed_loop_mppt_reproduces_table1_setpoints():
+    """The components in closed loop (stiff bus) under the paper profile, with the plateau winds
+    computed with the DFIG's own losses: the electrical output Ps + Pr (= the set point, tracked)
+    at t = 100 ... 600 s is within 1e-3 of Table 1, and the DC link stays at 1 pu."""
+    from scipy.integrate import solve_ivp
+    f, state0, loss, p_elec = _stiff_bus_mppt_plant()
+    prof = paper_wind_profile(p_loss=loss)
+    s0 = state0(TABLE1_SETPOINTS[0])
+    assert np.max(np.abs(f(0.0, s0, prof))) < 1e-9
+    sol = solve_ivp(f, (0.0, 600.0), s0, args=(prof,), method="LSODA", rtol=1e-8, atol=1e-10,
+                    t_eval=np.array(TABLE1_TIMES), max_step=1.0)
+    assert sol.status == 0
+    for k, pk in enumerate(TABLE1_SETPOINTS):
+        assert abs(p_elec(sol.y[:, k]) - pk) < 1e-3, (k, p_elec(sol.y[:, k]), pk)
+        assert abs(sol.y[9, k] - 1.0) < 1e-3
