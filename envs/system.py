@@ -31,6 +31,7 @@ factorised (inverted) once per topology.
 from __future__ import annotations
 
 import numpy as np
+from scipy.linalg.lapack import dgesv as _dgesv  # LAPACK directly: ~1 us against ~7 us for np.linalg.solve at 6x6
 
 from envs.errors import SingularNetworkError
 
@@ -110,6 +111,9 @@ class StatorNetworkSolver:
             if not np.all(np.isfinite(self.m0_inv)) or np.linalg.cond(m0) > 1e14:
                 raise SingularNetworkError("the stator-network matrix (1 + Y_red Z) is singular")
         self._coef = np.empty(2 * n_rot)
+        # for the fused kernel: [Y_red, -1] (rhs of S1 from [E'_XY, I_src]) and [m0; C_k; S_k]
+        self.y_src = np.hstack([y_xy, -np.eye(2 * n)])
+        self.stack_ext = None if self.stack is None else np.vstack([m0.reshape(1, -1), self.stack])
 
     def matrix(self, theta: np.ndarray) -> np.ndarray:
         """The system matrix ``1 + Y_red Z_XY(theta)`` of (S1), shape (2n, 2n)."""
@@ -268,13 +272,56 @@ class _Topology:
         self.solver = StatorNetworkSolver(network.Y_xy, z_dq_sys, rotating)
 
 
-class _Group:
-    """Machines of one kind with identical parameters: evaluated together (batched)."""
+class _DfigUnit:
+    """One DFIG with its turbine, pitch, converter and (built-in) rotor-side PI."""
 
-    def __init__(self, members, params, index):
-        self.members = np.asarray(members, dtype=int)  # positions in the kind's list
-        self.params = params  # tuple of parameter objects
-        self.index = index  # dict: component -> (n_members, n_states) int array into x
+    kind = "dfig"
+
+    def __init__(self, name, pos, params, turbine, pitch, conv, rsc, external):
+        self.name, self.pos = name, pos
+        self.p, self.tp, self.pp, self.cp, self.rp = params, turbine, pitch, conv, rsc
+        self.external = external
+        self.act = None  # (i_vqr, i_vdr) into the action vector when external
+
+    def blocks(self):
+        b = [(f"{self.name}/dfig", _DFIG_NAMES)]
+        if not self.external:
+            b.append((f"{self.name}/rsc", _RSC_NAMES))
+        b += [(f"{self.name}/conv", _CONV_NAMES), (f"{self.name}/pitch", _PITCH_NAMES)]
+        return b
+
+    def bind(self, layout):
+        self.i_m = layout.block(f"{self.name}/dfig")
+        self.i_r = layout.block(f"{self.name}/rsc") if not self.external else None
+        self.i_c = layout.block(f"{self.name}/conv")
+        self.i_p = layout.block(f"{self.name}/pitch")
+
+
+class _SgUnit:
+    """One synchronous machine with exciter/AVR, optional PSS and governor."""
+
+    kind = "sg"
+
+    def __init__(self, name, pos, params, exciter, pss, governor, external):
+        self.name, self.pos = name, pos
+        self.p, self.ep, self.sp, self.gp = params, exciter, pss, governor
+        self.external = external
+        self.act = None  # index of Efd in the action vector when external
+
+    def blocks(self):
+        b = [(f"{self.name}/sg", _SG_NAMES)]
+        if not self.external:
+            b.append((f"{self.name}/avr", ("avr_vm",)))
+            if self.sp is not None:
+                b.append((f"{self.name}/pss", ("pss_xw", "pss_x1", "pss_x2")))
+        b.append((f"{self.name}/gov", ("gov_pgv", "gov_pm")))
+        return b
+
+    def bind(self, layout):
+        self.i_m = layout.block(f"{self.name}/sg")
+        self.i_a = layout.block(f"{self.name}/avr") if not self.external else None
+        self.i_s = layout.block(f"{self.name}/pss") if (not self.external and self.sp is not None) else None
+        self.i_g = layout.block(f"{self.name}/gov")
 
 
 class Plant:
@@ -307,14 +354,21 @@ class Plant:
         Initial slip of each DFIG.
     switching_times : tuple of float
         Times (s) at which the network changes under the current events.
+    fast : bool
+        Whether :meth:`rhs` uses the fused scalar kernel (default) or the reference path that
+        calls the component modules (``envs.dfig``, ``envs.rsc_pi``, ...) directly. The two are
+        equal to rounding (``tests/test_system.py``).
     """
 
-    DEFAULT_DT = 0.005
+    DEFAULT_DT = 0.002
     """Default RK4 step (s); every run checks it against the fastest mode (``checked_step``)."""
+
+    DFIG_MEASUREMENTS = ("Ps", "Qs", "Vt", "Iq", "Id", "omega_r", "Vdc", "Pref", "Psref", "Qsref")
+    SG_MEASUREMENTS = ("Pe", "Qe", "Vt", "Iq", "Id", "omega")
 
     # ------------------------------------------------------------------ construction
     @classmethod
-    def from_case(cls, case="rps", slip=None, external=None) -> "Plant":
+    def from_case(cls, case="rps", slip=None, external=None, fast: bool = True) -> "Plant":
         """Build and initialise the plant of a case.
 
         Parameters
@@ -323,24 +377,36 @@ class Plant:
             A built-in name (``rps``, ``cps``, ``rps-farm``), a JSON path, or a loaded case.
         slip : float or sequence of float, optional
             Start the DFIGs at this slip ``S = 1 - omega_r`` (one value for all or one per DFIG):
-            the DFIG dispatch is set to the MPPT power at that speed and the wind speed that
-            holds it there is solved for (``envs.turbine``). Default: the case dispatch, with the
-            speed from the MPPT characteristic.
+            the DFIG dispatch becomes the MPPT power at that speed, and the wind speed that holds
+            it there is solved for (``envs.turbine``). Default: the case dispatch, at the speed
+            the MPPT characteristic gives for it.
         external : sequence of str, optional
             Generators driven by actions (default: those whose case control is ``external``).
+        fast : bool
+            Use the fused kernel in :meth:`rhs` (see the class docstring).
         """
         from envs.case import Case, load_case
         from envs.powerflow import solve_power_flow
 
         c = case if isinstance(case, Case) else load_case(case)
-        if slip is not None:
-            c = cls._case_at_slip(c, slip)
-        return cls(c, solve_power_flow(c), external=external)
+        if slip is None:
+            return cls(c, solve_power_flow(c), external=external, fast=fast)
+        # the requested speed fixes Ps + Pr = Pref(omega_r); the power flow sees that minus the
+        # GSC choke loss, which depends on the solution: a short fixed point (the loss is ~1e-5 pu)
+        target = cls._slip_targets(c, slip)
+        loss = np.zeros(len(target))
+        for _ in range(20):
+            c2 = cls._case_at_slip(c, target, loss)
+            plant = cls(c2, solve_power_flow(c2), external=external, fast=fast)
+            new = np.array([u.choke_loss for u in plant.dfig_units])
+            if np.max(np.abs(plant.slip0 - target)) < 1e-13:
+                return plant
+            loss = new
+        return plant
 
     @staticmethod
-    def _case_at_slip(case, slip):
-        from envs.dfig import DFIGParams, dfig_initialise_total
-        from envs.turbine import TurbineParams, mppt_power
+    def _slip_targets(case, slip):
+        from envs.turbine import TurbineParams
 
         idx = case.dfig_idx
         if not idx:
@@ -351,32 +417,40 @@ class Plant:
         if s.shape != (len(idx),) or not np.all(np.isfinite(s)):
             raise ValueError(f"slip must be one finite number or one per DFIG ({len(idx)}), got {slip!r}")
         tp = TurbineParams()
-        for k, sk in zip(idx, s):
+        for sk in s:
             w = 1.0 - sk
             if not (tp.speed_a < w < tp.speed_d):
                 raise ValueError(f"slip {sk} gives omega_r = {w}, outside the MPPT range "
                                  f"({tp.speed_a}, {tp.speed_d}) of the tracking characteristic")
-            g = case.generators[k]
-            case = case.replace_generator(g.name, p_pu=float(mppt_power(w, tp)))
+        return s
+
+    @staticmethod
+    def _case_at_slip(case, slips, losses):
+        from envs.turbine import TurbineParams, mppt_power
+
+        tp = TurbineParams()
+        for k, sk, lk in zip(case.dfig_idx, slips, losses):
+            case = case.replace_generator(case.generators[k].name, p_pu=float(mppt_power(1.0 - sk, tp)) - float(lk))
         return case
 
-    def __init__(self, case, pf, *, external=None):
+    def __init__(self, case, pf, *, external=None, fast: bool = True):
         from envs.constants import S_BASE
         from envs.converter import ConverterParams, converter_initialise
         from envs.dfig import DFIGParams, dfig_initialise_total, dfig_z_dq
         from envs.errors import UnknownNameError
         from envs.rsc_pi import RSCPIParams, rsc_pi_initialise
-        from envs.sg import SGParams, sg_initialise, sg_z_dq
-        from envs.turbine import (PitchParams, TurbineParams, mppt_power, mppt_speed, pitch_initialise,
-                                  wind_for_power)
+        from envs.sg import SGParams, sg_initialise, sg_terminal_voltage, sg_z_dq
+        from envs.sg_controls import (ExciterParams, GovernorParams, PSSParams, exciter_initialise,
+                                      governor_initialise, pss_initialise)
+        from envs.turbine import PitchParams, TurbineParams, mppt_power, mppt_speed, pitch_initialise, wind_for_power
 
         self.case = case
         self.pf = pf
+        self.fast = bool(fast)
         gens = case.generators
         self.gen_names = tuple(g.name for g in gens)
         self.gen_kinds = tuple(g.kind for g in gens)
-        n = len(gens)
-        self.n_gen = n
+        n = self.n_gen = len(gens)
         ext = {g.name for g in gens if g.control == "external"} if external is None else set(external)
         unknown = sorted(ext - set(self.gen_names))
         if unknown:
@@ -387,187 +461,141 @@ class Plant:
         self.dfig_names = tuple(self.gen_names[k] for k in self.dfig_pos)
         self.sg_names = tuple(self.gen_names[k] for k in self.sg_pos)
         self.s_mach = np.array([g.mva for g in gens], dtype=float)
-
-        # ---- parameters
-        self.dfig_params, self.turbine_params, self.pitch_params, self.conv_params = [], [], [], []
-        self.rsc_params = []
-        for k in self.dfig_pos:
-            g = gens[k]
-            nt = g.n_turbines
-            if nt is not None and float(nt).is_integer():
-                st = g.turbine_mva or g.mva / nt
-                p = _params_from_case(DFIGParams, g, n_turbines=int(nt), s_rated_mva=st)
-            else:  # a fractional aggregate: one "turbine" of the whole rating (same per-unit model)
-                st = g.turbine_mva or g.mva
-                p = _params_from_case(DFIGParams, g, n_turbines=1, s_rated_mva=g.mva)
-            self.dfig_params.append(p)
-            self.turbine_params.append(TurbineParams())
-            self.pitch_params.append(PitchParams())
-            self.conv_params.append(_params_from_case(ConverterParams, g, s_rated_mva=st))
-            if g.q_mode == "voltage":
-                self.rsc_params.append(RSCPIParams(mode="voltage"))
-            else:
-                self.rsc_params.append(RSCPIParams(mode="pf", power_factor=abs(g.pf), pf_sign=1.0 if g.pf > 0 else -1.0))
-        self.sg_params = [_params_from_case(SGParams, gens[k], s_mva=gens[k].mva) for k in self.sg_pos]
-        self.vdc_trip_v = min((c.vdc_trip for c in self.conv_params), default=None)
-
-        # ---- operating point
         v_gen = pf.V[list(case.gen_bus_idx)]
         s_gen = pf.S_gen * S_BASE / self.s_mach  # machine base
-        self.sg_op = [sg_initialise([v_gen[k].real, v_gen[k].imag], s_gen[k].real, s_gen[k].imag, self.sg_params[j])
-                      for j, k in enumerate(self.sg_pos)]
+
+        # ---- units, parameters and operating point
+        self.units = []
+        self.dfig_units, self.sg_units = [], []
+        x0_parts = {}
         nd = self.dfig_pos.size
-        self.dfig_op, self.conv0, self.pitch0, self.rsc0 = [], [], [], []
         self.wind_speed0 = np.zeros(nd)
         self.slip0 = np.zeros(nd)
-        for j, k in enumerate(self.dfig_pos):
-            p, tp, cp_ = self.dfig_params[j], self.turbine_params[j], self.conv_params[j]
-            v_qd = np.array([v_gen[k].real, -v_gen[k].imag])
-            p_grid = s_gen[k].real  # Ps + Pc at the terminal (power flow)
-            # The GSC delivers Pc = Pr - R_g |i_g|^2 and Q = 0 (q_current = 0), so Qs = Q_gen and
-            # Ps + Pr = p_grid + R_g |i_g|^2; under MPPT Ps + Pr = Pref(omega_r). Fixed point on
-            # the small choke loss (converges in a few iterations; tolerance 1e-14 pu).
-            loss = 0.0
-            for _ in range(50):
-                pe = p_grid + loss
-                omega = mppt_speed(wind_for_power(pe, tp, 0.0), tp, 0.0)
-                op = dfig_initialise_total(v_qd, pe, s_gen[k].imag, omega, p)
-                z0 = converter_initialise(op.v_t, op.pr, cp_)
-                new = cp_.r_choke * (z0[2] ** 2 + z0[3] ** 2)
-                if abs(new - loss) < 1e-14:
-                    break
-                loss = new
-            p_aero = op.tm * omega
-            self.wind_speed0[j] = wind_for_power(pe, tp, p_aero - pe)
-            self.slip0[j] = 1.0 - omega
-            self.dfig_op.append(op)
-            self.conv0.append(z0)
-            self.pitch0.append(pitch_initialise(0.0, omega, self.pitch_params[j]))
-            self.rsc0.append(rsc_pi_initialise(op, p, self.rsc_params[j]))
-        self.wind_speed = self.wind_speed0.copy()
-        self.pref0 = np.array([mppt_power(1.0 - s, tp) for s, tp in zip(self.slip0, self.turbine_params)])
-
-        # ---- stator impedances (system base) and frames
-        z = np.zeros((n, 2, 2))
-        for j, k in enumerate(self.dfig_pos):
-            z[k] = dfig_z_dq(self.dfig_params[j]) * S_BASE / self.s_mach[k]
-        for j, k in enumerate(self.sg_pos):
-            z[k] = sg_z_dq(self.sg_params[j]) * S_BASE / self.s_mach[k]
-        self._z_sys = z
-        self._rotating = np.zeros(n, dtype=bool)
-        self._rotating[self.sg_pos] = True
-        self._to_mach = S_BASE / self.s_mach  # I_mach = I_sys * S_BASE / S_mach
-
-        # ---- state layout: per generator, its machine then its controls
-        blocks = []
-        for g in gens:
+        for k, g in enumerate(gens):
+            v = v_gen[k]
             if g.kind == "dfig":
-                blocks += [(f"{g.name}/dfig", _DFIG_NAMES), (f"{g.name}/rsc", _RSC_NAMES),
-                           (f"{g.name}/conv", _CONV_NAMES), (f"{g.name}/pitch", _PITCH_NAMES)]
+                nt = g.n_turbines
+                if nt is not None and float(nt).is_integer():
+                    st = g.turbine_mva or g.mva / nt
+                    p = _params_from_case(DFIGParams, g, n_turbines=int(nt), s_rated_mva=st)
+                else:  # a fractional aggregate: one "turbine" of the whole rating (same per-unit model)
+                    st = g.turbine_mva or g.mva
+                    p = _params_from_case(DFIGParams, g, n_turbines=1, s_rated_mva=g.mva)
+                tp, pp = TurbineParams(), PitchParams()
+                cp_ = _params_from_case(ConverterParams, g, s_rated_mva=st)
+                if g.q_mode == "voltage":
+                    rp = RSCPIParams(mode="voltage")
+                else:
+                    rp = RSCPIParams(mode="pf", power_factor=abs(g.pf), pf_sign=1.0 if g.pf > 0 else -1.0)
+                u = _DfigUnit(g.name, k, p, tp, pp, cp_, rp, g.name in ext)
+                v_qd = np.array([v.real, -v.imag])
+                p_grid = s_gen[k].real  # Ps + Pc at the terminal (the power flow's P)
+                # The GSC delivers Pc = Pr - R_g |i_g|^2 with Q = 0 (q_current = 0), so Qs = Q_gen
+                # and Ps + Pr = p_grid + R_g |i_g|^2; under MPPT Ps + Pr = Pref(omega_r). A fixed
+                # point on the small choke loss (a few iterations; 1e-14 pu).
+                loss = 0.0
+                for _ in range(50):
+                    pe = p_grid + loss
+                    omega = mppt_speed(wind_for_power(pe, tp, 0.0), tp, 0.0)
+                    op = dfig_initialise_total(v_qd, pe, s_gen[k].imag, omega, p)
+                    zc = converter_initialise(op.v_t, op.pr, cp_)
+                    new = cp_.r_choke * (zc[2] ** 2 + zc[3] ** 2)
+                    if abs(new - loss) < 1e-14:
+                        break
+                    loss = new
+                j = len(self.dfig_units)
+                self.wind_speed0[j] = wind_for_power(pe, tp, op.tm * omega - pe)
+                self.slip0[j] = 1.0 - omega
+                u.op = op
+                u.choke_loss = loss
+                x0_parts[f"{g.name}/dfig"] = op.x
+                x0_parts[f"{g.name}/conv"] = zc
+                x0_parts[f"{g.name}/pitch"] = pitch_initialise(0.0, omega, pp)
+                if not u.external:
+                    ri = rsc_pi_initialise(op, p, rp)
+                    x0_parts[f"{g.name}/rsc"] = ri.w
+                    u.v_ref = ri.v_ref
+                else:
+                    u.v_ref = float(np.hypot(*op.v_t))
+                u.z_sys = dfig_z_dq(p) * S_BASE / g.mva
+                self.dfig_units.append(u)
             else:
-                blocks += [(f"{g.name}/sg", _SG_NAMES)]
+                p = _params_from_case(SGParams, g, s_mva=g.mva)
+                ep, gp = ExciterParams(), GovernorParams()
+                sp = PSSParams() if "pss" in g.control else None
+                u = _SgUnit(g.name, k, p, ep, sp, gp, g.name in ext)
+                op = sg_initialise([v.real, v.imag], s_gen[k].real, s_gen[k].imag, p)
+                u.op = op
+                x0_parts[f"{g.name}/sg"] = op.x
+                u.v_ref = 0.0
+                if not u.external:
+                    vmag = float(np.hypot(*sg_terminal_voltage(op.x, op.i_t, p)))
+                    za, u.v_ref = exciter_initialise(vmag, float(op.u[0]), ep)
+                    x0_parts[f"{g.name}/avr"] = za
+                    if sp is not None:
+                        x0_parts[f"{g.name}/pss"] = pss_initialise(sp)
+                zg, u.p_ref = governor_initialise(float(op.pm), gp)
+                x0_parts[f"{g.name}/gov"] = zg
+                u.z_sys = sg_z_dq(p) * S_BASE / g.mva
+                self.sg_units.append(u)
+            self.units.append(u)
+        self.wind_speed = self.wind_speed0.copy()
+        self.pref0 = np.array([mppt_power(1.0 - s, u.tp) for s, u in zip(self.slip0, self.dfig_units)])
+        self.vdc_trip_v = min((u.cp.vdc_trip for u in self.dfig_units), default=None)
+
+        # ---- layout and initial state
+        blocks = [b for u in self.units for b in u.blocks()]
         self.layout = L = StateLayout(blocks)
+        for u in self.units:
+            u.bind(L)
         x0 = np.zeros(L.size)
-        for j, name in enumerate(self.dfig_names):
-            x0[L.block(f"{name}/dfig")] = self.dfig_op[j].x
-            x0[L.block(f"{name}/rsc")] = self.rsc0[j].w
-            x0[L.block(f"{name}/conv")] = self.conv0[j]
-            x0[L.block(f"{name}/pitch")] = self.pitch0[j]
-        for j, name in enumerate(self.sg_names):
-            x0[L.block(f"{name}/sg")] = self.sg_op[j].x
+        for name, val in x0_parts.items():
+            x0[L.block(name)] = val
         self.x0 = x0
 
         # ---- actions
         names, a0 = [], []
-        self._act_dfig = np.full((nd, 2), -1, dtype=int)
-        self._act_sg = np.full(self.sg_pos.size, -1, dtype=int)
-        for k, g in enumerate(gens):
-            if g.name not in ext:
+        for u in self.units:
+            if not u.external:
                 continue
-            if g.kind == "dfig":
-                j = self.dfig_names.index(g.name)
-                self._act_dfig[j] = [len(names), len(names) + 1]
-                names += [f"{g.name}.Vqr", f"{g.name}.Vdr"]
-                a0 += list(self.dfig_op[j].u)
+            if u.kind == "dfig":
+                u.act = (len(names), len(names) + 1)
+                names += [f"{u.name}.Vqr", f"{u.name}.Vdr"]
+                a0 += [float(u.op.u[0]), float(u.op.u[1])]
             else:
-                j = self.sg_names.index(g.name)
-                self._act_sg[j] = len(names)
-                names += [f"{g.name}.Efd"]
-                a0 += list(self.sg_op[j].u)
+                u.act = len(names)
+                names.append(f"{u.name}.Efd")
+                a0.append(float(u.op.u[0]))
         self.action_names = tuple(names)
         self.action0 = np.array(a0, dtype=float)
 
-        self._build_hot_path()
-        self._topo_cache = {}
+        # ---- network
+        self._z_sys = np.stack([u.z_sys for u in self.units])
+        self._rotating = np.array([u.kind == "sg" for u in self.units])
+        self._to_mach = S_BASE / self.s_mach  # I_mach = I_sys * S_BASE / S_mach
+        self._delta_idx = np.array([u.i_m.start for u in self.sg_units], dtype=int)
+        self._vdc_idx = np.array([u.i_c.start for u in self.dfig_units], dtype=int)
+        self._vdc_nom = np.array([u.cp.vdc_nom for u in self.dfig_units], dtype=float)
+        self._build_fast()
+        self._eig0 = None
         self.set_events(())
-
-    # ------------------------------------------------------------------ hot-path tables
-    def _build_hot_path(self):
-        L = self.layout
-        n = self.n_gen
-        self._eq_idx = np.zeros(n, dtype=int)
-        for j, name in enumerate(self.dfig_names):
-            self._eq_idx[self.dfig_pos[j]] = L.index(f"{name}.Eq")
-        for j, name in enumerate(self.sg_names):
-            self._eq_idx[self.sg_pos[j]] = L.index(f"{name}.Eq")
-        self._ed_idx = np.array([L.index(f"{nm}.Ed") for nm in self.dfig_names], dtype=int)
-        self._delta_idx = np.array([L.index(f"{nm}.delta") for nm in self.sg_names], dtype=int)
-        self._igq_idx = np.array([L.index(f"{nm}.igq") for nm in self.dfig_names], dtype=int)
-        self._igd_idx = np.array([L.index(f"{nm}.igd") for nm in self.dfig_names], dtype=int)
-        self._dfig_src_scale = self.s_mach[self.dfig_pos] / 100.0  # machine -> system current
-        from envs.constants import S_BASE
-
-        self._dfig_src_scale = self.s_mach[self.dfig_pos] / S_BASE
-
-        def groups(names, params_list, comps):
-            out = []
-            keys = []
-            for j, prm in enumerate(params_list):
-                for gi, key in enumerate(keys):
-                    if key == prm:
-                        out[gi][0].append(j)
-                        break
-                else:
-                    keys.append(prm)
-                    out.append(([j], prm))
-            res = []
-            for members, prm in out:
-                index = {c: np.array([[L.index(f"{names[j]}.{s}") for s in states] for j in members], dtype=int)
-                         for c, states in comps.items()}
-                res.append(_Group(members, prm, index))
-            return res
-
-        self._dfig_groups = groups(
-            self.dfig_names,
-            list(zip(self.dfig_params, self.turbine_params, self.pitch_params, self.conv_params, self.rsc_params)),
-            {"dfig": _DFIG_NAMES, "rsc": _RSC_NAMES, "conv": _CONV_NAMES, "pitch": _PITCH_NAMES})
-        self._sg_groups = groups(self.sg_names, [(p,) for p in self.sg_params], {"sg": _SG_NAMES})
-        self._u_dfig0 = np.array([op.u for op in self.dfig_op]).reshape(-1, 2)
-        self._efd0 = np.array([op.u[0] for op in self.sg_op])
-        self._pm0 = np.array([op.pm for op in self.sg_op])
-        self._vref_dfig = np.array([r.v_ref for r in self.rsc0], dtype=float)
-        self._any_ext_dfig = bool(np.any(self._act_dfig >= 0))
-        self._any_ext_sg = bool(np.any(self._act_sg >= 0))
-        self._theta = np.zeros(self.n_gen)
-        self._e = np.zeros((self.n_gen, 2))
-        self._isrc = np.zeros(2 * self.n_gen)
 
     # ------------------------------------------------------------------ events and topology
     def set_events(self, events=()) -> None:
         """Apply fault events (``envs.faults.LineFault`` / ``BusFault``): the reduced network of
-        every configuration is computed once here (``envs.faults.network_schedule``)."""
+        every configuration is computed once, here (``envs.faults.network_schedule``)."""
         from envs.faults import network_schedule
 
-        sched = network_schedule(self.case, self.pf, tuple(events))
+        events = tuple(events)
+        sched = network_schedule(self.case, self.pf, events)
         built = {}
         topos = []
         for net in sched.networks:
-            key = id(net)
-            if key not in built:
-                built[key] = _Topology(net, self._z_sys, self._rotating)
-            topos.append(built[key])
+            if id(net) not in built:
+                built[id(net)] = _Topology(net, self._z_sys, self._rotating)
+            topos.append(built[id(net)])
         self.schedule = sched
-        self.events = tuple(events)
+        self.events = events
         self._topos = topos
         self.switching_times = tuple(sched.times)
 
@@ -576,12 +604,12 @@ class Plant:
         return self.schedule.index(t)
 
     def fault_active(self, t: float) -> bool:
-        """Whether any fault event is on at ``t``."""
+        """Whether any fault event is on at ``t`` (``t_on <= t < t_clear``)."""
         return any(ev.t_on <= t < ev.t_clear for ev in self.events)
 
     # ------------------------------------------------------------------ inputs
     def check_action(self, actions) -> np.ndarray | None:
-        """Validate an action vector: shape ``(n_action,)``, finite; raises ``ActionError``."""
+        """Validate an action vector (shape ``(n_action,)``, finite); raises ``ActionError``."""
         from envs.errors import ActionError
 
         n = len(self.action_names)
@@ -605,110 +633,399 @@ class Plant:
             raise ValueError(f"wind speeds must be finite and > 0 m/s, got {v}")
         self.wind_speed[:] = v
 
+    def turbulent_wind(self, duration: float, rng, params=None):
+        """A seeded effective-wind signal ``v(t) -> (n_dfig,)`` (m/s) around :attr:`wind_speed0`
+        (``envs.wind.turbulent_wind``, one independent series per DFIG, all from ``rng``)."""
+        from envs.wind import TurbulenceParams, turbulent_wind
+
+        p = params or TurbulenceParams()
+        series = [turbulent_wind(duration, float(v), p, rng) for v in self.wind_speed0]
+        return lambda t: np.array([float(s(t)) for s in series])
+
     # ------------------------------------------------------------------ right-hand side
     def rhs(self, t: float, x: np.ndarray, actions: np.ndarray | None = None) -> np.ndarray:
-        """``dx/dt`` at time ``t`` (network in force at ``t``, right-continuous).
+        """``dx/dt`` at time ``t`` (the network in force at ``t``, right-continuous).
 
-        ``actions``: the inputs of the external generators (``action_names``); None holds their
-        operating-point values. Built-in controls act on the other generators. The wind speed is
-        :attr:`wind_speed`. This is the function to differentiate for a linearisation.
+        ``actions``: the inputs of the external generators (:attr:`action_names`); None holds their
+        operating-point values :attr:`action0`. Built-in controls act on the other generators. The
+        wind speed is :attr:`wind_speed`. This is the function to differentiate for a
+        linearisation (LIN: ``envs.linearize``).
         """
-        return self._evaluate(np.asarray(x, dtype=float), actions, self._topos[self.schedule.index(t)].solver)
+        solver = self._topos[self.schedule.index(t)].solver
+        x = np.asarray(x, dtype=float)
+        return self._evaluate_fast(x, actions, solver) if self.fast else self._evaluate_ref(x, actions, solver)
 
     def segment_rhs(self, a: float, b: float, actions: np.ndarray | None = None):
         """``f(t, x)`` with the network of the open interval ``(a, b)`` fixed (for ``integrate``)."""
         solver = self._topos[self.schedule.index(0.5 * (a + b))].solver
-        ev = self._evaluate
+        ev = self._evaluate_fast if self.fast else self._evaluate_ref
         return lambda t, x: ev(x, actions, solver)
 
-    def _evaluate(self, x, actions, solver, out=None):
-        """The hot path: one stator-network solve, then every machine and control (batched per
-        group of identical machines). ``out``: a dict to fill with the algebraic quantities."""
+    def network_solution(self, x: np.ndarray, t: float = 0.0):
+        """The stator-network solve at ``(t, x)``: ``(I_T, V_T)`` per generator, each ``(n_gen, 2)``
+        in the machine's own [q, d] frame (currents on the machine base)."""
+        out: dict = {}
+        self._evaluate_ref(np.asarray(x, dtype=float), None, self._topos[self.schedule.index(t)].solver, out)
+        return out["i_t"], out["v_t"]
+
+    def _network_ref(self, x, solver):
+        from envs.constants import S_BASE
+        from envs.converter import gsc_current
+        from envs.dfig import dfig_emf
+        from envs.sg import sg_emf
+
+        n = self.n_gen
+        e = np.zeros((n, 2))
+        theta = np.zeros(n)
+        isrc = np.zeros(2 * n)
+        for u in self.units:
+            xm = x[u.i_m]
+            if u.kind == "dfig":
+                e[u.pos] = dfig_emf(xm, u.p)
+                ig = gsc_current(x[u.i_c]) * (self.s_mach[u.pos] / S_BASE)
+                isrc[2 * u.pos] = ig[0]       # [X, Y] = T(0) [q, d] = [q, -d]
+                isrc[2 * u.pos + 1] = -ig[1]
+            else:
+                e[u.pos] = sg_emf(xm, u.p)
+                theta[u.pos] = xm[0]
+        i_xy = solver.solve(e, theta, isrc).reshape(n, 2)
+        t = rotation_t(theta)
+        i_t = np.einsum("nij,nj->ni", t, i_xy) * self._to_mach[:, None]
+        return i_t, e
+
+    def _evaluate_ref(self, x, actions, solver, out=None):
+        """Reference right-hand side: every component through its own module's functions."""
         from envs.converter import converter_derivatives
         from envs.dfig import dfig_derivatives, dfig_rotor_power, dfig_terminal_voltage
         from envs.rsc_pi import rsc_pi_evaluate
-        from envs.sg import sg_derivatives
+        from envs.sg import sg_derivatives, sg_terminal_voltage
+        from envs.sg_controls import (exciter_derivatives, exciter_efd, governor_derivatives, pss_derivatives,
+                                      pss_output)
         from envs.turbine import aero_torque, mppt_power, pitch_derivatives
 
-        e = self._e
-        theta = self._theta
-        e[:, 0] = x[self._eq_idx]
-        e[self.dfig_pos, 1] = x[self._ed_idx]
-        theta[self.sg_pos] = x[self._delta_idx]
-        c = np.cos(theta)
-        s = np.sin(theta)
-        isrc = self._isrc
-        # GSC current (DFIG frame, machine base) as a known source in XY on the system base:
-        # [X, Y] = T(0) [q, d] = [igq, -igd]
-        isrc[2 * self.dfig_pos] = x[self._igq_idx] * self._dfig_src_scale
-        isrc[2 * self.dfig_pos + 1] = -x[self._igd_idx] * self._dfig_src_scale
-        i_xy = solver.solve_cs(e, c, s, isrc)
-        ix = i_xy[0::2]
-        iy = i_xy[1::2]
-        i_t = np.empty((self.n_gen, 2))
-        i_t[:, 0] = (c * ix + s * iy) * self._to_mach
-        i_t[:, 1] = (s * ix - c * iy) * self._to_mach
-        dx = np.empty_like(x)
-        a = None if actions is None else np.asarray(actions, dtype=float)
-
-        for grp in self._dfig_groups:
-            p, tp, pp, cp_, rp = grp.params
-            mem = grp.members
-            it = i_t[self.dfig_pos[mem]]
-            idx = grp.index
-            xd = x[idx["dfig"]]
-            w_rsc = x[idx["rsc"]]
-            z_c = x[idx["conv"]]
-            z_p = x[idx["pitch"]]
-            omega = xd[:, 0]
-            vt = dfig_terminal_voltage(xd, it, p)
-            pref = mppt_power(omega, tp)
-            u, dw = rsc_pi_evaluate(w_rsc, xd, it, vt, pref, self._vref_dfig[mem], p, rp)
-            if a is not None or self._any_ext_dfig:
-                ext = self._act_dfig[mem]
-                rows = ext[:, 0] >= 0
-                if np.any(rows):
-                    src = self.action0 if a is None else a
-                    u = u.copy()
-                    u[rows] = src[ext[rows]]
-            pr = dfig_rotor_power(xd, it, u, p)
-            tm = aero_torque(omega, self.wind_speed[mem], z_p[:, 0], tp)
-            dx[idx["dfig"]] = dfig_derivatives(xd, it, u, tm, p)
-            dx[idx["rsc"]] = dw
-            dx[idx["conv"]] = converter_derivatives(z_c, vt, pr, cp_)
-            dx[idx["pitch"]] = pitch_derivatives(z_p, omega, pp)
-            if out is not None:
-                out.setdefault("dfig", []).append((mem, it, vt, u, pr, pref, w_rsc, z_c, xd, tm))
-
-        for grp in self._sg_groups:
-            (p,) = grp.params
-            mem = grp.members
-            it = i_t[self.sg_pos[mem]]
-            idx = grp.index
-            xs = x[idx["sg"]]
-            efd = self._efd0[mem]
-            if a is not None or self._any_ext_sg:
-                ext = self._act_sg[mem]
-                rows = ext >= 0
-                if np.any(rows):
-                    src = self.action0 if a is None else a
-                    efd = efd.copy()
-                    efd[rows] = src[ext[rows]]
-            pm = self._pm0[mem]
-            dx[idx["sg"]] = sg_derivatives(xs, it, efd[:, None], pm, p)
-            if out is not None:
-                out.setdefault("sg", []).append((mem, it, xs, efd, pm))
+        i_t, _ = self._network_ref(x, solver)
+        dx = np.zeros_like(x)
+        a = self.action0 if actions is None else np.asarray(actions, dtype=float)
+        v_t = np.zeros((self.n_gen, 2))
+        rec = {}
+        for j, u in enumerate(self.dfig_units):
+            it = i_t[u.pos]
+            xm = x[u.i_m]
+            omega = xm[0]
+            vt = dfig_terminal_voltage(xm, it, u.p)
+            pref = float(mppt_power(omega, u.tp))
+            if u.external:
+                uu = a[list(u.act)]
+                pr_f = None
+            else:
+                w = x[u.i_r]
+                uu, dw = rsc_pi_evaluate(w, xm, it, vt, pref, u.v_ref, u.p, u.rp)
+                dx[u.i_r] = dw
+                pr_f = w[5]
+            pr = float(dfig_rotor_power(xm, it, uu, u.p))
+            zc = x[u.i_c]
+            dx[u.i_c] = converter_derivatives(zc, vt, pr, u.cp)
+            zp = x[u.i_p]
+            tm = float(aero_torque(omega, self.wind_speed[j], zp[0], u.tp))
+            dx[u.i_p] = pitch_derivatives(zp, omega, u.pp)
+            dx[u.i_m] = dfig_derivatives(xm, it, uu, tm, u.p)
+            v_t[u.pos] = vt
+            rec[u.name] = (pref, pr if pr_f is None else pr_f, uu, x[u.i_r] if not u.external else None)
+        for u in self.sg_units:
+            it = i_t[u.pos]
+            xm = x[u.i_m]
+            omega = xm[2]
+            vt = sg_terminal_voltage(xm, it, u.p)
+            if u.external:
+                efd = float(a[u.act])
+            else:
+                za = x[u.i_a]
+                if u.sp is not None:
+                    zs = x[u.i_s]
+                    vs = float(pss_output(zs, omega, u.sp))
+                    dx[u.i_s] = pss_derivatives(zs, omega, u.sp)
+                else:
+                    vs = 0.0
+                efd = float(exciter_efd(za, vs, u.v_ref, u.ep))
+                dx[u.i_a] = exciter_derivatives(za, float(np.hypot(vt[0], vt[1])), u.ep)
+            zg = x[u.i_g]
+            dx[u.i_g] = governor_derivatives(zg, omega, u.p_ref, u.gp)
+            dx[u.i_m] = sg_derivatives(xm, it, np.array([efd]), zg[1], u.p)
+            v_t[u.pos] = vt
+            rec[u.name] = (efd, zg[1])
+        if out is not None:
+            out.update(i_t=i_t, v_t=v_t, rec=rec)
         return dx
 
-    # ------------------------------------------------------------------ measurements
-    DFIG_MEASUREMENTS = ("Ps", "Qs", "Vt", "Iq", "Id", "omega_r", "Vdc", "Pref", "Psref", "Qsref")
-    SG_MEASUREMENTS = ("Pe", "Qe", "Vt", "Iq", "Id", "omega")
+    # ------------------------------------------------------------------ the fused kernel
+    def _build_fast(self):
+        """Constants of the fused kernel, read once from the component parameter objects.
 
+        The kernel (:meth:`_evaluate_fast`) re-states, in scalar float arithmetic, exactly the
+        equations of ``envs.dfig``, ``envs.rsc_pi``, ``envs.converter``, ``envs.turbine``,
+        ``envs.sg`` and ``envs.sg_controls`` (see their docstrings); it exists only for speed
+        (a numpy call costs about a microsecond, the plant has about 300 scalar operations). The
+        test ``test_fast_kernel_equals_the_component_modules`` compares it with
+        :meth:`_evaluate_ref` at random states, so a change in a component that is not carried
+        over here fails.
+        """
+        from envs.constants import OMEGA0, S_BASE
+        from envs.rsc_pi import rsc_pi_gains
+        from envs.turbine import cp_max
+
+        self._fd = []
+        for j, u in enumerate(self.dfig_units):
+            p, tp, pp, cp_, rp = u.p, u.tp, u.pp, u.cp, u.rp
+            g = rsc_pi_gains(p, rp)
+            lam_n, cp_n = cp_max(tp)
+            c1, c2, c3, c4, c5, c6 = tp.c
+            k = tp.k_opt
+            self._fd.append(dict(
+                j=j, pos=u.pos, m=u.i_m.start, r=None if u.external else u.i_r.start, c=u.i_c.start,
+                pt=u.i_p.start, act=u.act, ext=u.external,
+                # machine
+                a=1.0 / p.t0p, xd=p.xss - p.xp, k=OMEGA0 * p.xm / p.xrr, inv2h=0.5 / p.h, f=p.f, rs=p.rs,
+                xp=p.xp, xm=p.xm, g=p.xm / p.xrr, kff=p.xrr / p.xm,
+                # MPPT characteristic
+                pm=tp.p_rated_mach, sa=tp.speed_a, sb=tp.speed_b, sc=tp.speed_c, sd=tp.speed_d, kopt=k,
+                pb=k * tp.speed_b ** 3, pc=k * tp.speed_c ** 3, pdd=tp.power_d,
+                # aerodynamics
+                lam_k=lam_n * tp.v_base / tp.omega_base, cc=(c1, c2, c3, c4, c5, c6),
+                paero=tp.p_rated_mach * tp.p_base_wind / (cp_n * tp.v_base ** 3),
+                # pitch
+                kp_b=pp.kp, ki_b=pp.ki, wref=pp.omega_ref, bmax=pp.beta_max, rate=pp.rate_max, tser=pp.t_servo,
+                # converter
+                vdc_ref=cp_.vdc_ref, kp_dc=cp_.kp, ki_dc=cp_.ki, ff=bool(cp_.feedforward), iqc=cp_.q_current,
+                rch=cp_.r_choke, hdc2=2.0 * cp_.h_dc, tcur=cp_.t_current,
+                src=self.s_mach[u.pos] / S_BASE,
+                # rotor-side PI
+                pf=rp.mode == "pf", tanphi=rp.tan_phi, xdr=rp.x_droop, vref=u.v_ref,
+                kp_i=g.kp_i, ki_i=g.ki_i, kp_o=g.kp_o, ki_o=g.ki_o, kp_v=g.kp_v, ki_v=g.ki_v, tpr=rp.t_pr,
+            ))
+        self._fs = []
+        for u in self.sg_units:
+            p, ep, sp, gp = u.p, u.ep, u.sp, u.gp
+            self._fs.append(dict(
+                pos=u.pos, m=u.i_m.start, av=None if u.external else u.i_a.start,
+                ps=None if u.i_s is None else u.i_s.start, gv=u.i_g.start, act=u.act, ext=u.external,
+                a=1.0 / p.td0p, xdd=p.xd - p.xdp, xqd=p.xq - p.xdp, inv2h=0.5 / p.h, d=p.d, xdp=p.xdp, xq=p.xq,
+                ka=ep.ka, tr=ep.tr, emax=ep.efd_max, emin=ep.efd_min, vref=u.v_ref,
+                pss=sp is not None,
+                kst=sp.kstab if sp else 0.0, tw=sp.tw if sp else 1.0, r1=sp.t1 / sp.t2 if sp else 0.0,
+                t2=sp.t2 if sp else 1.0, r2=sp.t3 / sp.t4 if sp else 0.0, t4=sp.t4 if sp else 1.0,
+                vsmax=sp.vs_max if sp else 0.0,
+                pref=u.p_ref, rdroop=gp.r, tg=gp.tg, tt=gp.tt, gmax=gp.p_max, gmin=gp.p_min,
+            ))
+        # the kernel unpacks each unit's constants from a tuple in this (insertion) order
+        self._fd_t = [tuple(q.values()) for q in self._fd]
+        self._fs_t = [tuple(q.values()) for q in self._fs]
+        self._n_rot = len(self.sg_units)
+        self._fd_pre = [(q["m"], 2 * q["pos"], q["c"] + 2, q["src"]) for q in self._fd]
+        self._fs_pre = [(q["m"], 2 * q["pos"], q["pos"]) for q in self._fs]
+        self._cs0 = [1.0] * self.n_gen
+        self._sn0 = [0.0] * self.n_gen
+        self._to_mach_l = self._to_mach.tolist()
+
+    def _evaluate_fast(self, x, actions, solver):
+        """The fused kernel: the same right-hand side as :meth:`_evaluate_ref` (see
+        :meth:`_build_fast`). One numpy solve of (S1); the rest in float arithmetic."""
+        from math import cos, exp, sin, sqrt
+
+        from envs.constants import OMEGA0
+
+        xl = x.tolist()
+        n2 = 2 * self.n_gen
+        # [E'_XY, I_src] side by side: the right-hand side of (S1) is [Y_red, -1] @ this
+        v = [0.0] * (2 * n2)
+        for m, i2, ig, sc in self._fd_pre:
+            v[i2] = xl[m + 1]          # T(0) [E'q, E'd] = [E'q, -E'd]
+            v[i2 + 1] = -xl[m + 2]
+            v[n2 + i2] = xl[ig] * sc   # GSC current, [X, Y] = [igq, -igd], system base
+            v[n2 + i2 + 1] = -xl[ig + 1] * sc
+        cs = self._cs0[:]
+        sn = self._sn0[:]
+        coef = [1.0]
+        c2 = []
+        for m, i2, pos in self._fs_pre:
+            dl = xl[m]
+            c = cos(dl)
+            s = sin(dl)
+            cs[pos] = c
+            sn[pos] = s
+            v[i2] = c * xl[m + 1]      # T(delta) [E'q, 0]
+            v[i2 + 1] = s * xl[m + 1]
+            coef.append(c * c - s * s)  # cos 2 delta
+            c2.append(2.0 * s * c)      # sin 2 delta
+        rhs = solver.y_src @ np.array(v)
+        if solver.m0_inv is not None:
+            ixy = (solver.m0_inv @ rhs).tolist()
+        else:
+            mat = (np.array(coef + c2) @ solver.stack_ext).reshape(n2, n2)
+            _, _, sol, info = _dgesv(mat, rhs, overwrite_a=1, overwrite_b=1)
+            if info != 0:
+                raise SingularNetworkError("the stator-network matrix (1 + Y_red Z) is singular at this state")
+            ixy = sol.tolist()
+        tm_ = self._to_mach_l
+        dx = [0.0] * len(xl)
+        a = self.action0 if actions is None else actions
+        wind = self.wind_speed
+
+        for q in self._fd_t:
+            (q_j, q_pos, q_m, q_r, q_c, q_pt, q_act, q_ext, q_a, q_xd, q_k, q_inv2h, q_f, q_rs, q_xp, q_xm,
+             q_g, q_kff, q_pm, q_sa, q_sb, q_sc, q_sd, q_kopt, q_pb, q_pc, q_pdd, q_lam_k, q_cc, q_paero,
+             q_kp_b, q_ki_b, q_wref, q_bmax, q_rate, q_tser, q_vdc_ref, q_kp_dc, q_ki_dc, q_ff, q_iqc,
+             q_rch, q_hdc2, q_tcur, q_src, q_pf, q_tanphi, q_xdr, q_vref, q_kp_i, q_ki_i, q_kp_o, q_ki_o,
+             q_kp_v, q_ki_v, q_tpr) = q
+            pos, m = q_pos, q_m
+            ix, iy = ixy[2 * pos], ixy[2 * pos + 1]
+            iq = ix * tm_[pos]
+            id_ = -iy * tm_[pos]
+            w, eq, ed = xl[m], xl[m + 1], xl[m + 2]
+            vq = eq - q_rs * iq - q_xp * id_
+            vd = ed + q_xp * iq - q_rs * id_
+            # MPPT set point
+            if w < q_sa:
+                ch = 0.0
+            elif w < q_sb:
+                ch = q_pb * (w - q_sa) / (q_sb - q_sa)
+            elif w < q_sc:
+                ch = q_kopt * w * w * w
+            elif w < q_sd:
+                ch = q_pc + (q_pdd - q_pc) * (w - q_sc) / (q_sd - q_sc)
+            else:
+                ch = q_pdd
+            pref = q_pm * ch
+            # rotor current (into the rotor)
+            iqr = -ed / q_xm + q_g * iq
+            idr = eq / q_xm + q_g * id_
+            if q_ext:
+                i0, i1 = q_act
+                vqr, vdr = float(a[i0]), float(a[i1])
+            else:
+                r = q_r
+                vm = sqrt(vq * vq + vd * vd)
+                cq, cd = vq / vm, vd / vm
+                ps = vq * iq + vd * id_
+                qs = vq * id_ - vd * iq
+                ps_ref = pref - xl[r + 5]
+                if q_pf:
+                    qs_ref = q_tanphi * pref
+                    e_v = 0.0
+                else:
+                    e_v = q_vref - vm - q_xdr * qs
+                    qs_ref = q_kp_v * e_v + q_ki_v * xl[r + 2]
+                e_p = ps_ref - ps
+                e_q = qs_ref - qs
+                irp_ref = q_kp_o * e_p + q_ki_o * xl[r]
+                irn_ref = q_kp_o * e_q + q_ki_o * xl[r + 1]
+                irp = iqr * cq + idr * cd
+                irn = -iqr * cd + idr * cq
+                kff = (1.0 - w) * q_kff
+                e_ip = irp_ref - irp
+                e_in = irn_ref - irn
+                vrp = q_kp_i * e_ip + q_ki_i * xl[r + 3]
+                vrn = q_kp_i * e_in + q_ki_i * xl[r + 4]
+                vqr = vrp * cq - vrn * cd + kff * eq
+                vdr = vrp * cd + vrn * cq + kff * ed
+            pr = -(vqr * iqr + vdr * idr)
+            if not q_ext:
+                r = q_r
+                dx[r] = e_p
+                dx[r + 1] = e_q
+                dx[r + 2] = e_v
+                dx[r + 3] = e_ip
+                dx[r + 4] = e_in
+                dx[r + 5] = (pr - xl[r + 5]) / q_tpr
+            # DC link and GSC
+            c0 = q_c
+            vdc, xi, igq, igd = xl[c0], xl[c0 + 1], xl[c0 + 2], xl[c0 + 3]
+            vmag = sqrt(vq * vq + vd * vd)
+            e = vdc - q_vdc_ref
+            ip = q_kp_dc * e + q_ki_dc * xi
+            if q_ff:
+                ip = ip + pr / vmag
+            ir = q_iqc
+            pc = vq * igq + vd * igd + q_rch * (igq * igq + igd * igd)
+            dx[c0] = (pr - pc) / (q_hdc2 * vdc)
+            dx[c0 + 1] = e
+            dx[c0 + 2] = ((ip * vq - ir * vd) / vmag - igq) / q_tcur
+            dx[c0 + 3] = ((ip * vd + ir * vq) / vmag - igd) / q_tcur
+            # aerodynamics and pitch
+            p0 = q_pt
+            beta, bxi = xl[p0], xl[p0 + 1]
+            v = float(wind[q_j])
+            lam = q_lam_k * w / v
+            c1, c2, c3, c4, c5, c6 = q_cc
+            inv_li = 1.0 / (lam + 0.08 * beta) - 0.035 / (beta * beta * beta + 1.0)
+            cpv = c1 * (c2 * inv_li - c3 * beta - c4) * exp(-c5 * inv_li) + c6 * lam
+            tmech = q_paero * cpv * v * v * v / w
+            eb = w - q_wref
+            raw = q_kp_b * eb + bxi
+            hold = (raw >= q_bmax and eb > 0) or (raw <= 0.0 and eb < 0)
+            cmd = 0.0 if raw < 0.0 else (q_bmax if raw > q_bmax else raw)
+            db = (cmd - beta) / q_tser
+            rate = q_rate
+            dx[p0] = rate if db > rate else (-rate if db < -rate else db)
+            dx[p0 + 1] = 0.0 if hold else q_ki_b * eb
+            # machine
+            s0 = (1.0 - w) * OMEGA0
+            dx[m] = (tmech - eq * iq - ed * id_ - q_f * w) * q_inv2h
+            dx[m + 1] = -q_a * (eq + q_xd * id_) - s0 * ed + q_k * vdr
+            dx[m + 2] = -q_a * (ed - q_xd * iq) + s0 * eq - q_k * vqr
+
+        for q in self._fs_t:
+            (q_pos, q_m, q_av, q_ps, q_gv, q_act, q_ext, q_a, q_xdd, q_xqd, q_inv2h, q_d, q_xdp, q_xq,
+             q_ka, q_tr, q_emax, q_emin, q_vref, q_pss, q_kst, q_tw, q_r1, q_t2, q_r2, q_t4, q_vsmax,
+             q_pref, q_rdroop, q_tg, q_tt, q_gmax, q_gmin) = q
+            pos, m = q_pos, q_m
+            ix, iy = ixy[2 * pos], ixy[2 * pos + 1]
+            c, s = cs[pos], sn[pos]
+            iq = (c * ix + s * iy) * tm_[pos]
+            id_ = (s * ix - c * iy) * tm_[pos]
+            eq, w = xl[m + 1], xl[m + 2]
+            dw = w - 1.0
+            if q_ext:
+                efd = float(a[q_act])
+            else:
+                vq = eq - q_xdp * id_
+                vd = q_xq * iq
+                vmag = sqrt(vq * vq + vd * vd)
+                if q_pss:
+                    s0 = q_ps
+                    xw, x1, x2 = xl[s0], xl[s0 + 1], xl[s0 + 2]
+                    u0 = q_kst * dw
+                    y1 = u0 - xw
+                    y2 = q_r1 * y1 + (1.0 - q_r1) * x1
+                    y3 = q_r2 * y2 + (1.0 - q_r2) * x2
+                    lim = q_vsmax
+                    vs = lim if y3 > lim else (-lim if y3 < -lim else y3)
+                    dx[s0] = (u0 - xw) / q_tw
+                    dx[s0 + 1] = (y1 - x1) / q_t2
+                    dx[s0 + 2] = (y2 - x2) / q_t4
+                else:
+                    vs = 0.0
+                av = q_av
+                efd = q_ka * (q_vref - xl[av] + vs)
+                efd = q_emax if efd > q_emax else (q_emin if efd < q_emin else efd)
+                dx[av] = (vmag - xl[av]) / q_tr
+            g0 = q_gv
+            gv, pm = xl[g0], xl[g0 + 1]
+            dgv = (q_pref - dw / q_rdroop - gv) / q_tg
+            if (gv >= q_gmax and dgv > 0) or (gv <= q_gmin and dgv < 0):
+                dgv = 0.0
+            dx[g0] = dgv
+            dx[g0 + 1] = (gv - pm) / q_tt
+            pe = (eq + q_xqd * id_) * iq
+            dx[m] = OMEGA0 * dw
+            dx[m + 1] = (efd - eq - q_xdd * id_) * q_a
+            dx[m + 2] = (pm - pe - q_d * dw) * q_inv2h
+        return np.array(dx)
+
+    # ------------------------------------------------------------------ measurements
     @property
     def measurement_names(self) -> dict[str, tuple[str, ...]]:
         """Per generator, the names of its local measurements (units: ``envs.env`` docstring)."""
-        return {g: (self.DFIG_MEASUREMENTS if k == "dfig" else self.SG_MEASUREMENTS)
-                for g, k in zip(self.gen_names, self.gen_kinds)}
+        return {u.name: (self.DFIG_MEASUREMENTS if u.kind == "dfig" else self.SG_MEASUREMENTS) for u in self.units}
 
     @property
     def measurement_slices(self) -> dict[str, slice]:
@@ -727,48 +1044,49 @@ class Plant:
     def measure(self, t: float, x: np.ndarray, actions=None) -> dict[str, dict[str, float]]:
         """Local measurements of every generator at ``(t, x)`` (network in force at ``t``)."""
         flat = self.measure_flat(t, x, actions)
-        return {g: dict(zip(self.measurement_names[g], flat[sl])) for g, sl in self.measurement_slices.items()}
+        return {g: dict(zip(self.measurement_names[g], flat[sl].tolist())) for g, sl in self.measurement_slices.items()}
 
     def measure_flat(self, t: float, x: np.ndarray, actions=None) -> np.ndarray:
-        """The measurements as one flat vector (order :attr:`measurement_names_flat`)."""
+        """The measurements as one flat vector (order :attr:`measurement_names_flat`).
+
+        DFIG: ``Ps, Qs`` (Eq. 3), ``Vt = |V_T|``, ``Iq, Id``, ``omega_r``, ``Vdc`` in volts,
+        ``Pref = mppt_power(omega_r)``, ``Psref = Pref - Pr`` (``Pr`` through the RSC's
+        measurement filter; the unfiltered ``Pr`` for an external DFIG), ``Qsref`` (the RSC's
+        reactive reference: ``tan(phi) Pref`` in pf mode). SG: ``Pe, Qe`` (Eq. 6), ``Vt``,
+        ``Iq, Id``, ``omega``.
+        """
         from envs.dfig import stator_power
+        from envs.rsc_pi import rsc_pi_gains
         from envs.sg import sg_outputs
 
         out: dict = {}
         x = np.asarray(x, dtype=float)
-        self._evaluate(x, actions, self._topos[self.schedule.index(t)].solver, out)
-        res = {}
-        for mem, it, vt, u, pr, pref, w_rsc, z_c, xd, tm in out.get("dfig", []):
-            pq = stator_power(vt, it)
-            for r, j in enumerate(mem):
-                rp = self.rsc_params[j]
-                if rp.mode == "pf":
-                    qref = rp.tan_phi * pref[r]
+        self._evaluate_ref(x, actions, self._topos[self.schedule.index(t)].solver, out)
+        i_t, v_t, rec = out["i_t"], out["v_t"], out["rec"]
+        vals = []
+        for u in self.units:
+            it, vt = i_t[u.pos], v_t[u.pos]
+            vm = float(np.hypot(vt[0], vt[1]))
+            if u.kind == "dfig":
+                pref, pr_meas, _, w = rec[u.name]
+                ps, qs = stator_power(vt, it)
+                if u.external or u.rp.mode == "pf":
+                    qref = u.rp.tan_phi * pref
                 else:
-                    vm = float(np.hypot(vt[r, 0], vt[r, 1]))
-                    from envs.rsc_pi import rsc_pi_gains
-
-                    g = rsc_pi_gains(self.dfig_params[j], rp)
-                    qref = g.kp_v * (self._vref_dfig[j] - vm - rp.x_droop * pq[r, 1]) + g.ki_v * w_rsc[r, 2]
-                res[self.dfig_names[j]] = [pq[r, 0], pq[r, 1], float(np.hypot(vt[r, 0], vt[r, 1])), it[r, 0], it[r, 1],
-                                           xd[r, 0], z_c[r, 0] * self.conv_params[j].vdc_nom, pref[r],
-                                           pref[r] - w_rsc[r, 5], qref]
-        for mem, it, xs, efd, pm in out.get("sg", []):
-            for r, j in enumerate(mem):
-                p = self.sg_params[j]
-                pe, qe = sg_outputs(xs[r], it[r], p)
-                vq = xs[r, 1] - p.xdp * it[r, 1]
-                vd = p.xq * it[r, 0]
-                res[self.sg_names[j]] = [pe, qe, float(np.hypot(vq, vd)), it[r, 0], it[r, 1], xs[r, 2]]
-        return np.array([v for g in self.gen_names for v in res[g]], dtype=float)
+                    g = rsc_pi_gains(u.p, u.rp)
+                    qref = g.kp_v * (u.v_ref - vm - u.rp.x_droop * qs) + g.ki_v * w[2]
+                vals += [ps, qs, vm, it[0], it[1], x[u.i_m.start], x[u.i_c.start] * u.cp.vdc_nom,
+                         pref, pref - pr_meas, qref]
+            else:
+                pe, qe = sg_outputs(x[u.i_m], it, u.p)
+                vals += [pe, qe, vm, it[0], it[1], x[u.i_m.start + 2]]
+        return np.array(vals, dtype=float)
 
     def measure_history(self, ts, xs, actions=None) -> dict[str, dict[str, np.ndarray]]:
         """Measurements along a trajectory: ``{gen: {name: (m,) array}}``."""
         m = np.array([self.measure_flat(t, x, actions) for t, x in zip(ts, xs)])
-        out = {}
-        for g, sl in self.measurement_slices.items():
-            out[g] = {name: m[:, sl.start + i] for i, name in enumerate(self.measurement_names[g])}
-        return out
+        return {g: {name: m[:, sl.start + i] for i, name in enumerate(self.measurement_names[g])}
+                for g, sl in self.measurement_slices.items()}
 
     # ------------------------------------------------------------------ monitors
     def angle_spread_deg(self, x: np.ndarray) -> float:
@@ -780,59 +1098,52 @@ class Plant:
 
     def vdc_volts(self, x: np.ndarray) -> np.ndarray:
         """DC-link voltage of every DFIG, V."""
-        vdc_idx = [self.layout.index(f"{g}.vdc") for g in self.dfig_names]
-        return np.array([x[i] * c.vdc_nom for i, c in zip(vdc_idx, self.conv_params)])
+        return x[self._vdc_idx] * self._vdc_nom
 
     def termination_reason(self, x: np.ndarray) -> str | None:
-        """Why an episode must end at ``x``, or None: loss of synchronism (SG angle spread above
-        180 degrees) or a protection trip (a DC-link voltage above its trip level)."""
+        """Why an episode must end at ``x``, or None: loss of synchronism (SG rotor-angle spread
+        above 180 degrees) or a protection trip (a DC-link voltage above its trip level, 1900 V)."""
         spread = self.angle_spread_deg(x)
         if spread > 180.0:
             return f"loss of synchronism: SG rotor-angle spread {spread:.1f} deg > 180 deg"
-        if self.dfig_names:
-            v = self.vdc_volts(x)
-            for g, vg, c in zip(self.dfig_names, v, self.conv_params):
-                if vg > c.vdc_trip:
-                    return f"protection trip: DC-link voltage of {g} {vg:.0f} V > {c.vdc_trip:.0f} V"
+        for u, vg in zip(self.dfig_units, self.vdc_volts(x)):
+            if vg > u.cp.vdc_trip:
+                return f"protection trip: DC-link voltage of {u.name} {vg:.0f} V > {u.cp.vdc_trip:.0f} V"
         return None
 
     # ------------------------------------------------------------------ linearisation and step
     def jacobian(self, x: np.ndarray | None = None, t: float = 0.0, actions=None, rel_step: float = 1e-6) -> np.ndarray:
-        """Central-difference Jacobian ``d rhs / d x`` at ``x`` (default :attr:`x0`)."""
+        """Central-difference Jacobian ``d rhs / d x`` at ``(t, x)`` (default :attr:`x0`)."""
         from envs.integrate import numerical_jacobian
 
         x = self.x0 if x is None else np.asarray(x, dtype=float)
-        solver = self._topos[self.schedule.index(t)].solver
-        return numerical_jacobian(lambda y: self._evaluate(y, actions, solver), x, rel_step)
+        return numerical_jacobian(lambda y: self.rhs(t, y, actions), x, rel_step)
 
     def eigenvalues(self) -> np.ndarray:
-        """Eigenvalues (1/s) of the Jacobian at the operating point, pre-fault network (cached)."""
-        if getattr(self, "_eig0", None) is None:
-            solver = self._pre_solver()
+        """Eigenvalues (1/s) of the Jacobian at :attr:`x0` with the pre-fault network (cached)."""
+        if self._eig0 is None:
             from envs.integrate import numerical_jacobian
 
-            self._eig0 = np.linalg.eigvals(numerical_jacobian(lambda y: self._evaluate(y, None, solver), self.x0))
+            solver = _Topology(self.schedule.pre, self._z_sys, self._rotating).solver
+            self._eig0 = np.linalg.eigvals(numerical_jacobian(lambda y: self._evaluate_ref(y, None, solver), self.x0))
         return self._eig0
 
-    def _pre_solver(self):
-        return _Topology(self.schedule.pre, self._z_sys, self._rotating).solver
-
     def step_check(self, dt: float):
-        """``envs.integrate.check_step`` of ``dt`` against :meth:`eigenvalues` (no raise)."""
+        """:func:`envs.integrate.check_step` of ``dt`` against :meth:`eigenvalues` (never raises)."""
         from envs.integrate import check_step
 
         return check_step(self.eigenvalues(), dt, on_fail="ignore")
 
     def checked_step(self, dt: float | None = None, on_fail: str = "raise") -> float:
-        """The RK4 step to use: ``dt`` (default :attr:`DEFAULT_DT`), checked against the fastest
-        mode of the linearisation at the operating point; ``SimulationError`` if it is outside
-        the RK4 stability region (``on_fail="warn"`` only warns)."""
+        """The RK4 step to use: ``dt`` (default :attr:`DEFAULT_DT`) checked against the fastest mode
+        of the linearisation at the operating point; ``SimulationError`` if it is outside the RK4
+        stability region (``on_fail="warn"`` only warns)."""
         from envs.integrate import check_step
 
         h = self.DEFAULT_DT if dt is None else dt
         check_step(self.eigenvalues(), h, on_fail=on_fail)
         return float(h)
 
-    def turbulent_wind(self, duration: float, rng):
-        """A seeded effective-wind function ``v(t) -> (n_dfig,)`` around :attr:`wind_speed0`."""
-        raise NotImplementedError("pending envs.wind")
+    def __repr__(self) -> str:
+        return (f"Plant(case={self.case.name!r}, generators={list(zip(self.gen_names, self.gen_kinds))}, "
+                f"states={self.layout.size}, external={list(self.external)})")

@@ -110,3 +110,175 @@ def test_fixed_frame_solver_uses_the_precomputed_inverse():
         zf[2 * k:2 * k + 2, 2 * k:2 * k + 2] = d @ z[k] @ d
     e_xy = np.concatenate([d @ e[k] for k in range(2)])
     np.testing.assert_allclose(i, np.linalg.solve(np.eye(4) + y_red @ zf, y_red @ e_xy), rtol=1e-12)
+
+
+# ------------------------------------------------------------------ the assembled plant
+from envs.errors import SimulationError, UnknownNameError  # noqa: E402
+from envs.faults import LineFault  # noqa: E402
+from envs.integrate import integrate, reference_solve  # noqa: E402
+from envs.system import Plant  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def rps():
+    return Plant.from_case("rps")
+
+
+@pytest.fixture(scope="module")
+def cps():
+    return Plant.from_case("cps")
+
+
+def _run(plant, t_end, dt=None, events=(), save_every=1):
+    plant.set_events(events)
+    h = plant.checked_step(dt)
+    return integrate(lambda a, b: plant.segment_rhs(a, b), plant.x0, 0.0, t_end, h,
+                     breakpoints=plant.switching_times, save_every=save_every)
+
+
+@pytest.mark.parametrize("name", ["rps", "cps"])
+def test_initialised_system_stays_at_rest_for_5_s(name, request):
+    plant = request.getfixturevalue(name)
+    ts, xs = _run(plant, 5.0)
+    dev = np.max(np.abs(xs - plant.x0))
+    assert dev < 1e-8, f"{name}: drift {dev:.3g} from the operating point"
+
+
+def test_operating_point_reproduces_the_power_flow(rps):
+    # independent of the machine models: terminal voltages and powers from the exact solve at x0
+    # must equal the Newton power flow at the generator buses
+    i_t, v_t = rps.network_solution(rps.x0)
+    v_pf = rps.pf.V[list(rps.case.gen_bus_idx)]
+    s_pf = rps.pf.S_gen * 100.0 / rps.s_mach
+    for k, u in enumerate(rps.units):
+        vq, vd = v_t[k]
+        if u.kind == "dfig":
+            v_xy = complex(vq, -vd)  # T(0)
+        else:
+            c, s = np.cos(rps.x0[u.i_m.start]), np.sin(rps.x0[u.i_m.start])
+            v_xy = complex(c * vq + s * vd, s * vq - c * vd)
+        assert abs(v_xy - v_pf[k]) < 1e-9
+        iq, id_ = i_t[k]
+        s_stator = complex(vq * iq + vd * id_, vq * id_ - vd * iq)
+        if u.kind == "sg":
+            assert abs(s_stator - s_pf[k]) < 1e-9
+        else:  # the GSC delivers the rest of the power-flow P at unity power factor
+            zc = rps.x0[u.i_c]
+            pc = vq * zc[2] + vd * zc[3]
+            qc = vq * zc[3] - vd * zc[2]
+            assert abs(s_stator + complex(pc, qc) - s_pf[k]) < 1e-9
+
+
+def test_plant_solve_equals_an_all_bus_solve_at_a_random_state(rps):
+    # the full nodal matrix (all buses and the fault node), no Kron reduction: unknowns are every
+    # node voltage and every stator current
+    rps.set_events([LineFault("L3-1", t_on=0.0, t_clear=1.0, resistance=0.01)])
+    rng = np.random.default_rng(3)
+    x = rps.x0 + rng.normal(size=rps.x0.size) * 0.05
+    for t in (0.5, 2.0):  # fault on, fault cleared
+        net = rps.schedule.at(t)
+        y_full = net.Y_full.copy()
+        keep = [k for k in range(y_full.shape[0]) if k not in net.grounded]
+        y_full = y_full[np.ix_(keep, keep)]
+        gen_nodes = [keep.index(k) for k in net.gen_nodes]
+        i_t, _ = rps.network_solution(x, t=t)
+        theta = np.zeros(rps.n_gen)
+        e = np.zeros((rps.n_gen, 2))
+        i_src = np.zeros(2 * rps.n_gen)
+        for u in rps.units:
+            xm = x[u.i_m]
+            if u.kind == "sg":
+                theta[u.pos] = xm[0]
+                e[u.pos] = [xm[1], 0.0]
+            else:
+                e[u.pos] = xm[1:3]
+                zc = x[u.i_c]
+                i_src[2 * u.pos:2 * u.pos + 2] = np.array([zc[2], -zc[3]]) * rps.s_mach[u.pos] / 100.0
+        t_rot = rotation_t(theta)
+        z_xy = [t_rot[k] @ (rps._z_sys[k]) @ t_rot[k] for k in range(rps.n_gen)]
+        e_xy = np.concatenate([t_rot[k] @ e[k] for k in range(rps.n_gen)])
+        i_ref, _ = _full_network_currents(y_full, gen_nodes, z_xy, e_xy, i_src)
+        i_ref_dq = np.stack([t_rot[k] @ i_ref[2 * k:2 * k + 2] * 100.0 / rps.s_mach[k] for k in range(rps.n_gen)])
+        np.testing.assert_allclose(i_t, i_ref_dq, rtol=1e-9, atol=1e-11)
+    rps.set_events(())
+
+
+@pytest.mark.parametrize("name,external", [("rps", None), ("cps", None), ("rps", ["WF"]), ("rps", ["SG2"])])
+def test_fast_kernel_equals_the_component_modules(name, external):
+    plant = Plant.from_case(name, external=external)
+    plant.set_events([LineFault("L3-1", t_on=0.1, t_clear=0.2)])
+    rng = np.random.default_rng(7)
+    act = None if not plant.action_names else plant.action0 + rng.normal(size=plant.action0.size) * 0.05
+    plant.set_wind_speed(plant.wind_speed0 * 1.05)
+    for t in (0.0, 0.15):
+        solver = plant._topos[plant.schedule.index(t)].solver
+        for _ in range(5):
+            x = plant.x0 + rng.normal(size=plant.x0.size) * 0.05
+            ref = plant._evaluate_ref(x, act, solver)
+            fast = plant._evaluate_fast(x, act, solver)
+            np.testing.assert_allclose(fast, ref, rtol=1e-11, atol=1e-11)
+
+
+def test_rk4_matches_radau_on_a_2_s_fault_case():
+    # 0.1 s fault on L3-1 (mid-line, 0.02 pu resistance) at the paper's slip S = 0.1, the same
+    # right-hand side integrated by Radau at rtol 1e-10 (restarted at the switching times)
+    plant = Plant.from_case("rps", slip=0.1)
+    ts, xs = _run(plant, 2.0, events=[LineFault("L3-1", resistance=0.02, t_on=0.1, t_clear=0.2)])
+    ref = reference_solve(lambda a, b: plant.segment_rhs(a, b), plant.x0, 0.0, 2.0, ts,
+                          breakpoints=plant.switching_times, method="Radau", rtol=1e-10, atol=1e-12)
+    err = np.max(np.abs(xs - ref))
+    assert err < 1e-4, f"max |RK4 - Radau| = {err:.3g}"
+    assert np.max(np.abs(ref - plant.x0)) > 1e-2  # the fault really moved the system
+
+
+def test_rk4_converges_at_fourth_order_on_a_smooth_case(rps):
+    # a rotor-angle and EMF kick, no network switching: a smooth trajectory
+    x0 = rps.x0.copy()
+    x0[rps.layout.index("SG1.delta")] += 0.05
+    x0[rps.layout.index("WF.Eq")] += 0.01
+    rps.set_events(())
+    f = lambda a, b: rps.segment_rhs(a, b)  # noqa: E731
+    finals = [integrate(f, x0, 0.0, 0.4, h, save_every=10**9)[1][-1] for h in (0.008, 0.004, 0.002, 0.001)]
+    e = [np.max(np.abs(finals[k] - finals[k + 1])) for k in range(3)]
+    orders = np.log2(np.array(e[:-1]) / np.array(e[1:]))
+    assert np.all(np.abs(orders - 4.0) < 0.5), (e, orders)
+
+
+@pytest.mark.parametrize("line,slip", [("L3-1", 0.1), ("L1-1", -0.02)])
+def test_cleared_mid_line_faults_keep_synchronism(line, slip):
+    plant = Plant.from_case("rps", slip=slip)
+    ts, xs = _run(plant, 3.0, events=[LineFault(line, t_on=0.1, t_clear=0.2)], save_every=5)
+    spread = np.array([plant.angle_spread_deg(x) for x in xs])
+    assert spread.max() < 180.0
+    assert all(plant.termination_reason(x) is None for x in xs)
+    # the fault did disturb the system, and the SG speeds return towards synchronism
+    omega = xs[:, [plant.layout.index(f"{g}.omega") for g in plant.sg_names]]
+    assert np.max(np.abs(omega - 1.0)) > 1e-3
+    assert np.max(np.abs(omega[-1] - omega[-1].mean())) < 1e-3
+
+
+def test_operating_point_at_a_requested_slip():
+    from envs.turbine import aero_power, mppt_power
+
+    plant = Plant.from_case("rps", slip=0.1)
+    assert plant.slip0[0] == pytest.approx(0.1, abs=1e-12)
+    assert np.max(np.abs(plant.rhs(0.0, plant.x0))) < 1e-8
+    u = plant.dfig_units[0]
+    w = 1.0 - 0.1
+    # the solved wind gives the aerodynamic power that balances Te + friction at this speed,
+    # and the electrical output follows the MPPT characteristic
+    assert float(aero_power(w, plant.wind_speed0[0], 0.0, u.tp)) == pytest.approx(u.op.tm * w, rel=1e-10)
+    assert u.op.ps + u.op.pr == pytest.approx(mppt_power(w, u.tp), rel=1e-10)
+
+
+def test_step_check_refuses_a_step_outside_the_stability_region(rps):
+    lam = rps.eigenvalues()
+    fastest = np.max(np.abs(lam))
+    with pytest.raises(SimulationError, match="stability region"):
+        rps.checked_step(3.5 / fastest)
+    assert rps.checked_step() == Plant.DEFAULT_DT
+
+
+def test_unknown_external_generator_is_named():
+    with pytest.raises(UnknownNameError, match="NOPE"):
+        Plant.from_case("rps", external=["NOPE"])
