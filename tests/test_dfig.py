@@ -1,5 +1,4 @@
 """DFIG third-order model (Eq. 1-3): small-signal blocks, initialisation, power balance, errors."""
-import math
 
 import numpy as np
 import pytest

@@ -9,7 +9,8 @@ from envs.constants import OMEGA0
 from envs.dfig import (DFIGParams, dfig_derivatives, dfig_initialise, dfig_outputs, dfig_rotor_power,
                        dfig_z_dq)
 from envs.errors import CaseError
-from envs.rsc_pi import RSCPIParams, rsc_pi_evaluate, rsc_pi_gains, rsc_pi_initialise
+from envs.rsc_pi import (RSCPIParams, rsc_pi_derivatives, rsc_pi_evaluate, rsc_pi_gains,
+                          rsc_pi_initialise, rsc_pi_output)
 
 DP = DFIGParams()
 PP = RSCPIParams()
@@ -172,6 +173,8 @@ def test_float_and_batch_paths_agree(mode):
     PREF = np.array([i.p_ref for i in inis]); VREF = np.array([i.v_ref for i in inis])
     U, DW = rsc_pi_evaluate(W, X, I, V, PREF, VREF, DP, p)
     assert U.shape == (3, 2) and DW.shape == (3, 6)
+    assert np.array_equal(rsc_pi_output(W, X, I, V, PREF, VREF, DP, p), U)
+    assert np.array_equal(rsc_pi_derivatives(W, X, I, V, PREF, VREF, DP, p), DW)
     for k in range(3):
         for sl in (np.s_[k], np.s_[k:k + 1]):
             u, dw = rsc_pi_evaluate(W[sl], X[sl], I[sl], V[sl], PREF[sl], VREF[sl], DP, p)

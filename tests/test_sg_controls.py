@@ -7,7 +7,7 @@ from scipy import signal
 from scipy.optimize import fsolve
 
 from envs.errors import CaseError
-from envs.sg import SGParams, sg_derivatives, sg_emf, sg_initialise, sg_outputs, sg_z_dq
+from envs.sg import SGParams, sg_derivatives, sg_emf, sg_initialise, sg_z_dq
 from envs.sg_controls import (ExciterParams, GovernorParams, PSSParams, exciter_derivatives,
                               exciter_efd, exciter_initialise, governor_derivatives,
                               governor_initialise, pss_derivatives, pss_initialise, pss_output,
