@@ -415,7 +415,8 @@ def cli_eig(args) -> int:
             raise ValueError(f"--slip must be a finite number, got {slip!r}")
         model = linearize(getattr(args, "case", "rps"), slip=slip)
         ma = modal_analysis(model.A_full, model.state_names_full)
-        print(f"case {getattr(args, 'case', 'rps')}, slip {model.slip}")
+        slips = ", ".join(f"{g} {1.0 - x[0]:.4f}" for g, k, x in zip(model.gen_names, model.kinds, model.x0) if k == "dfig")
+        print(f"case {getattr(args, 'case', 'rps')}; DFIG slip: {slips or 'no DFIG'}")
         print("whole system (numerical Jacobian of the plant with its controls):")
         print(format_table(ma))
         ma_m = modal_analysis(model.A_sys, model.state_names_machine)
@@ -427,7 +428,9 @@ def cli_eig(args) -> int:
         if out:
             doc = {
                 "case": str(getattr(args, "case", "rps")),
-                "slip": None if model.slip is None else [float(s) for s in np.atleast_1d(model.slip)],
+                "slip": model.slip if model.slip is None or isinstance(model.slip, float) else list(model.slip),
+                "dfig_slip": {g: float(1.0 - x[0]) for g, k, x in zip(model.gen_names, model.kinds, model.x0)
+                              if k == "dfig"},
                 "whole_system": ma.to_json(),
                 "machine_only": ma_m.to_json(),
             }

@@ -7,6 +7,7 @@ import pytest
 
 from envs.errors import SingularNetworkError
 from envs.integrate import numerical_jacobian
+from envs.modal import modal_analysis
 from envs.linearize import (
     J_ROT,
     block_diag_2,
@@ -343,3 +344,48 @@ def test_bad_input_raises_typed_errors():
         linearize("rps", slip=float("nan"))
     with pytest.raises(ValueError):
         linearize("rps", slip=0.9)  # outside the MPPT speed range
+
+
+# ----------------------------------------------------------------------------- stability at rest
+def zero_modes(A, names, tol=1e-6):
+    """The documented zero modes of a plant Jacobian: (a) states whose row AND column are exactly
+    zero (an integrator that is inactive at this operating point, e.g. the RSC voltage integrator
+    in power-factor mode or the pitch integrator below rated speed) and (b) the angle-reference
+    mode: |lambda| < tol with more than 90 % of its participation in the SG rotor angles (there
+    is no infinite bus, so a common rotation of every SG angle -- with the matching rotation of
+    the DFIG quantities -- is an equilibrium again)."""
+    ma = modal_analysis(A, names)
+    structural = [k for k in range(A.shape[0]) if not A[k].any() and not A[:, k].any()]
+    angle = []
+    for i, lam in enumerate(ma.eigenvalues):
+        if abs(lam) < tol:
+            share = sum(ma.participation_abs[k, i] for k, n in enumerate(names) if n.endswith(".delta"))
+            if share > 0.9:
+                angle.append(i)
+    return ma, structural, angle
+
+
+@pytest.mark.parametrize("case, slip", [
+    pytest.param("rps", 0.2, marks=pytest.mark.xfail(
+        raises=ValueError, strict=False,
+        reason="Plant.from_case('rps', slip=0.2): the slack SG's Pm exceeds the governor valve limit")),
+    ("rps", 0.1), ("rps", 0.01), ("rps", -0.1), ("rps", -0.2), ("cps", None)])
+def test_whole_system_is_stable_at_rest_except_documented_zero_modes(case, slip):
+    from envs.linearize import linearize
+
+    model = linearize(case, slip=slip)
+    ma, structural, angle = zero_modes(model.A_full, model.state_names_full)
+    assert len(angle) <= 1, "more than one angle-reference mode"
+    n_sg = sum(k == "sg" for k in model.kinds)
+    if n_sg == 0:
+        assert not angle
+    # the structural zeros are eigenvalues exactly 0; remove one per structural state
+    lam = list(ma.eigenvalues)
+    for i in sorted(angle, reverse=True):
+        lam.pop(i)
+    lam = np.array(lam)
+    exact0 = np.flatnonzero(lam == 0)
+    assert exact0.size == len(structural)
+    rest = np.delete(lam, exact0)
+    assert np.all(rest.real < -1e-6), (case, slip, rest[rest.real >= -1e-6],
+                                        [model.state_names_full[k] for k in structural])

@@ -219,3 +219,40 @@ def test_dominant_eigenvalue_matches_a_simulated_ring_down():
     for wrong in (complex(1.2 * lam.real, lam.imag), complex(lam.real, 0.8 * lam.imag)):
         assert (abs(s_hat.real - wrong.real) / abs(wrong.real) >= tol_re
                 or abs(s_hat.imag - wrong.imag) / abs(wrong.imag) >= tol_im)
+
+
+# ----------------------------------------------------------------------------- torchmpc eig
+def test_cli_eig_prints_a_table_and_writes_json(tmp_path, capsys):
+    from envs.linearize import linearize
+    from trainers.cli import main
+
+    out = tmp_path / "eig.json"
+    assert main(["eig", "--case", "rps", "--slip", "0.1", "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "dominant mode" in text and "damping" in text
+    doc = json.loads(out.read_text())
+    ws = doc["whole_system"]
+    lam = np.array([complex(re, im) for re, im in ws["eigenvalues"]])
+    ref = modal_analysis(linearize("rps", slip=0.1).A_full)
+    np.testing.assert_allclose(np.sort_complex(lam), np.sort_complex(ref.eigenvalues), atol=1e-8)
+    dom = ws["dominant"]
+    assert complex(*dom["eigenvalue"]) == pytest.approx(lam[dom["index"]])
+    assert dom["damping"] == pytest.approx(-lam[dom["index"]].real / abs(lam[dom["index"]]))
+    assert 0.1 <= dom["frequency_hz"] <= 3.0
+    assert len(ws["damping"]) == len(lam) == len(ws["frequency_hz"])
+    assert doc["slip"] == 0.1
+    assert doc["dfig_slip"]["WF"] == pytest.approx(0.1, abs=1e-4)
+    assert sum(p for _, p in dom["participation"]) <= 1.0 + 1e-12
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["eig", "--case", "no-such-case"], "no-such-case"),
+    (["eig", "--case", "rps", "--slip", "nan"], "finite"),
+    (["eig", "--case", "cps", "--slip", "0.1"], "DFIG"),
+])
+def test_cli_eig_errors_go_to_stderr_with_exit_1(argv, message, capsys):
+    from trainers.cli import main
+
+    assert main(argv) == 1
+    err = capsys.readouterr().err
+    assert "error" in err and message in err
