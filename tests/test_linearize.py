@@ -374,6 +374,10 @@ def test_whole_system_is_stable_at_rest_except_documented_zero_modes(case, slip)
     from envs.linearize import linearize
 
     model = linearize(case, slip=slip)
+    if slip is not None:  # the operating point is at the requested slip (MPPT wind solved for)
+        for k, x in zip(model.kinds, model.x0):
+            if k == "dfig":
+                assert 1.0 - x[0] == pytest.approx(slip, abs=1e-4)
     ma, structural, angle = zero_modes(model.A_full, model.state_names_full)
     assert len(angle) <= 1, "more than one angle-reference mode"
     n_sg = sum(k == "sg" for k in model.kinds)
