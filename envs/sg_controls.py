@@ -27,7 +27,7 @@ Governor with a first-order turbine (droop R = 5 %)::
     Tg dP_gv/dt = P_ref - (omega - 1)/R - P_gv       (held at the limits [0, P_max])
     Tt dPm/dt   = P_gv - Pm
 
-Tg = 0.2 s (governor/valve), Tt = 0.5 s (turbine), P_max = 1.0 pu: *chosen* typical values (the
+Tg = 0.2 s (governor/valve), Tt = 0.5 s (turbine), P_max = 1.1 pu: *chosen* typical values (the
 paper points to the MATLAB power_PSS demo, which we do not have). States ``[P_gv, Pm]``.
 
 Public API
@@ -167,8 +167,10 @@ class GovernorParams:
     """Governor/valve time constant (s), *chosen*."""
     tt: float = 0.5
     """Turbine time constant (s), *chosen*."""
-    p_max: float = 1.0
-    """Valve upper limit (pu of machine base)."""
+    p_max: float = 1.1
+    """Valve upper limit (pu of machine base), *chosen*: no source gives one for Kundur's machines;
+    1.1 pu leaves headroom above the highest steady dispatch of the study cases (the slack SG of
+    ``rps`` at slip 0.2 needs 1.018 pu)."""
     p_min: float = 0.0
     """Valve lower limit (pu)."""
 

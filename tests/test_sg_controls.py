@@ -74,7 +74,7 @@ def test_governor_droop_and_time_constants():
     A = num_jac(lambda z: governor_derivatives(z, 1.0, pref, p), z)
     assert np.allclose(np.sort(np.linalg.eigvals(A).real), [-1 / 0.2, -1 / 0.5])
     # limit holding
-    d = governor_derivatives(np.array([1.0, 1.0]), 0.9, 1.0, p)
+    d = governor_derivatives(np.array([p.p_max, p.p_max]), 0.9, p.p_max, p)
     assert d[0] == 0.0
 
 
