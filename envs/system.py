@@ -1109,6 +1109,19 @@ class Plant:
         for u, vg in zip(self.dfig_units, self.vdc_volts(x)):
             if vg > u.cp.vdc_trip:
                 return f"protection trip: DC-link voltage of {u.name} {vg:.0f} V > {u.cp.vdc_trip:.0f} V"
+        return self.validity_reason(x)
+
+    VDC_COLLAPSE = 0.1
+    """Fraction of the nominal DC voltage below which the converter model is no longer valid."""
+
+    def validity_reason(self, x: np.ndarray) -> str | None:
+        """Why ``x`` is outside the model's validity, or None: a DC-link voltage below
+        :attr:`VDC_COLLAPSE` of nominal (Eq. 37 divides by Vdc; a real link would be held by the
+        converter's diodes and its protection long before)."""
+        for u, vg in zip(self.dfig_units, self.vdc_volts(x)):
+            if vg < self.VDC_COLLAPSE * u.cp.vdc_nom:
+                return (f"DC-link collapse: Vdc of {u.name} {vg:.0f} V < {self.VDC_COLLAPSE:.0%} of "
+                        f"{u.cp.vdc_nom:.0f} V (outside the converter model)")
         return None
 
     # ------------------------------------------------------------------ linearisation and step

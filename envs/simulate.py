@@ -1,0 +1,239 @@
+"""Time-domain simulation of the plant with its built-in controls, and ``torchmpc simulate``.
+
+:func:`simulate` builds the :class:`envs.system.Plant` of a case, applies the fault events (their
+networks computed once, ``envs.faults.network_schedule``), integrates with the checked RK4 step
+(``envs.integrate``) and returns a :class:`Trajectory` with the states, every generator's
+measurements and a stability summary.
+
+Stability summary (``Trajectory.summary()``, written to ``summary.json`` by the command):
+
+- ``stable``: no loss of synchronism, i.e. the spread of the SG rotor angles stayed at or below
+  180 degrees over the whole run (the same test that terminates an ``RPSEnv`` episode), and the
+  run reached its end;
+- ``max_angle_spread_deg``: the largest spread (max - min) of the SG rotor angles, degrees;
+- ``min_terminal_voltage_pu``: the smallest terminal-voltage magnitude of any generator, pu;
+- ``max_vdc_v``: the largest DC-link voltage of any DFIG, V;
+- ``protection_trip_time_s``: the first time a DC-link voltage exceeded the trip level (None if
+  never). As in the paper's fault runs, the protection is *not* acted on in a simulation (the
+  DFIG stays connected so the full response is visible); ``RPSEnv`` terminates on it instead.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+
+from envs.integrate import integrate
+
+__all__ = ["Trajectory", "simulate", "cli_simulate"]
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """The result of :func:`simulate`.
+
+    Attributes
+    ----------
+    t : (m,) array, s
+        Recorded times (every ``save_every``-th step, every switching time, the end).
+    x : (m, n_x) array
+        States, layout ``state_names`` (``envs.system.StateLayout``).
+    state_names : tuple of str
+        Name of every state, ``"<generator>.<state>"``.
+    gen_names, gen_kinds : tuple of str
+        Generators in case order and their kind (``"dfig"`` / ``"sg"``).
+    measurements : dict
+        ``measurements[gen][name]`` is an (m,) array (names and units: ``envs.env`` docstring).
+    wind_speed : (n_dfig,) array, m/s
+        Wind speed of every DFIG (held constant in a simulation).
+    switching_times : tuple of float, s
+        Times at which the network changes (fault on, fault cleared).
+    completed : bool
+        Whether the run reached ``t_end`` (False if it stopped: loss of synchronism with
+        ``stop_on_instability``, or a state outside the model's validity, see ``meta["stop_reason"]``).
+    meta : dict
+        ``dt_s``, ``slip``, ``wind_speed_ms``, ``stop_reason`` (copied into the summary).
+    """
+
+    t: np.ndarray
+    x: np.ndarray
+    state_names: tuple[str, ...]
+    gen_names: tuple[str, ...]
+    gen_kinds: tuple[str, ...]
+    measurements: dict[str, dict[str, np.ndarray]]
+    wind_speed: np.ndarray
+    switching_times: tuple[float, ...]
+    completed: bool = True
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def state(self, name: str) -> np.ndarray:
+        """The (m,) history of one named state."""
+        from envs.errors import UnknownNameError
+
+        try:
+            return self.x[:, self.state_names.index(name)]
+        except ValueError:
+            raise UnknownNameError(f"unknown state {name!r}; known: {list(self.state_names)}") from None
+
+    @property
+    def angle_spread_deg(self) -> np.ndarray:
+        """Spread (max - min) of the SG rotor angles at every recorded time, degrees (0 with < 2 SGs)."""
+        idx = [self.state_names.index(f"{g}.delta") for g, k in zip(self.gen_names, self.gen_kinds) if k == "sg"]
+        if len(idx) < 2:
+            return np.zeros(self.t.size)
+        d = np.degrees(self.x[:, idx])
+        return d.max(axis=1) - d.min(axis=1)
+
+    def summary(self) -> dict[str, Any]:
+        """The stability summary (see the module docstring)."""
+        spread = self.angle_spread_deg
+        vt = [self.measurements[g]["Vt"] for g in self.gen_names]
+        vdc = [self.measurements[g]["Vdc"] for g, k in zip(self.gen_names, self.gen_kinds) if k == "dfig"]
+        trip = self.meta.get("vdc_trip_v")
+        trip_time = None
+        if vdc and trip is not None:
+            over = np.flatnonzero(np.max(np.stack(vdc), axis=0) > trip)
+            trip_time = float(self.t[over[0]]) if over.size else None
+        max_spread = float(spread.max()) if spread.size else 0.0
+        return {
+            "stable": bool(self.completed and max_spread <= 180.0),
+            "max_angle_spread_deg": max_spread,
+            "min_terminal_voltage_pu": float(np.min(np.stack(vt))),
+            "max_vdc_v": float(np.max(np.stack(vdc))) if vdc else None,
+            "protection_trip_time_s": trip_time,
+            "t_end_s": float(self.t[-1]),
+            "completed": bool(self.completed),
+            **{k: v for k, v in self.meta.items() if k != "vdc_trip_v"},
+        }
+
+    def save_npz(self, path: str) -> None:
+        """Write ``time``, ``states`` (with ``state_names``) and ``<gen>/<measurement>`` arrays."""
+        arrays = {"time": self.t, "states": self.x, "state_names": np.array(self.state_names),
+                  "gen_names": np.array(self.gen_names), "gen_kinds": np.array(self.gen_kinds),
+                  "wind_speed": self.wind_speed, "switching_times": np.array(self.switching_times, dtype=float)}
+        for g, d in self.measurements.items():
+            for name, arr in d.items():
+                arrays[f"{g}/{name}"] = arr
+        np.savez_compressed(path, **arrays)
+
+
+def simulate(case: Any = "rps", events: Sequence[Any] = (), duration: float = 5.0, dt: float | None = None,
+             slip: float | None = None, external: Sequence[str] | None = None,
+             actions: np.ndarray | None = None, save_every: int = 1, stop_on_instability: bool = False,
+             plant=None) -> Trajectory:
+    """Simulate a case with its built-in controls (external generators hold ``actions``).
+
+    Parameters
+    ----------
+    case : str or Case
+        Built-in case name or a loaded case (ignored if ``plant`` is given).
+    events : sequence of fault events
+        ``envs.faults.LineFault`` / ``BusFault``.
+    duration : float
+        Simulated time, s.
+    dt : float, optional
+        RK4 step, s (default: the plant's default step); checked against the fastest mode of the
+        linearisation at the initial point (``SimulationError`` if outside the stability region).
+    slip : float, optional
+        DFIG operating slip (the wind speed is solved for under MPPT).
+    external : sequence of str, optional
+        Generators driven by ``actions`` instead of their built-in control.
+    actions : (n_action,) array, optional
+        Held inputs of the external generators (default: their operating-point values).
+    save_every : int
+        Record every n-th step.
+    stop_on_instability : bool
+        Stop as soon as the SG angle spread exceeds 180 degrees.
+    plant : Plant, optional
+        An already-built plant (its events are replaced by ``events``).
+    """
+    from envs.system import Plant
+
+    if not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
+        raise ValueError(f"duration must be a positive number of seconds, got {duration!r}")
+    if plant is None:
+        plant = Plant.from_case(case, slip=slip, external=external)
+    plant.set_events(events)
+    h = plant.checked_step(dt)
+    u = plant.check_action(actions) if actions is not None else None
+    stop = {}
+
+    def callback(t, x):
+        # always stop when the state leaves the model's validity (a collapsed DC link), and on
+        # loss of synchronism if asked; the protection trip is reported, not acted on
+        reason = plant.validity_reason(x)
+        if reason is None and stop_on_instability and plant.angle_spread_deg(x) > 180.0:
+            reason = f"loss of synchronism: SG rotor-angle spread {plant.angle_spread_deg(x):.1f} deg > 180 deg"
+        if reason is not None:
+            stop["reason"] = reason
+            stop["t"] = float(t)
+            return True
+        return False
+
+    ts, xs = integrate(lambda a, b: plant.segment_rhs(a, b, u), plant.x0, 0.0, float(duration), h,
+                       breakpoints=plant.switching_times, save_every=save_every, callback=callback)
+    meas = plant.measure_history(ts, xs, u)
+    return Trajectory(t=ts, x=xs, state_names=plant.layout.names, gen_names=plant.gen_names,
+                      gen_kinds=plant.gen_kinds, measurements=meas,
+                      wind_speed=np.array(plant.wind_speed, dtype=float),
+                      switching_times=tuple(plant.switching_times),
+                      completed=bool(abs(ts[-1] - duration) <= 1e-9 * max(1.0, duration)),
+                      meta={"dt_s": h, "vdc_trip_v": plant.vdc_trip_v,
+                            "slip": [float(s) for s in plant.slip0],
+                            "wind_speed_ms": [float(v) for v in plant.wind_speed],
+                            "stop_reason": stop.get("reason")})
+
+
+def _events_from_args(args) -> list:
+    from envs.faults import BusFault, LineFault
+
+    events = []
+    start = float(getattr(args, "fault_start", 0.1))
+    clear = float(getattr(args, "clear", 0.1))
+    r = float(getattr(args, "fault_resistance", 0.0))
+    if getattr(args, "fault", None) and getattr(args, "fault_bus", None):
+        raise ValueError("give either --fault LINE or --fault-bus BUS, not both")
+    if getattr(args, "fault", None):
+        events.append(LineFault(line=args.fault, location=float(args.fault_location), t_on=start,
+                                t_clear=start + clear, resistance=r))
+    elif getattr(args, "fault_bus", None):
+        events.append(BusFault(bus=args.fault_bus, t_on=start, t_clear=start + clear, resistance=r))
+    return events
+
+
+def cli_simulate(args) -> int:
+    """``torchmpc simulate``: run, print a short summary, write ``summary.json`` and ``trajectory.npz``.
+
+    Errors print one line on stderr and return 1.
+    """
+    try:
+        events = _events_from_args(args)
+        dt = getattr(args, "dt", None)
+        traj = simulate(getattr(args, "case", "rps"), events=events, duration=float(getattr(args, "duration", 5.0)),
+                        dt=dt, slip=getattr(args, "slip", None))
+        summ = traj.summary()
+        summ["case"] = str(getattr(args, "case", "rps"))
+        summ["events"] = [repr(e) for e in events]
+        print(f"case {summ['case']}: {len(traj.t) - 1} recorded steps to t = {summ['t_end_s']:.3f} s "
+              f"(dt {summ['dt_s'] * 1e3:.3g} ms); events: {', '.join(summ['events']) or 'none'}")
+        print(f"stable: {summ['stable']}; max SG angle spread {summ['max_angle_spread_deg']:.2f} deg; "
+              f"min terminal voltage {summ['min_terminal_voltage_pu']:.4f} pu; "
+              + (f"max Vdc {summ['max_vdc_v']:.1f} V" if summ["max_vdc_v"] is not None else "no DFIG")
+              + (f"; Vdc above the trip level at t = {summ['protection_trip_time_s']:.4f} s (not acted on)"
+                 if summ["protection_trip_time_s"] is not None else ""))
+        out = getattr(args, "out", None)
+        if out:
+            os.makedirs(out, exist_ok=True)
+            with open(os.path.join(out, "summary.json"), "w", encoding="utf-8") as fh:
+                json.dump(summ, fh, indent=1)
+            traj.save_npz(os.path.join(out, "trajectory.npz"))
+            print(f"wrote {os.path.join(out, 'summary.json')} and {os.path.join(out, 'trajectory.npz')}")
+        return 0
+    except Exception as exc:  # the CLI boundary: one clear line, exit 1
+        print(f"torchmpc simulate: error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
