@@ -140,3 +140,25 @@ def test_bad_measurements_raise_typed_errors(bank):
     with pytest.raises(NonFiniteError):
         c.learn(bad)
     c.step(y, i_T, r, slip=s)                 # a good step still works afterwards
+
+
+def test_estimation_sequence_is_kalman_step_measured(bank):
+    """The controller's filter states follow KalmanBank.step_measured fed with the same signals."""
+    from torchmpc.estimation import KalmanBank
+
+    c = BDMMPC(bank, batch=2)
+    kb = KalmanBank(bank, batch=2)
+    plant = AffinePlant(bank, [0, 0, 0.4, 0.6, 0], batch=2)
+    i_prev, u_prev = None, c.u_prev.clone()
+    for k in range(12):
+        y, i_T, s = plant.measure()
+        res = c.step(y, i_T, square_reference(k, 2))
+        if k == 0:
+            _, h_y = kb.coupling(i_T, posterior=False)
+            kb.correct(y, h_y)
+        else:
+            kb.step_measured(y, u_prev, i_prev, i_T)
+        torch.testing.assert_close(c.kalman.x_post, kb.x_post, rtol=0, atol=1e-13)
+        torch.testing.assert_close(res.innovations, kb.e, rtol=0, atol=1e-13)
+        i_prev, u_prev = i_T, res.u
+        plant.step(res.u)

@@ -6,14 +6,15 @@ turbines is one call with batch ``B``)::
     y(k), I_T(k), r, slip                       local measurements and references
       -> [learn]  E(k) = 1/2 ||y(k) - ybar(k|k-1)||^2, one optimiser step (Eq. 34-36)   (ADM-MPC)
       -> Kalman bank: predict x_j(k|k-1) with u(k-1), h_x(k-1)   (Eq. 28, torchmpc.estimation)
-      -> coupling h_x,j(k), h_y,j(k) from I_T(k) and x_j(k|k-1)   (Eq. 23, ModelBank.coupling)
-      -> correct with y(k): x_j(k|k), innovations e_j(k)          (Eq. 28)
+      -> correct with y(k), h_y from I_T(k), x_j(k|k-1): x_j(k|k), innovations e_j(k)   (Eq. 23, 28)
+      -> coupling h_x,j(k), h_y,j(k) from I_T(k) and x_j(k|k)    (Eq. 23)
       -> weights w(k): network(features) (ADM) or Bayesian(e) (BDM)   (Eq. 32-33 / sec. 6)
       -> MPC: dU, u(k) = u(k-1) + du(k), ybar(k+1|k)              (Eq. 29-31, torchmpc.mpc)
 
-Timing choices (the paper leaves them open): the coupling terms of step ``k`` are evaluated with
-the *prior* estimates ``x_j(k|k-1)`` (they are needed for the correction, whose output includes
-``h_y``) and reused by the MPC and by the next prediction (held over the horizon, Appendix B).
+Timing choices (the paper leaves them open), those of ``KalmanBank.step_measured`` (whose default
+gain is designed for them): the correction uses ``h_y,k`` from ``I_T(k)`` and the prior
+``x_j(k|k-1)``; the MPC (holding them over the horizon, Appendix B) and the next prediction use
+``h_x,k, h_y,k`` from ``I_T(k)`` and the posterior ``x_j(k|k)``.
 Learning happens at the start of the next step, when ``y(k)`` is known; the graph from the
 network parameters to ``ybar(k|k-1)`` and ``u(k-1)`` is kept from the previous step, or rebuilt
 from the stored inputs after :meth:`restore` (bit-identical: same operations on the same inputs).
@@ -191,20 +192,27 @@ class _BankController(nn.Module):
 
     # ------------------------------------------------------------------ estimation
     def _estimate(self, y: Tensor, i_T: Tensor):
-        """Kalman predict (Eq. 28), coupling terms (Eq. 23), Kalman correct (Eq. 28).
+        """Kalman predict and correct (Eq. 28) with coupling terms from local signals (Eq. 23).
 
-        With ``self.fused`` (default) the same arithmetic as ``KalmanBank.predict``,
-        ``ModelBank.coupling`` and ``KalmanBank.correct`` runs as three batched products on the
+        The sequence of ``KalmanBank.step_measured`` (whose default gain is designed for it):
+        predict ``x_{k|k-1}`` with ``u(k-1)`` and ``h_x,k-1`` (from ``I_T(k-1)`` and
+        ``x_{k-1|k-1}``); correct with ``y(k)`` and ``h_y,k`` from ``I_T(k)`` and ``x_{k|k-1}``;
+        then the MPC's (and the next prediction's) ``h_x,k, h_y,k`` from ``I_T(k)`` and
+        ``x_{k|k}``.
+
+        With ``self.fused`` (default) the same arithmetic runs as four batched products on the
         Kalman bank's own matrices, and the Kalman bank's state buffers (``x_prior``, ``x_post``,
         ``e``, ``steps``) are updated; its ``loglik`` is then not updated (no weighting here uses
-        it). ``self.fused = False`` calls the Kalman bank's and model bank's methods instead.
+        it). ``self.fused = False`` calls ``KalmanBank.predict / coupling / correct`` instead
+        (tested equal).
         """
         kb = self.kalman
         if not self.fused:
             if int(self.k) > 0:
                 kb.predict(self.u_prev, self.h_x_prev)
-            h_x, h_y = self.bank.coupling(i_T, kb.x_prior)
-            kb.correct(y, h_y)
+            _, h_y_prior = kb.coupling(i_T, posterior=False)
+            kb.correct(y, h_y_prior)
+            h_x, h_y = kb.coupling(i_T, posterior=True)
             return h_x, h_y, kb.x_post, kb.e
         B, n, nx = self.B, self.n, self.bank.nx
         one = self._one.expand(B, n, 1)
@@ -214,14 +222,14 @@ class _BankController(nn.Module):
             kb.x_prior = x_prior
         else:
             x_prior = kb.x_prior
-        zc = torch.cat((i_T.unsqueeze(1).expand(B, n, self.ni), x_prior[:, :, :nx], one), 2)
-        h = torch.matmul(self._Hc, zc.unsqueeze(3)).squeeze(3)
-        h_x, h_y = h[:, :, :nx], h[:, :, nx:]
-        e = y.unsqueeze(1) - torch.matmul(kb.H, x_prior.unsqueeze(3)).squeeze(3) - kb.g - h_y
+        iT = i_T.unsqueeze(1).expand(B, n, self.ni)
+        h_y_prior = torch.matmul(self._Hc[:, nx:], torch.cat((iT, x_prior[:, :, :nx], one), 2).unsqueeze(3)).squeeze(3)
+        e = y.unsqueeze(1) - torch.matmul(kb.H, x_prior.unsqueeze(3)).squeeze(3) - kb.g - h_y_prior
         x_post = x_prior + torch.matmul(kb.L, e.unsqueeze(3)).squeeze(3)
         kb.e, kb.x_post = e, x_post
         kb.steps += 1
-        return h_x, h_y, x_post, e
+        h = torch.matmul(self._Hc, torch.cat((iT, x_post[:, :, :nx], one), 2).unsqueeze(3)).squeeze(3)
+        return h[:, :, :nx], h[:, :, nx:], x_post, e
 
     def _weights(self, y, R, slip, e):  # pragma: no cover - abstract
         raise NotImplementedError
