@@ -414,6 +414,16 @@ class SmallSignalModel:
     jacobian_rel_step : float
         Relative step of the central differences (component ``j`` moves by
         ``rel_step * max(1, |x_j|)``).
+    B_full : (n, n_action) or None
+        ``d rhs / d action`` at ``action0`` for the generators driven externally (empty when
+        every generator runs its built-in control).
+    C_full : (n_meas, n) or None, D_full : (n_meas, n_action) or None
+        Jacobians of the plant's local measurements (``plant.measure_flat``) w.r.t. the state and
+        the action.
+    action_names, measurement_names : tuple of str
+        The plant's names for the columns of ``B_full`` / rows of ``C_full``.
+    action0 : (n_action,), y_full0 : (n_meas,)
+        The operating-point action and measurements.
     """
 
     case: str
@@ -456,6 +466,13 @@ class SmallSignalModel:
     state_names_full: tuple = ()
     eig_full: np.ndarray | None = None
     jacobian_rel_step: float = 1e-6
+    B_full: np.ndarray | None = None
+    C_full: np.ndarray | None = None
+    D_full: np.ndarray | None = None
+    action_names: tuple = ()
+    action0: np.ndarray | None = None
+    measurement_names: tuple = ()
+    y_full0: np.ndarray | None = None
 
     @property
     def n_gen(self) -> int:
@@ -513,7 +530,8 @@ class SmallSignalModel:
 
 def assemble(machines: Sequence[MachineBlocks], Y_red: np.ndarray, *, case: str = "", slip: float | None = None,
              A_full: np.ndarray | None = None, x_full0: np.ndarray | None = None,
-             state_names_full: Sequence[str] = (), jacobian_rel_step: float = 1e-6) -> SmallSignalModel:
+             state_names_full: Sequence[str] = (), jacobian_rel_step: float = 1e-6,
+             **full_extra) -> SmallSignalModel:
     """Stack per-machine blocks (Eq. 12-13), add the network (Eq. 14-18), form ``A1 + A2 M``.
 
     Parameters
@@ -521,8 +539,9 @@ def assemble(machines: Sequence[MachineBlocks], Y_red: np.ndarray, *, case: str 
     machines : sequence of MachineBlocks, in the order of ``Y_red``'s rows
     Y_red : (N, N) complex or (2N, 2N) real
         Kron-reduced network admittance on S_BASE.
-    case, slip, A_full, x_full0, state_names_full, jacobian_rel_step
-        Stored as given (see :class:`SmallSignalModel`).
+    case, slip, A_full, x_full0, state_names_full, jacobian_rel_step, **full_extra
+        Stored as given (see :class:`SmallSignalModel`; ``full_extra``: ``B_full``, ``C_full``,
+        ``D_full``, ``action_names``, ``action0``, ``measurement_names``, ``y_full0``).
     """
     from envs.constants import S_BASE
 
@@ -578,6 +597,7 @@ def assemble(machines: Sequence[MachineBlocks], Y_red: np.ndarray, *, case: str 
         state_names_full=tuple(state_names_full),
         eig_full=None if A_full is None else np.linalg.eigvals(f(A_full)),
         jacobian_rel_step=float(jacobian_rel_step),
+        **full_extra,
     )
 
 
@@ -708,18 +728,19 @@ def sg_machine(p, x0, i0, u0, pm0: float, name: str = "SG"):
 
 
 # ----------------------------------------------------------------------------- the plant
-def _plant_from(case_or_plant, slip):
+def _plant_from(case_or_plant, slip, external=None):
     from envs.system import Plant
 
     if isinstance(case_or_plant, Plant):
-        if slip is not None:
-            raise ValueError("slip applies when building the plant from a case; a Plant is already at its operating point")
+        if slip is not None or external is not None:
+            raise ValueError("slip and external apply when building the plant from a case; "
+                             "a Plant is already built at its operating point")
         return case_or_plant
     if slip is not None:
         s = np.atleast_1d(np.asarray(slip, dtype=float))
         if not np.all(np.isfinite(s)):
             raise ValueError(f"slip must be finite, got {slip!r}")
-    return Plant.from_case(case_or_plant, slip=slip)
+    return Plant.from_case(case_or_plant, slip=slip, external=external)
 
 
 def _plant_units(plant):
@@ -782,7 +803,8 @@ def plant_machines(plant, x=None):
     return out, i_src
 
 
-def linearize(case_or_plant="rps", slip=None, *, rel_step: float = 1e-6, full: bool = True) -> SmallSignalModel:
+def linearize(case_or_plant="rps", slip=None, *, external=None, rel_step: float = 1e-6,
+              full: bool = True) -> SmallSignalModel:
     """The small-signal model of a case (or plant) at its operating point.
 
     Parameters
@@ -794,6 +816,10 @@ def linearize(case_or_plant="rps", slip=None, *, rel_step: float = 1e-6, full: b
         DFIG operating slip ``S = 1 - omega_r``: the plant is built with
         ``Plant.from_case(case, slip=slip)``, which dispatches each DFIG at the MPPT power of that
         speed and solves for the wind speed that holds it there.
+    external : sequence of str, optional
+        Generators whose inputs are actions instead of their built-in control (passed to
+        ``Plant.from_case``); ``B_full``/``D_full`` are the Jacobians w.r.t. those actions. With
+        an external DFIG its RSC PI is absent from the state. Default: the case's choice.
     rel_step : float
         Relative central-difference step for the whole-system Jacobian (state ``j`` moves by
         ``rel_step * max(1, |x_j|)``; truncation ``O(h^2)``, rounding ``O(eps/h)``).
@@ -816,13 +842,38 @@ def linearize(case_or_plant="rps", slip=None, *, rel_step: float = 1e-6, full: b
     envs.errors.PowerFlowError, envs.errors.SingularNetworkError
         From the power flow / network.
     """
-    plant = _plant_from(case_or_plant, slip)
+    from envs.integrate import numerical_jacobian
+
+    plant = _plant_from(case_or_plant, slip, external)
     pairs, _ = plant_machines(plant)
+    extra = {}
     A_full = None
     if full:
-        A_full = plant.jacobian(plant.x0, t=0.0 if not plant.switching_times else min(0.0, plant.switching_times[0] - 1.0),
-                                rel_step=rel_step)
-    return assemble([mb for mb, _ in pairs], plant.schedule.pre.Y_red, case=str(getattr(plant.case, "name", case_or_plant)),
-                    slip=None if slip is None else (float(slip) if np.ndim(slip) == 0 else tuple(float(v) for v in slip)),
+        # a time at which the pre-fault network is in force
+        t_pre = plant.switching_times[0] - 1.0 if plant.switching_times else 0.0
+        x0 = plant.x0
+        a0 = np.asarray(plant.action0, dtype=float)
+        act = a0 if a0.size else None
+        A_full = plant.jacobian(x0, t=t_pre, actions=act, rel_step=rel_step)
+        n = x0.size
+        if a0.size:
+            B_full = numerical_jacobian(lambda a: plant.rhs(t_pre, x0, a), a0, rel_step)
+            D_full = numerical_jacobian(lambda a: plant.measure_flat(t_pre, x0, a), a0, rel_step)
+        else:
+            y0 = plant.measure_flat(t_pre, x0)
+            B_full = np.zeros((n, 0))
+            D_full = np.zeros((y0.size, 0))
+        C_full = numerical_jacobian(lambda x: plant.measure_flat(t_pre, x, act), x0, rel_step)
+        extra = dict(B_full=B_full, C_full=C_full, D_full=D_full, action_names=tuple(plant.action_names),
+                     action0=a0.copy(), measurement_names=tuple(plant.measurement_names_flat),
+                     y_full0=np.asarray(plant.measure_flat(t_pre, x0, act), dtype=float))
+    if slip is None:
+        slip_rec = None
+    elif np.ndim(slip) == 0:
+        slip_rec = float(slip)
+    else:
+        slip_rec = tuple(float(v) for v in slip)
+    return assemble([mb for mb, _ in pairs], plant.schedule.pre.Y_red,
+                    case=str(getattr(plant.case, "name", case_or_plant)), slip=slip_rec,
                     A_full=A_full, x_full0=plant.x0.copy(), state_names_full=plant.layout.names,
-                    jacobian_rel_step=rel_step)
+                    jacobian_rel_step=rel_step, **extra)

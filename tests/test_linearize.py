@@ -393,3 +393,37 @@ def test_whole_system_is_stable_at_rest_except_documented_zero_modes(case, slip)
     rest = np.delete(lam, exact0)
     assert np.all(rest.real < -1e-6), (case, slip, rest[rest.real >= -1e-6],
                                         [model.state_names_full[k] for k in structural])
+
+
+def test_plant_jacobian_with_external_inputs_contains_the_paper_model():
+    """With every generator driven by actions (no built-in control feeding machine states back),
+    the machine rows/columns of the plant's Jacobian are exactly Eq. 12 + 18, A1 + A2 M, and the
+    DFIG rotor-voltage columns of B_full are Eq. 9's B (envs/dfig.py) -- two independent codes."""
+    from envs.linearize import linearize
+
+    from envs.system import Plant
+    from envs.turbine import TurbineParams, aero_torque_partials
+
+    model = linearize("rps", slip=-0.1, external=("SG1", "SG2", "WF"))
+    names = model.state_names_full
+    idx = [names.index(n) for n in model.state_names_machine]
+    # The one difference: in the plant Tm = P_aero(omega_r, v, beta)/omega_r depends on the speed;
+    # Eq. 9 treats the DFIG's mechanical torque as a measured disturbance (App. A), held fixed.
+    plant = Plant.from_case("rps", slip=-0.1, external=("SG1", "SG2", "WF"))
+    w = plant.x0[names.index("WF.omega_r")]
+    beta = plant.x0[names.index("WF.beta")]
+    dtm_dw = aero_torque_partials(w, plant.wind_speed0[0], beta, TurbineParams())[0]
+    k = model.gen_names.index("WF")
+    expected = model.A_sys.copy()
+    i_w = model.state_names_machine.index("WF.omega_r")
+    H = plant.dfig_units[0].p.h if hasattr(plant, "dfig_units") else plant.dfig_params[0].h
+    expected[i_w, i_w] += float(dtm_dw) / (2.0 * H)
+    assert rel_err(model.A_full[np.ix_(idx, idx)], expected) < 1e-6
+    a, b = model.x_offsets[k], model.x_offsets[k + 1]
+    cols = [model.action_names.index(f"WF.{u}") for u in ("Vqr", "Vdr")]
+    rows = [names.index(f"WF.{s}") for s in ("omega_r", "Eq", "Ed")]
+    assert rel_err(model.B_full[np.ix_(rows, cols)], model.B_ii[k]) < 1e-6
+    # measured Ps, Qs against C1 + C2 M of Eq. 12 + 18 (the measurement holds every other state)
+    meas = [model.measurement_names.index(f"WF.{m}") for m in ("Ps", "Qs")]
+    assert rel_err(model.C_full[np.ix_(meas, idx)], model.C_sys[2 * k:2 * k + 2]) < 1e-6
+    assert model.B_full.shape == (len(names), len(model.action_names))
