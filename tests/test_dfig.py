@@ -181,3 +181,47 @@ def test_losses_helper():
     ir = dfig_rotor_current(op.x, op.i_t, P)
     w = op.x[0]
     assert dfig_losses(op) == pytest.approx(P.f * w ** 2 + P.rs * op.i_t @ op.i_t + P.rr * ir @ ir, abs=1e-12)
+
+
+@pytest.mark.parametrize("s", [0.2, 0.01, -0.2])
+def test_third_order_follows_fifth_order_flux_model(s):
+    """Independent dynamic check of the signs: the full flux model (stator and rotor flux
+    dynamics, complex d-real form, motor convention, stiff bus, fixed speed) after a rotor-voltage
+    step. Once the neglected stator transients (decay ~ Rs OMEGA0 / X' = 26 1/s) have died out,
+    the E' of the two models agree to 1 % of the excursion."""
+    from scipy.integrate import solve_ivp
+    w = 1.0 - s
+    op = dfig_initialise(np.array([1.0, 0.0]), 0.5, 0.05, w, P)
+    V, Z = op.v_t, dfig_z_dq(P)
+    u1 = op.u + np.array([0.01, -0.005])
+
+    def f3(t, e):
+        i = np.linalg.solve(Z, e - V)
+        return dfig_derivatives(np.r_[w, e], i, u1, op.tm, P)[1:]
+
+    vs, vr = V[1] + 1j * V[0], u1[1] + 1j * u1[0]
+    Li = np.linalg.inv(np.array([[P.xss, P.xm], [P.xm, P.xrr]]))
+    ir = dfig_rotor_current(op.x, op.i_t, P)
+    i_s0 = -(op.i_t[1] + 1j * op.i_t[0])
+    psi_r0 = (op.x[2] + 1j * op.x[1]) / (1j * P.xm / P.xrr)
+    psi_s0 = P.xss * i_s0 + P.xm * (ir[1] + 1j * ir[0])
+
+    def f5(t, y, vr=vr):
+        ps, pr = y[0] + 1j * y[1], y[2] + 1j * y[3]
+        i_s = Li[0, 0] * ps + Li[0, 1] * pr
+        i_r = Li[1, 0] * ps + Li[1, 1] * pr
+        dps = OMEGA0 * (vs - P.rs * i_s - 1j * ps)
+        dpr = OMEGA0 * (vr - P.rr * i_r - 1j * s * pr)
+        return [dps.real, dps.imag, dpr.real, dpr.imag]
+
+    y0 = [psi_s0.real, psi_s0.imag, psi_r0.real, psi_r0.imag]
+    # the third-order steady state is a steady state of the flux model (with the old rotor voltage)
+    assert np.max(np.abs(f5(0.0, y0, op.u[1] + 1j * op.u[0]))) < 1e-9
+    te = np.array([0.3, 0.5, 1.0])
+    s3 = solve_ivp(f3, (0, 1.0), op.x[1:], t_eval=te, rtol=1e-10, atol=1e-12)
+    s5 = solve_ivp(f5, (0, 1.0), y0, t_eval=te, rtol=1e-10, atol=1e-12, method="DOP853")
+    e5 = (1j * P.xm / P.xrr) * (s5.y[2] + 1j * s5.y[3])
+    d3 = s3.y - op.x[1:, None]
+    d5 = np.vstack([e5.imag, e5.real]) - op.x[1:, None]
+    assert np.max(np.abs(d5)) > 0.01                    # a real excursion
+    assert np.max(np.abs(d3 - d5)) < 0.01 * np.max(np.abs(d5))
