@@ -427,3 +427,33 @@ def test_plant_jacobian_with_external_inputs_contains_the_paper_model():
     meas = [model.measurement_names.index(f"WF.{m}") for m in ("Ps", "Qs")]
     assert rel_err(model.C_full[np.ix_(meas, idx)], model.C_sys[2 * k:2 * k + 2]) < 1e-6
     assert model.B_full.shape == (len(names), len(model.action_names))
+
+
+def test_local_blocks_drive_the_interaction_model_of_the_controller_library(rps_model):
+    """Issue 3 builds torchmpc.interaction.InteractionModel from model.local(i): with the true
+    coupling dI_Ti = M_row(i) X (Eq. 19-23) each generator's local model reproduces its rows of
+    the machine-only system A_sys X + B U (Eq. 12 + 18)."""
+    torch = pytest.importorskip("torch")
+    from torchmpc.interaction import InteractionModel
+
+    m = rps_model
+    rng = np.random.default_rng(4)
+    X = rng.standard_normal(m.A_sys.shape[0])
+    U = rng.standard_normal(m.B.shape[1])
+    full = m.A_sys @ X + m.B @ U
+    u_off = 0
+    for i in range(m.n_gen):
+        loc = m.local(i)
+        im = InteractionModel.from_blocks(loc["A1"], loc["A2"], loc["B"], loc["C1"], loc["C2"], loc["M_ii"],
+                                          x_op=loc["x0"], u_op=loc["u0"], y_op=loc["y0"], i_op=loc["I_T0"])
+        a, b = m.x_offsets[i], m.x_offsets[i + 1]
+        nu = loc["B"].shape[1]
+        xi = torch.as_tensor(X[a:b])
+        ui = torch.as_tensor(U[u_off:u_off + nu])
+        dI = torch.as_tensor(m.M_row(i) @ X)
+        h_x, h_y = im.coupling(dI, xi)
+        dx = im.derivative(xi, ui, h_x).numpy()
+        np.testing.assert_allclose(dx, full[a:b], rtol=1e-10, atol=1e-10 * np.abs(full).max())
+        y = im.output(xi, h_y).numpy()
+        np.testing.assert_allclose(y, (m.C_sys @ X)[2 * i:2 * i + 2], rtol=1e-10, atol=1e-10)
+        u_off += nu
