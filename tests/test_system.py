@@ -282,3 +282,59 @@ def test_step_check_refuses_a_step_outside_the_stability_region(rps):
 def test_unknown_external_generator_is_named():
     with pytest.raises(UnknownNameError, match="NOPE"):
         Plant.from_case("rps", external=["NOPE"])
+
+
+def test_wind_drives_the_rotor_through_the_aerodynamic_torque(rps):
+    # a wind gust changes only Tm: d omega_r/dt = (Tm(v1) - Tm(v0)) / (2H) at the operating point
+    from envs.turbine import aero_torque
+
+    u = rps.dfig_units[0]
+    i = rps.layout.index("WF.omega_r")
+    v0 = rps.wind_speed0.copy()
+    try:
+        rps.set_wind_speed(v0 * 1.1)
+        d = rps.rhs(0.0, rps.x0)
+    finally:
+        rps.set_wind_speed(v0)
+    w0 = rps.x0[i]
+    dtm = float(aero_torque(w0, v0[0] * 1.1, 0.0, u.tp) - aero_torque(w0, v0[0], 0.0, u.tp))
+    assert dtm > 0
+    assert d[i] == pytest.approx(dtm / (2.0 * u.p.h), rel=1e-9)
+
+
+def test_mppt_and_pitch_in_the_loop():
+    # below rated, a higher wind settles on a faster rotor and more power (MPPT); far above
+    # rated the pitch opens and holds the speed near its reference
+    plant = Plant.from_case("rps", slip=0.1)
+    plant.set_events(())
+    i_w, i_b = plant.layout.index("WF.omega_r"), plant.layout.index("WF.beta")
+    plant.set_wind_speed(plant.wind_speed0 * 1.05)
+    _, xs = integrate(lambda a, b: plant.segment_rhs(a, b), plant.x0, 0.0, 20.0, 0.004, save_every=10**9)
+    assert xs[-1, i_w] > plant.x0[i_w] + 0.01
+    m = plant.measure(20.0, xs[-1])["WF"]
+    assert m["Pref"] > plant.pref0[0]
+    assert abs(m["Ps"] - m["Psref"]) < 5e-3  # the RSC tracks Psref = Pref - Pr
+    assert abs(m["Vdc"] - 1150.0) < 5.0  # the GSC regulates the DC link
+    plant.set_wind_speed(20.0)
+    _, xs = integrate(lambda a, b: plant.segment_rhs(a, b), plant.x0, 0.0, 20.0, 0.004, save_every=10**9)
+    u = plant.dfig_units[0]
+    assert xs[-1, i_b] > 1.0
+    assert abs(xs[-1, i_w] - u.pp.omega_ref) < 0.02
+
+
+def test_measured_powers_equal_the_network_frame_product(rps):
+    # P + jQ = V I* with the phasors of the network frame, computed from the solve's XY currents
+    rng = np.random.default_rng(11)
+    x = rps.x0 + rng.normal(size=rps.x0.size) * 0.02
+    m = rps.measure(0.0, x)
+    i_t, v_t = rps.network_solution(x)
+    for u in rps.units:
+        th = x[u.i_m.start] if u.kind == "sg" else 0.0
+        t = rotation_t(th)
+        vx, vy = t @ v_t[u.pos]
+        ix, iy = t @ i_t[u.pos]
+        s = complex(vx, vy) * complex(ix, iy).conjugate()
+        p, q = ("Pe", "Qe") if u.kind == "sg" else ("Ps", "Qs")
+        assert m[u.name][p] == pytest.approx(s.real, abs=1e-12)
+        assert m[u.name][q] == pytest.approx(s.imag, abs=1e-12)
+        assert m[u.name]["Vt"] == pytest.approx(abs(complex(vx, vy)), abs=1e-12)
