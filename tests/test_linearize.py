@@ -366,10 +366,7 @@ def zero_modes(A, names, tol=1e-6):
 
 
 @pytest.mark.parametrize("case, slip", [
-    pytest.param("rps", 0.2, marks=pytest.mark.xfail(
-        raises=ValueError, strict=False,
-        reason="Plant.from_case('rps', slip=0.2): the slack SG's Pm exceeds the governor valve limit")),
-    ("rps", 0.1), ("rps", 0.01), ("rps", -0.1), ("rps", -0.2), ("cps", None)])
+    ("rps", 0.2), ("rps", 0.1), ("rps", 0.01), ("rps", -0.1), ("rps", -0.2), ("cps", None)])
 def test_whole_system_is_stable_at_rest_except_documented_zero_modes(case, slip):
     from envs.linearize import linearize
 
