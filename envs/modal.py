@@ -236,15 +236,22 @@ def _check_band(band_hz) -> tuple[float, float]:
     return lo, hi
 
 
-def modal_analysis(A: np.ndarray, state_names: Sequence[str] | None = None) -> ModalAnalysis:
+def modal_analysis(A: np.ndarray, state_names: Sequence[str] | None = None, *,
+                   sample_time: float | None = None) -> ModalAnalysis:
     """Eigenvalues, eigenvectors, damping, frequencies and participation factors of ``A``.
 
     Parameters
     ----------
     A : array_like, shape (n, n)
-        Continuous-time state matrix, finite real (or complex) entries, in 1/s.
+        Continuous-time state matrix, finite real (or complex) entries, in 1/s; or, with
+        ``sample_time``, the discrete-time closed-loop matrix ``F`` of ``x(k+1) = F x(k)``.
     state_names : sequence of str, optional
         Names of the n states (default ``x0, x1, ...``).
+    sample_time : float, optional
+        If given, ``A`` is discrete-time with this sample time (s): its eigenvalues ``z`` are
+        mapped to ``s = ln(z) / Ts`` (:func:`discrete_to_continuous`) and every modal quantity is
+        computed from ``s`` (the eigenvectors and participation factors of ``F`` are those of the
+        continuous modes). ``ModalAnalysis.A`` keeps the matrix given.
 
     Returns
     -------
@@ -267,6 +274,8 @@ def modal_analysis(A: np.ndarray, state_names: Sequence[str] | None = None) -> M
         if len(names) != n:
             raise ValueError(f"state_names has {len(names)} names for a {n}-state matrix")
     lam, V = scipy.linalg.eig(A, right=True, left=False)
+    if sample_time is not None:
+        lam = discrete_to_continuous(lam, sample_time)
     # Sort: largest real part first, then positive imaginary part first within a pair.
     order = np.lexsort((-lam.imag, -np.round(lam.real, 12)))
     lam = lam[order]

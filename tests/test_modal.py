@@ -256,3 +256,14 @@ def test_cli_eig_errors_go_to_stderr_with_exit_1(argv, message, capsys):
     assert main(argv) == 1
     err = capsys.readouterr().err
     assert "error" in err and message in err
+
+
+def test_discrete_closed_loop_modal_analysis_equals_the_continuous_one():
+    A = scipy.linalg.block_diag(second_order(2 * math.pi * 1.2, 0.1), second_order(3.0, 0.5), [[-4.0]])
+    Ts = 0.01
+    mc = modal_analysis(A, ["a", "b", "c", "d", "e"])
+    md = modal_analysis(scipy.linalg.expm(A * Ts), ["a", "b", "c", "d", "e"], sample_time=Ts)
+    np.testing.assert_allclose(md.eigenvalues, mc.eigenvalues, atol=1e-9)
+    np.testing.assert_allclose(md.damping, mc.damping, atol=1e-10)
+    np.testing.assert_allclose(md.participation_abs, mc.participation_abs, atol=1e-9)
+    assert md.dominant().damping == pytest.approx(0.1)
