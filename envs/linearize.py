@@ -371,8 +371,9 @@ class SmallSignalModel:
     ----------
     case : str
         Case name (or file).
-    slip : float or None
-        The DFIG operating slip requested (None: the case dispatch).
+    slip : float, tuple of float, or None
+        The DFIG operating slip requested (one for all DFIGs or one per DFIG; None: the case
+        dispatch). The slip reached is ``1 - x0[i][0]`` for each DFIG.
     gen_names, kinds : tuple of str, length N
         Generators in case order and ``"dfig"`` / ``"sg"``.
     s_mach : (N,)
