@@ -363,6 +363,11 @@ class Plant:
     DEFAULT_DT = 0.002
     """Default RK4 step (s); every run checks it against the fastest mode (``checked_step``)."""
 
+    BUILTIN_CONTROLS = {"dfig": ("pi",), "sg": ("avr-pss", "avr")}
+    """Case ``control`` names the plant implements (besides ``external``): the rotor-side PI
+    cascade for a DFIG; exciter/AVR with (``avr-pss``) or without (``avr``) the PSS for an SG (the
+    governor is always on)."""
+
     DFIG_MEASUREMENTS = ("Ps", "Qs", "Vt", "Iq", "Id", "omega_r", "Vdc", "Pref", "Psref", "Qsref")
     SG_MEASUREMENTS = ("Pe", "Qe", "Vt", "Iq", "Id", "omega")
 
@@ -456,6 +461,13 @@ class Plant:
         if unknown:
             raise UnknownNameError(f"unknown generator(s) {unknown} in external; known: {list(self.gen_names)}")
         self.external = tuple(g for g in self.gen_names if g in ext)
+        for g in gens:
+            allowed = self.BUILTIN_CONTROLS[g.kind]
+            if g.name not in ext and g.control not in allowed:
+                from envs.errors import CaseError
+
+                raise CaseError(f"generator {g.name} ({g.kind}): unknown control {g.control!r}; "
+                                f"built-in controls: {', '.join(allowed)}, or 'external'")
         self.dfig_pos = np.array(case.dfig_idx, dtype=int)
         self.sg_pos = np.array(case.sg_idx, dtype=int)
         self.dfig_names = tuple(self.gen_names[k] for k in self.dfig_pos)

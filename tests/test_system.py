@@ -338,3 +338,23 @@ def test_measured_powers_equal_the_network_frame_product(rps):
         assert m[u.name][p] == pytest.approx(s.real, abs=1e-12)
         assert m[u.name][q] == pytest.approx(s.imag, abs=1e-12)
         assert m[u.name]["Vt"] == pytest.approx(abs(complex(vx, vy)), abs=1e-12)
+
+
+def test_unknown_control_name_is_a_case_error():
+    from envs.case import load_case
+    from envs.errors import CaseError
+
+    case = load_case("rps").replace_generator("WF", control="fuzzy")
+    with pytest.raises(CaseError, match="fuzzy"):
+        Plant.from_case(case)
+    # the same generator is fine when it is driven externally
+    assert Plant.from_case(case, external=["WF"]).action_names == ("WF.Vqr", "WF.Vdr")
+
+
+def test_avr_without_pss_has_no_pss_states_and_stays_at_rest():
+    from envs.case import load_case
+
+    case = load_case("rps").replace_generator("SG2", control="avr")
+    plant = Plant.from_case(case)
+    assert "SG2/pss" not in plant.layout.blocks and "SG1/pss" in plant.layout.blocks
+    assert np.max(np.abs(plant.rhs(0.0, plant.x0))) < 1e-8
