@@ -878,3 +878,25 @@ def linearize(case_or_plant="rps", slip=None, *, external=None, rel_step: float 
                     case=str(getattr(plant.case, "name", case_or_plant)), slip=slip_rec,
                     A_full=A_full, x_full0=plant.x0.copy(), state_names_full=plant.layout.names,
                     jacobian_rel_step=rel_step, **extra)
+
+
+__all__ = [
+    "J_ROT",
+    "MachineBlocks",
+    "MachineFunctions",
+    "NetworkBlocks",
+    "SmallSignalModel",
+    "assemble",
+    "block_diag_2",
+    "dfig_machine",
+    "linearize",
+    "machine_only_model",
+    "network_blocks",
+    "plant_machines",
+    "real_network",
+    "rotation",
+    "rotation_derivative",
+    "selection_matrices",
+    "sg_machine",
+    "stator_network_solve",
+]

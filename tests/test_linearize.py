@@ -1,6 +1,5 @@
 """Small-signal model (envs/linearize.py): analytic network blocks (Eq. 14-18) against numerical
 derivatives of the exact stator-network solve, on a synthetic network and on the real cases."""
-import math
 
 import numpy as np
 import pytest

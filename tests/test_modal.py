@@ -7,7 +7,6 @@ import pytest
 import scipy.linalg
 
 from envs.modal import (
-    ModalAnalysis,
     damping_ratio,
     discrete_to_continuous,
     format_table,
