@@ -1,6 +1,7 @@
 """The assembled dynamic plant: machines, controls, turbines, converters and the network.
 
-See the "Plant" section of ``envs/README.md`` for the state layout, the solve and the choices.
+See the section "The assembled plant" of ``envs/README.md`` for the state layout, the solve, the
+fused kernel, the integrator's step and the choices made.
 
 Stator-network solve (``envs/README.md``, "Generator-terminal network")
 ----------------------------------------------------------------------
@@ -30,9 +31,12 @@ factorised (inverted) once per topology.
 """
 from __future__ import annotations
 
+from math import cos, exp, sin, sqrt
+
 import numpy as np
 from scipy.linalg.lapack import dgesv as _dgesv  # LAPACK directly: ~1 us against ~7 us for np.linalg.solve at 6x6
 
+from envs.constants import OMEGA0
 from envs.errors import SingularNetworkError
 
 __all__ = ["Plant", "StateLayout", "StatorNetworkSolver", "rotation_t"]
@@ -841,10 +845,6 @@ class Plant:
     def _evaluate_fast(self, x, actions, solver):
         """The fused kernel: the same right-hand side as :meth:`_evaluate_ref` (see
         :meth:`_build_fast`). One numpy solve of (S1); the rest in float arithmetic."""
-        from math import cos, exp, sin, sqrt
-
-        from envs.constants import OMEGA0
-
         xl = x.tolist()
         n2 = 2 * self.n_gen
         # [E'_XY, I_src] side by side: the right-hand side of (S1) is [Y_red, -1] @ this
