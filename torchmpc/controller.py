@@ -160,6 +160,8 @@ class _BankController(nn.Module):
         c0 = -(bank.i_op - (bank.M_ii @ bank.x_op.unsqueeze(2)).squeeze(2))      # (n, ni)
         Hc = A2C2 @ torch.cat((torch.eye(ni, dtype=dt).expand(self.n, ni, ni), -bank.M_ii, c0.unsqueeze(2)), 2)
         self.register_buffer("_Hc", Hc.contiguous())                              # (n, nx+ny, ni+nx+1)
+        self.register_buffer("_Hc_y", Hc[:, nx:].contiguous())
+        self._nx = nx
         self.register_buffer("_one", torch.ones(1, 1, 1, dtype=dt))
         self.fused = True
 
@@ -214,21 +216,24 @@ class _BankController(nn.Module):
             kb.correct(y, h_y_prior)
             h_x, h_y = kb.coupling(i_T, posterior=True)
             return h_x, h_y, kb.x_post, kb.e
-        B, n, nx = self.B, self.n, self.bank.nx
-        one = self._one.expand(B, n, 1)
-        if int(self.k) > 0:
-            z = torch.cat((kb.x_post, self.u_prev.unsqueeze(1).expand(B, n, self.nu), self.h_x_prev, one), 2)
-            x_prior = torch.matmul(self._Kp, z.unsqueeze(3)).squeeze(3)
-            kb.x_prior = x_prior
+        # direct buffer dicts: nn.Module attribute access costs ~0.6 us (get) / 2.6 us (set)
+        bf, kbb = self._buffers, kb._buffers
+        B, n, nx = self.B, self.n, self._nx
+        one = bf["_one"].expand(B, n, 1)
+        if bf["k"].item() > 0:
+            z = torch.cat((kbb["x_post"], bf["u_prev"].unsqueeze(1).expand(B, n, self.nu), bf["h_x_prev"], one), 2)
+            x_prior = torch.matmul(bf["_Kp"], z.unsqueeze(3)).squeeze(3)
+            kbb["x_prior"] = x_prior
         else:
-            x_prior = kb.x_prior
+            x_prior = kbb["x_prior"]
         iT = i_T.unsqueeze(1).expand(B, n, self.ni)
-        h_y_prior = torch.matmul(self._Hc[:, nx:], torch.cat((iT, x_prior[:, :, :nx], one), 2).unsqueeze(3)).squeeze(3)
-        e = y.unsqueeze(1) - torch.matmul(kb.H, x_prior.unsqueeze(3)).squeeze(3) - kb.g - h_y_prior
-        x_post = x_prior + torch.matmul(kb.L, e.unsqueeze(3)).squeeze(3)
-        kb.e, kb.x_post = e, x_post
-        kb.steps += 1
-        h = torch.matmul(self._Hc, torch.cat((iT, x_post[:, :, :nx], one), 2).unsqueeze(3)).squeeze(3)
+        Hc = bf["_Hc"]
+        h_y_prior = torch.matmul(bf["_Hc_y"], torch.cat((iT, x_prior[:, :, :nx], one), 2).unsqueeze(3)).squeeze(3)
+        e = y.unsqueeze(1) - torch.matmul(kbb["H"], x_prior.unsqueeze(3)).squeeze(3) - kbb["g"] - h_y_prior
+        x_post = x_prior + torch.matmul(kbb["L"], e.unsqueeze(3)).squeeze(3)
+        kbb["e"], kbb["x_post"] = e, x_post
+        kbb["steps"].add_(1)
+        h = torch.matmul(Hc, torch.cat((iT, x_post[:, :, :nx], one), 2).unsqueeze(3)).squeeze(3)
         return h[:, :, :nx], h[:, :, nx:], x_post, e
 
     def _weights(self, y, R, slip, e):  # pragma: no cover - abstract
@@ -257,10 +262,11 @@ class _BankController(nn.Module):
         loss = self._learn(y) if (learn and self.learns) else None
         h_x, h_y, x, e = self._estimate(y, i_T)
         w, feat, res = self._decide(y, R, slip, e, x, h_x, h_y)
-        self.u_prev = res.u.detach()
-        self.h_x_prev = h_x.detach()
-        self.k += 1
-        return StepResult(u=self.u_prev, y_pred=res.y_bar[:, 0].detach(), weights=w.detach(),
+        bf = self._buffers
+        u = bf["u_prev"] = res.u.detach()
+        bf["h_x_prev"] = h_x.detach()
+        bf["k"].add_(1)
+        return StepResult(u=u, y_pred=res.y_bar[:, 0].detach(), weights=w.detach(),
                           innovations=e.clone(), dU=res.dU.detach(), y_bar=res.y_bar.detach(), loss=loss)
 
     def learn(self, y: Tensor) -> Optional[Tensor]:
@@ -315,6 +321,10 @@ class ADMMPC(_BankController):
         gains = one_step_gains(bank, config.gain_kind)
         self.register_buffer("J_sign", jacobian_sign(gains))
         self.optimizer = momentum_sgd(self.network.parameters(), config.eta, config.alpha)
+        # plain (unregistered) references for the hot path: Module attribute lookup is slow
+        object.__setattr__(self, "_net", self.network)
+        object.__setattr__(self, "_mpc", self.mpc)
+        self._path, self._models = config.path, config.path == "model"
         dt = bank.dtype
         B, n = batch, self.n
         # stored inputs of the last prediction (to rebuild its graph after restore)
@@ -356,19 +366,21 @@ class ADMMPC(_BankController):
         self.network.init_from_prior(x0, prior)
 
     def _predict(self, feat, x, up, hx, hy, R):
-        w = self.network(feat)
-        res = self.mpc(w, x, up, hx, hy, R, models=self.config.path == "model")
+        w = self._net(feat)
+        res = self._mpc(w, x, up, hx, hy, R, models=self._models)
         return w, res
 
     def _decide(self, y, R, slip, e, x, h_x, h_y):
         feat = self.features(y, R, slip, e)
+        bf = self._buffers
+        up = bf["u_prev"]
         with torch.enable_grad():
-            w, res = self._predict(feat, x, self.u_prev, h_x, h_y, R)
+            w, res = self._predict(feat, x, up, h_x, h_y, R)
         self._graph = (w, res)
         # stored by reference: none of these tensors is modified in place afterwards
-        self.p_feat, self.p_x, self.p_up, self.p_hx, self.p_hy = feat, x, self.u_prev, h_x, h_y
-        self.p_R = R.clone()              # the caller's reference tensor may be changed in place
-        self.p_valid = self._true
+        bf["p_feat"], bf["p_x"], bf["p_up"], bf["p_hx"], bf["p_hy"] = feat, x, up, h_x, h_y
+        bf["p_R"] = R.clone()             # the caller's reference tensor may be changed in place
+        bf["p_valid"] = self._true
         return w, feat, res
 
     def learn(self, y: Tensor) -> Optional[Tensor]:
@@ -382,7 +394,8 @@ class ADMMPC(_BankController):
         return self._learn(y)
 
     def _learn(self, y: Tensor) -> Optional[Tensor]:
-        if not bool(self.p_valid):
+        bf = self._buffers
+        if not bf["p_valid"].item():
             return None
         if self._graph is None:  # after restore: rebuild the graph from the stored inputs
             with torch.enable_grad():
@@ -390,7 +403,7 @@ class ADMMPC(_BankController):
         w, res = self._graph
         self._graph = None
         with torch.enable_grad():
-            E = prediction_loss(y, res.y_bar[:, 0], res.u, self.J_sign, self.config.path, weights=w,
+            E = prediction_loss(y, res.y_bar[:, 0], res.u, bf["J_sign"], self._path, weights=w,
                                 y_models=None if res.y_models is None else res.y_models[:, :, 0])
             theta = self.network.theta
             (grad,) = torch.autograd.grad(E.sum(), theta)
@@ -398,7 +411,7 @@ class ADMMPC(_BankController):
             raise NonFiniteError("online learning produced a non-finite gradient; update skipped")
         theta.grad = grad
         momentum_step(self.optimizer)     # == self.optimizer.step(), bit for bit (tested)
-        self.p_valid = self._false
+        bf["p_valid"] = self._false
         return E.detach()
 
 
@@ -418,5 +431,5 @@ class BDMMPC(_BankController):
     def _decide(self, y, R, slip, e, x, h_x, h_y):
         w = self.weighting.update(e)
         with torch.no_grad():
-            res = self.mpc(w, x, self.u_prev, h_x, h_y, R)
+            res = self.mpc(w, x, self._buffers["u_prev"], h_x, h_y, R)
         return w, None, res

@@ -200,15 +200,25 @@ def prediction_loss(y_meas: Tensor, y_bar: Tensor, u: Tensor, J_sign: Tensor, pa
     if path not in GRADIENT_PATHS:
         raise UnknownOptionError(f"gradient path: expected one of {GRADIENT_PATHS}, got {path!r}")
     y = y_meas.detach()
+    # Each path as a first-order surrogate: E = E0 + (d - d.detach()) with E0 = 1/2||y - ybar||^2
+    # (no graph) and d linear in the differentiated signal with the path's coefficient; the value
+    # is E0 exactly and the gradient that of the function in the table (fewest autograd nodes).
     if path == "model":
         if weights is None or y_models is None:
             raise ShapeError("path 'model' needs weights (B, n) and y_models (B, n, ny)")
-        yb = torch.bmm(weights.unsqueeze(1), y_models.detach()).squeeze(1)
-        return 0.5 * ((y - yb) ** 2).sum(1)
-    du = u - u.detach()                                   # value 0, derivative du/dtheta
-    Sdu = (J_sign @ du.unsqueeze(2)).squeeze(2)           # value 0, derivative S du/dtheta
-    if path == "paper":
-        return 0.5 * ((y - (y_bar.detach() + Sdu)) ** 2).sum(1)
-    if path == "plant":
-        return 0.5 * ((y + Sdu - y_bar.detach()) ** 2).sum(1)
-    return 0.5 * ((y + Sdu - y_bar) ** 2).sum(1)          # "full"
+        yb = torch.bmm(weights.unsqueeze(1), y_models.detach()).squeeze(1)      # sum_j w_j yhat_j
+        e = y - yb.detach()
+        d = -(e * yb).sum(1)
+        return 0.5 * (e * e).sum(1) + (d - d.detach())
+    e = y - y_bar.detach()
+    E0 = 0.5 * (e * e).sum(1)
+    if path == "paper":           # (ybar - y)' S du
+        cu = -(J_sign.transpose(-1, -2) @ e.unsqueeze(2)).squeeze(2)
+        d = (cu * u).sum(1)
+    elif path == "plant":         # (y - ybar)' S du
+        cu = (J_sign.transpose(-1, -2) @ e.unsqueeze(2)).squeeze(2)
+        d = (cu * u).sum(1)
+    else:                         # full: (y - ybar)' (S du - dybar)
+        cu = (J_sign.transpose(-1, -2) @ e.unsqueeze(2)).squeeze(2)
+        d = (cu * u).sum(1) - (e * y_bar).sum(1)
+    return E0 + (d - d.detach())

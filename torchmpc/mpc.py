@@ -165,6 +165,7 @@ class _MPCSolve(torch.autograd.Function):
     Backward, with upstream ``gdU, gybar, gyf`` and ``e = R - ybar``, derived from
     ``K dU = Th' W (R - yf)``, ``ybar = yf + Th dU``, ``K = Th' W Th + Wu``::
 
+        gdU  += [gu, 0],   gu_prev = gu
         lam   = K^-1 (gdU + Th' gybar)
         gR    = W Th lam,               gyf_total = gybar + gyf - W Th lam
         gTh   = (gybar - W Th lam) dU' + W e lam'
@@ -175,22 +176,27 @@ class _MPCSolve(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, weights, z, R, wy, Wu, Zc, Theta_flat):  # noqa: D401
+    def forward(ctx, weights, z, R, wy, Wu, Zc, Theta_flat, u_prev):  # noqa: D401
         m = Wu.shape[-1]
         dU, ybar, yf, Th, L, _ = _core(weights, z, R, wy, Wu, Zc, Theta_flat, m)
         ctx.save_for_backward(weights, z, R, wy, Zc, Theta_flat, dU, ybar, Th, L)
         ctx.wy_batched = wy.dim() == 3
         ctx.Wu_batched = Wu.dim() == 3
-        return dU.squeeze(2), ybar, yf
+        dU = dU.squeeze(2)
+        nu = u_prev.shape[1]
+        return dU, ybar, yf, u_prev + dU[:, :nu]
 
     @staticmethod
     @once_differentiable
-    def backward(ctx, gdU, gybar, gyf):
+    def backward(ctx, gdU, gybar, gyf, gu):
         weights, z, R, wy, Zc, Theta_flat, dU, ybar, Th, L = ctx.saved_tensors
         B, n, nz = z.shape
         P = R.shape[1]
         need = ctx.needs_input_grad
         gdU = torch.zeros_like(dU.squeeze(2)) if gdU is None else gdU
+        if gu is not None:                       # u = u_prev + dU[:, :nu]
+            nu = gu.shape[1]
+            gdU = torch.cat((gdU[:, :nu] + gu, gdU[:, nu:]), 1)
         gybar = torch.zeros_like(ybar) if gybar is None else gybar
         g1 = torch.baddbmm(gdU.unsqueeze(2), Th.transpose(1, 2), gybar.unsqueeze(2))
         lam = torch.cholesky_solve(g1, L)                                       # (B, m, 1)
@@ -218,7 +224,7 @@ class _MPCSolve(torch.autograd.Function):
             gWu = -lam @ dU.transpose(1, 2)
             if not ctx.Wu_batched:
                 gWu = gWu.sum(0)
-        return gw, gz, (gR if need[2] else None), gwy, gWu, None, None
+        return gw, gz, (gR if need[2] else None), gwy, gWu, None, None, (gu if need[7] else None)
 
 
 class MPCResult(NamedTuple):
@@ -430,13 +436,13 @@ class MultipleModelMPC(nn.Module):
             grad = torch.is_grad_enabled() and (weights.requires_grad or z.requires_grad or R.requires_grad
                                                 or wy.requires_grad or Wu.requires_grad)
             if grad:
-                dU, yb, yf = _MPCSolve.apply(weights, z, R, wy, Wu, self.Zc, self.Theta_flat)
+                dU, yb, yf, u = _MPCSolve.apply(weights, z, R, wy, Wu, self.Zc, self.Theta_flat, u_prev)
             else:
                 dU, yb, yf = _core(weights, z, R, wy, Wu, self.Zc, self.Theta_flat, m)[:3]
                 dU = dU.squeeze(2)
+                u = u_prev + dU[:, :nu]
             dU = dU.view(B, self.Nu, nu)
             y_bar = yb.view(B, self.Np, self.ny)
-            u = u_prev + dU[:, 0]
             y_models = None
             if models:
                 Yf = self.free_response(x, u_prev, h_x, h_y)
