@@ -453,3 +453,32 @@ def test_local_blocks_drive_the_interaction_model_of_the_controller_library(rps_
         y = im.output(xi, h_y).numpy()
         np.testing.assert_allclose(y, (m.C_sys @ X)[2 * i:2 * i + 2], rtol=1e-10, atol=1e-10)
         u_off += nu
+
+
+def test_Zt_and_KZ_of_the_case_equal_the_derivative_of_the_network_impedance_form(rps_model, rps_plant):
+    """Eq. 15 on rps with NET's own impedance matrix Z_F = Y_xy^-1 (envs/network.py):
+    V_T(I_T, delta) = T(delta) Z_F s T(delta) I_T differentiated numerically."""
+    net = rps_plant.schedule.pre
+    assert net.Z_F is not None
+    Z_F = np.asarray(net.Z_F)
+    m = rps_model
+    n = m.n_gen
+    s = m.s_mach / 100.0
+    has = np.array([k == "sg" for k in m.kinds])
+    from envs.linearize import plant_machines
+
+    _, i_src = plant_machines(rps_plant)  # the GSC current injected at the DFIG terminal (held)
+
+    def v_of(z):
+        I = z[:2 * n].reshape(n, 2)
+        th = m.delta0.copy()
+        th[has] = z[2 * n:]
+        I_xy = np.concatenate([rotation(th[i]) @ I[i] * s[i] for i in range(n)])
+        V_xy = Z_F @ (I_xy + i_src)
+        return np.concatenate([rotation(th[i]) @ V_xy[2 * i:2 * i + 2] for i in range(n)])
+
+    z0 = np.concatenate([m.I_T0.reshape(-1), m.delta0[has]])
+    np.testing.assert_allclose(v_of(z0), m.V_T0.reshape(-1), atol=1e-10)
+    Jn = numerical_jacobian(v_of, z0)
+    assert rel_err(m.Z_t, Jn[:, :2 * n]) < 1e-6
+    assert rel_err(m.K_Z[:, has], Jn[:, 2 * n:]) < 1e-6

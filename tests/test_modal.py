@@ -181,8 +181,9 @@ def _ring_down(case, slip, signal, perturb, eps, duration=12.0, dt=0.005):
     return plant, ts, y
 
 
-def test_dominant_eigenvalue_matches_a_simulated_ring_down():
-    """The dominant eigenvalue of the whole-system Jacobian (rps, slip 0.1, built-in controls)
+@pytest.mark.parametrize("slip", [0.1, -0.2])
+def test_dominant_eigenvalue_matches_a_simulated_ring_down(slip):
+    """The dominant eigenvalue of the whole-system Jacobian (rps, built-in controls)
     against the decay rate and frequency fitted to the nonlinear plant's response.
 
     A 1e-4 pu kick of SG1's speed; the signal is the SG speed difference (it cancels the common
@@ -193,10 +194,10 @@ def test_dominant_eigenvalue_matches_a_simulated_ring_down():
     from envs.linearize import linearize
     from envs.modal import matrix_pencil
 
-    model = linearize("rps", slip=0.1)
+    model = linearize("rps", slip=slip)
     dom = modal_analysis(model.A_full, model.state_names_full).dominant()
     assert dom is not None
-    plant, t, y = _ring_down("rps", 0.1, ("SG1.omega", "SG2.omega"), "SG1.omega", 1e-4)
+    plant, t, y = _ring_down("rps", slip, ("SG1.omega", "SG2.omega"), "SG1.omega", 1e-4)
     fits = []
     for t_start in (1.0, 2.0):
         sel = t >= t_start
