@@ -105,6 +105,9 @@ class RPSEnv:
         array in m/s is sampled at the start of every control interval.
     reward_fn : callable, optional
         ``reward_fn(obs_dict, info) -> float``.
+    plant : envs.system.Plant, optional
+        Use this already-built plant (``case``, ``slip`` and ``external`` are then ignored; its
+        events are replaced by ``events``).
     """
 
     metadata: dict[str, Any] = {"render_modes": []}
@@ -112,7 +115,7 @@ class RPSEnv:
     def __init__(self, case: Any = "rps", events: Sequence[Any] = (), duration: float = 10.0,
                  control_dt: float = 0.01, dt: float | None = None, slip: float | None = None,
                  external: Sequence[str] | None = None, wind: str | Callable = "constant",
-                 reward_fn: Callable[[dict, dict], float] | None = None):
+                 reward_fn: Callable[[dict, dict], float] | None = None, plant=None):
         from envs.system import Plant
 
         if not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
@@ -121,7 +124,7 @@ class RPSEnv:
             raise ValueError(f"control_dt must be a positive number of seconds, got {control_dt!r}")
         if not (callable(wind) or wind in ("constant", "turbulent")):
             raise ValueError(f"wind must be 'constant', 'turbulent' or a callable, got {wind!r}")
-        self.plant = Plant.from_case(case, slip=slip, external=external)
+        self.plant = plant if plant is not None else Plant.from_case(case, slip=slip, external=external)
         self.plant.set_events(events)
         self.duration = float(duration)
         self.control_dt = float(control_dt)

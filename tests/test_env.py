@@ -116,3 +116,22 @@ def test_external_sg_field_voltage_action():
     # a higher field voltage raises SG2's reactive output
     q = env.plant.measurement_names["SG2"].index("Qe")
     assert env.split(obs1)["SG2"][q] > env.split(obs0)["SG2"][q]
+
+
+def test_a_wind_callable_is_sampled_each_interval_with_the_episode_generator():
+    from envs.system import Plant
+
+    plant = Plant.from_case("rps")
+    seen = []
+
+    def wind(t, rng):
+        seen.append(t)
+        return plant.wind_speed0 + rng.uniform(0.0, 0.5)
+
+    env = RPSEnv(duration=0.06, control_dt=0.02, wind=wind, plant=plant)
+    env.reset(seed=5)
+    w = [env.step(None)[4]["wind_speed"][0] for _ in range(3)]
+    assert seen == pytest.approx([0.0, 0.0, 0.02, 0.04])
+    ref = np.random.default_rng(5)
+    expected = [plant.wind_speed0[0] + ref.uniform(0.0, 0.5) for _ in range(4)][1:]
+    np.testing.assert_allclose(w, expected)
