@@ -817,6 +817,7 @@ class Plant:
                 # rotor-side PI
                 pf=rp.mode == "pf", tanphi=rp.tan_phi, xdr=rp.x_droop, vref=u.v_ref,
                 kp_i=g.kp_i, ki_i=g.ki_i, kp_o=g.kp_o, ki_o=g.ki_o, kp_v=g.kp_v, ki_v=g.ki_v, tpr=rp.t_pr,
+                vdc_nom=cp_.vdc_nom,
             ))
         self._fs = []
         for u in self.sg_units:
@@ -842,7 +843,7 @@ class Plant:
         self._sn0 = [0.0] * self.n_gen
         self._to_mach_l = self._to_mach.tolist()
 
-    def _evaluate_fast(self, x, actions, solver):
+    def _evaluate_fast(self, x, actions, solver, meas=None):
         """The fused kernel: the same right-hand side as :meth:`_evaluate_ref` (see
         :meth:`_build_fast`). One numpy solve of (S1); the rest in float arithmetic."""
         xl = x.tolist()
@@ -887,7 +888,7 @@ class Plant:
              q_g, q_kff, q_pm, q_sa, q_sb, q_sc, q_sd, q_kopt, q_pb, q_pc, q_pdd, q_lam_k, q_cc, q_paero,
              q_kp_b, q_ki_b, q_wref, q_bmax, q_rate, q_tser, q_vdc_ref, q_kp_dc, q_ki_dc, q_ff, q_iqc,
              q_rch, q_hdc2, q_tcur, q_src, q_pf, q_tanphi, q_xdr, q_vref, q_kp_i, q_ki_i, q_kp_o, q_ki_o,
-             q_kp_v, q_ki_v, q_tpr) = q
+             q_kp_v, q_ki_v, q_tpr, q_vdc_nom) = q
             pos, m = q_pos, q_m
             ix, iy = ixy[2 * pos], ixy[2 * pos + 1]
             iq = ix * tm_[pos]
@@ -984,6 +985,15 @@ class Plant:
             dx[m] = (tmech - eq * iq - ed * id_ - q_f * w) * q_inv2h
             dx[m + 1] = -q_a * (eq + q_xd * id_) - s0 * ed + q_k * vdr
             dx[m + 2] = -q_a * (ed - q_xd * iq) + s0 * eq - q_k * vqr
+            if meas is not None:  # the DFIG_MEASUREMENTS, as in measure_flat's reference path
+                ps = vq * iq + vd * id_
+                qs = vq * id_ - vd * iq
+                if q_ext or q_pf:
+                    qref = q_tanphi * pref
+                else:
+                    qref = q_kp_v * (q_vref - vmag - q_xdr * qs) + q_ki_v * xl[q_r + 2]
+                meas[pos] = (ps, qs, vmag, iq, id_, w, vdc * q_vdc_nom, pref,
+                             pref - (pr if q_ext else xl[q_r + 5]), qref)
 
         for q in self._fs_t:
             (q_pos, q_m, q_av, q_ps, q_gv, q_act, q_ext, q_a, q_xdd, q_xqd, q_inv2h, q_d, q_xdp, q_xq,
@@ -1031,6 +1041,11 @@ class Plant:
             dx[m] = OMEGA0 * dw
             dx[m + 1] = (efd - eq - q_xdd * id_) * q_a
             dx[m + 2] = (pm - pe - q_d * dw) * q_inv2h
+            if meas is not None:  # the SG_MEASUREMENTS (Eq. 5-6)
+                vq = eq - q_xdp * id_
+                vd = q_xq * iq
+                qe = eq * id_ - q_xdp * id_ * id_ - q_xq * iq * iq
+                meas[pos] = (pe, qe, sqrt(vq * vq + vd * vd), iq, id_, w)
         return np.array(dx)
 
     # ------------------------------------------------------------------ measurements
@@ -1065,15 +1080,25 @@ class Plant:
         ``Pref = mppt_power(omega_r)``, ``Psref = Pref - Pr`` (``Pr`` through the RSC's
         measurement filter; the unfiltered ``Pr`` for an external DFIG), ``Qsref`` (the RSC's
         reactive reference: ``tan(phi) Pref`` in pf mode). SG: ``Pe, Qe`` (Eq. 6), ``Vt``,
-        ``Iq, Id``, ``omega``.
+        ``Iq, Id``, ``omega``. Computed by the fused kernel when :attr:`fast` (tested equal to
+        :meth:`_measure_ref`, which uses the component modules).
         """
+        x = np.asarray(x, dtype=float)
+        solver = self._topos[self.schedule.index(t)].solver
+        if self.fast:
+            meas: dict = {}
+            self._evaluate_fast(x, actions, solver, meas)
+            return np.array([v for u in self.units for v in meas[u.pos]], dtype=float)
+        return self._measure_ref(x, actions, solver)
+
+    def _measure_ref(self, x, actions, solver) -> np.ndarray:
+        """:meth:`measure_flat` through the component modules (the reference the kernel is tested on)."""
         from envs.dfig import stator_power
         from envs.rsc_pi import rsc_pi_gains
         from envs.sg import sg_outputs
 
         out: dict = {}
-        x = np.asarray(x, dtype=float)
-        self._evaluate_ref(x, actions, self._topos[self.schedule.index(t)].solver, out)
+        self._evaluate_ref(x, actions, solver, out)
         i_t, v_t, rec = out["i_t"], out["v_t"], out["rec"]
         vals = []
         for u in self.units:

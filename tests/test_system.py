@@ -217,6 +217,9 @@ def test_fast_kernel_equals_the_component_modules(name, external):
             ref = plant._evaluate_ref(x, act, solver)
             fast = plant._evaluate_fast(x, act, solver)
             np.testing.assert_allclose(fast, ref, rtol=1e-11, atol=1e-11)
+            # and the measurements (every DFIG and SG signal of the observation)
+            np.testing.assert_allclose(plant.measure_flat(t, x, act), plant._measure_ref(x, act, solver),
+                                       rtol=1e-11, atol=1e-11)
 
 
 def test_rk4_matches_radau_on_a_2_s_fault_case():
