@@ -550,7 +550,7 @@ def assemble(machines: Sequence[MachineBlocks], Y_red: np.ndarray, *, case: str 
     if not machines:
         raise ValueError("assemble needs at least one machine")
     n = len(machines)
-    f = lambda a: np.asarray(a, dtype=float)  # noqa: E731
+    f = lambda a: np.array(a, dtype=float)  # a copy (the model marks its arrays read-only)  # noqa: E731
     for m in machines:
         nx = f(m.A1).shape[0]
         shapes = {"A1": (nx, nx), "A2": (nx, 2), "C2": (f(m.C1).shape[0], 2), "Z_dq": (2, 2), "I_T0": (2,), "V_T0": (2,)}
@@ -577,7 +577,7 @@ def assemble(machines: Sequence[MachineBlocks], Y_red: np.ndarray, *, case: str 
     names = tuple(s for m in machines for s in m.state_names)
     if len(names) != A1.shape[0]:
         raise ValueError("state_names must name every machine state")
-    return SmallSignalModel(
+    return _read_only(SmallSignalModel(
         case=str(case), slip=slip,
         gen_names=tuple(m.name for m in machines), kinds=tuple(m.kind for m in machines),
         s_mach=np.array([float(m.s_mach) for m in machines]),
@@ -599,7 +599,20 @@ def assemble(machines: Sequence[MachineBlocks], Y_red: np.ndarray, *, case: str 
         eig_full=None if A_full is None else np.linalg.eigvals(f(A_full)),
         jacobian_rel_step=float(jacobian_rel_step),
         **full_extra,
-    )
+    ))
+
+
+def _read_only(model: SmallSignalModel) -> SmallSignalModel:
+    """Mark every array of the (frozen) model read-only; ``local()`` and ``M_row()`` return copies."""
+    import dataclasses
+
+    for f in dataclasses.fields(model):
+        v = getattr(model, f.name)
+        items = v if isinstance(v, tuple) else (v,)
+        for a in items:
+            if isinstance(a, np.ndarray):
+                a.flags.writeable = False
+    return model
 
 
 # ----------------------------------------------------------------------------- machine-only nonlinear model

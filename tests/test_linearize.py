@@ -482,3 +482,13 @@ def test_Zt_and_KZ_of_the_case_equal_the_derivative_of_the_network_impedance_for
     Jn = numerical_jacobian(v_of, z0)
     assert rel_err(m.Z_t, Jn[:, :2 * n]) < 1e-6
     assert rel_err(m.K_Z[:, has], Jn[:, 2 * n:]) < 1e-6
+
+
+def test_model_arrays_are_read_only_and_accessors_return_copies(rps_model):
+    with pytest.raises(ValueError):
+        rps_model.A_sys[0, 0] = 1.0
+    with pytest.raises(ValueError):
+        rps_model.A1_ii[0][0, 0] = 1.0
+    loc = rps_model.local(0)
+    loc["A1"][0, 0] = 123.0  # a copy: the model is unchanged
+    assert rps_model.A1_ii[0][0, 0] != 123.0
