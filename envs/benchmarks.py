@@ -79,6 +79,23 @@ def run(case: str = "rps", duration: float = 5.0, dt: float | None = None, fault
     print(f"real-time factor, {duration:g} s with a 0.1 s fault on {fault_line}: {duration / wall1:.1f}x "
           f"({wall1:.3f} s wall)", file=out)
 
+    # the environment: one episode, 10 ms control interval, the farm driven by its held
+    # operating-point rotor voltages (observations computed every interval)
+    from envs.env import RPSEnv
+
+    env = RPSEnv(case, duration=duration, control_dt=0.01, dt=h, external=[plant.dfig_names[0]] if plant.dfig_names else None)
+    env.reset(seed=0)
+    a0 = env.plant.action0.copy() if env.action_shape[0] else None
+    t0 = time.perf_counter()
+    done = False
+    while not done:
+        _, _, term, trunc, _ = env.step(a0)
+        done = term or trunc
+    wall2 = time.perf_counter() - t0
+    res["rtf_env"] = duration / wall2
+    print(f"RPSEnv, {duration:g} s episode at 10 ms control interval (observations every step): "
+          f"{duration / wall2:.1f}x real time", file=out)
+
     # accuracy: the same right-hand side integrated by Radau at rtol 1e-10, restarted at the
     # switching times; at the default step and at half of it (to separate integration error from
     # the sensitivity of the trajectory itself)
