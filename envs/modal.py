@@ -430,9 +430,13 @@ def cli_eig(args) -> int:
         print(format_table(ma))
         ma_m = modal_analysis(model.A_sys, model.state_names_machine)
         dom_m = ma_m.dominant()
-        if dom_m is not None:
-            print(f"machine-only model A1 + A2 M (Eq. 12 + 18): dominant {dom_m.eigenvalue.real:.4f} "
-                  f"{dom_m.eigenvalue.imag:+.4f}j, damping {dom_m.damping:.4f}")
+        n_unst = int(np.sum(ma_m.eigenvalues.real > 1e-9))
+        i_max = int(np.argmax(ma_m.eigenvalues.real))
+        text = "no oscillatory mode in the band" if dom_m is None else (
+            f"dominant {dom_m.eigenvalue.real:.4f} {dom_m.eigenvalue.imag:+.4f}j, damping {dom_m.damping:.4f}")
+        print(f"machine-only model A1 + A2 M (Eq. 12 + 18; inputs held): {text}; "
+              f"{n_unst} eigenvalue(s) with Re > 0, largest {ma_m.eigenvalues[i_max].real:.4f} "
+              f"{ma_m.eigenvalues[i_max].imag:+.4f}j")
         out = getattr(args, "json", None)
         if out:
             doc = {
