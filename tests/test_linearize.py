@@ -365,7 +365,7 @@ def zero_modes(A, names, tol=1e-6):
 
 
 @pytest.mark.parametrize("case, slip", [
-    ("rps", 0.2), ("rps", 0.1), ("rps", 0.01), ("rps", -0.1), ("rps", -0.2), ("cps", None)])
+    ("rps", 0.2), ("rps", 0.1), ("rps-farm", 0.1), ("rps", 0.01), ("rps", -0.1), ("rps", -0.2), ("cps", None)])
 def test_whole_system_is_stable_at_rest_except_documented_zero_modes(case, slip):
     from envs.linearize import linearize
 
