@@ -49,8 +49,9 @@ class Trajectory:
         Generators in case order and their kind (``"dfig"`` / ``"sg"``).
     measurements : dict
         ``measurements[gen][name]`` is an (m,) array (names and units: ``envs.env`` docstring).
-    wind_speed : (n_dfig,) array, m/s
-        Wind speed of every DFIG (held constant in a simulation).
+    wind_speed : (m, n_dfig) array, m/s
+        Wind speed of every DFIG over the step that ends at each recorded time (at ``t = 0``: the
+        initial one).
     switching_times : tuple of float, s
         Times at which the network changes (fault on, fault cleared).
     completed : bool
@@ -125,7 +126,7 @@ class Trajectory:
 def simulate(case: Any = "rps", events: Sequence[Any] = (), duration: float = 5.0, dt: float | None = None,
              slip: float | None = None, external: Sequence[str] | None = None,
              actions: np.ndarray | None = None, save_every: int = 1, stop_on_instability: bool = False,
-             plant=None) -> Trajectory:
+             plant=None, wind=None, wind_dt: float = 0.05) -> Trajectory:
     """Simulate a case with its built-in controls (external generators hold ``actions``).
 
     Parameters
@@ -151,6 +152,14 @@ def simulate(case: Any = "rps", events: Sequence[Any] = (), duration: float = 5.
         Stop as soon as the SG angle spread exceeds 180 degrees.
     plant : Plant, optional
         An already-built plant (its events are replaced by ``events``).
+    wind : None, float, (n_dfig,) array or callable
+        Wind speed in m/s: None holds the plant's current :attr:`~envs.system.Plant.wind_speed`
+        (the operating point's for a new plant); a number or array is held; a callable
+        ``wind(t) -> float or (n_dfig,)`` (e.g. ``envs.wind.PaperWindProfile``) is sampled every
+        ``wind_dt`` seconds and held in between (the integration restarts at those instants, so
+        the right-hand side stays smooth within each step).
+    wind_dt : float
+        Sampling interval of a wind callable, s.
     """
     from envs.system import Plant
 
@@ -175,17 +184,45 @@ def simulate(case: Any = "rps", events: Sequence[Any] = (), duration: float = 5.
             return True
         return False
 
-    ts, xs = integrate(lambda a, b: plant.segment_rhs(a, b, u), plant.x0, 0.0, float(duration), h,
-                       breakpoints=plant.switching_times, save_every=save_every, callback=callback)
+    if wind is not None and not callable(wind):
+        plant.set_wind_speed(wind)
+    if callable(wind):
+        if not (isinstance(wind_dt, (int, float)) and math.isfinite(wind_dt) and wind_dt > 0):
+            raise ValueError(f"wind_dt must be a positive number of seconds, got {wind_dt!r}")
+        n_chunks = max(1, math.ceil(float(duration) / wind_dt - 1e-9))
+        edges = [min(k * wind_dt, float(duration)) for k in range(n_chunks)] + [float(duration)]
+    else:
+        edges = [0.0, float(duration)]
+    t_parts, x_parts, w_parts = [np.zeros(1)], [plant.x0[None, :]], []
+    x = plant.x0
+    if callable(wind):
+        plant.set_wind_speed(wind(0.0))
+    w_parts.append(plant.wind_speed[None, :].copy())
+    for a_t, b_t in zip(edges[:-1], edges[1:]):
+        if b_t <= a_t:
+            continue
+        if callable(wind):
+            plant.set_wind_speed(wind(a_t))
+        ts_k, xs_k = integrate(lambda a, b: plant.segment_rhs(a, b, u), x, a_t, b_t, h,
+                               breakpoints=plant.switching_times, save_every=save_every, callback=callback)
+        t_parts.append(ts_k[1:])
+        x_parts.append(xs_k[1:])
+        w_parts.append(np.repeat(plant.wind_speed[None, :], ts_k.size - 1, axis=0))
+        x = xs_k[-1]
+        if stop:
+            break
+    ts = np.concatenate(t_parts)
+    xs = np.concatenate(x_parts)
+    winds = np.concatenate(w_parts)
     meas = plant.measure_history(ts, xs, u)
     return Trajectory(t=ts, x=xs, state_names=plant.layout.names, gen_names=plant.gen_names,
                       gen_kinds=plant.gen_kinds, measurements=meas,
-                      wind_speed=np.array(plant.wind_speed, dtype=float),
+                      wind_speed=winds,
                       switching_times=tuple(plant.switching_times),
                       completed=bool(abs(ts[-1] - duration) <= 1e-9 * max(1.0, duration)),
                       meta={"dt_s": h, "vdc_trip_v": plant.vdc_trip_v,
                             "slip": [float(s) for s in plant.slip0],
-                            "wind_speed_ms": [float(v) for v in plant.wind_speed],
+                            "wind_speed_ms": [float(v) for v in winds[0]],
                             "stop_reason": stop.get("reason")})
 
 

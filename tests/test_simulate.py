@@ -59,3 +59,19 @@ def test_cli_writes_summary_and_trajectory(tmp_path, capsys):
 def test_cli_errors_print_a_message_and_exit_1(argv, msg, capsys):
     assert main(["simulate", "--duration", "0.1", *argv]) == 1
     assert msg in capsys.readouterr().err
+
+
+def test_a_wind_profile_is_sampled_and_drives_the_turbine():
+    from envs.system import Plant
+
+    plant = Plant.from_case("rps", slip=0.1)
+    v0 = float(plant.wind_speed0[0])
+    step = lambda t: v0 if t < 1.0 else v0 + 1.0  # noqa: E731
+    traj = simulate(plant=plant, duration=3.0, wind=step, wind_dt=0.1, save_every=5)
+    assert traj.wind_speed.shape == (traj.t.size, 1)
+    assert np.all(traj.wind_speed[traj.t <= 1.0 + 1e-12, 0] == v0)
+    assert np.all(traj.wind_speed[traj.t > 1.0 + 1e-9, 0] == v0 + 1.0)
+    w = traj.measurements["WF"]["omega_r"]
+    assert np.max(np.abs(w[traj.t <= 1.0] - w[0])) < 1e-9  # at rest before the gust
+    assert w[-1] > w[0] + 1e-3  # the rotor accelerates after it
+    assert np.all(np.diff(traj.t) > 0)
