@@ -162,3 +162,20 @@ def test_estimation_sequence_is_kalman_step_measured(bank):
         torch.testing.assert_close(res.innovations, kb.e, rtol=0, atol=1e-13)
         i_prev, u_prev = i_T, res.u
         plant.step(res.u)
+
+
+def test_bounded_inputs_respected_in_closed_loop(bank):
+    """With rotor-voltage bounds every applied input stays inside them and learning still runs."""
+    free = ADMMPC(bank, batch=1)
+    plant = AffinePlant(bank, [1, 0, 0, 0, 0], batch=1)
+    us = torch.stack([res.u for _, res in run(free, plant, 60, ref=lambda k, B: square_reference(k, B, amp=0.3))])
+    lo = us.min(0).values[0] + 0.3 * (us.max(0).values[0] - us.min(0).values[0])
+    hi = us.max(0).values[0] - 0.3 * (us.max(0).values[0] - us.min(0).values[0])
+    cfg = ControllerConfig(u_min=tuple(lo.tolist()), u_max=tuple(hi.tolist()), path="full")
+    c = ADMMPC(bank, batch=1, config=cfg)
+    plant = AffinePlant(bank, [1, 0, 0, 0, 0], batch=1)
+    out = run(c, plant, 60, ref=lambda k, B: square_reference(k, B, amp=0.3))
+    U = torch.stack([res.u[0] for _, res in out])
+    assert (U >= lo - 1e-12).all() and (U <= hi + 1e-12).all()
+    assert ((U - lo).abs() < 1e-9).any() or ((U - hi).abs() < 1e-9).any()   # the bounds were active
+    assert all(res.loss is not None and torch.isfinite(res.loss).all() for _, res in out[1:])

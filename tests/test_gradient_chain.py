@@ -195,3 +195,31 @@ def test_per_generator_networks_learn_from_their_own_error(setup):
     g1 = net.unflatten(torch.autograd.grad(prediction_loss(y, res1.y_bar[:, 0], res1.u, S, "full").sum(),
                                            net.theta)[0])["W_O"]
     torch.testing.assert_close(g2[0], g1[0], rtol=0, atol=1e-13)
+
+
+@pytest.mark.parametrize("path", GRADIENT_PATHS)
+def test_cotangent_form_equals_loss_form(setup, path):
+    """The controller's vector-Jacobian form of each path equals the gradient of prediction_loss."""
+    from torchmpc.learning import path_cotangents
+
+    bank, mpc, net, feat, x, up, hx, hy, r, y, S = setup
+    w = net(feat)
+    res = mpc(w, x, up, hx, hy, r, models=True)
+    ym1 = res.y_models[:, :, 0]
+    E = prediction_loss(y, res.y_bar[:, 0], res.u, S, path, weights=w, y_models=ym1)
+    g_loss = torch.autograd.grad(E.sum(), net.theta, retain_graph=True)[0]
+    yb1 = torch.bmm(w.detach().unsqueeze(1), ym1.detach()).squeeze(1) if path == "model" else res.y_bar[:, 0]
+    E0, cu, cy, cw = path_cotangents(y, yb1, S, path, y_models1=ym1)
+    outs, cots = [], []
+    if cu is not None:
+        outs.append(res.u)
+        cots.append(cu)
+    if cy is not None:
+        outs.append(res.y_bar)
+        cots.append(torch.cat((cy.unsqueeze(1), torch.zeros_like(res.y_bar[:, 1:])), 1))
+    if cw is not None:
+        outs.append(w)
+        cots.append(cw)
+    g_cot = torch.autograd.grad(outs, net.theta, grad_outputs=cots)[0]
+    torch.testing.assert_close(g_cot, g_loss, rtol=1e-12, atol=1e-15)
+    torch.testing.assert_close(E0, E.detach(), rtol=1e-12, atol=0)

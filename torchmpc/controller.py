@@ -27,6 +27,7 @@ the run continues bit for bit as if uninterrupted.
 from __future__ import annotations
 
 import copy
+import math
 from dataclasses import dataclass
 from typing import NamedTuple, Optional
 
@@ -36,7 +37,7 @@ from torch import Tensor, nn
 from .bank import ModelBank
 from .errors import NonFiniteError, ShapeError, UnknownOptionError
 from .estimation import KalmanBank, NoiseModel
-from .learning import GRADIENT_PATHS, jacobian_sign, momentum_sgd, momentum_step, one_step_gains, prediction_loss
+from .learning import GRADIENT_PATHS, jacobian_sign, momentum_sgd, momentum_step, one_step_gains, path_cotangents
 from .mpc import MultipleModelMPC
 from .weighting import (BayesianWeighting, BPWeightingNetwork, n_weighting_features, slip_prior,
                         weighting_features)
@@ -163,6 +164,7 @@ class _BankController(nn.Module):
         self.register_buffer("_Hc_y", Hc[:, nx:].contiguous())
         self._nx = nx
         self.register_buffer("_one", torch.ones(1, 1, 1, dtype=dt))
+        self.register_buffer("_Mall", self._estimation_operator(kb, Hc, nx, nxa, ni, ny).contiguous())
         self.fused = True
 
     # ------------------------------------------------------------------ checks
@@ -202,8 +204,8 @@ class _BankController(nn.Module):
         then the MPC's (and the next prediction's) ``h_x,k, h_y,k`` from ``I_T(k)`` and
         ``x_{k|k}``.
 
-        With ``self.fused`` (default) the same arithmetic runs as four batched products on the
-        Kalman bank's own matrices, and the Kalman bank's state buffers (``x_prior``, ``x_post``,
+        With ``self.fused`` (default) the same arithmetic runs as ONE batched product with an
+        operator composed from the Kalman bank's own matrices (:meth:`_estimation_operator`), and the Kalman bank's state buffers (``x_prior``, ``x_post``,
         ``e``, ``steps``) are updated; its ``loglik`` is then not updated (no weighting here uses
         it). ``self.fused = False`` calls ``KalmanBank.predict / coupling / correct`` instead
         (tested equal).
@@ -218,23 +220,55 @@ class _BankController(nn.Module):
             return h_x, h_y, kb.x_post, kb.e
         # direct buffer dicts: nn.Module attribute access costs ~0.6 us (get) / 2.6 us (set)
         bf, kbb = self._buffers, kb._buffers
-        B, n, nx = self.B, self.n, self._nx
+        B, n, nx, nxa, ny = self.B, self.n, self._nx, self.bank.nxa, self.ny
         one = bf["_one"].expand(B, n, 1)
-        if bf["k"].item() > 0:
-            z = torch.cat((kbb["x_post"], bf["u_prev"].unsqueeze(1).expand(B, n, self.nu), bf["h_x_prev"], one), 2)
-            x_prior = torch.matmul(bf["_Kp"], z.unsqueeze(3)).squeeze(3)
-            kbb["x_prior"] = x_prior
-        else:
-            x_prior = kbb["x_prior"]
         iT = i_T.unsqueeze(1).expand(B, n, self.ni)
-        Hc = bf["_Hc"]
-        h_y_prior = torch.matmul(bf["_Hc_y"], torch.cat((iT, x_prior[:, :, :nx], one), 2).unsqueeze(3)).squeeze(3)
-        e = y.unsqueeze(1) - torch.matmul(kbb["H"], x_prior.unsqueeze(3)).squeeze(3) - kbb["g"] - h_y_prior
-        x_post = x_prior + torch.matmul(kbb["L"], e.unsqueeze(3)).squeeze(3)
+        if bf["k"].item() > 0:
+            z = torch.cat((kbb["x_post"], bf["u_prev"].unsqueeze(1).expand(B, n, self.nu), bf["h_x_prev"], one,
+                           iT, y.unsqueeze(1).expand(B, n, ny)), 2)
+            out = torch.matmul(bf["_Mall"], z.unsqueeze(3)).squeeze(3)
+            x_prior, e = out[:, :, :nxa], out[:, :, nxa:nxa + ny]
+            x_post, h = out[:, :, nxa + ny:2 * nxa + ny], out[:, :, 2 * nxa + ny:]
+            kbb["x_prior"] = x_prior
+        else:  # first step: no prediction
+            x_prior = kbb["x_prior"]
+            h_y_prior = torch.matmul(bf["_Hc_y"], torch.cat((iT, x_prior[:, :, :nx], one), 2).unsqueeze(3)).squeeze(3)
+            e = y.unsqueeze(1) - torch.matmul(kbb["H"], x_prior.unsqueeze(3)).squeeze(3) - kbb["g"] - h_y_prior
+            x_post = x_prior + torch.matmul(kbb["L"], e.unsqueeze(3)).squeeze(3)
+            h = torch.matmul(bf["_Hc"], torch.cat((iT, x_post[:, :, :nx], one), 2).unsqueeze(3)).squeeze(3)
         kbb["e"], kbb["x_post"] = e, x_post
         kbb["steps"].add_(1)
-        h = torch.matmul(Hc, torch.cat((iT, x_post[:, :, :nx], one), 2).unsqueeze(3)).squeeze(3)
         return h[:, :, :nx], h[:, :, nx:], x_post, e
+
+    @staticmethod
+    def _estimation_operator(kb, Hc, nx, nxa, ni, ny):
+        """One affine operator for a whole filter step (steps k >= 1).
+
+        On ``z = [x_{k-1|k-1}, u(k-1), h_x,k-1, 1, I_T(k), y(k)]`` it returns the stacked
+        ``[x_{k|k-1}; e_k; x_{k|k}; h_x,k; h_y,k]``: every quantity of the step is affine in ``z``
+        (predict, coupling from the prior, innovation, correction, coupling from the posterior), so
+        the composition is precomputed and the step is one batched product.
+        """
+        F, G, E, f, H, g, L = kb.F, kb.G, kb.E, kb.f, kb.H, kb.g, kb.L
+        n = F.shape[0]
+        nu = G.shape[2]
+        K1 = nxa + nu + nx + 1
+        K = K1 + ni + ny
+        c1 = K1 - 1                                            # column of the constant 1
+        XP = torch.zeros(n, nxa, K, dtype=F.dtype)
+        XP[:, :, :K1] = torch.cat((F, G, E, f.unsqueeze(2)), 2)
+        Cy_i, Cy_x, cy0 = Hc[:, nx:, :ni], Hc[:, nx:, ni:ni + nx], Hc[:, nx:, -1]
+        Hb = H.clone()
+        Hb[:, :, :nx] += Cy_x
+        EE = -(Hb @ XP)
+        EE[:, :, c1] -= g + cy0
+        EE[:, :, K1:K1 + ni] -= Cy_i
+        EE[:, :, K1 + ni:] += torch.eye(ny, dtype=F.dtype)
+        XQ = XP + L @ EE
+        HH = Hc[:, :, ni:ni + nx] @ XQ[:, :nx]
+        HH[:, :, c1] += Hc[:, :, -1]
+        HH[:, :, K1:K1 + ni] += Hc[:, :, :ni]
+        return torch.cat((XP, EE, XQ, HH), 1)
 
     def _weights(self, y, R, slip, e):  # pragma: no cover - abstract
         raise NotImplementedError
@@ -402,12 +436,23 @@ class ADMMPC(_BankController):
                 self._graph = self._predict(self.p_feat, self.p_x, self.p_up, self.p_hx, self.p_hy, self.p_R)
         w, res = self._graph
         self._graph = None
-        with torch.enable_grad():
-            E = prediction_loss(y, res.y_bar[:, 0], res.u, bf["J_sign"], self._path, weights=w,
-                                y_models=None if res.y_models is None else res.y_models[:, :, 0])
-            theta = self.network.theta
-            (grad,) = torch.autograd.grad(E.sum(), theta)
-        if not bool(torch.isfinite(grad).all()):
+        ym1 = None if res.y_models is None else res.y_models[:, :, 0]
+        yb1 = res.y_bar[:, 0] if ym1 is None else torch.bmm(w.detach().unsqueeze(1), ym1.detach()).squeeze(1)
+        E, cu, cy, cw = path_cotangents(y, yb1, bf["J_sign"], self._path, y_models1=ym1)
+        outs, cots = [], []
+        if cu is not None:
+            outs.append(res.u)
+            cots.append(cu)
+        if cy is not None:
+            outs.append(res.y_bar)
+            cots.append(torch.cat((cy.unsqueeze(1), torch.zeros_like(res.y_bar[:, 1:])), 1))
+        if cw is not None:
+            outs.append(w)
+            cots.append(cw)
+        theta = self.network.theta
+        with torch.enable_grad():   # one autograd call: the path's vector-Jacobian product
+            (grad,) = torch.autograd.grad(outs, theta, grad_outputs=cots)
+        if not math.isfinite(grad.sum().item()):
             raise NonFiniteError("online learning produced a non-finite gradient; update skipped")
         theta.grad = grad
         momentum_step(self.optimizer)     # == self.optimizer.step(), bit for bit (tested)

@@ -66,7 +66,7 @@ from torch import Tensor
 
 from .errors import ModelBankError, ShapeError, UnknownOptionError
 
-__all__ = ["GRADIENT_PATHS", "prediction_loss", "jacobian_sign", "one_step_gains", "momentum_sgd", "momentum_step",
+__all__ = ["GRADIENT_PATHS", "prediction_loss", "path_cotangents", "jacobian_sign", "one_step_gains", "momentum_sgd", "momentum_step",
            "SignPatternWarning"]
 
 GRADIENT_PATHS = ("paper", "model", "plant", "full")
@@ -222,3 +222,36 @@ def prediction_loss(y_meas: Tensor, y_bar: Tensor, u: Tensor, J_sign: Tensor, pa
         cu = (J_sign.transpose(-1, -2) @ e.unsqueeze(2)).squeeze(2)
         d = (cu * u).sum(1) - (e * y_bar).sum(1)
     return E0 + (d - d.detach())
+
+
+def path_cotangents(y_meas: Tensor, y_bar1: Tensor, J_sign: Tensor, path: str, *,
+                    y_models1: Optional[Tensor] = None):
+    """The path's gradient as cotangents of the graph outputs (a vector-Jacobian product).
+
+    ``dE/dtheta = cu' du/dtheta + cy' dybar(k|k-1)/dtheta + cw' dw/dtheta`` with, for
+    ``e = y - ybar``:
+
+    * ``"paper"``: ``cu = -S' e``, ``cy = cw = None``;
+    * ``"plant"``: ``cu = S' e``;
+    * ``"full"``: ``cu = S' e``, ``cy = -e``;
+    * ``"model"``: ``cw_j = -<yhat_j, e'>`` with ``e' = y - sum_j w_j yhat_j`` (needs ``y_models1``
+      (B, n, ny) and, for ``e'``, the weights: pass ``y_bar1 = sum_j w_j yhat_j``).
+
+    One ``torch.autograd.grad(outputs, theta, grad_outputs)`` call with these gives exactly the
+    gradient of :func:`prediction_loss` for the same path (tested) without building the loss
+    graph. Returns ``(E0 (B,), cu (B, nu) or None, cy (B, ny) or None, cw (B, n) or None)``.
+    """
+    if path not in GRADIENT_PATHS:
+        raise UnknownOptionError(f"gradient path: expected one of {GRADIENT_PATHS}, got {path!r}")
+    e = y_meas.detach() - y_bar1.detach()
+    E0 = 0.5 * (e * e).sum(1)
+    if path == "model":
+        if y_models1 is None:
+            raise ShapeError("path 'model' needs y_models1 (B, n, ny)")
+        return E0, None, None, -torch.bmm(y_models1.detach(), e.unsqueeze(2)).squeeze(2)
+    Se = (J_sign.transpose(-1, -2) @ e.unsqueeze(2)).squeeze(2)
+    if path == "paper":
+        return E0, -Se, None, None
+    if path == "plant":
+        return E0, Se, None, None
+    return E0, Se, -e, None
