@@ -28,6 +28,21 @@ So the system matrix of (S1) is ``M = M0 + sum_k (cos 2theta_k C_k + sin 2theta_
 ``M0, C_k, S_k`` precomputed once per network topology; only a weighted sum and one dense solve
 remain per evaluation. DFIG frames are fixed (theta = 0), so with no rotating machine ``M0`` is
 factorised (inverted) once per topology.
+
+Public API
+----------
+``Plant.from_case(case="rps", slip=None, external=None, fast=True) -> Plant``;
+``plant.layout`` (:class:`StateLayout`), ``plant.x0``, ``plant.rhs(t, x, actions=None)``,
+``plant.segment_rhs(a, b, actions=None)``, ``plant.set_events(events)``,
+``plant.switching_times``, ``plant.set_wind_speed(v)``, ``plant.wind_speed``/``wind_speed0``,
+``plant.slip0``, ``plant.action_names``/``action0``, ``plant.check_action(a)``,
+``plant.measure(t, x, a)``/``measure_flat``/``measure_history``, ``plant.measurement_names``,
+``plant.network_solution(x, t) -> (I_T, V_T)``, ``plant.jacobian(x, t, actions)``,
+``plant.eigenvalues()``, ``plant.checked_step(dt)``/``step_check(dt)``,
+``plant.angle_spread_deg(x)``, ``plant.vdc_volts(x)``, ``plant.termination_reason(x)``,
+``plant.validity_reason(x)``, ``plant.turbulent_wind(duration, rng)``; per-unit objects
+``plant.dfig_units``/``plant.sg_units`` (parameters ``.p`` and operating point ``.op``);
+:class:`StatorNetworkSolver` and :func:`rotation_t`.
 """
 from __future__ import annotations
 
