@@ -179,3 +179,12 @@ def test_bounded_inputs_respected_in_closed_loop(bank):
     assert (U >= lo - 1e-12).all() and (U <= hi + 1e-12).all()
     assert ((U - lo).abs() < 1e-9).any() or ((U - hi).abs() < 1e-9).any()   # the bounds were active
     assert all(res.loss is not None and torch.isfinite(res.loss).all() for _, res in out[1:])
+
+
+def test_controller_features_are_weighting_features(bank):
+    from torchmpc.weighting import weighting_features
+
+    c = ADMMPC(bank, batch=2)
+    g = torch.Generator().manual_seed(0)
+    y, r, s, e = (torch.randn(*sh, generator=g, dtype=DT) for sh in ((2, 2), (2, 10, 2), (2,), (2, 5, 2)))
+    torch.testing.assert_close(c.features(y, r, s, e), weighting_features(s, y, r[:, 0], e), rtol=1e-15, atol=1e-15)

@@ -354,6 +354,9 @@ class ADMMPC(_BankController):
                                           seed=config.seed, dtype=bank.dtype)
         gains = one_step_gains(bank, config.gain_kind)
         self.register_buffer("J_sign", jacobian_sign(gains))
+        c = config
+        object.__setattr__(self, "_fscale", torch.tensor(
+            [1 / c.slip_scale] + [1 / c.y_scale] * (2 * self.ny) + [1 / c.innovation_scale] * self.n, dtype=bank.dtype))
         self.optimizer = momentum_sgd(self.network.parameters(), config.eta, config.alpha)
         # plain (unregistered) references for the hot path: Module attribute lookup is slow
         object.__setattr__(self, "_net", self.network)
@@ -379,9 +382,8 @@ class ADMMPC(_BankController):
         """The network inputs (``weighting_features`` with the configured scales)."""
         if slip is None:
             raise ShapeError("slip: ADM-MPC needs the rotor slip (B,) for its network features")
-        c = self.config
-        return weighting_features(slip, y, R[:, 0], e, slip_scale=c.slip_scale, y_scale=c.y_scale,
-                                  innovation_scale=c.innovation_scale)
+        # = weighting_features(slip, y, R[:, 0], e, scales) (tested), in 6 ops
+        return torch.cat((slip.unsqueeze(1), y, R[:, 0] - y, torch.linalg.vector_norm(e, dim=2)), 1) * self._fscale
 
     def init_weights_from_slip(self, slip, y, r, *, kind: str = "linear", mix: float = 0.05) -> None:
         """Initialise the network so that its weights at the operating point equal a slip prior.

@@ -177,6 +177,15 @@ class BPWeightingNetwork(nn.Module):
             self._layout.append((name, off, size, shp))
             off += size
 
+    def _views(self) -> dict:
+        """Views of ``theta`` (cached; valid while ``theta``'s storage is unchanged)."""
+        key = (self.theta.data_ptr(), self.theta.shape)
+        if getattr(self, "_view_key", None) != key:
+            with torch.no_grad():
+                object.__setattr__(self, "_view_cache", self.unflatten(self.theta.detach()))
+            object.__setattr__(self, "_view_key", key)
+        return self._view_cache
+
     def unflatten(self, flat: Tensor) -> dict:
         """Split a (N, P) tensor laid out like ``theta`` (e.g. its gradient) into named views."""
         out = {name: flat[:, o:o + s].view(flat.shape[0], *shp) for name, o, s, shp in self._layout}
@@ -218,7 +227,11 @@ class BPWeightingNetwork(nn.Module):
             raise ShapeError(f"network input: expected (B, M={self.M})"
                              + (f" with B = n_networks = {self.N}" if self.N != 1 else "")
                              + f", got {tuple(x.shape)}")
-        P = self.unflatten(self.theta if theta is None else theta)
+        theta = self.theta if theta is None else theta
+        if theta is self.theta and not (torch.is_grad_enabled() and theta.requires_grad):
+            P = self._views()          # cached views: no autograd through them is needed here
+        else:
+            P = self.unflatten(theta)
         if self.N == 1:      # one network for the whole batch: plain (B, .) matrix products
             WH, WO = P["W_H"][0], P["W_O"][0]
             if self.bias:
@@ -325,7 +338,7 @@ class _BPNetFunction(torch.autograd.Function):
     def backward(ctx, gw):
         theta, x, o_h, s = ctx.saved_tensors
         net = ctx.net
-        P = net.unflatten(theta)
+        P = net._views() if theta is net.theta else net.unflatten(theta)
         g = gw * (1.0 - net.n * net.w_min) if net.w_min else gw
         if net.output == "softmax":
             g_neto = s * (g - (g * s).sum(1, keepdim=True))
