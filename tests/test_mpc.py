@@ -271,3 +271,15 @@ def test_fused_node_equals_plain_autograd_composition(bank):
         torch.testing.assert_close(getattr(a, k), getattr(b, k), rtol=0, atol=1e-12)
     for x1, x2 in zip(ga, gb):
         torch.testing.assert_close(x1, x2, rtol=1e-10, atol=1e-10)
+
+
+def test_from_model_bank_predictions_equal_bank_predict_stack():
+    """Contract with torchmpc.bank: the layer's per-model predictions are ModelBank.predict_stack."""
+    from torchmpc.benchmarks import synthetic_model_bank
+
+    mb, _ = synthetic_model_bank()
+    mpc = MultipleModelMPC.from_bank(mb, W_y=W_Y, W_u=W_U)
+    w, x, up, hx, hy, r = random_inputs(mb, 3, seed=12)
+    res = mpc(w, x, up, hx, hy, r, models=True)
+    ref = mb.predict_stack(x, up, res.dU.reshape(3, -1), hx, hy)
+    torch.testing.assert_close(res.y_models.reshape(3, mb.n, -1), ref, rtol=0, atol=1e-12)
