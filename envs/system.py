@@ -1158,8 +1158,11 @@ class Plant:
         spread = self.angle_spread_deg(x)
         if spread > 180.0:
             return f"loss of synchronism: SG rotor-angle spread {spread:.1f} deg > 180 deg"
-        for u, vg in zip(self.dfig_units, self.vdc_volts(x)):
-            if vg > u.cp.vdc_trip:
+        from envs.converter import dc_overvoltage
+
+        for u in self.dfig_units:
+            if dc_overvoltage(x[u.i_c], u.cp):  # the converter's protection flag
+                vg = x[u.i_c.start] * u.cp.vdc_nom
                 return f"protection trip: DC-link voltage of {u.name} {vg:.0f} V > {u.cp.vdc_trip:.0f} V"
         return self.validity_reason(x)
 
