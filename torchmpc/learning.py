@@ -55,6 +55,13 @@ signal, derivative = ``S``):
 Note the sign: "paper" and "plant" use the same factors but opposite signs, because the printed
 chain differentiates the error through ``ybar`` while the plant path differentiates it through
 ``y``. We implement the printed chain literally as the default and offer the others by name.
+
+Implementation: :func:`prediction_loss` returns ``E0 + (d - d.detach())`` with ``E0`` the value
+of Eq. 34 and ``d`` linear in the differentiated signal with the path's coefficient (value exactly
+``E0``; gradient exactly that of the function above at the current point, with fewer autograd
+nodes). :func:`path_cotangents` gives the same gradient as cotangents of the graph outputs
+``(u, ybar, w)`` for one ``torch.autograd.grad(outputs, theta, grad_outputs)`` call (what the
+controller uses; tested equal).
 """
 from __future__ import annotations
 
