@@ -188,3 +188,16 @@ def test_controller_features_are_weighting_features(bank):
     g = torch.Generator().manual_seed(0)
     y, r, s, e = (torch.randn(*sh, generator=g, dtype=DT) for sh in ((2, 2), (2, 10, 2), (2,), (2, 5, 2)))
     torch.testing.assert_close(c.features(y, r, s, e), weighting_features(s, y, r[:, 0], e), rtol=1e-15, atol=1e-15)
+
+
+def test_user_features_replace_the_default(bank):
+    a, b = ADMMPC(bank, batch=1), ADMMPC(bank, batch=1)
+    plant = AffinePlant(bank, [0, 1, 0, 0, 0], batch=1)
+    y, i_T, s = plant.measure()
+    r = square_reference(0, 1)
+    ra = a.step(y, i_T, r, slip=s)
+    feat = b.features(y, r.unsqueeze(1).expand(1, 10, 2), s, a.kalman.e)
+    rb = b.step(y, i_T, r, features=feat)
+    assert torch.equal(ra.u, rb.u) and torch.equal(ra.weights, rb.weights)
+    with pytest.raises(ShapeError):
+        b.step(y, i_T, r, features=feat[:, :3])

@@ -136,6 +136,7 @@ class _BankController(nn.Module):
     """Shared structure of ADM-MPC and BDM-MPC (module docstring)."""
 
     learns = False
+    _n_features = 0
 
     def __init__(self, bank: ModelBank, batch: int = 1, config: ControllerConfig = ControllerConfig(),
                  *, noise: NoiseModel = NoiseModel(), u0: Optional[Tensor] = None):
@@ -276,7 +277,7 @@ class _BankController(nn.Module):
     def _after(self, w, res, feat, x, h_x, h_y, R):
         pass
 
-    def step(self, y, i_T, r, slip=None, *, learn: bool = True) -> StepResult:
+    def step(self, y, i_T, r, slip=None, *, learn: bool = True, features=None) -> StepResult:
         """One sampling step (module docstring).
 
         Parameters
@@ -286,6 +287,9 @@ class _BankController(nn.Module):
         r : (B, ny) or (B, Np, ny)   references (held over the horizon if (B, ny)).
         slip : (B,)    rotor slip (features of the ADM network; optional for BDM-MPC).
         learn : bool   ADM-MPC: take the online learning step with ``y(k)`` first.
+        features : (B, M), optional
+            ADM-MPC: the network inputs, replacing the default ``weighting_features(slip, y,
+            r(k+1), innovations)`` (then ``slip`` may be omitted; M must be the network's).
 
         Raises
         ------
@@ -293,9 +297,13 @@ class _BankController(nn.Module):
             Wrong shapes; NaN or infinite measurements.
         """
         y, i_T, R, slip = self._inputs(y, i_T, r, slip)
+        if features is not None:
+            features = self._shape("features", features, (self._n_features,))
+            if not bool(torch.isfinite(features).all()):
+                raise NonFiniteError("features contain NaN or infinity")
         loss = self._learn(y) if (learn and self.learns) else None
         h_x, h_y, x, e = self._estimate(y, i_T)
-        w, feat, res = self._decide(y, R, slip, e, x, h_x, h_y)
+        w, feat, res = self._decide(y, R, slip, e, x, h_x, h_y, features)
         bf = self._buffers
         u = bf["u_prev"] = res.u.detach()
         bf["h_x_prev"] = h_x.detach()
@@ -349,6 +357,7 @@ class ADMMPC(_BankController):
                  noise: NoiseModel = NoiseModel(), u0: Optional[Tensor] = None):
         super().__init__(bank, batch, config, noise=noise, u0=u0)
         M = n_weighting_features(self.ny, self.n)
+        self._n_features = M
         self.network = BPWeightingNetwork(M, config.n_hidden, self.n, hidden=config.hidden, output=config.output,
                                           w_min=config.w_min, n_networks=batch if config.per_generator_networks else 1,
                                           seed=config.seed, dtype=bank.dtype)
@@ -406,8 +415,8 @@ class ADMMPC(_BankController):
         res = self._mpc(w, x, up, hx, hy, R, models=self._models)
         return w, res
 
-    def _decide(self, y, R, slip, e, x, h_x, h_y):
-        feat = self.features(y, R, slip, e)
+    def _decide(self, y, R, slip, e, x, h_x, h_y, features=None):
+        feat = self.features(y, R, slip, e) if features is None else features
         bf = self._buffers
         up = bf["u_prev"]
         with torch.enable_grad():
@@ -475,7 +484,7 @@ class BDMMPC(_BankController):
         self.weighting = BayesianWeighting(self.n, K=config.bayes_K, delta=config.bayes_delta, batch=batch,
                                            dtype=bank.dtype)
 
-    def _decide(self, y, R, slip, e, x, h_x, h_y):
+    def _decide(self, y, R, slip, e, x, h_x, h_y, features=None):
         w = self.weighting.update(e)
         with torch.no_grad():
             res = self.mpc(w, x, self._buffers["u_prev"], h_x, h_y, R)

@@ -193,17 +193,22 @@ class _MPCSolve(torch.autograd.Function):
         B, n, nz = z.shape
         P = R.shape[1]
         need = ctx.needs_input_grad
-        gdU = torch.zeros_like(dU.squeeze(2)) if gdU is None else gdU
+        m = dU.shape[1]
         if gu is not None:                       # u = u_prev + dU[:, :nu]
-            nu = gu.shape[1]
-            gdU = torch.cat((gdU[:, :nu] + gu, gdU[:, nu:]), 1)
-        gybar = torch.zeros_like(ybar) if gybar is None else gybar
-        g1 = torch.baddbmm(gdU.unsqueeze(2), Th.transpose(1, 2), gybar.unsqueeze(2))
+            gu_m = torch.nn.functional.pad(gu, (0, m - gu.shape[1]))
+            gdU = gu_m if gdU is None else gdU + gu_m
+        elif gdU is None:
+            gdU = dU.new_zeros(B, m)
+        g1 = gdU.unsqueeze(2)
+        if gybar is not None:
+            g1 = torch.baddbmm(g1, Th.transpose(1, 2), gybar.unsqueeze(2))
         lam = torch.cholesky_solve(g1, L)                                       # (B, m, 1)
         Thl = torch.bmm(Th, lam)                                                # (B, P, 1)
         WThl = wy * Thl
         gR = WThl.squeeze(2)
-        gyf_t = gybar - gR if gyf is None else gybar + gyf - gR
+        gyf_t = -gR if gybar is None else gybar - gR
+        if gyf is not None:
+            gyf_t = gyf_t + gyf
         gw = gz = gwy = gWu = None
         e = None
         if need[0] or need[3]:
@@ -213,8 +218,8 @@ class _MPCSolve(torch.autograd.Function):
             if need[1]:
                 gz = weights.unsqueeze(2) * G
         if need[0]:
-            gTh = torch.baddbmm(torch.bmm(gybar.unsqueeze(2) - WThl, dU.transpose(1, 2)),
-                                wy * e, lam.transpose(1, 2))                    # (B, P, m)
+            A = -WThl if gybar is None else gybar.unsqueeze(2) - WThl
+            gTh = torch.baddbmm(torch.bmm(A, dU.transpose(1, 2)), wy * e, lam.transpose(1, 2))   # (B, P, m)
             gw = torch.bmm(gTh.view(1, B, -1), Theta_flat.transpose(1, 2)).view(B, n) + (G * z).sum(2)
         if need[3]:
             gwy = Thl * e
@@ -418,15 +423,16 @@ class MultipleModelMPC(nn.Module):
             _shape("r", r, (B, self.Np, self.ny))
             R = r.reshape(B, P)
         # cost weights
+        bf = self._buffers            # direct access: Module attribute lookup costs ~0.6 us each
         if W_y is None and W_u is None and not self.learn_cost:
-            wy, Wu, rank_check = self._wy_full, self._Wu_diag, self._rank_check
+            wy, Wu, rank_check = bf["_wy_full"], bf["_Wu_diag"], self._rank_check
         else:
             W_y = self.W_y if W_y is None else W_y
             W_u = self.W_u if W_u is None else W_u
             wy = W_y.repeat(self.Np).unsqueeze(1) if W_y.dim() == 1 else W_y.repeat(1, self.Np).unsqueeze(2)
             Wu = torch.diag_embed(W_u.repeat(self.Nu) if W_u.dim() == 1 else W_u.repeat(1, self.Nu))
             rank_check = bool((W_u.detach() == 0).any())
-        z = torch.cat((x, u_prev.unsqueeze(1).expand(B, n, nu), h_x, h_y, self._one.expand(B, n, 1)), 2)
+        z = torch.cat((x, u_prev.unsqueeze(1).expand(B, n, nu), h_x, h_y, bf["_one"].expand(B, n, 1)), 2)
         if rank_check:
             with torch.no_grad():
                 Th0 = torch.bmm(weights.detach().unsqueeze(0), self.Theta_flat).view(B, P, m)
@@ -436,9 +442,9 @@ class MultipleModelMPC(nn.Module):
             grad = torch.is_grad_enabled() and (weights.requires_grad or z.requires_grad or R.requires_grad
                                                 or wy.requires_grad or Wu.requires_grad)
             if grad:
-                dU, yb, yf, u = _MPCSolve.apply(weights, z, R, wy, Wu, self.Zc, self.Theta_flat, u_prev)
+                dU, yb, yf, u = _MPCSolve.apply(weights, z, R, wy, Wu, bf["Zc"], bf["Theta_flat"], u_prev)
             else:
-                dU, yb, yf = _core(weights, z, R, wy, Wu, self.Zc, self.Theta_flat, m)[:3]
+                dU, yb, yf = _core(weights, z, R, wy, Wu, bf["Zc"], bf["Theta_flat"], m)[:3]
                 dU = dU.squeeze(2)
                 u = u_prev + dU[:, :nu]
             dU = dU.view(B, self.Nu, nu)
