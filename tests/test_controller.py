@@ -201,3 +201,18 @@ def test_user_features_replace_the_default(bank):
     assert torch.equal(ra.u, rb.u) and torch.equal(ra.weights, rb.weights)
     with pytest.raises(ShapeError):
         b.step(y, i_T, r, features=feat[:, :3])
+
+
+def test_init_weights_from_slip_prior(bank):
+    from torchmpc.weighting import slip_prior
+
+    c = ADMMPC(bank, batch=2)
+    y = torch.tensor([[0.5, 0.1], [0.45, 0.12]], dtype=DT)
+    r = y + 0.01
+    slip = torch.tensor([0.05, -0.15], dtype=DT)
+    with pytest.raises(ValueError):      # a prior with negative entries is outside the reachable set
+        c.init_weights_from_slip(slip, y, r, mix=-1.0)
+    c.init_weights_from_slip(slip, y, r)
+    w = c.network(c.features(y, r.unsqueeze(1).expand(2, 10, 2), slip, torch.zeros(2, 5, 2, dtype=DT)))
+    prior = 0.95 * slip_prior(slip, bank.slips) + 0.05 / 5
+    torch.testing.assert_close(w, prior, rtol=0, atol=1e-12)
