@@ -195,12 +195,17 @@ def _median_us(fn, reps: int, warmup: int = 20) -> float:
     return statistics.median(ts) * 1e6
 
 
-def bench_mpc(batches=(1, 64, 1024), reps: int = 200):
-    """Median microseconds of the MPC layer forward and forward+backward per batch size."""
+def bench_mpc(batches=(1, 64, 1024), reps: int = 200, bounded: bool = False):
+    """Median microseconds of the MPC layer forward and forward+backward per batch size.
+
+    ``bounded=True``: input bounds +-1.5 on every cumulative input (active in a large part of
+    these random problems).
+    """
     from .mpc import MultipleModelMPC
 
     bank = synthetic_bank()
-    mpc = MultipleModelMPC.from_bank(bank, W_y=[1.0, 1.0], W_u=[0.1, 0.1])
+    kw = dict(u_min=[-1.5, -1.5], u_max=[1.5, 1.5]) if bounded else {}
+    mpc = MultipleModelMPC.from_bank(bank, W_y=[1.0, 1.0], W_u=[0.1, 0.1], **kw)
     rows = []
     for B in batches:
         g = torch.Generator().manual_seed(B)
@@ -224,22 +229,33 @@ def bench_mpc(batches=(1, 64, 1024), reps: int = 200):
 
         tf = _median_us(fwd, r_)
         tb = _median_us(fwdbwd, r_)
-        rows.append((B, tf, tb))
+        frac = None
+        if bounded:
+            with torch.no_grad():
+                frac = float((mpc(w, x, up, hx, hy, r).active != 0).flatten(1).any(1).double().mean())
+        rows.append((B, tf, tb, frac))
     return rows
 
 
 def bench_controller(turbines=(1, 100), reps: int = 200):
-    """Median microseconds of one full online controller step (estimation, weighting, MPC, update)."""
+    """Median microseconds of one full controller step: ADM-MPC (Kalman bank, network, MPC, online
+    update) and BDM-MPC (Kalman bank, Bayesian weights, MPC)."""
+    from .controller import BDMMPC
+
     rows = []
     for N in turbines:
         ctrl, plant_step, inputs = synthetic_controller_inputs(N)
+        bdm = BDMMPC(ctrl.bank, batch=N)
         y = inputs["y"]
 
         def step():
             ctrl.step(y, inputs["i_T"], inputs["r"], slip=inputs["slip"])
 
-        t = _median_us(step, max(50, reps // max(1, N // 20)))
-        rows.append((N, t))
+        def step_bdm():
+            bdm.step(y, inputs["i_T"], inputs["r"])
+
+        n_rep = max(50, reps // max(1, N // 20))
+        rows.append((N, _median_us(step, n_rep), _median_us(step_bdm, n_rep)))
     return rows
 
 
@@ -254,17 +270,22 @@ def main(argv=None) -> None:
           "5 augmented states, 2 inputs, 2 outputs, Np=10, Nu=3, n=5 models; median of repeats")
     print("| MPC layer | batch | forward total (us) | per problem (us) | fwd+bwd total (us) | per problem (us) |")
     print("|---|---|---|---|---|---|")
-    for B, tf, tb in bench_mpc(reps=a.reps):
+    for B, tf, tb, _ in bench_mpc(reps=a.reps):
         print(f"| unconstrained | {B} | {tf:.1f} | {tf / B:.2f} | {tb:.1f} | {tb / B:.2f} |")
+    for B, tf, tb, frac in bench_mpc(batches=(1, 1024), reps=a.reps, bounded=True):
+        print(f"| bounded (active in {100 * frac:.0f} % of problems) | {B} | {tf:.1f} | {tf / B:.2f} | {tb:.1f} | {tb / B:.2f} |")
     try:
         rows = bench_controller(reps=a.reps)
     except ImportError as exc:  # controller pieces not available
         print(f"controller benchmark skipped: {exc}")
         return
-    print("| online controller step (Kalman bank, network, MPC, update) | turbines | total (us) | per turbine (us) |")
+    print()
+    print("| controller step | turbines | total (us) | per turbine (us) |")
     print("|---|---|---|---|")
-    for N, t in rows:
-        print(f"| ADMMPC.step | {N} | {t:.1f} | {t / N:.2f} |")
+    for N, t, tb in rows:
+        print(f"| ADMMPC.step (Kalman bank, network, MPC, online update) | {N} | {t:.1f} | {t / N:.2f} |")
+    for N, t, tb in rows:
+        print(f"| BDMMPC.step (Kalman bank, Bayesian weights, MPC) | {N} | {tb:.1f} | {tb / N:.2f} |")
 
 
 if __name__ == "__main__":
