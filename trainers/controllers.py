@@ -1,0 +1,419 @@
+"""Controller adapters: one interface for every controller kind of the closed loop.
+
+``make_controller(kind, env, settings) -> Adapter``; then at every control sample::
+
+    action = adapter.act(obs)          # obs: the env's flat observation vector (numpy float64)
+    info = adapter.learn_info          # what the last act() did (weights, E(k), innovations, ...)
+
+Kinds
+-----
+``adm``      ADM-MPC (``torchmpc.controller.ADMMPC``) on every external generator, batched in ONE
+             call: a farm of N turbines is one controller of batch N, one decentralised network
+             per turbine (``per_generator_networks=True``), one shared model bank.
+``bdm``      BDM-MPC (``torchmpc.controller.BDMMPC``), the same structure with Bayesian weights.
+``pi``       The plant's built-in rotor-side PI (``envs/rsc_pi.py``): no external generator, the
+             action is empty.
+``avr-pss``  The plant's built-in synchronous-machine controls (AVR + PSS): as ``pi``.
+
+Signals (``envs/env.py`` observation, machine base, pu). For a DFIG the MPC's outputs are
+``y = [Ps, Qs]`` (measured), its references ``r = [Psref, Qsref]`` from the observation (the
+paper's ``Psref = Pref - Pr`` with the plant's MPPT ``Pref(omega_r)``), held over the horizon, the
+coupling input ``I_T = [Iq, Id]`` and the network feature ``slip = 1 - omega_r``. For an SG
+(``y = [Pe, Qe]``, ``u = [Efd]``) the references are the bank's operating output at the case
+dispatch (``BankInfo.y_op`` of the member nearest to slip 0, a regulator around the pre-fault
+point) and the feature is ``1 - omega``.
+
+One bank for all turbines of a farm: the bank is built for the first controlled generator
+(``trainers.banks.build_bank``); the turbines of ``rps-farm`` are identical machines on a
+symmetric collector, so their local blocks differ only through the network diagonal ``M_ii``
+(by well under a percent): the per-turbine differences enter through the measured currents
+(Eq. 23). Stated here because it is an approximation.
+
+Input bounds: box bounds ``|Vqr|, |Vdr| <= v_rotor_max`` (pu, stator referred) over the control
+horizon. Default 0.5 pu: an ASSUMPTION standing for the rotor-side converter's voltage limit (the
+paper gives none; the plant has none). At the bank's slips the steady rotor voltage is
+``|u_op| <= 0.22 pu`` (slip +-0.2), so 0.5 pu leaves a factor 2 for transients.
+
+Robust online learning (ADM-MPC): the update with ``y(k)`` is taken by :meth:`ADMMPC.learn` before
+the step. A non-finite gradient (``torchmpc.errors.NonFiniteError``) skips the update; so does a
+gradient whose norm exceeds ``grad_limit``: the parameters and momentum buffers are restored to
+their values before the update (a snapshot of the single parameter vector ``theta`` and its
+buffer). Each skip is counted (``skipped_nonfinite``, ``skipped_limit``) and the run goes on.
+
+Sign matrix of the plant Jacobian (Eq. 36): ``torchmpc.learning.jacobian_sign`` requires one sign
+pattern over the bank. On ``rps`` at a 1 ms sample the one-step gains ``H_j G_j`` do NOT share
+one: ``dQs/dVqr`` changes sign at S = -0.2 (-0.108 ... -0.014 for S = 0.2 ... -0.1, +0.030 at
+-0.2; ``tests/test_banks.py``). ``gain_kind="auto"`` (default) takes the first of ``one_step``,
+``horizon`` (the Np-step response), ``dc`` whose pattern is common to the bank, and records
+which one it took in ``adapter.gain_kind``; on ``rps`` at 1 ms that is ``horizon`` (pattern
+``[[+, +], [-, +]]``, the same as the dc gain's).
+"""
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass, replace
+from typing import Optional
+
+import numpy as np
+
+__all__ = ["ControllerSettings", "Adapter", "BuiltinAdapter", "MPCAdapter", "make_controller",
+           "CONTROLLER_KINDS", "external_generators", "ControllerError"]
+
+CONTROLLER_KINDS = ("adm", "bdm", "pi", "avr-pss")
+
+
+class ControllerError(ValueError):
+    """Unknown controller kind or a controller that does not fit the environment."""
+
+
+@dataclass(frozen=True)
+class ControllerSettings:
+    """Configuration of the controller of a run.
+
+    Attributes
+    ----------
+    kind : str
+        ``adm``, ``bdm``, ``pi`` or ``avr-pss``.
+    generators : tuple of str
+        Generators the MPC drives (external in the env). Empty: every DFIG of the case.
+    bank_slips : tuple of float
+        DFIG slips of the bank members (paper: 0.2, 0.1, 0.01, -0.1, -0.2).
+    Np, Nu : int
+        Prediction and control horizons, samples.
+    W_y : tuple of float
+        Output weights on [Ps, Qs] (pu^-2).
+    W_u : tuple of float
+        Move weights on [dVqr, dVdr] (pu^-2); tuning procedure in README "Running experiments".
+    v_rotor_max : float
+        Box bound on each rotor-voltage component (pu, stator referred); 0 or negative = none.
+    eta : float
+        Learning rate of Eq. 35 (pu^-2 of output error).
+    alpha : float
+        Momentum factor of Eq. 35 (dimensionless, 0 <= alpha < 1).
+    path : str
+        Gradient path (``torchmpc.learning``): paper, model, plant, full.
+    n_hidden : int
+        Hidden units of the weighting network.
+    gain_kind : str
+        Sign-matrix gain: auto, one_step, horizon, dc (module docstring).
+    bayes_K : float
+        Convergence factor of the Bayesian weights (BDM-MPC), pu^-2.
+    bayes_delta : float
+        Probability floor of the Bayesian weights (dimensionless).
+    init_from_slip : bool
+        ADM-MPC: initialise the network so its weights at the start equal the slip prior.
+    grad_limit : float
+        Largest admitted gradient norm of an online update (2-norm over all parameters); larger
+        ones are skipped. inf = no limit.
+    q_machine, q_disturbance, r_noise : float
+        Kalman bank noise model (``torchmpc.estimation.NoiseModel``), pu^2 per step.
+    seed : int
+        Seed of the network's initial parameters.
+    """
+
+    kind: str = "adm"
+    generators: tuple = ()
+    bank_slips: tuple = (0.2, 0.1, 0.01, -0.1, -0.2)
+    Np: int = 10
+    Nu: int = 3
+    W_y: tuple = (1.0, 1.0)
+    W_u: tuple = (0.1, 0.1)
+    v_rotor_max: float = 0.5
+    eta: float = 100.0
+    alpha: float = 0.5
+    path: str = "paper"
+    n_hidden: int = 8
+    gain_kind: str = "auto"
+    bayes_K: float = 100.0
+    bayes_delta: float = 1e-3
+    init_from_slip: bool = True
+    grad_limit: float = 1e3
+    q_machine: float = 1e-8
+    q_disturbance: float = 1e-6
+    r_noise: float = 1e-6
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.kind not in CONTROLLER_KINDS:
+            raise ControllerError(f"controller kind: expected one of {CONTROLLER_KINDS}, got {self.kind!r}")
+        if self.gain_kind not in ("auto", "one_step", "horizon", "dc"):
+            raise ControllerError(f"gain_kind: expected auto, one_step, horizon or dc, got {self.gain_kind!r}")
+
+
+def external_generators(case, settings: ControllerSettings) -> list:
+    """The generators the env must expose as actions for this controller (``external=``)."""
+    if settings.kind in ("pi", "avr-pss"):
+        return []
+    if settings.generators:
+        return list(settings.generators)
+    from envs.case import Case, load_case
+
+    c = case if isinstance(case, Case) else load_case(case)
+    names = [c.generators[k].name for k in c.dfig_idx]
+    if not names:
+        raise ControllerError(f"case {getattr(c, 'name', case)!r} has no DFIG; give settings.generators "
+                              "(e.g. the synchronous machines) for an MPC")
+    return names
+
+
+class Adapter:
+    """Common interface (see the module docstring).
+
+    Attributes
+    ----------
+    kind : str
+    generators : list of str
+        Controlled generators (empty for built-in controls).
+    n_models : int
+        Bank size (0 for built-in controls).
+    learn_info : dict
+        After :meth:`act`: ``weights`` (B, n) or None, ``loss`` E(k) (B,) or None,
+        ``innovations`` (B, n, ny) or None, ``grad_norm`` (float, NaN when no update),
+        ``skipped`` (total), ``skipped_nonfinite``, ``skipped_limit``, ``updates``.
+    """
+
+    kind = ""
+    generators: list = []
+    n_models = 0
+
+    def act(self, obs: np.ndarray) -> np.ndarray:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def checkpoint(self) -> dict:
+        return {}
+
+    def restore(self, state: dict) -> None:
+        pass
+
+    @property
+    def learn_info(self) -> dict:
+        return self._info
+
+
+class BuiltinAdapter(Adapter):
+    """``pi`` / ``avr-pss``: the plant's own controls run; the action is empty."""
+
+    def __init__(self, kind: str, env):
+        if env.action_shape[0] != 0:
+            raise ControllerError(f"controller {kind!r} uses the built-in controls, but the env has external "
+                                  f"generators {list(env.action_names)}; build the env with external=[]")
+        self.kind = kind
+        self.generators = []
+        self._action = np.zeros(0)
+        self._info = {"weights": None, "loss": None, "innovations": None, "grad_norm": math.nan,
+                      "skipped": 0, "skipped_nonfinite": 0, "skipped_limit": 0, "updates": 0}
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        return self._action
+
+
+def _pick_gain_kind(bank, wanted: str) -> str:
+    from torchmpc.errors import ModelBankError
+    from torchmpc.learning import jacobian_sign, one_step_gains
+
+    kinds = ("one_step", "horizon", "dc") if wanted == "auto" else (wanted,)
+    for k in kinds:
+        try:
+            jacobian_sign(one_step_gains(bank, k))
+            return k
+        except ModelBankError:
+            if wanted != "auto":
+                raise
+    raise ControllerError("no gain kind (one_step, horizon, dc) gives one plant-Jacobian sign pattern over the "
+                          "bank; choose other bank slips")
+
+
+class MPCAdapter(Adapter):
+    """``adm`` / ``bdm`` on the env's external generators, batched in one controller call.
+
+    Parameters
+    ----------
+    kind : "adm" or "bdm"
+    env : envs.env.RPSEnv
+        Built with ``external=external_generators(case, settings)``.
+    settings : ControllerSettings
+    case : str or Case, optional
+        The case the bank is linearised on (default: the env plant's case name).
+    """
+
+    def __init__(self, kind: str, env, settings: ControllerSettings, case=None):
+        import torch
+
+        from torchmpc.controller import ADMMPC, BDMMPC, ControllerConfig
+        from torchmpc.estimation import NoiseModel
+
+        from .banks import build_bank
+
+        self.kind = kind
+        self.settings = settings
+        names = list(env.action_names)
+        if not names:
+            raise ControllerError(f"controller {kind!r} needs external generators, the env has none")
+        gens = []
+        for n in names:
+            g = n.split(".")[0]
+            if g not in gens:
+                gens.append(g)
+        self.generators = gens
+        plant = env.plant
+        kinds = {g: k for g, k in zip(plant.gen_names, plant.gen_kinds)}
+        gkinds = {kinds[g] for g in gens}
+        if len(gkinds) != 1:
+            raise ControllerError(f"one controller drives one machine kind; got {gens} of kinds {sorted(gkinds)}")
+        self.machine = gkinds.pop()
+        case = case if case is not None else getattr(plant.case, "name", "rps")
+        slips = settings.bank_slips if (self.machine == "dfig" or plant.dfig_units) else None
+        if self.machine == "sg" and not plant.dfig_units:
+            slips = None
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")   # the bank's RHP-member warnings are in bank_info.warnings
+            bank, info = build_bank(case, gens[0], slips=slips, Ts=env.control_dt, Np=settings.Np, Nu=settings.Nu)
+        self.bank, self.bank_info = bank, info
+        self.n_models = bank.n
+        self.gain_kind = _pick_gain_kind(bank, settings.gain_kind) if kind == "adm" else "n/a"
+        nu = bank.nu
+        lim = settings.v_rotor_max if self.machine == "dfig" else 0.0
+        bounds = dict(u_min=tuple([-lim] * nu), u_max=tuple([lim] * nu)) if lim > 0 else {}
+        W_y = tuple(settings.W_y)[:bank.ny]
+        W_u = tuple(settings.W_u)[:nu]
+        cfg = ControllerConfig(W_y=W_y, W_u=W_u, eta=settings.eta, alpha=settings.alpha, path=settings.path,
+                               n_hidden=settings.n_hidden, gain_kind=self.gain_kind if kind == "adm" else "one_step",
+                               bayes_K=settings.bayes_K, bayes_delta=settings.bayes_delta, seed=settings.seed,
+                               **bounds)
+        self.config = cfg
+        noise = NoiseModel(q_machine=settings.q_machine, q_disturbance=settings.q_disturbance, r=settings.r_noise)
+        B = len(gens)
+        self.B = B
+        # index arrays into the flat observation / action vectors (one fancy index per signal)
+        sl = env.observation_slices
+        mn = plant.measurement_names
+
+        def idx(*sig):
+            return np.array([[sl[g].start + mn[g].index(s) for s in sig] for g in gens], dtype=np.intp)
+
+        an = list(env.action_names)
+        if self.machine == "dfig":
+            self._iy, self._ii, self._ir = idx("Ps", "Qs"), idx("Iq", "Id"), idx("Psref", "Qsref")
+            self._iw = idx("omega_r")[:, 0]
+            self._ia = np.array([[an.index(f"{g}.Vqr"), an.index(f"{g}.Vdr")] for g in gens], dtype=np.intp)
+        else:
+            self._iy, self._ii, self._ir = idx("Pe", "Qe"), idx("Iq", "Id"), None
+            self._iw = idx("omega")[:, 0]
+            self._ia = np.array([[an.index(f"{g}.Efd")] for g in gens], dtype=np.intp)
+        # preallocated buffers shared with torch (torch.from_numpy: no copies per step)
+        self._y = np.zeros((B, bank.ny))
+        self._i = np.zeros((B, bank.ni))
+        self._r = np.zeros((B, bank.ny))
+        self._w = np.zeros(B)
+        self._s = np.zeros(B)
+        self._ty, self._ti, self._tr, self._ts = (torch.from_numpy(a) for a in (self._y, self._i, self._r, self._s))
+        if self._ir is None:   # SG: regulate around the member nearest the case dispatch
+            j = int(np.argmin(np.abs(np.asarray(info.slips))))
+            self._r[:] = np.asarray(info.y_op[j])
+        self._action = np.zeros(len(an))
+        # u0: the plant's operating action of these generators (a bumpless start)
+        a0 = np.asarray(plant.action0, dtype=float)
+        u0 = torch.from_numpy(a0[self._ia].copy())
+        Ctrl = ADMMPC if kind == "adm" else BDMMPC
+        self.ctrl = Ctrl(bank, batch=B, config=cfg, noise=noise, u0=u0)
+        self._torch = torch
+        if kind == "adm" and settings.init_from_slip:
+            obs0 = env.plant.measure_flat(0.0, env.plant.x0, a0 if a0.size else None)
+            self._gather(obs0)
+            self.ctrl.init_weights_from_slip(self._ts.clone(), self._ty.clone(), self._tr.clone())
+        self._info = {"weights": None, "loss": None, "innovations": None, "grad_norm": math.nan,
+                      "skipped": 0, "skipped_nonfinite": 0, "skipped_limit": 0, "updates": 0}
+        self.last_error: Optional[str] = None
+
+    # ------------------------------------------------------------------ hot path
+    def _gather(self, obs: np.ndarray) -> None:
+        np.take(obs, self._iy, out=self._y)
+        np.take(obs, self._ii, out=self._i)
+        if self._ir is not None:
+            np.take(obs, self._ir, out=self._r)
+        np.take(obs, self._iw, out=self._w)
+        np.subtract(1.0, self._w, out=self._s)
+
+    def _learn(self) -> None:
+        from torchmpc.errors import NonFiniteError
+
+        ctrl, info = self.ctrl, self._info
+        theta = ctrl.network.theta
+        st = ctrl.optimizer.state.get(theta, {})
+        buf = st.get("momentum_buffer")
+        snap = theta.detach().clone()
+        snap_buf = None if buf is None else buf.clone()
+        try:
+            loss = ctrl.learn(self._ty)
+        except NonFiniteError as exc:
+            self._rollback(theta, snap, snap_buf)
+            info["skipped"] += 1
+            info["skipped_nonfinite"] += 1
+            info["loss"], info["grad_norm"] = None, math.nan
+            self.last_error = str(exc)
+            return
+        info["loss"] = loss
+        if loss is None:
+            info["grad_norm"] = math.nan
+            return
+        g = theta.grad
+        gn = float(self._torch.linalg.vector_norm(g)) if g is not None else math.nan
+        info["grad_norm"] = gn
+        if not (gn <= self.settings.grad_limit):
+            self._rollback(theta, snap, snap_buf)
+            info["skipped"] += 1
+            info["skipped_limit"] += 1
+            self.last_error = f"gradient norm {gn:.3g} above grad_limit {self.settings.grad_limit:.3g}"
+            return
+        info["updates"] += 1
+
+    def _rollback(self, theta, snap, snap_buf) -> None:
+        with self._torch.no_grad():
+            theta.copy_(snap)
+        st = self.ctrl.optimizer.state
+        if snap_buf is None:
+            st.get(theta, {}).pop("momentum_buffer", None)
+        else:
+            st[theta]["momentum_buffer"] = snap_buf
+        theta.grad = None
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """One controller step on the flat observation ``obs``; returns the env action."""
+        self._gather(obs)
+        if self.kind == "adm":
+            self._learn()
+            res = self.ctrl.step(self._ty, self._ti, self._tr, self._ts, learn=False)
+        else:
+            res = self.ctrl.step(self._ty, self._ti, self._tr, self._ts)
+        info = self._info
+        info["weights"], info["innovations"] = res.weights, res.innovations
+        self._action[self._ia] = res.u.numpy()
+        return self._action
+
+    # ------------------------------------------------------------------ checkpoint
+    def checkpoint(self) -> dict:
+        """Controller state (network, momentum, filters, buffers) and the skip counters."""
+        counters = {k: self._info[k] for k in ("skipped", "skipped_nonfinite", "skipped_limit", "updates")}
+        return {"ctrl": self.ctrl.checkpoint(), "counters": counters, "action": self._action.copy()}
+
+    def restore(self, state: dict) -> None:
+        self.ctrl.restore(state["ctrl"])
+        self._info.update(state["counters"])
+        self._action[:] = state["action"]
+
+
+def make_controller(kind: str, env, settings: Optional[ControllerSettings] = None, case=None) -> Adapter:
+    """The adapter of ``kind`` for ``env`` (module docstring).
+
+    Raises
+    ------
+    ControllerError
+        Unknown kind, or an env whose external generators do not fit the kind.
+    """
+    if kind not in CONTROLLER_KINDS:
+        raise ControllerError(f"unknown controller {kind!r}; expected one of {', '.join(CONTROLLER_KINDS)}")
+    settings = replace(settings, kind=kind) if settings is not None else ControllerSettings(kind=kind)
+    if kind in ("pi", "avr-pss"):
+        return BuiltinAdapter(kind, env)
+    return MPCAdapter(kind, env, settings, case=case)
