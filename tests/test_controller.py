@@ -216,3 +216,13 @@ def test_init_weights_from_slip_prior(bank):
     w = c.network(c.features(y, r.unsqueeze(1).expand(2, 10, 2), slip, torch.zeros(2, 5, 2, dtype=DT)))
     prior = 0.95 * slip_prior(slip, bank.slips) + 0.05 / 5
     torch.testing.assert_close(w, prior, rtol=0, atol=1e-12)
+
+
+def test_bdm_weights_identify_the_data_generating_model(bank):
+    """BDM-MPC with the default K = S_j^-1: the generating member ends with the largest weight."""
+    for true in (0, 3):
+        c = BDMMPC(bank, batch=1)
+        plant = AffinePlant(bank, np.eye(5)[true], batch=1)
+        out = run(c, plant, 300)
+        w = out[-1][1].weights[0]
+        assert int(w.argmax()) == true and w[true] > 0.9, w

@@ -165,3 +165,19 @@ def test_fused_network_backward_equals_plain_autograd(output, hidden, N):
 def _fn(net, theta, x):
     from torchmpc.weighting import _BPNetFunction
     return _BPNetFunction.apply(theta, x, net)
+
+
+def test_bayesian_per_model_K():
+    rng = np.random.default_rng(3)
+    n, ny = 4, 2
+    A = rng.standard_normal((n, ny, ny))
+    K = A @ np.transpose(A, (0, 2, 1)) + np.eye(ny)
+    bw = BayesianWeighting(n, K=torch.tensor(K), delta=1e-3, batch=2)
+    p = np.full((2, n), 1 / n)
+    for _ in range(5):
+        e = rng.standard_normal((2, n, ny))
+        bw.update(torch.tensor(e))
+        lik = np.exp(-0.5 * np.einsum("bni,nij,bnj->bn", e, K, e))
+        p = lik * p / (lik * p).sum(1, keepdims=True)
+        p = (1 - n * 1e-3) * p + 1e-3
+        np.testing.assert_allclose(bw.p.numpy(), p, rtol=1e-10)

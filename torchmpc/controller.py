@@ -78,8 +78,11 @@ class ControllerConfig:
         or "dc" (``torchmpc.learning.one_step_gains``).
     slip_scale, y_scale, innovation_scale : float
         Feature normalisation (``weighting_features``), in pu.
-    bayes_K : float
-        Convergence factor of the Bayesian weights (BDM-MPC), per unit^-2.
+    bayes_K : float or None
+        Convergence factor of the Bayesian weights (BDM-MPC), per unit^-2. None (default): each
+        model's inverse innovation covariance ``S_j^-1`` from the Kalman bank (the Gaussian
+        likelihood ratio without the determinant factor). A scalar such as 100 is far too small
+        for innovations of ~1e-3 pu: the weights then barely move (observed on the synthetic bank).
     bayes_delta : float
         Probability floor of the Bayesian weights.
     seed : int
@@ -102,7 +105,7 @@ class ControllerConfig:
     slip_scale: float = 0.2
     y_scale: float = 1.0
     innovation_scale: float = 0.05
-    bayes_K: float = 100.0
+    bayes_K: Optional[float] = None
     bayes_delta: float = 1e-3
     seed: int = 0
 
@@ -481,8 +484,8 @@ class BDMMPC(_BankController):
     def __init__(self, bank: ModelBank, batch: int = 1, config: ControllerConfig = ControllerConfig(), *,
                  noise: NoiseModel = NoiseModel(), u0: Optional[Tensor] = None):
         super().__init__(bank, batch, config, noise=noise, u0=u0)
-        self.weighting = BayesianWeighting(self.n, K=config.bayes_K, delta=config.bayes_delta, batch=batch,
-                                           dtype=bank.dtype)
+        K = torch.linalg.inv(self.kalman.S) if config.bayes_K is None else config.bayes_K
+        self.weighting = BayesianWeighting(self.n, K=K, delta=config.bayes_delta, batch=batch, dtype=bank.dtype)
 
     def _decide(self, y, R, slip, e, x, h_x, h_y, features=None):
         w = self.weighting.update(e)

@@ -387,8 +387,10 @@ class BayesianWeighting(nn.Module):
     Parameters
     ----------
     n_models : int
-    K : float or (ny,) or (ny, ny)
-        Convergence factor (scalar, diagonal or full symmetric positive semi-definite matrix).
+    K : float or (ny,) or (ny, ny) or (n, ny, ny)
+        Convergence factor (scalar, diagonal, full symmetric positive semi-definite matrix, or one
+        such matrix per model, e.g. each model's inverse innovation covariance ``S_j^-1``, which
+        makes the update the Gaussian likelihood ratio without its determinant factor).
     delta : float
         Floor, ``0 < delta < 1/n``.
     batch : int
@@ -439,8 +441,10 @@ class BayesianWeighting(nn.Module):
             quad = K * (e * e).sum(2)
         elif K.dim() == 1:
             quad = (e * e * K).sum(2)
-        else:
+        elif K.dim() == 2:
             quad = torch.einsum("bni,ij,bnj->bn", e, K, e)
+        else:  # per model (n, ny, ny)
+            quad = torch.einsum("bni,nij,bnj->bn", e, K, e)
         lp = self.log_p - 0.5 * quad
         lp = lp - torch.logsumexp(lp, 1, keepdim=True)
         # exact floor in log space: log((1 - n d) p + d) = logaddexp(log(1 - n d) + log p, log d)
