@@ -226,3 +226,19 @@ def test_bdm_weights_identify_the_data_generating_model(bank):
         out = run(c, plant, 300)
         w = out[-1][1].weights[0]
         assert int(w.argmax()) == true and w[true] > 0.9, w
+
+
+@pytest.mark.parametrize("cls", [ADMMPC, BDMMPC])
+def test_reset_starts_a_new_run(bank, cls):
+    """After reset, a fresh run equals a new controller's run (ADM: with the learned parameters)."""
+    c = cls(bank, batch=1)
+    run(c, AffinePlant(bank, [0, 0, 1, 0, 0], batch=1), 15)
+    c.reset()
+    fresh = cls(bank, batch=1)
+    if cls is ADMMPC:
+        with torch.no_grad():
+            fresh.network.theta.copy_(c.network.theta)
+    a = run(c, AffinePlant(bank, [0, 0, 1, 0, 0], batch=1), 5, learn=False)
+    b = run(fresh, AffinePlant(bank, [0, 0, 1, 0, 0], batch=1), 5, learn=False)
+    for (_, ra), (_, rb) in zip(a, b):
+        assert torch.equal(ra.u, rb.u) and torch.equal(ra.weights, rb.weights)

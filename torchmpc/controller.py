@@ -156,6 +156,7 @@ class _BankController(nn.Module):
         self.register_buffer("u_prev", u0.clone())
         self.register_buffer("h_x_prev", torch.zeros(batch, self.n, bank.nx, dtype=dt))
         self.register_buffer("k", torch.zeros((), dtype=torch.int64))
+        self._graph = None
         # Fused operators for the estimation step (same arithmetic as KalmanBank.predict,
         # ModelBank.coupling and KalmanBank.correct, in 3 batched products; tested equal).
         kb = self.kalman
@@ -317,6 +318,24 @@ class _BankController(nn.Module):
     def learn(self, y: Tensor) -> Optional[Tensor]:
         """Online update with ``y(k)`` (ADM-MPC); BDM-MPC has none and returns None."""
         return None
+
+    def reset(self, u0: Optional[Tensor] = None) -> None:
+        """Start a new run: filter estimates at the operating points, previous input ``u0``
+        (default: mean of the bank's operating inputs), zero coupling memory, step counter 0, no
+        pending prediction; Bayesian probabilities uniform (BDM-MPC). The network parameters and
+        the optimiser state (ADM-MPC) are kept: learning continues across runs."""
+        bf = self._buffers
+        dt = bf["u_prev"].dtype
+        u0 = self.bank.u_op.mean(0) if u0 is None else torch.as_tensor(u0, dtype=dt)
+        bf["u_prev"] = u0.expand(self.B, self.nu).clone()
+        bf["h_x_prev"] = torch.zeros_like(bf["h_x_prev"])
+        bf["k"] = torch.zeros_like(bf["k"])
+        self.kalman.reset()
+        if "p_valid" in bf:
+            bf["p_valid"] = torch.zeros((), dtype=torch.bool)
+        self._graph = None
+        if isinstance(getattr(self, "weighting", None), BayesianWeighting):
+            self.weighting.reset()
 
     # ------------------------------------------------------------------ checkpoint
     def _optimizers(self):
