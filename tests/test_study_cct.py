@@ -1,0 +1,84 @@
+"""The CCT study (trainers/studies/cct.py): the bisection and a reduced plant case."""
+import math
+
+import numpy as np
+import pytest
+
+from envs.faults import BusFault
+from envs.simulate import simulate
+from trainers.studies import cct as C
+
+
+@pytest.mark.parametrize("threshold", [0.6103, 0.05 + 1e-6, 1.4999])
+def test_bisection_finds_a_known_threshold_to_1ms(threshold):
+    calls = []
+
+    def stable(t):
+        calls.append(t)
+        return t <= threshold
+
+    r = C.bisect_clearing_time(stable, 0.05, 1.5, tol=1e-3)
+    assert r.status == "ok" and r.converged
+    assert r.cct_s <= threshold < r.first_unstable_s
+    assert r.first_unstable_s - r.cct_s <= 1e-3
+    # bisection halves the bracket each call: 2 ends + ceil(log2(1.45 / 1e-3)) midpoints
+    assert len(calls) == 2 + math.ceil(math.log2(1.45 / 1e-3))
+    assert [e[0] for e in r.evaluations] == calls
+
+
+def test_bisection_reports_out_of_bracket_and_budget():
+    r = C.bisect_clearing_time(lambda t: True, 0.05, 1.5)
+    assert r.status == "> bracket" and r.cct_s == 1.5 and r.first_unstable_s is None
+    assert r.describe().startswith("> 1.5")
+    r = C.bisect_clearing_time(lambda t: (False, "why"), 0.05, 1.5)
+    assert r.status == "< bracket" and r.cct_s is None and r.evaluations[-1][2] == "why"
+    r = C.bisect_clearing_time(lambda t: t < 0.7, 0.05, 1.5, tol=1e-3, max_evaluations=5)
+    assert len(r.evaluations) == 5 and not r.converged and r.cct_s < 0.7 <= r.first_unstable_s
+    for bad in [dict(lower=1.0, upper=0.5), dict(tol=0.0), dict(lower=float("nan")), dict(max_evaluations=1)]:
+        kw = dict(lower=0.05, upper=1.5, tol=1e-3) | bad
+        with pytest.raises(ValueError):
+            C.bisect_clearing_time(lambda t: True, **kw)
+
+
+def test_cct_of_cps_with_avr_pss_on_a_reduced_bracket():
+    # a narrow bracket and 10 ms tolerance keep this to ~7 simulations; the claim is checked by
+    # simulating both ends of the final bracket independently with a longer window
+    cfg = C.CCTConfig(runs=(("cps", "avr-pss"),), lower=0.6, upper=1.0, tol=0.01, post_fault_window=5.0)
+    r = C.critical_clearing_time("cps", "avr-pss", cfg)
+    assert r["status"] == "ok" and 0.6 <= r["cct_s"] < r["first_unstable_s"] <= 1.0
+    assert r["width_s"] <= 0.01 and r["limiting_mechanism"] == "loss of synchronism"
+    for tc, expect in ((r["cct_s"], True), (r["first_unstable_s"], False)):
+        tr = simulate("cps", events=[BusFault("B3-1", t_on=0.0, t_clear=tc)], duration=tc + 5.0, save_every=5)
+        spread = tr.angle_spread_deg
+        assert (spread.max() <= 180.0) == expect
+
+
+def test_rps_long_fault_is_limited_by_the_dc_link_not_synchronism():
+    # the two SGs of rps swing together: a 0.5 s bolted fault at B3-1 does not separate them,
+    # but the isolated farm's DC link collapses (outside the converter model)
+    ev = [BusFault("B3-1", t_on=0.0, t_clear=0.5)]
+    from trainers.studies.fault import run_controlled
+
+    tr = run_controlled("rps", "pi", ev, 1.0, stop_on_instability=True)
+    ok, reason = C.classify_run(tr)
+    assert not ok and reason.startswith("DC-link collapse")
+    assert tr.summary()["max_angle_spread_deg"] < 30.0
+
+
+def test_bad_config_is_rejected():
+    for bad in [dict(runs=(("cps", "pi"),)), dict(lower=1.0, upper=0.5), dict(tol=0.0), dict(post_fault_window=-1.0)]:
+        with pytest.raises(ValueError):
+            C.CCTConfig(**bad)
+
+
+def test_run_cct_writes_metrics(tmp_path):
+    import json
+
+    cfg = C.CCTConfig(runs=(("cps", "avr-pss"),), lower=0.7, upper=0.9, max_evaluations=3, post_fault_window=1.0)
+    m = C.run_cct(cfg, tmp_path)
+    disk = json.loads((tmp_path / "metrics.json").read_text())
+    r = disk["results"][0]
+    assert {"cct_s", "first_unstable_s", "status", "limiting_mechanism", "paper_cct_s", "evaluations"} <= set(r)
+    assert r["paper_cct_s"] == 0.6103 and r["n_evaluations"] == 3
+    assert (tmp_path / "cct.png").stat().st_size < 150_000
+    assert "| CPS | AVR+PSS | 0.6103 |" in C.markdown_table(m)

@@ -1,0 +1,100 @@
+"""The fault study (trainers/studies/fault.py): metrics, figures, the protection switch."""
+import json
+
+import numpy as np
+import pytest
+
+from envs.faults import LineFault
+from envs.simulate import Trajectory, simulate
+from trainers.studies import fault as F
+
+
+def _synthetic_traj(eq, ed, vt, vdc):
+    n = eq.size
+    x = np.stack([np.ones(n), eq, ed], axis=1)
+    return Trajectory(t=np.linspace(0, 1, n), x=x, state_names=("WF.omega_r", "WF.Eq", "WF.Ed"),
+                      gen_names=("WF",), gen_kinds=("dfig",),
+                      measurements={"WF": {"Vt": vt, "Vdc": vdc, "Ps": np.zeros(n)}},
+                      wind_speed=np.zeros((n, 1)), switching_times=(), completed=True,
+                      meta={"vdc_trip_v": 1900.0, "stop_reason": None})
+
+
+def test_metrics_against_closed_form():
+    # E' moves on a circle of radius 0.1 around (1, 0.2) starting at its right-most point:
+    # |E'(t) - E'(0)| peaks at the diameter 0.2; |E'| ranges over |c| -/+ 0.1 exactly (circle about c)
+    th = np.linspace(0, 2 * np.pi, 2001)
+    c = np.array([1.0, 0.2])
+    eq, ed = c[0] + 0.1 * np.cos(th), c[1] + 0.1 * np.sin(th)
+    vt = 1.0 - 0.5 * np.sin(th) ** 2
+    vdc = 1150 + 800 * np.sin(th / 2)  # peaks at 1950 V at th = pi
+    m = F.fault_metrics(_synthetic_traj(eq, ed, vt, vdc))
+    assert m["eprime_excursion_pu"] == pytest.approx(0.2, abs=1e-9)
+    mag0 = np.hypot(1.1, 0.2)
+    assert m["eprime_magnitude_excursion_pu"] == pytest.approx(mag0 - (np.hypot(*c) - 0.1), abs=1e-6)
+    assert m["min_terminal_voltage_pu"] == pytest.approx(0.5, abs=1e-6)
+    assert m["peak_vdc_v"] == pytest.approx(1950.0, abs=1e-3)
+    # first crossing of 1900 V: 800 sin(th/2) = 750
+    assert m["protection_trip_time_s"] == pytest.approx(2 * np.arcsin(750 / 800) / (2 * np.pi), abs=1e-3)
+
+
+def test_quick_fault_run_writes_documented_metrics_and_figures(tmp_path):
+    cfg = F.FaultConfig(scenarios=(("L3-1", 0.1),), resistances=(0.1, 0.02), duration=0.5, controllers=("pi",))
+    m = F.run_fault(cfg, tmp_path)
+    disk = json.loads((tmp_path / "metrics.json").read_text())
+    keys = {"min_terminal_voltage_pu", "eprime_excursion_pu", "eprime_magnitude_excursion_pu", "peak_vdc_v",
+            "protection_trip_time_s", "controller", "resistance_pu", "scenario", "completed"}
+    assert len(disk["runs"]) == 2 and all(keys <= set(r) for r in disk["runs"])
+    assert set(disk["table"]["L3-1_S+0.10"]["pi"]) == {"0.1", "0.02"}
+    for name in disk["figures"]:
+        size = (tmp_path / name).stat().st_size
+        assert 0 < size < 150_000
+    assert len(disk["figures"]) == 2
+    # physics: a lower fault resistance is a more severe fault (deeper dip, larger E' excursion)
+    hi, lo = (disk["table"]["L3-1_S+0.10"]["pi"][k] for k in ("0.1", "0.02"))
+    assert lo["min_terminal_voltage_pu"] < hi["min_terminal_voltage_pu"] < 1.0
+    assert lo["eprime_excursion_pu"] > hi["eprime_excursion_pu"] > 0
+    # independent: the same fault simulated directly gives the same minimum farm voltage
+    tr = simulate("rps", slip=0.1, duration=0.5,
+                  events=[LineFault("L3-1", 0.5, 0.02, t_on=cfg.t_on, t_clear=cfg.t_on + cfg.fault_duration)])
+    assert lo["min_terminal_voltage_pu"] == pytest.approx(float(tr.measurements["WF"]["Vt"].min()), rel=1e-12)
+    assert m["not_run"] == {}
+
+
+def test_negligible_fault_changes_nothing(tmp_path):
+    # a 1e4 pu (5.3 Mohm) fault draws no current: E' and the voltage stay at their pre-fault values
+    cfg = F.FaultConfig(scenarios=(("L1-1", -0.02),), resistances=(1e4,), duration=0.4, controllers=("pi",))
+    r = F.run_fault(cfg, tmp_path)["runs"][0]
+    assert r["eprime_excursion_pu"] < 1e-4
+    tr = simulate("rps", slip=-0.02, duration=0.05)
+    assert r["min_terminal_voltage_pu"] == pytest.approx(float(tr.measurements["WF"]["Vt"][0]), abs=1e-4)
+
+
+def test_protection_switch_ignores_only_the_trip():
+    from envs.system import Plant
+
+    plant = Plant.from_case("rps")
+    x = plant.x0.copy()
+    x[plant.layout.index("WF.vdc")] = 2000.0 / 1150.0  # 2000 V > 1900 V
+    assert "protection" in plant.termination_reason(x)
+    F._without_protection(plant, stop_on_instability=True)
+    assert plant.termination_reason(x) is None
+    x[plant.layout.index("WF.vdc")] = 0.05  # below 10 % of nominal: still outside the model
+    assert "DC-link" in plant.termination_reason(x)
+    other = Plant.from_case("rps")  # only that instance is changed
+    x2 = other.x0.copy()
+    x2[other.layout.index("WF.vdc")] = 2000.0 / 1150.0
+    assert "protection" in other.termination_reason(x2)
+
+
+@pytest.mark.parametrize("bad", [dict(resistances=(-0.1,)), dict(controllers=("lqr",)), dict(duration=0.15),
+                                 dict(scenarios=(("L3-1", float("nan")),)), dict(t_on=float("nan"))])
+def test_bad_config_is_rejected(bad):
+    with pytest.raises(ValueError):
+        F.FaultConfig(**bad)
+
+
+def test_unknown_controller_and_wrong_builtin():
+    with pytest.raises(ValueError, match="unknown controller"):
+        F.run_controlled("rps", "lqr", [], 0.1)
+    with pytest.raises(ValueError, match="built-in"):
+        F.run_controlled("rps", "avr-pss", [], 0.1)

@@ -1,0 +1,383 @@
+"""The ``cct`` study: critical clearing time by bisection (paper Sec. 4.3, Case 2, Tables 2-3).
+
+The paper applies a three-phase ground fault at bus B3-1 at ``t = 0+`` and finds the critical
+clearing time (CCT) of the conventional system (CPS: the farm replaced by a synchronous machine
+equal to SG2; AVR+PSS on every machine against BDM-MPC / ADM-MPC on the replacing machine) and of
+the renewable system (RPS: rotor-side PI against BDM-MPC / ADM-MPC on the DFIG). Its Tables 2-3:
+CPS 0.6103 / 0.6502 / 0.6525 s, RPS 0.6432 / 0.6651 / 0.6684 s; the "increase of CCT" is
+relative to CPS with AVR+PSS.
+
+Procedure (choices documented in ``trainers/studies/cct.md``):
+
+* fault: :class:`envs.faults.BusFault` at ``bus`` (B3-1), resistance 0 (bolted), on at
+  ``t = 0`` and cleared at ``t_clear`` (the clearing time is the fault duration); the network
+  returns to the pre-fault topology (no line is tripped: a bus fault clears without switching
+  a line out, as the paper describes none);
+* one simulation per candidate clearing time, of ``t_clear + post_fault_window`` seconds, wind
+  held (``run_controlled`` in :mod:`trainers.studies.fault`);
+* **instability**: loss of synchronism, i.e. the spread (max - min) of the synchronous machines'
+  rotor angles exceeds 180 degrees at any time of the run (the run stops there); a run that
+  leaves the plant model's validity (the DC link of a DFIG collapses below 10 % of nominal,
+  where Eq. 37 divides by Vdc) is also counted as *not stable*, and its reason is kept: the
+  result then says which mechanism bounds the clearing time (``limiting_mechanism``);
+* **bisection** (:func:`bisect_clearing_time`) on ``[lower, upper]``: both ends are simulated
+  first; if the upper end is stable the CCT is reported as ``> upper`` (status ``"> bracket"``),
+  if the lower end is unstable as ``< lower``; otherwise the bracket is halved until it is at
+  most ``tol`` (1 ms) wide. The CCT reported is the largest clearing time *found stable*
+  (``cct_s = lower end of the final bracket``), with the first unstable one beside it.
+
+The DC-link protection (1900 V) is not acted on (the paper's runs do not model it); the first
+time it would have tripped in the run at the CCT is reported.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+__all__ = [
+    "BisectionResult",
+    "bisect_clearing_time",
+    "CCTConfig",
+    "PAPER_CCT",
+    "classify_run",
+    "critical_clearing_time",
+    "run_cct",
+    "quick_config",
+    "markdown_table",
+    "cli_cct",
+]
+
+#: the paper's Tables 2-3, seconds
+PAPER_CCT = {("cps", "avr-pss"): 0.6103, ("cps", "bdm"): 0.6502, ("cps", "adm"): 0.6525,
+             ("rps", "pi"): 0.6432, ("rps", "bdm"): 0.6651, ("rps", "adm"): 0.6684}
+
+
+@dataclass(frozen=True)
+class BisectionResult:
+    """Outcome of :func:`bisect_clearing_time`.
+
+    Attributes
+    ----------
+    status : str
+        ``"ok"`` (bracketed), ``"> bracket"`` (stable at the upper end), ``"< bracket"``
+        (unstable at the lower end).
+    cct_s : float or None
+        Largest clearing time found stable (s); None when ``"< bracket"``.
+    first_unstable_s : float or None
+        Smallest clearing time found not stable (s); None when ``"> bracket"``.
+    width_s : float or None
+        ``first_unstable_s - cct_s`` (s): the CCT's uncertainty.
+    converged : bool
+        Whether the width reached ``tol`` within the evaluation budget.
+    evaluations : tuple
+        ``(t_clear, stable, reason)`` of every simulation, in order.
+    """
+
+    status: str
+    cct_s: float | None
+    first_unstable_s: float | None
+    width_s: float | None
+    converged: bool
+    evaluations: tuple
+
+    def describe(self) -> str:
+        """``"0.6103 s (+/- 0.5 ms)"``, ``"> 1.5 s"`` or ``"< 0.02 s"``."""
+        if self.status == "> bracket":
+            return f"> {self.cct_s:g} s (bracket)"
+        if self.status == "< bracket":
+            return f"< {self.first_unstable_s:g} s (bracket)"
+        return f"{self.cct_s:.4f} s (next unstable {self.first_unstable_s:.4f} s)"
+
+
+def bisect_clearing_time(is_stable: Callable[[float], Any], lower: float, upper: float, tol: float = 1e-3,
+                         max_evaluations: int | None = None) -> BisectionResult:
+    """Find the critical clearing time of a monotone stability test by bisection.
+
+    Parameters
+    ----------
+    is_stable : callable
+        ``is_stable(t_clear) -> bool`` or ``-> (bool, reason)``; assumed stable below the CCT and
+        unstable above it.
+    lower, upper : float
+        The bracket, s (``0 <= lower < upper``).
+    tol : float
+        Width of the final bracket, s (default 1 ms).
+    max_evaluations : int, optional
+        Budget of calls including the two ends (at least 2); ``converged`` is False if it stops
+        the search before ``tol``.
+
+    Returns
+    -------
+    BisectionResult
+    """
+    for name, v in (("lower", lower), ("upper", upper), ("tol", tol)):
+        if not (isinstance(v, (int, float)) and math.isfinite(v)):
+            raise ValueError(f"{name} must be a finite number of seconds, got {v!r}")
+    if not (0 <= lower < upper):
+        raise ValueError(f"expected 0 <= lower < upper, got lower={lower!r}, upper={upper!r}")
+    if tol <= 0:
+        raise ValueError(f"tol must be > 0 s, got {tol!r}")
+    if max_evaluations is not None and max_evaluations < 2:
+        raise ValueError(f"max_evaluations must be at least 2 (the two ends), got {max_evaluations!r}")
+    evals = []
+
+    def test(t):
+        out = is_stable(float(t))
+        ok, reason = (out if isinstance(out, tuple) else (out, None))
+        evals.append((float(t), bool(ok), reason))
+        return bool(ok)
+
+    if test(upper):
+        return BisectionResult("> bracket", float(upper), None, None, False, tuple(evals))
+    if not test(lower):
+        return BisectionResult("< bracket", None, float(lower), None, False, tuple(evals))
+    lo, hi = float(lower), float(upper)
+    while hi - lo > tol and (max_evaluations is None or len(evals) < max_evaluations):
+        mid = 0.5 * (lo + hi)
+        if test(mid):
+            lo = mid
+        else:
+            hi = mid
+    return BisectionResult("ok", lo, hi, hi - lo, hi - lo <= tol, tuple(evals))
+
+
+@dataclass(frozen=True)
+class CCTConfig:
+    """Configuration of the CCT study.
+
+    Attributes
+    ----------
+    runs : tuple of (str, str)
+        (case, controller) pairs: ``cps`` with ``avr-pss`` / ``bdm`` / ``adm`` (MPC on SG3),
+        ``rps`` with ``pi`` / ``bdm`` / ``adm`` (MPC on the DFIG WF).
+    bus : str
+        Faulted bus (B3-1).
+    resistance : float
+        Fault resistance, pu on 100 MVA (0 = bolted).
+    lower, upper : float
+        Bisection bracket of the clearing time, s.
+    tol : float
+        Bisection tolerance, s (1 ms).
+    max_evaluations : int or None
+        Budget of simulations per (case, controller) (None: until ``tol``).
+    post_fault_window : float
+        Simulated time after clearing, s, within which loss of synchronism is looked for.
+    control_dt : float
+        Control interval of the MPC closed loop, s.
+    dt : float or None
+        Plant RK4 step, s (None: the plant's default).
+    """
+
+    runs: tuple = (("cps", "avr-pss"), ("cps", "bdm"), ("cps", "adm"),
+                   ("rps", "pi"), ("rps", "bdm"), ("rps", "adm"))
+    bus: str = "B3-1"
+    resistance: float = 0.0
+    lower: float = 0.05
+    upper: float = 1.5
+    tol: float = 1e-3
+    max_evaluations: int | None = None
+    post_fault_window: float = 5.0
+    control_dt: float = 0.01
+    dt: float | None = None
+
+    def __post_init__(self):
+        try:
+            runs = tuple((str(c), str(k)) for c, k in self.runs)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"CCTConfig.runs: expected (case, controller) pairs, got {self.runs!r}") from exc
+        allowed = {("cps", "avr-pss"), ("cps", "bdm"), ("cps", "adm"), ("rps", "pi"), ("rps", "bdm"), ("rps", "adm")}
+        bad = [r for r in runs if r not in allowed]
+        if bad or not runs:
+            raise ValueError(f"CCTConfig.runs: unsupported (case, controller) pairs {bad}; expected some of {sorted(allowed)}")
+        object.__setattr__(self, "runs", runs)
+        for name in ("resistance", "lower", "upper", "tol", "post_fault_window", "control_dt"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"CCTConfig.{name}: expected a finite number >= 0, got {v!r}")
+        if not self.lower < self.upper:
+            raise ValueError(f"CCTConfig: expected lower < upper, got {self.lower!r}, {self.upper!r}")
+        if self.tol <= 0 or self.post_fault_window <= 0:
+            raise ValueError("CCTConfig: tol and post_fault_window must be > 0")
+
+
+def classify_run(traj) -> tuple[bool, str | None]:
+    """(stable, reason) of one post-fault run: stable iff it completed with SG spread <= 180 deg."""
+    s = traj.summary()
+    if s["stable"]:
+        return True, None
+    if s["max_angle_spread_deg"] > 180.0:
+        return False, "loss of synchronism"
+    reason = s.get("stop_reason") or "did not complete"
+    if "DC-link collapse" in reason:
+        return False, "DC-link collapse (plant model validity)"
+    return False, reason
+
+
+def critical_clearing_time(case: str, controller: str, config: CCTConfig | None = None, *,
+                           controller_config=None, simulator: Callable | None = None) -> dict[str, Any]:
+    """The CCT of one (case, controller) by bisection; returns a JSON-ready dict.
+
+    Parameters
+    ----------
+    case, controller : str
+        See :class:`CCTConfig`.
+    config : CCTConfig
+    controller_config : optional
+        Passed to the MPC adapters.
+    simulator : callable, optional
+        ``simulator(t_clear) -> Trajectory`` replacing the plant run (tests).
+
+    Returns
+    -------
+    dict
+        ``cct_s``, ``first_unstable_s``, ``width_s``, ``status``, ``converged``,
+        ``limiting_mechanism`` (reason of the first unstable run at the final upper end),
+        ``evaluations`` (t_clear, stable, reason, max_angle_spread_deg, wall_s),
+        ``protection_trip_time_at_cct_s``, ``max_angle_spread_at_cct_deg``, ``wall_s``, ``paper_cct_s``.
+    """
+    from envs.faults import BusFault
+    from trainers.studies.fault import run_controlled
+
+    cfg = config or CCTConfig()
+    details: dict[float, dict] = {}
+
+    def sim(tc):
+        if simulator is not None:
+            return simulator(tc)
+        ev = BusFault(cfg.bus, cfg.resistance, t_on=0.0, t_clear=tc)
+        return run_controlled(case, controller, [ev], tc + cfg.post_fault_window, control_dt=cfg.control_dt,
+                              dt=cfg.dt, stop_on_instability=True, controller_config=controller_config)
+
+    def is_stable(tc):
+        t0 = time.perf_counter()
+        traj = sim(tc)
+        ok, reason = classify_run(traj)
+        s = traj.summary()
+        details[tc] = {"t_clear_s": tc, "stable": ok, "reason": reason,
+                       "max_angle_spread_deg": s["max_angle_spread_deg"],
+                       "protection_trip_time_s": s["protection_trip_time_s"],
+                       "t_end_s": s["t_end_s"], "wall_s": time.perf_counter() - t0}
+        return ok, reason
+
+    t0 = time.perf_counter()
+    res = bisect_clearing_time(is_stable, cfg.lower, cfg.upper, cfg.tol, cfg.max_evaluations)
+    wall = time.perf_counter() - t0
+    evals = [details[t] for t, _, _ in res.evaluations]
+    at_cct = details.get(res.cct_s, {}) if res.cct_s is not None else {}
+    at_unstable = details.get(res.first_unstable_s, {}) if res.first_unstable_s is not None else {}
+    return {
+        "case": case, "controller": controller, "status": res.status, "cct_s": res.cct_s,
+        "first_unstable_s": res.first_unstable_s, "width_s": res.width_s, "converged": res.converged,
+        "tol_s": cfg.tol, "bracket_s": [cfg.lower, cfg.upper],
+        "limiting_mechanism": at_unstable.get("reason"),
+        "protection_trip_time_at_cct_s": at_cct.get("protection_trip_time_s"),
+        "max_angle_spread_at_cct_deg": at_cct.get("max_angle_spread_deg"),
+        "evaluations": evals, "n_evaluations": len(evals), "wall_s": wall,
+        "mean_wall_per_simulation_s": wall / max(1, len(evals)),
+        "paper_cct_s": PAPER_CCT.get((case, controller)), "describe": res.describe(),
+    }
+
+
+def run_cct(config: CCTConfig | None = None, out_dir: str | Path = "runs/cct", *, logger=None,
+            controller_config=None, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Run every (case, controller) of the study; write ``metrics.json`` and ``cct.png``.
+
+    A controller that cannot be built (``ControllerUnavailable``) is recorded under ``not_run``.
+    """
+    import json
+
+    from trainers.config import to_dict
+    from trainers.logger import _jsonable
+    from trainers.studies.fault import ControllerUnavailable
+
+    cfg = config or CCTConfig()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    results, not_run = [], {}
+    for case, kind in cfg.runs:
+        try:
+            r = critical_clearing_time(case, kind, cfg, controller_config=controller_config)
+        except ControllerUnavailable as exc:
+            not_run[f"{case}/{kind}"] = str(exc)
+            continue
+        results.append(r)
+        if progress:
+            progress(f"cct {case} {kind}: {r['describe']} [{r['limiting_mechanism']}] "
+                     f"({r['n_evaluations']} simulations, {r['wall_s']:.1f} s)")
+    base = next((r["cct_s"] for r in results if (r["case"], r["controller"]) == ("cps", "avr-pss")
+                 and r["status"] == "ok"), None)
+    for r in results:
+        r["increase_vs_cps_avr_pss"] = (r["cct_s"] / base - 1.0) if (base and r["status"] == "ok") else None
+    figures = []
+    if results:
+        figures.append(plot_cct(results, out / "cct.png").name)
+    metrics = {"study": "cct", "config": to_dict(cfg), "results": results, "not_run": not_run,
+               "figures": figures, "units": {"cct_s": "s", "width_s": "s"}}
+    if logger is not None:
+        logger.write_json("metrics.json", metrics)
+    else:
+        (out / "metrics.json").write_text(json.dumps(_jsonable(metrics), indent=2, sort_keys=True) + "\n")
+    return metrics
+
+
+def plot_cct(results: list, path: Path, dpi: int = 70) -> Path:
+    """Bars of our CCTs beside the paper's (Tables 2-3); '>' bars hatched at the bracket end."""
+    from trainers.studies.fault import LABELS, _plt
+
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7.5, 3.4))
+    xs, labels = [], []
+    for i, r in enumerate(results):
+        ours = r["cct_s"] if r["cct_s"] is not None else 0.0
+        hatch = "//" if r["status"] != "ok" else None
+        ax.bar(i - 0.2, ours, 0.4, color="C0", hatch=hatch, label="ours" if i == 0 else None)
+        if r["paper_cct_s"] is not None:
+            ax.bar(i + 0.2, r["paper_cct_s"], 0.4, color="C7", label="paper" if i == 0 else None)
+        xs.append(i)
+        labels.append(f"{r['case'].upper()}\n{LABELS.get(r['controller'], r['controller'])}")
+    ax.set_xticks(xs, labels, fontsize=8)
+    ax.set_ylabel("CCT (s)", fontsize=9)
+    ax.set_title("CCT, bolted fault at B3-1 (hatched: no instability in the bracket / other limit)", fontsize=9)
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
+
+
+def markdown_table(metrics: dict) -> str:
+    """Our CCTs beside the paper's."""
+    from trainers.studies.fault import LABELS
+
+    lines = ["| system | controller | paper CCT (s) | ours (s) | bracket width (ms) | limited by | "
+             "increase vs CPS AVR+PSS (paper / ours) | simulations | wall (s) |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    paper_base = PAPER_CCT[("cps", "avr-pss")]
+    for r in metrics["results"]:
+        p = r["paper_cct_s"]
+        ours = (f"{r['cct_s']:.4f}" if r["status"] == "ok" else
+                (f"> {r['cct_s']:g}" if r["status"] == "> bracket" else f"< {r['first_unstable_s']:g}"))
+        inc_p = f"{(p / paper_base - 1) * 100:.2f} %" if p else "-"
+        inc_o = f"{r['increase_vs_cps_avr_pss'] * 100:.2f} %" if r.get("increase_vs_cps_avr_pss") is not None else "-"
+        width = f"{r['width_s'] * 1e3:.2f}" if r["width_s"] is not None else "-"
+        lines.append(f"| {r['case'].upper()} | {LABELS.get(r['controller'], r['controller'])} | "
+                     f"{p if p is not None else '-'} | {ours} | {width} | {r['limiting_mechanism'] or '-'} | "
+                     f"{inc_p} / {inc_o} | {r['n_evaluations']} | {r['wall_s']:.1f} |")
+    return "\n".join(lines)
+
+
+def quick_config() -> CCTConfig:
+    """A reduced study for tests and ``reproduce --quick``: built-in controls plus MPC, 1 s window, 6 simulations."""
+    return CCTConfig(post_fault_window=1.0, max_evaluations=6)
+
+
+def cli_cct(args) -> int:
+    """Run the study from parsed arguments (``out``, ``quick``); returns an exit code."""
+    cfg = quick_config() if getattr(args, "quick", False) else CCTConfig()
+    metrics = run_cct(cfg, getattr(args, "out", "runs/cct"), progress=print)
+    print(markdown_table(metrics))
+    return 0

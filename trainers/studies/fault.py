@@ -1,0 +1,543 @@
+"""The ``fault`` study: mid-line three-phase faults with stepped resistance (paper Sec. 4.3, Case 1).
+
+The paper (Sec. 4.3, Case 1, Figs. 6-7) applies three-phase ground faults "with ground resistance
+decreasing step by step" in the middle of line L3-1 (DFIG at slip S = 0.1) and of line L1-1
+(S = -0.02), cleared after 0.1 s, and overlays the DFIG's active power, DC-link voltage, terminal
+voltage and transient EMF E' = [E'q, E'd] for ADM-MPC, BDM-MPC and the rotor-side PI controller.
+The wind speed is held constant during the transient (the paper says so: the machine dynamics
+are much faster than the wind's), and the DFIG protection is not modelled.
+
+What this module runs, for every scenario (line, slip), fault resistance and controller:
+
+* the case ``rps`` at the scenario's slip (``Plant.from_case(case, slip=S)``: the wind speed that
+  gives that slip under MPPT is solved for and then held);
+* a :class:`envs.faults.LineFault` at ``location`` (0.5 = mid-line) with resistance ``R`` (pu on
+  100 MVA), on at ``t_on`` and cleared ``fault_duration`` later (the paper's fault is at
+  ``t = 0+``; we start it at ``t_on = 0.1 s`` so the figures show the pre-fault steady state: the
+  plant is at rest before it, so this only shifts the time axis);
+* the controller: ``pi`` (the plant's built-in rotor-side PI, simulated by
+  :func:`envs.simulate.simulate`), ``bdm`` / ``adm`` (the DFIG external, driven through the
+  trainer's controller adapter ``trainers.controllers.make_controller`` in a closed loop over
+  :class:`envs.env.RPSEnv`, see :func:`run_controlled`).
+
+Protection: as in the paper, the DC-link over-voltage trip (1900 V) is *not acted on*; its first
+crossing time is recorded (``protection_trip_time_s``). ``simulate`` never acts on it; for the
+closed loop over ``RPSEnv`` (which terminates on a trip) :func:`run_controlled` replaces the
+plant instance's termination test by one without the trip (loss of synchronism only when asked,
+and the model-validity check, DC-link collapse, always).
+
+Metrics (``metrics.json``, one entry per run in ``runs`` and the same numbers nested in
+``table[scenario][controller][resistance]``):
+
+``min_terminal_voltage_pu``
+    the smallest DFIG terminal-voltage magnitude over the run (pu);
+``eprime_excursion_pu``
+    ``max_t |E'(t) - E'(0)|`` with ``E' = [E'q, E'd]`` the DFIG's transient EMF vector (pu,
+    Euclidean norm of the vector difference: the paper's "sudden change of the transient
+    electromotive force vector from its steady value");
+``eprime_magnitude_excursion_pu``
+    ``max_t | |E'(t)| - |E'(0)| |`` (pu), the excursion of the magnitude only;
+``peak_vdc_v``
+    the largest DC-link voltage (V);
+``protection_trip_time_s``
+    the first time Vdc exceeded the trip level (None if never; not acted on);
+``min_any_terminal_voltage_pu``, ``max_angle_spread_deg``, ``completed``, ``stop_reason``,
+``wall_s`` (wall-clock seconds of the run).
+
+Modelling choices and their reasons are in ``trainers/studies/fault.md``.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+__all__ = [
+    "FaultConfig",
+    "FaultScenario",
+    "ControllerUnavailable",
+    "BUILTIN_CONTROL",
+    "CONTROLLED_GENERATOR",
+    "run_controlled",
+    "fault_metrics",
+    "run_fault",
+    "cli_fault",
+    "quick_config",
+    "markdown_table",
+    "plot_responses",
+]
+
+#: the plant's built-in control of each built-in case's controlled generator
+BUILTIN_CONTROL = {"rps": "pi", "rps-farm": "pi", "cps": "avr-pss"}
+#: the generator that the MPC controllers drive in each built-in case (the farm, or SG3 that replaced it)
+CONTROLLED_GENERATOR = {"rps": "WF", "cps": "SG3"}
+#: controller names as printed in tables and figures
+LABELS = {"pi": "PI", "avr-pss": "AVR+PSS", "bdm": "BDM-MPC", "adm": "ADM-MPC"}
+
+
+class ControllerUnavailable(RuntimeError):
+    """A controller kind cannot be built here (e.g. the trainer's MPC adapters are not installed)."""
+
+
+@dataclass(frozen=True)
+class FaultScenario:
+    """One fault scenario of the paper's Case 1.
+
+    Attributes
+    ----------
+    line : str
+        The faulted line (a case line name).
+    slip : float
+        DFIG operating slip S (pu, ``S = 1 - omega_r``); the wind speed that gives it is held.
+    """
+
+    line: str = "L3-1"
+    slip: float = 0.1
+
+    @property
+    def key(self) -> str:
+        """A short name, e.g. ``L3-1_S+0.10``."""
+        return f"{self.line}_S{self.slip:+.2f}"
+
+
+@dataclass(frozen=True)
+class FaultConfig:
+    """Configuration of the fault study.
+
+    Attributes
+    ----------
+    case : str
+        Case name (``rps``).
+    scenarios : tuple of (str, float)
+        (line, slip) pairs; default the paper's L3-1 at S = 0.1 and L1-1 at S = -0.02
+        (:attr:`scenario_list` gives them as :class:`FaultScenario`).
+    resistances : tuple of float
+        Fault resistances, pu on 100 MVA (1 pu = 529 ohm at 230 kV), stepped from high to bolted.
+    location : float
+        Fault location as a fraction of the line from its from-bus (0.5 = mid-line).
+    t_on : float
+        Fault-on time, s.
+    fault_duration : float
+        Time from fault on to clearing, s (the paper: 0.1 s).
+    duration : float
+        Simulated time of each run, s.
+    controllers : tuple of str
+        ``pi``, ``bdm``, ``adm``.
+    control_dt : float
+        Control interval of the MPC closed loop, s (the built-in PI is continuous).
+    dt : float or None
+        Plant RK4 step, s (None: the plant's default, 2 ms).
+    figure_resistance : float or None
+        Resistance whose responses are overlaid in the Fig. 6-7 analogues (None: the
+        second-smallest, i.e. the most severe non-bolted fault; see fault.md for why not bolted).
+    """
+
+    case: str = "rps"
+    scenarios: tuple = (("L3-1", 0.1), ("L1-1", -0.02))
+    resistances: tuple = (0.1, 0.05, 0.02, 0.01, 0.0)
+    location: float = 0.5
+    t_on: float = 0.1
+    fault_duration: float = 0.1
+    duration: float = 3.0
+    controllers: tuple = ("pi", "bdm", "adm")
+    control_dt: float = 0.01
+    dt: float | None = None
+    figure_resistance: float | None = None
+
+    def __post_init__(self):
+        try:
+            scen = tuple((str(line), float(slip)) for line, slip in self.scenarios)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"FaultConfig.scenarios: expected (line, slip) pairs, got {self.scenarios!r}") from exc
+        if not scen or any(not math.isfinite(s) for _, s in scen):
+            raise ValueError(f"FaultConfig.scenarios: expected at least one (line, finite slip) pair, got {self.scenarios!r}")
+        object.__setattr__(self, "scenarios", scen)
+        for name in ("t_on", "fault_duration", "duration", "control_dt"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"FaultConfig.{name}: expected a finite number of seconds >= 0, got {v!r}")
+        if self.duration <= self.t_on + self.fault_duration:
+            raise ValueError(f"FaultConfig.duration ({self.duration} s) must exceed t_on + fault_duration "
+                             f"({self.t_on + self.fault_duration} s)")
+        if not self.resistances or any(not (isinstance(r, (int, float)) and math.isfinite(r) and r >= 0)
+                                       for r in self.resistances):
+            raise ValueError(f"FaultConfig.resistances: expected finite values >= 0 (pu), got {self.resistances!r}")
+        object.__setattr__(self, "resistances", tuple(float(r) for r in self.resistances))
+        object.__setattr__(self, "controllers", tuple(self.controllers))
+        bad = [c for c in self.controllers if c not in ("pi", "bdm", "adm")]
+        if bad or not self.controllers:
+            raise ValueError(f"FaultConfig.controllers: expected some of ('pi', 'bdm', 'adm'), got {self.controllers!r}")
+
+    @property
+    def scenario_list(self) -> tuple:
+        """The scenarios as :class:`FaultScenario` objects."""
+        return tuple(FaultScenario(line, slip) for line, slip in self.scenarios)
+
+
+# --------------------------------------------------------------------------------------------
+# one closed-loop simulation with a named controller
+# --------------------------------------------------------------------------------------------
+def _case_name(case: Any) -> str:
+    return case if isinstance(case, str) else getattr(case, "name", str(case))
+
+
+def _make_adapter(kind: str, env, controller_config=None):
+    """The trainer's controller adapter for ``kind`` on ``env`` (``trainers.controllers``)."""
+    try:
+        from trainers.controllers import make_controller
+    except ImportError as exc:  # the trainer's adapters are a separate part of the project
+        raise ControllerUnavailable(f"controller {kind!r} needs trainers.controllers.make_controller, "
+                                    f"which cannot be imported: {exc}") from exc
+    return make_controller(kind, env, controller_config)
+
+
+def _without_protection(plant, stop_on_instability: bool) -> None:
+    """Replace this plant *instance's* termination test by one that ignores the protection trip.
+
+    ``RPSEnv`` ends an episode on ``plant.termination_reason(x)``; the paper's fault runs do not
+    model the protection. The replacement keeps the model-validity check (a collapsed DC link:
+    Eq. 37 divides by Vdc) and, if asked, loss of synchronism. Only this instance is changed.
+    """
+
+    def termination_reason(x, _plant=plant):
+        if stop_on_instability:
+            spread = _plant.angle_spread_deg(x)
+            if spread > 180.0:
+                return f"loss of synchronism: SG rotor-angle spread {spread:.1f} deg > 180 deg"
+        return _plant.validity_reason(x)
+
+    plant.termination_reason = termination_reason
+
+
+def run_controlled(case: Any, controller: str, events: Sequence[Any], duration: float, *,
+                   slip: float | None = None, generator: str | None = None, control_dt: float = 0.01,
+                   dt: float | None = None, stop_on_instability: bool = False, controller_config=None,
+                   save_every: int = 1, episode_runner: Callable | None = None):
+    """Simulate ``case`` under ``events`` with ``controller`` on its controlled generator.
+
+    Parameters
+    ----------
+    case : str or Case
+        ``rps`` (controlled generator ``WF``) or ``cps`` (``SG3``), or a case with ``generator``.
+    controller : str
+        ``pi`` / ``avr-pss``: the plant's built-in control (every generator keeps its own), run with
+        :func:`envs.simulate.simulate` at the plant step. ``bdm`` / ``adm``: ``generator`` becomes
+        external and the trainer's adapter drives it every ``control_dt`` in a closed loop over
+        :class:`envs.env.RPSEnv` (the other generators keep their built-in control).
+    events : sequence
+        Fault events (``envs.faults``).
+    duration : float
+        Simulated time, s.
+    slip : float, optional
+        DFIG operating slip (wind speed solved for, then held).
+    generator : str, optional
+        Generator the MPC drives (default from :data:`CONTROLLED_GENERATOR`).
+    control_dt, dt : float
+        Control interval and plant step, s.
+    stop_on_instability : bool
+        Stop at loss of synchronism (SG rotor-angle spread > 180 deg).
+    controller_config : optional
+        Passed to ``make_controller``.
+    save_every : int
+        Recording decimation of the built-in path (plant steps).
+    episode_runner : callable, optional
+        ``episode_runner(env, adapter) -> list of (obs, info)`` after each step; default the
+        private loop of this module (kept until the trainer's loop exposes the trajectory).
+
+    Returns
+    -------
+    envs.simulate.Trajectory
+        Its ``summary()`` gives stability, minimum voltage, peak Vdc and the (not acted on)
+        protection-trip time. ``meta["controller"]`` names the controller.
+
+    Raises
+    ------
+    ControllerUnavailable
+        ``bdm`` / ``adm`` without the trainer's adapters.
+    ValueError
+        Unknown controller.
+    """
+    from envs.simulate import Trajectory, simulate
+
+    name = _case_name(case)
+    if controller in ("pi", "avr-pss"):
+        expected = BUILTIN_CONTROL.get(name)
+        if expected is not None and expected != controller:
+            raise ValueError(f"controller {controller!r} is not the built-in control of case {name!r} "
+                             f"(that is {expected!r})")
+        traj = simulate(case, events=events, duration=duration, dt=dt, slip=slip,
+                        stop_on_instability=stop_on_instability, save_every=save_every)
+        traj.meta["controller"] = controller
+        return traj
+    if controller not in ("bdm", "adm"):
+        raise ValueError(f"unknown controller {controller!r}; expected one of 'pi', 'avr-pss', 'bdm', 'adm'")
+    from envs.env import RPSEnv
+
+    gen = generator or CONTROLLED_GENERATOR.get(name)
+    if gen is None:
+        raise ValueError(f"case {name!r}: name the generator the MPC drives (generator=...)")
+    env = RPSEnv(case, events=events, duration=duration, control_dt=control_dt, dt=dt, slip=slip,
+                 external=[gen], wind="constant")
+    _without_protection(env.plant, stop_on_instability)
+    obs, info = env.reset(seed=0)
+    adapter = _make_adapter(controller, env, controller_config)
+    plant = env.plant
+    ts, xs, obs_list = [info["t"]], [info["x"]], [obs]
+    if episode_runner is not None:
+        for o, inf in episode_runner(env, adapter):
+            ts.append(inf["t"]); xs.append(inf["x"]); obs_list.append(o)
+    else:
+        done = False
+        while not done:
+            action = adapter.act(env.split(obs))
+            obs, _, terminated, truncated, info = env.step(action)
+            ts.append(info["t"]); xs.append(info["x"]); obs_list.append(obs)
+            done = terminated or truncated
+    t = np.asarray(ts, dtype=float)
+    x = np.asarray(xs, dtype=float)
+    o = np.asarray(obs_list, dtype=float)
+    meas = {g: {n: o[:, sl][:, k] for k, n in enumerate(plant.measurement_names[g])}
+            for g, sl in env.observation_slices.items()}
+    reason = plant.termination_reason(x[-1])
+    return Trajectory(t=t, x=x, state_names=plant.layout.names, gen_names=plant.gen_names,
+                      gen_kinds=plant.gen_kinds, measurements=meas,
+                      wind_speed=np.repeat(np.asarray(plant.wind_speed, dtype=float)[None, :], t.size, axis=0),
+                      switching_times=tuple(plant.switching_times),
+                      completed=bool(abs(t[-1] - duration) <= 1e-9 * max(1.0, duration)),
+                      meta={"dt_s": env.dt, "control_dt_s": control_dt, "vdc_trip_v": plant.vdc_trip_v,
+                            "slip": [float(s) for s in plant.slip0], "controller": controller,
+                            "wind_speed_ms": [float(v) for v in plant.wind_speed],
+                            "stop_reason": reason})
+
+
+# --------------------------------------------------------------------------------------------
+# metrics
+# --------------------------------------------------------------------------------------------
+def _dfig_name(traj) -> str:
+    for g, k in zip(traj.gen_names, traj.gen_kinds):
+        if k == "dfig":
+            return g
+    raise ValueError("the fault study needs a case with a DFIG")
+
+
+def fault_metrics(traj, generator: str | None = None) -> dict[str, Any]:
+    """The documented per-run metrics of one fault run (see the module docstring).
+
+    Parameters
+    ----------
+    traj : envs.simulate.Trajectory
+    generator : str, optional
+        The DFIG whose E', terminal voltage and Vdc are measured (default: the first DFIG).
+    """
+    g = generator or _dfig_name(traj)
+    eq = traj.state(f"{g}.Eq")
+    ed = traj.state(f"{g}.Ed")
+    mag = np.hypot(eq, ed)
+    s = traj.summary()
+    vt = traj.measurements[g]["Vt"]
+    vdc = traj.measurements[g]["Vdc"]
+    return {
+        "min_terminal_voltage_pu": float(np.min(vt)),
+        "eprime_excursion_pu": float(np.max(np.hypot(eq - eq[0], ed - ed[0]))),
+        "eprime_magnitude_excursion_pu": float(np.max(np.abs(mag - mag[0]))),
+        "peak_vdc_v": float(np.max(vdc)),
+        "protection_trip_time_s": s["protection_trip_time_s"],
+        "min_any_terminal_voltage_pu": s["min_terminal_voltage_pu"],
+        "max_angle_spread_deg": s["max_angle_spread_deg"],
+        "completed": s["completed"],
+        "stop_reason": s["stop_reason"],
+        "eprime0_pu": [float(eq[0]), float(ed[0])],
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# figures
+# --------------------------------------------------------------------------------------------
+_STYLE = {"adm": dict(ls="-", lw=1.4, color="C0"), "bdm": dict(ls=":", lw=1.6, color="C1"),
+          "pi": dict(ls="-.", lw=1.2, color="C2"), "avr-pss": dict(ls="-.", lw=1.2, color="C2")}
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_responses(trajs: dict[str, Any], title: str, path: Path, generator: str | None = None, dpi: int = 70):
+    """Fig. 6-7 analogue: P, Vdc, Vt, E'q, E'd, |E'| of the DFIG, one line per controller."""
+    plt = _plt()
+    fig, axes = plt.subplots(3, 2, figsize=(9, 7.2), sharex=True)
+    panels = [("Ps", "(a) stator active power Ps (pu)"), ("Vdc", "(b) DC-link voltage (V)"),
+              ("Vt", "(c) terminal voltage (pu)"), ("Eq", "(d) E'q (pu)"), ("Ed", "(d) E'd (pu)"),
+              ("Emag", "(d) |E'| (pu)")]
+    for kind, traj in trajs.items():
+        g = generator or _dfig_name(traj)
+        eq = traj.state(f"{g}.Eq")
+        ed = traj.state(f"{g}.Ed")
+        series = {"Ps": traj.measurements[g]["Ps"], "Vdc": traj.measurements[g]["Vdc"],
+                  "Vt": traj.measurements[g]["Vt"], "Eq": eq, "Ed": ed, "Emag": np.hypot(eq, ed)}
+        for ax, (key, lab) in zip(axes.flat, panels):
+            ax.plot(traj.t, series[key], label=LABELS.get(kind, kind), **_STYLE.get(kind, {}))
+            ax.set_title(lab, fontsize=9)
+    for ax in axes.flat:
+        ax.grid(alpha=0.3)
+        ax.tick_params(labelsize=8)
+    for ax in axes[-1]:
+        ax.set_xlabel("t (s)", fontsize=8)
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
+
+
+def plot_metrics_vs_resistance(table: dict, scenario: str, path: Path, dpi: int = 70):
+    """Minimum terminal voltage, E' excursion and peak Vdc against the fault resistance."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, 3, figsize=(10, 3.2))
+    keys = [("min_terminal_voltage_pu", "min DFIG terminal voltage (pu)"),
+            ("eprime_excursion_pu", "max |E'(t) - E'(0)| (pu)"), ("peak_vdc_v", "peak Vdc (V)")]
+    for kind, by_r in table.items():
+        rs = sorted(float(r) for r in by_r)
+        for ax, (k, lab) in zip(axes, keys):
+            ax.plot(rs, [by_r[_rkey(r)][k] for r in rs], marker="o", label=LABELS.get(kind, kind),
+                    **{kk: v for kk, v in _STYLE.get(kind, {}).items() if kk != "lw"})
+            ax.set_title(lab, fontsize=9)
+            ax.set_xlabel("fault resistance (pu on 100 MVA)", fontsize=8)
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.tick_params(labelsize=8)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f"{scenario}: metrics against the fault resistance", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
+
+
+def _rkey(r: float) -> str:
+    return f"{float(r):g}"
+
+
+# --------------------------------------------------------------------------------------------
+# the study
+# --------------------------------------------------------------------------------------------
+def run_fault(config: FaultConfig | None = None, out_dir: str | Path = "runs/fault", *, logger=None,
+              controller_config=None, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Run the fault study, write figures and ``metrics.json`` into ``out_dir``, return the metrics.
+
+    A controller that cannot be built (:class:`ControllerUnavailable`) is recorded under
+    ``not_run`` with the reason instead of stopping the study.
+
+    Parameters
+    ----------
+    config : FaultConfig
+    out_dir : path
+        Folder for ``metrics.json``, ``fault_<scenario>.png`` and ``fault_<scenario>_metrics.png``.
+    logger : trainers.logger.RunLogger, optional
+        If given, the figures are also added to TensorBoard and the metrics written through it.
+    controller_config : optional
+        Passed to the MPC adapters.
+    progress : callable, optional
+        Called with a one-line message after each run.
+    """
+    from envs.faults import LineFault
+
+    cfg = config or FaultConfig()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    runs, table, not_run, figures = [], {}, {}, []
+    fig_r = cfg.figure_resistance
+    if fig_r is None:
+        rs = sorted(set(float(r) for r in cfg.resistances))
+        fig_r = rs[1] if len(rs) > 1 else rs[0]
+    for sc in cfg.scenario_list:
+        table[sc.key] = {}
+        fig_trajs = {}
+        for kind in cfg.controllers:
+            for r in cfg.resistances:
+                ev = LineFault(sc.line, cfg.location, float(r), t_on=cfg.t_on, t_clear=cfg.t_on + cfg.fault_duration)
+                t0 = time.perf_counter()
+                try:
+                    traj = run_controlled(cfg.case, kind, [ev], cfg.duration, slip=sc.slip,
+                                          control_dt=cfg.control_dt, dt=cfg.dt, controller_config=controller_config)
+                except ControllerUnavailable as exc:
+                    not_run[kind] = str(exc)
+                    break
+                wall = time.perf_counter() - t0
+                m = fault_metrics(traj)
+                m.update(scenario=sc.key, line=sc.line, slip=sc.slip, resistance_pu=float(r), controller=kind,
+                         wall_s=wall)
+                runs.append(m)
+                table[sc.key].setdefault(kind, {})[_rkey(r)] = m
+                if abs(float(r) - fig_r) < 1e-12:
+                    fig_trajs[kind] = traj
+                if progress:
+                    progress(f"fault {sc.key} {kind} R={r:g}: min Vt {m['min_terminal_voltage_pu']:.3f} pu, "
+                             f"E' exc {m['eprime_excursion_pu']:.3f} pu, peak Vdc {m['peak_vdc_v']:.0f} V "
+                             f"({wall:.1f} s)")
+        if fig_trajs:
+            p = plot_responses(fig_trajs, f"fault mid-line {sc.line}, S = {sc.slip:g}, R = {fig_r:g} pu, "
+                               f"cleared after {cfg.fault_duration:g} s", out / f"fault_{sc.key}.png")
+            figures.append(p.name)
+        if table[sc.key]:
+            p = plot_metrics_vs_resistance(table[sc.key], sc.key, out / f"fault_{sc.key}_metrics.png")
+            figures.append(p.name)
+    from trainers.config import to_dict
+
+    metrics = {"study": "fault", "config": to_dict(cfg), "figure_resistance_pu": fig_r, "runs": runs,
+               "table": table, "not_run": not_run, "figures": figures,
+               "units": {"min_terminal_voltage_pu": "pu", "eprime_excursion_pu": "pu", "peak_vdc_v": "V",
+                         "resistance_pu": "pu on 100 MVA", "protection_trip_time_s": "s"}}
+    if logger is not None:
+        logger.write_json("metrics.json", metrics)
+        plt = _plt()
+        import matplotlib.image as mpimg
+
+        for name in figures:
+            fig, ax = plt.subplots(figsize=(9, 7))
+            ax.imshow(mpimg.imread(out / name))
+            ax.axis("off")
+            logger.figure(f"fault/{name[:-4]}", fig)
+    else:
+        from trainers.logger import _jsonable
+        import json
+
+        (out / "metrics.json").write_text(json.dumps(_jsonable(metrics), indent=2, sort_keys=True) + "\n")
+    return metrics
+
+
+def markdown_table(metrics: dict) -> str:
+    """The fault metrics as one markdown table (scenario, resistance, controller columns)."""
+    lines = ["| scenario | R (pu) | controller | min Vt (pu) | max abs(E'-E'0) (pu) | max abs(abs(E')-abs(E'0)) (pu) "
+             "| peak Vdc (V) | Vdc > 1900 V at (s) |", "|---|---|---|---|---|---|---|---|"]
+    for m in metrics["runs"]:
+        trip = m["protection_trip_time_s"]
+        lines.append(f"| {m['scenario']} | {m['resistance_pu']:g} | {LABELS.get(m['controller'], m['controller'])} "
+                     f"| {m['min_terminal_voltage_pu']:.3f} | {m['eprime_excursion_pu']:.3f} "
+                     f"| {m['eprime_magnitude_excursion_pu']:.3f} | {m['peak_vdc_v']:.0f} "
+                     f"| {'-' if trip is None else f'{trip:.3f}'} |")
+    return "\n".join(lines)
+
+
+def cli_fault(args) -> int:
+    """Run the study from parsed arguments (``out``, ``quick``); returns an exit code."""
+    cfg = FaultConfig()
+    if getattr(args, "quick", False):
+        cfg = quick_config()
+    metrics = run_fault(cfg, getattr(args, "out", "runs/fault"), progress=print)
+    print(markdown_table(metrics))
+    return 0
+
+
+def quick_config() -> FaultConfig:
+    """A reduced study for tests and ``reproduce --quick``: 0.6 s runs, two resistances."""
+    return FaultConfig(resistances=(0.05, 0.02), duration=0.6)
