@@ -242,3 +242,20 @@ def test_reset_starts_a_new_run(bank, cls):
     b = run(fresh, AffinePlant(bank, [0, 0, 1, 0, 0], batch=1), 5, learn=False)
     for (_, ra), (_, rb) in zip(a, b):
         assert torch.equal(ra.u, rb.u) and torch.equal(ra.weights, rb.weights)
+
+
+def test_float32_controllers_run_and_stay_close_to_float64(bank):
+    b32 = bank.to(torch.float32)
+    r = torch.tensor([[0.55, 0.15]], dtype=DT)
+    for cls, tol in ((BDMMPC, 1e-4), (ADMMPC, 1e-2)):
+        c32, c64 = cls(b32, batch=1), cls(bank, batch=1)
+        p32, p64 = AffinePlant(bank, [0, 0, 1, 0, 0]), AffinePlant(bank, [0, 0, 1, 0, 0])
+        for k in range(100):
+            y, i_T, s = p32.measure()
+            a = c32.step(y.float(), i_T.float(), r.float(), slip=s.float())
+            p32.step(a.u.double())
+            y, i_T, s = p64.measure()
+            b = c64.step(y, i_T, r, slip=s)
+            p64.step(b.u)
+        assert a.u.dtype == torch.float32
+        assert (a.u.double() - b.u).abs().max() < tol, cls.__name__

@@ -363,7 +363,11 @@ class MultipleModelMPC(nn.Module):
     # ------------------------------------------------------------------ construction
     @classmethod
     def from_bank(cls, bank, W_y, W_u, **kwargs) -> "MultipleModelMPC":
-        """Build from a model bank exposing ``Phi, Theta, Lam, Psi, c, E, Np, Nu`` (``torchmpc.bank.ModelBank``)."""
+        """Build from a model bank exposing ``Phi, Theta, Lam, Psi, c, E, Np, Nu`` (``torchmpc.bank.ModelBank``).
+
+        The dtype defaults to the bank's.
+        """
+        kwargs.setdefault("dtype", getattr(bank, "dtype", bank.Phi.dtype))
         return cls(bank.Phi, bank.Theta, bank.Lam, bank.Psi, bank.c, bank.E,
                    Np=int(bank.Np), Nu=int(bank.Nu), W_y=W_y, W_u=W_u, **kwargs)
 
