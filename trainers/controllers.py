@@ -97,17 +97,25 @@ class ControllerSettings:
         Hidden units of the weighting network.
     gain_kind : str
         Sign-matrix gain: auto, one_step, horizon, dc (module docstring).
-    bayes_K : float
-        Convergence factor of the Bayesian weights (BDM-MPC), pu^-2.
+    bayes_K : float or None
+        Convergence factor of the Bayesian weights (BDM-MPC), pu^-2; None (default) = each model's
+        inverse innovation covariance ``S_j^-1`` (the Gaussian likelihood, ``torchmpc.controller``).
     bayes_delta : float
         Probability floor of the Bayesian weights (dimensionless).
     init_from_slip : bool
-        ADM-MPC: initialise the network so its weights at the start equal the slip prior.
+        Start from the slip prior (``torchmpc.weighting.slip_prior`` of the measured slip): ADM-MPC
+        initialises its network so its weights at the start equal it; BDM-MPC starts its
+        probabilities there (the same information for both; otherwise BDM starts uniform).
     grad_limit : float
         Largest admitted gradient norm of an online update (2-norm over all parameters); larger
         ones are skipped. inf = no limit.
     q_machine, q_disturbance, r_noise : float
         Kalman bank noise model (``torchmpc.estimation.NoiseModel``), pu^2 per step.
+    warm_start_s : float
+        Before the first step, run the Kalman bank alone for this many seconds of control samples
+        on the first (steady-state) measurement with the input held at the plant's operating
+        action: the filters (and their disturbance states) start converged at the operating
+        point instead of at each member's own operating point (module docstring). 0 = off.
     seed : int
         Seed of the network's initial parameters.
     """
@@ -125,13 +133,14 @@ class ControllerSettings:
     path: str = "paper"
     n_hidden: int = 8
     gain_kind: str = "auto"
-    bayes_K: float = 100.0
+    bayes_K: Optional[float] = None
     bayes_delta: float = 1e-3
     init_from_slip: bool = True
     grad_limit: float = 1e3
     q_machine: float = 1e-8
     q_disturbance: float = 1e-6
     r_noise: float = 1e-6
+    warm_start_s: float = 2.0
     seed: int = 0
 
     def __post_init__(self):
@@ -322,9 +331,19 @@ class MPCAdapter(Adapter):
             obs0 = env.plant.measure_flat(0.0, env.plant.x0, a0 if a0.size else None)
             self._gather(obs0)
             self.ctrl.init_weights_from_slip(self._ts.clone(), self._ty.clone(), self._tr.clone())
+        if kind == "bdm" and settings.init_from_slip:
+            from torchmpc.weighting import slip_prior
+
+            obs0 = env.plant.measure_flat(0.0, env.plant.x0, a0 if a0.size else None)
+            self._gather(obs0)
+            prior = slip_prior(self._ts.clone(), bank.slips, "linear")
+            prior = (1 - 0.05) * prior + 0.05 / bank.n          # the same mix as ADM's init
+            self.ctrl.weighting.reset(prior)
         self._info = {"weights": None, "loss": None, "innovations": None, "grad_norm": math.nan,
                       "skipped": 0, "skipped_nonfinite": 0, "skipped_limit": 0, "updates": 0}
         self.last_error: Optional[str] = None
+        self.dt = float(env.control_dt)
+        self._warm = False
 
     # ------------------------------------------------------------------ hot path
     def _gather(self, obs: np.ndarray) -> None:
@@ -334,6 +353,20 @@ class MPCAdapter(Adapter):
             np.take(obs, self._ir, out=self._r)
         np.take(obs, self._iw, out=self._w)
         np.subtract(1.0, self._w, out=self._s)
+
+    def warm_start(self, obs: np.ndarray, steps: int) -> None:
+        """Run the Kalman bank ``steps`` times on ``obs`` with the input held (a plant at rest)."""
+        if steps <= 0:
+            return
+        self._gather(obs)
+        ctrl = self.ctrl
+        bf = ctrl._buffers
+        with self._torch.no_grad():
+            for _ in range(steps):
+                h_x, _, _, _ = ctrl._estimate(self._ty, self._ti)
+                bf["h_x_prev"] = h_x
+                bf["k"].add_(1)
+        self._warm = True
 
     def _learn(self) -> None:
         from torchmpc.errors import NonFiniteError
@@ -380,6 +413,9 @@ class MPCAdapter(Adapter):
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         """One controller step on the flat observation ``obs``; returns the env action."""
+        if not self._warm:
+            self.warm_start(obs, int(round(self.settings.warm_start_s / self.dt)))
+            self._warm = True
         self._gather(obs)
         if self.kind == "adm":
             self._learn()
@@ -391,16 +427,79 @@ class MPCAdapter(Adapter):
         self._action[self._ia] = res.u.numpy()
         return self._action
 
+    # ------------------------------------------------------------------ rate calibration
+    def calibrate(self, env, seed: int = 0) -> list:
+        """Run ``env`` to its end with the weights frozen; return the per-update sensitivities.
+
+        ADM-MPC: for each online update, ``s_k = ||w(theta - eps g_k) - w(theta)||_1 / eps`` at the
+        features of that prediction (weight change per unit learning rate of the first step of
+        Eq. 35, ``dtheta = -eta g``); the update itself is rolled back. BDM-MPC: the probabilities
+        are frozen (K = 0) and ``s_k`` is the ``||dw||_1`` that one Bayesian step with the
+        controller's own K would make from the current weights. Used by
+        ``trainers.experiments.tune_rate``; the adapter is spent afterwards.
+        """
+        torch = self._torch
+        out = []
+        obs, _ = env.reset(seed=seed)
+        ctrl = self.ctrl
+        if not self._warm:
+            self.warm_start(obs, int(round(self.settings.warm_start_s / self.dt)))
+        if self.kind == "bdm":
+            bw = ctrl.weighting
+            K = bw.K.clone()
+            bw.K.zero_()
+        while not env._done:
+            self._gather(obs)
+            if self.kind == "adm":
+                feat = ctrl.p_feat.clone()
+                theta = ctrl.network.theta
+                snap = theta.detach().clone()
+                st = ctrl.optimizer.state.get(theta, {})
+                buf = st.get("momentum_buffer")
+                snap_buf = None if buf is None else buf.clone()
+                valid = bool(ctrl.p_valid.item())
+                try:
+                    loss = ctrl.learn(self._ty)
+                except Exception:   # noqa: BLE001 - a failed update is simply not counted
+                    loss = None
+                g = theta.grad
+                if valid and loss is not None and g is not None and bool(torch.isfinite(g).all()):
+                    gn = float(torch.linalg.vector_norm(g))
+                    if gn > 0:
+                        eps = 1e-6 / gn
+                        with torch.no_grad():
+                            w0 = ctrl.network.layers(feat, snap)[3]
+                            w1 = ctrl.network.layers(feat, snap - eps * g)[3]
+                        out.append(float((w1 - w0).abs().sum(1).mean()) / eps)
+                self._rollback(theta, snap, snap_buf)
+                res = ctrl.step(self._ty, self._ti, self._tr, self._ts, learn=False)
+            else:
+                res = ctrl.step(self._ty, self._ti, self._tr, self._ts)
+                e = res.innovations
+                with torch.no_grad():
+                    lp = bw.log_p.clone()
+                    bw.K.copy_(K)
+                    w0 = bw.weights()
+                    w1 = bw.update(e)
+                    bw.log_p.copy_(lp)
+                    bw.K.zero_()
+                out.append(float((w1 - w0).abs().sum(1).mean()))
+            self._action[self._ia] = res.u.numpy()
+            obs, _, _, _, _ = env.step(self._action)
+        return out
+
     # ------------------------------------------------------------------ checkpoint
     def checkpoint(self) -> dict:
         """Controller state (network, momentum, filters, buffers) and the skip counters."""
         counters = {k: self._info[k] for k in ("skipped", "skipped_nonfinite", "skipped_limit", "updates")}
-        return {"ctrl": self.ctrl.checkpoint(), "counters": counters, "action": self._action.copy()}
+        return {"ctrl": self.ctrl.checkpoint(), "counters": counters, "action": self._action.copy(),
+                "warm": self._warm}
 
     def restore(self, state: dict) -> None:
         self.ctrl.restore(state["ctrl"])
         self._info.update(state["counters"])
         self._action[:] = state["action"]
+        self._warm = bool(state.get("warm", True))
 
 
 def make_controller(kind: str, env, settings: Optional[ControllerSettings] = None, case=None) -> Adapter:

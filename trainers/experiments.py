@@ -1,0 +1,460 @@
+"""Experiment registry and the ``mppt`` experiment (paper Sec. 4.2, Table 1).
+
+Registry
+--------
+``register(name, description, config_cls, run_fn)`` adds an experiment; ``get(name)``,
+``names()`` and ``describe()`` read the registry (``torchmpc list``). Studies in other modules
+register themselves when imported: :data:`STUDY_MODULES` are imported by :func:`load_studies`
+(a missing module is skipped; any other import error is raised).
+
+``config_cls`` is a frozen dataclass with defaults (``trainers.config`` loads it from JSON and
+applies ``--set`` overrides). ``run_fn(cfg, opts) -> list[RunRecord]`` runs it, where ``opts`` is
+a :class:`RunOptions` (controllers from ``--controller``, ``resume`` from ``--resume``, whether to
+show a progress bar). The command line maps ``--case``, ``--duration``, ``--seed``, ``--logdir``
+onto the config fields ``plant.case`` / ``case``, ``plant.duration`` / ``duration``,
+``run.seed`` / ``seed`` and ``run.logdir`` / ``logdir``, whichever exists.
+
+The ``mppt`` experiment
+-----------------------
+600 s on ``rps`` under the paper wind profile (``envs.wind.paper_wind_profile``: six plateaus
+whose MPPT set points are Table 1's, half-cosine ramps), ADM-MPC by default, ``--controller all``
+for ADM-MPC, BDM-MPC and PI. Each controller gets its own run folder
+``<logdir>/mppt/<stamp>_<controller>_s<seed>/`` with ``config.json``, ``metrics.json``, the
+TensorBoard events, checkpoints and a figure. The DFIG starts at the steady state of the first
+plateau (slip ``1 - mppt_speed(v(0))``).
+
+Control sample: the default ``plant.control_dt`` of ``mppt`` is 10 ms, NOT the issue's 1 ms,
+because ADM-MPC with online learning costs ~1 ms of wall time per step on this machine (the
+torchmpc step at batch 1 is ~0.6 ms plus the adapter and the plant, ``python -m
+trainers.benchmarks``), so 600 s at 1 ms takes ~10-15 min, outside "a few minutes"; at 10 ms the
+same run takes ~1-2 min. The 1 ms setting is ``--set plant.control_dt=0.001`` (the bank is then
+built at 1 ms; Np = 10 samples is then a 10 ms horizon).
+
+``metrics.json`` keys: those of ``trainers.loop.METRIC_KEYS`` plus ``table1`` (rows ``t``,
+``setpoint_paper`` (Table 1), ``pref`` (the plant's MPPT set point at that time), ``p_total``
+(``Ps + Pr``, pu machine base), ``p_err`` = ``pref - p_total``), ``tuning`` (what the
+rate-tuning procedure measured and chose), ``bank`` (the bank summary), ``controller``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Optional
+
+import numpy as np
+
+from .controllers import ControllerSettings
+
+__all__ = ["Experiment", "RunOptions", "RunRecord", "register", "get", "names", "describe", "load_studies",
+           "PlantConfig", "RunConfig", "TuningConfig", "MPPTConfig", "run_mppt", "UnknownExperimentError",
+           "build_env", "run_controller", "STUDY_MODULES"]
+
+STUDY_MODULES = ("trainers.studies.eig", "trainers.studies.fault", "trainers.studies.cct")
+
+
+class UnknownExperimentError(KeyError):
+    """No experiment of that name is registered."""
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else "unknown experiment"
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """A registered experiment: ``name``, one-line ``description``, ``config_cls``, ``run_fn``."""
+
+    name: str
+    description: str
+    config_cls: type
+    run_fn: Callable
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """What the command line passes to a run function besides the configuration.
+
+    Attributes
+    ----------
+    controllers : tuple of str
+        Controllers to run (``--controller``; ``all`` expanded by the experiment). Empty: the
+        experiment's default.
+    resume : str or None
+        A run folder (or checkpoint file) to resume (``--resume``).
+    progress : bool or None
+        Progress bar on/off (None: only when standard error is a terminal).
+    """
+
+    controllers: tuple = ()
+    resume: Optional[str] = None
+    progress: Optional[bool] = None
+
+
+@dataclass
+class RunRecord:
+    """One finished run for the summary table: controller, folder, headline metrics."""
+
+    controller: str
+    run_dir: Optional[Path]
+    metrics: dict = field(default_factory=dict)
+
+
+_REGISTRY: dict[str, Experiment] = {}
+
+
+def register(name: str, description: str, config_cls: type, run_fn: Callable) -> Experiment:
+    """Register (or replace) an experiment; returns it."""
+    if not dataclasses.is_dataclass(config_cls):
+        raise TypeError(f"config_cls of {name!r} must be a dataclass, got {config_cls!r}")
+    exp = Experiment(name, description, config_cls, run_fn)
+    _REGISTRY[name] = exp
+    return exp
+
+
+def load_studies() -> None:
+    """Import the study modules so that they register themselves."""
+    for mod in STUDY_MODULES:
+        try:
+            importlib.import_module(mod)
+        except ModuleNotFoundError as exc:
+            if exc.name != mod:
+                raise
+
+
+def get(name: str) -> Experiment:
+    load_studies()
+    if name not in _REGISTRY:
+        raise UnknownExperimentError(f"unknown experiment {name!r}; known: {', '.join(sorted(_REGISTRY))}")
+    return _REGISTRY[name]
+
+
+def names() -> list:
+    load_studies()
+    return sorted(_REGISTRY)
+
+
+def describe() -> list:
+    """``[(name, description), ...]`` sorted by name."""
+    return [(n, _REGISTRY[n].description) for n in names()]
+
+
+# ============================================================================ configuration
+@dataclass(frozen=True)
+class PlantConfig:
+    """The plant side of a run.
+
+    Attributes
+    ----------
+    case : str
+        Built-in case (``rps``, ``cps``, ``rps-farm``) or a JSON file.
+    duration : float
+        Simulated time, s.
+    control_dt : float
+        Control sample time, s (module docstring for the choice of 10 ms in ``mppt``).
+    dt : float or None
+        Plant integration step, s (None: the plant's default, checked against its fastest mode).
+    wind : str
+        ``paper`` (the Table 1 profile), ``constant`` or ``turbulent`` (seeded Kaimal).
+    slip0 : float or None
+        Initial DFIG slip; None: the first plateau of the paper profile (``wind=paper``) or the
+        case dispatch.
+    """
+
+    case: str = "rps"
+    duration: float = 600.0
+    control_dt: float = 0.01
+    dt: Optional[float] = None
+    wind: str = "paper"
+    slip0: Optional[float] = None
+
+    def __post_init__(self):
+        if self.wind not in ("paper", "constant", "turbulent"):
+            raise ValueError(f"plant.wind: expected paper, constant or turbulent, got {self.wind!r}")
+        if not (self.duration > 0 and self.control_dt > 0):
+            raise ValueError("plant.duration and plant.control_dt must be positive (s)")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Run bookkeeping.
+
+    Attributes
+    ----------
+    seed : int
+        Seed of every random draw of the episode (turbulent wind) and of the network.
+    logdir : str
+        Root of the run folders.
+    checkpoint_every_s : float
+        Simulated seconds between checkpoints (0: only on Ctrl-C).
+    log_every : int
+        Logging period in control samples.
+    tensorboard : bool
+        Write TensorBoard events.
+    figures : bool
+        Add the end-of-run figure (needs matplotlib, the ``plot`` extra).
+    """
+
+    seed: int = 0
+    logdir: str = "runs"
+    checkpoint_every_s: float = 30.0
+    log_every: int = 10
+    tensorboard: bool = True
+    figures: bool = True
+
+
+@dataclass(frozen=True)
+class TuningConfig:
+    """The documented rate-tuning procedure (README "Running experiments").
+
+    Attributes
+    ----------
+    enabled : bool
+        Tune the ADM learning rate ``eta`` before the run (else use ``controller.eta``).
+    target : float
+        Wanted median of ``||dw||_1`` of one update (fraction of the unit weight sum).
+    seconds : float
+        Length of the calibration episode (turbulent wind at the start slip, fixed seed), s.
+    seed : int
+        Seed of the calibration episode's wind.
+    """
+
+    enabled: bool = True
+    target: float = 0.02
+    seconds: float = 2.0
+    seed: int = 12345
+
+
+@dataclass(frozen=True)
+class MPPTConfig:
+    """Configuration of the ``mppt`` experiment (sections ``plant``, ``controller``, ``run``,
+    ``tuning``)."""
+
+    plant: PlantConfig = PlantConfig()
+    controller: ControllerSettings = ControllerSettings()
+    run: RunConfig = RunConfig()
+    tuning: TuningConfig = TuningConfig()
+
+
+# ============================================================================ building blocks
+def _start_slip(plant_cfg: PlantConfig):
+    if plant_cfg.slip0 is not None:
+        return plant_cfg.slip0
+    if plant_cfg.wind == "paper":
+        from envs.turbine import mppt_speed
+        from envs.wind import paper_wind_profile
+
+        return 1.0 - float(mppt_speed(paper_wind_profile()(0.0)))
+    return None
+
+
+def build_env(plant_cfg: PlantConfig, kind: str, settings: ControllerSettings, *, wind: Optional[str] = None,
+              duration: Optional[float] = None):
+    """The env of a run: case, external generators for ``kind``, wind profile, start slip."""
+    from envs.env import RPSEnv
+    from envs.system import Plant
+
+    from .controllers import external_generators
+
+    ext = external_generators(plant_cfg.case, replace_kind(settings, kind))
+    wind = wind or plant_cfg.wind
+    slip0 = _start_slip(plant_cfg)
+    plant = Plant.from_case(plant_cfg.case, slip=slip0, external=ext)
+    if wind == "paper":
+        from envs.wind import paper_wind_profile
+
+        prof = paper_wind_profile()
+        n = len(plant.wind_speed)
+
+        def wind_fn(t, rng, _p=prof, _n=n):
+            return np.full(_n, _p(t))
+        w = wind_fn
+    else:
+        w = wind
+    return RPSEnv(plant_cfg.case, duration=duration or plant_cfg.duration, control_dt=plant_cfg.control_dt,
+                  dt=plant_cfg.dt, wind=w, plant=plant)
+
+
+def replace_kind(settings: ControllerSettings, kind: str) -> ControllerSettings:
+    return dataclasses.replace(settings, kind=kind)
+
+
+def tune_rate(kind: str, cfg: MPPTConfig) -> tuple[ControllerSettings, dict]:
+    """The documented tuning of the learning rate (README): returns the settings to use and a report.
+
+    ADM-MPC: run a calibration episode (``tuning.seconds`` of turbulent wind at the start slip,
+    seed ``tuning.seed``) with the online updates computed but rolled back (weights frozen at
+    their start), and record for each update the weight change per unit learning rate,
+    ``s_k = ||w(theta - eps g_k) - w(theta)||_1 / eps`` (the first step of Eq. 35 is
+    ``dtheta = -eta g``). ``eta = target / median_k s_k``: the first updates change the weights by
+    ``target`` (2 %) in the median. BDM-MPC: its convergence factor is the Gaussian likelihood's
+    (``S_j^-1``), not tuned down; the same calibration episode measures its median first-update
+    change ``||dw||_1`` for the report (so the two rates can be compared).
+    """
+    from .controllers import make_controller
+
+    settings = replace_kind(cfg.controller, kind)
+    report: dict = {"procedure": "median first-update weight change = target", "target": cfg.tuning.target}
+    if kind not in ("adm", "bdm") or not cfg.tuning.enabled:
+        report["enabled"] = False
+        return settings, report
+    env = build_env(cfg.plant, kind, settings, wind="turbulent", duration=cfg.tuning.seconds)
+    adapter = make_controller(kind, env, settings, case=cfg.plant.case)
+    sens = adapter.calibrate(env, seed=cfg.tuning.seed)
+    s = np.asarray([v for v in sens if math.isfinite(v) and v > 0])
+    report.update(n_updates=int(s.size), median_change_per_unit=float(np.median(s)) if s.size else None)
+    if kind == "adm":
+        if s.size == 0:
+            report["eta"] = settings.eta
+            report["note"] = "no informative update in the calibration episode; controller.eta kept"
+            return settings, report
+        eta = cfg.tuning.target / float(np.median(s))
+        report["eta"] = eta
+        return dataclasses.replace(settings, eta=eta), report
+    report["median_first_update_change"] = report.pop("median_change_per_unit")
+    return settings, report
+
+
+def run_controller(kind: str, cfg: MPPTConfig, *, experiment: str = "mppt", resume: Optional[str] = None,
+                   progress: Optional[bool] = None, sample_times=()) -> RunRecord:
+    """One closed-loop run of ``kind`` with logging, checkpoints, metrics and figure."""
+    from . import config as cfgmod
+    from .controllers import make_controller
+    from .logger import RunLogger, run_dir
+    from .loop import run_episode
+    from .progress import SimProgress
+
+    if resume is not None:
+        folder = Path(resume)
+        if folder.is_file():
+            folder = folder.parent.parent
+        tuning = _read_json(folder / "metrics.json").get("tuning") if (folder / "metrics.json").exists() else None
+        if tuning is None:
+            tuning = _read_json(folder / "tuning.json") if (folder / "tuning.json").exists() else {}
+        settings = replace_kind(cfg.controller, kind)
+        if tuning.get("eta"):
+            settings = dataclasses.replace(settings, eta=float(tuning["eta"]))
+        ckpt = resume if Path(resume).is_file() else folder / "checkpoints"
+    else:
+        settings, tuning = tune_rate(kind, cfg)
+        folder = run_dir(cfg.run.logdir, experiment, kind, cfg.run.seed)
+        ckpt = None
+    env = build_env(cfg.plant, kind, settings)
+    adapter = make_controller(kind, env, settings, case=cfg.plant.case)
+    logger = RunLogger(folder, tensorboard=cfg.run.tensorboard)
+    try:
+        cfgmod.save_json(cfg, folder / "config.json")
+        logger.write_json("tuning.json", tuning)
+        logger.text("config", cfgmod.markdown_table(cfg))
+        logger.text("tuning", "\n".join(f"- `{k}`: {v}" for k, v in tuning.items()))
+        bar = SimProgress(cfg.plant.duration, label=f"{experiment}/{kind}", enabled=progress)
+        result = run_episode(env, adapter, logger, seed=cfg.run.seed, log_every=cfg.run.log_every,
+                             checkpoint_every_s=cfg.run.checkpoint_every_s, resume_from=ckpt,
+                             sample_times=sample_times, progress=bar)
+        bar.close()
+        m = dict(result.metrics)
+        m["controller"] = kind
+        m["tuning"] = tuning
+        m["gain_kind"] = getattr(adapter, "gain_kind", None)
+        if hasattr(adapter, "bank_info"):
+            m["bank"] = adapter.bank_info.summary()
+        m["table1"] = _table1(m.get("samples", {}))
+        logger.write_json("metrics.json", m)
+        if cfg.run.figures:
+            _figure(logger, result.history, kind, m)
+    finally:
+        logger.close()
+    return RunRecord(kind, folder, m)
+
+
+def _read_json(path) -> dict:
+    import json
+
+    return json.loads(Path(path).read_text())
+
+
+def _table1(samples: dict) -> list:
+    from envs.wind import TABLE1_SETPOINTS, TABLE1_TIMES
+
+    rows = []
+    for t, sp in zip(TABLE1_TIMES, TABLE1_SETPOINTS):
+        rec = samples.get(str(float(t)))
+        if rec is None or "p_total" not in rec:
+            continue
+        pt, pr = float(rec["p_total"][0]), float(rec["pref"][0])
+        rows.append({"t": t, "setpoint_paper": sp, "pref": pr, "p_total": pt, "p_err": pr - pt})
+    return rows
+
+
+def _figure(logger, hist: dict, kind: str, metrics: dict) -> None:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        logger.text("notes", "matplotlib is not installed (extra `plot`): no figure")
+        return
+    if "t" not in hist:
+        return
+    t = hist["t"]
+    rows = 4 if "weights" in hist else 3
+    fig, ax = plt.subplots(rows, 1, figsize=(7, 1.8 * rows), sharex=True)
+    ax[0].plot(t, hist["p_ref"], label="Psref")
+    ax[0].plot(t, hist["p_out"], label="Ps")
+    if "p_total" in hist:
+        ax[0].plot(t, hist["p_total"], label="P = Ps + Pr", lw=0.8)
+    ax[0].set_ylabel("pu")
+    ax[0].legend(fontsize=7)
+    ax[1].plot(t, hist["q_ref"], label="Qsref")
+    ax[1].plot(t, hist["q_out"], label="Qs")
+    ax[1].set_ylabel("pu")
+    ax[1].legend(fontsize=7)
+    if "vdc" in hist:
+        ax[2].plot(t, hist["vdc"])
+        ax[2].set_ylabel("Vdc (V)")
+    if "weights" in hist:
+        W = np.asarray(hist["weights"])
+        for j in range(W.shape[1]):
+            ax[3].plot(t[:len(W)], W[:, j], label=f"model {j}")
+        ax[3].set_ylabel("weight")
+        ax[3].legend(fontsize=6, ncol=5)
+    ax[-1].set_xlabel("t (s)")
+    fig.suptitle(f"{kind}: p_rmse {metrics['p_rmse']:.2e} pu", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(Path(logger.path) / "figure.png", dpi=80)
+    logger.figure("figures/run", fig)
+
+
+def _expand(controllers: tuple, default: tuple = ("adm",), every: tuple = ("adm", "bdm", "pi")) -> tuple:
+    out = []
+    for c in controllers or default:
+        for k in (every if c == "all" else (c,)):
+            if k not in out:
+                out.append(k)
+    return tuple(out)
+
+
+def run_mppt(cfg: MPPTConfig, opts: RunOptions = RunOptions()) -> list:
+    """The ``mppt`` experiment (module docstring): one run per controller; returns RunRecords."""
+    from envs.wind import TABLE1_TIMES
+
+    kinds = _expand(opts.controllers)
+    for k in kinds:
+        if k not in ("adm", "bdm", "pi"):
+            from .controllers import ControllerError
+
+            raise ControllerError(f"mppt: controller {k!r} is not one of adm, bdm, pi, all")
+    if opts.resume is not None and len(kinds) != 1:
+        from .controllers import ControllerError
+
+        raise ControllerError("--resume continues one run: give the controller of that run")
+    times = [t for t in TABLE1_TIMES if t <= cfg.plant.duration + 1e-9] if cfg.plant.wind == "paper" else []
+    return [run_controller(k, cfg, experiment="mppt", resume=opts.resume, progress=opts.progress,
+                           sample_times=times) for k in kinds]
+
+
+register("mppt", "600 s of the paper wind profile on rps: ADM-MPC (or --controller all: ADM, BDM, PI), "
+         "Table 1 analogue, tracking errors, Vdc, weights", MPPTConfig, run_mppt)

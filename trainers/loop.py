@@ -1,0 +1,385 @@
+"""The closed loop of an online-adaptation run: plant (``envs.env.RPSEnv``) + controller adapter.
+
+Per control sample ``k`` (``run_episode``)::
+
+    a(k) = adapter.act(obs(k))      # ADM-MPC: online update with y(k) first (E(k), Eq. 34-36),
+                                    # then Kalman bank, weights, MPC (trainers.controllers)
+    obs(k+1), ... = env.step(a(k))  # the plant integrated over one control interval, a held
+    accumulate metrics; every ``log_every`` samples record the tag scheme; every
+    ``checkpoint_every_s`` simulated seconds write a checkpoint
+
+Tags (``trainers.logger``; for a farm, of turbine 0, plus ``*_farm`` means over the turbines):
+
+==========================  ==============================================================
+``weights/model_<j>``        weight of bank model j (ADM/BDM)
+``tracking/p_ref, p_out``    ``Psref`` and ``Ps`` (pu, machine base); ``p_err = Psref - Ps``
+``tracking/q_ref, q_out``    ``Qsref`` and ``Qs``; ``q_err = Qsref - Qs``
+``tracking/p_err_farm``      mean over the turbines of ``|Psref - Ps|`` (farm only; also q)
+``model/mismatch``           ``E(k)`` of the last online update (ADM)
+``model/innovation_<j>``     ``||y(k) - yhat_j(k|k-1)||`` of model j (ADM/BDM)
+``plant/slip``               ``1 - omega_r``
+``plant/vt``, ``plant/vdc``  terminal voltage (pu), DC-link voltage (V)
+``plant/wind``               effective wind speed (m/s)
+``plant/p_total``            ``P = Ps + Pr = Ps + Pref - Psref`` (pu; exact for an external DFIG,
+                             with the RSC's filtered ``Pr`` under PI)
+``plant/pref``               MPPT set point ``Pref(omega_r)`` (pu)
+``train/grad_norm``          gradient norm of the last online update
+``train/skipped``            skipped updates so far (NaN / oversized gradients)
+==========================  ==============================================================
+
+For a case without DFIGs (an SG controller on ``cps``) the tracking tags are those of the first
+controlled SG: ``p_out = Pe``, ``q_out = Qe``, references = the values at t = 0.
+
+Metrics (``EpisodeResult.metrics``, documented keys, every sample counted): ``p_rmse``,
+``q_rmse`` (RMS of the tracking errors over all samples and turbines, pu), ``p_max_abs_err``,
+``q_max_abs_err`` (pu), ``vdc_max_v``, ``vdc_min_v`` (V), ``vt_min`` (pu), ``skipped_updates``,
+``skipped_nonfinite``, ``skipped_limit``, ``updates``, ``mean_mismatch`` (mean E(k) of the
+updates), ``final_weights`` (list per turbine, or None), ``duration_s`` (simulated), ``steps``,
+``wall_s``, ``real_time_factor`` (simulated / wall), ``terminated``, ``reason`` (None,
+``"interrupted"`` or the plant's termination reason), ``samples`` (values at requested times).
+
+Checkpoints (``trainers.checkpoint``) hold everything the rest of the run depends on: the plant
+state, time and step counter, the env's random generator state, the last observation, the
+controller (``adapter.checkpoint()``: network, momentum, filter states, previous input and the
+stored inputs of the last prediction), the metric accumulators and the figure history. Resuming
+(``resume_from``) rebuilds the env with ``env.reset(seed)`` (the same wind series) and overwrites
+that state: the rest of the run is bit-identical to the uninterrupted one (tested).
+
+Ctrl-C: the loop runs inside ``trainers.checkpoint.InterruptGuard``; the first SIGINT ends the run
+at the next sample with a checkpoint, ``reason="interrupted"`` and the logs closed by the caller.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Optional, Sequence
+
+import numpy as np
+
+from .checkpoint import InterruptGuard, load_checkpoint, save_checkpoint
+
+__all__ = ["EpisodeResult", "run_episode", "METRIC_KEYS", "env_state", "restore_env_state"]
+
+METRIC_KEYS = ("p_rmse", "q_rmse", "p_max_abs_err", "q_max_abs_err", "vdc_max_v", "vdc_min_v", "vt_min",
+               "skipped_updates", "skipped_nonfinite", "skipped_limit", "updates", "mean_mismatch",
+               "final_weights", "duration_s", "steps", "wall_s", "real_time_factor", "terminated", "reason",
+               "samples")
+
+
+@dataclass
+class EpisodeResult:
+    """What :func:`run_episode` returns: ``metrics`` (documented keys), the decimated ``history``
+    (numpy arrays keyed ``t, p_ref, p_out, q_ref, q_out, p_total, pref, vdc, vt, slip, wind``,
+    ``weights`` (N, n) when the controller has them), and the checkpoint folder."""
+
+    metrics: dict
+    history: dict
+    checkpoint_dir: Optional[Path] = None
+    final_obs: Optional[np.ndarray] = None
+
+
+def env_state(env) -> dict:
+    """The env's full dynamic state (for checkpoints)."""
+    return {"x": env._x.copy(), "k": int(env._k), "time": float(env._time), "done": bool(env._done),
+            "rng": env._rng.bit_generator.state, "wind_speed": np.array(env.plant.wind_speed, dtype=float)}
+
+
+def restore_env_state(env, st: dict) -> None:
+    """Overwrite the env's dynamic state with :func:`env_state` output (after ``env.reset(seed)``)."""
+    env._x = np.array(st["x"], dtype=float)
+    env._k = int(st["k"])
+    env._time = float(st["time"])
+    env._done = bool(st["done"])
+    env._rng.bit_generator.state = st["rng"]
+    env.plant.set_wind_speed(np.array(st["wind_speed"], dtype=float))
+
+
+class _Signals:
+    """Precomputed observation indices of the tracked generators (no per-step dict building)."""
+
+    def __init__(self, env, adapter):
+        plant = env.plant
+        sl, mn = env.observation_slices, plant.measurement_names
+        dfigs = [g for g, k in zip(plant.gen_names, plant.gen_kinds) if k == "dfig"]
+        ctrl = [g for g in getattr(adapter, "generators", [])]
+        if ctrl and all(g in dfigs for g in ctrl):
+            gens, self.dfig = ctrl, True
+        elif dfigs and not ctrl:
+            gens, self.dfig = dfigs, True
+        else:
+            gens = ctrl or [plant.gen_names[0]]
+            self.dfig = all(g in dfigs for g in gens)
+
+        def ix(name):
+            return np.array([sl[g].start + mn[g].index(name) for g in gens], dtype=np.intp)
+
+        self.gens = gens
+        self.B = len(gens)
+        if self.dfig:
+            self.ps, self.qs, self.psref, self.qsref = ix("Ps"), ix("Qs"), ix("Psref"), ix("Qsref")
+            self.w, self.vt, self.vdc, self.pref = ix("omega_r"), ix("Vt"), ix("Vdc"), ix("Pref")
+            self.wind_pos = np.array([plant.dfig_names.index(g) if hasattr(plant, "dfig_names")
+                                      else [u.name for u in plant.dfig_units].index(g) for g in gens])
+        else:
+            self.ps, self.qs = ix("Pe"), ix("Qe")
+            self.w, self.vt = ix("omega"), ix("Vt")
+            self.psref = self.qsref = self.vdc = self.pref = None
+            self.wind_pos = None
+        self.p0 = self.q0 = None
+
+    def refs(self, obs):
+        if self.dfig:
+            return obs[self.psref], obs[self.qsref]
+        if self.p0 is None:
+            self.p0, self.q0 = obs[self.ps].copy(), obs[self.qs].copy()
+        return self.p0, self.q0
+
+
+def _new_acc(B: int) -> dict:
+    return {"n": 0, "sp2": 0.0, "sq2": 0.0, "pmax": 0.0, "qmax": 0.0, "vdc_max": -math.inf, "vdc_min": math.inf,
+            "vt_min": math.inf, "loss_sum": 0.0, "loss_n": 0, "samples": {}, "wall": 0.0}
+
+
+def run_episode(env, adapter, logger=None, *, seed: int = 0, log_every: int = 10, checkpoint_every_s: float = 5.0,
+                checkpoint_dir: Optional[str | Path] = None, resume_from: Optional[str | Path] = None,
+                sample_times: Sequence[float] = (), progress=None, guard: Optional[InterruptGuard] = None,
+                max_steps: Optional[int] = None, history_every: Optional[int] = None,
+                on_step: Optional[Callable] = None) -> EpisodeResult:
+    """Run the closed loop to the end of the env's scenario (module docstring).
+
+    Parameters
+    ----------
+    env : envs.env.RPSEnv
+    adapter : trainers.controllers.Adapter
+    logger : trainers.logger.RunLogger, optional
+        Receives the tags every ``log_every`` samples (None: no logging).
+    seed : int
+        ``env.reset(seed)``: the wind series and every other random draw of the episode.
+    log_every : int
+        Logging period in control samples (keep event files small).
+    checkpoint_every_s : float
+        Simulated seconds between checkpoints (0 or inf: only at an interrupt).
+    checkpoint_dir : path, optional
+        Where checkpoints go (default ``<logger.path>/checkpoints``; None without a logger: none).
+    resume_from : path, optional
+        A checkpoint file or folder (``latest.pt``) of the same configuration.
+    sample_times : sequence of float
+        Simulated times (s) at which ``P = Ps + Pr``, ``Pref``, ``Ps`` and ``Psref`` are recorded
+        into ``metrics["samples"]`` (first sample at or after each time).
+    progress : trainers.progress.SimProgress, optional
+    guard : InterruptGuard, optional
+        An outer guard (else one is installed here).
+    max_steps : int, optional
+        Stop after this many samples of this call (tests; the checkpoint then allows resuming).
+    history_every : int, optional
+        Decimation of the figure history (default ``log_every``).
+    on_step : callable, optional
+        ``on_step(k, t, obs, action, info)`` after every env step (studies that record more).
+
+    Returns
+    -------
+    EpisodeResult
+    """
+    if log_every < 1:
+        raise ValueError(f"log_every must be a positive number of samples, got {log_every!r}")
+    history_every = history_every or log_every
+    ckdir = Path(checkpoint_dir) if checkpoint_dir is not None else (
+        Path(logger.path) / "checkpoints" if logger is not None else None)
+    sig = _Signals(env, adapter)
+    B = sig.B
+    obs, info = env.reset(seed=seed)
+    acc = _new_acc(B)
+    hist: dict = {k: [] for k in ("t", "p_ref", "p_out", "q_ref", "q_out", "p_total", "pref", "vdc", "vt", "slip",
+                                  "wind", "weights", "mismatch")}
+    step = 0
+    reason = None
+    terminated = False
+    if resume_from is not None:
+        step, payload = load_checkpoint(resume_from)
+        restore_env_state(env, payload["env"])
+        obs = np.array(payload["obs"], dtype=float)
+        adapter.restore(payload["adapter"])
+        acc = payload["acc"]
+        hist = payload["hist"]
+        if "p0" in payload and payload["p0"] is not None:
+            sig.p0, sig.q0 = (np.array(v) for v in payload["p0"])
+        if env._done:
+            terminated = True
+    dt = env.control_dt
+    ck_steps = int(round(checkpoint_every_s / dt)) if (checkpoint_every_s and math.isfinite(checkpoint_every_s)) else 0
+    pending_samples = sorted(float(t) for t in sample_times if str(float(t)) not in acc["samples"])
+    n_models = getattr(adapter, "n_models", 0)
+    t_wall0 = time.perf_counter()
+    wall_before = acc["wall"]
+    own_guard = guard is None
+    guard = guard or InterruptGuard()
+    steps_here = 0
+    info = {}
+
+    def checkpoint(k):
+        if ckdir is None:
+            return
+        payload = {"env": env_state(env), "obs": obs.copy(), "adapter": adapter.checkpoint(),
+                   "acc": {**acc, "wall": wall_before + time.perf_counter() - t_wall0}, "hist": hist,
+                   "p0": None if sig.p0 is None else (sig.p0.copy(), sig.q0.copy())}
+        save_checkpoint(ckdir, k, payload)
+
+    ps_i, qs_i, w_i, vt_i = sig.ps, sig.qs, sig.w, sig.vt
+    vdc_i, pref_i = sig.vdc, sig.pref
+    ctx = guard if own_guard else _null()
+    with ctx:
+        while not env._done:
+            if guard.stop:
+                reason = "interrupted"
+                checkpoint(step)
+                break
+            if max_steps is not None and steps_here >= max_steps:
+                checkpoint(step)
+                break
+            action = adapter.act(obs)
+            obs, _, term, trunc, info = env.step(action)
+            step += 1
+            steps_here += 1
+            # ---- metrics (every sample)
+            pr, qr = sig.refs(obs)
+            ep = pr - obs[ps_i]
+            eq = qr - obs[qs_i]
+            acc["n"] += B
+            acc["sp2"] += float(ep @ ep)
+            acc["sq2"] += float(eq @ eq)
+            a = float(np.max(np.abs(ep)))
+            if a > acc["pmax"] or not math.isfinite(a):
+                acc["pmax"] = a
+            a = float(np.max(np.abs(eq)))
+            if a > acc["qmax"] or not math.isfinite(a):
+                acc["qmax"] = a
+            v = float(np.min(obs[vt_i]))
+            if v < acc["vt_min"]:
+                acc["vt_min"] = v
+            if vdc_i is not None:
+                vd = obs[vdc_i]
+                hi, lo = float(vd.max()), float(vd.min())
+                if hi > acc["vdc_max"]:
+                    acc["vdc_max"] = hi
+                if lo < acc["vdc_min"]:
+                    acc["vdc_min"] = lo
+            li = adapter.learn_info
+            loss = li["loss"]
+            if loss is not None:
+                acc["loss_sum"] += float(loss.mean())
+                acc["loss_n"] += 1
+            t = env._time
+            if pending_samples and t >= pending_samples[0] - 1e-9:
+                ts = pending_samples.pop(0)
+                rec = {"t": t, "ps": obs[ps_i].tolist()}
+                if sig.dfig:
+                    rec.update(pref=obs[pref_i].tolist(), psref=obs[sig.psref].tolist(),
+                               p_total=(obs[ps_i] + obs[pref_i] - obs[sig.psref]).tolist())
+                acc["samples"][str(ts)] = rec
+            if on_step is not None:
+                on_step(step, t, obs, action, info)
+            # ---- logging
+            if step % log_every == 0 or term or trunc:
+                if logger is not None:
+                    _log(logger, sig, obs, pr, qr, ep, eq, li, env, n_models, B, step, t)
+                if step % history_every == 0 or term or trunc:
+                    _hist(hist, sig, obs, pr, qr, li, env, t)
+            if progress is not None and step % 100 == 0:
+                progress.update(t)
+            if ck_steps and step % ck_steps == 0 and not (term or trunc):
+                checkpoint(step)
+            if term:
+                terminated = True
+                reason = info.get("reason")
+    wall = wall_before + time.perf_counter() - t_wall0
+    acc["wall"] = wall
+    if progress is not None:
+        progress.update(env._time)
+    li = adapter.learn_info
+    n = max(acc["n"], 1)
+    w = li.get("weights")
+    metrics = {
+        "p_rmse": math.sqrt(acc["sp2"] / n), "q_rmse": math.sqrt(acc["sq2"] / n),
+        "p_max_abs_err": acc["pmax"], "q_max_abs_err": acc["qmax"],
+        "vdc_max_v": acc["vdc_max"] if math.isfinite(acc["vdc_max"]) else None,
+        "vdc_min_v": acc["vdc_min"] if math.isfinite(acc["vdc_min"]) else None,
+        "vt_min": acc["vt_min"] if math.isfinite(acc["vt_min"]) else None,
+        "skipped_updates": int(li["skipped"]), "skipped_nonfinite": int(li["skipped_nonfinite"]),
+        "skipped_limit": int(li["skipped_limit"]), "updates": int(li["updates"]),
+        "mean_mismatch": acc["loss_sum"] / acc["loss_n"] if acc["loss_n"] else None,
+        "final_weights": None if w is None else w.numpy().tolist(),
+        "duration_s": float(env._time), "steps": int(step), "wall_s": wall,
+        "real_time_factor": float(env._time) / wall if wall > 0 else None,
+        "terminated": bool(terminated), "reason": reason, "samples": acc["samples"],
+    }
+    history = {k: np.asarray(v) for k, v in hist.items() if len(v)}
+    return EpisodeResult(metrics=metrics, history=history, checkpoint_dir=ckdir, final_obs=obs)
+
+
+class _null:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+
+def _log(logger, sig, obs, pr, qr, ep, eq, li, env, n_models, B, step, t):
+    rec = logger.record
+    rec("tracking/p_ref", pr[0])
+    rec("tracking/p_out", obs[sig.ps[0]])
+    rec("tracking/p_err", ep[0])
+    rec("tracking/q_ref", qr[0])
+    rec("tracking/q_out", obs[sig.qs[0]])
+    rec("tracking/q_err", eq[0])
+    if B > 1:
+        rec("tracking/p_err_farm", float(np.mean(np.abs(ep))))
+        rec("tracking/q_err_farm", float(np.mean(np.abs(eq))))
+    w = li["weights"]
+    if w is not None:
+        w0 = w[0]
+        for j in range(n_models):
+            rec(f"weights/model_{j}", w0[j])
+    e = li["innovations"]
+    if e is not None:
+        en = e[0].norm(dim=1)
+        for j in range(n_models):
+            rec(f"model/innovation_{j}", en[j])
+    loss = li["loss"]
+    if loss is not None:
+        rec("model/mismatch", loss[0])
+        if B > 1:
+            rec("model/mismatch_farm", float(loss.mean()))
+    rec("plant/slip", 1.0 - obs[sig.w[0]])
+    rec("plant/vt", obs[sig.vt[0]])
+    if sig.dfig:
+        rec("plant/vdc", obs[sig.vdc[0]])
+        rec("plant/wind", float(np.asarray(env.plant.wind_speed)[sig.wind_pos[0]]))
+        rec("plant/pref", obs[sig.pref[0]])
+        rec("plant/p_total", obs[sig.ps[0]] + obs[sig.pref[0]] - obs[sig.psref[0]])
+    if n_models:
+        rec("train/grad_norm", li["grad_norm"])
+        rec("train/skipped", li["skipped"])
+    logger.dump(step, t)
+
+
+def _hist(hist, sig, obs, pr, qr, li, env, t):
+    hist["t"].append(t)
+    hist["p_ref"].append(float(pr[0]))
+    hist["p_out"].append(float(obs[sig.ps[0]]))
+    hist["q_ref"].append(float(qr[0]))
+    hist["q_out"].append(float(obs[sig.qs[0]]))
+    hist["vt"].append(float(obs[sig.vt[0]]))
+    hist["slip"].append(float(1.0 - obs[sig.w[0]]))
+    if sig.dfig:
+        hist["p_total"].append(float(obs[sig.ps[0]] + obs[sig.pref[0]] - obs[sig.psref[0]]))
+        hist["pref"].append(float(obs[sig.pref[0]]))
+        hist["vdc"].append(float(obs[sig.vdc[0]]))
+        hist["wind"].append(float(np.asarray(env.plant.wind_speed)[sig.wind_pos[0]]))
+    w = li["weights"]
+    if w is not None:
+        hist["weights"].append(w[0].numpy().copy())
+    loss = li["loss"]
+    hist["mismatch"].append(float(loss[0]) if loss is not None else math.nan)
