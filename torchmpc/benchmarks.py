@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 __all__ = ["synthetic_bank", "prediction_matrices", "synthetic_model_bank", "AffinePlant",
-           "synthetic_controller_inputs", "main"]
+           "synthetic_controller_inputs", "learning_experiment", "main"]
 
 
 def prediction_matrices(F, G, E, f, H, g, Np: int, Nu: int):
@@ -184,6 +184,37 @@ def synthetic_controller_inputs(N: int, config=None):
     return ctrl, plant, dict(y=y, i_T=i_T, r=r, slip=slip)
 
 
+def learning_experiment(path: str, eta: float, steps: int = 600, true: int = 0, alpha: float = 0.5,
+                        seed: int = 0):
+    """Online learning on :func:`synthetic_model_bank` with the plant = member ``true``.
+
+    Square-wave references (period 50 steps, amplitude 0.1 pu on both outputs). Runs the same
+    closed loop with frozen and with learned weights and returns
+    ``(E_frozen, E_learned, w_start, w_end)``: mean ``E(k) = 1/2||y(k) - ybar(k|k-1)||^2`` over the
+    second half, and the learned run's first and last weights.
+    """
+    from .controller import ADMMPC, ControllerConfig
+
+    bank, _ = synthetic_model_bank()
+    out = []
+    for learn in (False, True):
+        ctrl = ADMMPC(bank, batch=1, config=ControllerConfig(path=path, eta=eta, alpha=alpha, seed=seed))
+        plant = AffinePlant(bank, np.eye(bank.n)[true], batch=1)
+        E, W, prev = [], [], None
+        for k in range(steps):
+            y, i_T, slip = plant.measure()
+            ph = (k // 25) % 2
+            r = torch.tensor([[0.5 + 0.1 * ph, 0.1 + 0.1 * (1 - ph)]], dtype=torch.float64)
+            res = ctrl.step(y, i_T, r, slip=slip, learn=learn)
+            if prev is not None:
+                E.append(0.5 * float(((y - prev) ** 2).sum()))
+            prev = res.y_pred
+            W.append(res.weights[0])
+            plant.step(res.u)
+        out.append((float(np.mean(E[len(E) // 2:])), W[0], W[-1]))
+    return out[0][0], out[1][0], out[1][1], out[1][2]
+
+
 def _median_us(fn, reps: int, warmup: int = 20) -> float:
     for _ in range(warmup):
         fn()
@@ -264,7 +295,17 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--reps", type=int, default=300)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--learning", action="store_true",
+                    help="instead of timings, print the online-learning experiment for every gradient path")
     a = ap.parse_args(argv)
+    if a.learning:
+        print("| path | eta | mean E frozen | mean E learned | weight of the true member start -> end |")
+        print("|---|---|---|---|---|")
+        for path in ("paper", "model", "plant", "full"):
+            for eta in (10.0, 100.0, 1000.0):
+                e0, e1, w0, w1 = learning_experiment(path, eta)
+                print(f"| {path} | {eta:g} | {e0:.3g} | {e1:.3g} | {float(w0[0]):.2f} -> {float(w1[0]):.2f} |")
+        return
     torch.set_num_threads(a.threads)
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, float64; "
           "5 augmented states, 2 inputs, 2 outputs, Np=10, Nu=3, n=5 models; median of repeats")
