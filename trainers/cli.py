@@ -46,7 +46,39 @@ def add_eig(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(runner="envs.modal:cli_eig")
 
 
-COMMANDS = [add_pflow, add_simulate, add_eig]
+def add_reproduce(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("reproduce", help="run the paper's four studies (eig, mppt, fault, cct) and write REPORT.md")
+    p.add_argument("--quick", action="store_true", help="reduced studies for testing (labelled QUICK in the report)")
+    p.add_argument("--out", default="runs/reference", help="output folder (default runs/reference)")
+    p.add_argument("--only", metavar="LIST", help="comma-separated subset of eig,mppt,fault,cct")
+    p.set_defaults(runner="trainers.reproduce:cli_reproduce")
+
+
+def add_run(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("run", help="run an experiment (torchmpc list shows them), logging to TensorBoard")
+    p.add_argument("experiment", help="experiment name, e.g. mppt")
+    p.add_argument("--controller", action="append", metavar="KIND",
+                   help="adm, bdm, pi or all (repeatable; default: the experiment's)")
+    p.add_argument("--case", help="built-in case (rps, cps, rps-farm) or a JSON file")
+    p.add_argument("--duration", type=float, help="simulated time in s")
+    p.add_argument("--seed", type=int, help="random seed")
+    p.add_argument("--logdir", help="root folder of the run folders (default runs)")
+    p.add_argument("--config", metavar="FILE", help="configuration JSON (e.g. a run's config.json)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a configuration value, e.g. --set controller.eta=0.5 (repeatable)")
+    p.add_argument("--resume", metavar="RUN_DIR", help="continue an interrupted run from its last checkpoint")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1: fastest at these sizes)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(runner="trainers.experiments:cli_run")
+
+
+def add_list(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("list", help="list the experiments")
+    p.set_defaults(runner="trainers.experiments:cli_list")
+
+
+COMMANDS = [add_pflow, add_simulate, add_eig, add_reproduce]
+COMMANDS += [add_run, add_list]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -43,10 +43,12 @@ buffer). Each skip is counted (``skipped_nonfinite``, ``skipped_limit``) and the
 Sign matrix of the plant Jacobian (Eq. 36): ``torchmpc.learning.jacobian_sign`` requires one sign
 pattern over the bank. On ``rps`` at a 1 ms sample the one-step gains ``H_j G_j`` do NOT share
 one: ``dQs/dVqr`` changes sign at S = -0.2 (-0.108 ... -0.014 for S = 0.2 ... -0.1, +0.030 at
--0.2; ``tests/test_banks.py``). ``gain_kind="auto"`` (default) takes the first of ``one_step``,
-``horizon`` (the Np-step response), ``dc`` whose pattern is common to the bank, and records
-which one it took in ``adapter.gain_kind``; on ``rps`` at 1 ms that is ``horizon`` (pattern
-``[[+, +], [-, +]]``, the same as the dc gain's).
+-0.2; ``tests/test_banks.py``); the 10 ms step response (``horizon``, Np = 10) shares
+``[[+, +], [-, +]]``, and at a 10 ms sample the one-step gains share it too. (The DC gains of the
+members with a right-half-plane mode, S = -0.1 and -0.2, have other signs.) ``gain_kind="auto"``
+(default) takes the first of ``one_step``, ``horizon``, ``dc`` whose pattern is common to the
+bank and records it in ``adapter.gain_kind``: ``horizon`` on ``rps`` at 1 ms, ``one_step`` at
+10 ms.
 """
 from __future__ import annotations
 

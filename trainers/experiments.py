@@ -458,3 +458,132 @@ def run_mppt(cfg: MPPTConfig, opts: RunOptions = RunOptions()) -> list:
 
 register("mppt", "600 s of the paper wind profile on rps: ADM-MPC (or --controller all: ADM, BDM, PI), "
          "Table 1 analogue, tracking errors, Vdc, weights", MPPTConfig, run_mppt)
+
+
+# ============================================================================ command line
+def _cli_overrides(cfg, args) -> list:
+    """``--case/--duration/--seed/--logdir`` as dotted overrides onto whichever field exists."""
+    from .config import to_dict
+
+    d = to_dict(cfg)
+    out = []
+    import json
+
+    for value, paths in ((args.case, ("plant.case", "case")), (args.duration, ("plant.duration", "duration")),
+                         (args.seed, ("run.seed", "seed")), (args.logdir, ("run.logdir", "logdir"))):
+        if value is None:
+            continue
+        for path in paths:
+            node, ok = d, True
+            for part in path.split("."):
+                if isinstance(node, dict) and part in node:
+                    node = node[part]
+                else:
+                    ok = False
+                    break
+            if ok:
+                out.append(f"{path}={json.dumps(value)}")
+                break
+        else:
+            from .config import ConfigError
+
+            raise ConfigError(f"this experiment's configuration has no field for {paths[-1]} ({paths[0]})")
+    return out
+
+
+def _fmt(v, spec=".3g"):
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return format(v, spec)
+    return str(v)
+
+
+def summary_table(records: list, experiment: str, logdir: str) -> str:
+    """The end-of-run summary (markdown-like plain text)."""
+    lines = ["| controller | p_rmse | q_rmse | p_max_abs_err | vdc_max_v | sim s | wall s | x real time | end | run folder |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in records:
+        m = r.metrics
+        end = m.get("reason") or ("terminated" if m.get("terminated") else "ok")
+        lines.append(f"| {r.controller} | {_fmt(m.get('p_rmse'))} | {_fmt(m.get('q_rmse'))} | "
+                     f"{_fmt(m.get('p_max_abs_err'))} | {_fmt(m.get('vdc_max_v'), '.1f')} | "
+                     f"{_fmt(m.get('duration_s'), '.1f')} | {_fmt(m.get('wall_s'), '.1f')} | "
+                     f"{_fmt(m.get('real_time_factor'), '.2f')} | {end} | {r.run_dir} |")
+    rows = [(r.controller, r.metrics.get("table1")) for r in records if r.metrics.get("table1")]
+    if rows:
+        lines += ["", "Table 1 analogue: P = Ps + Pr (pu, machine base) at the sample times",
+                  "| t (s) | set point (paper) | Pref (plant) | " + " | ".join(f"P {c}" for c, _ in rows) + " |",
+                  "|---|---|---|" + "---|" * len(rows)]
+        for i, row in enumerate(rows[0][1]):
+            vals = " | ".join(f"{t1[i]['p_total']:.4f}" if i < len(t1) else "-" for _, t1 in rows)
+            lines.append(f"| {row['t']:.0f} | {row['setpoint_paper']:.4f} | {row['pref']:.4f} | {vals} |")
+    lines += ["", f"tensorboard --logdir {Path(logdir) / experiment}"]
+    return "\n".join(lines)
+
+
+def cli_run(args) -> int:
+    """``torchmpc run``: exit 0 on success, 2 on a bad experiment name or configuration, 1 on a
+    run-time error (unknown case or controller, a plant or controller error); no traceback."""
+    import sys
+
+    import torch
+
+    from . import config as cfgmod
+    from .checkpoint import CheckpointError
+    from .controllers import ControllerError
+
+    torch.set_num_threads(max(1, int(args.threads)))
+    try:
+        exp = get(args.experiment)
+    except UnknownExperimentError as exc:
+        print(f"torchmpc run: {exc}", file=sys.stderr)
+        return 2
+    try:
+        if args.resume:
+            src = Path(args.resume)
+            folder = src.parent.parent if src.is_file() else src
+            if not (folder / "config.json").exists():
+                raise CheckpointError(f"--resume {args.resume}: no config.json in {folder} (expected a run folder)")
+            cfg = cfgmod.load_json(exp.config_cls, folder / "config.json")
+        elif args.config:
+            cfg = cfgmod.load_json(exp.config_cls, args.config)
+        else:
+            cfg = exp.config_cls()
+        cfg = cfgmod.apply_overrides(cfg, _cli_overrides(cfg, args) + list(args.set or []))
+    except (cfgmod.ConfigError, CheckpointError, ValueError, TypeError) as exc:
+        print(f"torchmpc run {args.experiment}: bad configuration: {exc}", file=sys.stderr)
+        return 2
+    progress = False if args.no_progress else None
+    opts = RunOptions(controllers=tuple(args.controller or ()), resume=args.resume, progress=progress)
+    try:
+        records = exp.run_fn(cfg, opts)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # noqa: BLE001 - a clear one-line message instead of a traceback
+        from envs.errors import CaseError, PowerFlowError, SimulationError, UnknownNameError
+        from torchmpc.errors import ModelBankError
+
+        known = (ControllerError, CheckpointError, cfgmod.ConfigError, CaseError, UnknownNameError,
+                 PowerFlowError, SimulationError, ModelBankError, ValueError, KeyError, FileNotFoundError)
+        if isinstance(exc, known):
+            msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
+            print(f"torchmpc run {args.experiment}: {type(exc).__name__}: {msg}", file=sys.stderr)
+            return 1
+        raise
+    records = list(records or [])
+    logdir = getattr(getattr(cfg, "run", cfg), "logdir", "runs")
+    if records and all(isinstance(r, RunRecord) for r in records):
+        print(summary_table(records, exp.name, logdir))
+    interrupted = any(r.metrics.get("reason") == "interrupted" for r in records if isinstance(r, RunRecord))
+    return 130 if interrupted else 0
+
+
+def cli_list(args) -> int:
+    """``torchmpc list``: the registered experiments with one-line descriptions."""
+    rows = describe()
+    width = max((len(n) for n, _ in rows), default=0)
+    for n, d in rows:
+        print(f"{n:<{width}}  {d}")
+    return 0

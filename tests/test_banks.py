@@ -1,0 +1,115 @@
+"""trainers/banks.py on the real plant: the bank's one-step prediction against the nonlinear plant,
+the disturbance column against the swing equation, the plant-Jacobian sign pattern over slip."""
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+from envs.env import RPSEnv
+from envs.system import Plant
+from trainers.banks import build_bank, local_model
+
+
+def _bank(*args, **kw):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return build_bank(*args, **kw)
+
+
+@pytest.mark.parametrize("slip", [0.1, -0.2])
+def test_one_step_prediction_is_first_order_exact(slip):
+    """From the operating point, one control interval with a rotor-voltage step ``d``: the bank's
+    prediction ``y = H (F x_op + G u + f) + g + h_y`` (h_y from the measured current at k+1, as the
+    controller computes it) differs from the nonlinear plant by O(d^2): halving d quarters it."""
+    Ts = 0.01
+    bank, info = _bank("rps", "WF", slips=(slip,), Ts=Ts, Np=2, Nu=1)
+    plant = Plant.from_case("rps", slip=slip, external=["WF"])
+    a0 = np.asarray(plant.action0)
+    np.testing.assert_allclose(a0, info.u_op[0], atol=1e-12)        # bank op point = plant op point
+    env = RPSEnv("rps", duration=1.0, control_dt=Ts, plant=plant)
+    sl, names = env.observation_slices["WF"], plant.measurement_names["WF"]
+    iy = [sl.start + names.index(n) for n in ("Ps", "Qs")]
+    ii = [sl.start + names.index(n) for n in ("Iq", "Id")]
+    F, G, H, g, f = (getattr(bank, k)[0].numpy() for k in ("F", "G", "H", "g", "f"))
+    C2, M, i_op = bank.C2[0].numpy(), bank.M_ii[0].numpy(), bank.i_op[0].numpy()
+    xop = np.zeros(F.shape[0])
+    xop[:3] = bank.x_op[0].numpy()
+    obs0, _ = env.reset()
+    np.testing.assert_allclose(H @ xop + g, obs0[iy], atol=1e-9)
+    for direction in (np.array([1.0, 0.0]), np.array([0.0, 1.0])):
+        errs, resp = [], []
+        for d in (0.02, 0.01, 0.005):
+            env.reset()
+            obs, *_ = env.step(a0 + d * direction)
+            x1 = F @ xop + G @ (a0 + d * direction) + f
+            h_y = C2 @ (obs[ii] - i_op - M @ (x1[:3] - xop[:3]))
+            errs.append(np.abs(H @ x1 + g + h_y - obs[iy]))
+            resp.append(np.abs(obs[iy] - obs0[iy]))
+        errs, resp = np.array(errs), np.array(resp)
+        assert np.all(errs < 0.2 * resp.max(1, keepdims=True) + 1e-12)   # a prediction, not noise
+        ratio = errs[:-1] / errs[1:]
+        np.testing.assert_allclose(ratio, 4.0, rtol=0.1)                 # quadratic remainder
+
+
+def test_disturbance_column_is_the_swing_equation():
+    """DFIG: Bd = [1/(2H), 0, 0] (envs.dfig: d omega_r/dt = (Tm - Te - F omega)/(2H)); SG:
+    Bd = [0, 0, 1/(2H)] (Eq. 4 with Pm in the speed row)."""
+    plant = Plant.from_case("rps", slip=0.1, external=["WF"])
+    lm = local_model("rps", 0.1, "WF")
+    h = plant.dfig_units[0].p.h
+    np.testing.assert_allclose(lm.blocks["Bd"][:, 0], [0.5 / h, 0.0, 0.0], rtol=1e-9, atol=1e-12)
+    sg = local_model("rps", 0.1, "SG1")
+    h_sg = [u for u in plant.sg_units if u.name == "SG1"][0].p.h
+    np.testing.assert_allclose(sg.blocks["Bd"][:, 0], [0.0, 0.0, 0.5 / h_sg], rtol=1e-9, atol=1e-12)
+    assert abs(lm.slip_reached - 0.1) < 1e-9
+
+
+def test_sg_bank_shapes_and_outputs():
+    """An SG bank: u = [Efd], y = [Pe, Qe]; the operating outputs equal the plant's measurement."""
+    bank, info = _bank("rps", "SG1", slips=(0.1, -0.1), Ts=0.01, Np=5, Nu=2)
+    assert (bank.n, bank.nu, bank.ny, bank.ni) == (2, 1, 2, 2)
+    assert info.kind == "sg" and info.u_names == ("Efd",) and info.y_names == ("Pe", "Qe")
+    plant = Plant.from_case("rps", slip=0.1, external=["SG1"])
+    m = plant.measure(0.0, plant.x0, plant.action0)["SG1"]
+    np.testing.assert_allclose(info.y_op[0], [m["Pe"], m["Qe"]], atol=1e-9)
+
+
+def test_jacobian_sign_pattern_over_slip():
+    """Reported, not hidden. At a 1 ms sample the one-step gains H_j G_j of the paper's five bank
+    slips do NOT share one sign pattern: dQs/dVqr changes sign between S = -0.1 and -0.2; the
+    10 ms step response ('horizon', Np = 10) does, [[+, +], [-, +]] (what controllers.py uses at
+    1 ms); at a 10 ms sample the one-step pattern is common and the same. The DC gains of the
+    members with a right-half-plane mode (S = -0.1, -0.2) have other signs (a DC gain of an
+    unstable model is not a steady state)."""
+    from torchmpc.errors import ModelBankError
+    from torchmpc.learning import jacobian_sign, one_step_gains
+
+    common = [[1.0, 1.0], [-1.0, 1.0]]
+    bank1, info1 = _bank("rps", "WF", Ts=1e-3)
+    g = one_step_gains(bank1, "one_step")
+    with pytest.raises(ModelBankError):
+        jacobian_sign(g)
+    s = np.sign(g.numpy())
+    assert np.argwhere((s != s[:1]).any(0)).tolist() == [[1, 0]]
+    assert list(s[:, 1, 0]) == [-1, -1, -1, -1, 1]
+    assert jacobian_sign(one_step_gains(bank1, "horizon")).tolist() == common
+    bank10, _ = _bank("rps", "WF", Ts=1e-2)
+    assert jacobian_sign(one_step_gains(bank10, "one_step")).tolist() == common
+    dc = np.sign(one_step_gains(bank10, "dc").numpy())
+    unstable = [j for j, r in enumerate(info1.max_real_eig) if r > 0]
+    assert unstable == [3, 4]
+    assert all(dc[j].tolist() == common for j in range(5) if j not in unstable)
+    assert all(dc[j].tolist() != common for j in unstable)
+
+
+def test_unknown_generator_and_bad_slip():
+    from envs.errors import UnknownNameError
+
+    with pytest.raises(UnknownNameError):
+        build_bank("rps", "NOPE", slips=(0.1,), Ts=0.01)
+    with pytest.raises(ValueError):
+        build_bank("rps", "WF", slips=(0.9,), Ts=0.01)
+    with pytest.raises(ValueError):
+        build_bank("rps", "WF", slips=(), Ts=0.01)
