@@ -180,7 +180,7 @@ class CCTConfig:
     tol: float = 1e-3
     max_evaluations: int | None = None
     post_fault_window: float = 5.0
-    control_dt: float = 0.01
+    control_dt: float = 0.001
     dt: float | None = None
 
     def __post_init__(self):
@@ -285,7 +285,8 @@ def run_cct(config: CCTConfig | None = None, out_dir: str | Path = "runs/cct", *
             controller_config=None, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Run every (case, controller) of the study; write ``metrics.json`` and ``cct.png``.
 
-    A controller that cannot be built (``ControllerUnavailable``) is recorded under ``not_run``.
+    A controller that cannot be built (``ControllerUnavailable``) or whose simulation raises (a
+    controller error mid-run) is recorded under ``not_run`` with the reason; the others go on.
     """
     import json
 
@@ -302,6 +303,11 @@ def run_cct(config: CCTConfig | None = None, out_dir: str | Path = "runs/cct", *
             r = critical_clearing_time(case, kind, cfg, controller_config=controller_config)
         except ControllerUnavailable as exc:
             not_run[f"{case}/{kind}"] = str(exc)
+            continue
+        except Exception as exc:  # a controller / plant error in one of its simulations
+            not_run[f"{case}/{kind}"] = f"failed: {type(exc).__name__}: {exc}"
+            if progress:
+                progress(f"cct {case} {kind}: FAILED {type(exc).__name__}: {exc}")
             continue
         results.append(r)
         if progress:
@@ -371,8 +377,8 @@ def markdown_table(metrics: dict) -> str:
 
 
 def quick_config() -> CCTConfig:
-    """A reduced study for tests and ``reproduce --quick``: built-in controls plus MPC, 1 s window, 6 simulations."""
-    return CCTConfig(post_fault_window=1.0, max_evaluations=6)
+    """A reduced study for tests and ``reproduce --quick``: every (case, controller), a 0.5 s window, 3 simulations each."""
+    return CCTConfig(post_fault_window=0.5, max_evaluations=3)
 
 
 def cli_cct(args) -> int:

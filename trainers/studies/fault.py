@@ -144,7 +144,7 @@ class FaultConfig:
     fault_duration: float = 0.1
     duration: float = 3.0
     controllers: tuple = ("pi", "bdm", "adm")
-    control_dt: float = 0.01
+    control_dt: float = 0.001
     dt: float | None = None
     figure_resistance: float | None = None
 
@@ -192,7 +192,12 @@ def _make_adapter(kind: str, env, controller_config=None):
     except ImportError as exc:  # the trainer's adapters are a separate part of the project
         raise ControllerUnavailable(f"controller {kind!r} needs trainers.controllers.make_controller, "
                                     f"which cannot be imported: {exc}") from exc
-    return make_controller(kind, env, controller_config)
+    from trainers.controllers import ControllerError
+
+    try:
+        return make_controller(kind, env, controller_config)
+    except ControllerError as exc:  # e.g. no common plant-Jacobian sign pattern at this sample time
+        raise ControllerUnavailable(f"controller {kind!r} cannot be built on this env: {exc}") from exc
 
 
 def _without_protection(plant, stop_on_instability: bool) -> None:
@@ -214,7 +219,7 @@ def _without_protection(plant, stop_on_instability: bool) -> None:
 
 
 def run_controlled(case: Any, controller: str, events: Sequence[Any], duration: float, *,
-                   slip: float | None = None, generator: str | None = None, control_dt: float = 0.01,
+                   slip: float | None = None, generator: str | None = None, control_dt: float = 0.001,
                    dt: float | None = None, stop_on_instability: bool = False, controller_config=None,
                    save_every: int = 1, episode_runner: Callable | None = None):
     """Simulate ``case`` under ``events`` with ``controller`` on its controlled generator.
@@ -245,8 +250,8 @@ def run_controlled(case: Any, controller: str, events: Sequence[Any], duration: 
     save_every : int
         Recording decimation of the built-in path (plant steps).
     episode_runner : callable, optional
-        ``episode_runner(env, adapter) -> list of (obs, info)`` after each step; default the
-        private loop of this module (kept until the trainer's loop exposes the trajectory).
+        ``episode_runner(env, adapter) -> iterable of (obs, info)`` after each step; default the
+        trainer's closed loop ``trainers.loop.run_episode`` (recording through its ``on_step``).
 
     Returns
     -------
@@ -283,20 +288,21 @@ def run_controlled(case: Any, controller: str, events: Sequence[Any], duration: 
     env = RPSEnv(case, events=events, duration=duration, control_dt=control_dt, dt=dt, slip=slip,
                  external=[gen], wind="constant")
     _without_protection(env.plant, stop_on_instability)
-    obs, info = env.reset(seed=0)
-    adapter = _make_adapter(controller, env, controller_config)
     plant = env.plant
+    obs, info = env.reset(seed=0)  # the start (run_episode resets again: same state, constant wind)
+    adapter = _make_adapter(controller, env, controller_config)
     ts, xs, obs_list = [info["t"]], [info["x"]], [obs]
+
+    def on_step(k, t, o, action, inf):
+        ts.append(inf["t"]); xs.append(inf["x"]); obs_list.append(np.array(o, dtype=float))
+
     if episode_runner is not None:
         for o, inf in episode_runner(env, adapter):
-            ts.append(inf["t"]); xs.append(inf["x"]); obs_list.append(o)
+            on_step(None, inf["t"], o, None, inf)
     else:
-        done = False
-        while not done:
-            action = adapter.act(env.split(obs))
-            obs, _, terminated, truncated, info = env.step(action)
-            ts.append(info["t"]); xs.append(info["x"]); obs_list.append(obs)
-            done = terminated or truncated
+        from trainers.loop import run_episode
+
+        run_episode(env, adapter, None, seed=0, checkpoint_every_s=0.0, on_step=on_step)
     t = np.asarray(ts, dtype=float)
     x = np.asarray(xs, dtype=float)
     o = np.asarray(obs_list, dtype=float)
@@ -435,7 +441,9 @@ def run_fault(config: FaultConfig | None = None, out_dir: str | Path = "runs/fau
     """Run the fault study, write figures and ``metrics.json`` into ``out_dir``, return the metrics.
 
     A controller that cannot be built (:class:`ControllerUnavailable`) is recorded under
-    ``not_run`` with the reason instead of stopping the study.
+    ``not_run`` with the reason instead of stopping the study; a run that raises (a controller
+    error mid-run, a plant error) is recorded under ``failed`` (scenario, controller,
+    resistance, error) and the study goes on.
 
     Parameters
     ----------
@@ -454,7 +462,7 @@ def run_fault(config: FaultConfig | None = None, out_dir: str | Path = "runs/fau
     cfg = config or FaultConfig()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    runs, table, not_run, figures = [], {}, {}, []
+    runs, table, not_run, figures, failed = [], {}, {}, [], []
     fig_r = cfg.figure_resistance
     if fig_r is None:
         rs = sorted(set(float(r) for r in cfg.resistances))
@@ -472,6 +480,12 @@ def run_fault(config: FaultConfig | None = None, out_dir: str | Path = "runs/fau
                 except ControllerUnavailable as exc:
                     not_run[kind] = str(exc)
                     break
+                except Exception as exc:  # a controller or plant failure in one run: record it, go on
+                    failed.append({"scenario": sc.key, "controller": kind, "resistance_pu": float(r),
+                                   "error": f"{type(exc).__name__}: {exc}"})
+                    if progress:
+                        progress(f"fault {sc.key} {kind} R={r:g}: FAILED {type(exc).__name__}: {exc}")
+                    continue
                 wall = time.perf_counter() - t0
                 m = fault_metrics(traj)
                 m.update(scenario=sc.key, line=sc.line, slip=sc.slip, resistance_pu=float(r), controller=kind,
@@ -494,7 +508,7 @@ def run_fault(config: FaultConfig | None = None, out_dir: str | Path = "runs/fau
     from trainers.config import to_dict
 
     metrics = {"study": "fault", "config": to_dict(cfg), "figure_resistance_pu": fig_r, "runs": runs,
-               "table": table, "not_run": not_run, "figures": figures,
+               "table": table, "not_run": not_run, "failed": failed, "figures": figures,
                "units": {"min_terminal_voltage_pu": "pu", "eprime_excursion_pu": "pu", "peak_vdc_v": "V",
                          "resistance_pu": "pu on 100 MVA", "protection_trip_time_s": "s"}}
     if logger is not None:
@@ -539,5 +553,5 @@ def cli_fault(args) -> int:
 
 
 def quick_config() -> FaultConfig:
-    """A reduced study for tests and ``reproduce --quick``: 0.6 s runs, two resistances."""
-    return FaultConfig(resistances=(0.05, 0.02), duration=0.6)
+    """A reduced study for tests and ``reproduce --quick``: 0.4 s runs, two resistances."""
+    return FaultConfig(resistances=(0.05, 0.02), duration=0.4)

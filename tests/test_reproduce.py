@@ -1,0 +1,60 @@
+"""``torchmpc reproduce`` (trainers/reproduce.py): the report's sections, labels and figures."""
+import json
+import re
+
+import pytest
+
+from trainers import reproduce as R
+
+
+def _stub(name):
+    # eig and mppt belong to other parts of the project and take minutes; here they are stubs so this
+    # test checks the report machinery; the fault and cct studies run for real (quick versions)
+    def run(out, quick):
+        assert quick
+        (out / f"{name}.png").write_bytes(b"\x89PNG\r\n\x1a\n")
+        return {"study": name, "figures": [f"{name}.png"]}
+
+    return run
+
+
+def test_reproduce_quick_writes_every_section(tmp_path):
+    def boom(out, quick):
+        raise RuntimeError("mppt runner exploded")
+
+    res = R.run_reproduce(tmp_path, quick=True, runners={"eig": _stub("eig"), "mppt": boom})
+    text = (tmp_path / "REPORT.md").read_text()
+    assert "QUICK RUN" in text.splitlines()[0]
+    for title in ("## 1. eig", "## 2. mppt", "## 3. fault", "## 4. cct"):
+        assert title in text
+    # every section carries the quick label
+    assert text.count("**QUICK RUN: reduced study, not the reference numbers.**") == 4
+    # a failing study is reported, not hidden, and the others still ran
+    assert "Not available: RuntimeError: mppt runner exploded" in text
+    assert res["mppt"]["error"] and (tmp_path / "mppt" / "error.txt").exists()
+    assert res["fault"]["error"] is None and res["cct"]["error"] is None
+    # the paper's numbers sit beside ours
+    assert "| CPS | AVR+PSS | 0.6103 |" in text and "0.8981" in text
+    # every figure link resolves to a file written by this run
+    links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", text)
+    assert any(l.startswith("fault/") for l in links) and any(l.startswith("cct/") for l in links)
+    for link in links:
+        assert (tmp_path / link).is_file()
+    # the numbers in the report are the ones in the study's metrics.json
+    cct = json.loads((tmp_path / "cct" / "metrics.json").read_text())
+    cps = [r for r in cct["results"] if (r["case"], r["controller"]) == ("cps", "avr-pss")][0]
+    assert cps["n_evaluations"] <= 3
+
+
+def test_cli_reproduce_only_and_exit_code(tmp_path, capsys):
+    from trainers.cli import main
+
+    rc = main(["reproduce", "--quick", "--out", str(tmp_path), "--only", "cct"])
+    out = capsys.readouterr()
+    text = (tmp_path / "REPORT.md").read_text()
+    assert "not run in this invocation" in text
+    # eig, mppt, fault were not requested: they are not failures of this invocation
+    assert rc == 0
+    assert "QUICK" in out.out
+    with pytest.raises(ValueError):
+        R.run_reproduce(tmp_path, studies=("eig", "bogus"))

@@ -1,0 +1,373 @@
+"""``torchmpc reproduce``: run the paper's four Section-4 studies and write ``REPORT.md``.
+
+``torchmpc reproduce [--quick] [--out DIR] [--only eig,mppt,fault,cct]`` runs
+
+=======  ===========================================  ============================================
+study    runner                                       paper
+=======  ===========================================  ============================================
+eig      ``trainers.studies.eig.run_eig``             Fig. 4 (Sec. 4.1): dominant eigenvalues
+mppt     the ``mppt`` experiment of                   Table 1 (Sec. 4.2): 600 s MPPT tracking
+         ``trainers.experiments``
+fault    ``trainers.studies.fault.run_fault``         Figs. 6-7 (Sec. 4.3, Case 1)
+cct      ``trainers.studies.cct.run_cct``             Tables 2-3 (Sec. 4.3, Case 2)
+=======  ===========================================  ============================================
+
+each into ``DIR/<study>/`` (its ``metrics.json`` and small PNG figures), and writes
+``DIR/REPORT.md``: for every study the paper's numbers (``/work/shared/notes/reference-data.md``
+section 1, repeated in :data:`PAPER`) beside ours, the figures, and where they differ by how much
+and why we think so. The default ``DIR`` is ``runs/reference`` (committed).
+
+``--quick`` runs a reduced version of every study (short durations, few resistances, a small
+bisection budget, few slips) for tests; its report says so in its title and in every section,
+and its numbers are not the reference results.
+
+A study that fails or cannot run (a missing runner, an error) does not stop the others: its
+section says what happened (the exception's type and message) and the command returns 1.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+import time
+import traceback
+from pathlib import Path
+from typing import Any, Callable
+
+__all__ = ["PAPER", "STUDIES", "run_reproduce", "render_report", "cli_reproduce"]
+
+STUDIES = ("eig", "mppt", "fault", "cct")
+
+#: the paper's headline numbers (reference-data.md section 1)
+PAPER = {
+    "eig": {"pi_re_range": (-0.6, -0.5), "pi_zeta_range": (0.08, 0.10),
+            "adm": {0.2: (-1.04, 0.1783), -0.2: (-1.44, 0.2698)}, "zeta_m002": {"bdm": 0.2154, "adm": 0.2020}},
+    "mppt": {"times": (100, 200, 300, 400, 500, 600),
+             "setpoint": (0.2484, 0.4134, 0.5304, 0.5501, 0.8981, 0.2769),
+             "adm": (0.2485, 0.4136, 0.5305, 0.5500, 0.8980, 0.2767),
+             "bdm": (0.2462, 0.4120, 0.5300, 0.5505, 0.8980, 0.2771)},
+    "cct": {("cps", "avr-pss"): 0.6103, ("cps", "bdm"): 0.6502, ("cps", "adm"): 0.6525,
+            ("rps", "pi"): 0.6432, ("rps", "bdm"): 0.6651, ("rps", "adm"): 0.6684},
+}
+
+
+# --------------------------------------------------------------------------------------------
+# the runners (each returns the study's metrics dict)
+# --------------------------------------------------------------------------------------------
+def _run_eig(out: Path, quick: bool) -> dict:
+    from trainers.studies import eig
+
+    cfg = eig.EigConfig()
+    if quick:
+        cfg = dataclasses.replace(cfg, slips=(0.1, -0.02), extra_slips=(), settle_time=0.2)
+    return eig.run_eig(cfg, out)
+
+
+def _run_mppt(out: Path, quick: bool) -> dict:
+    from trainers import experiments
+
+    runner = getattr(experiments, "run_study", None) or getattr(experiments, "run_experiment", None)
+    if runner is None:
+        raise RuntimeError("trainers.experiments has no run_study/run_experiment entry point for 'mppt'")
+    return runner("mppt", out, quick=quick)
+
+
+def _run_fault(out: Path, quick: bool) -> dict:
+    from trainers.studies import fault
+
+    return fault.run_fault(fault.quick_config() if quick else fault.FaultConfig(), out)
+
+
+def _run_cct(out: Path, quick: bool) -> dict:
+    from trainers.studies import cct
+
+    return cct.run_cct(cct.quick_config() if quick else cct.CCTConfig(), out)
+
+
+RUNNERS: dict[str, Callable[[Path, bool], dict]] = {"eig": _run_eig, "mppt": _run_mppt, "fault": _run_fault,
+                                                    "cct": _run_cct}
+
+
+def run_reproduce(out_dir: str | Path = "runs/reference", *, quick: bool = False, studies=STUDIES,
+                  progress: Callable[[str], None] | None = None, runners: dict | None = None) -> dict[str, Any]:
+    """Run the studies and write ``REPORT.md``; return ``{study: {"metrics", "error", "wall_s"}}``.
+
+    Parameters
+    ----------
+    out_dir : path
+        Output folder (``<out_dir>/<study>/`` per study, ``<out_dir>/REPORT.md``).
+    quick : bool
+        The reduced version (labelled as such in the report).
+    studies : sequence of str
+        A subset of :data:`STUDIES` (the report still has every section; those not asked for
+        say "not run in this invocation").
+    progress : callable, optional
+        Called with one-line messages.
+    runners : dict, optional
+        Replacement runners ``{study: fn(out: Path, quick: bool) -> metrics}`` (tests).
+    """
+    unknown = [s for s in studies if s not in STUDIES]
+    if unknown:
+        raise ValueError(f"unknown studies {unknown}; expected some of {list(STUDIES)}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    table = dict(RUNNERS, **(runners or {}))
+    results: dict[str, Any] = {}
+    for name in STUDIES:
+        if name not in studies:
+            results[name] = {"metrics": None, "error": "not run in this invocation", "wall_s": 0.0}
+            continue
+        sub = out / name
+        sub.mkdir(parents=True, exist_ok=True)
+        t0 = time.perf_counter()
+        if progress:
+            progress(f"reproduce: {name}{' (quick)' if quick else ''} ...")
+        try:
+            metrics = table[name](sub, quick)
+            err = None
+        except Exception as exc:  # one failing study must not hide the others' results
+            metrics = None
+            err = f"{type(exc).__name__}: {exc}"
+            (sub / "error.txt").write_text(traceback.format_exc())
+        wall = time.perf_counter() - t0
+        results[name] = {"metrics": metrics, "error": err, "wall_s": wall}
+        if progress:
+            progress(f"reproduce: {name} {'failed: ' + err if err else 'done'} ({wall:.1f} s)")
+    report = render_report(results, quick=quick, out_dir=out)
+    (out / "REPORT.md").write_text(report)
+    return results
+
+
+# --------------------------------------------------------------------------------------------
+# the report
+# --------------------------------------------------------------------------------------------
+def _git_commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              cwd=Path(__file__).resolve().parent, timeout=10).stdout.strip() or "unknown"
+    except Exception:  # no git: the report still renders
+        return "unknown"
+
+
+def _fmt(v, nd=4):
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.{nd}f}"
+    return str(v)
+
+
+def _figs(metrics: dict | None, study: str, out_dir: Path) -> list[str]:
+    if not metrics:
+        return []
+    names = metrics.get("figures") or []
+    lines = []
+    for n in names:
+        p = Path(n)
+        rel = p if p.is_absolute() else Path(study) / p
+        lines.append(f"![{p.stem}]({rel.as_posix()})")
+    return lines
+
+
+def _section_header(name: str, title: str, res: dict, quick: bool) -> list[str]:
+    lines = [f"## {title}", ""]
+    if quick:
+        lines += ["**QUICK RUN: reduced study, not the reference numbers.**", ""]
+    if res["error"]:
+        lines += [f"Not available: {res['error']}", ""]
+    else:
+        lines += [f"Wall time {res['wall_s']:.1f} s; metrics in `{name}/metrics.json`.", ""]
+    return lines
+
+
+def _eig_section(res: dict, quick: bool, out_dir: Path) -> list[str]:
+    lines = _section_header("eig", "1. eig: dominant eigenvalues over slip (paper Fig. 4)", res, quick)
+    p = PAPER["eig"]
+    lines += ["Paper (Sec. 4.1 text): with the rotor-side PI the dominant eigenvalues have real parts "
+              f"{p['pi_re_range'][0]} to {p['pi_re_range'][1]} 1/s, damping {p['pi_zeta_range'][0]}-"
+              f"{p['pi_zeta_range'][1]}; ADM-MPC at S = 0.2: real part -1.04, damping 0.1783; at S = -0.2: "
+              "-1.44, 0.2698; at S = -0.02 (off the bank) damping BDM-MPC 0.2154, ADM-MPC 0.2020.", ""]
+    m = res["metrics"]
+    if m:
+        rows = _eig_rows(m)
+        if rows:
+            lines += ["| controller | slip | dominant eigenvalue (1/s) | damping ratio | paper |", "|---|---|---|---|---|"]
+            lines += rows + [""]
+        else:
+            lines += ["(the eig metrics have no per-controller, per-slip table this report can read; see "
+                      "`eig/metrics.json`)", ""]
+        lines += _figs(m, "eig", out_dir) + [""]
+    lines += ["Where ours differ and why: see `trainers/studies/eig.md` (the study's own write-up). In short, our "
+              "`rps` is a reconstruction of the paper's missing Fig. 3; its dominant mode with PI is the SG1-SG2 "
+              "mode with damping 0.24-0.28, well above the paper's 0.08-0.10, so the baseline is already better "
+              "damped than the paper's and the MPCs have less to add.", ""]
+    return lines
+
+
+def _eig_rows(m: dict) -> list[str]:
+    """Rows from the eig metrics: ``metrics['results'][controller][slip]`` or a list of records."""
+    from trainers.studies.fault import LABELS
+
+    p = PAPER["eig"]
+    rows = []
+    table = m.get("table") or m.get("results") or m.get("by_controller")
+    if isinstance(table, dict):
+        for kind, by_slip in table.items():
+            if not isinstance(by_slip, dict):
+                continue
+            for slip, rec in by_slip.items():
+                if not isinstance(rec, dict):
+                    continue
+                ev = rec.get("dominant_eigenvalue") or rec.get("eigenvalue")
+                z = rec.get("damping_ratio") or rec.get("zeta")
+                try:
+                    s = float(slip)
+                except (TypeError, ValueError):
+                    continue
+                paper = "-"
+                if kind == "adm" and round(s, 4) in p["adm"]:
+                    paper = f"{p['adm'][round(s, 4)][0]} / {p['adm'][round(s, 4)][1]}"
+                elif abs(s + 0.02) < 1e-9 and kind in p["zeta_m002"]:
+                    paper = f"damping {p['zeta_m002'][kind]}"
+                elif kind == "pi":
+                    paper = "re -0.5..-0.6, damping 0.08-0.10"
+                evs = (f"{ev[0]:.3f} {'+' if ev[1] >= 0 else '-'} j{abs(ev[1]):.3f}"
+                       if isinstance(ev, (list, tuple)) and len(ev) == 2 else _fmt(ev))
+                rows.append(f"| {LABELS.get(kind, kind)} | {s:g} | {evs} | {_fmt(z)} | {paper} |")
+    return rows
+
+
+def _mppt_section(res: dict, quick: bool, out_dir: Path) -> list[str]:
+    lines = _section_header("mppt", "2. mppt: MPPT tracking under the paper's wind profile (paper Table 1)", res, quick)
+    p = PAPER["mppt"]
+    lines += ["Paper Table 1 (active power, pu):", "",
+              "| t (s) | " + " | ".join(str(t) for t in p["times"]) + " |",
+              "|---|" + "---|" * len(p["times"]),
+              "| set point | " + " | ".join(f"{v:.4f}" for v in p["setpoint"]) + " |",
+              "| ADM-MPC | " + " | ".join(f"{v:.4f}" for v in p["adm"]) + " |",
+              "| BDM-MPC | " + " | ".join(f"{v:.4f}" for v in p["bdm"]) + " |", ""]
+    m = res["metrics"]
+    if m:
+        table = m.get("table1") or m.get("samples")
+        if isinstance(table, dict):
+            lines += ["Ours (same layout; from `mppt/metrics.json`):", "",
+                      "| row | values |", "|---|---|"]
+            for k, v in table.items():
+                lines.append(f"| {k} | {json.dumps(v) if not isinstance(v, str) else v} |")
+            lines.append("")
+        lines += _figs(m, "mppt", out_dir) + [""]
+    lines += ["Where ours differ and why: see the mppt experiment's documentation (TRAIN). The paper's powers are "
+              "read on the machine base; its Table 1 set points fall at slips 0.132 ... (issue 4 brief).", ""]
+    return lines
+
+
+def _fault_section(res: dict, quick: bool, out_dir: Path) -> list[str]:
+    from trainers.studies import fault as F
+
+    lines = _section_header("fault", "3. fault: mid-line three-phase faults (paper Figs. 6-7)", res, quick)
+    lines += ["Paper (Sec. 4.3, Case 1; Figs. 6-7 are missing from our copy, only their captions and the text "
+              "remain): faults in the middle of L3-1 (S = 0.1) and L1-1 (S = -0.02), cleared after 0.1 s, fault "
+              "resistance decreased step by step; ADM-MPC gives the smallest E' oscillation and terminal-voltage "
+              "drop, then BDM-MPC, then PI; lower DC-link voltage with ADM-MPC. No numbers are printed.", ""]
+    m = res["metrics"]
+    if m:
+        lines += [F.markdown_table(m), ""]
+        if m.get("not_run"):
+            lines += ["Not run: " + "; ".join(f"{k}: {v}" for k, v in m["not_run"].items()), ""]
+        if m.get("failed"):
+            lines += ["Runs that failed (no metrics): " + "; ".join(
+                f"{f['scenario']} {f['controller']} R={f['resistance_pu']:g}: {f['error'][:200]}" for f in m["failed"]), ""]
+        lines += _fault_ranking(m)
+        lines += _figs(m, "fault", out_dir) + [""]
+    lines += ["Choices (fault resistance steps, fault at t = 0.1 s instead of 0+, protection not acted on, wind "
+              "held): `trainers/studies/fault.md`.", ""]
+    return lines
+
+
+def _fault_ranking(m: dict) -> list[str]:
+    """Per scenario and resistance: which controller had the smallest dip / excursion / Vdc peak."""
+    from trainers.studies.fault import LABELS
+
+    out = []
+    for scen, by_ctrl in m.get("table", {}).items():
+        if len(by_ctrl) < 2:
+            continue
+        rs = sorted({r for d in by_ctrl.values() for r in d}, key=float, reverse=True)
+        for key, better, lab in (("min_terminal_voltage_pu", max, "highest minimum Vt"),
+                                 ("eprime_excursion_pu", min, "smallest E' excursion"),
+                                 ("peak_vdc_v", min, "lowest peak Vdc")):
+            wins = []
+            for r in rs:
+                cand = {k: d[r][key] for k, d in by_ctrl.items() if r in d and d[r].get("completed", True)}
+                if cand:
+                    wins.append(f"R={r}: {LABELS.get(better(cand, key=cand.get), '?')}")
+            out.append(f"- {scen}, {lab}: " + ", ".join(wins))
+    return out + [""] if out else []
+
+
+def _cct_section(res: dict, quick: bool, out_dir: Path) -> list[str]:
+    from trainers.studies import cct as C
+
+    lines = _section_header("cct", "4. cct: critical clearing time, bolted fault at B3-1 (paper Tables 2-3)", res, quick)
+    lines += ["Paper: CPS (farm replaced by an SG equal to SG2) AVR+PSS 0.6103 s, BDM-MPC 0.6502 s, ADM-MPC "
+              "0.6525 s; RPS PI 0.6432 s, BDM-MPC 0.6651 s, ADM-MPC 0.6684 s (increase relative to CPS AVR+PSS: "
+              "0, 6.54, 6.91, 5.39, 8.98, 9.52 %).", ""]
+    m = res["metrics"]
+    if m:
+        lines += [C.markdown_table(m), ""]
+        if m.get("not_run"):
+            lines += ["Not run: " + "; ".join(f"{k}: {v}" for k, v in m["not_run"].items()), ""]
+        cfg = m.get("config", {})
+        lines += [f"Bracket {cfg.get('lower')}-{cfg.get('upper')} s, tolerance {cfg.get('tol')} s, "
+                  f"evaluation budget {cfg.get('max_evaluations') or 'none'}, post-fault window "
+                  f"{cfg.get('post_fault_window')} s, MPC control interval {cfg.get('control_dt')} s.", ""]
+        lines += _figs(m, "cct", out_dir) + [""]
+    lines += ["Criterion, bracket and choices: `trainers/studies/cct.md`.", ""]
+    return lines
+
+
+def render_report(results: dict, *, quick: bool, out_dir: Path, notes: str | None = None) -> str:
+    """The markdown of ``REPORT.md`` from the per-study results of :func:`run_reproduce`."""
+    title = "# Reproduction report" + (" -- QUICK RUN (reduced studies, NOT the reference results)" if quick else "")
+    total = sum(r["wall_s"] for r in results.values())
+    lines = [title, "",
+             f"Generated by `torchmpc reproduce{' --quick' if quick else ''}` at "
+             f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} from commit `{_git_commit()}`; "
+             f"total wall time {total:.0f} s on this machine.", "",
+             "Paper: X.-M. Li et al., \"Adaptive Multiple MPC for a Wind Farm with DFIG: a Decentralized-"
+             "Coordinated Approach\", J. Electr. Eng. Technol., 2016; its numbers are quoted from the text "
+             "(its figures are missing from our copy). Our plant is a reconstruction (`envs/cases/README.md`): "
+             "differences in the system explain most differences in the numbers; nothing was tuned to match.", "",
+             "| study | status | wall (s) |", "|---|---|---|"]
+    for name in STUDIES:
+        r = results.get(name, {"error": "not run", "wall_s": 0.0})
+        lines.append(f"| {name} | {'ok' if not r.get('error') else r['error'].splitlines()[0][:120]} | "
+                     f"{r.get('wall_s', 0.0):.1f} |")
+    lines.append("")
+    if notes:
+        lines += [notes, ""]
+    empty = {"metrics": None, "error": "not run", "wall_s": 0.0}
+    lines += _eig_section(results.get("eig", empty), quick, out_dir)
+    lines += _mppt_section(results.get("mppt", empty), quick, out_dir)
+    lines += _fault_section(results.get("fault", empty), quick, out_dir)
+    lines += _cct_section(results.get("cct", empty), quick, out_dir)
+    return "\n".join(lines) + "\n"
+
+
+def cli_reproduce(args) -> int:
+    """``torchmpc reproduce``: 0 if every requested study ran, 1 otherwise (the report is written anyway)."""
+    only = getattr(args, "only", None)
+    studies = tuple(s.strip() for s in only.split(",")) if only else STUDIES
+    try:
+        results = run_reproduce(getattr(args, "out", "runs/reference"), quick=bool(getattr(args, "quick", False)),
+                                studies=studies, progress=lambda s: print(s, flush=True))
+    except ValueError as exc:
+        print(f"torchmpc reproduce: error: {exc}", file=sys.stderr)
+        return 2
+    out = Path(getattr(args, "out", "runs/reference"))
+    print(f"wrote {out / 'REPORT.md'}{' (QUICK: reduced studies)' if getattr(args, 'quick', False) else ''}")
+    failed = [k for k in studies if results[k]["error"]]
+    if failed:
+        print(f"studies that did not run: {', '.join(failed)}", file=sys.stderr)
+    return 1 if failed else 0
