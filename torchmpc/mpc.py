@@ -64,8 +64,8 @@ cycle; a primal-dual active-set iteration was tried first and cycled on these no
 Hessians). The iterations run without autograd; one final differentiable solve of the equality-constrained problem on the converged
 active set ``A`` (``v_A`` = its bounds, ``v_I = Q_II^-1 (q_I - Q_IA v_A)``) carries the gradient.
 
-Gradient, exactly: where no bound is active (in the whole batch) the unconstrained solution is
-returned, so its gradient is the unconstrained one. Where bounds are active the gradient is that
+Gradient, exactly: where no bound is active (in the whole batch) the unconstrained solution (the
+fused single-node solve) is returned, so its gradient is the unconstrained one. Where bounds are active the gradient is that
 of the equality-constrained problem on the active set, i.e. the derivative of the solution map
 with the active set held fixed (the bounds are constants: their derivative is zero). This is the
 true derivative wherever the active set is locally constant (strict complementarity); at a
@@ -442,7 +442,7 @@ class MultipleModelMPC(nn.Module):
                 Th0 = torch.bmm(weights.detach().unsqueeze(0), self.Theta_flat).view(B, P, m)
                 self._check_rank(torch.baddbmm(Wu.detach(), Th0.transpose(1, 2), wy.detach() * Th0))
         active = None
-        if self.fused and not self.bounded:
+        if self.fused:
             grad = torch.is_grad_enabled() and (weights.requires_grad or z.requires_grad or R.requires_grad
                                                 or wy.requires_grad or Wu.requires_grad)
             if grad:
@@ -452,14 +452,24 @@ class MultipleModelMPC(nn.Module):
                 dU = dU.squeeze(2)
                 u = u_prev + dU[:, :nu]
             dU = dU.view(B, self.Nu, nu)
-            y_bar = yb.view(B, self.Np, self.ny)
-            y_models = None
-            if models:
-                Yf = self.free_response(x, u_prev, h_x, h_y)
-                y_models = (Yf + torch.einsum("npm,bm->bnp", self.Theta, dU.reshape(B, m))).view(B, n, self.Np, self.ny)
-            return MPCResult(dU=dU, u=u, y_bar=y_bar, y_free=yf.view(B, self.Np, self.ny), y_models=y_models,
-                             active=None)
-        # Plain autograd composition (bounded inputs, or fused=False). Weighted free response in
+            active = None
+            if self.bounded:
+                # the unconstrained solution is the answer (value and gradient) if it is feasible
+                with torch.no_grad():
+                    v = (u_prev.unsqueeze(1) + torch.cumsum(dU, 1)).view(B, m)
+                    feasible = not bool(((v > bf["ub"]) | (v < bf["lb"])).any())
+                if feasible:
+                    active = torch.zeros(B, self.Nu, nu, dtype=torch.int8, device=dU.device)
+            if not self.bounded or active is not None:
+                y_bar = yb.view(B, self.Np, self.ny)
+                y_models = None
+                if models:
+                    Yf = self.free_response(x, u_prev, h_x, h_y)
+                    y_models = (Yf + torch.einsum("npm,bm->bnp", self.Theta, dU.reshape(B, m))).view(
+                        B, n, self.Np, self.ny)
+                return MPCResult(dU=dU, u=u, y_bar=y_bar, y_free=yf.view(B, self.Np, self.ny), y_models=y_models,
+                                 active=active)
+        # Plain autograd composition (bounds active somewhere in the batch, or fused=False). Weighted free response in
         # one product: yf = sum_j w_j (Z_j z_j + c_j) with z_j = [x_j, u_prev, h_x,j, h_y,j, 1].
         yf = torch.bmm((weights.unsqueeze(2) * z).view(1, B, n * self.nz), self.Zc).view(B, P)
         Th = torch.bmm(weights.unsqueeze(0), self.Theta_flat).view(B, P, m)     # Theta_bar
