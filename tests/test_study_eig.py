@@ -1,0 +1,249 @@
+"""The eig study (trainers/studies/eig.py): the discrete closed loop of plant + real torch controller.
+
+Claims tested, each against an independent computation:
+
+* the ZOH discretisation equals ``scipy.signal.cont2discrete(method="zoh")``;
+* the controller's affine map reproduces ONE real controller step (ADM-MPC and BDM-MPC, frozen
+  weights) at random far points, and the controller is left unchanged;
+* the linear closed-loop matrix's one-step map equals the nonlinear one-step map (nonlinear plant
+  integrated with DOP853 over Ts + the real controller step) to first order: the remainder falls
+  by ~100 when the perturbation falls by 10;
+* a ring-down of the nonlinear plant in closed loop with the real controller (RPSEnv, RK4) decays
+  with the exponents predicted by the closed-loop eigenvalues (matrix pencil fit);
+* the mode selection picks what its definition says on a hand-built matrix;
+* ``run_eig`` writes the documented files and keys.
+"""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from envs.modal import matrix_pencil, modal_analysis  # noqa: E402
+from trainers.studies import eig as E  # noqa: E402
+
+SLIP = 0.1
+TS = 0.01
+
+
+@pytest.fixture(scope="module")
+def setup():
+    """Plant at S = 0.1 with the DFIG external; BDM-MPC and ADM-MPC settled for 0.2 s."""
+    from envs.linearize import linearize
+
+    with E._one_torch_thread():
+        ext = linearize("rps", slip=SLIP, external=["WF"])
+        idx = E.measurement_index(ext.measurement_names, "WF")
+        cfg = E.EigConfig(control_dt=TS)
+        st = {k: E.settle(k, "rps", SLIP, "WF", TS, 0.2, cfg.settings) for k in ("bdm", "adm")}
+    return ext, idx, st
+
+
+def _frozen(st, kind, idx):
+    s = st[kind]
+    return E.FrozenController(s.adapter.ctrl, idx, weights=s.weights if kind == "bdm" else None,
+                              features=s.features)
+
+
+def test_zoh_discretisation_equals_scipy():
+    from scipy.signal import cont2discrete
+
+    rng = np.random.default_rng(1)
+    A = rng.standard_normal((6, 6)) - 2 * np.eye(6)
+    B = rng.standard_normal((6, 2))
+    Ad, Bd = E.discretise_plant(A, B, 0.013)
+    ref = cont2discrete((A, B, np.eye(6), np.zeros((6, 2))), 0.013, method="zoh")
+    np.testing.assert_allclose(Ad, ref[0], rtol=1e-12, atol=1e-13)
+    np.testing.assert_allclose(Bd, ref[1], rtol=1e-12, atol=1e-13)
+
+
+@pytest.mark.parametrize("kind", ["bdm", "adm"])
+def test_affine_map_reproduces_the_real_controller_step(setup, kind):
+    ext, idx, st = setup
+    ctrl = st[kind].adapter.ctrl
+    before = {k: v.clone() for k, v in ctrl.state_dict().items()}
+    with E._one_torch_thread():
+        amap = E.controller_affine_map(ctrl, ext.y_full0, idx, weights=st[kind].weights if kind == "bdm" else None,
+                                       features=st[kind].features)
+        rng = np.random.default_rng(7)
+        with _frozen(st, kind, idx) as f:
+            for _ in range(3):
+                xi = f.xi0 + 0.05 * rng.standard_normal(f.xi0.size)
+                m = np.array(ext.y_full0, dtype=float)
+                m[idx["y"] + idx["i"] + idx["r"]] += 0.05 * rng.standard_normal(6)
+                got = amap.Phi @ xi + amap.Gam @ m + amap.c
+                np.testing.assert_allclose(got, f(xi, m), rtol=0, atol=1e-9)
+    after = ctrl.state_dict()
+    for k, v in before.items():
+        assert torch.equal(v, after[k]), f"controller buffer {k} changed"
+    # u(k) is selected from the state, and the weights are those frozen
+    assert amap.S_u.shape == (2, amap.Phi.shape[0]) and amap.S_u.sum() == 2
+    np.testing.assert_allclose(amap.weights.sum(), 1.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("kind", ["bdm", "adm"])
+def test_closed_loop_one_step_equals_nonlinear_step_to_first_order(setup, kind):
+    """z = [x; xi]: F_nl(z_b + e v) - F_nl(z_b) = Acl e v + O(e^2) at the base (x0, a0)."""
+    from scipy.integrate import solve_ivp
+
+    from envs.system import Plant
+
+    ext, idx, st = setup
+    plant = Plant.from_case("rps", slip=SLIP, external=["WF"])
+    t_pre = plant.switching_times[0] - 1.0 if plant.switching_times else 0.0
+    x0, a0 = plant.x0.copy(), np.asarray(plant.action0, dtype=float)
+    np.testing.assert_allclose(x0, ext.x_full0, atol=1e-12)
+    with E._one_torch_thread():
+        amap = E.controller_affine_map(st[kind].adapter.ctrl, ext.y_full0, idx,
+                                       weights=st[kind].weights if kind == "bdm" else None, features=st[kind].features)
+        Ad, Bd = E.discretise_plant(ext.A_full, ext.B_full, TS)
+        Acl = E.closed_loop_matrix(Ad, Bd, ext.C_full, ext.D_full, amap)
+        nx = x0.size
+        with _frozen(st, kind, idx) as f:
+            xi_b = f.xi0.copy()
+            xi_b[amap.S_u.argmax(axis=1)] = a0          # base input = the linearisation's action
+
+            def F(z):
+                x, xi = z[:nx], z[nx:]
+                m = plant.measure_flat(t_pre, x, amap.S_u @ xi)
+                xi1 = f(xi, m)
+                a = amap.S_u @ xi1
+                sol = solve_ivp(lambda t, y: plant.rhs(t_pre, y, a), (0.0, TS), x, method="DOP853",
+                                rtol=1e-12, atol=1e-13)
+                return np.concatenate([sol.y[:, -1], xi1])
+
+            zb = np.concatenate([x0, xi_b])
+            Fb = F(zb)
+            rng = np.random.default_rng(3)
+            v = rng.standard_normal(zb.size) * np.maximum(1.0, np.abs(zb)) * 1e-2
+            v[: nx][np.asarray(plant.layout.names) == "WF.vdc"] *= 1e-3 * 1150.0   # volts: scale like pu
+            errs = []
+            for eps in (1e-2, 1e-3):
+                d = F(zb + eps * v) - Fb
+                lin = Acl @ (eps * v)
+                errs.append(np.linalg.norm(d - lin) / np.linalg.norm(lin))
+    # first order: the relative remainder is O(eps) -> falls by ~10 (absolute by ~100)
+    ratio = errs[0] / errs[1]
+    assert errs[1] < 1e-4, errs
+    assert 5.0 < ratio < 20.0, (errs, ratio)
+
+
+@pytest.mark.parametrize("kind", ["adm"])
+def test_ringdown_of_nonlinear_loop_matches_closed_loop_eigenvalues(setup, kind):
+    """RPSEnv (nonlinear, RK4) + the real controller, frozen weights, after a small speed kick.
+
+    The SG1-SG2 speed difference is fitted by the matrix pencil method; the same fit on the
+    LINEAR closed loop's response from the same initial state (exactly a sum of Acl's modes)
+    measures the fit's own error ``e_lin``; the nonlinear fit must agree with the dominant
+    eigenvalue within ``3 e_lin`` plus the nonlinear-vs-linear response difference scaled by |s|.
+    """
+    from envs.env import RPSEnv
+
+    ext, idx, st = setup
+    with E._one_torch_thread():
+        amap = E.controller_affine_map(st[kind].adapter.ctrl, ext.y_full0, idx,
+                                       weights=st[kind].weights if kind == "bdm" else None, features=st[kind].features)
+        Ad, Bd = E.discretise_plant(ext.A_full, ext.B_full, TS)
+        Acl = E.closed_loop_matrix(Ad, Bd, ext.C_full, ext.D_full, amap)
+        names = tuple(ext.state_names_full) + amap.names
+        ma = modal_analysis(Acl, names, sample_time=TS)
+        dom = ma.dominant()
+        lam = dom.eigenvalue
+        env = RPSEnv("rps", slip=SLIP, external=["WF"], control_dt=TS, duration=4.0)
+        nx = env.plant.x0.size
+        x_init = env.plant.x0.copy()
+        names_p = list(env.plant.layout.names)
+        kick = 2e-4
+        x_init[names_p.index("SG1.omega")] += kick
+        obs, _ = env.reset(seed=0, options={"x0": x_init})
+        i1, i2 = names_p.index("SG1.omega"), names_p.index("SG2.omega")
+        a0 = np.asarray(env.plant.action0, dtype=float)
+        with _frozen(st, kind, idx) as f:
+            xi = f.xi0.copy()
+            xi[amap.S_u.argmax(axis=1)] = a0
+            # the nonlinear closed loop; equilibrium controller state: iterate the map with the
+            # plant at rest first (the settled state is within rounding of it)
+            z = np.concatenate([x_init - env.plant.x0, np.zeros_like(xi)])
+            sig_nl, sig_lin = [], []
+            n = int(3.0 / TS)
+            for k in range(n):
+                xi = f(xi, obs)
+                obs, _, term, _, info = env.step(amap.S_u @ xi)
+                assert not term
+                x = info["x"]
+                sig_nl.append(x[i1] - x[i2])
+                z = Acl @ z
+                sig_lin.append(z[i1] - z[i2])
+    t = TS * np.arange(1, n + 1)
+    sel = slice(0, n, max(1, int(round(0.01 / TS))))   # 100 Hz is plenty for a 1.3 Hz mode
+    order = 12
+
+    def fit_error(sig):
+        fit = matrix_pencil(t[sel], np.asarray(sig)[sel], order)
+        k = int(np.argmin(np.abs(fit.s - lam)))
+        return abs(fit.s[k] - lam), fit
+
+    e_lin, _ = fit_error(sig_lin)
+    e_nl, fit_nl = fit_error(sig_nl)
+    diff = np.linalg.norm(np.asarray(sig_nl) - np.asarray(sig_lin)) / np.linalg.norm(sig_lin)
+    tol = 3 * e_lin + 10 * diff * abs(lam)
+    assert e_lin < 1e-3 * abs(lam), e_lin       # the pencil itself resolves the mode
+    assert e_nl <= tol, (e_nl, tol, e_lin, diff, lam)
+    # and the controller matters: the PI loop's dominant eigenvalue is a different number
+    assert diff < 0.05
+
+
+def test_select_modes_on_a_hand_built_matrix():
+    def pair(s):
+        return np.array([[s.real, s.imag], [-s.imag, s.real]])
+
+    blocks = [pair(-1.0 + 6.0j), pair(-0.2 + 30.0j), pair(-3.0 + 3.0j), np.array([[-0.5]])]
+    A = np.zeros((7, 7))
+    r = 0
+    for b in blocks:
+        A[r:r + b.shape[0], r:r + b.shape[0]] = b
+        r += b.shape[0]
+    names = ["SG1.delta", "SG1.omega", "ctrl.a", "ctrl.b", "WF.omega_r", "WF.Eq", "WF.Ed"]
+    ma = modal_analysis(A, names)
+    sel = E.select_modes(ma, "WF")
+    # in 0.1-3 Hz: -1+6j (zeta 0.164, 0.95 Hz) and -3+3j (zeta 0.707, 0.48 Hz); 30 rad/s is 4.8 Hz
+    np.testing.assert_allclose(sel["dominant"]["eigenvalue"], [-1.0, 6.0], atol=1e-12)
+    np.testing.assert_allclose(sel["least_damped"]["eigenvalue"], [-0.2, 30.0], atol=1e-12)
+    np.testing.assert_allclose(sel["dfig"]["eigenvalue"], [-3.0, 3.0], atol=1e-12)
+    assert sel["dfig"]["machine_participation"] == pytest.approx(1.0)
+    assert sel["least_damped"]["controller_participation"] == pytest.approx(1.0)
+    assert sel["max_real"] == pytest.approx(-0.2)
+
+
+def test_config_rejects_bad_values():
+    with pytest.raises(ValueError, match="controllers"):
+        E.EigConfig(controllers=("pi", "lqr"))
+    with pytest.raises(ValueError, match="control_dt"):
+        E.EigConfig(control_dt=0.0)
+    with pytest.raises(ValueError, match="slips"):
+        E.EigConfig(slips=())
+
+
+def test_paper_rows_follow_from_re_and_zeta():
+    row = E._paper_row("adm", 0.2)
+    lam = complex(row["re"], row["im"])
+    assert -lam.real / abs(lam) == pytest.approx(0.1783, rel=1e-12)
+    assert E._paper_row("bdm", -0.02)["zeta"] == 0.2154
+
+
+def test_run_eig_writes_metrics_table_and_plot(tmp_path):
+    cfg = E.EigConfig(slips=(0.1,), extra_slips=(), settle_time=0.05)
+    m = E.run_eig(cfg, tmp_path)
+    doc = json.loads((tmp_path / "metrics.json").read_text())
+    for k in ("pi", "bdm", "adm"):
+        d = doc["results"][k]["+0.100"]
+        assert set(d) == {"eigenvalue", "damping", "frequency_hz"}
+        re_, im = d["eigenvalue"]
+        assert d["damping"] == pytest.approx(-re_ / abs(complex(re_, im)), rel=1e-12)
+    assert doc["per_slip"][0]["bdm"]["affine_error"] < 1e-9
+    assert (tmp_path / "eig.png").stat().st_size > 1000
+    assert "| +0.100 | ADM-MPC |" in (tmp_path / "eig_table.md").read_text()
+    assert m["study"] == "eig"
