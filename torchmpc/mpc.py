@@ -476,9 +476,12 @@ class MultipleModelMPC(nn.Module):
         WTh = wy * Th                                                           # Wy Theta_bar
         K = torch.baddbmm(Wu, Th.transpose(1, 2), WTh)                          # (B, m, m)
         b = torch.bmm(WTh.transpose(1, 2), (R - yf).unsqueeze(2))               # (B, m, 1)
-        dU = _SPDSolve.apply(K, b)                                              # (B, m, 1)
-        if self.bounded:
-            dU, active = self._bounded(K, b, dU, u_prev)
+        if self.bounded and self.fused:   # the unconstrained solution is known (detached start point)
+            dU, active = self._bounded(K, b, dU.detach().reshape(B, m, 1), u_prev)
+        else:
+            dU = _SPDSolve.apply(K, b)                                          # (B, m, 1)
+            if self.bounded:
+                dU, active = self._bounded(K, b, dU, u_prev)
         y_bar = torch.baddbmm(yf.unsqueeze(2), Th, dU).view(B, self.Np, self.ny)
         dU = dU.view(B, self.Nu, nu)
         u = u_prev + dU[:, 0]
