@@ -48,7 +48,10 @@ one: ``dQs/dVqr`` changes sign at S = -0.2 (-0.108 ... -0.014 for S = 0.2 ... -0
 members with a right-half-plane mode, S = -0.1 and -0.2, have other signs.) ``gain_kind="auto"``
 (default) takes the first of ``one_step``, ``horizon``, ``dc`` whose pattern is common to the
 bank and records it in ``adapter.gain_kind``: ``horizon`` on ``rps`` at 1 ms, ``one_step`` at
-10 ms.
+10 ms. If none is common (a turbine of ``rps-farm`` at 10 ms: dQs/dVqr is +0.20 at S = 0.2 and
+negative at the other four slips) the entry-wise majority sign of the one-step gains is used
+(``"one_step-majority"``); the sign matrix is written into ``ctrl.J_sign`` after construction
+(the ADMMPC constructor's own check is relaxed to a warning while it runs: ``_LenientSign``).
 """
 from __future__ import annotations
 
@@ -219,20 +222,48 @@ class BuiltinAdapter(Adapter):
         return self._action
 
 
-def _pick_gain_kind(bank, wanted: str) -> str:
+def _pick_sign(bank, wanted: str):
+    """``(gain_kind, S)``: the plant-Jacobian sign matrix for the learning rule (module docstring).
+
+    ``auto``: the first of one_step, horizon, dc whose sign pattern is common to the bank; if none
+    is, the entry-wise majority sign of the one-step gains (ties: the sign of their mean), kind
+    reported as ``"one_step-majority"``. An explicit kind must have a common pattern.
+    """
+    import torch
+
     from torchmpc.errors import ModelBankError
     from torchmpc.learning import jacobian_sign, one_step_gains
 
     kinds = ("one_step", "horizon", "dc") if wanted == "auto" else (wanted,)
     for k in kinds:
         try:
-            jacobian_sign(one_step_gains(bank, k))
-            return k
+            return k, jacobian_sign(one_step_gains(bank, k))
         except ModelBankError:
             if wanted != "auto":
-                raise
-    raise ControllerError("no gain kind (one_step, horizon, dc) gives one plant-Jacobian sign pattern over the "
-                          "bank; choose other bank slips")
+                raise ControllerError(f"gain_kind {wanted!r}: the bank's gains do not share one sign pattern; "
+                                      "use gain_kind='auto'") from None
+    g = one_step_gains(bank, "one_step")
+    votes = torch.sign(g).sum(0)
+    S = torch.where(votes != 0, torch.sign(votes), torch.sign(g.mean(0)))
+    return "one_step-majority", S
+
+
+class _LenientSign:
+    """Scoped replacement of ``torchmpc.controller.jacobian_sign`` while the adapter builds an
+    ADMMPC: the constructor's common-pattern check would raise for a bank without one; the
+    adapter then writes its own sign matrix (:func:`_pick_sign`) into ``ctrl.J_sign``."""
+
+    def __enter__(self):
+        import torchmpc.controller as C
+
+        self._C, self._orig = C, C.jacobian_sign
+        orig = self._orig
+        C.jacobian_sign = lambda gains, *a, **k: orig(gains, *a, **{**k, "on_mismatch": "warn"})
+        return self
+
+    def __exit__(self, *exc):
+        self._C.jacobian_sign = self._orig
+        return False
 
 
 class MPCAdapter(Adapter):
@@ -282,14 +313,17 @@ class MPCAdapter(Adapter):
             bank, info = build_bank(case, gens[0], slips=slips, Ts=env.control_dt, Np=settings.Np, Nu=settings.Nu)
         self.bank, self.bank_info = bank, info
         self.n_models = bank.n
-        self.gain_kind = _pick_gain_kind(bank, settings.gain_kind) if kind == "adm" else "n/a"
+        if kind == "adm":
+            self.gain_kind, self.J_sign = _pick_sign(bank, settings.gain_kind)
+        else:
+            self.gain_kind, self.J_sign = "n/a", None
         nu = bank.nu
         lim = settings.v_rotor_max if self.machine == "dfig" else 0.0
         bounds = dict(u_min=tuple([-lim] * nu), u_max=tuple([lim] * nu)) if lim > 0 else {}
         W_y = tuple(settings.W_y)[:bank.ny]
         W_u = tuple(settings.W_u)[:nu]
         cfg = ControllerConfig(W_y=W_y, W_u=W_u, eta=settings.eta, alpha=settings.alpha, path=settings.path,
-                               n_hidden=settings.n_hidden, gain_kind=self.gain_kind if kind == "adm" else "one_step",
+                               n_hidden=settings.n_hidden, gain_kind="one_step",
                                bayes_K=settings.bayes_K, bayes_delta=settings.bayes_delta, seed=settings.seed,
                                **bounds)
         self.config = cfg
@@ -326,8 +360,13 @@ class MPCAdapter(Adapter):
         # u0: the plant's operating action of these generators (a bumpless start)
         a0 = np.asarray(plant.action0, dtype=float)
         u0 = torch.from_numpy(a0[self._ia].copy())
-        Ctrl = ADMMPC if kind == "adm" else BDMMPC
-        self.ctrl = Ctrl(bank, batch=B, config=cfg, noise=noise, u0=u0)
+        if kind == "adm":
+            with warnings.catch_warnings(), _LenientSign():
+                warnings.simplefilter("ignore")
+                self.ctrl = ADMMPC(bank, batch=B, config=cfg, noise=noise, u0=u0)
+            self.ctrl.J_sign.copy_(self.J_sign)
+        else:
+            self.ctrl = BDMMPC(bank, batch=B, config=cfg, noise=noise, u0=u0)
         self._torch = torch
         if kind == "adm" and settings.init_from_slip:
             obs0 = env.plant.measure_flat(0.0, env.plant.x0, a0 if a0.size else None)

@@ -1,0 +1,125 @@
+"""trainers/controllers.py: action order, farm batching, skipped updates, typed errors."""
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from envs.env import RPSEnv
+from trainers.controllers import ControllerError, ControllerSettings, make_controller
+
+warnings.filterwarnings("ignore", category=UserWarning)
+
+
+def _env(external=("WF",), T=0.3, case="rps", slip=0.1):
+    return RPSEnv(case, duration=T, control_dt=0.01, external=list(external), slip=slip)
+
+
+def test_adm_holds_the_operating_point_and_action_order():
+    """At the plant's equilibrium the first action equals the operating rotor voltage (bumpless:
+    the filters are warm-started on the steady measurement) and lands on WF.Vqr, WF.Vdr."""
+    env = _env()
+    ad = make_controller("adm", env, ControllerSettings())
+    obs, _ = env.reset()
+    a = ad.act(obs)
+    assert a.shape == (2,) and list(env.action_names) == ["WF.Vqr", "WF.Vdr"]
+    np.testing.assert_allclose(a, env.plant.action0, atol=2e-3)
+    w = ad.learn_info["weights"].numpy()[0]
+    assert abs(w.sum() - 1) < 1e-12 and int(np.argmax(w)) == 1      # slip 0.1 = bank model 1
+    assert ad.gain_kind == "one_step"
+
+
+def test_farm_is_one_batched_controller():
+    """rps-farm with 3 turbines: one ADMMPC of batch 3, one network per turbine, actions in the
+    env's order; identical turbines at rest get the same action to rounding."""
+    from envs.case import load_case
+
+    case = load_case("rps-farm", n_dfig=3)
+    names = [case.generators[k].name for k in case.dfig_idx]
+    env = RPSEnv(case, duration=0.2, control_dt=0.01, external=names, slip=0.1)
+    ad = make_controller("adm", env, ControllerSettings(), case=case)
+    assert ad.ctrl.B == 3 and ad.ctrl.network.N == 3
+    obs, _ = env.reset()
+    a = ad.act(obs).reshape(3, 2)
+    np.testing.assert_allclose(a, a[:1].repeat(3, 0), atol=1e-3)
+    np.testing.assert_allclose(a.reshape(-1), env.plant.action0, atol=3e-3)
+
+
+def _run(ad, env, n):
+    obs, _ = env.reset()
+    for _ in range(n):
+        obs, _, term, trunc, _ = env.step(ad.act(obs))
+        assert not term
+    return obs
+
+
+def test_nan_gradient_is_skipped_counted_and_parameters_kept(monkeypatch):
+    """A NaN cotangent makes the gradient non-finite: torchmpc raises NonFiniteError, the adapter
+    skips the update (parameters and momentum unchanged), counts it and the loop goes on."""
+    import torchmpc.controller as C
+
+    env = _env(T=0.2, slip=0.1)
+    ad = make_controller("adm", env, ControllerSettings(eta=1.0))
+    obs = _run(ad, env, 5)
+    theta0 = ad.ctrl.network.theta.detach().clone()
+    assert ad.learn_info["updates"] == 4
+    real = C.path_cotangents
+
+    def poisoned(*a, **k):
+        E, cu, cy, cw = real(*a, **k)
+        bad = lambda t: None if t is None else t * float("nan")
+        return E, bad(cu), bad(cy), bad(cw)
+
+    monkeypatch.setattr(C, "path_cotangents", poisoned)
+    for _ in range(5):
+        obs, *_ = env.step(ad.act(obs))
+    info = ad.learn_info
+    assert info["skipped_nonfinite"] >= 5 and info["skipped"] == info["skipped_nonfinite"]
+    assert torch.equal(ad.ctrl.network.theta.detach(), theta0)
+    assert all(np.isfinite(obs))
+
+
+def test_oversized_gradient_is_skipped():
+    """grad_limit = 0: every update is oversized, skipped, counted; the weights never move."""
+    env = _env(T=0.2, slip=0.1)
+    ad = make_controller("adm", env, ControllerSettings(grad_limit=0.0))
+    theta0 = ad.ctrl.network.theta.detach().clone()
+    _run(ad, env, 10)
+    info = ad.learn_info
+    assert info["skipped_limit"] == 9 and info["updates"] == 0
+    assert torch.equal(ad.ctrl.network.theta.detach(), theta0)
+    assert math.isfinite(info["grad_norm"]) and info["grad_norm"] > 0
+
+
+def test_bdm_and_builtin_kinds():
+    env = _env(T=0.1, slip=0.1)
+    bd = make_controller("bdm", env, ControllerSettings())
+    obs, _ = env.reset()
+    a = bd.act(obs)
+    np.testing.assert_allclose(a, env.plant.action0, atol=2e-3)
+    assert bd.learn_info["loss"] is None
+    pi_env = RPSEnv("rps", duration=0.1, control_dt=0.01, external=[])
+    pi = make_controller("pi", pi_env)
+    assert pi.act(pi_env.reset()[0]).shape == (0,)
+    with pytest.raises(ControllerError):
+        make_controller("pi", env)                   # env with an external DFIG
+    with pytest.raises(ControllerError):
+        make_controller("lqr", env)
+    with pytest.raises(ControllerError):
+        make_controller("adm", pi_env)               # nothing external to drive
+
+
+def test_checkpoint_restore_continues_identically():
+    env_a, env_b = _env(T=0.3), _env(T=0.3)
+    a = make_controller("adm", env_a, ControllerSettings(eta=5.0))
+    obs = _run(a, env_a, 8)
+    ck = a.checkpoint()
+    outs_a = [a.act(obs).copy() for _ in range(1)]
+    b = make_controller("adm", env_b, ControllerSettings(eta=5.0, seed=7))
+    b.restore(ck)
+    outs_b = [b.act(obs).copy() for _ in range(1)]
+    np.testing.assert_array_equal(outs_a[0], outs_b[0])
+    assert torch.equal(a.ctrl.network.theta, b.ctrl.network.theta)
