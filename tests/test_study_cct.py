@@ -82,3 +82,18 @@ def test_run_cct_writes_metrics(tmp_path):
     assert r["paper_cct_s"] == 0.6103 and r["n_evaluations"] == 3
     assert (tmp_path / "cct.png").stat().st_size < 150_000
     assert "| CPS | AVR+PSS | 0.6103 |" in C.markdown_table(m)
+
+
+def test_registered_and_runs_from_the_command_line(tmp_path):
+    import json
+
+    from trainers import experiments
+    from trainers.cli import main
+
+    assert "cct" in experiments.names()
+    rc = main(["run", "cct", "--controller", "avr-pss", "--logdir", str(tmp_path),
+               "--set", "max_evaluations=2", "--set", "post_fault_window=0.5"])
+    assert rc == 0
+    (folder,) = (tmp_path / "cct").iterdir()
+    m = json.loads((folder / "metrics.json").read_text())
+    assert [(r["case"], r["controller"]) for r in m["results"]] == [("cps", "avr-pss")]

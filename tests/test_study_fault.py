@@ -98,3 +98,21 @@ def test_unknown_controller_and_wrong_builtin():
         F.run_controlled("rps", "lqr", [], 0.1)
     with pytest.raises(ValueError, match="built-in"):
         F.run_controlled("rps", "avr-pss", [], 0.1)
+
+
+def test_registered_and_runs_from_the_command_line(tmp_path, capsys):
+    from trainers import experiments
+    from trainers.cli import main
+    from trainers.config import load_json
+
+    assert "fault" in experiments.names()
+    rc = main(["run", "fault", "--controller", "pi", "--duration", "0.4", "--logdir", str(tmp_path),
+               "--set", "resistances=[0.05]", "--set", "scenarios=[[\"L1-1\", -0.02]]"])
+    assert rc == 0
+    (folder,) = (tmp_path / "fault").iterdir()
+    cfg = load_json(F.FaultConfig, folder / "config.json")
+    assert cfg.controllers == ("pi",) and cfg.duration == 0.4 and cfg.scenarios == (("L1-1", -0.02),)
+    m = json.loads((folder / "metrics.json").read_text())
+    assert [r["controller"] for r in m["runs"]] == ["pi"]
+    assert list(folder.glob("events.out.tfevents.*"))
+    assert str(folder) in capsys.readouterr().out

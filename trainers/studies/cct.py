@@ -169,6 +169,8 @@ class CCTConfig:
         Control interval of the MPC closed loop, s.
     dt : float or None
         Plant RK4 step, s (None: the plant's default).
+    logdir : str
+        Root of the run folder (``torchmpc run cct``).
     """
 
     runs: tuple = (("cps", "avr-pss"), ("cps", "bdm"), ("cps", "adm"),
@@ -182,6 +184,7 @@ class CCTConfig:
     post_fault_window: float = 5.0
     control_dt: float = 0.001
     dt: float | None = None
+    logdir: str = "runs"
 
     def __post_init__(self):
         try:
@@ -381,9 +384,47 @@ def quick_config() -> CCTConfig:
     return CCTConfig(post_fault_window=0.5, max_evaluations=3)
 
 
+def run_experiment(cfg: CCTConfig, opts=None) -> list:
+    """``torchmpc run cct``: the study in one run folder; returns one ``RunRecord``.
+
+    ``opts.controllers`` (``--controller``) keeps only the (case, controller) pairs of those
+    controllers (``all``: every pair of ``cfg.runs``).
+    """
+    import dataclasses
+
+    from trainers.config import markdown_table as cfg_table, save_json
+    from trainers.experiments import RunRecord
+    from trainers.logger import RunLogger, run_dir
+
+    wanted = tuple(getattr(opts, "controllers", ()) or ())
+    runs = cfg.runs if (not wanted or "all" in wanted) else tuple(r for r in cfg.runs if r[1] in wanted)
+    if not runs:
+        raise ValueError(f"cct: no (case, controller) pair of {cfg.runs} uses the controllers {wanted}")
+    cfg = dataclasses.replace(cfg, runs=runs)
+    label = "-".join(dict.fromkeys(k for _, k in runs))
+    folder = run_dir(cfg.logdir, "cct", label, 0)
+    with RunLogger(folder) as lg:
+        save_json(cfg, folder / "config.json")
+        lg.text("config", cfg_table(cfg))
+        metrics = run_cct(cfg, folder, logger=lg)
+        lg.text("cct/table", markdown_table(metrics))
+    return [RunRecord(label, folder, {"reason": None, "cct": {f"{r['case']}/{r['controller']}": r["cct_s"]
+                                                              for r in metrics["results"]}})]
+
+
 def cli_cct(args) -> int:
     """Run the study from parsed arguments (``out``, ``quick``); returns an exit code."""
     cfg = quick_config() if getattr(args, "quick", False) else CCTConfig()
     metrics = run_cct(cfg, getattr(args, "out", "runs/cct"), progress=print)
     print(markdown_table(metrics))
     return 0
+
+
+# registered with the trainer's experiment registry (``torchmpc run cct`` / ``torchmpc list``)
+try:
+    from trainers.experiments import register as _register
+except ImportError:  # pragma: no cover - the registry is part of the package
+    _register = None
+if _register is not None:
+    _register("cct", "critical clearing time by bisection, bolted fault at B3-1: CPS (AVR+PSS, BDM-MPC, ADM-MPC "
+              "on SG3) and RPS (PI, BDM-MPC, ADM-MPC on the DFIG) (paper Tables 2-3)", CCTConfig, run_experiment)

@@ -134,6 +134,8 @@ class FaultConfig:
     figure_resistance : float or None
         Resistance whose responses are overlaid in the Fig. 6-7 analogues (None: the
         second-smallest, i.e. the most severe non-bolted fault; see fault.md for why not bolted).
+    logdir : str
+        Root of the run folder (``torchmpc run fault``: ``<logdir>/fault/<stamp>_<controllers>_s0``).
     """
 
     case: str = "rps"
@@ -147,6 +149,7 @@ class FaultConfig:
     control_dt: float = 0.001
     dt: float | None = None
     figure_resistance: float | None = None
+    logdir: str = "runs"
 
     def __post_init__(self):
         try:
@@ -542,6 +545,45 @@ def markdown_table(metrics: dict) -> str:
     return "\n".join(lines)
 
 
+def expand_controllers(requested, default: tuple) -> tuple:
+    """``--controller`` values (``all`` = the default set) as a tuple of kinds, in order."""
+    out = []
+    for c in requested or default:
+        for k in (default if c == "all" else (c,)):
+            if k not in out:
+                out.append(k)
+    return tuple(out)
+
+
+def run_experiment(cfg: FaultConfig, opts=None) -> list:
+    """``torchmpc run fault``: the study in one run folder; returns one ``RunRecord``.
+
+    ``opts.controllers`` (``--controller``) replaces ``cfg.controllers`` (``all``: pi, bdm, adm).
+    The folder holds ``config.json``, ``metrics.json``, the figures and TensorBoard events with
+    the configuration as text and the figures as images.
+    """
+    import dataclasses
+
+    from trainers.config import markdown_table as cfg_table, save_json
+    from trainers.experiments import RunRecord
+    from trainers.logger import RunLogger, run_dir
+
+    kinds = expand_controllers(getattr(opts, "controllers", ()) or (), cfg.controllers)
+    bad = [k for k in kinds if k not in ("pi", "bdm", "adm")]
+    if bad:
+        raise ValueError(f"fault: controllers {bad} are not among pi, bdm, adm, all")
+    cfg = dataclasses.replace(cfg, controllers=kinds)
+    folder = run_dir(cfg.logdir, "fault", "-".join(kinds), 0)
+    with RunLogger(folder) as lg:
+        save_json(cfg, folder / "config.json")
+        lg.text("config", cfg_table(cfg))
+        metrics = run_fault(cfg, folder, logger=lg)
+        lg.text("fault/table", markdown_table(metrics))
+    worst = min((r["min_terminal_voltage_pu"] for r in metrics["runs"]), default=None)
+    return [RunRecord("-".join(kinds), folder, {"vt_min": worst, "runs": len(metrics["runs"]),
+                                                "reason": None, "vdc_max_v": max((r["peak_vdc_v"] for r in metrics["runs"]), default=None)})]
+
+
 def cli_fault(args) -> int:
     """Run the study from parsed arguments (``out``, ``quick``); returns an exit code."""
     cfg = FaultConfig()
@@ -555,3 +597,13 @@ def cli_fault(args) -> int:
 def quick_config() -> FaultConfig:
     """A reduced study for tests and ``reproduce --quick``: 0.4 s runs, two resistances."""
     return FaultConfig(resistances=(0.05, 0.02), duration=0.4)
+
+
+# registered with the trainer's experiment registry (``torchmpc run fault`` / ``torchmpc list``)
+try:
+    from trainers.experiments import register as _register
+except ImportError:  # pragma: no cover - the registry is part of the package
+    _register = None
+if _register is not None:
+    _register("fault", "mid-line three-phase faults on L3-1 (S = 0.1) and L1-1 (S = -0.02) with stepped "
+              "resistance, PI / BDM-MPC / ADM-MPC overlaid (paper Sec. 4.3, Figs. 6-7)", FaultConfig, run_experiment)
