@@ -1,0 +1,78 @@
+"""``torchmpc run`` / ``torchmpc list``: smoke runs of mppt, files and tags, errors, resume."""
+from __future__ import annotations
+
+import json
+import warnings
+
+import pytest
+
+from trainers.cli import main
+from trainers.logger import read_scalars
+
+warnings.filterwarnings("ignore", category=UserWarning)
+
+FAST = ["--set", "tuning.seconds=0.2", "--set", "run.log_every=5", "--set", "run.figures=false", "--no-progress"]
+
+
+def _only_run(root, kind):
+    runs = sorted((root / "mppt").glob(f"*_{kind}_s0*"))
+    assert len(runs) == 1
+    return runs[0]
+
+
+@pytest.mark.parametrize("kind", ["adm", "bdm", "pi"])
+def test_mppt_smoke(tmp_path, kind, capsys):
+    rc = main(["run", "mppt", "--controller", kind, "--duration", "0.5", "--logdir", str(tmp_path)] + FAST)
+    assert rc == 0
+    out = capsys.readouterr().out
+    run = _only_run(tmp_path, kind)
+    assert f"tensorboard --logdir {tmp_path / 'mppt'}" in out and str(run) in out
+    m = json.loads((run / "metrics.json").read_text())
+    for k in ("p_rmse", "q_rmse", "p_max_abs_err", "vdc_max_v", "skipped_updates", "final_weights", "duration_s",
+              "wall_s", "real_time_factor", "terminated", "reason", "table1", "tuning", "controller"):
+        assert k in m, k
+    assert m["steps"] == 50 and not m["terminated"]
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["plant"]["duration"] == 0.5 and cfg["plant"]["case"] == "rps"
+    tags = read_scalars(run)
+    assert len(tags["tracking/p_err"]) == 10 and len(tags["tracking/q_err"]) == 10
+    if kind != "pi":
+        for j in range(5):
+            assert len(tags[f"weights/model_{j}"]) == 10
+        assert m["final_weights"] is not None and abs(sum(m["final_weights"][0]) - 1) < 1e-9
+    else:
+        assert not any(t.startswith("weights/") for t in tags)
+
+
+def test_list_and_errors(capsys):
+    assert main(["list"]) == 0
+    assert "mppt" in capsys.readouterr().out
+    assert main(["run", "no-such-experiment"]) == 2
+    assert "unknown experiment" in capsys.readouterr().err
+    assert main(["run", "mppt", "--set", "controller.eta=fast"]) == 2
+    assert "controller.eta" in capsys.readouterr().err
+    assert main(["run", "mppt", "--set", "nokey=1"]) == 2
+    assert main(["run", "mppt", "--set", "noequals"]) == 2
+    assert main(["run", "mppt", "--controller", "lqr", "--duration", "0.1"]) == 1
+    assert "lqr" in capsys.readouterr().err
+    assert main(["run", "mppt", "--case", "no-such-case", "--duration", "0.1"]) == 1
+    assert "no-such-case" in capsys.readouterr().err
+
+
+def test_resume_from_run_folder(tmp_path):
+    """An interrupted run (here: its last checkpoint at 0.3 s) resumed with --resume ends at the
+    configured duration with the same metrics as the uninterrupted run."""
+    import shutil
+
+    args = ["run", "mppt", "--controller", "adm", "--duration", "0.6", "--set", "run.checkpoint_every_s=0.3"] + FAST
+    assert main(args + ["--logdir", str(tmp_path / "a")]) == 0
+    run = _only_run(tmp_path / "a", "adm")
+    full = json.loads((run / "metrics.json").read_text())
+    ck = run / "checkpoints"
+    assert (ck / "ckpt_000000030.pt").exists()
+    shutil.copy(ck / "ckpt_000000030.pt", ck / "latest.pt")       # as if stopped after 0.3 s
+    (run / "metrics.json").unlink()
+    assert main(["run", "mppt", "--controller", "adm", "--resume", str(run), "--no-progress"]) == 0
+    resumed = json.loads((run / "metrics.json").read_text())
+    for k in ("p_rmse", "q_rmse", "p_max_abs_err", "steps", "final_weights", "updates"):
+        assert resumed[k] == full[k], k
