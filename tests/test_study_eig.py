@@ -131,14 +131,22 @@ def test_closed_loop_one_step_equals_nonlinear_step_to_first_order(setup, kind):
     assert 5.0 < ratio < 20.0, (errs, ratio)
 
 
-@pytest.mark.parametrize("kind", ["adm"])
-def test_ringdown_of_nonlinear_loop_matches_closed_loop_eigenvalues(setup, kind):
-    """RPSEnv (nonlinear, RK4) + the real controller, frozen weights, after a small speed kick.
+@pytest.mark.parametrize("kind", ["bdm", "adm"])
+@pytest.mark.parametrize("which", ["dominant", "dfig_eq"])
+def test_ringdown_of_nonlinear_loop_matches_closed_loop_eigenvalues(setup, kind, which):
+    """RPSEnv (nonlinear plant, RK4) + the real controller with frozen weights, after a small kick.
 
-    The SG1-SG2 speed difference is fitted by the matrix pencil method; the same fit on the
-    LINEAR closed loop's response from the same initial state (exactly a sum of Acl's modes)
-    measures the fit's own error ``e_lin``; the nonlinear fit must agree with the dominant
-    eigenvalue within ``3 e_lin`` plus the nonlinear-vs-linear response difference scaled by |s|.
+    ``dominant``: kick SG1's speed, fit the SG1-SG2 speed difference; target the dominant mode.
+    ``dfig_eq``: kick the DFIG's E'q, fit E'q; target the 2-10 Hz mode with the largest E'q
+    participation (the DFIG's E' mode, which the controller moves: with the PI it is near
+    -20 +- 28j, with the rotor voltage held near -7 +- 41j).
+    The loop starts from the exact equilibrium of the controller (:func:`controller_equilibrium`).
+    The same matrix-pencil fit (window, order) on the LINEAR closed loop's response from the same
+    initial state, which is exactly a sum of Acl's modes, measures the fit's own bias ``e_lin``;
+    the nonlinear fit must agree with the eigenvalue within ``3 e_lin`` plus 10 times the relative
+    nonlinear-vs-linear response difference times ``|s|`` (an eigenvalue of a fitted signal moves
+    at most in proportion to the signal's relative perturbation; 10 is the allowance for the
+    conditioning of the pencil).
     """
     from envs.env import RPSEnv
 
@@ -150,50 +158,55 @@ def test_ringdown_of_nonlinear_loop_matches_closed_loop_eigenvalues(setup, kind)
         Acl = E.closed_loop_matrix(Ad, Bd, ext.C_full, ext.D_full, amap)
         names = tuple(ext.state_names_full) + amap.names
         ma = modal_analysis(Acl, names, sample_time=TS)
-        dom = ma.dominant()
-        lam = dom.eigenvalue
-        env = RPSEnv("rps", slip=SLIP, external=["WF"], control_dt=TS, duration=4.0)
-        nx = env.plant.x0.size
-        x_init = env.plant.x0.copy()
-        names_p = list(env.plant.layout.names)
-        kick = 2e-4
-        x_init[names_p.index("SG1.omega")] += kick
+        if which == "dominant":
+            lam = ma.dominant().eigenvalue
+            kick_state, sig, T, order = "SG1.omega", ("SG1.omega", "SG2.omega"), 3.0, 12
+            kick = 2e-5
+        else:
+            osc = ma.oscillatory((2.0, 10.0))
+            k_eq = names.index("WF.Eq")
+            lam = ma.eigenvalues[osc[int(np.argmax(ma.participation_abs[k_eq, osc]))]]
+            kick_state, sig, T, order = "WF.Eq", ("WF.Eq", None), 1.0, 16
+            kick = 1e-3
+        env = RPSEnv("rps", slip=SLIP, external=["WF"], control_dt=TS, duration=T + 1.0)
+        x0 = env.plant.x0.copy()
+        pn = list(env.plant.layout.names)
+        x_init = x0.copy()
+        x_init[pn.index(kick_state)] += kick
         obs, _ = env.reset(seed=0, options={"x0": x_init})
-        i1, i2 = names_p.index("SG1.omega"), names_p.index("SG2.omega")
         a0 = np.asarray(env.plant.action0, dtype=float)
+        i1 = pn.index(sig[0])
+        i2 = None if sig[1] is None else pn.index(sig[1])
+
+        def pick(x):
+            return x[i1] - (0.0 if i2 is None else x[i2])
+
         with _frozen(st, kind, idx) as f:
-            xi = f.xi0.copy()
-            xi[amap.S_u.argmax(axis=1)] = a0
-            # the nonlinear closed loop; equilibrium controller state: iterate the map with the
-            # plant at rest first (the settled state is within rounding of it)
-            z = np.concatenate([x_init - env.plant.x0, np.zeros_like(xi)])
+            xi, res = E.controller_equilibrium(amap, ext.y_full0, a0)
+            assert res < 1e-9                       # offset-free: the controller holds the plant at x0
+            z = np.concatenate([x_init - x0, np.zeros_like(xi)])
             sig_nl, sig_lin = [], []
-            n = int(3.0 / TS)
-            for k in range(n):
+            n = int(round(T / TS))
+            for _ in range(n):
                 xi = f(xi, obs)
                 obs, _, term, _, info = env.step(amap.S_u @ xi)
                 assert not term
-                x = info["x"]
-                sig_nl.append(x[i1] - x[i2])
+                sig_nl.append(pick(info["x"] - x0))
                 z = Acl @ z
-                sig_lin.append(z[i1] - z[i2])
+                sig_lin.append(pick(z))
     t = TS * np.arange(1, n + 1)
-    sel = slice(0, n, max(1, int(round(0.01 / TS))))   # 100 Hz is plenty for a 1.3 Hz mode
-    order = 12
 
-    def fit_error(sig):
-        fit = matrix_pencil(t[sel], np.asarray(sig)[sel], order)
-        k = int(np.argmin(np.abs(fit.s - lam)))
-        return abs(fit.s[k] - lam), fit
+    def fit_error(y):
+        fit = matrix_pencil(t, np.asarray(y), order)
+        return float(np.min(np.abs(fit.s - lam)))
 
-    e_lin, _ = fit_error(sig_lin)
-    e_nl, fit_nl = fit_error(sig_nl)
-    diff = np.linalg.norm(np.asarray(sig_nl) - np.asarray(sig_lin)) / np.linalg.norm(sig_lin)
+    e_lin = fit_error(sig_lin)
+    e_nl = fit_error(sig_nl)
+    diff = float(np.linalg.norm(np.asarray(sig_nl) - np.asarray(sig_lin)) / np.linalg.norm(sig_lin))
+    assert diff < 2e-3, diff                     # the linear closed loop predicts the response
+    assert e_lin < 5e-3 * abs(lam), (e_lin, lam)  # the pencil resolves the mode in this window
     tol = 3 * e_lin + 10 * diff * abs(lam)
-    assert e_lin < 1e-3 * abs(lam), e_lin       # the pencil itself resolves the mode
     assert e_nl <= tol, (e_nl, tol, e_lin, diff, lam)
-    # and the controller matters: the PI loop's dominant eigenvalue is a different number
-    assert diff < 0.05
 
 
 def test_select_modes_on_a_hand_built_matrix():

@@ -94,7 +94,7 @@ import scipy.linalg
 from envs.modal import ELECTROMECHANICAL_BAND_HZ, ModalAnalysis, Mode, modal_analysis
 
 __all__ = ["EigConfig", "AffineMap", "FrozenController", "controller_state", "SettleResult", "PAPER_FIG4", "run_eig", "analyse_slip", "pi_modes",
-           "discretise_plant", "controller_affine_map", "closed_loop_matrix", "settle", "select_modes",
+           "discretise_plant", "controller_affine_map", "controller_equilibrium", "closed_loop_matrix", "settle", "select_modes",
            "measurement_index", "EigStudyError"]
 
 #: The paper's numbers for Fig. 4 (Sec. 4.1 text; the figure itself is missing from our copy).
@@ -425,6 +425,28 @@ def controller_affine_map(ctrl, m0: np.ndarray, index: dict, *, weights=None, fe
         err = float(np.max(np.abs(ref - (Phi @ xr + Gam @ mr + c0))) / max(1.0, float(np.max(np.abs(ref)))))
         return AffineMap(Phi=Phi, Gam=Gam, c=c0, S_u=f.S_u.copy(), names=_state_names(ctrl), affine_error=err,
                          weights=f.weights.copy())
+
+
+def controller_equilibrium(amap: AffineMap, m0: np.ndarray, a0: np.ndarray) -> tuple[np.ndarray, float]:
+    """The controller state that holds the plant at rest: ``xi = Phi xi + Gam m0 + c``, ``S_u xi = a0``.
+
+    With the plant at its operating point (measurements ``m0``, action ``a0`` held) the loop is at
+    equilibrium iff the controller state is a fixed point of its map whose input is ``a0``. The
+    stacked system ``[I - Phi; S_u] xi = [Gam m0 + c; a0]`` is solved by least squares (``I - Phi``
+    is singular along the input integrator ``u(k) = u(k-1) + du(k)``, which ``S_u`` pins).
+
+    Returns
+    -------
+    xi : (nxi,)
+    residual : float
+        ``max |[I - Phi; S_u] xi - rhs|``: zero (rounding) when an equilibrium with output ``a0``
+        exists, i.e. the controller is offset-free at this operating point.
+    """
+    n = amap.Phi.shape[0]
+    M = np.vstack([np.eye(n) - amap.Phi, amap.S_u])
+    rhs = np.concatenate([amap.Gam @ np.asarray(m0, dtype=float) + amap.c, np.asarray(a0, dtype=float)])
+    xi, *_ = np.linalg.lstsq(M, rhs, rcond=None)
+    return xi, float(np.max(np.abs(M @ xi - rhs)))
 
 
 def closed_loop_matrix(Ad: np.ndarray, Bd: np.ndarray, C: np.ndarray, D: np.ndarray, amap: AffineMap) -> np.ndarray:
