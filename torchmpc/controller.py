@@ -39,8 +39,7 @@ from .errors import NonFiniteError, ShapeError, UnknownOptionError
 from .estimation import KalmanBank, NoiseModel
 from .learning import GRADIENT_PATHS, jacobian_sign, momentum_sgd, momentum_step, one_step_gains, path_cotangents
 from .mpc import MultipleModelMPC
-from .weighting import (BayesianWeighting, BPWeightingNetwork, n_weighting_features, slip_prior,
-                        weighting_features)
+from .weighting import BayesianWeighting, BPWeightingNetwork, n_weighting_features, slip_prior
 
 __all__ = ["ControllerConfig", "StepResult", "ADMMPC", "BDMMPC"]
 
