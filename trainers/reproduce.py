@@ -64,13 +64,44 @@ def _run_eig(out: Path, quick: bool) -> dict:
     return eig.run_eig(cfg, out)
 
 
-def _run_mppt(out: Path, quick: bool) -> dict:
-    from trainers import experiments
+def _work_dir(out: Path) -> Path:
+    """Where the studies' bulky run folders go (events, checkpoints): beside ``out``, git-ignored
+    under ``runs/`` (``runs/reference-work`` for ``runs/reference``), never inside the committed folder."""
+    return out.parent.parent / (out.parent.name + "-work")
 
-    runner = getattr(experiments, "run_study", None) or getattr(experiments, "run_experiment", None)
-    if runner is None:
-        raise RuntimeError("trainers.experiments has no run_study/run_experiment entry point for 'mppt'")
-    return runner("mppt", out, quick=quick)
+
+def _run_mppt(out: Path, quick: bool) -> dict:
+    import shutil
+
+    from trainers import experiments as E
+
+    cfg = E.MPPTConfig()
+    work = _work_dir(out)
+    run = dataclasses.replace(cfg.run, logdir=str(work), checkpoint_every_s=0.0)
+    plant = cfg.plant
+    tuning = cfg.tuning
+    if quick:
+        plant = dataclasses.replace(plant, duration=2.0)
+        tuning = dataclasses.replace(tuning, seconds=0.5)
+    cfg = dataclasses.replace(cfg, run=run, plant=plant, tuning=tuning)
+    records = E.run_mppt(cfg, E.RunOptions(controllers=("adm", "bdm"), progress=False))
+    runs, figures = {}, []
+    for rec in records:
+        m = dict(rec.metrics)
+        m.pop("samples", None)
+        m["run_dir"] = str(rec.run_dir)
+        runs[rec.controller] = m
+        src = Path(rec.run_dir) / "figure.png"
+        if src.exists():
+            dst = out / f"mppt_{rec.controller}.png"
+            shutil.copyfile(src, dst)
+            figures.append(dst.name)
+    metrics = {"study": "mppt", "quick": quick, "duration_s": cfg.plant.duration,
+               "control_dt_s": cfg.plant.control_dt, "runs": runs, "figures": figures}
+    from trainers.logger import _jsonable
+
+    (out / "metrics.json").write_text(json.dumps(_jsonable(metrics), indent=2, sort_keys=True) + "\n")
+    return metrics
 
 
 def _run_fault(out: Path, quick: bool) -> dict:
@@ -161,7 +192,7 @@ def _fmt(v, nd=4):
 def _figs(metrics: dict | None, study: str, out_dir: Path) -> list[str]:
     if not metrics:
         return []
-    names = metrics.get("figures") or []
+    names = metrics.get("figures") or sorted(p.name for p in (out_dir / study).glob("*.png"))
     lines = []
     for n in names:
         p = Path(n)
@@ -189,7 +220,14 @@ def _eig_section(res: dict, quick: bool, out_dir: Path) -> list[str]:
               f"{p['pi_zeta_range'][1]}; ADM-MPC at S = 0.2: real part -1.04, damping 0.1783; at S = -0.2: "
               "-1.44, 0.2698; at S = -0.02 (off the bank) damping BDM-MPC 0.2154, ADM-MPC 0.2020.", ""]
     m = res["metrics"]
-    if m:
+    table_md = out_dir / "eig" / "eig_table.md"
+    if m and table_md.exists():
+        # the study's own tables (written by trainers.studies.eig), headings moved one level down
+        body = table_md.read_text().splitlines()
+        body = [("#" + ln if ln.startswith("## ") else ln) for ln in body if not ln.startswith("# ")]
+        lines += ["Ours (from `eig/eig_table.md`, written by the eig study):", ""] + body + [""]
+        lines += _figs(m, "eig", out_dir) + [""]
+    elif m:
         rows = _eig_rows(m)
         if rows:
             lines += ["| controller | slip | dominant eigenvalue (1/s) | damping ratio | paper |", "|---|---|---|---|---|"]
@@ -220,7 +258,7 @@ def _eig_rows(m: dict) -> list[str]:
                 if not isinstance(rec, dict):
                     continue
                 ev = rec.get("dominant_eigenvalue") or rec.get("eigenvalue")
-                z = rec.get("damping_ratio") or rec.get("zeta")
+                z = rec.get("damping_ratio") or rec.get("damping") or rec.get("zeta")
                 try:
                     s = float(slip)
                 except (TypeError, ValueError):
@@ -249,16 +287,39 @@ def _mppt_section(res: dict, quick: bool, out_dir: Path) -> list[str]:
               "| BDM-MPC | " + " | ".join(f"{v:.4f}" for v in p["bdm"]) + " |", ""]
     m = res["metrics"]
     if m:
-        table = m.get("table1") or m.get("samples")
-        if isinstance(table, dict):
-            lines += ["Ours (same layout; from `mppt/metrics.json`):", "",
-                      "| row | values |", "|---|---|"]
-            for k, v in table.items():
-                lines.append(f"| {k} | {json.dumps(v) if not isinstance(v, str) else v} |")
+        runs = m.get("runs", {})
+        kinds = [k for k in ("adm", "bdm") if k in runs]
+        if kinds:
+            rows = {k: {int(r["t"]): r for r in runs[k].get("table1", [])} for k in kinds}
+            ts = [t for t in p["times"] if any(t in rows[k] for k in kinds)]
+            lines += [f"Ours ({m.get('duration_s')} s, control sample {m.get('control_dt_s')} s; P = Ps + Pr, pu on the "
+                      "machine base, at the first control sample at or after each time):", "",
+                      "| t (s) | " + " | ".join(str(t) for t in ts) + " |", "|---|" + "---|" * len(ts)]
+            first = rows[kinds[0]]
+            lines.append("| Pref (plant MPPT) | " + " | ".join(f"{first[t]['pref']:.4f}" if t in first else "-"
+                                                          for t in ts) + " |")
+            for k in kinds:
+                lab = "ADM-MPC" if k == "adm" else "BDM-MPC"
+                lines.append(f"| {lab} | " + " | ".join(f"{rows[k][t]['p_total']:.4f}" if t in rows[k] else "-"
+                                                        for t in ts) + " |")
+            for k in kinds:
+                lab = "ADM-MPC" if k == "adm" else "BDM-MPC"
+                errs = [abs(rows[k][t]["p_err"]) for t in ts if t in rows[k]]
+                pe = [abs(a - b) for a, b in zip(p["adm" if k == "adm" else "bdm"], p["setpoint"])]
+                lines.append("")
+                lines.append(f"- {lab}: max |Pref - P| at the sample times "
+                             f"{(f'{max(errs):.2e}' if errs else '- (no sample time reached)')} pu (paper: "
+                             f"{max(pe):.1e} pu); whole-run RMS tracking error of Ps {_fmt(runs[k].get('p_rmse'), 3)} "
+                             f"pu, max {_fmt(runs[k].get('p_max_abs_err'), 3)} pu; Vdc {_fmt(runs[k].get('vdc_min_v'), 1)}"
+                             f"-{_fmt(runs[k].get('vdc_max_v'), 1)} V; wall {_fmt(runs[k].get('wall_s'), 1)} s, "
+                             f"{_fmt(runs[k].get('real_time_factor'), 1)}x real time"
+                             + (f"; ended: {runs[k]['reason']}" if runs[k].get("reason") else "") + ".")
             lines.append("")
         lines += _figs(m, "mppt", out_dir) + [""]
-    lines += ["Where ours differ and why: see the mppt experiment's documentation (TRAIN). The paper's powers are "
-              "read on the machine base; its Table 1 set points fall at slips 0.132 ... (issue 4 brief).", ""]
+    lines += ["Where ours differ and why: our wind profile (`envs.wind.paper_wind_profile`) is built so that the "
+              "plant's MPPT set point equals Table 1's at those times, so the set-point row matches by construction; "
+              "the controllers' rows are what the closed loop gave. The experiment's choices (10 ms control sample, "
+              "rate tuning) are documented in `trainers/experiments.py`.", ""]
     return lines
 
 
@@ -359,12 +420,12 @@ def cli_reproduce(args) -> int:
     """``torchmpc reproduce``: 0 if every requested study ran, 1 otherwise (the report is written anyway)."""
     only = getattr(args, "only", None)
     studies = tuple(s.strip() for s in only.split(",")) if only else STUDIES
-    try:
-        results = run_reproduce(getattr(args, "out", "runs/reference"), quick=bool(getattr(args, "quick", False)),
-                                studies=studies, progress=lambda s: print(s, flush=True))
-    except ValueError as exc:
-        print(f"torchmpc reproduce: error: {exc}", file=sys.stderr)
+    unknown = [s for s in studies if s not in STUDIES]
+    if unknown:
+        print(f"torchmpc reproduce: error: unknown studies {unknown}; expected some of {list(STUDIES)}", file=sys.stderr)
         return 2
+    results = run_reproduce(getattr(args, "out", "runs/reference"), quick=bool(getattr(args, "quick", False)),
+                            studies=studies, progress=lambda s: print(s, flush=True))
     out = Path(getattr(args, "out", "runs/reference"))
     print(f"wrote {out / 'REPORT.md'}{' (QUICK: reduced studies)' if getattr(args, 'quick', False) else ''}")
     failed = [k for k in studies if results[k]["error"]]
