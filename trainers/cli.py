@@ -51,6 +51,7 @@ def add_reproduce(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--quick", action="store_true", help="reduced studies for testing (labelled QUICK in the report)")
     p.add_argument("--out", default="runs/reference", help="output folder (default runs/reference)")
     p.add_argument("--only", metavar="LIST", help="comma-separated subset of eig,mppt,fault,cct")
+    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
     p.set_defaults(runner="trainers.reproduce:cli_reproduce")
 
 

@@ -424,6 +424,15 @@ def cli_reproduce(args) -> int:
     if unknown:
         print(f"torchmpc reproduce: error: unknown studies {unknown}; expected some of {list(STUDIES)}", file=sys.stderr)
         return 2
+    threads = int(getattr(args, "threads", 1) or 1)
+    try:
+        import torch
+
+        # one intra-op thread: the controller's small matrices gain nothing from more, and on a
+        # shared 2-core machine two threads made a 1 s closed-loop run 4x slower (1.5 s vs 6.5 s)
+        torch.set_num_threads(max(1, threads))
+    except ImportError:  # pragma: no cover - torch is a dependency
+        pass
     results = run_reproduce(getattr(args, "out", "runs/reference"), quick=bool(getattr(args, "quick", False)),
                             studies=studies, progress=lambda s: print(s, flush=True))
     out = Path(getattr(args, "out", "runs/reference"))

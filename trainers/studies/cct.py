@@ -177,7 +177,7 @@ class CCTConfig:
                    ("rps", "pi"), ("rps", "bdm"), ("rps", "adm"))
     bus: str = "B3-1"
     resistance: float = 0.0
-    lower: float = 0.05
+    lower: float = 0.01
     upper: float = 1.5
     tol: float = 1e-3
     max_evaluations: int | None = None
