@@ -260,3 +260,33 @@ def test_run_eig_writes_metrics_table_and_plot(tmp_path):
     assert (tmp_path / "eig.png").stat().st_size > 1000
     assert "| +0.100 | ADM-MPC |" in (tmp_path / "eig_table.md").read_text()
     assert m["study"] == "eig"
+
+
+def test_cli_run_eig_writes_a_run_folder_with_tensorboard_text(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from trainers.cli import main
+
+    rc = main(["run", "eig", "--logdir", str(tmp_path), "--controller", "pi", "--controller", "bdm",
+               "--set", "slips=[0.1]", "--set", "extra_slips=[]", "--set", "settle_time=0.05"])
+    assert rc == 0
+    (folder,) = (tmp_path / "eig").iterdir()
+    assert folder.name.endswith("_pi-bdm_s0")
+    for name in ("config.json", "metrics.json", "eig_table.md", "eig.png"):
+        assert (folder / name).is_file(), name
+    doc = json.loads((folder / "metrics.json").read_text())
+    assert set(doc["results"]) == {"pi", "bdm"}
+    acc = EventAccumulator(str(folder))
+    acc.Reload()
+    tags = acc.Tags()
+    assert "eig/table_dominant/text_summary" in tags.get("tensors", []), tags
+    assert any(t.startswith("eig/eig") for t in tags.get("images", [])), tags
+
+
+def test_derived_case_without_pss(tmp_path):
+    from envs.case import load_case
+
+    path = E.derived_case("rps", "avr", tmp_path)
+    c = load_case(str(path))
+    assert {g.control for g in c.generators if g.kind == "sg"} == {"avr"}
+    assert [g.control for g in c.generators if g.kind == "dfig"] == ["pi"]

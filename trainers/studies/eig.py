@@ -56,13 +56,19 @@ operating action) for ``settle_time`` seconds; the weights reached are then froz
   innovation tends to zero (each filter has integrating torque and Qs disturbances), the
   likelihood factors tend to one and the floor mixing pulls the probabilities to the uniform
   distribution with rate ``n delta`` per step: the *limit* of the recursion at a steady operating
-  point is the uniform weighting, whatever the slip. The run shows how close it got.
+  point is the uniform weighting, whatever the slip. The run shows how close it got; the same
+  controller is also analysed with the uniform weights (that limit) and with the linear slip
+  prior (``per_slip[i]["weights_variants"]``).
 * ADM-MPC: the network's weights after the run with online learning (Eq. 34-36), starting from
   the slip-prior initialisation the trainer uses (``init_weights_from_slip``). The network's
   inputs are then frozen at their last values (``features=`` of ``ADMMPC.step``), so the weights
   are constant; the network's sensitivity to its inputs (``dw/dy``) is deliberately excluded (the
   paper's "dominant eigenvalue analyses are based on the steady state", and the innovation
   magnitudes among its inputs are not differentiable at their steady value 0).
+
+**Equilibrium.** :func:`controller_equilibrium` solves for the controller state that holds the
+plant at its operating point with the operating action (residual at rounding level: offset-free);
+the tests start their nonlinear ring-downs from it.
 
 **Which mode is "dominant".** The paper does not define it. Primary rule (the project's,
 ``envs.modal``): the least-damped oscillatory mode with frequency in 0.1-3 Hz. Also reported: the
@@ -75,11 +81,15 @@ Public API
 ``EigConfig``; ``run_eig(config, run_dir) -> metrics``; ``analyse_slip(config, slip) -> dict``;
 ``pi_modes(case, slip) -> ModalAnalysis``; ``discretise_plant(A, B, Ts) -> (Ad, Bd)``;
 ``controller_affine_map(ctrl, m0, index, weights=None, features=None) -> AffineMap``;
-``closed_loop_matrix(Ad, Bd, C, D, amap) -> numpy.ndarray``; ``settle(kind, case, slip, ...) ->
+``closed_loop_matrix(Ad, Bd, C, D, amap) -> numpy.ndarray``; ``FrozenController(ctrl, index,
+weights=, features=)`` (context manager; ``fc(xi, m) -> xi'``); ``controller_state(ctrl)``;
+``controller_equilibrium(amap, m0, a0) -> (xi, residual)``; ``derived_case(case, sg_control,
+folder)``; ``run_experiment(cfg, opts) -> [RunRecord]`` (registered as ``eig``); ``settle(kind, case, slip, ...) ->
 SettleResult``; ``select_modes(ma, generator, band_hz) -> dict``; ``PAPER_FIG4``.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -146,6 +156,11 @@ class EigConfig:
     settings : trainers.controllers.ControllerSettings
         The MPC settings (horizons, cost weights, learning rate, Bayesian parameters), those of
         the other experiments.
+    sg_control : str or None
+        None: the case as it is. ``"avr"``: a *sensitivity variant* with every synchronous
+        machine's control set to AVR only (no PSS), written as ``case_<sg_control>.json`` into the
+        run folder and used instead (not the paper's system: it shows whether the DFIG controller
+        moves a weakly damped SG mode).
     seed : int
         Seed in the run folder name (the study draws nothing at random except the fixed-seed
         affinity check).
@@ -164,6 +179,7 @@ class EigConfig:
     jacobian_step: float = 1e-5
     affine_tol: float = 1e-7
     settings: "ControllerSettings" = field(default_factory=lambda: _default_settings())
+    sg_control: Optional[str] = None
     seed: int = 0
     logdir: str = "runs"
 
@@ -617,7 +633,23 @@ def _analyse_slip(config: EigConfig, slip: float) -> dict:
         names = tuple(ext.state_names_full) + amap.names
         ma = modal_analysis(Acl, names, sample_time=Ts)
         res = select_modes(ma, config.generator, config.band_hz)
+        _, eq_res = controller_equilibrium(amap, m0, np.asarray(ext.action0, dtype=float))
+        if kind == "bdm":
+            # the same controller with other frozen weights: the uniform limit of the Bayesian
+            # recursion at a noise-free steady state, and the linear slip prior
+            from torchmpc.weighting import slip_prior
+            import torch
+
+            prior = slip_prior(torch.tensor([float(slip)], dtype=torch.float64), st.adapter.ctrl.bank.slips)
+            variants = {}
+            for vname, w in (("uniform", np.full(st.weights.size, 1.0 / st.weights.size)),
+                             ("slip_prior", prior.numpy().reshape(-1))):
+                vm = controller_affine_map(st.adapter.ctrl, m0, idx, weights=w, step=config.jacobian_step)
+                va = modal_analysis(closed_loop_matrix(Ad, Bd, ext.C_full, ext.D_full, vm), names, sample_time=Ts)
+                variants[vname] = {"weights": [float(v) for v in w], **select_modes(va, config.generator, config.band_hz)}
+            out["weights_variants"] = variants
         res.update({
+            "equilibrium_residual": eq_res,
             "weights": [float(w) for w in amap.weights],
             "weights_settle_start": [float(w) for w in st.weights_history[0]],
             "ps_error_rms_settle": st.ps_error_rms,
@@ -702,6 +734,21 @@ def plot_eigs(results: Sequence[dict], controllers: Sequence[str], path: Path, m
     return fig
 
 
+def derived_case(case: str, sg_control: str, folder) -> Path:
+    """Write ``case`` with every synchronous machine's ``control`` set to ``sg_control`` as JSON."""
+    from envs.case import load_case
+
+    data = load_case(case).to_dict()
+    for g in data["generators"]:
+        if g.get("kind", "sg") == "sg":
+            g["control"] = sg_control
+    data["name"] = f"{data.get('name', case)}-{sg_control}"
+    data["description"] = f"{data.get('description', '')} [eig study variant: SG control {sg_control}]"
+    path = Path(folder) / f"case_{sg_control}.json"
+    path.write_text(json.dumps(data, indent=1))
+    return path
+
+
 def run_eig(config: Optional[EigConfig] = None, run_dir="runs/eig", *, logger=None, progress=None) -> dict:
     """Run the study; write ``metrics.json``, ``eig_table.md``, ``eig.png`` into ``run_dir``.
 
@@ -728,6 +775,8 @@ def run_eig(config: Optional[EigConfig] = None, run_dir="runs/eig", *, logger=No
     cfg = config or EigConfig()
     out = Path(run_dir)
     out.mkdir(parents=True, exist_ok=True)
+    if cfg.sg_control is not None:
+        cfg = dataclasses.replace(cfg, case=str(derived_case(cfg.case, cfg.sg_control, out)), sg_control=None)
     t0 = time.perf_counter()
     slips = list(cfg.slips) + [s for s in cfg.extra_slips if s not in cfg.slips]
     per_slip = []
