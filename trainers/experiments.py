@@ -17,7 +17,8 @@ onto the config fields ``plant.case`` / ``case``, ``plant.duration`` / ``duratio
 The ``mppt`` experiment
 -----------------------
 600 s on ``rps`` under the paper wind profile (``envs.wind.paper_wind_profile``: six plateaus
-whose MPPT set points are Table 1's, half-cosine ramps), ADM-MPC by default, ``--controller all``
+whose MPPT set points are Table 1's, half-cosine ramps; the plateau winds include the DFIG's
+steady losses, :func:`paper_profile_with_losses`), ADM-MPC by default, ``--controller all``
 for ADM-MPC, BDM-MPC and PI. Each controller gets its own run folder
 ``<logdir>/mppt/<stamp>_<controller>_s<seed>/`` with ``config.json``, ``metrics.json``, the
 TensorBoard events, checkpoints and a figure. The DFIG starts at the steady state of the first
@@ -38,6 +39,7 @@ rate-tuning procedure measured and chose), ``bank`` (the bank summary), ``contro
 from __future__ import annotations
 
 import dataclasses
+import functools
 import importlib
 import math
 import time
@@ -239,14 +241,37 @@ class MPPTConfig:
 
 
 # ============================================================================ building blocks
+def _setpoint_slips() -> list:
+    """The slips at which the MPPT characteristic gives the Table 1 set points."""
+    from envs.turbine import mppt_speed, wind_for_power
+    from envs.wind import TABLE1_SETPOINTS
+
+    return [1.0 - float(mppt_speed(wind_for_power(p))) for p in TABLE1_SETPOINTS]
+
+
+@functools.lru_cache(maxsize=8)
+def paper_profile_with_losses(case: str = "rps"):
+    """The paper profile whose plateaus hold the DFIG exactly at the Table 1 set points.
+
+    ``envs.wind.paper_wind_profile()`` inverts the MPPT characteristic without the DFIG's steady
+    losses, so the plant settles 0.013-0.047 pu below Table 1. Here each plateau's wind speed is
+    the one the plant itself solves for at the set point's slip (``Plant.from_case(case,
+    slip=S_k).wind_speed0``: aerodynamic power = Pref + the machine's and converter's losses);
+    the ramps are those of ``paper_wind_profile`` (20 s half-cosine from t = 100 k + 5 s).
+    """
+    from envs.system import Plant
+    from envs.wind import PaperWindProfile, paper_wind_profile
+
+    base = paper_wind_profile()
+    plateaus = [float(np.atleast_1d(Plant.from_case(case, slip=s).wind_speed0)[0]) for s in _setpoint_slips()]
+    return PaperWindProfile(plateaus, base.ramp_starts, base.ramp)
+
+
 def _start_slip(plant_cfg: PlantConfig):
     if plant_cfg.slip0 is not None:
         return plant_cfg.slip0
     if plant_cfg.wind == "paper":
-        from envs.turbine import mppt_speed
-        from envs.wind import paper_wind_profile
-
-        return 1.0 - float(mppt_speed(paper_wind_profile()(0.0)))
+        return _setpoint_slips()[0]
     return None
 
 
@@ -265,7 +290,7 @@ def build_env(plant_cfg: PlantConfig, kind: str, settings: ControllerSettings, *
     if wind == "paper":
         from envs.wind import paper_wind_profile
 
-        prof = paper_wind_profile()
+        prof = paper_profile_with_losses(plant_cfg.case) if isinstance(plant_cfg.case, str) else paper_wind_profile()
         n = len(plant.wind_speed)
 
         def wind_fn(t, rng, _p=prof, _n=n):
