@@ -102,11 +102,11 @@ def explicit_gradient(path, fac, y, S):
     for name, dw in fac["dw"].items():
         du_dth = fac["du_dw"] @ dw                          # (nu, n_theta)
         dybar_dth_direct = fac["yhat1"].T @ dw              # path (a): sum_l yhat_l dw_l/dtheta
-        if path == "paper":      # dE/dybar * S * du/dO * dO/dW
+        if path == "paper-literal":  # dE/dybar * S * du/dO * dO/dW
             g = fac["dE_dybar"] @ S @ du_dth
         elif path == "model":    # dE/dybar * dybar/dw * dw/dO * dO/dW
             g = fac["dE_dybar"] @ dybar_dth_direct
-        elif path == "plant":    # dE/dy * S * du/dO * dO/dW, dE/dy = y - ybar = -dE/dybar
+        elif path == "paper":    # dE/dy * S * du/dO * dO/dW, dE/dy = y - ybar = -dE/dybar
             g = -fac["dE_dybar"] @ S @ du_dth
         else:                    # full: (y - ybar)' (S du - dybar), dybar = direct + HG_bar du
             g = -fac["dE_dybar"] @ (S @ du_dth - dybar_dth_direct - fac["HG_bar"] @ du_dth)
@@ -118,12 +118,12 @@ def np_path_function(path, bank, params, feat, x, up, hx, hy, r, y, S, ref):
     """The scalar function whose exact gradient each path is (ref = values at the base point)."""
     f = np_forward(bank, params, feat, x, up, hx, hy, r)
     ny = bank.ny
-    if path == "paper":
+    if path == "paper-literal":
         yb = ref["ybar"][:ny] + S @ (f["u"] - ref["u"])
         return 0.5 * np.sum((y - yb) ** 2)
     if path == "model":
         return 0.5 * np.sum((y - f["w"] @ ref["Y"][:, :ny]) ** 2)
-    if path == "plant":
+    if path == "paper":
         return 0.5 * np.sum((y + S @ (f["u"] - ref["u"]) - ref["ybar"][:ny]) ** 2)
     return 0.5 * np.sum((y + S @ (f["u"] - ref["u"]) - f["ybar"][:ny]) ** 2)
 
@@ -167,15 +167,15 @@ def test_autograd_equals_product_of_factors_and_finite_differences(setup, path):
             np.testing.assert_allclose(grads[k][0].numpy()[idx], fd, atol=1e-7, rtol=1e-6, err_msg=f"{path}/{k}{idx}")
 
 
-def test_paper_and_plant_paths_have_opposite_signs(setup):
+def test_paper_and_literal_paper_paths_have_opposite_signs(setup):
     bank, mpc, net, feat, x, up, hx, hy, r, y, S = setup
     gs = {}
-    for path in ("paper", "plant"):
+    for path in ("paper", "paper-literal"):
         w = net(feat)
         res = mpc(w, x, up, hx, hy, r)
         E = prediction_loss(y, res.y_bar[:, 0], res.u, S, path)
         gs[path] = torch.autograd.grad(E.sum(), net.theta)[0]
-    torch.testing.assert_close(gs["paper"], -gs["plant"], rtol=0, atol=1e-15)
+    torch.testing.assert_close(gs["paper"], -gs["paper-literal"], rtol=0, atol=1e-15)
 
 
 def test_per_generator_networks_learn_from_their_own_error(setup):

@@ -301,7 +301,7 @@ def main(argv=None) -> None:
     if a.learning:
         print("| path | eta | mean E frozen | mean E learned | weight of the true member start -> end |")
         print("|---|---|---|---|---|")
-        for path in ("paper", "model", "plant", "full"):
+        for path in ("paper", "paper-literal", "model", "full"):
             for eta in (10.0, 100.0, 1000.0):
                 e0, e1, w0, w1 = learning_experiment(path, eta)
                 print(f"| {path} | {eta:g} | {e0:.3g} | {e1:.3g} | {float(w0[0]):.2f} -> {float(w1[0]):.2f} |")

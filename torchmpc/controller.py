@@ -63,7 +63,7 @@ class ControllerConfig:
     alpha : float
         Momentum factor of Eq. 35.
     path : str
-        Gradient path (``torchmpc.learning``): "paper" (default), "model", "plant", "full".
+        Gradient path (``torchmpc.learning``): "paper" (default), "paper-literal", "model", "full".
     n_hidden : int
         Hidden units ``Q`` of the weighting network.
     hidden, output : str

@@ -25,25 +25,31 @@ gain ``H_j G_j``) and ``S`` the sign matrix of the plant Jacobian ``dy/du`` (``n
 scalar function, computed by one autograd call (straight-through surrogates: value = the actual
 signal, derivative = ``S``):
 
-``"paper"`` (default) -- the paper's printed chain ``dE/dybar * dybar/du * du/dO * dO/dW`` with
-    ``dybar/du`` ("the Jacobian matrix of DFIG") replaced by its sign ``S``::
+``"paper"`` (default) -- the paper's chain ``dE/dybar * dybar/du * du/dO * dO/dW`` read as
+    design.md reads it: the factor in the position of ``dybar/du`` is "the Jacobian matrix of
+    DFIG", i.e. the *plant's* ``dy/du``, replaced by its sign ``S`` through the straight-through
+    surrogate ``y_st = y.detach() + S (u - u.detach())`` (value = the measurement, derivative =
+    ``S``) with ``ybar`` held fixed, so E is differentiated through the plant output::
 
-        dE/dtheta = (ybar - y)' S du/dtheta
+        dE/dtheta = (y - ybar)' S du/dtheta
+
+    This is the template of the BP-PID with the sign-of-Jacobian trick (reference-data.md sec. 6),
+    where the error is differentiated through the output of the plant that the network's action
+    drives. Paths (a) and (b) are not part of the chain.
+
+``"paper-literal"`` -- the same factors with the printed sign, the error differentiated through
+    ``ybar`` (``dE/dybar = ybar - y``) and the plant Jacobian's sign in place of ``dybar/du``::
+
+        dE/dtheta = (ybar - y)' S du/dtheta          (the opposite sign of "paper")
 
     = the gradient of ``1/2 || y - ybar_st ||^2`` with ``ybar_st = ybar.detach() + S (u - u.detach())``.
-    This is the template of the BP-PID with the sign-of-Jacobian trick (reference-data.md sec. 6)
-    with the model output in place of the plant output and the plant output in place of the
-    reference: the network is taught to move ``u`` so that the *model* output approaches the
-    measurement. Path (a) is not part of the printed chain.
+    Kept for reproduction: in closed loop on a synthetic bank it *raises* the prediction error at
+    every learning rate tried and moves the weights away from the generating model
+    (``python -m torchmpc.benchmarks --learning``), which is why it is not the default.
 
 ``"model"`` -- model matching: only path (a), the outputs ``yhat_j`` held fixed::
 
         dE/dtheta = -(y - ybar)' sum_l yhat_l dw_l/dtheta
-
-``"plant"`` -- only path (c), with the plant-Jacobian surrogate
-    ``y_st = y.detach() + S (u - u.detach())`` and ``ybar`` held fixed::
-
-        dE/dtheta = (y - ybar)' S du/dtheta          (the opposite sign of "paper")
 
 ``"full"`` -- all three paths, ``dy/du`` replaced by ``S``::
 
@@ -52,9 +58,9 @@ signal, derivative = ``S``):
 
     = the gradient of ``1/2 || y_st - ybar ||^2`` with the surrogate above.
 
-Note the sign: "paper" and "plant" use the same factors but opposite signs, because the printed
-chain differentiates the error through ``ybar`` while the plant path differentiates it through
-``y``. We implement the printed chain literally as the default and offer the others by name.
+The sign question: the printed Eq. 36 writes ``dE/dybar`` but names the next factor the DFIG's
+Jacobian, which only exists for the plant output ``y``; the two readings differ by a sign. We
+take design.md's (through ``y``) as "paper" and offer the literal one by name.
 
 Implementation: :func:`prediction_loss` returns ``E0 + (d - d.detach())`` with ``E0`` the value
 of Eq. 34 and ``d`` linear in the differentiated signal with the path's coefficient (value exactly
@@ -76,7 +82,7 @@ from .errors import ModelBankError, ShapeError, UnknownOptionError
 __all__ = ["GRADIENT_PATHS", "prediction_loss", "path_cotangents", "jacobian_sign", "one_step_gains", "momentum_sgd", "momentum_step",
            "SignPatternWarning"]
 
-GRADIENT_PATHS = ("paper", "model", "plant", "full")
+GRADIENT_PATHS = ("paper", "paper-literal", "model", "full")
 
 
 class SignPatternWarning(UserWarning):
@@ -192,7 +198,7 @@ def prediction_loss(y_meas: Tensor, y_bar: Tensor, u: Tensor, J_sign: Tensor, pa
         The applied input ``u(k-1)`` with its graph.
     J_sign : Tensor (ny, nu) or (B, ny, nu)
         Sign matrix ``S`` of the plant Jacobian.
-    path : {"paper", "model", "plant", "full"}
+    path : {"paper", "paper-literal", "model", "full"}
     weights : Tensor (B, n), required for ``"model"``
         The weights ``w(k-1)`` with their graph.
     y_models : Tensor (B, n, ny), required for ``"model"``
@@ -219,10 +225,10 @@ def prediction_loss(y_meas: Tensor, y_bar: Tensor, u: Tensor, J_sign: Tensor, pa
         return 0.5 * (e * e).sum(1) + (d - d.detach())
     e = y - y_bar.detach()
     E0 = 0.5 * (e * e).sum(1)
-    if path == "paper":           # (ybar - y)' S du
+    if path == "paper-literal":   # (ybar - y)' S du
         cu = -(J_sign.transpose(-1, -2) @ e.unsqueeze(2)).squeeze(2)
         d = (cu * u).sum(1)
-    elif path == "plant":         # (y - ybar)' S du
+    elif path == "paper":         # (y - ybar)' S du
         cu = (J_sign.transpose(-1, -2) @ e.unsqueeze(2)).squeeze(2)
         d = (cu * u).sum(1)
     else:                         # full: (y - ybar)' (S du - dybar)
@@ -238,8 +244,8 @@ def path_cotangents(y_meas: Tensor, y_bar1: Tensor, J_sign: Tensor, path: str, *
     ``dE/dtheta = cu' du/dtheta + cy' dybar(k|k-1)/dtheta + cw' dw/dtheta`` with, for
     ``e = y - ybar``:
 
-    * ``"paper"``: ``cu = -S' e``, ``cy = cw = None``;
-    * ``"plant"``: ``cu = S' e``;
+    * ``"paper"``: ``cu = S' e``, ``cy = cw = None``;
+    * ``"paper-literal"``: ``cu = -S' e``;
     * ``"full"``: ``cu = S' e``, ``cy = -e``;
     * ``"model"``: ``cw_j = -<yhat_j, e'>`` with ``e' = y - sum_j w_j yhat_j`` (needs ``y_models1``
       (B, n, ny) and, for ``e'``, the weights: pass ``y_bar1 = sum_j w_j yhat_j``).
@@ -258,7 +264,7 @@ def path_cotangents(y_meas: Tensor, y_bar1: Tensor, J_sign: Tensor, path: str, *
         return E0, None, None, -torch.bmm(y_models1.detach(), e.unsqueeze(2)).squeeze(2)
     Se = (J_sign.transpose(-1, -2) @ e.unsqueeze(2)).squeeze(2)
     if path == "paper":
-        return E0, -Se, None, None
-    if path == "plant":
         return E0, Se, None, None
+    if path == "paper-literal":
+        return E0, -Se, None, None
     return E0, Se, -e, None
