@@ -84,6 +84,61 @@ def test_affine_map_reproduces_the_real_controller_step(setup, kind):
     np.testing.assert_allclose(amap.weights.sum(), 1.0, atol=1e-12)
 
 
+def _paper_step(ctrl, w, xi, m, idx):
+    """One controller step written out from the paper's equations in numpy (independent of the
+    controller's fused operators): Kalman predict/correct (Eq. 28) with the Eq. 23 coupling from
+    the measured current and the member's own estimate, the weighted predictions (Eq. 29) and the
+    analytic solution (Eq. 31) with Wy = diag(1_Np kron W_y), Wu = diag(1_Nu kron W_u)."""
+    b, kb = ctrl.bank, ctrl.kalman
+    A = lambda t: t.detach().numpy()  # noqa: E731
+    n, nxa, nx, nu, ny, Np, Nu = b.n, b.nxa, b.nx, b.nu, b.ny, int(b.Np), int(b.Nu)
+    F, G, Eh, f, H, g = A(b.F), A(b.G), A(b.E), A(b.f), A(b.H), A(b.g)
+    A2, C2, M, x_op, i_op = A(b.A2), A(b.C2), A(b.M_ii), A(b.x_op), A(b.i_op)
+    Phi, Lam, Psi, Th, c = A(b.Phi), A(b.Lam), A(b.Psi), A(b.Theta), A(b.c)
+    L = A(kb.L)
+    X = xi[:n * nxa].reshape(n, nxa)
+    u_prev = xi[n * nxa:n * nxa + nu]
+    hx_prev = xi[n * nxa + nu:].reshape(n, nx)
+    y, iT, r = m[idx["y"]], m[idx["i"]], m[idx["r"]]
+    Xn, hx, hy = np.zeros((n, nxa)), np.zeros((n, nx)), np.zeros((n, ny))
+    for j in range(n):
+        xp = F[j] @ X[j] + G[j] @ u_prev + Eh[j] @ hx_prev[j] + f[j]
+        dI = iT - i_op[j]
+        hy_p = C2[j] @ (dI - M[j] @ (xp[:nx] - x_op[j]))
+        e = y - (H[j] @ xp + g[j] + hy_p)
+        Xn[j] = xp + L[j] @ e
+        d = dI - M[j] @ (Xn[j, :nx] - x_op[j])
+        hx[j], hy[j] = A2[j] @ d, C2[j] @ d
+    Yfree = sum(w[j] * (Phi[j] @ Xn[j] + Lam[j] @ u_prev + Psi[j] @ (Eh[j] @ hx[j]) + np.tile(hy[j], Np) + c[j])
+                for j in range(n))
+    Thb = sum(w[j] * Th[j] for j in range(n))
+    Wy = np.diag(np.tile(np.asarray(ctrl.config.W_y, float), Np))
+    Wu = np.diag(np.tile(np.asarray(ctrl.config.W_u, float), Nu))
+    dU = np.linalg.solve(Thb.T @ Wy @ Thb + Wu, Thb.T @ Wy @ (np.tile(r, Np) - Yfree))
+    u = u_prev + dU[:nu]
+    return np.concatenate([Xn.reshape(-1), u, hx.reshape(-1)])
+
+
+@pytest.mark.parametrize("kind", ["bdm", "adm"])
+def test_affine_map_equals_the_paper_equations_written_out(setup, kind):
+    """The numerically differentiated map equals an independent numpy composition of Eq. 23, 28,
+    29, 31 with the same frozen weights (at random controller states and measurements)."""
+    ext, idx, st = setup
+    ctrl = st[kind].adapter.ctrl
+    with E._one_torch_thread():
+        amap = E.controller_affine_map(ctrl, ext.y_full0, idx, weights=st[kind].weights if kind == "bdm" else None,
+                                       features=st[kind].features)
+        xi0 = E.controller_state(ctrl)
+    rng = np.random.default_rng(11)
+    for _ in range(3):
+        xi = xi0 + 0.02 * rng.standard_normal(xi0.size)
+        m = np.array(ext.y_full0, dtype=float)
+        m[idx["y"] + idx["i"] + idx["r"]] += 0.02 * rng.standard_normal(6)
+        ref = _paper_step(ctrl, amap.weights, xi, m, idx)
+        got = amap.Phi @ xi + amap.Gam @ m + amap.c
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-9 * max(1.0, np.abs(ref).max()))
+
+
 @pytest.mark.parametrize("kind", ["bdm", "adm"])
 def test_closed_loop_one_step_equals_nonlinear_step_to_first_order(setup, kind):
     """z = [x; xi]: F_nl(z_b + e v) - F_nl(z_b) = Acl e v + O(e^2) at the base (x0, a0)."""
