@@ -55,6 +55,7 @@ from typing import Sequence
 import numpy as np
 
 from envs.errors import SingularNetworkError
+from envs.network import complex_to_real
 
 #: ``J`` with ``dT/dtheta = -T(theta) J`` (a 90-degree rotation in [q, d] components).
 J_ROT = np.array([[0.0, -1.0], [1.0, 0.0]])
@@ -97,13 +98,7 @@ def real_network(Y: np.ndarray) -> np.ndarray:
     if not np.all(np.isfinite(Y)):
         raise ValueError("the network matrix has non-finite entries")
     if np.iscomplexobj(Y):
-        n = Y.shape[0]
-        out = np.empty((2 * n, 2 * n))
-        out[0::2, 0::2] = Y.real
-        out[0::2, 1::2] = -Y.imag
-        out[1::2, 0::2] = Y.imag
-        out[1::2, 1::2] = Y.real
-        return out
+        return complex_to_real(Y)
     if Y.shape[0] % 2:
         raise ValueError(f"a real network matrix must be 2N x 2N (interleaved X, Y), got {Y.shape}")
     return np.array(Y, dtype=float)
