@@ -723,7 +723,12 @@ def plot_eigs(results: Sequence[dict], controllers: Sequence[str], path: Path, m
     pp = [(s, _paper_row("adm", s)) for s in (0.2, -0.2)]
     ax.scatter([p["re"] for _, p in pp], [p["im"] for _, p in pp], marker="o", facecolors="none", edgecolors="tab:gray",
                s=40, label="paper ADM-MPC (S = +-0.2, from re and zeta)")
-    ax.axvspan(-0.6, -0.5, color="0.85", zorder=0, label="paper PI real parts")
+    # the paper's PI cluster: re -0.6..-0.5 with zeta 0.08..0.10 -> |im| = |re| sqrt(1 - z^2) / z
+    ims = [abs(r) * math.sqrt(1 - z * z) / z for r in (-0.6, -0.5) for z in (0.08, 0.10)]
+    from matplotlib.patches import Rectangle
+
+    ax.add_patch(Rectangle((-0.6, min(ims)), 0.1, max(ims) - min(ims), color="0.8", zorder=0,
+                           label="paper PI (re -0.6..-0.5, zeta 0.08..0.10)"))
     ax.set_xlabel("real part (1/s)")
     ax.set_ylabel("imaginary part (rad/s)")
     ax.grid(True, lw=0.3)
