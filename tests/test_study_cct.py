@@ -43,12 +43,12 @@ def test_bisection_reports_out_of_bracket_and_budget():
 def test_cct_of_cps_with_avr_pss_on_a_reduced_bracket():
     # a narrow bracket and 10 ms tolerance keep this to ~7 simulations; the claim is checked by
     # simulating both ends of the final bracket independently with a longer window
-    cfg = C.CCTConfig(runs=(("cps", "avr-pss"),), lower=0.6, upper=1.0, tol=0.01, post_fault_window=5.0)
+    cfg = C.CCTConfig(runs=(("cps", "avr-pss"),), lower=0.6, upper=1.0, tol=0.01, post_fault_window=10.0)
     r = C.critical_clearing_time("cps", "avr-pss", cfg)
     assert r["status"] == "ok" and 0.6 <= r["cct_s"] < r["first_unstable_s"] <= 1.0
     assert r["width_s"] <= 0.01 and r["limiting_mechanism"] == "loss of synchronism"
     for tc, expect in ((r["cct_s"], True), (r["first_unstable_s"], False)):
-        tr = simulate("cps", events=[BusFault("B3-1", t_on=0.0, t_clear=tc)], duration=tc + 5.0, save_every=5)
+        tr = simulate("cps", events=[BusFault("B3-1", t_on=0.0, t_clear=tc)], duration=tc + 10.0, save_every=5)
         spread = tr.angle_spread_deg
         assert (spread.max() <= 180.0) == expect
 

@@ -292,8 +292,12 @@ def _mppt_section(res: dict, quick: bool, out_dir: Path) -> list[str]:
         if kinds:
             rows = {k: {int(r["t"]): r for r in runs[k].get("table1", [])} for k in kinds}
             ts = [t for t in p["times"] if any(t in rows[k] for k in kinds)]
-            lines += [f"Ours ({m.get('duration_s')} s, control sample {m.get('control_dt_s')} s; P = Ps + Pr, pu on the "
-                      "machine base, at the first control sample at or after each time):", "",
+            reached = ", ".join(f"{'ADM-MPC' if k == 'adm' else 'BDM-MPC'} {_fmt(runs[k].get('duration_s'), 1)} s"
+                                + (f" ({runs[k]['reason'].split(':')[0]})" if runs[k].get("reason") else "")
+                                for k in kinds)
+            lines += [f"Ours ({m.get('duration_s')} s requested; simulated: {reached}; control sample "
+                      f"{m.get('control_dt_s')} s; P = Ps + Pr, pu on the machine base, at the first control sample "
+                      "at or after each time; a time the run did not reach is absent):", "",
                       "| t (s) | " + " | ".join(str(t) for t in ts) + " |", "|---|" + "---|" * len(ts)]
             first = rows[kinds[0]]
             lines.append("| Pref (plant MPPT) | " + " | ".join(f"{first[t]['pref']:.4f}" if t in first else "-"

@@ -181,7 +181,7 @@ class CCTConfig:
     upper: float = 1.5
     tol: float = 1e-3
     max_evaluations: int | None = None
-    post_fault_window: float = 5.0
+    post_fault_window: float = 10.0
     control_dt: float = 0.001
     dt: float | None = None
     logdir: str = "runs"

@@ -42,7 +42,9 @@ Metrics (``metrics.json``, one entry per run in ``runs`` and the same numbers ne
 ``protection_trip_time_s``
     the first time Vdc exceeded the trip level (None if never; not acted on);
 ``min_any_terminal_voltage_pu``, ``max_angle_spread_deg``, ``completed``, ``stop_reason``,
-``wall_s`` (wall-clock seconds of the run).
+``t_end_s`` (where the run ended: a run stops early when the DC link collapses, i.e. leaves the
+converter model's validity, and its metrics then cover only the part before), ``wall_s``
+(wall-clock seconds of the run).
 
 Modelling choices and their reasons are in ``trainers/studies/fault.md``.
 """
@@ -359,6 +361,7 @@ def fault_metrics(traj, generator: str | None = None) -> dict[str, Any]:
         "max_angle_spread_deg": s["max_angle_spread_deg"],
         "completed": s["completed"],
         "stop_reason": s["stop_reason"],
+        "t_end_s": s["t_end_s"],
         "eprime0_pu": [float(eq[0]), float(ed[0])],
     }
 
@@ -532,16 +535,23 @@ def run_fault(config: FaultConfig | None = None, out_dir: str | Path = "runs/fau
     return metrics
 
 
+def _end(m: dict) -> str:
+    if m.get("completed", True):
+        return "completed"
+    reason = (m.get("stop_reason") or "stopped").split(":")[0]
+    return f"stopped at {m.get('t_end_s', float('nan')):.3f} s ({reason})"
+
+
 def markdown_table(metrics: dict) -> str:
     """The fault metrics as one markdown table (scenario, resistance, controller columns)."""
     lines = ["| scenario | R (pu) | controller | min Vt (pu) | max abs(E'-E'0) (pu) | max abs(abs(E')-abs(E'0)) (pu) "
-             "| peak Vdc (V) | Vdc > 1900 V at (s) |", "|---|---|---|---|---|---|---|---|"]
+             "| peak Vdc (V) | Vdc > 1900 V at (s) | end of run |", "|---|---|---|---|---|---|---|---|---|"]
     for m in metrics["runs"]:
         trip = m["protection_trip_time_s"]
         lines.append(f"| {m['scenario']} | {m['resistance_pu']:g} | {LABELS.get(m['controller'], m['controller'])} "
                      f"| {m['min_terminal_voltage_pu']:.3f} | {m['eprime_excursion_pu']:.3f} "
                      f"| {m['eprime_magnitude_excursion_pu']:.3f} | {m['peak_vdc_v']:.0f} "
-                     f"| {'-' if trip is None else f'{trip:.3f}'} |")
+                     f"| {'-' if trip is None else f'{trip:.3f}'} | {_end(m)} |")
     return "\n".join(lines)
 
 
