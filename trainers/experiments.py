@@ -535,14 +535,17 @@ def summary_table(records: list, experiment: str, logdir: str) -> str:
                      f"{_fmt(m.get('p_max_abs_err'))} | {_fmt(m.get('vdc_max_v'), '.1f')} | "
                      f"{_fmt(m.get('duration_s'), '.1f')} | {_fmt(m.get('wall_s'), '.1f')} | "
                      f"{_fmt(m.get('real_time_factor'), '.2f')} | {end} | {r.run_dir} |")
-    rows = [(r.controller, r.metrics.get("table1")) for r in records if r.metrics.get("table1")]
-    if rows:
-        lines += ["", "Table 1 analogue: P = Ps + Pr (pu, machine base) at the sample times",
+    rows = [(r.controller, {row["t"]: row for row in r.metrics.get("table1") or []}) for r in records]
+    times = sorted({t for _, tab in rows for t in tab})
+    if times:
+        lines += ["", "Table 1 analogue: P = Ps + Pr (pu, machine base) at the sample times "
+                  "('-': the run ended before)",
                   "| t (s) | set point (paper) | Pref (plant) | " + " | ".join(f"P {c}" for c, _ in rows) + " |",
                   "|---|---|---|" + "---|" * len(rows)]
-        for i, row in enumerate(rows[0][1]):
-            vals = " | ".join(f"{t1[i]['p_total']:.4f}" if i < len(t1) else "-" for _, t1 in rows)
-            lines.append(f"| {row['t']:.0f} | {row['setpoint_paper']:.4f} | {row['pref']:.4f} | {vals} |")
+        for t in times:
+            first = next(tab[t] for _, tab in rows if t in tab)
+            vals = " | ".join(f"{tab[t]['p_total']:.4f}" if t in tab else "-" for _, tab in rows)
+            lines.append(f"| {t:.0f} | {first['setpoint_paper']:.4f} | {first['pref']:.4f} | {vals} |")
     lines += ["", f"tensorboard --logdir {Path(logdir) / experiment}"]
     return "\n".join(lines)
 
