@@ -80,6 +80,9 @@ def test_run_cct_writes_metrics(tmp_path):
     r = disk["results"][0]
     assert {"cct_s", "first_unstable_s", "status", "limiting_mechanism", "paper_cct_s", "evaluations"} <= set(r)
     assert r["paper_cct_s"] == 0.6103 and r["n_evaluations"] == 3
+    # the SG3-dispatch sensitivity is a separate, labelled row, never the base of the increases
+    (sens,) = [x for x in disk["results"] if x.get("variant")]
+    assert "700 MW" in sens["variant"] and sens["increase_vs_cps_avr_pss"] is None
     assert (tmp_path / "cct.png").stat().st_size < 150_000
     assert "| CPS | AVR+PSS | 0.6103 |" in C.markdown_table(m)
 
@@ -92,7 +95,7 @@ def test_registered_and_runs_from_the_command_line(tmp_path):
 
     assert "cct" in experiments.names()
     rc = main(["run", "cct", "--controller", "avr-pss", "--logdir", str(tmp_path),
-               "--set", "max_evaluations=2", "--set", "post_fault_window=0.5"])
+               "--set", "max_evaluations=2", "--set", "post_fault_window=0.5", "--set", "sensitivity_sg3_mw=null"])
     assert rc == 0
     (folder,) = (tmp_path / "cct").iterdir()
     m = json.loads((folder / "metrics.json").read_text())

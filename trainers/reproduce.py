@@ -345,8 +345,9 @@ def _fault_section(res: dict, quick: bool, out_dir: Path) -> list[str]:
                 f"{f['scenario']} {f['controller']} R={f['resistance_pu']:g}: {f['error'][:200]}" for f in m["failed"]), ""]
         lines += _fault_ranking(m)
         lines += _figs(m, "fault", out_dir) + [""]
-    lines += ["Choices (fault resistance steps, fault at t = 0.1 s instead of 0+, protection not acted on, wind "
-              "held): `trainers/studies/fault.md`.", ""]
+    lines += ["Where ours differ and why: `trainers/studies/fault.md` (results and hypotheses; nothing tuned). "
+              "Choices (fault resistance steps, fault at t = 0.1 s instead of 0+, protection not acted on, wind "
+              "held, 1 ms control sample) are documented there too.", ""]
     return lines
 
 
@@ -355,6 +356,7 @@ def _fault_ranking(m: dict) -> list[str]:
     from trainers.studies.fault import LABELS
 
     out = []
+    n_cmp = n_adm = n_pi = 0
     for scen, by_ctrl in m.get("table", {}).items():
         if len(by_ctrl) < 2:
             continue
@@ -366,9 +368,18 @@ def _fault_ranking(m: dict) -> list[str]:
             for r in rs:
                 cand = {k: d[r][key] for k, d in by_ctrl.items() if r in d and d[r].get("completed", True)}
                 if cand:
-                    wins.append(f"R={r}: {LABELS.get(better(cand, key=cand.get), '?')}")
+                    best = better(cand, key=cand.get)
+                    wins.append(f"R={r}: {LABELS.get(best, '?')}")
+                    n_cmp += 1
+                    n_adm += best == "adm"
+                    n_pi += best == "pi"
             out.append(f"- {scen}, {lab}: " + ", ".join(wins))
-    return out + [""] if out else []
+    if not out:
+        return []
+    head = [f"Best controller per scenario, resistance and metric, among the runs that completed (a run that "
+            f"stopped at a DC-link collapse is excluded): ADM-MPC best in {n_adm} of {n_cmp} comparisons, PI in "
+            f"{n_pi}. The paper's claim is ADM-MPC best throughout.", ""]
+    return head + out + [""]
 
 
 def _cct_section(res: dict, quick: bool, out_dir: Path) -> list[str]:
@@ -388,7 +399,12 @@ def _cct_section(res: dict, quick: bool, out_dir: Path) -> list[str]:
                   f"evaluation budget {cfg.get('max_evaluations') or 'none'}, post-fault window "
                   f"{cfg.get('post_fault_window')} s, MPC control interval {cfg.get('control_dt')} s.", ""]
         lines += _figs(m, "cct", out_dir) + [""]
-    lines += ["Criterion, bracket and choices: `trainers/studies/cct.md`.", ""]
+    lines += ["Where ours differ and why (`trainers/studies/cct.md` has the details): the CPS CCT depends strongly on "
+              "SG3's pre-fault loading, which the paper does not give (the sensitivity row moves SG3 from our 354 MW "
+              "to SG2's 700 MW); in our RPS the two machines swing together and cannot lose synchronism, so the RPS "
+              "rows are the clearing times at which the farm's DC link collapses (the converter model's validity "
+              "limit), not CCTs comparable with the paper's; an MPC row missing from the table is listed under "
+              "'Not run' with the error it raised. Criterion, window, bracket: `trainers/studies/cct.md`.", ""]
     return lines
 
 

@@ -169,6 +169,10 @@ class CCTConfig:
         Control interval of the MPC closed loop, s.
     dt : float or None
         Plant RK4 step, s (None: the plant's default).
+    sensitivity_sg3_mw : float or None
+        Also compute the CPS AVR+PSS CCT with SG3 dispatched at this many MW (default 700: SG2's
+        dispatch, the other reading of "the same parameters with SG2"); reported as a separate,
+        labelled row (a sensitivity, not a result). None: skip.
     logdir : str
         Root of the run folder (``torchmpc run cct``).
     """
@@ -184,6 +188,7 @@ class CCTConfig:
     post_fault_window: float = 10.0
     control_dt: float = 0.001
     dt: float | None = None
+    sensitivity_sg3_mw: float | None = 700.0
     logdir: str = "runs"
 
     def __post_init__(self):
@@ -272,7 +277,7 @@ def critical_clearing_time(case: str, controller: str, config: CCTConfig | None 
     at_cct = details.get(res.cct_s, {}) if res.cct_s is not None else {}
     at_unstable = details.get(res.first_unstable_s, {}) if res.first_unstable_s is not None else {}
     return {
-        "case": case, "controller": controller, "status": res.status, "cct_s": res.cct_s,
+        "case": case if isinstance(case, str) else case.name, "controller": controller, "status": res.status, "cct_s": res.cct_s,
         "first_unstable_s": res.first_unstable_s, "width_s": res.width_s, "converged": res.converged,
         "tol_s": cfg.tol, "bracket_s": [cfg.lower, cfg.upper],
         "limiting_mechanism": at_unstable.get("reason"),
@@ -280,7 +285,8 @@ def critical_clearing_time(case: str, controller: str, config: CCTConfig | None 
         "max_angle_spread_at_cct_deg": at_cct.get("max_angle_spread_deg"),
         "evaluations": evals, "n_evaluations": len(evals), "wall_s": wall,
         "mean_wall_per_simulation_s": wall / max(1, len(evals)),
-        "paper_cct_s": PAPER_CCT.get((case, controller)), "describe": res.describe(),
+        "paper_cct_s": PAPER_CCT.get((case if isinstance(case, str) else case.name, controller)),
+        "describe": res.describe(),
     }
 
 
@@ -316,10 +322,21 @@ def run_cct(config: CCTConfig | None = None, out_dir: str | Path = "runs/cct", *
         if progress:
             progress(f"cct {case} {kind}: {r['describe']} [{r['limiting_mechanism']}] "
                      f"({r['n_evaluations']} simulations, {r['wall_s']:.1f} s)")
+    if cfg.sensitivity_sg3_mw is not None and ("cps", "avr-pss") in cfg.runs:
+        from envs.case import load_case
+
+        variant = load_case("cps").replace_generator("SG3", p_mw=float(cfg.sensitivity_sg3_mw))
+        r = critical_clearing_time(variant, "avr-pss", cfg)
+        r["case"] = "cps"
+        r["variant"] = f"SG3 at {cfg.sensitivity_sg3_mw:g} MW (sensitivity)"
+        results.append(r)
+        if progress:
+            progress(f"cct cps avr-pss, {r['variant']}: {r['describe']}")
     base = next((r["cct_s"] for r in results if (r["case"], r["controller"]) == ("cps", "avr-pss")
-                 and r["status"] == "ok"), None)
+                 and r["status"] == "ok" and not r.get("variant")), None)
     for r in results:
-        r["increase_vs_cps_avr_pss"] = (r["cct_s"] / base - 1.0) if (base and r["status"] == "ok") else None
+        comparable = r["status"] == "ok" and r["limiting_mechanism"] == "loss of synchronism" and not r.get("variant")
+        r["increase_vs_cps_avr_pss"] = (r["cct_s"] / base - 1.0) if (base and comparable) else None
     figures = []
     if results:
         figures.append(plot_cct(results, out / "cct.png").name)
@@ -362,9 +379,9 @@ def markdown_table(metrics: dict) -> str:
     """Our CCTs beside the paper's."""
     from trainers.studies.fault import LABELS
 
-    lines = ["| system | controller | paper CCT (s) | ours (s) | bracket width (ms) | limited by | "
+    lines = ["| system | controller | paper CCT (s) | ours (s) | ours - paper | bracket width (ms) | limited by | "
              "increase vs CPS AVR+PSS (paper / ours) | simulations | wall (s) |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|"]
     paper_base = PAPER_CCT[("cps", "avr-pss")]
     for r in metrics["results"]:
         p = r["paper_cct_s"]
@@ -373,8 +390,12 @@ def markdown_table(metrics: dict) -> str:
         inc_p = f"{(p / paper_base - 1) * 100:.2f} %" if p else "-"
         inc_o = f"{r['increase_vs_cps_avr_pss'] * 100:.2f} %" if r.get("increase_vs_cps_avr_pss") is not None else "-"
         width = f"{r['width_s'] * 1e3:.2f}" if r["width_s"] is not None else "-"
-        lines.append(f"| {r['case'].upper()} | {LABELS.get(r['controller'], r['controller'])} | "
-                     f"{p if p is not None else '-'} | {ours} | {width} | {r['limiting_mechanism'] or '-'} | "
+        comparable = r["status"] == "ok" and r["limiting_mechanism"] == "loss of synchronism"
+        diff = (f"{r['cct_s'] - p:+.4f} s ({(r['cct_s'] / p - 1) * 100:+.1f} %)" if (p and comparable)
+                else "not comparable")
+        system = r["case"].upper() + (f", {r['variant']}" if r.get("variant") else "")
+        lines.append(f"| {system} | {LABELS.get(r['controller'], r['controller'])} | "
+                     f"{p if p is not None else '-'} | {ours} | {diff} | {width} | {r['limiting_mechanism'] or '-'} | "
                      f"{inc_p} / {inc_o} | {r['n_evaluations']} | {r['wall_s']:.1f} |")
     return "\n".join(lines)
 
