@@ -70,6 +70,10 @@ operating action) for ``settle_time`` seconds; the weights reached are then froz
 plant at its operating point with the operating action (residual at rounding level: offset-free);
 the tests start their nonlinear ring-downs from it.
 
+**Reference without rotor-side control.** ``per_slip[i]["rotor_voltage_held"]``: the modes of
+the plant with the DFIG's rotor voltage held at its operating value (``A_full`` of the external
+linearisation), also listed in the tables: what either controller has to do.
+
 **Which mode is "dominant".** The paper does not define it. Primary rule (the project's,
 ``envs.modal``): the least-damped oscillatory mode with frequency in 0.1-3 Hz. Also reported: the
 least-damped oscillatory mode overall, and the oscillatory mode in which the plant's DFIG states
@@ -618,6 +622,9 @@ def _analyse_slip(config: EigConfig, slip: float) -> dict:
     if not mpcs:
         return out
     ext = linearize(config.case, slip=slip, external=[config.generator])
+    # reference: the rotor voltage held at its operating value (no rotor-side control at all)
+    out["rotor_voltage_held"] = select_modes(modal_analysis(ext.A_full, ext.state_names_full), config.generator,
+                                             config.band_hz)
     Ad, Bd = discretise_plant(ext.A_full, ext.B_full, Ts)
     idx = measurement_index(ext.measurement_names, config.generator)
     m0 = np.asarray(ext.y_full0, dtype=float)
@@ -680,7 +687,7 @@ def _paper_row(kind: str, slip: float) -> dict:
     return out
 
 
-LABELS = {"pi": "PI", "bdm": "BDM-MPC", "adm": "ADM-MPC"}
+LABELS = {"pi": "PI", "bdm": "BDM-MPC", "adm": "ADM-MPC", "rotor_voltage_held": "rotor voltage held (reference)"}
 
 
 def eig_table(results: Sequence[dict], controllers: Sequence[str], mode: str = "dominant") -> str:
@@ -803,7 +810,8 @@ def run_eig(config: Optional[EigConfig] = None, run_dir="runs/eig", *, logger=No
                 "eigenvalue": m["eigenvalue"], "damping": m["damping"], "frequency_hz": m["frequency_hz"]}
     table_rows = sorted([r for r in per_slip if r["in_table"]], key=lambda r: -r["slip"])
     all_rows = sorted(per_slip, key=lambda r: -r["slip"])
-    tables = {mode: eig_table(table_rows, cfg.controllers, mode) for mode in ("dominant", "least_damped", "dfig")}
+    rows_kinds = list(cfg.controllers) + (["rotor_voltage_held"] if any("rotor_voltage_held" in r for r in per_slip) else [])
+    tables = {mode: eig_table(table_rows, rows_kinds, mode) for mode in ("dominant", "least_damped", "dfig")}
     md = ["# eig study: closed-loop modes over slip (paper Sec. 4.1, Fig. 4)", "",
           f"case `{cfg.case}`, generator `{cfg.generator}`, control sample {cfg.control_dt:g} s, weights after "
           f"{cfg.settle_time:g} s of closed loop at each slip (method: trainers/studies/eig.md).", "",
