@@ -705,6 +705,8 @@ def eig_table(results: Sequence[dict], controllers: Sequence[str], mode: str = "
                 continue
             re_, im = m["eigenvalue"]
             tops = ", ".join(f"{n} {p:.2f}" for n, p in m["participation"][:2])
+            if r[k].get("max_real", 0.0) > 1e-6:      # say so when the whole system is unstable
+                tops += f" (system UNSTABLE: max Re {r[k]['max_real']:+.3f} 1/s)"
             lines.append(f"| {r['slip']:+.3f} | {LABELS[k]} | {re_:.4f} {im:+.4f}j | {m['frequency_hz']:.3f} | "
                          f"{m['damping']:.4f} | {tops} | {pap} |")
     return "\n".join(lines)
