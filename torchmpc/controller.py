@@ -38,8 +38,10 @@ from .bank import ModelBank
 from .errors import NonFiniteError, ShapeError, UnknownOptionError
 from .estimation import KalmanBank, NoiseModel
 from .learning import GRADIENT_PATHS, jacobian_sign, momentum_sgd, momentum_step, one_step_gains, path_cotangents
-from .mpc import MultipleModelMPC
-from .weighting import BayesianWeighting, BPWeightingNetwork, n_weighting_features, slip_prior
+from .mpc import MultipleModelMPC, _mpc_vjp
+from .weighting import BayesianWeighting, BPWeightingNetwork, _bp_vjp, n_weighting_features, slip_prior
+
+_NEED_W = (True,) + (False,) * 7     # _mpc_vjp: only the gradient in the weights
 
 __all__ = ["ControllerConfig", "StepResult", "ADMMPC", "BDMMPC"]
 
@@ -347,6 +349,9 @@ class _BankController(nn.Module):
 
     def restore(self, ckpt: dict) -> None:
         """Load a :meth:`checkpoint` (same bank, batch and configuration)."""
+        bf = self._buffers
+        if "p_valid" in bf:   # the step aliases it to shared flag tensors: never load into those
+            bf["p_valid"] = bf["p_valid"].clone()
         self.load_state_dict(ckpt["module"])
         for k, o in self._optimizers().items():
             o.load_state_dict(copy.deepcopy(ckpt["optimizers"][k]))
@@ -404,6 +409,9 @@ class ADMMPC(_BankController):
         self.register_buffer("p_valid", torch.zeros((), dtype=torch.bool))
         self._true, self._false = torch.ones((), dtype=torch.bool), torch.zeros((), dtype=torch.bool)
         self._graph = None
+        #: learn by the hand-written vector-Jacobian products without the autograd engine where
+        #: exact (unconstrained MPC); False: record the autograd graph and call torch.autograd.grad
+        self.fast = True
 
     def _optimizers(self):
         return {"network": self.optimizer}
@@ -431,18 +439,32 @@ class ADMMPC(_BankController):
             x0, prior = x0[:1], prior[:1]
         self.network.init_from_prior(x0, prior)
 
+    def _fast_ok(self) -> bool:
+        """The fast learning path applies: fused network, unconstrained fused MPC (see :meth:`_learn`)."""
+        return self.fast and self._net.fused and self._mpc.vjp_ready
+
     def _predict(self, feat, x, up, hx, hy, R):
-        w = self._net(feat)
-        res = self._mpc(w, x, up, hx, hy, R, models=self._models)
-        return w, res
+        """Weights and MPC solve; returns ``(w, res, saved)``.
+
+        Fast path (:meth:`_fast_ok`): no autograd graph; ``saved`` holds the intermediates of the
+        hand-written vector-Jacobian products (``weighting._bp_vjp``, ``mpc._mpc_vjp``). Otherwise
+        (``saved = None``) the graph from the network parameters is recorded for autograd.
+        """
+        if self._fast_ok():
+            w, o_h, s = self._net.forward_saved(feat)
+            res, saved = self._mpc.solve_saved(w, x, up, hx, hy, R, models=self._models)
+            return w, res, (feat, o_h, s, saved)
+        with torch.enable_grad():
+            w = self._net(feat)
+            res = self._mpc(w, x, up, hx, hy, R, models=self._models)
+        return w, res, None
 
     def _decide(self, y, R, slip, e, x, h_x, h_y, features=None):
         feat = self.features(y, R, slip, e) if features is None else features
         bf = self._buffers
         up = bf["u_prev"]
-        with torch.enable_grad():
-            w, res = self._predict(feat, x, up, h_x, h_y, R)
-        self._graph = (w, res)
+        w, res, saved = self._predict(feat, x, up, h_x, h_y, R)
+        self._graph = (w, res, saved)
         # stored by reference: none of these tensors is modified in place afterwards
         bf["p_feat"], bf["p_x"], bf["p_up"], bf["p_hx"], bf["p_hy"] = feat, x, up, h_x, h_y
         bf["p_R"] = R.clone()             # the caller's reference tensor may be changed in place
@@ -464,26 +486,35 @@ class ADMMPC(_BankController):
         if not bf["p_valid"].item():
             return None
         if self._graph is None:  # after restore: rebuild the graph from the stored inputs
-            with torch.enable_grad():
-                self._graph = self._predict(self.p_feat, self.p_x, self.p_up, self.p_hx, self.p_hy, self.p_R)
-        w, res = self._graph
+            self._graph = self._predict(self.p_feat, self.p_x, self.p_up, self.p_hx, self.p_hy, self.p_R)
+        w, res, saved = self._graph
         self._graph = None
         ym1 = None if res.y_models is None else res.y_models[:, :, 0]
         yb1 = res.y_bar[:, 0] if ym1 is None else torch.bmm(w.detach().unsqueeze(1), ym1.detach()).squeeze(1)
         E, cu, cy, cw = path_cotangents(y, yb1, bf["J_sign"], self._path, y_models1=ym1)
-        outs, cots = [], []
-        if cu is not None:
-            outs.append(res.u)
-            cots.append(cu)
-        if cy is not None:
-            outs.append(res.y_bar)
-            cots.append(torch.cat((cy.unsqueeze(1), torch.zeros_like(res.y_bar[:, 1:])), 1))
-        if cw is not None:
-            outs.append(w)
-            cots.append(cw)
         theta = self.network.theta
-        with torch.enable_grad():   # one autograd call: the path's vector-Jacobian product
-            (grad,) = torch.autograd.grad(outs, theta, grad_outputs=cots)
+        if saved is not None:
+            # the same vector-Jacobian product by the hand-written backward formulas, no engine
+            feat, o_h, s, ms = saved
+            gw = cw
+            if cu is not None or cy is not None:
+                gyb = None if cy is None else torch.nn.functional.pad(cy, (0, res.y_bar[0].numel() - cy.shape[1]))
+                gm = _mpc_vjp(ms, False, False, _NEED_W, None, gyb, None, cu)[0]
+                gw = gm if gw is None else gw + gm
+            grad = _bp_vjp(self._net, theta, feat, o_h, s, gw)[0]
+        else:
+            outs, cots = [], []
+            if cu is not None:
+                outs.append(res.u)
+                cots.append(cu)
+            if cy is not None:
+                outs.append(res.y_bar)
+                cots.append(torch.cat((cy.unsqueeze(1), torch.zeros_like(res.y_bar[:, 1:])), 1))
+            if cw is not None:
+                outs.append(w)
+                cots.append(cw)
+            with torch.enable_grad():   # one autograd call: the path's vector-Jacobian product
+                (grad,) = torch.autograd.grad(outs, theta, grad_outputs=cots)
         if not math.isfinite(grad.sum().item()):
             raise NonFiniteError("online learning produced a non-finite gradient; update skipped")
         theta.grad = grad

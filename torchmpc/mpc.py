@@ -189,47 +189,59 @@ class _MPCSolve(torch.autograd.Function):
     @staticmethod
     @once_differentiable
     def backward(ctx, gdU, gybar, gyf, gu):
-        weights, z, R, wy, Zc, Theta_flat, dU, ybar, Th, L = ctx.saved_tensors
-        B, n, nz = z.shape
-        P = R.shape[1]
-        need = ctx.needs_input_grad
-        m = dU.shape[1]
-        if gu is not None:                       # u = u_prev + dU[:, :nu]
-            gu_m = torch.nn.functional.pad(gu, (0, m - gu.shape[1]))
-            gdU = gu_m if gdU is None else gdU + gu_m
-        elif gdU is None:
-            gdU = dU.new_zeros(B, m)
-        g1 = gdU.unsqueeze(2)
-        if gybar is not None:
-            g1 = torch.baddbmm(g1, Th.transpose(1, 2), gybar.unsqueeze(2))
-        lam = torch.cholesky_solve(g1, L)                                       # (B, m, 1)
-        Thl = torch.bmm(Th, lam)                                                # (B, P, 1)
-        WThl = wy * Thl
-        gR = WThl.squeeze(2)
-        gyf_t = -gR if gybar is None else gybar - gR
-        if gyf is not None:
-            gyf_t = gyf_t + gyf
-        gw = gz = gwy = gWu = None
-        e = None
-        if need[0] or need[3]:
-            e = (R - ybar).unsqueeze(2)                                         # (B, P, 1)
-        if need[0] or need[1]:
-            G = torch.bmm(gyf_t.view(1, B, P), Zc.transpose(1, 2)).view(B, n, nz)   # Zc_j' gyf
-            if need[1]:
-                gz = weights.unsqueeze(2) * G
-        if need[0]:
-            A = -WThl if gybar is None else gybar.unsqueeze(2) - WThl
-            gTh = torch.baddbmm(torch.bmm(A, dU.transpose(1, 2)), wy * e, lam.transpose(1, 2))   # (B, P, m)
-            gw = torch.bmm(gTh.view(1, B, -1), Theta_flat.transpose(1, 2)).view(B, n) + (G * z).sum(2)
-        if need[3]:
-            gwy = Thl * e
-            if not ctx.wy_batched:
-                gwy = gwy.sum(0)
-        if need[4]:
-            gWu = -lam @ dU.transpose(1, 2)
-            if not ctx.Wu_batched:
-                gWu = gWu.sum(0)
-        return gw, gz, (gR if need[2] else None), gwy, gWu, None, None, (gu if need[7] else None)
+        return _mpc_vjp(ctx.saved_tensors, ctx.wy_batched, ctx.Wu_batched, ctx.needs_input_grad,
+                        gdU, gybar, gyf, gu)
+
+
+def _mpc_vjp(saved, wy_batched: bool, Wu_batched: bool, need, gdU, gybar, gyf, gu):
+    """The vector-Jacobian product of :class:`_MPCSolve` (its backward, formulas in its docstring).
+
+    ``saved = (weights, z, R, wy, Zc, Theta_flat, dU (B, m, 1), ybar, Th, L)`` as saved by the
+    forward; ``need`` the 8 flags of the inputs whose gradient is wanted; ``gdU, gybar, gyf, gu``
+    the upstream gradients (each may be None = zero). Returns the 8 input gradients (None where not
+    needed). Called by the autograd node and, without the autograd engine, by the controller's
+    fast learning path (``torchmpc.controller``), so both give the same numbers.
+    """
+    weights, z, R, wy, Zc, Theta_flat, dU, ybar, Th, L = saved
+    B, n, nz = z.shape
+    P = R.shape[1]
+    m = dU.shape[1]
+    if gu is not None:                       # u = u_prev + dU[:, :nu]
+        gu_m = torch.nn.functional.pad(gu, (0, m - gu.shape[1]))
+        gdU = gu_m if gdU is None else gdU + gu_m
+    elif gdU is None:
+        gdU = dU.new_zeros(B, m)
+    g1 = gdU.unsqueeze(2)
+    if gybar is not None:
+        g1 = torch.baddbmm(g1, Th.transpose(1, 2), gybar.unsqueeze(2))
+    lam = torch.cholesky_solve(g1, L)                                       # (B, m, 1)
+    Thl = torch.bmm(Th, lam)                                                # (B, P, 1)
+    WThl = wy * Thl
+    gR = WThl.squeeze(2)
+    gyf_t = -gR if gybar is None else gybar - gR
+    if gyf is not None:
+        gyf_t = gyf_t + gyf
+    gw = gz = gwy = gWu = None
+    e = None
+    if need[0] or need[3]:
+        e = (R - ybar).unsqueeze(2)                                         # (B, P, 1)
+    if need[0] or need[1]:
+        G = torch.bmm(gyf_t.view(1, B, P), Zc.transpose(1, 2)).view(B, n, nz)   # Zc_j' gyf
+        if need[1]:
+            gz = weights.unsqueeze(2) * G
+    if need[0]:
+        A = -WThl if gybar is None else gybar.unsqueeze(2) - WThl
+        gTh = torch.baddbmm(torch.bmm(A, dU.transpose(1, 2)), wy * e, lam.transpose(1, 2))   # (B, P, m)
+        gw = torch.bmm(gTh.view(1, B, -1), Theta_flat.transpose(1, 2)).view(B, n) + (G * z).sum(2)
+    if need[3]:
+        gwy = Thl * e
+        if not wy_batched:
+            gwy = gwy.sum(0)
+    if need[4]:
+        gWu = -lam @ dU.transpose(1, 2)
+        if not Wu_batched:
+            gWu = gWu.sum(0)
+    return gw, gz, (gR if need[2] else None), gwy, gWu, None, None, (gu if need[7] else None)
 
 
 class MPCResult(NamedTuple):
@@ -491,6 +503,44 @@ class MultipleModelMPC(nn.Module):
             y_models = (Yf + torch.einsum("npm,bm->bnp", self.Theta, dU.reshape(B, m))).view(B, n, self.Np, self.ny)
         return MPCResult(dU=dU, u=u, y_bar=y_bar, y_free=yf.view(B, self.Np, self.ny),
                          y_models=y_models, active=active)
+
+    @property
+    def vjp_ready(self) -> bool:
+        """True if :meth:`solve_saved` / :func:`_mpc_vjp` give this layer's exact gradient in the
+        weights (unconstrained, fixed cost weights, fused solve)."""
+        return self.fused and not self.bounded and not self.learn_cost
+
+    @torch.no_grad()
+    def solve_saved(self, weights: Tensor, x: Tensor, u_prev: Tensor, h_x: Tensor, h_y: Tensor,
+                    R: Tensor, models: bool = False):
+        """:meth:`forward` without autograd for trusted inputs, plus what its gradient needs.
+
+        For internal callers whose shapes are right by construction (the controller): no shape
+        checks, ``R`` (B, Np, ny), the module's cost weights, no bounds (:attr:`vjp_ready`). The
+        arithmetic is that of the fused forward (:func:`_core`), so the result equals
+        :meth:`forward`'s. Returns ``(MPCResult, saved)``; ``saved`` is the tuple
+        :func:`_mpc_vjp` takes (the tensors the autograd node would save).
+        """
+        B, n, nu = weights.shape[0], self.n, self.nu
+        bf = self._buffers
+        wy, Wu = bf["_wy_full"], bf["_Wu_diag"]
+        R = R.reshape(B, self.P)
+        z = torch.cat((x, u_prev.unsqueeze(1).expand(B, n, nu), h_x, h_y, bf["_one"].expand(B, n, 1)), 2)
+        if self._rank_check:
+            Th0 = torch.bmm(weights.unsqueeze(0), bf["Theta_flat"]).view(B, self.P, self.m)
+            self._check_rank(torch.baddbmm(Wu, Th0.transpose(1, 2), wy * Th0))
+        Zc, Tf = bf["Zc"], bf["Theta_flat"]
+        dU3, yb, yf, Th, L, _ = _core(weights, z, R, wy, Wu, Zc, Tf, self.m)
+        dU = dU3.view(B, self.Nu, nu)
+        u = u_prev + dU[:, 0]
+        y_models = None
+        if models:
+            Yf = self.free_response(x, u_prev, h_x, h_y)
+            y_models = (Yf + torch.einsum("npm,bm->bnp", self.Theta, dU3.view(B, self.m))).view(
+                B, n, self.Np, self.ny)
+        res = MPCResult(dU=dU, u=u, y_bar=yb.view(B, self.Np, self.ny), y_free=yf.view(B, self.Np, self.ny),
+                        y_models=y_models, active=None)
+        return res, (weights, z, R, wy, Zc, Tf, dU3, yb, Th, L)
 
     @staticmethod
     def _check_rank(K: Tensor) -> None:

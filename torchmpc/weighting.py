@@ -273,6 +273,20 @@ class BPWeightingNetwork(nn.Module):
             return _BPNetFunction.apply(self.theta, x, self)
         return self.layers(x)[3]
 
+    @torch.no_grad()
+    def forward_saved(self, x: Tensor):
+        """Weights without autograd plus what :func:`_bp_vjp` needs: ``(w, O^H, s)``.
+
+        Same arithmetic as the fused forward (``s`` = softmax or sigmoid of ``net^O``, as the
+        autograd node saves it); ``x`` (B, M) is trusted (shape right by construction).
+        """
+        _, o_h, net_o, w = self.layers(x)
+        if self.output == "softmax":
+            s = w if not self.w_min else torch.softmax(net_o, 1)
+        else:
+            s = torch.sigmoid(net_o) if self.output == "normalized_g" or self.w_min else w
+        return w, o_h, s
+
     def weigh(self, features=None, innovations=None, slip=None) -> Tensor:
         """Uniform weighting interface: uses ``features``."""
         return self.forward(features)
@@ -337,36 +351,45 @@ class _BPNetFunction(torch.autograd.Function):
     @once_differentiable
     def backward(ctx, gw):
         theta, x, o_h, s = ctx.saved_tensors
-        net = ctx.net
-        P = net._views() if theta is net.theta else net.unflatten(theta)
-        g = gw * (1.0 - net.n * net.w_min) if net.w_min else gw
-        if net.output == "softmax":
-            g_neto = s * (g - (g * s).sum(1, keepdim=True))
-        elif net.output == "normalized_g":
-            S = s.sum(1, keepdim=True)
-            wp = s / S
-            g_neto = s * (1 - s) * (g - (g * wp).sum(1, keepdim=True)) / S
-        else:
-            g_neto = s * (1 - s) * g
-        dfdn = 1 - o_h * o_h if net.hidden == "tanh" else o_h * (1 - o_h)
-        if net.N == 1:
-            g_oh = g_neto @ P["W_O"][0]
-            g_neth = g_oh * dfdn
-            parts = [g_neth.T @ x, g_neto.T @ o_h]
-            if net.bias:
-                parts += [g_neth.sum(0), g_neto.sum(0)]
-            gtheta = torch.cat([p.reshape(1, -1) for p in parts], 1)
-            gx = g_neth @ P["W_H"][0] if ctx.needs_input_grad[1] else None
-        else:
-            g_oh = torch.bmm(g_neto.unsqueeze(1), P["W_O"]).squeeze(1)
-            g_neth = g_oh * dfdn
-            B = x.shape[0]
-            parts = [g_neth.unsqueeze(2) * x.unsqueeze(1), g_neto.unsqueeze(2) * o_h.unsqueeze(1)]
-            if net.bias:
-                parts += [g_neth, g_neto]
-            gtheta = torch.cat([p.reshape(B, -1) for p in parts], 1)
-            gx = torch.bmm(g_neth.unsqueeze(1), P["W_H"]).squeeze(1) if ctx.needs_input_grad[1] else None
-        return gtheta, gx, None
+        return _bp_vjp(ctx.net, theta, x, o_h, s, gw, ctx.needs_input_grad[1])
+
+
+def _bp_vjp(net, theta, x, o_h, s, gw, need_x: bool = False):
+    """Back-propagation of Eq. 32 (the formulas of :class:`_BPNetFunction`): returns
+    ``(g_theta, g_x or None, None)`` for the upstream gradient ``gw`` of the weights.
+
+    ``o_h`` and ``s`` (softmax or sigmoid of ``net^O``) from the forward at ``theta`` and ``x``.
+    Shared by the autograd node and the controller's fast learning path (same numbers).
+    """
+    P = net._views() if theta is net.theta else net.unflatten(theta)
+    g = gw * (1.0 - net.n * net.w_min) if net.w_min else gw
+    if net.output == "softmax":
+        g_neto = s * (g - (g * s).sum(1, keepdim=True))
+    elif net.output == "normalized_g":
+        S = s.sum(1, keepdim=True)
+        wp = s / S
+        g_neto = s * (1 - s) * (g - (g * wp).sum(1, keepdim=True)) / S
+    else:
+        g_neto = s * (1 - s) * g
+    dfdn = 1 - o_h * o_h if net.hidden == "tanh" else o_h * (1 - o_h)
+    if net.N == 1:
+        g_oh = g_neto @ P["W_O"][0]
+        g_neth = g_oh * dfdn
+        parts = [g_neth.T @ x, g_neto.T @ o_h]
+        if net.bias:
+            parts += [g_neth.sum(0), g_neto.sum(0)]
+        gtheta = torch.cat([p.reshape(1, -1) for p in parts], 1)
+        gx = g_neth @ P["W_H"][0] if need_x else None
+    else:
+        g_oh = torch.bmm(g_neto.unsqueeze(1), P["W_O"]).squeeze(1)
+        g_neth = g_oh * dfdn
+        B = x.shape[0]
+        parts = [g_neth.unsqueeze(2) * x.unsqueeze(1), g_neto.unsqueeze(2) * o_h.unsqueeze(1)]
+        if net.bias:
+            parts += [g_neth, g_neto]
+        gtheta = torch.cat([p.reshape(B, -1) for p in parts], 1)
+        gx = torch.bmm(g_neth.unsqueeze(1), P["W_H"]).squeeze(1) if need_x else None
+    return gtheta, gx, None
 
 
 # ---------------------------------------------------------------------- Bayesian
@@ -456,6 +479,20 @@ class BayesianWeighting(nn.Module):
         """Update with the innovations and return the weights (B, n)."""
         return self.update(innovations)
 
+    @torch.no_grad()
+    def forward_saved(self, x: Tensor):
+        """Weights without autograd plus what :func:`_bp_vjp` needs: ``(w, O^H, s)``.
+
+        Same arithmetic as the fused forward (``s`` = softmax or sigmoid of ``net^O``, as the
+        autograd node saves it); ``x`` (B, M) is trusted (shape right by construction).
+        """
+        _, o_h, net_o, w = self.layers(x)
+        if self.output == "softmax":
+            s = w if not self.w_min else torch.softmax(net_o, 1)
+        else:
+            s = torch.sigmoid(net_o) if self.output == "normalized_g" or self.w_min else w
+        return w, o_h, s
+
     def weigh(self, features=None, innovations=None, slip=None) -> Tensor:
         """Uniform weighting interface: uses ``innovations``."""
         return self.update(innovations)
@@ -475,6 +512,20 @@ class FixedWeighting(nn.Module):
     def forward(self, batch: int) -> Tensor:
         """Weights (batch, n)."""
         return self.w.expand(batch, -1)
+
+    @torch.no_grad()
+    def forward_saved(self, x: Tensor):
+        """Weights without autograd plus what :func:`_bp_vjp` needs: ``(w, O^H, s)``.
+
+        Same arithmetic as the fused forward (``s`` = softmax or sigmoid of ``net^O``, as the
+        autograd node saves it); ``x`` (B, M) is trusted (shape right by construction).
+        """
+        _, o_h, net_o, w = self.layers(x)
+        if self.output == "softmax":
+            s = w if not self.w_min else torch.softmax(net_o, 1)
+        else:
+            s = torch.sigmoid(net_o) if self.output == "normalized_g" or self.w_min else w
+        return w, o_h, s
 
     def weigh(self, features=None, innovations=None, slip=None) -> Tensor:
         """Uniform weighting interface: constant weights for the batch of any given argument."""
@@ -502,6 +553,20 @@ class SlipScheduledWeighting(nn.Module):
     def forward(self, slip: Tensor) -> Tensor:
         """Weights (B, n) at slips (B,)."""
         return slip_prior(slip, self.slips, self.kind, self.width)
+
+    @torch.no_grad()
+    def forward_saved(self, x: Tensor):
+        """Weights without autograd plus what :func:`_bp_vjp` needs: ``(w, O^H, s)``.
+
+        Same arithmetic as the fused forward (``s`` = softmax or sigmoid of ``net^O``, as the
+        autograd node saves it); ``x`` (B, M) is trusted (shape right by construction).
+        """
+        _, o_h, net_o, w = self.layers(x)
+        if self.output == "softmax":
+            s = w if not self.w_min else torch.softmax(net_o, 1)
+        else:
+            s = torch.sigmoid(net_o) if self.output == "normalized_g" or self.w_min else w
+        return w, o_h, s
 
     def weigh(self, features=None, innovations=None, slip=None) -> Tensor:
         """Uniform weighting interface: uses ``slip``."""
