@@ -116,3 +116,14 @@ def test_registered_and_runs_from_the_command_line(tmp_path, capsys):
     assert [r["controller"] for r in m["runs"]] == ["pi"]
     assert list(folder.glob("events.out.tfevents.*"))
     assert str(folder) in capsys.readouterr().out
+
+
+def test_figure_resistance_is_the_most_severe_fault_all_controllers_survive():
+    from types import SimpleNamespace as NS
+
+    ok, bad = NS(completed=True), NS(completed=False)
+    runs = {0.1: {"pi": ok, "adm": ok}, 0.05: {"pi": ok, "adm": ok}, 0.02: {"pi": ok, "adm": bad}, 0.0: {"pi": ok, "adm": bad}}
+    assert F._figure_resistance(F.FaultConfig(), runs) == 0.05
+    assert F._figure_resistance(F.FaultConfig(), {0.1: {"pi": bad}, 0.0: {"pi": bad}}) == 0.1
+    assert F._figure_resistance(F.FaultConfig(figure_resistance=0.02), runs) == 0.02
+    assert F._figure_resistance(F.FaultConfig(), {}) is None

@@ -134,8 +134,8 @@ class FaultConfig:
     dt : float or None
         Plant RK4 step, s (None: the plant's default, 2 ms).
     figure_resistance : float or None
-        Resistance whose responses are overlaid in the Fig. 6-7 analogues (None: the
-        second-smallest, i.e. the most severe non-bolted fault; see fault.md for why not bolted).
+        Resistance whose responses are overlaid in the Fig. 6-7 analogues (None: the smallest
+        resistance at which every controller's run completed, else the largest; fault.md).
     logdir : str
         Root of the run folder (``torchmpc run fault``: ``<logdir>/fault/<stamp>_<controllers>_s0``).
     """
@@ -442,6 +442,20 @@ def _rkey(r: float) -> str:
 # --------------------------------------------------------------------------------------------
 # the study
 # --------------------------------------------------------------------------------------------
+def _figure_resistance(cfg: FaultConfig, trajs_by_r: dict) -> float | None:
+    """The resistance whose responses are overlaid: ``cfg.figure_resistance`` if given, else the
+    smallest resistance at which every controller's run completed (the most severe fault that
+    still compares whole responses), else the largest one run."""
+    if not trajs_by_r:
+        return None
+    if cfg.figure_resistance is not None:
+        r = float(cfg.figure_resistance)
+        return r if r in trajs_by_r else None
+    n = max(len(d) for d in trajs_by_r.values())
+    complete = [r for r, d in trajs_by_r.items() if len(d) == n and all(t.completed for t in d.values())]
+    return min(complete) if complete else max(trajs_by_r)
+
+
 def run_fault(config: FaultConfig | None = None, out_dir: str | Path = "runs/fault", *, logger=None,
               controller_config=None, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Run the fault study, write figures and ``metrics.json`` into ``out_dir``, return the metrics.
@@ -469,13 +483,10 @@ def run_fault(config: FaultConfig | None = None, out_dir: str | Path = "runs/fau
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     runs, table, not_run, figures, failed = [], {}, {}, [], []
-    fig_r = cfg.figure_resistance
-    if fig_r is None:
-        rs = sorted(set(float(r) for r in cfg.resistances))
-        fig_r = rs[1] if len(rs) > 1 else rs[0]
+    fig_rs = {}
     for sc in cfg.scenario_list:
         table[sc.key] = {}
-        fig_trajs = {}
+        trajs_by_r: dict = {}
         for kind in cfg.controllers:
             for r in cfg.resistances:
                 ev = LineFault(sc.line, cfg.location, float(r), t_on=cfg.t_on, t_clear=cfg.t_on + cfg.fault_duration)
@@ -498,22 +509,24 @@ def run_fault(config: FaultConfig | None = None, out_dir: str | Path = "runs/fau
                          wall_s=wall)
                 runs.append(m)
                 table[sc.key].setdefault(kind, {})[_rkey(r)] = m
-                if abs(float(r) - fig_r) < 1e-12:
-                    fig_trajs[kind] = traj
+                trajs_by_r.setdefault(float(r), {})[kind] = traj
                 if progress:
                     progress(f"fault {sc.key} {kind} R={r:g}: min Vt {m['min_terminal_voltage_pu']:.3f} pu, "
                              f"E' exc {m['eprime_excursion_pu']:.3f} pu, peak Vdc {m['peak_vdc_v']:.0f} V "
                              f"({wall:.1f} s)")
-        if fig_trajs:
-            p = plot_responses(fig_trajs, f"fault mid-line {sc.line}, S = {sc.slip:g}, R = {fig_r:g} pu, "
+        fig_r = _figure_resistance(cfg, trajs_by_r)
+        if fig_r is not None:
+            fig_rs[sc.key] = fig_r
+            p = plot_responses(trajs_by_r[fig_r], f"fault mid-line {sc.line}, S = {sc.slip:g}, R = {fig_r:g} pu, "
                                f"cleared after {cfg.fault_duration:g} s", out / f"fault_{sc.key}.png")
             figures.append(p.name)
+        del trajs_by_r
         if table[sc.key]:
             p = plot_metrics_vs_resistance(table[sc.key], sc.key, out / f"fault_{sc.key}_metrics.png")
             figures.append(p.name)
     from trainers.config import to_dict
 
-    metrics = {"study": "fault", "config": to_dict(cfg), "figure_resistance_pu": fig_r, "runs": runs,
+    metrics = {"study": "fault", "config": to_dict(cfg), "figure_resistance_pu": fig_rs, "runs": runs,
                "table": table, "not_run": not_run, "failed": failed, "figures": figures,
                "units": {"min_terminal_voltage_pu": "pu", "eprime_excursion_pu": "pu", "peak_vdc_v": "V",
                          "resistance_pu": "pu on 100 MVA", "protection_trip_time_s": "s"}}
