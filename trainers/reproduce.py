@@ -408,6 +408,62 @@ def _cct_section(res: dict, quick: bool, out_dir: Path) -> list[str]:
     return lines
 
 
+def _summary(results: dict) -> list[str]:
+    """Headline comparisons, generated from the metrics (never typed in)."""
+    from trainers.studies.fault import LABELS
+
+    out = []
+    try:
+        m = results.get("eig", {}).get("metrics") or {}
+        res = m.get("results") or {}
+        parts = []
+        for k in ("pi", "bdm", "adm"):
+            z = [v.get("damping") for v in (res.get(k) or {}).values() if isinstance(v, dict) and v.get("damping") is not None]
+            if z:
+                parts.append(f"{LABELS[k]} {min(z):.3f}-{max(z):.3f}")
+        if parts:
+            out.append("- **eig**: damping ratio of the dominant mode over the slips: " + ", ".join(parts)
+                       + " (paper: PI 0.08-0.10; ADM-MPC 0.1783 at S = 0.2, 0.2698 at S = -0.2).")
+    except Exception:  # a summary line must never break the report
+        pass
+    try:
+        m = results.get("mppt", {}).get("metrics") or {}
+        parts = []
+        for k, r in (m.get("runs") or {}).items():
+            end = f"ended at {r.get('duration_s', 0):.1f} s: {r['reason'].split(':')[0]}" if r.get("reason") else \
+                f"completed {r.get('duration_s', 0):.0f} s"
+            parts.append(f"{LABELS.get(k, k)} {end}, RMS Ps error {_fmt(r.get('p_rmse'), 4)} pu")
+        if parts:
+            out.append(f"- **mppt** ({m.get('duration_s')} s requested): " + "; ".join(parts) + ".")
+    except Exception:
+        pass
+    try:
+        m = results.get("fault", {}).get("metrics") or {}
+        rows = _fault_ranking(m)
+        if rows:
+            out.append("- **fault**: " + rows[0])
+    except Exception:
+        pass
+    try:
+        m = results.get("cct", {}).get("metrics") or {}
+        parts = []
+        for r in m.get("results") or []:
+            ok = r["status"] == "ok" and r["limiting_mechanism"] == "loss of synchronism"
+            val = (f"{r['cct_s']:.4f} s" if r["status"] == "ok" else r["describe"])
+            tag = "" if ok else " (DC-link limit, not comparable)"
+            var = f", {r['variant']}" if r.get("variant") else ""
+            parts.append(f"{r['case'].upper()} {LABELS.get(r['controller'], r['controller'])}{var} {val}{tag} "
+                         f"[paper {r['paper_cct_s']}]")
+        for k, v in (m.get("not_run") or {}).items():
+            parts.append(f"{k}: not obtained ({v.split(':')[0] if v.startswith('failed') else 'not run'}"
+                         f"{': ' + v.split(':')[1].strip() if v.startswith('failed') else ''})")
+        if parts:
+            out.append("- **cct**: " + "; ".join(parts) + ".")
+    except Exception:
+        pass
+    return (["## Summary", ""] + out + [""]) if out else []
+
+
 def render_report(results: dict, *, quick: bool, out_dir: Path, notes: str | None = None) -> str:
     """The markdown of ``REPORT.md`` from the per-study results of :func:`run_reproduce`."""
     title = "# Reproduction report" + (" -- QUICK RUN (reduced studies, NOT the reference results)" if quick else "")
@@ -426,6 +482,7 @@ def render_report(results: dict, *, quick: bool, out_dir: Path, notes: str | Non
         lines.append(f"| {name} | {'ok' if not r.get('error') else r['error'].splitlines()[0][:120]} | "
                      f"{r.get('wall_s', 0.0):.1f} |")
     lines.append("")
+    lines += _summary(results)
     if notes:
         lines += [notes, ""]
     empty = {"metrics": None, "error": "not run", "wall_s": 0.0}

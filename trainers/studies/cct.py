@@ -358,15 +358,26 @@ def plot_cct(results: list, path: Path, dpi: int = 70) -> Path:
     xs, labels = [], []
     for i, r in enumerate(results):
         ours = r["cct_s"] if r["cct_s"] is not None else 0.0
-        hatch = "//" if r["status"] != "ok" else None
-        ax.bar(i - 0.2, ours, 0.4, color="C0", hatch=hatch, label="ours" if i == 0 else None)
+        comparable = r["status"] == "ok" and r["limiting_mechanism"] == "loss of synchronism"
+        ax.bar(i - 0.2, ours, 0.4, color="C0", hatch=None if comparable else "//", alpha=1.0 if comparable else 0.5,
+               label="ours" if i == 0 else None)
+        if not comparable:
+            if r["status"] == "> bracket":
+                txt = f"> {r['cct_s']:g}"
+            elif r["status"] == "< bracket":
+                txt = f"< {r['first_unstable_s']:g}"
+            else:
+                txt = f"{ours:.3f}"
+            ax.text(i - 0.2, ours + 0.02, txt + "\n(DC link)" if "DC-link" in (r["limiting_mechanism"] or "") else txt,
+                    ha="center", fontsize=7)
         if r["paper_cct_s"] is not None:
             ax.bar(i + 0.2, r["paper_cct_s"], 0.4, color="C7", label="paper" if i == 0 else None)
         xs.append(i)
-        labels.append(f"{r['case'].upper()}\n{LABELS.get(r['controller'], r['controller'])}")
+        var = "\nSG3 " + r["variant"].split(" at ")[1].split(" (")[0] if r.get("variant") else ""
+        labels.append(f"{r['case'].upper()}\n{LABELS.get(r['controller'], r['controller'])}{var}")
     ax.set_xticks(xs, labels, fontsize=8)
     ax.set_ylabel("CCT (s)", fontsize=9)
-    ax.set_title("CCT, bolted fault at B3-1 (hatched: no instability in the bracket / other limit)", fontsize=9)
+    ax.set_title("CCT, bolted fault at B3-1 (hatched: not a loss-of-synchronism CCT, not comparable)", fontsize=9)
     ax.grid(axis="y", alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
