@@ -123,3 +123,18 @@ def test_checkpoint_restore_continues_identically():
     outs_b = [b.act(obs).copy() for _ in range(1)]
     np.testing.assert_array_equal(outs_a[0], outs_b[0])
     assert torch.equal(a.ctrl.network.theta, b.ctrl.network.theta)
+
+
+def test_move_weight_procedure_rise_time():
+    """The W_u procedure's measurement: on the S = 0.1 member at 10 ms, the Ps step rise time is
+    one sample for small move weights and grows monotonically with W_u; the 100 ms of the PI's
+    outer loop (alpha_o = 10 rad/s) is met near W_u = 1e4."""
+    from trainers.banks import build_bank
+    from trainers.controllers import step_time_constant, tune_move_weight
+
+    bank, _ = build_bank("rps", "WF", slips=(0.1,), Ts=0.01)
+    taus = [step_time_constant(bank, 0, (w, w)) for w in (1e-2, 1e2, 1e3, 1e4, 3e4)]
+    assert taus[0] == pytest.approx(0.01)
+    assert all(a <= b for a, b in zip(taus, taus[1:])) and taus[-1] > taus[0]
+    best, table = tune_move_weight(bank, 0, 0.1, grid=(1e2, 1e3, 1e4, 1e5))
+    assert best == 1e4 and table[1e4] == pytest.approx(0.1)
