@@ -144,8 +144,9 @@ def test_mpc_solve_saved_and_vjp_equal_forward_and_autograd(B, W_u):
         if cy is not None:
             outs, cots = outs + [out.y_bar], cots + [cy.view_as(out.y_bar)]
         (ga,) = torch.autograd.grad(outs, wg, grad_outputs=cots, retain_graph=True)
-        gf = _mpc_vjp(saved, False, False, need, None, cy, None, cu)[0]
-        assert close(gf, ga)
+        assert close(mpc.vjp_weights(saved, cu, cy), ga)
+        if B > 1:     # the batched layout is the autograd node's own backward
+            assert close(_mpc_vjp(saved, False, False, need, None, cy, None, cu)[0], ga)
 
 
 @pytest.mark.parametrize("output,hidden,w_min,N", [("softmax", "tanh", 0.0, 1), ("softmax", "sigmoid", 0.05, 3),
@@ -173,3 +174,27 @@ def test_bdm_step_unchanged_by_inference_mode(bank):
             rb = b.step(y, i_T, ref(k, 2))
         assert torch.equal(ra.u, rb.u) and torch.equal(ra.weights, rb.weights)
         plant.step(ra.u)
+
+
+@pytest.mark.parametrize("models", [False, True])
+def test_batch1_two_d_solve_equals_the_batched_solve(models):
+    """The batch-1 products (``_core1``, ``_solve_saved1``, ``_vjp1``) against row 0 of a batch of 2
+    (the batched ``_core`` / ``_mpc_vjp``), values and weight gradients."""
+    sb = synthetic_bank(seed=8)
+    mpc = MultipleModelMPC.from_bank(sb, W_y=[1.0, 2.0], W_u=[0.05, 0.1])
+    g, w, x, up, hx, hy, r = random_problem(sb, 2, 21)
+    with torch.no_grad():
+        full = mpc(w, x, up, hx, hy, r, models=models)
+        one = mpc(w[:1], x[:1], up[:1], hx[:1], hy[:1], r[:1], models=models)
+    res1, saved1 = mpc.solve_saved(w[:1], x[:1], up[:1], hx[:1], hy[:1], r[:1], models=models)
+    res2, saved2 = mpc.solve_saved(w, x, up, hx, hy, r, models=models)
+    assert saved1[0] is None and saved2[0] is not None
+    for a, b, c in zip(one[:5], res1[:5], full[:5]):
+        if c is not None:
+            assert close(a, c[:1]) and close(b, c[:1])
+    gu = torch.randn(2, sb.nu, generator=g, dtype=DT)
+    gyb = torch.randn(2, sb.Np * sb.ny, generator=g, dtype=DT)
+    for cu, cy in ((gu, None), (None, gyb), (gu, gyb)):
+        g2 = mpc.vjp_weights(saved2, cu, cy)
+        g1 = mpc.vjp_weights(saved1, None if cu is None else cu[:1], None if cy is None else cy[:1])
+        assert close(g1, g2[:1])

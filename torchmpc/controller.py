@@ -38,10 +38,8 @@ from .bank import ModelBank
 from .errors import NonFiniteError, ShapeError, UnknownOptionError
 from .estimation import KalmanBank, NoiseModel
 from .learning import GRADIENT_PATHS, jacobian_sign, momentum_sgd, momentum_step, one_step_gains, path_cotangents
-from .mpc import MultipleModelMPC, _mpc_vjp
+from .mpc import MultipleModelMPC
 from .weighting import BayesianWeighting, BPWeightingNetwork, _bp_vjp, n_weighting_features, slip_prior
-
-_NEED_W = (True,) + (False,) * 7     # _mpc_vjp: only the gradient in the weights
 
 __all__ = ["ControllerConfig", "StepResult", "ADMMPC", "BDMMPC"]
 
@@ -136,6 +134,11 @@ class StepResult(NamedTuple):
     loss: Optional[Tensor]
 
 
+def _nograd(t: Tensor) -> Tensor:
+    """``t.detach()`` if it carries a graph, else ``t`` itself (each op costs ~1 us at batch 1)."""
+    return t.detach() if t.requires_grad else t
+
+
 class _BankController(nn.Module):
     """Shared structure of ADM-MPC and BDM-MPC (module docstring)."""
 
@@ -171,6 +174,7 @@ class _BankController(nn.Module):
         self._nx = nx
         self.register_buffer("_one", torch.ones(1, 1, 1, dtype=dt))
         self.register_buffer("_Mall", self._estimation_operator(kb, Hc, nx, nxa, ni, ny).contiguous())
+        self.register_buffer("_MallT", self._Mall.transpose(1, 2).contiguous(), persistent=False)
         self.fused = True
 
     # ------------------------------------------------------------------ checks
@@ -181,7 +185,7 @@ class _BankController(nn.Module):
             raise ShapeError(f"{name}: expected shape {(self.B,) + tail}, got {tuple(t.shape)}")
         if t.dtype != self.u_prev.dtype:
             t = t.to(self.u_prev.dtype)
-        return t.detach()
+        return t.detach() if t.requires_grad else t
 
     def _inputs(self, y, i_T, r, slip):
         y = self._shape("y", y, (self.ny,))
@@ -232,7 +236,10 @@ class _BankController(nn.Module):
         if bf["k"].item() > 0:
             z = torch.cat((kbb["x_post"], bf["u_prev"].unsqueeze(1).expand(B, n, self.nu), bf["h_x_prev"], one,
                            iT, y.unsqueeze(1).expand(B, n, ny)), 2)
-            out = torch.matmul(bf["_Mall"], z.unsqueeze(3)).squeeze(3)
+            if B == 1:     # row form, one small gemm per model (about half the time of the column form)
+                out = torch.bmm(z.view(n, 1, -1), bf["_MallT"]).view(1, n, -1)
+            else:
+                out = torch.matmul(bf["_Mall"], z.unsqueeze(3)).squeeze(3)
             x_prior, e = out[:, :, :nxa], out[:, :, nxa:nxa + ny]
             x_post, h = out[:, :, nxa + ny:2 * nxa + ny], out[:, :, 2 * nxa + ny:]
             kbb["x_prior"] = x_prior
@@ -310,11 +317,12 @@ class _BankController(nn.Module):
         h_x, h_y, x, e = self._estimate(y, i_T)
         w, feat, res = self._decide(y, R, slip, e, x, h_x, h_y, features)
         bf = self._buffers
-        u = bf["u_prev"] = res.u.detach()
-        bf["h_x_prev"] = h_x.detach()
+        u = bf["u_prev"] = _nograd(res.u)
+        bf["h_x_prev"] = _nograd(h_x)
         bf["k"].add_(1)
-        return StepResult(u=u, y_pred=res.y_bar[:, 0].detach(), weights=w.detach(),
-                          innovations=e.clone(), dU=res.dU.detach(), y_bar=res.y_bar.detach(), loss=loss)
+        y_bar = _nograd(res.y_bar)
+        return StepResult(u=u, y_pred=y_bar[:, 0], weights=_nograd(w),
+                          innovations=e.clone(), dU=_nograd(res.dU), y_bar=y_bar, loss=loss)
 
     def learn(self, y: Tensor) -> Optional[Tensor]:
         """Online update with ``y(k)`` (ADM-MPC); BDM-MPC has none and returns None."""
@@ -499,7 +507,7 @@ class ADMMPC(_BankController):
             gw = cw
             if cu is not None or cy is not None:
                 gyb = None if cy is None else torch.nn.functional.pad(cy, (0, res.y_bar[0].numel() - cy.shape[1]))
-                gm = _mpc_vjp(ms, False, False, _NEED_W, None, gyb, None, cu)[0]
+                gm = self._mpc.vjp_weights(ms, cu, gyb)
                 gw = gm if gw is None else gw + gm
             grad = _bp_vjp(self._net, theta, feat, o_h, s, gw)[0]
         else:

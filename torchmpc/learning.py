@@ -256,13 +256,15 @@ def path_cotangents(y_meas: Tensor, y_bar1: Tensor, J_sign: Tensor, path: str, *
     """
     if path not in GRADIENT_PATHS:
         raise UnknownOptionError(f"gradient path: expected one of {GRADIENT_PATHS}, got {path!r}")
-    e = y_meas.detach() - y_bar1.detach()
+    # (detach only what carries a graph: each op costs ~1-3 us at batch 1)
+    e = (y_meas.detach() if y_meas.requires_grad else y_meas) - (y_bar1.detach() if y_bar1.requires_grad else y_bar1)
     E0 = 0.5 * (e * e).sum(1)
     if path == "model":
         if y_models1 is None:
             raise ShapeError("path 'model' needs y_models1 (B, n, ny)")
         return E0, None, None, -torch.bmm(y_models1.detach(), e.unsqueeze(2)).squeeze(2)
-    Se = (J_sign.transpose(-1, -2) @ e.unsqueeze(2)).squeeze(2)
+    # S' e per batch entry; for one (ny, nu) S as the row product e S (the same dot products)
+    Se = e @ J_sign if J_sign.dim() == 2 else (J_sign.transpose(-1, -2) @ e.unsqueeze(2)).squeeze(2)
     if path == "paper":
         return E0, Se, None, None
     if path == "paper-literal":

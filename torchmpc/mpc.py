@@ -155,6 +155,26 @@ def _core(weights, z, R, wy, Wu, Zc, Theta_flat, m: int):
     return dU, ybar, yf, Th, L, K
 
 
+def _core1(w, z, R, wy, Wu, ZnT, Th2):
+    """Batch-1 forward arithmetic in 2-D products: ``w (1, n)``, ``z (1, n, nz)``, ``R (1, P)``,
+    ``wy (P, 1)``, ``Wu (m, m)``, ``ZnT (n, nz, P)`` = ``[Z_j, c_j]'``, ``Th2 (n, P*m)``.
+    Returns ``dU (m, 1), ybar (1, P), yf (1, P), Yf (n, P)`` (each model's free response),
+    ``Th (P, m), Wy Th, L``. Equal to :func:`_core` to rounding (tested)."""
+    n, nz, P = ZnT.shape
+    Yf = torch.bmm(z.view(n, 1, nz), ZnT).view(n, P)                    # Z_j z_j + c_j (row form: faster)
+    yf = torch.mm(w, Yf)                                                # (1, P)
+    Th = torch.mm(w, Th2).view(P, -1)                                   # Theta_bar
+    WTh = wy * Th
+    ThT = Th.T
+    K = torch.addmm(Wu, ThT, WTh)
+    L, info = torch.linalg.cholesky_ex(K)
+    if info.item():
+        _raise_not_pd(info)
+    dU = torch.cholesky_solve(torch.mm(R - yf, WTh).T, L)               # (m, 1)
+    yb = torch.addmm(yf, dU.T, ThT)                                     # (1, P)
+    return dU, yb, yf, Yf, Th, WTh, L
+
+
 class _MPCSolve(torch.autograd.Function):
     """The unconstrained multiple-model MPC solve as ONE autograd node with a hand-written backward.
 
@@ -242,6 +262,30 @@ def _mpc_vjp(saved, wy_batched: bool, Wu_batched: bool, need, gdU, gybar, gyf, g
         if not Wu_batched:
             gWu = gWu.sum(0)
     return gw, gz, (gR if need[2] else None), gwy, gWu, None, None, (gu if need[7] else None)
+
+
+_NEED_W = (True,) + (False,) * 7     # _mpc_vjp: only the gradient in the weights
+
+
+def _vjp1(saved, bf, gu, gybar):
+    """Batch-1 gradient in the weights of ``<gu, u> + <gybar, ybar>`` (the formulas of
+    :class:`_MPCSolve` with ``gdU = gyf = 0``, rearranged for 2-D products).
+
+    With ``lam = K^-1 (Sel' gu + Th' gybar)`` and ``gyf_t = gybar - Wy Th lam`` (the total
+    gradient of the free response), ``gTh = gyf_t dU' + Wy e lam'`` and
+    ``gw_j = <Theta_j, gTh> + <Z_j z_j + c_j, gyf_t>``. Equal to :func:`_mpc_vjp` to rounding
+    (tested to 1e-12).
+    """
+    _, Th, WTh, L, dU, Yf, We = saved
+    if gu is not None:
+        g1 = torch.mm(gu, bf["_sel"]) if gybar is None else torch.addmm(torch.mm(gu, bf["_sel"]), gybar, Th)
+    else:
+        g1 = torch.mm(gybar, Th)
+    lam = torch.cholesky_solve(g1.T, L)                                        # (m, 1)
+    WThl = torch.mm(WTh, lam)                                                  # (P, 1)
+    gyf = -WThl if gybar is None else gybar.T - WThl
+    gTh = torch.addmm(torch.mm(gyf, dU.T), We, lam.T)                          # (P, m)
+    return torch.addmm(torch.mm(Yf, gyf), bf["_Th2"], gTh.view(-1, 1)).view(1, -1)
 
 
 class MPCResult(NamedTuple):
@@ -341,6 +385,12 @@ class MultipleModelMPC(nn.Module):
         self.register_buffer("_one", torch.ones(1, 1, 1, dtype=dtype))
         self.register_buffer("Theta", Theta.contiguous())
         self.register_buffer("Theta_flat", Theta.reshape(1, n, P * m).contiguous())
+        # batch-1 operators of solve_saved / _vjp1 (derived, not checkpointed): [Z_j, c_j]' per
+        # model (n, nz, P), Theta as (n, P*m) and (n*P, m), and the selector of du(k) in dU (nu, m)
+        self.register_buffer("_ZnT", torch.cat((Z, c.unsqueeze(2)), 2).transpose(1, 2).contiguous(), persistent=False)
+        self.register_buffer("_Th2", Theta.reshape(n, P * m).contiguous(), persistent=False)
+        self.register_buffer("_Th3", Theta.reshape(n * P, m).contiguous(), persistent=False)
+        self.register_buffer("_sel", torch.eye(nu, m, dtype=dtype), persistent=False)
         W_y, W_u = t(W_y), t(W_u)
         _shape("W_y", W_y, (ny,))
         _shape("W_u", W_u, (nu,))
@@ -459,6 +509,10 @@ class MultipleModelMPC(nn.Module):
                                                 or wy.requires_grad or Wu.requires_grad)
             if grad:
                 dU, yb, yf, u = _MPCSolve.apply(weights, z, R, wy, Wu, bf["Zc"], bf["Theta_flat"], u_prev)
+            elif B == 1 and wy.dim() == 2 and Wu.dim() == 2:     # fewer, cheaper ops (tested equal)
+                dU, yb, yf = _core1(weights, z, R, wy, Wu, bf["_ZnT"], bf["_Th2"])[:3]
+                dU = dU.T
+                u = u_prev + dU[:, :nu]
             else:
                 dU, yb, yf = _core(weights, z, R, wy, Wu, bf["Zc"], bf["Theta_flat"], m)[:3]
                 dU = dU.squeeze(2)
@@ -529,6 +583,8 @@ class MultipleModelMPC(nn.Module):
         if self._rank_check:
             Th0 = torch.bmm(weights.unsqueeze(0), bf["Theta_flat"]).view(B, self.P, self.m)
             self._check_rank(torch.baddbmm(Wu, Th0.transpose(1, 2), wy * Th0))
+        if B == 1:
+            return self._solve_saved1(weights, z, R, u_prev, models)
         Zc, Tf = bf["Zc"], bf["Theta_flat"]
         dU3, yb, yf, Th, L, _ = _core(weights, z, R, wy, Wu, Zc, Tf, self.m)
         dU = dU3.view(B, self.Nu, nu)
@@ -541,6 +597,34 @@ class MultipleModelMPC(nn.Module):
         res = MPCResult(dU=dU, u=u, y_bar=yb.view(B, self.Np, self.ny), y_free=yf.view(B, self.Np, self.ny),
                         y_models=y_models, active=None)
         return res, (weights, z, R, wy, Zc, Tf, dU3, yb, Th, L)
+
+    def _solve_saved1(self, w: Tensor, z: Tensor, R: Tensor, u_prev: Tensor, models: bool):
+        """Batch-1 :meth:`solve_saved` in 2-D products (fewer, cheaper ops; equal to the batched
+        solve to rounding, tested to 1e-12). Also keeps each model's free response ``Yf`` (n, P),
+        which :func:`_vjp1` uses. ``saved = (None, Th, WTh, L, dU (m, 1), Yf, We)``; the leading
+        None marks the batch-1 layout."""
+        bf = self._buffers
+        n, P = self.n, self.P
+        dU, yb, yf, Yf, Th, WTh, L = _core1(w, z, R, bf["_wy_full"], bf["_Wu_diag"], bf["_ZnT"], bf["_Th2"])
+        dUr = dU.T                                                          # (1, m)
+        We = bf["_wy_full"] * (R - yb).T                                    # Wy e, (P, 1)
+        u = u_prev + dUr[:, :self.nu]
+        y_models = None
+        if models:
+            y_models = torch.addmm(Yf.view(n * P, 1), bf["_Th3"], dU).view(1, n, self.Np, self.ny)
+        res = MPCResult(dU=dUr.view(1, self.Nu, self.nu), u=u, y_bar=yb.view(1, self.Np, self.ny),
+                        y_free=yf.view(1, self.Np, self.ny), y_models=y_models, active=None)
+        return res, (None, Th, WTh, L, dU, Yf, We)
+
+    def vjp_weights(self, saved, gu: Optional[Tensor], gybar: Optional[Tensor]) -> Tensor:
+        """Gradient in the weights (B, n) of ``<gu, u> + <gybar, ybar>`` at a :meth:`solve_saved`
+        point (``gu`` (B, nu), ``gybar`` (B, Np*ny), each may be None = zero); no autograd engine.
+
+        Batched layout: :func:`_mpc_vjp` (the autograd node's backward). Batch 1: :func:`_vjp1`.
+        """
+        if saved[0] is None:
+            return _vjp1(saved, self._buffers, gu, gybar)
+        return _mpc_vjp(saved, False, False, _NEED_W, None, gybar, None, gu)[0]
 
     @staticmethod
     def _check_rank(K: Tensor) -> None:

@@ -182,9 +182,27 @@ class BPWeightingNetwork(nn.Module):
         key = (self.theta.data_ptr(), self.theta.shape)
         if getattr(self, "_view_key", None) != key:
             with torch.no_grad():
-                object.__setattr__(self, "_view_cache", self.unflatten(self.theta.detach()))
+                P = self.unflatten(self.theta.detach())
+                if self.N == 1:   # the single network's matrices and their transposes (views)
+                    P["W_H0"], P["W_O0"] = P["W_H"][0], P["W_O"][0]
+                    P["W_H0T"], P["W_O0T"] = P["W_H0"].T, P["W_O0"].T
+                object.__setattr__(self, "_view_cache", P)
             object.__setattr__(self, "_view_key", key)
         return self._view_cache
+
+    def _outer_index(self, dtype):
+        """``(index, one)``: positions in ``outer([g_neth, g_neto], [x, O^H, 1]).flatten()`` of
+        ``theta``'s entries (the batch-1 back-propagation of :func:`_bp_vjp`; layout W_H, W_O,
+        b_H, b_O) and a (1, 1) one of ``dtype`` (cached)."""
+        c = getattr(self, "_outer_cache", None)
+        if c is None or c[1].dtype != dtype:
+            M, Q, n = self.M, self.Q, self.n
+            cols = M + Q + 1
+            grid = torch.arange((Q + n) * cols).view(Q + n, cols)
+            idx = torch.cat((grid[:Q, :M].reshape(-1), grid[Q:, M:M + Q].reshape(-1), grid[:Q, -1], grid[Q:, -1]))
+            c = (idx, torch.ones(1, 1, dtype=dtype))
+            object.__setattr__(self, "_outer_cache", c)
+        return c
 
     def unflatten(self, flat: Tensor) -> dict:
         """Split a (N, P) tensor laid out like ``theta`` (e.g. its gradient) into named views."""
@@ -233,15 +251,18 @@ class BPWeightingNetwork(nn.Module):
         else:
             P = self.unflatten(theta)
         if self.N == 1:      # one network for the whole batch: plain (B, .) matrix products
-            WH, WO = P["W_H"][0], P["W_O"][0]
-            if self.bias:
-                net_h = torch.addmm(P["b_H"], x, WH.T)
-                o_h = self._f(net_h)
-                net_o = torch.addmm(P["b_O"], o_h, WO.T)
+            if "W_H0T" in P:
+                WHT, WOT = P["W_H0T"], P["W_O0T"]
             else:
-                net_h = x @ WH.T
+                WHT, WOT = P["W_H"][0].T, P["W_O"][0].T
+            if self.bias:
+                net_h = torch.addmm(P["b_H"], x, WHT)
                 o_h = self._f(net_h)
-                net_o = o_h @ WO.T
+                net_o = torch.addmm(P["b_O"], o_h, WOT)
+            else:
+                net_h = x @ WHT
+                o_h = self._f(net_h)
+                net_o = o_h @ WOT
         elif self.bias:
             net_h = torch.baddbmm(P["b_H"].unsqueeze(2), P["W_H"], x.unsqueeze(2)).squeeze(2)
             o_h = self._f(net_h)
@@ -372,6 +393,14 @@ def _bp_vjp(net, theta, x, o_h, s, gw, need_x: bool = False):
     else:
         g_neto = s * (1 - s) * g
     dfdn = 1 - o_h * o_h if net.hidden == "tanh" else o_h * (1 - o_h)
+    if net.N == 1 and x.shape[0] == 1 and net.bias and "W_O0" in P:
+        # one sample: every entry of g_theta is one product of [g_neth, g_neto] and [x, O^H, 1]
+        # (the batch sums have one term), so take them from one outer product by a fixed index
+        g_neth = torch.mm(g_neto, P["W_O0"]) * dfdn
+        gx = torch.mm(g_neth, P["W_H0"]) if need_x else None
+        idx, one = net._outer_index(x.dtype)
+        outer = torch.mm(torch.cat((g_neth, g_neto), 1).T, torch.cat((x, o_h, one), 1))
+        return outer.view(1, -1).index_select(1, idx), gx, None
     if net.N == 1:
         g_oh = g_neto @ P["W_O"][0]
         g_neth = g_oh * dfdn
