@@ -198,3 +198,26 @@ def test_batch1_two_d_solve_equals_the_batched_solve(models):
         g2 = mpc.vjp_weights(saved2, cu, cy)
         g1 = mpc.vjp_weights(saved1, None if cu is None else cu[:1], None if cy is None else cy[:1])
         assert close(g1, g2[:1])
+
+
+def test_batch1_weight_gradient_node_equals_plain_autograd():
+    """Batch 1 with only the weights requiring grad uses ``_MPCSolve1``; every output's gradient in
+    the weights equals the plain autograd composition (``fused = False``), and ``gradcheck``."""
+    sb = synthetic_bank(seed=12)
+    mpc = MultipleModelMPC.from_bank(sb, W_y=[1.0, 2.0], W_u=[0.05, 0.1])
+    plain = MultipleModelMPC.from_bank(sb, W_y=[1.0, 2.0], W_u=[0.05, 0.1])
+    plain.fused = False
+    g, w, x, up, hx, hy, r = random_problem(sb, 1, 30)
+    cots = [torch.randn(1, *s, generator=g, dtype=DT) for s in ((sb.Nu, sb.nu), (sb.nu,), (sb.Np, sb.ny), (sb.Np, sb.ny))]
+    for mask in ((1, 0, 0, 0), (0, 1, 0, 0), (0, 0, 1, 0), (0, 0, 0, 1), (1, 1, 1, 1)):
+        grads = []
+        for m_ in (mpc, plain):
+            wg = w.clone().requires_grad_(True)
+            res = m_(wg, x, up, hx, hy, r)
+            loss = sum(k * (c * o).sum() for k, c, o in zip(mask, cots, (res.dU, res.u, res.y_bar, res.y_free)))
+            grads.append(torch.autograd.grad(loss, wg)[0])
+        assert res.dU.grad_fn is not None
+        assert close(grads[0], grads[1])
+    wg = w.clone().requires_grad_(True)
+    assert type(mpc(wg, x, up, hx, hy, r).u.grad_fn).__name__.startswith("_MPCSolve1")
+    assert torch.autograd.gradcheck(lambda ww: mpc(ww, x, up, hx, hy, r)[:3], (wg,))

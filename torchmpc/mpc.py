@@ -213,6 +213,29 @@ class _MPCSolve(torch.autograd.Function):
                         gdU, gybar, gyf, gu)
 
 
+class _MPCSolve1(torch.autograd.Function):
+    """Batch-1 :class:`_MPCSolve` for gradients in the weights only (``z, R, wy, Wu, u_prev``
+    constant): forward :func:`_core1`, backward :func:`_vjp1` (fewer, cheaper ops; tested equal to
+    the batched node to 1e-12). Outputs ``dU (1, m), ybar (1, P), yf (1, P), u (1, nu)``."""
+
+    @staticmethod
+    def forward(ctx, weights, z, R, wy, Wu, ZnT, Th2, u_prev, sel):  # noqa: D401
+        dU, yb, yf, Yf, Th, WTh, L = _core1(weights, z, R, wy, Wu, ZnT, Th2)
+        ctx.set_materialize_grads(False)
+        ctx.save_for_backward(Th, WTh, L, dU, Yf, wy * (R - yb).T, Th2, sel)
+        dUr = dU.T
+        return dUr, yb, yf, u_prev + dUr[:, :u_prev.shape[1]]
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, gdU, gybar, gyf, gu):
+        Th, WTh, L, dU, Yf, We, Th2, sel = ctx.saved_tensors
+        if gdU is None and gybar is None and gyf is None and gu is None:
+            return (None,) * 9
+        gw = _vjp1((None, Th, WTh, L, dU, Yf, We), {"_sel": sel, "_Th2": Th2}, gu, gybar, gdU, gyf)
+        return (gw,) + (None,) * 8
+
+
 def _mpc_vjp(saved, wy_batched: bool, Wu_batched: bool, need, gdU, gybar, gyf, gu):
     """The vector-Jacobian product of :class:`_MPCSolve` (its backward, formulas in its docstring).
 
@@ -267,7 +290,7 @@ def _mpc_vjp(saved, wy_batched: bool, Wu_batched: bool, need, gdU, gybar, gyf, g
 _NEED_W = (True,) + (False,) * 7     # _mpc_vjp: only the gradient in the weights
 
 
-def _vjp1(saved, bf, gu, gybar):
+def _vjp1(saved, bf, gu, gybar, gdU=None, gyf_in=None):
     """Batch-1 gradient in the weights of ``<gu, u> + <gybar, ybar>`` (the formulas of
     :class:`_MPCSolve` with ``gdU = gyf = 0``, rearranged for 2-D products).
 
@@ -277,14 +300,18 @@ def _vjp1(saved, bf, gu, gybar):
     (tested to 1e-12).
     """
     _, Th, WTh, L, dU, Yf, We = saved
+    g1 = gdU                                                                   # (1, m) or None
     if gu is not None:
-        g1 = torch.mm(gu, bf["_sel"]) if gybar is None else torch.addmm(torch.mm(gu, bf["_sel"]), gybar, Th)
-    else:
-        g1 = torch.mm(gybar, Th)
+        g1 = torch.mm(gu, bf["_sel"]) if g1 is None else torch.addmm(g1, gu, bf["_sel"])
+    if gybar is not None:
+        g1 = torch.mm(gybar, Th) if g1 is None else torch.addmm(g1, gybar, Th)
+    if g1 is None:
+        g1 = Th.new_zeros(1, Th.shape[1])
     lam = torch.cholesky_solve(g1.T, L)                                        # (m, 1)
     WThl = torch.mm(WTh, lam)                                                  # (P, 1)
-    gyf = -WThl if gybar is None else gybar.T - WThl
-    gTh = torch.addmm(torch.mm(gyf, dU.T), We, lam.T)                          # (P, m)
+    A = -WThl if gybar is None else gybar.T - WThl                             # dJ/d(Th dU) part
+    gyf = A if gyf_in is None else A + gyf_in.T                                # total on the free response
+    gTh = torch.addmm(torch.mm(A, dU.T), We, lam.T)                            # (P, m)
     return torch.addmm(torch.mm(Yf, gyf), bf["_Th2"], gTh.view(-1, 1)).view(1, -1)
 
 
@@ -507,7 +534,10 @@ class MultipleModelMPC(nn.Module):
         if self.fused:
             grad = torch.is_grad_enabled() and (weights.requires_grad or z.requires_grad or R.requires_grad
                                                 or wy.requires_grad or Wu.requires_grad)
-            if grad:
+            if grad and B == 1 and wy.dim() == 2 and Wu.dim() == 2 and not (
+                    z.requires_grad or R.requires_grad or wy.requires_grad or Wu.requires_grad):
+                dU, yb, yf, u = _MPCSolve1.apply(weights, z, R, wy, Wu, bf["_ZnT"], bf["_Th2"], u_prev, bf["_sel"])
+            elif grad:
                 dU, yb, yf, u = _MPCSolve.apply(weights, z, R, wy, Wu, bf["Zc"], bf["Theta_flat"], u_prev)
             elif B == 1 and wy.dim() == 2 and Wu.dim() == 2:     # fewer, cheaper ops (tested equal)
                 dU, yb, yf = _core1(weights, z, R, wy, Wu, bf["_ZnT"], bf["_Th2"])[:3]
