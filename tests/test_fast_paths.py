@@ -221,3 +221,17 @@ def test_batch1_weight_gradient_node_equals_plain_autograd():
     wg = w.clone().requires_grad_(True)
     assert type(mpc(wg, x, up, hx, hy, r).u.grad_fn).__name__.startswith("_MPCSolve1")
     assert torch.autograd.gradcheck(lambda ww: mpc(ww, x, up, hx, hy, r)[:3], (wg,))
+
+
+@pytest.mark.parametrize("cls", [ADMMPC, BDMMPC])
+def test_batch1_fused_estimation_equals_kalman_and_bank_methods(bank, cls):
+    """The batch-1 row-form filter step equals ``KalmanBank.predict / coupling / correct``."""
+    a, b = cls(bank, batch=1), cls(bank, batch=1)
+    b.fused = False
+    plant = AffinePlant(bank, [0, 0.3, 0.7, 0, 0], batch=1)
+    for k in range(10):
+        y, i_T, slip = plant.measure()
+        ra, rb = a.step(y, i_T, ref(k, 1), slip=slip), b.step(y, i_T, ref(k, 1), slip=slip)
+        assert close(ra.innovations, rb.innovations, 1e-13) and close(a.kalman.x_post, b.kalman.x_post, 1e-13)
+        assert close(a.kalman.x_prior, b.kalman.x_prior, 1e-13) and close(ra.u, rb.u, 1e-11)
+        plant.step(rb.u)

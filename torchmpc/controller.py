@@ -179,12 +179,13 @@ class _BankController(nn.Module):
 
     # ------------------------------------------------------------------ checks
     def _shape(self, name: str, t, tail: tuple) -> Tensor:
+        dt = self._buffers["u_prev"].dtype       # (Module attribute lookup costs ~0.6 us)
         if not isinstance(t, Tensor):
-            t = torch.as_tensor(t, dtype=self.u_prev.dtype)
-        if tuple(t.shape) != (self.B,) + tail:
+            t = torch.as_tensor(t, dtype=dt)
+        if t.shape != (self.B,) + tail:
             raise ShapeError(f"{name}: expected shape {(self.B,) + tail}, got {tuple(t.shape)}")
-        if t.dtype != self.u_prev.dtype:
-            t = t.to(self.u_prev.dtype)
+        if t.dtype != dt:
+            t = t.to(dt)
         return t.detach() if t.requires_grad else t
 
     def _inputs(self, y, i_T, r, slip):
@@ -220,7 +221,7 @@ class _BankController(nn.Module):
         it). ``self.fused = False`` calls ``KalmanBank.predict / coupling / correct`` instead
         (tested equal).
         """
-        kb = self.kalman
+        kb = self._modules["kalman"]
         if not self.fused:
             if int(self.k) > 0:
                 kb.predict(self.u_prev, self.h_x_prev)
@@ -500,7 +501,7 @@ class ADMMPC(_BankController):
         ym1 = None if res.y_models is None else res.y_models[:, :, 0]
         yb1 = res.y_bar[:, 0] if ym1 is None else torch.bmm(w.detach().unsqueeze(1), ym1.detach()).squeeze(1)
         E, cu, cy, cw = path_cotangents(y, yb1, bf["J_sign"], self._path, y_models1=ym1)
-        theta = self.network.theta
+        theta = self._net._parameters["theta"]
         if saved is not None:
             # the same vector-Jacobian product by the hand-written backward formulas, no engine
             feat, o_h, s, ms = saved
@@ -547,5 +548,5 @@ class BDMMPC(_BankController):
     def _decide(self, y, R, slip, e, x, h_x, h_y, features=None):
         w = self.weighting.update(e)
         with torch.no_grad():
-            res = self.mpc(w, x, self._buffers["u_prev"], h_x, h_y, R)
+            res = self._modules["mpc"](w, x, self._buffers["u_prev"], h_x, h_y, R)
         return w, None, res
