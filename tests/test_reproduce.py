@@ -58,3 +58,20 @@ def test_cli_reproduce_only_and_exit_code(tmp_path, capsys):
     assert "QUICK" in out.out
     with pytest.raises(ValueError):
         R.run_reproduce(tmp_path, studies=("eig", "bogus"))
+
+
+@pytest.mark.slow
+def test_reproduce_quick_end_to_end_with_every_real_runner(tmp_path):
+    # no stubs: the eig and mppt runners of the other parts of the project run their quick versions
+    from trainers.cli import main
+
+    rc = main(["reproduce", "--quick", "--out", str(tmp_path / "ref")])
+    text = (tmp_path / "ref" / "REPORT.md").read_text()
+    assert rc == 0 and "QUICK RUN" in text.splitlines()[0]
+    for study in ("eig", "mppt", "fault", "cct"):
+        assert (tmp_path / "ref" / study / "metrics.json").is_file()
+    assert "Not available" not in text
+    # the bulky run folders (events, checkpoints) are written beside the report folder, not inside it
+    assert not list((tmp_path / "ref").rglob("events.out.tfevents.*"))
+    for png in (tmp_path / "ref").rglob("*.png"):
+        assert png.stat().st_size < 150_000
