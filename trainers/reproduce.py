@@ -325,6 +325,16 @@ def _mppt_section(res: dict, quick: bool, out_dir: Path) -> list[str]:
                              + (f"; ended: {runs[k]['reason']}" if runs[k].get("reason") else "") + ".")
             lines.append("")
         lines += _figs(m, "mppt", out_dir) + [""]
+    if m:
+        short = [f"{'ADM-MPC' if k == 'adm' else 'BDM-MPC'} stopped at {r.get('duration_s', 0):.1f} s "
+                 f"({(r.get('reason') or '').split(':')[0]})"
+                 for k, r in (m.get("runs") or {}).items()
+                 if r.get("duration_s") is not None and m.get("duration_s") and r["duration_s"] < m["duration_s"] - 1e-6]
+        if short:
+            lines += [f"**The runs did not reach {m.get('duration_s')} s**: " + "; ".join(short) + ". The Table 1 "
+                      "columns after that are missing. This is the trainer's closed loop as it stands at the commit "
+                      "above (the project README's \"Running experiments\" section documents the first-ramp "
+                      "collapse and what was tried); nothing here was changed to avoid it.", ""]
     lines += ["Where ours differ and why: our wind profile (`envs.wind.paper_wind_profile`) is built so that the "
               "plant's MPPT set point equals Table 1's at those times, so the set-point row matches by construction; "
               "the controllers' rows are what the closed loop gave. The experiment's choices (10 ms control sample, "
