@@ -155,13 +155,21 @@ def _core(weights, z, R, wy, Wu, Zc, Theta_flat, m: int):
     return dU, ybar, yf, Th, L, K
 
 
-def _core1(w, z, R, wy, Wu, ZnT, Th2):
-    """Batch-1 forward arithmetic in 2-D products: ``w (1, n)``, ``z (1, n, nz)``, ``R (1, P)``,
-    ``wy (P, 1)``, ``Wu (m, m)``, ``ZnT (n, nz, P)`` = ``[Z_j, c_j]'``, ``Th2 (n, P*m)``.
-    Returns ``dU (m, 1), ybar (1, P), yf (1, P), Yf (n, P)`` (each model's free response),
+def _free1(x, u_prev, h_x, h_y, bf):
+    """Batch-1 free responses of the models, ``Yf (n, P)``, row ``j`` = ``Phi_j x_j + Lam_j u_prev
+    + Psi_j E_j h_x,j + (1_Np kron h_y,j) + c_j`` (the shared ``u_prev`` term as one product for
+    all models, the per-model terms as one small row-form product per model)."""
+    n, k, P = bf["_ZmT"].shape
+    shared = torch.addmm(bf["_c2"], u_prev, bf["_LamT2"]).view(n, 1, P)         # Lam_j u_prev + c_j
+    return torch.baddbmm(shared, torch.cat((x, h_x, h_y), 2).view(n, 1, k), bf["_ZmT"]).view(n, P)
+
+
+def _core1(w, Yf, R, wy, Wu, Th2):
+    """Batch-1 forward arithmetic in 2-D products: ``w (1, n)``, ``Yf (n, P)`` (:func:`_free1`),
+    ``R (1, P)``, ``wy (P, 1)``, ``Wu (m, m)``, ``Th2 (n, P*m)``.
+    Returns ``dU (m, 1), ybar (1, P), yf (1, P), Yf (n, P)``,
     ``Th (P, m), Wy Th, L``. Equal to :func:`_core` to rounding (tested)."""
-    n, nz, P = ZnT.shape
-    Yf = torch.bmm(z.view(n, 1, nz), ZnT).view(n, P)                    # Z_j z_j + c_j (row form: faster)
+    P = Yf.shape[1]
     yf = torch.mm(w, Yf)                                                # (1, P)
     Th = torch.mm(w, Th2).view(P, -1)                                   # Theta_bar
     WTh = wy * Th
@@ -214,13 +222,13 @@ class _MPCSolve(torch.autograd.Function):
 
 
 class _MPCSolve1(torch.autograd.Function):
-    """Batch-1 :class:`_MPCSolve` for gradients in the weights only (``z, R, wy, Wu, u_prev``
-    constant): forward :func:`_core1`, backward :func:`_vjp1` (fewer, cheaper ops; tested equal to
+    """Batch-1 :class:`_MPCSolve` for gradients in the weights only (``x, u_prev, h_x, h_y, R,
+    wy, Wu`` constant; ``Yf`` from :func:`_free1`): forward :func:`_core1`, backward :func:`_vjp1` (fewer, cheaper ops; tested equal to
     the batched node to 1e-12). Outputs ``dU (1, m), ybar (1, P), yf (1, P), u (1, nu)``."""
 
     @staticmethod
-    def forward(ctx, weights, z, R, wy, Wu, ZnT, Th2, u_prev, sel):  # noqa: D401
-        dU, yb, yf, Yf, Th, WTh, L = _core1(weights, z, R, wy, Wu, ZnT, Th2)
+    def forward(ctx, weights, Yf, R, wy, Wu, Th2, u_prev, sel):  # noqa: D401
+        dU, yb, yf, Yf, Th, WTh, L = _core1(weights, Yf, R, wy, Wu, Th2)
         ctx.set_materialize_grads(False)
         ctx.save_for_backward(Th, WTh, L, dU, Yf, wy * (R - yb).T, Th2, sel)
         dUr = dU.T
@@ -231,9 +239,9 @@ class _MPCSolve1(torch.autograd.Function):
     def backward(ctx, gdU, gybar, gyf, gu):
         Th, WTh, L, dU, Yf, We, Th2, sel = ctx.saved_tensors
         if gdU is None and gybar is None and gyf is None and gu is None:
-            return (None,) * 9
+            return (None,) * 8
         gw = _vjp1((None, Th, WTh, L, dU, Yf, We), {"_sel": sel, "_Th2": Th2}, gu, gybar, gdU, gyf)
-        return (gw,) + (None,) * 8
+        return (gw,) + (None,) * 7
 
 
 def _mpc_vjp(saved, wy_batched: bool, Wu_batched: bool, need, gdU, gybar, gyf, gu):
@@ -344,7 +352,7 @@ class MPCResult(NamedTuple):
 
 
 def _shape(name: str, t: Tensor, shape: tuple) -> None:
-    if tuple(t.shape) != shape:
+    if t.shape != shape:          # torch.Size is a tuple: no conversion needed
         raise ShapeError(f"{name}: expected shape {shape}, got {tuple(t.shape)}")
 
 
@@ -412,9 +420,14 @@ class MultipleModelMPC(nn.Module):
         self.register_buffer("_one", torch.ones(1, 1, 1, dtype=dtype))
         self.register_buffer("Theta", Theta.contiguous())
         self.register_buffer("Theta_flat", Theta.reshape(1, n, P * m).contiguous())
-        # batch-1 operators of solve_saved / _vjp1 (derived, not checkpointed): [Z_j, c_j]' per
-        # model (n, nz, P), Theta as (n, P*m) and (n*P, m), and the selector of du(k) in dU (nu, m)
-        self.register_buffer("_ZnT", torch.cat((Z, c.unsqueeze(2)), 2).transpose(1, 2).contiguous(), persistent=False)
+        # batch-1 operators of _free1 / _core1 / _vjp1 (derived, not checkpointed): Theta as
+        # (n, P*m) and (n*P, m), the selector of du(k) in dU (nu, m), and
+        # per-model columns [x, h_x, h_y] of Z, transposed (n, nxa+nx+ny, P); the shared u_prev
+        # columns Lam as (nu, n*P) and c as (1, n*P)
+        Zm = torch.cat((Phi, Psi @ E, Ty), dim=2)
+        self.register_buffer("_ZmT", Zm.transpose(1, 2).contiguous(), persistent=False)
+        self.register_buffer("_LamT2", Lam.permute(2, 0, 1).reshape(nu, n * P).contiguous(), persistent=False)
+        self.register_buffer("_c2", c.reshape(1, n * P).contiguous(), persistent=False)
         self.register_buffer("_Th2", Theta.reshape(n, P * m).contiguous(), persistent=False)
         self.register_buffer("_Th3", Theta.reshape(n * P, m).contiguous(), persistent=False)
         self.register_buffer("_sel", torch.eye(nu, m, dtype=dtype), persistent=False)
@@ -525,29 +538,35 @@ class MultipleModelMPC(nn.Module):
             wy = W_y.repeat(self.Np).unsqueeze(1) if W_y.dim() == 1 else W_y.repeat(1, self.Np).unsqueeze(2)
             Wu = torch.diag_embed(W_u.repeat(self.Nu) if W_u.dim() == 1 else W_u.repeat(1, self.Nu))
             rank_check = bool((W_u.detach() == 0).any())
-        z = torch.cat((x, u_prev.unsqueeze(1).expand(B, n, nu), h_x, h_y, bf["_one"].expand(B, n, 1)), 2)
         if rank_check:
             with torch.no_grad():
                 Th0 = torch.bmm(weights.detach().unsqueeze(0), self.Theta_flat).view(B, P, m)
                 self._check_rank(torch.baddbmm(Wu.detach(), Th0.transpose(1, 2), wy.detach() * Th0))
         active = None
+        z = None
         if self.fused:
-            grad = torch.is_grad_enabled() and (weights.requires_grad or z.requires_grad or R.requires_grad
-                                                or wy.requires_grad or Wu.requires_grad)
-            if grad and B == 1 and wy.dim() == 2 and Wu.dim() == 2 and not (
-                    z.requires_grad or R.requires_grad or wy.requires_grad or Wu.requires_grad):
-                dU, yb, yf, u = _MPCSolve1.apply(weights, z, R, wy, Wu, bf["_ZnT"], bf["_Th2"], u_prev, bf["_sel"])
+            data_grad = x.requires_grad or u_prev.requires_grad or h_x.requires_grad or h_y.requires_grad
+            const_grad = data_grad or R.requires_grad or wy.requires_grad or Wu.requires_grad
+            grad = torch.is_grad_enabled() and (weights.requires_grad or const_grad)
+            one = B == 1 and wy.dim() == 2 and Wu.dim() == 2    # batch-1 2-D products (fewer ops; tested equal)
+            if one and not (grad and const_grad):
+                Yf = _free1(x, u_prev, h_x, h_y, bf)
+            if grad and one and not const_grad:
+                dU, yb, yf, u = _MPCSolve1.apply(weights, Yf, R, wy, Wu, bf["_Th2"], u_prev, bf["_sel"])
             elif grad:
+                z = torch.cat((x, u_prev.unsqueeze(1).expand(B, n, nu), h_x, h_y, bf["_one"].expand(B, n, 1)), 2)
                 dU, yb, yf, u = _MPCSolve.apply(weights, z, R, wy, Wu, bf["Zc"], bf["Theta_flat"], u_prev)
-            elif B == 1 and wy.dim() == 2 and Wu.dim() == 2:     # fewer, cheaper ops (tested equal)
-                dU, yb, yf = _core1(weights, z, R, wy, Wu, bf["_ZnT"], bf["_Th2"])[:3]
-                dU = dU.T
-                u = u_prev + dU[:, :nu]
+            elif one:
+                dU, yb, yf = _core1(weights, Yf, R, wy, Wu, bf["_Th2"])[:3]
+                dU = dU.view(1, self.Nu, nu)                         # (m, 1) column -> (1, Nu, nu)
+                u = u_prev + dU[:, 0]
             else:
+                z = torch.cat((x, u_prev.unsqueeze(1).expand(B, n, nu), h_x, h_y, bf["_one"].expand(B, n, 1)), 2)
                 dU, yb, yf = _core(weights, z, R, wy, Wu, bf["Zc"], bf["Theta_flat"], m)[:3]
                 dU = dU.squeeze(2)
                 u = u_prev + dU[:, :nu]
-            dU = dU.view(B, self.Nu, nu)
+            if dU.dim() == 2:
+                dU = dU.view(B, self.Nu, nu)
             active = None
             if self.bounded:
                 # the unconstrained solution is the answer (value and gradient) if it is feasible
@@ -567,6 +586,8 @@ class MultipleModelMPC(nn.Module):
                                  active=active)
         # Plain autograd composition (bounds active somewhere in the batch, or fused=False). Weighted free response in
         # one product: yf = sum_j w_j (Z_j z_j + c_j) with z_j = [x_j, u_prev, h_x,j, h_y,j, 1].
+        if z is None:
+            z = torch.cat((x, u_prev.unsqueeze(1).expand(B, n, nu), h_x, h_y, bf["_one"].expand(B, n, 1)), 2)
         yf = torch.bmm((weights.unsqueeze(2) * z).view(1, B, n * self.nz), self.Zc).view(B, P)
         Th = torch.bmm(weights.unsqueeze(0), self.Theta_flat).view(B, P, m)     # Theta_bar
         WTh = wy * Th                                                           # Wy Theta_bar
@@ -609,12 +630,12 @@ class MultipleModelMPC(nn.Module):
         bf = self._buffers
         wy, Wu = bf["_wy_full"], bf["_Wu_diag"]
         R = R.reshape(B, self.P)
-        z = torch.cat((x, u_prev.unsqueeze(1).expand(B, n, nu), h_x, h_y, bf["_one"].expand(B, n, 1)), 2)
         if self._rank_check:
             Th0 = torch.bmm(weights.unsqueeze(0), bf["Theta_flat"]).view(B, self.P, self.m)
             self._check_rank(torch.baddbmm(Wu, Th0.transpose(1, 2), wy * Th0))
         if B == 1:
-            return self._solve_saved1(weights, z, R, u_prev, models)
+            return self._solve_saved1(weights, _free1(x, u_prev, h_x, h_y, bf), R, u_prev, models)
+        z = torch.cat((x, u_prev.unsqueeze(1).expand(B, n, nu), h_x, h_y, bf["_one"].expand(B, n, 1)), 2)
         Zc, Tf = bf["Zc"], bf["Theta_flat"]
         dU3, yb, yf, Th, L, _ = _core(weights, z, R, wy, Wu, Zc, Tf, self.m)
         dU = dU3.view(B, self.Nu, nu)
@@ -628,14 +649,14 @@ class MultipleModelMPC(nn.Module):
                         y_models=y_models, active=None)
         return res, (weights, z, R, wy, Zc, Tf, dU3, yb, Th, L)
 
-    def _solve_saved1(self, w: Tensor, z: Tensor, R: Tensor, u_prev: Tensor, models: bool):
+    def _solve_saved1(self, w: Tensor, Yf: Tensor, R: Tensor, u_prev: Tensor, models: bool):
         """Batch-1 :meth:`solve_saved` in 2-D products (fewer, cheaper ops; equal to the batched
         solve to rounding, tested to 1e-12). Also keeps each model's free response ``Yf`` (n, P),
         which :func:`_vjp1` uses. ``saved = (None, Th, WTh, L, dU (m, 1), Yf, We)``; the leading
         None marks the batch-1 layout."""
         bf = self._buffers
         n, P = self.n, self.P
-        dU, yb, yf, Yf, Th, WTh, L = _core1(w, z, R, bf["_wy_full"], bf["_Wu_diag"], bf["_ZnT"], bf["_Th2"])
+        dU, yb, yf, Yf, Th, WTh, L = _core1(w, Yf, R, bf["_wy_full"], bf["_Wu_diag"], bf["_Th2"])
         dUr = dU.T                                                          # (1, m)
         We = bf["_wy_full"] * (R - yb).T                                    # Wy e, (P, 1)
         u = u_prev + dUr[:, :self.nu]
