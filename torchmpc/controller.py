@@ -174,7 +174,15 @@ class _BankController(nn.Module):
         self._nx = nx
         self.register_buffer("_one", torch.ones(1, 1, 1, dtype=dt))
         self.register_buffer("_Mall", self._estimation_operator(kb, Hc, nx, nxa, ni, ny).contiguous())
-        self.register_buffer("_MallT", self._Mall.transpose(1, 2).contiguous(), persistent=False)
+        # its batch-1 split (derived, not checkpointed): columns of z = [x, u, h_x, 1, I_T, y]
+        Ma = self._Mall
+        nR = Ma.shape[1]
+        c1 = nxa + self.nu + nx
+        shared = torch.cat((Ma[:, :, nxa:nxa + self.nu], Ma[:, :, c1 + 1:]), 2)          # u, I_T, y
+        self.register_buffer("_MsT", shared.permute(2, 0, 1).reshape(-1, self.n * nR).contiguous(), persistent=False)
+        self.register_buffer("_Ms_c", Ma[:, :, c1].reshape(1, self.n * nR).contiguous(), persistent=False)
+        permodel = torch.cat((Ma[:, :, :nxa], Ma[:, :, nxa + self.nu:c1]), 2)              # x, h_x
+        self.register_buffer("_MmT", permodel.transpose(1, 2).contiguous(), persistent=False)
         self.fused = True
 
     # ------------------------------------------------------------------ checks
@@ -232,19 +240,25 @@ class _BankController(nn.Module):
         # direct buffer dicts: nn.Module attribute access costs ~0.6 us (get) / 2.6 us (set)
         bf, kbb = self._buffers, kb._buffers
         B, n, nx, nxa, ny = self.B, self.n, self._nx, self.bank.nxa, self.ny
-        one = bf["_one"].expand(B, n, 1)
-        iT = i_T.unsqueeze(1).expand(B, n, self.ni)
         if bf["k"].item() > 0:
-            z = torch.cat((kbb["x_post"], bf["u_prev"].unsqueeze(1).expand(B, n, self.nu), bf["h_x_prev"], one,
-                           iT, y.unsqueeze(1).expand(B, n, ny)), 2)
-            if B == 1:     # row form, one small gemm per model (about half the time of the column form)
-                out = torch.bmm(z.view(n, 1, -1), bf["_MallT"]).view(1, n, -1)
+            if B == 1:
+                # the same operator split in its shared columns [u(k-1), I_T(k), y(k)] (one product
+                # for all models, plus the constant column) and its per-model columns
+                # [x_{k-1|k-1}, h_x,k-1] (one row-form product per model): fewer, cheaper ops
+                sh = torch.addmm(bf["_Ms_c"], torch.cat((bf["u_prev"], i_T, y), 1), bf["_MsT"])
+                zm = torch.cat((kbb["x_post"], bf["h_x_prev"]), 2)
+                out = torch.baddbmm(sh.view(n, 1, -1), zm.view(n, 1, -1), bf["_MmT"]).view(1, n, -1)
             else:
+                one = bf["_one"].expand(B, n, 1)
+                z = torch.cat((kbb["x_post"], bf["u_prev"].unsqueeze(1).expand(B, n, self.nu), bf["h_x_prev"], one,
+                               i_T.unsqueeze(1).expand(B, n, self.ni), y.unsqueeze(1).expand(B, n, ny)), 2)
                 out = torch.matmul(bf["_Mall"], z.unsqueeze(3)).squeeze(3)
             x_prior, e = out[:, :, :nxa], out[:, :, nxa:nxa + ny]
             x_post, h = out[:, :, nxa + ny:2 * nxa + ny], out[:, :, 2 * nxa + ny:]
             kbb["x_prior"] = x_prior
         else:  # first step: no prediction
+            one = bf["_one"].expand(B, n, 1)
+            iT = i_T.unsqueeze(1).expand(B, n, self.ni)
             x_prior = kbb["x_prior"]
             h_y_prior = torch.matmul(bf["_Hc_y"], torch.cat((iT, x_prior[:, :, :nx], one), 2).unsqueeze(3)).squeeze(3)
             e = y.unsqueeze(1) - torch.matmul(kbb["H"], x_prior.unsqueeze(3)).squeeze(3) - kbb["g"] - h_y_prior
@@ -492,7 +506,8 @@ class ADMMPC(_BankController):
 
     def _learn(self, y: Tensor) -> Optional[Tensor]:
         bf = self._buffers
-        if not bf["p_valid"].item():
+        pv = bf["p_valid"]     # the step sets the shared flags _true/_false: test identity first (no sync)
+        if pv is self._false or (pv is not self._true and not pv.item()):
             return None
         if self._graph is None:  # after restore: rebuild the graph from the stored inputs
             self._graph = self._predict(self.p_feat, self.p_x, self.p_up, self.p_hx, self.p_hy, self.p_R)

@@ -657,13 +657,13 @@ class MultipleModelMPC(nn.Module):
         bf = self._buffers
         n, P = self.n, self.P
         dU, yb, yf, Yf, Th, WTh, L = _core1(w, Yf, R, bf["_wy_full"], bf["_Wu_diag"], bf["_Th2"])
-        dUr = dU.T                                                          # (1, m)
+        dUv = dU.view(1, self.Nu, self.nu)                                  # (m, 1) column -> (1, Nu, nu)
         We = bf["_wy_full"] * (R - yb).T                                    # Wy e, (P, 1)
-        u = u_prev + dUr[:, :self.nu]
+        u = u_prev + dUv[:, 0]
         y_models = None
         if models:
             y_models = torch.addmm(Yf.view(n * P, 1), bf["_Th3"], dU).view(1, n, self.Np, self.ny)
-        res = MPCResult(dU=dUr.view(1, self.Nu, self.nu), u=u, y_bar=yb.view(1, self.Np, self.ny),
+        res = MPCResult(dU=dUv, u=u, y_bar=yb.view(1, self.Np, self.ny),
                         y_free=yf.view(1, self.Np, self.ny), y_models=y_models, active=None)
         return res, (None, Th, WTh, L, dU, Yf, We)
 
