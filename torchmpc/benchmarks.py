@@ -309,6 +309,8 @@ def main(argv=None) -> None:
     torch.set_num_threads(a.threads)
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, float64; "
           "5 augmented states, 2 inputs, 2 outputs, Np=10, Nu=3, n=5 models; median of repeats")
+    print(f"load average at start (1/5/15 min): {_loadavg()}; batch-1 timings are per-op overhead and "
+          "move by tens of percent with the machine's load")
     print("| MPC layer | batch | forward total (us) | per problem (us) | fwd+bwd total (us) | per problem (us) |")
     print("|---|---|---|---|---|---|")
     for B, tf, tb, _ in bench_mpc(reps=a.reps):
@@ -327,6 +329,15 @@ def main(argv=None) -> None:
         print(f"| ADMMPC.step (Kalman bank, network, MPC, online update) | {N} | {t:.1f} | {t / N:.2f} |")
     for N, t, tb in rows:
         print(f"| BDMMPC.step (Kalman bank, Bayesian weights, MPC) | {N} | {tb:.1f} | {tb / N:.2f} |")
+    print(f"load average at end: {_loadavg()}")
+
+
+def _loadavg() -> str:
+    try:
+        import os
+        return " ".join(f"{v:.2f}" for v in os.getloadavg())
+    except (OSError, AttributeError):   # not available on this platform
+        return "n/a"
 
 
 if __name__ == "__main__":
