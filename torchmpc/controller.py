@@ -201,7 +201,7 @@ class _BankController(nn.Module):
         i_T = self._shape("i_T", i_T, (self.ni,))
         r2 = isinstance(r, Tensor) and r.dim() == 2
         r = self._shape("r", r, (self.ny,) if r2 else (self.Np, self.ny))
-        parts = [y, i_T, r.reshape(self.B, -1)]
+        parts = [y, i_T, r if r2 else r.reshape(self.B, -1)]
         if slip is not None:
             slip = self._shape("slip", slip, ())
             parts.append(slip.unsqueeze(1))
@@ -544,7 +544,7 @@ class ADMMPC(_BankController):
         theta.grad = grad
         momentum_step(self.optimizer)     # == self.optimizer.step(), bit for bit (tested)
         bf["p_valid"] = self._false
-        return E.detach()
+        return _nograd(E)
 
 
 class BDMMPC(_BankController):

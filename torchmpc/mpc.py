@@ -317,6 +317,9 @@ def _vjp1(saved, bf, gu, gybar, gdU=None, gyf_in=None):
         g1 = Th.new_zeros(1, Th.shape[1])
     lam = torch.cholesky_solve(g1.T, L)                                        # (m, 1)
     WThl = torch.mm(WTh, lam)                                                  # (P, 1)
+    if gybar is None and gyf_in is None:      # A = gyf = -WThl: the sign folded into addmm (exact)
+        gTh = torch.addmm(torch.mm(We, lam.T), WThl, dU.T, alpha=-1)          # (P, m)
+        return torch.addmm(torch.mm(Yf, WThl), bf["_Th2"], gTh.view(-1, 1), beta=-1).view(1, -1)
     A = -WThl if gybar is None else gybar.T - WThl                             # dJ/d(Th dU) part
     gyf = A if gyf_in is None else A + gyf_in.T                                # total on the free response
     gTh = torch.addmm(torch.mm(A, dU.T), We, lam.T)                            # (P, m)
