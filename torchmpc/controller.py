@@ -487,7 +487,7 @@ class ADMMPC(_BankController):
         bf = self._buffers
         up = bf["u_prev"]
         w, res, saved = self._predict(feat, x, up, h_x, h_y, R)
-        self._graph = (w, res, saved)
+        object.__setattr__(self, "_graph", (w, res, saved))   # (nn.Module.__setattr__ costs ~3 us)
         # stored by reference: none of these tensors is modified in place afterwards
         bf["p_feat"], bf["p_x"], bf["p_up"], bf["p_hx"], bf["p_hy"] = feat, x, up, h_x, h_y
         bf["p_R"] = R.clone()             # the caller's reference tensor may be changed in place
@@ -512,7 +512,7 @@ class ADMMPC(_BankController):
         if self._graph is None:  # after restore: rebuild the graph from the stored inputs
             self._graph = self._predict(self.p_feat, self.p_x, self.p_up, self.p_hx, self.p_hy, self.p_R)
         w, res, saved = self._graph
-        self._graph = None
+        object.__setattr__(self, "_graph", None)
         ym1 = None if res.y_models is None else res.y_models[:, :, 0]
         yb1 = res.y_bar[:, 0] if ym1 is None else torch.bmm(w.detach().unsqueeze(1), ym1.detach()).squeeze(1)
         E, cu, cy, cw = path_cotangents(y, yb1, bf["J_sign"], self._path, y_models1=ym1)

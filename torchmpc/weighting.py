@@ -179,10 +179,11 @@ class BPWeightingNetwork(nn.Module):
 
     def _views(self) -> dict:
         """Views of ``theta`` (cached; valid while ``theta``'s storage is unchanged)."""
-        key = (self.theta.data_ptr(), self.theta.shape)
+        th = self._parameters["theta"]       # (Module attribute lookup costs ~0.6 us)
+        key = (th.data_ptr(), th.shape)
         if getattr(self, "_view_key", None) != key:
             with torch.no_grad():
-                P = self.unflatten(self.theta.detach())
+                P = self.unflatten(th.detach())
                 if self.N == 1:   # the single network's matrices and their transposes (views)
                     P["W_H0"], P["W_O0"] = P["W_H"][0], P["W_O"][0]
                     P["W_H0T"], P["W_O0T"] = P["W_H0"].T, P["W_O0"].T
@@ -245,8 +246,9 @@ class BPWeightingNetwork(nn.Module):
             raise ShapeError(f"network input: expected (B, M={self.M})"
                              + (f" with B = n_networks = {self.N}" if self.N != 1 else "")
                              + f", got {tuple(x.shape)}")
-        theta = self.theta if theta is None else theta
-        if theta is self.theta and not (torch.is_grad_enabled() and theta.requires_grad):
+        own = self._parameters["theta"]
+        theta = own if theta is None else theta
+        if theta is own and not (torch.is_grad_enabled() and theta.requires_grad):
             P = self._views()          # cached views: no autograd through them is needed here
         else:
             P = self.unflatten(theta)
@@ -382,7 +384,7 @@ def _bp_vjp(net, theta, x, o_h, s, gw, need_x: bool = False):
     ``o_h`` and ``s`` (softmax or sigmoid of ``net^O``) from the forward at ``theta`` and ``x``.
     Shared by the autograd node and the controller's fast learning path (same numbers).
     """
-    P = net._views() if theta is net.theta else net.unflatten(theta)
+    P = net._views() if theta is net._parameters["theta"] else net.unflatten(theta)
     g = gw * (1.0 - net.n * net.w_min) if net.w_min else gw
     if net.output == "softmax":
         g_neto = s * (g - (g * s).sum(1, keepdim=True))
