@@ -7,7 +7,7 @@ import scipy.linalg
 import torch
 
 from torchmpc.benchmarks import synthetic_bank
-from torchmpc.errors import ShapeError, SingularProblemError
+from torchmpc.errors import NonFiniteError, ShapeError, SingularProblemError
 from torchmpc.mpc import MultipleModelMPC
 
 DT = torch.float64
@@ -136,6 +136,17 @@ def test_zero_move_weights_rank_deficient_raise(bank):
     assert torch.isfinite(ok(w, x, up, hx, hy, r).dU).all()
     with pytest.raises(SingularProblemError):
         MultipleModelMPC.from_bank(bank, W_y=W_Y, W_u=[-1.0, 0.1])
+
+
+@pytest.mark.parametrize("B", [1, 3])
+def test_nan_weights_are_named_not_blamed_on_the_hessian(bank, B):
+    # a NaN weight makes the Hessian NaN; the error must say the inputs are not finite
+    mpc = MultipleModelMPC.from_bank(bank, W_y=W_Y, W_u=W_U)
+    w, x, up, hx, hy, r = random_inputs(bank, B)
+    w = w.clone()
+    w[0, 0] = float("nan")
+    with pytest.raises(NonFiniteError, match="not finite"):
+        mpc(w, x, up, hx, hy, r)
 
 
 def test_shape_errors(bank):

@@ -181,3 +181,10 @@ def test_bayesian_per_model_K():
         p = lik * p / (lik * p).sum(1, keepdims=True)
         p = (1 - n * 1e-3) * p + 1e-3
         np.testing.assert_allclose(bw.p.numpy(), p, rtol=1e-10)
+
+
+@pytest.mark.parametrize("kind", ["linear", "gaussian"])
+def test_slip_prior_of_a_one_member_bank_is_one(kind):
+    # a synchronous machine's bank has a single member; the prior must not divide by a zero spacing
+    P = slip_prior(torch.tensor([0.0, 0.3], dtype=torch.float64), [0.1], kind)
+    assert torch.equal(P, torch.ones(2, 1, dtype=torch.float64))

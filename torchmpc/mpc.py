@@ -92,8 +92,13 @@ class QPNotConvergedError(RuntimeError):
     """The box-constrained QP's active-set iteration did not settle within ``qp_max_iter``."""
 
 
-def _raise_not_pd(info: Tensor) -> None:
+def _raise_not_pd(info: Tensor, K: Optional[Tensor] = None) -> None:
+    """Raise the error that explains a failed Cholesky factorisation of ``K`` (error path only)."""
     bad = torch.nonzero(info).flatten().tolist()
+    if K is not None and not bool(torch.isfinite(K).all()):
+        raise NonFiniteError(
+            f"MPC Hessian has NaN or infinite entries for batch entries {bad[:10]}: the weights, cost "
+            "weights or bank matrices passed in are not finite (expected finite model weights)")
     raise SingularProblemError(
         "MPC Hessian Theta_bar' Wy Theta_bar + Wu is not positive definite for batch entries "
         f"{bad[:10]} (zero move weights with a rank-deficient Theta_bar, or negative weights); "
@@ -113,7 +118,7 @@ class _SPDSolve(torch.autograd.Function):
     def forward(ctx, K: Tensor, b: Tensor) -> Tensor:  # noqa: D401
         L, info = torch.linalg.cholesky_ex(K)
         if info.any():
-            _raise_not_pd(info)
+            _raise_not_pd(info, K)
         x = torch.cholesky_solve(b, L)
         ctx.save_for_backward(L, x)
         return x
@@ -149,7 +154,7 @@ def _core(weights, z, R, wy, Wu, Zc, Theta_flat, m: int):
     b = torch.bmm(WTh.transpose(1, 2), (R - yf).unsqueeze(2))                   # (B, m, 1)
     L, info = torch.linalg.cholesky_ex(K)
     if (info.item() if B == 1 else info.any()):
-        _raise_not_pd(info)
+        _raise_not_pd(info, K)
     dU = torch.cholesky_solve(b, L)                                             # (B, m, 1)
     ybar = torch.baddbmm(yf.unsqueeze(2), Th, dU).squeeze(2)                    # (B, P)
     return dU, ybar, yf, Th, L, K
@@ -177,7 +182,7 @@ def _core1(w, Yf, R, wy, Wu, Th2):
     K = torch.addmm(Wu, ThT, WTh)
     L, info = torch.linalg.cholesky_ex(K)
     if info.item():
-        _raise_not_pd(info)
+        _raise_not_pd(info, K)
     dU = torch.cholesky_solve(torch.mm(R - yf, WTh).T, L)               # (m, 1)
     yb = torch.addmm(yf, dU.T, ThT)                                     # (1, P)
     return dU, yb, yf, Yf, Th, WTh, L
@@ -725,7 +730,7 @@ class MultipleModelMPC(nn.Module):
                 rhs = torch.where(In, q - (Q @ vb.unsqueeze(2)).squeeze(2), vb)
                 L, info = torch.linalg.cholesky_ex(M)
                 if info.any():
-                    _raise_not_pd(info)
+                    _raise_not_pd(info, M)
                 vs = torch.cholesky_solve(rhs.unsqueeze(2), L).squeeze(2)      # equality solution on A
                 mu = q - (Q @ vs.unsqueeze(2)).squeeze(2)
                 tol = 1e-12 * (1.0 + vs.abs())

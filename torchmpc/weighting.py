@@ -76,15 +76,17 @@ def slip_prior(slip: Tensor, bank_slips: Sequence[float], kind: str = "linear",
     ``kind="gaussian"``: ``exp(-(slip - S_j)^2 / (2 width^2))`` normalised (``width`` defaults to
     half the mean bank spacing).
     """
-    S = torch.as_tensor(bank_slips, dtype=DT)
+    S = torch.as_tensor(bank_slips, dtype=DT).reshape(-1)
     slip = torch.as_tensor(slip, dtype=DT).reshape(-1)
+    if kind not in ("linear", "gaussian"):
+        raise UnknownOptionError(f"slip_prior kind: expected 'linear' or 'gaussian', got {kind!r}")
+    if len(S) == 1:  # a one-member bank: all weight on it (no interpolation, no width)
+        return torch.ones(slip.shape[0], 1, dtype=DT)
     if kind == "gaussian":
         if width is None:
             width = 0.5 * float((S.max() - S.min()) / max(1, len(S) - 1))
         lw = -0.5 * ((slip[:, None] - S[None]) / width) ** 2
         return torch.softmax(lw, 1)
-    if kind != "linear":
-        raise UnknownOptionError(f"slip_prior kind: expected 'linear' or 'gaussian', got {kind!r}")
     order = torch.argsort(S)
     Ss = S[order]
     s = slip.clamp(Ss[0], Ss[-1])
