@@ -463,9 +463,9 @@ def _summary(results: dict) -> list[str]:
         m = results.get("cct", {}).get("metrics") or {}
         parts = []
         for r in m.get("results") or []:
-            ok = r["status"] == "ok" and r["limiting_mechanism"] == "loss of synchronism"
+            mech = r.get("limiting_mechanism")
             val = (f"{r['cct_s']:.4f} s" if r["status"] == "ok" else r["describe"])
-            tag = "" if ok else " (DC-link limit, not comparable)"
+            tag = "" if mech == "loss of synchronism" else f" ({mech or 'unknown limit'}, not comparable)"
             var = f", {r['variant']}" if r.get("variant") else ""
             parts.append(f"{r['case'].upper()} {LABELS.get(r['controller'], r['controller'])}{var} {val}{tag} "
                          f"[paper {r['paper_cct_s']}]")
