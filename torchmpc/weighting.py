@@ -512,20 +512,6 @@ class BayesianWeighting(nn.Module):
         """Update with the innovations and return the weights (B, n)."""
         return self.update(innovations)
 
-    @torch.no_grad()
-    def forward_saved(self, x: Tensor):
-        """Weights without autograd plus what :func:`_bp_vjp` needs: ``(w, O^H, s)``.
-
-        Same arithmetic as the fused forward (``s`` = softmax or sigmoid of ``net^O``, as the
-        autograd node saves it); ``x`` (B, M) is trusted (shape right by construction).
-        """
-        _, o_h, net_o, w = self.layers(x)
-        if self.output == "softmax":
-            s = w if not self.w_min else torch.softmax(net_o, 1)
-        else:
-            s = torch.sigmoid(net_o) if self.output == "normalized_g" or self.w_min else w
-        return w, o_h, s
-
     def weigh(self, features=None, innovations=None, slip=None) -> Tensor:
         """Uniform weighting interface: uses ``innovations``."""
         return self.update(innovations)
@@ -545,20 +531,6 @@ class FixedWeighting(nn.Module):
     def forward(self, batch: int) -> Tensor:
         """Weights (batch, n)."""
         return self.w.expand(batch, -1)
-
-    @torch.no_grad()
-    def forward_saved(self, x: Tensor):
-        """Weights without autograd plus what :func:`_bp_vjp` needs: ``(w, O^H, s)``.
-
-        Same arithmetic as the fused forward (``s`` = softmax or sigmoid of ``net^O``, as the
-        autograd node saves it); ``x`` (B, M) is trusted (shape right by construction).
-        """
-        _, o_h, net_o, w = self.layers(x)
-        if self.output == "softmax":
-            s = w if not self.w_min else torch.softmax(net_o, 1)
-        else:
-            s = torch.sigmoid(net_o) if self.output == "normalized_g" or self.w_min else w
-        return w, o_h, s
 
     def weigh(self, features=None, innovations=None, slip=None) -> Tensor:
         """Uniform weighting interface: constant weights for the batch of any given argument."""
@@ -586,20 +558,6 @@ class SlipScheduledWeighting(nn.Module):
     def forward(self, slip: Tensor) -> Tensor:
         """Weights (B, n) at slips (B,)."""
         return slip_prior(slip, self.slips, self.kind, self.width)
-
-    @torch.no_grad()
-    def forward_saved(self, x: Tensor):
-        """Weights without autograd plus what :func:`_bp_vjp` needs: ``(w, O^H, s)``.
-
-        Same arithmetic as the fused forward (``s`` = softmax or sigmoid of ``net^O``, as the
-        autograd node saves it); ``x`` (B, M) is trusted (shape right by construction).
-        """
-        _, o_h, net_o, w = self.layers(x)
-        if self.output == "softmax":
-            s = w if not self.w_min else torch.softmax(net_o, 1)
-        else:
-            s = torch.sigmoid(net_o) if self.output == "normalized_g" or self.w_min else w
-        return w, o_h, s
 
     def weigh(self, features=None, innovations=None, slip=None) -> Tensor:
         """Uniform weighting interface: uses ``slip``."""
