@@ -29,7 +29,10 @@ def test_adm_holds_the_operating_point_and_action_order():
     np.testing.assert_allclose(a, env.plant.action0, atol=2e-3)
     w = ad.learn_info["weights"].numpy()[0]
     assert abs(w.sum() - 1) < 1e-12 and int(np.argmax(w)) == 1      # slip 0.1 = bank model 1
-    assert ad.gain_kind == "one_step"
+    # voltage-oriented bank (default) at 10 ms: dQs/dVqr of the S = 0.2 member is +0.12, the others
+    # negative, so no common one-step pattern; the majority is [[+, +], [-, +]]
+    assert ad.gain_kind == "one_step-majority"
+    np.testing.assert_array_equal(ad.J_sign.numpy(), [[1, 1], [-1, 1]])
 
 
 def test_farm_is_one_batched_controller():

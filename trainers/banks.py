@@ -27,6 +27,30 @@ Operating points of an SG bank: the slips move the DFIG dispatch of the case (so
 sees different loadings of the wind area); a case without DFIGs has a single operating point
 (``slips=None``: a one-member bank at the case dispatch).
 
+Voltage-oriented frame (``build_bank(..., voltage_angle=phi_ref)``, used by the trainer's MPC
+adapter; default None keeps the plant's fixed [q, d] frame). Why: in ``rps`` the synchronous
+machines have no governor, so the system frequency drifts whenever the farm's power changes and
+every DFIG phasor (V_T, I_T, E', rotor voltage) keeps rotating in the plant's fixed 60 Hz frame;
+a member linearised in that frame around its own power-flow angle then sees its input gains point
+the wrong way after some tens of degrees (the first-ramp collapse of ``mppt``, README "Running
+experiments"). The DFIG equations are equivariant under one rotation of every [q, d] pair (the
+stator power ``[Ps, Qs]`` of Eq. 3 is a dot and a cross product; Eq. 1 couples q and d only
+through ``J = [[0, 1], [-1, 0]]``, which commutes with rotations), so a member can be written in
+any frame rotated by a constant angle. Member ``j`` is rotated by
+``phi_j = theta_j0 - phi_ref``, ``theta_j0 = atan2(Vd0, Vq0)`` the angle of its operating terminal
+voltage in the plant frame (:func:`voltage_angle`), with ``r = R(-phi_j)``,
+``R(a) = [[cos a, -sin a], [sin a, cos a]]`` acting on [q, d] column vectors (``R(-theta) V_T`` has
+zero d component) and ``T = blockdiag(1, r)`` on ``x = [omega_r, E'q, E'd]``::
+
+    A1' = T A1 T',  A2' = T A2 r',  B' = T B r',  C1' = C1 T',  C2' = C2 r',  M_ii' = r M_ii T',
+    Bd' = T Bd,  x0' = T x0,  u0' = r u0,  I_T0' = r I_T0,  y0' = y0.
+
+In its frame every member's operating terminal voltage lies at the same angle ``phi_ref``
+(``phi_ref = 0``: along the q axis). The transform is a similarity (same eigenvalues, same
+input-output behaviour up to the input rotation; tested). SG members are unchanged (their frame
+is their rotor). The controller must then see the measured current and apply its rotor voltage in
+the frame that puts the *measured* terminal voltage at ``phi_ref`` (``trainers.controllers``).
+
 Caching: the linearisations (about 0.1-0.5 s each) are cached in this process only
 (``functools.lru_cache`` keyed on the case name, the slip and the generator) when the case is
 given by name; nothing is written to disk. :func:`clear_cache` empties it.
@@ -40,7 +64,8 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-__all__ = ["BankInfo", "LocalModel", "build_bank", "local_model", "clear_cache", "DEFAULT_BANK_SLIPS"]
+__all__ = ["BankInfo", "LocalModel", "build_bank", "local_model", "clear_cache", "DEFAULT_BANK_SLIPS",
+           "voltage_angle", "rotation", "voltage_frame"]
 
 #: The paper's bank slips (Sec. 4.1).
 DEFAULT_BANK_SLIPS = (0.2, 0.1, 0.01, -0.1, -0.2)
@@ -67,6 +92,9 @@ class LocalModel:
     state_names : tuple of str
     wind_speed : tuple of float
         The wind speeds (m/s) of every DFIG at this operating point.
+    frame_angle : float
+        Angle ``phi`` (rad) of the [q, d] frame of ``blocks`` from the plant's fixed frame:
+        ``[q, d]_blocks = R(-phi) [q, d]_plant`` (0: the plant frame; :func:`voltage_frame`).
     """
 
     case: str
@@ -78,6 +106,7 @@ class LocalModel:
     s_mach: float
     state_names: tuple
     wind_speed: tuple
+    frame_angle: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -105,6 +134,12 @@ class BankInfo:
     warnings : tuple of str
         ``ModelBankWarning`` messages raised while building.
     models : tuple of LocalModel
+        The members as built (in the bank's frame: see ``frame_angle`` of each).
+    voltage_angle : float or None
+        ``phi_ref`` (rad) of a voltage-oriented bank (module docstring); None: plant frame.
+    member_angles : tuple
+        ``theta_j0`` (rad): each member's operating terminal-voltage angle in the plant's fixed
+        frame (DFIG), None for an SG. ``u_op``, ``i_op`` are in the bank's frame.
     """
 
     case: str
@@ -124,6 +159,8 @@ class BankInfo:
     max_real_eig: tuple
     warnings: tuple = ()
     models: tuple = field(default=(), repr=False)
+    voltage_angle: Optional[float] = None
+    member_angles: tuple = ()
 
     def summary(self) -> dict:
         """JSON-ready summary (without the matrices)."""
@@ -133,8 +170,57 @@ class BankInfo:
             "u_names": list(self.u_names), "y_names": list(self.y_names), "i_names": list(self.i_names),
             "u_op": [list(u) for u in self.u_op], "y_op": [list(y) for y in self.y_op],
             "i_op": [list(i) for i in self.i_op], "max_real_eig": list(self.max_real_eig),
-            "warnings": list(self.warnings),
+            "warnings": list(self.warnings), "voltage_angle": self.voltage_angle,
+            "member_angles": list(self.member_angles),
         }
+
+
+def voltage_angle(ps, qs, iq, id_):
+    """Terminal-voltage angle ``atan2(Vd, Vq)`` (rad) from the stator power and current.
+
+    Inverts Eq. 3, ``[Ps, Qs] = [[Iq, Id], [Id, -Iq]] [Vq, Vd]`` (``envs.dfig.stator_power``)::
+
+        Vq = (Iq Ps + Id Qs) / |I|^2,   Vd = (Id Ps - Iq Qs) / |I|^2,
+
+    and the common positive factor ``1/|I|^2`` drops out of the ``atan2``. Singular where
+    ``|Ps + j Qs| = |V_T| |I_T|`` is zero (no current or no voltage): the caller decides what to do
+    there (the MPC adapter holds its last angle). Works on floats and on numpy arrays alike.
+    """
+    return np.arctan2(id_ * ps - iq * qs, iq * ps + id_ * qs)
+
+
+_angle = voltage_angle   # (build_bank's argument of the same name shadows the function)
+
+
+def rotation(phi: float) -> np.ndarray:
+    """``R(phi) = [[cos phi, -sin phi], [sin phi, cos phi]]`` on a [q, d] column vector."""
+    c, s = np.cos(phi), np.sin(phi)
+    return np.array([[c, -s], [s, c]])
+
+
+def voltage_frame(lm: LocalModel, reference: float = 0.0) -> LocalModel:
+    """``lm`` rotated so its operating terminal voltage lies at angle ``reference`` (rad).
+
+    DFIG only (an SG model is returned unchanged): the rotation angle is
+    ``phi = theta_0 - reference`` with ``theta_0 = voltage_angle(y0, I_T0)``; the blocks are
+    transformed as in the module docstring and ``frame_angle`` records ``lm.frame_angle + phi``.
+    """
+    import dataclasses
+
+    if lm.kind != "dfig":
+        return lm
+    b = lm.blocks
+    th0 = float(voltage_angle(b["y0"][0], b["y0"][1], b["I_T0"][0], b["I_T0"][1]))
+    phi = th0 - float(reference)
+    r = rotation(-phi)
+    T = np.eye(3)
+    T[1:, 1:] = r
+    nb = dict(A1=T @ b["A1"] @ T.T, A2=T @ b["A2"] @ r.T, B=T @ b["B"] @ r.T, C1=b["C1"] @ T.T,
+              C2=b["C2"] @ r.T, M_ii=r @ b["M_ii"] @ T.T, x0=T @ b["x0"], u0=r @ b["u0"],
+              y0=np.array(b["y0"], dtype=float), I_T0=r @ b["I_T0"], Bd=T @ b["Bd"])
+    for v in nb.values():
+        v.setflags(write=False)
+    return dataclasses.replace(lm, blocks=nb, frame_angle=float(lm.frame_angle + phi))
 
 
 def _mech_column(kind: str, p, x0, i0, u0, m0: float) -> np.ndarray:
@@ -209,7 +295,8 @@ def clear_cache() -> None:
 
 
 def build_bank(case="rps", generator: str = "WF", slips: Optional[Sequence[float]] = DEFAULT_BANK_SLIPS,
-               Ts: float = 1e-3, Np: int = 10, Nu: int = 3, disturbance=None, unstable: str = "warn"):
+               Ts: float = 1e-3, Np: int = 10, Nu: int = 3, disturbance=None, unstable: str = "warn",
+               voltage_angle: Optional[float] = None):
     """Build the model bank of one generator (module docstring).
 
     Parameters
@@ -229,6 +316,10 @@ def build_bank(case="rps", generator: str = "WF", slips: Optional[Sequence[float
         Default: torque + Qs output disturbance for a DFIG, torque only for an SG.
     unstable : {"warn", "error", "ignore"}
         Passed to ``ModelBank.from_continuous``.
+    voltage_angle : float or None
+        None (default): every member in the plant's fixed [q, d] frame. A float ``phi_ref`` (rad):
+        every DFIG member in its own voltage-oriented frame with the operating terminal voltage at
+        angle ``phi_ref`` (:func:`voltage_frame`, module docstring).
 
     Returns
     -------
@@ -252,6 +343,13 @@ def build_bank(case="rps", generator: str = "WF", slips: Optional[Sequence[float
         raise ValueError("slips: expected at least one bank slip (or None for the case dispatch)")
     locs = [local_model(case, s, generator) for s in pts]
     kind = locs[0].kind
+    member_angles = tuple(float(_angle(lm.blocks["y0"][0], lm.blocks["y0"][1], lm.blocks["I_T0"][0],
+                                              lm.blocks["I_T0"][1])) if lm.kind == "dfig" else None
+                          for lm in locs)
+    if voltage_angle is not None:
+        if not np.isfinite(voltage_angle):
+            raise ValueError(f"voltage_angle: expected a finite angle in rad or None, got {voltage_angle!r}")
+        locs = [voltage_frame(lm, float(voltage_angle)) for lm in locs]
     if disturbance is None:
         disturbance = DisturbanceModel(torque=True, output=(1,)) if kind == "dfig" else DisturbanceModel(torque=True)
     models = []
@@ -281,6 +379,8 @@ def build_bank(case="rps", generator: str = "WF", slips: Optional[Sequence[float
         y_op=tuple(tuple(float(v) for v in lm.blocks["y0"]) for lm in locs),
         i_op=tuple(tuple(float(v) for v in lm.blocks["I_T0"]) for lm in locs),
         max_real_eig=max_re, warnings=msgs, models=tuple(locs),
+        voltage_angle=None if voltage_angle is None or kind != "dfig" else float(voltage_angle),
+        member_angles=member_angles,
     )
     del torch
     return bank, info

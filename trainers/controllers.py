@@ -29,6 +29,26 @@ symmetric collector, so their local blocks differ only through the network diago
 (by well under a percent): the per-turbine differences enter through the measured currents
 (Eq. 23). Stated here because it is an approximation.
 
+Voltage-oriented frame (``voltage_oriented=True``, default; DFIG only). The plant's [q, d] frame
+is fixed at 60 Hz while the ``rps`` system frequency drifts with the farm's power (no SG
+governor), so every DFIG phasor keeps rotating in it and a bank linearised in that frame fails
+after tens of degrees (README "Running experiments"). The adapter therefore works in the frame
+of the measured terminal voltage: every sample it reconstructs, per DFIG, the angle
+``theta(k) = atan2(Vd, Vq)`` from its local measurements ``Ps, Qs, Iq, Id``
+(``trainers.banks.voltage_angle``, the inverse of Eq. 3; held at its last value while
+``sqrt(Ps^2 + Qs^2) = |V_T||I_T| < S_MIN = 1e-3`` pu, where the inverse is singular), feeds the
+controller the current ``R(-(theta - theta_ref)) I_T`` and applies ``R(+(theta - theta_ref)) u``
+(``R`` as in ``trainers.banks.rotation``). The bank is built with every member in its own
+voltage-oriented frame with its operating voltage at ``theta_ref`` (``build_bank(...,
+voltage_angle=theta_ref)``), so the members and the controller frame agree on where the
+terminal voltage is. ``theta_ref`` is the measured angle of the first controlled DFIG at the
+plant's operating point at construction: at that point the controller frame *is* the plant frame
+(the bumpless start and ``trainers.studies.eig``'s use of ``adapter.ctrl`` on plant-frame
+signals stay valid there; the eig study's linearisation does not include the angle feedback).
+Up to this constant rotation it is the frame with ``V_T`` on the q axis. ``Ps, Qs`` are rotation
+invariant; the box bounds below act on the rotated components. ``voltage_oriented=False``: the
+old fixed-frame controller (for comparison).
+
 Input bounds: box bounds ``|Vqr|, |Vdr| <= v_rotor_max`` (pu, stator referred) over the control
 horizon. Default 0.5 pu: an ASSUMPTION standing for the rotor-side converter's voltage limit (the
 paper gives none; the plant has none). At the bank's slips the steady rotor voltage is
@@ -123,6 +143,10 @@ class ControllerSettings:
         point instead of at each member's own operating point (module docstring). 0 = off.
     seed : int
         Seed of the network's initial parameters.
+    voltage_oriented : bool
+        DFIG MPC in the frame of the measured terminal voltage (module docstring); False = the
+        plant's fixed [q, d] frame (the pre-fix behaviour, which collapses in ``mppt`` when the
+        phasors rotate).
     """
 
     kind: str = "adm"
@@ -147,6 +171,7 @@ class ControllerSettings:
     r_noise: float = 1e-6
     warm_start_s: float = 2.0
     seed: int = 0
+    voltage_oriented: bool = True
 
     def __post_init__(self):
         if self.kind not in CONTROLLER_KINDS:
@@ -279,6 +304,9 @@ class MPCAdapter(Adapter):
         The case the bank is linearised on (default: the env plant's case name).
     """
 
+    #: |Ps + j Qs| (pu) below which the measured voltage angle is held (module docstring).
+    S_MIN = 1e-3
+
     def __init__(self, kind: str, env, settings: ControllerSettings, case=None):
         import torch
 
@@ -308,9 +336,43 @@ class MPCAdapter(Adapter):
         slips = settings.bank_slips if (self.machine == "dfig" or plant.dfig_units) else None
         if self.machine == "sg" and not plant.dfig_units:
             slips = None
+        # index arrays into the flat observation / action vectors (one fancy index per signal)
+        sl = env.observation_slices
+        mn = plant.measurement_names
+
+        def idx(*sig):
+            return np.array([[sl[g].start + mn[g].index(s) for s in sig] for g in gens], dtype=np.intp)
+
+        an = list(env.action_names)
+        if self.machine == "dfig":
+            self._iy, self._ii, self._ir = idx("Ps", "Qs"), idx("Iq", "Id"), idx("Psref", "Qsref")
+            self._iw = idx("omega_r")[:, 0]
+            self._ia = np.array([[an.index(f"{g}.Vqr"), an.index(f"{g}.Vdr")] for g in gens], dtype=np.intp)
+        else:
+            self._iy, self._ii, self._ir = idx("Pe", "Qe"), idx("Iq", "Id"), None
+            self._iw = idx("omega")[:, 0]
+            self._ia = np.array([[an.index(f"{g}.Efd")] for g in gens], dtype=np.intp)
+        # the plant's operating measurement and action of these generators (a bumpless start)
+        a0 = np.asarray(plant.action0, dtype=float)
+        obs0 = plant.measure_flat(0.0, plant.x0, a0 if a0.size else None)
+        B = len(gens)
+        self.B = B
+        self._rotate = bool(settings.voltage_oriented and self.machine == "dfig")
+        if self._rotate:
+            from .banks import voltage_angle
+
+            ps, qs = obs0[self._iy[:, 0]], obs0[self._iy[:, 1]]
+            iq, id_ = obs0[self._ii[:, 0]], obs0[self._ii[:, 1]]
+            self._theta = np.where(np.hypot(ps, qs) >= self.S_MIN, voltage_angle(ps, qs, iq, id_), 0.0)
+            self.theta_ref = float(self._theta[0])
+        else:
+            self._theta = np.zeros(B)
+            self.theta_ref = None
+        self._cos, self._sin = np.ones(B), np.zeros(B)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")   # the bank's RHP-member warnings are in bank_info.warnings
-            bank, info = build_bank(case, gens[0], slips=slips, Ts=env.control_dt, Np=settings.Np, Nu=settings.Nu)
+            bank, info = build_bank(case, gens[0], slips=slips, Ts=env.control_dt, Np=settings.Np, Nu=settings.Nu,
+                                    voltage_angle=self.theta_ref)
         self.bank, self.bank_info = bank, info
         self.n_models = bank.n
         if kind == "adm":
@@ -328,24 +390,6 @@ class MPCAdapter(Adapter):
                                **bounds)
         self.config = cfg
         noise = NoiseModel(q_machine=settings.q_machine, q_disturbance=settings.q_disturbance, r=settings.r_noise)
-        B = len(gens)
-        self.B = B
-        # index arrays into the flat observation / action vectors (one fancy index per signal)
-        sl = env.observation_slices
-        mn = plant.measurement_names
-
-        def idx(*sig):
-            return np.array([[sl[g].start + mn[g].index(s) for s in sig] for g in gens], dtype=np.intp)
-
-        an = list(env.action_names)
-        if self.machine == "dfig":
-            self._iy, self._ii, self._ir = idx("Ps", "Qs"), idx("Iq", "Id"), idx("Psref", "Qsref")
-            self._iw = idx("omega_r")[:, 0]
-            self._ia = np.array([[an.index(f"{g}.Vqr"), an.index(f"{g}.Vdr")] for g in gens], dtype=np.intp)
-        else:
-            self._iy, self._ii, self._ir = idx("Pe", "Qe"), idx("Iq", "Id"), None
-            self._iw = idx("omega")[:, 0]
-            self._ia = np.array([[an.index(f"{g}.Efd")] for g in gens], dtype=np.intp)
         # preallocated buffers shared with torch (torch.from_numpy: no copies per step)
         self._y = np.zeros((B, bank.ny))
         self._i = np.zeros((B, bank.ni))
@@ -357,9 +401,12 @@ class MPCAdapter(Adapter):
             j = int(np.argmin(np.abs(np.asarray(info.slips))))
             self._r[:] = np.asarray(info.y_op[j])
         self._action = np.zeros(len(an))
-        # u0: the plant's operating action of these generators (a bumpless start)
-        a0 = np.asarray(plant.action0, dtype=float)
-        u0 = torch.from_numpy(a0[self._ia].copy())
+        # u0: the plant's operating action of these generators in the controller frame
+        u0a = a0[self._ia].copy()
+        if self._rotate:
+            c, sn = np.cos(self._theta - self.theta_ref), np.sin(self._theta - self.theta_ref)
+            u0a = np.stack((c * u0a[:, 0] + sn * u0a[:, 1], -sn * u0a[:, 0] + c * u0a[:, 1]), 1)
+        u0 = torch.from_numpy(u0a)
         if kind == "adm":
             with warnings.catch_warnings(), _LenientSign():
                 warnings.simplefilter("ignore")
@@ -369,13 +416,11 @@ class MPCAdapter(Adapter):
             self.ctrl = BDMMPC(bank, batch=B, config=cfg, noise=noise, u0=u0)
         self._torch = torch
         if kind == "adm" and settings.init_from_slip:
-            obs0 = env.plant.measure_flat(0.0, env.plant.x0, a0 if a0.size else None)
             self._gather(obs0)
             self.ctrl.init_weights_from_slip(self._ts.clone(), self._ty.clone(), self._tr.clone())
         if kind == "bdm" and settings.init_from_slip:
             from torchmpc.weighting import slip_prior
 
-            obs0 = env.plant.measure_flat(0.0, env.plant.x0, a0 if a0.size else None)
             self._gather(obs0)
             prior = slip_prior(self._ts.clone(), bank.slips, "linear")
             prior = (1 - 0.05) * prior + 0.05 / bank.n          # the same mix as ADM's init
@@ -394,6 +439,31 @@ class MPCAdapter(Adapter):
             np.take(obs, self._ir, out=self._r)
         np.take(obs, self._iw, out=self._w)
         np.subtract(1.0, self._w, out=self._s)
+        if self._rotate:
+            self._to_voltage_frame()
+
+    def _to_voltage_frame(self) -> None:
+        """Update the held voltage angle from ``y, I_T`` and rotate ``I_T`` by ``-(theta - theta_ref)``."""
+        y, i = self._y, self._i
+        ps, qs, iq, id_ = y[:, 0], y[:, 1], i[:, 0], i[:, 1]
+        ok = np.hypot(ps, qs) >= self.S_MIN
+        th = np.arctan2(id_ * ps - iq * qs, iq * ps + id_ * qs)   # trainers.banks.voltage_angle
+        np.copyto(self._theta, th, where=ok)
+        phi = self._theta - self.theta_ref
+        np.cos(phi, out=self._cos)
+        np.sin(phi, out=self._sin)
+        c, sn = self._cos, self._sin
+        iq2 = c * iq + sn * id_
+        id2 = c * id_ - sn * iq
+        i[:, 0] = iq2
+        i[:, 1] = id2
+
+    def _write_action(self, u: np.ndarray) -> None:
+        """The controller's input ``u`` (B, nu) into the env action, rotated by ``+(theta - theta_ref)``."""
+        if self._rotate:
+            c, sn = self._cos, self._sin
+            u = np.stack((c * u[:, 0] - sn * u[:, 1], sn * u[:, 0] + c * u[:, 1]), 1)
+        self._action[self._ia] = u
 
     def warm_start(self, obs: np.ndarray, steps: int) -> None:
         """Run the Kalman bank ``steps`` times on ``obs`` with the input held (a plant at rest)."""
@@ -465,7 +535,7 @@ class MPCAdapter(Adapter):
             res = self.ctrl.step(self._ty, self._ti, self._tr, self._ts)
         info = self._info
         info["weights"], info["innovations"] = res.weights, res.innovations
-        self._action[self._ia] = res.u.numpy()
+        self._write_action(res.u.numpy())
         return self._action
 
     # ------------------------------------------------------------------ rate calibration
@@ -525,22 +595,25 @@ class MPCAdapter(Adapter):
                     bw.log_p.copy_(lp)
                     bw.K.zero_()
                 out.append(float((w1 - w0).abs().sum(1).mean()))
-            self._action[self._ia] = res.u.numpy()
+            self._write_action(res.u.numpy())
             obs, _, _, _, _ = env.step(self._action)
         return out
 
     # ------------------------------------------------------------------ checkpoint
     def checkpoint(self) -> dict:
-        """Controller state (network, momentum, filters, buffers) and the skip counters."""
+        """Controller state (network, momentum, filters, buffers), the skip counters and the held
+        voltage angle (``theta``; the only state of the voltage-oriented frame)."""
         counters = {k: self._info[k] for k in ("skipped", "skipped_nonfinite", "skipped_limit", "updates")}
         return {"ctrl": self.ctrl.checkpoint(), "counters": counters, "action": self._action.copy(),
-                "warm": self._warm}
+                "warm": self._warm, "theta": self._theta.copy()}
 
     def restore(self, state: dict) -> None:
         self.ctrl.restore(state["ctrl"])
         self._info.update(state["counters"])
         self._action[:] = state["action"]
         self._warm = bool(state.get("warm", True))
+        if "theta" in state:
+            self._theta[:] = state["theta"]
 
 
 def make_controller(kind: str, env, settings: Optional[ControllerSettings] = None, case=None) -> Adapter:
