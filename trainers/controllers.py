@@ -69,7 +69,10 @@ members with a right-half-plane mode, S = -0.1 and -0.2, have other signs.) ``ga
 (default) takes the first of ``one_step``, ``horizon``, ``dc`` whose pattern is common to the
 bank and records it in ``adapter.gain_kind``: ``horizon`` on ``rps`` at 1 ms, ``one_step`` at
 10 ms. If none is common (a turbine of ``rps-farm`` at 10 ms: dQs/dVqr is +0.20 at S = 0.2 and
-negative at the other four slips) the entry-wise majority sign of the one-step gains is used
+negative at the other four slips; and ``rps`` in the voltage-oriented frame at 10 ms, where
+dQs/dVqr is +0.12 at S = 0.2 and negative at the other slips for ``theta_ref`` = 13.6 deg, the
+slip-0.1 operating point: the gains above are those of the fixed frame) the entry-wise majority
+sign of the one-step gains is used
 (``"one_step-majority"``); the sign matrix is written into ``ctrl.J_sign`` after construction
 (the ADMMPC constructor's own check is relaxed to a warning while it runs: ``_LenientSign``).
 """
