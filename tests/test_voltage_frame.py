@@ -216,3 +216,34 @@ def test_rotating_phasors_voltage_frame_survives_fixed_frame_collapses(kind):
     assert ep[100:].max() < 1e-3
     term_old, t_old, ep_old, _ = _wind_step_loop(kind, False)
     assert term_old or ep_old.max() > 0.1
+
+
+def test_gathered_current_is_the_measured_one_rotated_single_and_farm():
+    """The adapter's controller-frame current equals R(-(theta - theta_ref)) [Iq, Id] with theta
+    from voltage_angle, for one machine (float path) and a 3-turbine farm (array path), with the
+    measured currents rotated by different angles per turbine; the action is rotated back."""
+    from envs.case import load_case
+
+    case = load_case("rps-farm", n_dfig=3)
+    names = [case.generators[k].name for k in case.dfig_idx]
+    for external, c in ((["WF"], "rps"), (names, case)):
+        env = RPSEnv(c, duration=0.1, control_dt=0.01, external=external, slip=0.1)
+        ad = make_controller("bdm", env, ControllerSettings(), case=c)
+        obs, _ = env.reset()
+        o = obs.copy()
+        for b, g in enumerate(external):
+            sl, mn = env.observation_slices[g], env.plant.measurement_names[g]
+            ii = [sl.start + mn.index("Iq"), sl.start + mn.index("Id")]
+            o[ii] = rotation(0.3 * (b + 1)) @ obs[ii]
+        ad._gather(o)
+        for b, g in enumerate(external):
+            sl, mn = env.observation_slices[g], env.plant.measurement_names[g]
+            ps, qs, iq, id_ = (o[sl.start + mn.index(n)] for n in ("Ps", "Qs", "Iq", "Id"))
+            th = float(voltage_angle(ps, qs, iq, id_))
+            assert ad._theta[b] == pytest.approx(th, abs=1e-12)
+            np.testing.assert_allclose(ad._i[b], rotation(-(th - ad.theta_ref)) @ [iq, id_], atol=1e-14)
+        u = np.arange(1.0, 2 * len(external) + 1).reshape(-1, 2) * 0.01
+        ad._write_action(u)
+        for b, g in enumerate(external):
+            ia = [list(env.action_names).index(f"{g}.Vqr"), list(env.action_names).index(f"{g}.Vdr")]
+            np.testing.assert_allclose(ad._action[ia], rotation(ad._theta[b] - ad.theta_ref) @ u[b], atol=1e-15)

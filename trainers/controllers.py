@@ -448,6 +448,17 @@ class MPCAdapter(Adapter):
     def _to_voltage_frame(self) -> None:
         """Update the held voltage angle from ``y, I_T`` and rotate ``I_T`` by ``-(theta - theta_ref)``."""
         y, i = self._y, self._i
+        if self.B == 1:   # one machine: Python floats (a few times faster than numpy on 1-element arrays)
+            ps, qs = float(y[0, 0]), float(y[0, 1])
+            iq, id_ = float(i[0, 0]), float(i[0, 1])
+            if ps * ps + qs * qs >= self.S_MIN * self.S_MIN:
+                self._theta[0] = math.atan2(id_ * ps - iq * qs, iq * ps + id_ * qs)
+            phi = float(self._theta[0]) - self.theta_ref
+            c, sn = math.cos(phi), math.sin(phi)
+            self._cos[0], self._sin[0] = c, sn
+            i[0, 0] = c * iq + sn * id_
+            i[0, 1] = c * id_ - sn * iq
+            return
         ps, qs, iq, id_ = y[:, 0], y[:, 1], i[:, 0], i[:, 1]
         ok = np.hypot(ps, qs) >= self.S_MIN
         th = np.arctan2(id_ * ps - iq * qs, iq * ps + id_ * qs)   # trainers.banks.voltage_angle
@@ -464,6 +475,13 @@ class MPCAdapter(Adapter):
     def _write_action(self, u: np.ndarray) -> None:
         """The controller's input ``u`` (B, nu) into the env action, rotated by ``+(theta - theta_ref)``."""
         if self._rotate:
+            if self.B == 1:
+                c, sn = float(self._cos[0]), float(self._sin[0])
+                uq, ud = float(u[0, 0]), float(u[0, 1])
+                a, ia = self._action, self._ia
+                a[ia[0, 0]] = c * uq - sn * ud
+                a[ia[0, 1]] = sn * uq + c * ud
+                return
             c, sn = self._cos, self._sin
             u = np.stack((c * u[:, 0] - sn * u[:, 1], sn * u[:, 0] + c * u[:, 1]), 1)
         self._action[self._ia] = u
