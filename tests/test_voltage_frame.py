@@ -247,3 +247,21 @@ def test_gathered_current_is_the_measured_one_rotated_single_and_farm():
         for b, g in enumerate(external):
             ia = [list(env.action_names).index(f"{g}.Vqr"), list(env.action_names).index(f"{g}.Vdr")]
             np.testing.assert_allclose(ad._action[ia], rotation(ad._theta[b] - ad.theta_ref) @ u[b], atol=1e-15)
+
+
+def test_voltage_reference_setting():
+    """voltage_reference=0: V_T on the controller's q axis; the start is still bumpless (u0 rotated
+    into that frame), the bank is built at that angle, and the ADM sign matrix is that frame's
+    majority pattern (dQs/dVqr > 0 for S = 0.2, 0.1, 0.01 at 10 ms). NaN is rejected."""
+    from trainers.controllers import ControllerError
+
+    env = RPSEnv("rps", duration=0.1, control_dt=0.01, external=["WF"], slip=0.1)
+    ad = make_controller("adm", env, ControllerSettings(voltage_reference=0.0))
+    assert ad.theta_ref == 0.0 and ad.bank_info.voltage_angle == 0.0
+    obs, _ = env.reset()
+    np.testing.assert_allclose(ad.act(obs), env.plant.action0, atol=2e-3)
+    np.testing.assert_array_equal(ad.J_sign.numpy(), [[1, 1], [1, 1]])
+    d = make_controller("adm", env, ControllerSettings())
+    assert d.theta_ref == pytest.approx(d.bank_info.member_angles[1], abs=1e-9)   # slip 0.1 plant = member 1
+    with pytest.raises(ControllerError):
+        make_controller("bdm", env, ControllerSettings(voltage_reference=float("nan")))

@@ -41,7 +41,8 @@ controller the current ``R(-(theta - theta_ref)) I_T`` and applies ``R(+(theta -
 (``R`` as in ``trainers.banks.rotation``). The bank is built with every member in its own
 voltage-oriented frame with its operating voltage at ``theta_ref`` (``build_bank(...,
 voltage_angle=theta_ref)``), so the members and the controller frame agree on where the
-terminal voltage is. ``theta_ref`` is the measured angle of the first controlled DFIG at the
+terminal voltage is. ``theta_ref`` is ``ControllerSettings.voltage_reference`` if given (0 = V_T on
+the q axis), by default the measured angle of the first controlled DFIG at the
 plant's operating point at construction: at that point the controller frame *is* the plant frame
 (the bumpless start and ``trainers.studies.eig``'s use of ``adapter.ctrl`` on plant-frame
 signals stay valid there; the eig study's linearisation does not include the angle feedback).
@@ -150,6 +151,12 @@ class ControllerSettings:
         DFIG MPC in the frame of the measured terminal voltage (module docstring); False = the
         plant's fixed [q, d] frame (the pre-fix behaviour, which collapses in ``mppt`` when the
         phasors rotate).
+    voltage_reference : float or None
+        ``theta_ref`` (rad), the angle at which the controller frame holds the terminal voltage.
+        None (default): the measured angle at the plant's operating point at construction (the
+        controller frame is then the plant frame there; ``trainers.studies.eig`` relies on it).
+        0.0: ``V_T`` on the q axis. The choice changes the ADM sign matrix and the box bounds
+        (README "Running experiments").
     """
 
     kind: str = "adm"
@@ -175,6 +182,7 @@ class ControllerSettings:
     warm_start_s: float = 2.0
     seed: int = 0
     voltage_oriented: bool = True
+    voltage_reference: Optional[float] = None
 
     def __post_init__(self):
         if self.kind not in CONTROLLER_KINDS:
@@ -367,7 +375,10 @@ class MPCAdapter(Adapter):
             ps, qs = obs0[self._iy[:, 0]], obs0[self._iy[:, 1]]
             iq, id_ = obs0[self._ii[:, 0]], obs0[self._ii[:, 1]]
             self._theta = np.where(np.hypot(ps, qs) >= self.S_MIN, voltage_angle(ps, qs, iq, id_), 0.0)
-            self.theta_ref = float(self._theta[0])
+            ref = settings.voltage_reference
+            if ref is not None and not math.isfinite(float(ref)):
+                raise ControllerError(f"voltage_reference: expected a finite angle in rad or None, got {ref!r}")
+            self.theta_ref = float(self._theta[0]) if ref is None else float(ref)
         else:
             self._theta = np.zeros(B)
             self.theta_ref = None
