@@ -1,26 +1,21 @@
 """DC link (Eq. 37) and grid-side converter: steady state, energy balance, loop poles, protection."""
 import math
 
+from functools import partial
+
 import numpy as np
 import pytest
 
 from envs.converter import (ConverterParams, converter_derivatives, converter_initialise,
                             dc_overvoltage, gsc_current, gsc_dc_power, gsc_power)
 from envs.errors import CaseError
+from numjac import central_jacobian
 
 CP = ConverterParams()
 V = np.array([1.01, -0.07])
 
 
-def num_jac(f, x0, h=1e-7):
-    x0 = np.asarray(x0, float)
-    f0 = np.asarray(f(x0))
-    J = np.zeros((f0.size, x0.size))
-    for j in range(x0.size):
-        e = np.zeros_like(x0)
-        e[j] = h
-        J[:, j] = (np.asarray(f(x0 + e)) - np.asarray(f(x0 - e))) / (2 * h)
-    return J
+num_jac = partial(central_jacobian, h=1e-7)
 
 
 def test_h_dc_value_and_farm_invariance():

@@ -1,5 +1,7 @@
 """DFIG third-order model (Eq. 1-3): small-signal blocks, initialisation, power balance, errors."""
 
+from functools import partial
+
 import numpy as np
 import pytest
 
@@ -9,21 +11,13 @@ from envs.dfig import (DFIGParams, dfig_derivatives, dfig_electrical_torque, dfi
                        dfig_rotor_power, dfig_small_signal, dfig_terminal_voltage,
                        dfig_torque_column, dfig_z_dq, stator_power)
 from envs.errors import CaseError
+from numjac import central_jacobian
 
 P = DFIGParams()
 SLIPS = [0.2, 0.1, 0.01, -0.1, -0.2]
 
 
-def num_jac(f, x0, h=1e-6):
-    """Central-difference Jacobian of f at x0 (columns = inputs)."""
-    x0 = np.asarray(x0, float)
-    f0 = np.asarray(f(x0))
-    J = np.zeros((f0.size, x0.size))
-    for j in range(x0.size):
-        e = np.zeros_like(x0)
-        e[j] = h * max(1.0, abs(x0[j]))
-        J[:, j] = (np.asarray(f(x0 + e)) - np.asarray(f(x0 - e))) / (2 * e[j])
-    return J
+num_jac = partial(central_jacobian, h=1e-6, relative=True)
 
 
 def op_at_slip(s, v=(1.02, -0.08), qs=0.12):

@@ -2,6 +2,8 @@
 the real DFIG (stiff bus) is stable with modes near the design."""
 import math
 
+from functools import partial
+
 import numpy as np
 import pytest
 
@@ -11,20 +13,13 @@ from envs.dfig import (DFIGParams, dfig_derivatives, dfig_initialise, dfig_outpu
 from envs.errors import CaseError
 from envs.rsc_pi import (RSCPIParams, rsc_pi_derivatives, rsc_pi_evaluate, rsc_pi_gains,
                           rsc_pi_initialise, rsc_pi_output)
+from numjac import central_jacobian
 
 DP = DFIGParams()
 PP = RSCPIParams()
 
 
-def num_jac(f, x0, h=1e-7):
-    x0 = np.asarray(x0, float)
-    f0 = np.asarray(f(x0))
-    J = np.zeros((f0.size, x0.size))
-    for j in range(x0.size):
-        e = np.zeros_like(x0)
-        e[j] = h
-        J[:, j] = (np.asarray(f(x0 + e)) - np.asarray(f(x0 - e))) / (2 * h)
-    return J
+num_jac = partial(central_jacobian, h=1e-7)
 
 
 def test_gain_formulas():

@@ -1,6 +1,8 @@
 """One-axis synchronous machine (Eq. 4-6): blocks vs numerical Jacobian, init, errors."""
 import math
 
+from functools import partial
+
 import numpy as np
 import pytest
 
@@ -9,19 +11,12 @@ from envs.errors import CaseError
 from envs.sg import (SGParams, sg_derivatives, sg_emf, sg_initialise, sg_outputs, sg_pm_column,
                      sg_small_signal, sg_terminal_voltage, sg_z_dq)
 from envs.dfig import stator_power
+from numjac import central_jacobian
 
 P = SGParams()
 
 
-def num_jac(f, x0, h=1e-6):
-    x0 = np.asarray(x0, float)
-    f0 = np.asarray(f(x0))
-    J = np.zeros((f0.size, x0.size))
-    for j in range(x0.size):
-        e = np.zeros_like(x0)
-        e[j] = h * max(1.0, abs(x0[j]))
-        J[:, j] = (np.asarray(f(x0 + e)) - np.asarray(f(x0 - e))) / (2 * e[j])
-    return J
+num_jac = partial(central_jacobian, h=1e-6, relative=True)
 
 
 def rel_err(a, b):

@@ -1,6 +1,8 @@
 """Exciter/AVR, PSS and governor: frequency response vs scipy, steady states, SMIB damping."""
 import math
 
+from functools import partial
+
 import numpy as np
 import pytest
 from scipy import signal
@@ -12,17 +14,10 @@ from envs.sg_controls import (ExciterParams, GovernorParams, PSSParams, exciter_
                               exciter_efd, exciter_initialise, governor_derivatives,
                               governor_initialise, pss_derivatives, pss_initialise, pss_output,
                               pss_transfer_function)
+from numjac import central_jacobian
 
 
-def num_jac(f, x0, h=1e-6):
-    x0 = np.asarray(x0, float)
-    f0 = np.asarray(f(x0))
-    J = np.zeros((f0.size, x0.size))
-    for j in range(x0.size):
-        e = np.zeros_like(x0)
-        e[j] = h
-        J[:, j] = (np.asarray(f(x0 + e)) - np.asarray(f(x0 - e))) / (2 * h)
-    return J
+num_jac = partial(central_jacobian, h=1e-6)
 
 
 def test_pss_frequency_response_equals_scipy():
