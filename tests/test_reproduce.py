@@ -75,3 +75,25 @@ def test_reproduce_quick_end_to_end_with_every_real_runner(tmp_path):
     assert not list((tmp_path / "ref").rglob("events.out.tfevents.*"))
     for png in (tmp_path / "ref").rglob("*.png"):
         assert png.stat().st_size < 150_000
+
+
+def test_report_commit_line_does_not_count_its_own_outputs(monkeypatch, tmp_path):
+    # the run rewrites the committed files under its output folder; only other changes count
+    import subprocess
+    from types import SimpleNamespace
+
+    from trainers import reproduce
+
+    top = tmp_path / "repo"
+    out = top / "runs" / "reference"
+    out.mkdir(parents=True)
+    answers = {"--short": "abc1234\n", "--show-toplevel": f"{top}\n",
+               "--porcelain": " M runs/reference/REPORT.md\n M runs/reference/cct/cct.png\n M envs/system.py\n"}
+
+    def fake_run(cmd, **kw):
+        key = next(k for k in answers if k in cmd)
+        return SimpleNamespace(stdout=answers[key])
+
+    monkeypatch.setattr(subprocess, "run", fake_run)
+    assert reproduce._git_commit(out) == "`abc1234` + uncommitted changes in 1 tracked files"
+    assert reproduce._git_commit() == "`abc1234` + uncommitted changes in 3 tracked files"
