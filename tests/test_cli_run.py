@@ -76,3 +76,20 @@ def test_resume_from_run_folder(tmp_path):
     resumed = json.loads((run / "metrics.json").read_text())
     for k in ("p_rmse", "q_rmse", "p_max_abs_err", "steps", "final_weights", "updates"):
         assert resumed[k] == full[k], k
+
+
+def test_seed_option_seeds_the_network_too():
+    """``--seed N`` sets run.seed and controller.seed; a later ``--set`` wins."""
+    import argparse
+
+    from trainers.config import apply_overrides
+    from trainers.experiments import MPPTConfig, _cli_overrides
+
+    args = argparse.Namespace(case=None, duration=None, seed=3, logdir=None)
+    cfg = apply_overrides(MPPTConfig(), _cli_overrides(MPPTConfig(), args))
+    assert cfg.run.seed == 3 and cfg.controller.seed == 3
+    cfg = apply_overrides(MPPTConfig(), _cli_overrides(MPPTConfig(), args) + ["controller.seed=7"])
+    assert cfg.run.seed == 3 and cfg.controller.seed == 7
+    args.seed = None
+    assert MPPTConfig().controller.seed == 0
+    assert apply_overrides(MPPTConfig(), _cli_overrides(MPPTConfig(), args)).controller.seed == 0

@@ -39,7 +39,8 @@ from .errors import NonFiniteError, ShapeError, UnknownOptionError
 from .estimation import KalmanBank, NoiseModel
 from .learning import GRADIENT_PATHS, jacobian_sign, momentum_sgd, momentum_step, one_step_gains, path_cotangents
 from .mpc import MultipleModelMPC
-from .weighting import BayesianWeighting, BPWeightingNetwork, _bp_vjp, n_weighting_features, slip_prior
+from .weighting import (BayesianWeighting, BPWeightingNetwork, SlipPriorTempering, _bp_vjp, default_prior_width,
+                        n_weighting_features, slip_prior)
 
 __all__ = ["ControllerConfig", "StepResult", "ADMMPC", "BDMMPC"]
 
@@ -86,6 +87,11 @@ class ControllerConfig:
         Probability floor of the Bayesian weights.
     seed : int
         Seed of the network's initial parameters.
+    prior_width : float or None
+        ADM-MPC only, beyond the paper: temper the network's softmax with a Gaussian slip prior
+        of this standard deviation (slip units; ``torchmpc.weighting.SlipPriorTempering``), so
+        ``w_l ∝ pi_l(S) exp(net^O_l)``. ``"auto"`` = half the mean bank-slip spacing
+        (``default_prior_width``). None (default): the paper's network.
     """
 
     W_y: tuple = (1.0, 1.0)
@@ -107,10 +113,14 @@ class ControllerConfig:
     bayes_K: Optional[float] = None
     bayes_delta: float = 1e-3
     seed: int = 0
+    prior_width: Optional[object] = None
 
     def __post_init__(self):
         if self.path not in GRADIENT_PATHS:
             raise UnknownOptionError(f"path: expected one of {GRADIENT_PATHS}, got {self.path!r}")
+        pw = self.prior_width
+        if pw is not None and pw != "auto" and not (isinstance(pw, (int, float)) and math.isfinite(pw) and pw > 0):
+            raise UnknownOptionError(f"prior_width: expected None, 'auto' or a positive slip, got {pw!r}")
 
 
 class StepResult(NamedTuple):
@@ -407,9 +417,13 @@ class ADMMPC(_BankController):
         super().__init__(bank, batch, config, noise=noise, u0=u0)
         M = n_weighting_features(self.ny, self.n)
         self._n_features = M
+        prior = None
+        if config.prior_width is not None:
+            width = default_prior_width(bank.slips) if config.prior_width == "auto" else float(config.prior_width)
+            prior = SlipPriorTempering(tuple(float(v) for v in bank.slips), width, 0, config.slip_scale)
         self.network = BPWeightingNetwork(M, config.n_hidden, self.n, hidden=config.hidden, output=config.output,
                                           w_min=config.w_min, n_networks=batch if config.per_generator_networks else 1,
-                                          seed=config.seed, dtype=bank.dtype)
+                                          seed=config.seed, dtype=bank.dtype, prior=prior)
         gains = one_step_gains(bank, config.gain_kind)
         self.register_buffer("J_sign", jacobian_sign(gains))
         c = config
@@ -450,14 +464,21 @@ class ADMMPC(_BankController):
         """Initialise the network so that its weights at the operating point equal a slip prior.
 
         The prior is ``(1 - mix) slip_prior(slip) + mix / n`` (kept inside the reachable set),
-        evaluated with the features at ``y``, ``r`` and zero innovations.
+        evaluated with the features at ``y``, ``r`` and zero innovations. With a tempering prior
+        (``config.prior_width``) the target is instead that Gaussian prior itself, i.e. the
+        network's own contribution to ``net^O`` is set to zero at the operating point (``kind``
+        and ``mix`` are then unused): the biases must not cancel ``log pi``, or its slope in the
+        slip would push the weights away from the near members as the slip moves.
         """
         slip = torch.as_tensor(slip, dtype=self.u_prev.dtype).reshape(-1).expand(self.B)
         y = torch.as_tensor(y, dtype=self.u_prev.dtype).expand(self.B, self.ny)
         r = torch.as_tensor(r, dtype=self.u_prev.dtype).expand(self.B, self.ny)
-        prior = (1 - mix) * slip_prior(slip, self.bank.slips, kind) + mix / self.n
-        prior = self.config.w_min + (1 - self.n * self.config.w_min) * prior
         x0 = self.features(y, r.unsqueeze(1), slip, torch.zeros(self.B, self.n, self.ny, dtype=y.dtype))
+        if self.network.prior is not None:
+            prior = torch.softmax(self.network.log_prior(x0), 1)
+        else:
+            prior = (1 - mix) * slip_prior(slip, self.bank.slips, kind) + mix / self.n
+        prior = self.config.w_min + (1 - self.n * self.config.w_min) * prior
         if self.network.N == 1:
             x0, prior = x0[:1], prior[:1]
         self.network.init_from_prior(x0, prior)

@@ -13,7 +13,7 @@ Shapes are batch first; ``n`` is the number of bank models. float64 by default.
 from __future__ import annotations
 
 import math
-from typing import Optional, Sequence
+from typing import NamedTuple, Optional, Sequence
 
 import torch
 from torch import Tensor, nn
@@ -21,7 +21,8 @@ from torch.autograd.function import once_differentiable
 
 from .errors import NonFiniteError, ShapeError, UnknownOptionError
 
-__all__ = ["BPWeightingNetwork", "BayesianWeighting", "FixedWeighting", "SlipScheduledWeighting",
+__all__ = ["BPWeightingNetwork", "SlipPriorTempering", "default_prior_width", "BayesianWeighting",
+           "FixedWeighting", "SlipScheduledWeighting",
            "weighting_features", "n_weighting_features", "slip_prior"]
 
 DT = torch.float64
@@ -101,6 +102,39 @@ def slip_prior(slip: Tensor, bank_slips: Sequence[float], kind: str = "linear",
 
 
 # ---------------------------------------------------------------------- BP network
+class SlipPriorTempering(NamedTuple):
+    """Gaussian slip prior that tempers the network's softmax (``BPWeightingNetwork(prior=...)``).
+
+    ``pi_l(S) ∝ exp(-(S - S_l)^2 / (2 width^2))`` with ``S = x[:, feature_index] * feature_scale``
+    the rotor slip read from the network input (the default features of
+    :func:`weighting_features` hold ``S / slip_scale`` in column 0, so ``feature_index = 0`` and
+    ``feature_scale = slip_scale``).
+
+    Attributes
+    ----------
+    bank_slips : tuple of float
+        ``S_l`` of the bank members (dimensionless slip), one per network output.
+    width : float
+        Standard deviation of the prior (slip). :func:`default_prior_width` gives half the mean
+        spacing of the bank slips, the same default as :func:`slip_prior`'s Gaussian kind.
+    feature_index : int
+        Column of the network input that holds the scaled slip.
+    feature_scale : float
+        ``S = x[:, feature_index] * feature_scale``.
+    """
+
+    bank_slips: tuple
+    width: float
+    feature_index: int = 0
+    feature_scale: float = 0.2
+
+
+def default_prior_width(bank_slips: Sequence[float]) -> float:
+    """Half the mean spacing of the bank slips (the default width of :func:`slip_prior`)."""
+    S = sorted(float(v) for v in bank_slips)
+    if len(S) < 2:
+        return 1.0
+    return 0.5 * (S[-1] - S[0]) / (len(S) - 1)
 _HIDDEN = {"tanh": torch.tanh, "sigmoid": torch.sigmoid}
 _OUTPUTS = ("softmax", "normalized_g", "raw_g")
 
@@ -140,11 +174,22 @@ class BPWeightingNetwork(nn.Module):
         Seed of the initial weights (uniform in +-1/sqrt(fan_in) scaled by ``init_scale``).
     init_scale : float
         Scale of the random initial weights.
+    prior : SlipPriorTempering, optional
+        A slip prior that tempers the softmax (beyond the paper; ``output="softmax"`` only):
+        ``w' = softmax(net^O + log pi(S))``, i.e. ``w'_l ∝ pi_l(S) exp(net^O_l)`` with ``pi`` the
+        Gaussian slip prior of :class:`SlipPriorTempering` evaluated at the slip read from the
+        network input. The network then learns a correction of the prior instead of the weights
+        from scratch: members linearised far from the measured slip keep a weight of order
+        ``exp(-(S - S_l)^2 / (2 width^2))`` unless the error gradient pushes hard and long.
+        ``log pi`` depends on the input only, so the back-propagation formulas of Eq. 32 are
+        unchanged (``s`` = the tempered softmax); the input gradient gains the prior's slip
+        derivative (:func:`_bp_vjp`). None (default): the paper's network.
     """
 
     def __init__(self, n_features: int, n_hidden: int, n_models: int, *, hidden: str = "tanh",
                  output: str = "softmax", w_min: float = 0.0, bias: bool = True, n_networks: int = 1,
-                 seed: int = 0, init_scale: float = 1.0, dtype: torch.dtype = DT):
+                 seed: int = 0, init_scale: float = 1.0, dtype: torch.dtype = DT,
+                 prior: Optional["SlipPriorTempering"] = None):
         super().__init__()
         if hidden not in _HIDDEN:
             raise UnknownOptionError(f"hidden activation: expected one of {sorted(_HIDDEN)}, got {hidden!r}")
@@ -154,6 +199,15 @@ class BPWeightingNetwork(nn.Module):
             raise ValueError(f"w_min: expected 0 <= w_min < 1/n = {1.0 / n_models:.4g}, got {w_min}")
         if output == "raw_g" and w_min:
             raise UnknownOptionError("w_min applies to the simplex outputs only; raw_g has none")
+        if prior is not None:
+            if output != "softmax":
+                raise UnknownOptionError(f"prior tempering needs output='softmax', got {output!r}")
+            if len(prior.bank_slips) != n_models:
+                raise ShapeError(f"prior: expected {n_models} bank slips (one per model), got {len(prior.bank_slips)}")
+            if not 0 <= prior.feature_index < n_features:
+                raise ShapeError(f"prior.feature_index: expected 0 <= index < {n_features}, got {prior.feature_index}")
+        self.prior = prior
+        self._prior_S = None if prior is None else torch.tensor(prior.bank_slips, dtype=dtype)
         self.M, self.Q, self.n, self.N = int(n_features), int(n_hidden), int(n_models), int(n_networks)
         self.hidden, self.output, self.w_min = hidden, output, float(w_min)
         self._f = _HIDDEN[hidden]
@@ -239,10 +293,20 @@ class BPWeightingNetwork(nn.Module):
         """True if the outputs are guaranteed to be on the probability simplex."""
         return self.output != "raw_g"
 
+    def log_prior(self, x: Tensor) -> Tensor:
+        """``log pi(S)`` (B, n) of the tempering prior at the slip read from ``x`` (up to a constant
+        per row, which the softmax ignores); zeros without a prior."""
+        if self.prior is None:
+            return torch.zeros(x.shape[0], self.n, dtype=x.dtype)
+        p = self.prior
+        slip = x[:, p.feature_index] * p.feature_scale
+        return -0.5 * ((slip.unsqueeze(1) - self._prior_S) / p.width) ** 2
+
     def layers(self, x: Tensor, theta: Optional[Tensor] = None):
         """Return ``(net^H, O^H, net^O, w)`` for inputs ``x`` (B, M) (Eq. 32-33).
 
-        ``theta`` (N, P) replaces the module's parameters if given.
+        ``theta`` (N, P) replaces the module's parameters if given. With a tempering ``prior``,
+        ``net^O`` includes ``log pi(S)`` (the argument of the softmax).
         """
         if x.dim() != 2 or x.shape[1] != self.M or (self.N != 1 and x.shape[0] != self.N):
             raise ShapeError(f"network input: expected (B, M={self.M})"
@@ -275,6 +339,8 @@ class BPWeightingNetwork(nn.Module):
             net_h = torch.matmul(P["W_H"], x.unsqueeze(2)).squeeze(2)
             o_h = self._f(net_h)
             net_o = torch.matmul(P["W_O"], o_h.unsqueeze(2)).squeeze(2)
+        if self.prior is not None:
+            net_o = net_o + self.log_prior(x)
         if self.output == "softmax":
             w = torch.softmax(net_o, 1)
         else:
@@ -404,6 +470,8 @@ def _bp_vjp(net, theta, x, o_h, s, gw, need_x: bool = False):
         gx = torch.mm(g_neth, P["W_H0"]) if need_x else None
         idx, one = net._outer_index(x.dtype)
         outer = torch.mm(torch.cat((g_neth, g_neto), 1).T, torch.cat((x, o_h, one), 1))
+        if need_x and net.prior is not None:
+            gx = gx + _prior_x_grad(net, x, g_neto)
         return outer.view(1, -1).index_select(1, idx), gx, None
     if net.N == 1:
         g_oh = g_neto @ P["W_O"][0]
@@ -422,7 +490,20 @@ def _bp_vjp(net, theta, x, o_h, s, gw, need_x: bool = False):
             parts += [g_neth, g_neto]
         gtheta = torch.cat([p.reshape(B, -1) for p in parts], 1)
         gx = torch.bmm(g_neth.unsqueeze(1), P["W_H"]).squeeze(1) if need_x else None
+    if need_x and net.prior is not None:
+        gx = gx + _prior_x_grad(net, x, g_neto)
     return gtheta, gx, None
+
+
+def _prior_x_grad(net, x: Tensor, g_neto: Tensor) -> Tensor:
+    """The input gradient of the tempering term ``log pi(S)`` of ``net^O`` (B, M): only the slip
+    column, ``d log pi_l / d x_i = -(S - S_l) / width^2 * feature_scale``."""
+    p = net.prior
+    slip = x[:, p.feature_index] * p.feature_scale
+    d = -(slip.unsqueeze(1) - net._prior_S) / p.width ** 2 * p.feature_scale
+    gx = torch.zeros_like(x)
+    gx[:, p.feature_index] = (g_neto * d).sum(1)
+    return gx
 
 
 # ---------------------------------------------------------------------- Bayesian

@@ -157,6 +157,10 @@ class ControllerSettings:
         controller frame is then the plant frame there; ``trainers.studies.eig`` relies on it).
         0.0: ``V_T`` on the q axis. The choice changes the ADM sign matrix and the box bounds
         (README "Running experiments").
+    prior_width : float, "auto" or None
+        ADM-MPC: temper the network's softmax with a Gaussian slip prior of this standard
+        deviation (slip; ``torchmpc.controller.ControllerConfig.prior_width``; "auto" = half the
+        mean bank spacing, 0.05 for the default bank). None: the paper's network alone.
     """
 
     kind: str = "adm"
@@ -183,6 +187,7 @@ class ControllerSettings:
     seed: int = 0
     voltage_oriented: bool = True
     voltage_reference: Optional[float] = None
+    prior_width: Optional[object] = None
 
     def __post_init__(self):
         if self.kind not in CONTROLLER_KINDS:
@@ -401,7 +406,7 @@ class MPCAdapter(Adapter):
         cfg = ControllerConfig(W_y=W_y, W_u=W_u, eta=settings.eta, alpha=settings.alpha, path=settings.path,
                                n_hidden=settings.n_hidden, gain_kind="one_step",
                                bayes_K=settings.bayes_K, bayes_delta=settings.bayes_delta, seed=settings.seed,
-                               **bounds)
+                               prior_width=settings.prior_width if kind == "adm" else None, **bounds)
         self.config = cfg
         noise = NoiseModel(q_machine=settings.q_machine, q_disturbance=settings.q_disturbance, r=settings.r_noise)
         # preallocated buffers shared with torch (torch.from_numpy: no copies per step)

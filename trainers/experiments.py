@@ -12,7 +12,9 @@ applies ``--set`` overrides). ``run_fn(cfg, opts) -> list[RunRecord]`` runs it, 
 a :class:`RunOptions` (controllers from ``--controller``, ``resume`` from ``--resume``, whether to
 show a progress bar). The command line maps ``--case``, ``--duration``, ``--seed``, ``--logdir``
 onto the config fields ``plant.case`` / ``case``, ``plant.duration`` / ``duration``,
-``run.seed`` / ``seed`` and ``run.logdir`` / ``logdir``, whichever exists.
+``run.seed`` / ``seed`` and ``run.logdir`` / ``logdir``, whichever exists; ``--seed`` also sets
+``controller.seed`` (the initial parameters of the ADM network) where the configuration has it,
+so one seed fixes everything random in a run (the paper wind profile itself is deterministic).
 
 The ``mppt`` experiment
 -----------------------
@@ -513,6 +515,9 @@ def _cli_overrides(cfg, args) -> list:
             from .config import ConfigError
 
             raise ConfigError(f"this experiment's configuration has no field for {paths[-1]} ({paths[0]})")
+    ctrl = d.get("controller")
+    if args.seed is not None and isinstance(ctrl, dict) and "seed" in ctrl:
+        out.append(f"controller.seed={json.dumps(args.seed)}")   # the network's initial parameters too
     return out
 
 
