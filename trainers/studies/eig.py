@@ -165,6 +165,14 @@ class EigConfig:
         machine's control set to AVR only (no PSS), written as ``case_<sg_control>.json`` into the
         run folder and used instead (not the paper's system: it shows whether the DFIG controller
         moves a weakly damped SG mode).
+    frame_feedback : bool
+        True (default): linearise the trainer's whole adapter map ``m(k) -> a(k)``, including the
+        voltage-oriented frame's rotation and its dependence on the measurements
+        (:func:`adapter_linear_map`, feedthrough ``D_c``). False: the controller alone on
+        plant-frame signals (:func:`controller_affine_map`), the analysis before the frame
+        feedback was included (valid only where the two frames coincide, i.e.
+        ``settings.voltage_reference`` None). Each slip's result also carries the other
+        linearisation under ``other_linearisation``.
     seed : int
         Seed in the run folder name (the study draws nothing at random except the fixed-seed
         affinity check).
@@ -184,6 +192,7 @@ class EigConfig:
     affine_tol: float = 1e-7
     settings: "ControllerSettings" = field(default_factory=lambda: _default_settings())
     sg_control: Optional[str] = None
+    frame_feedback: bool = True
     seed: int = 0
     logdir: str = "runs"
 
@@ -285,6 +294,14 @@ class AffineMap:
     names : tuple of str   names of the ``nxi`` controller states
     affine_error : float   relative error of the map at a far random point (rounding level)
     weights : (n,)   the frozen weights
+    D_c : (na, nm) or None
+        Direct feedthrough of the measurements into the plant action, ``a(k) = S_u xi(k) + D_c
+        m(k) + c_a`` (the voltage-oriented frame's rotation, :func:`adapter_linear_map`). None: the
+        controller alone (``a = u = S_u xi``; the closed loop of the pre-frame analysis).
+    c_a : (na,) or None   constant of the action map (with ``D_c``)
+    xi_lin : (nxi,) or None   the controller state at which the map was linearised (with ``D_c``:
+        the equilibrium of :func:`adapter_linear_map`)
+    frame : str   ``"controller"`` (:func:`controller_affine_map`) or ``"adapter"``
     """
 
     Phi: np.ndarray
@@ -294,6 +311,10 @@ class AffineMap:
     names: tuple
     affine_error: float
     weights: np.ndarray
+    D_c: Optional[np.ndarray] = None
+    c_a: Optional[np.ndarray] = None
+    xi_lin: Optional[np.ndarray] = None
+    frame: str = "controller"
 
 
 def controller_state(ctrl) -> np.ndarray:
@@ -381,15 +402,21 @@ class FrozenController:
     def __call__(self, xi: np.ndarray, m: np.ndarray) -> np.ndarray:
         import torch
 
-        c, ix = self.ctrl, self.index
-        _state_put(c, xi)
+        ix = self.index
+        _state_put(self.ctrl, xi)
         m = torch.as_tensor(np.asarray(m, dtype=float))
         y, i_T, r = m[ix["y"]].reshape(1, -1), m[ix["i"]].reshape(1, -1), m[ix["r"]].reshape(1, -1)
+        self.step_signals(y, i_T, r)
+        return controller_state(self.ctrl)
+
+    def step_signals(self, y, i_T, r, slip=None):
+        """ONE step of the frozen controller on the (1, ny), (1, ni), (1, ny) tensors; returns ``u (1, nu)``."""
+        c = self.ctrl
         if self.adm:
-            c.step(y, i_T, r, learn=False, features=self._feat)
+            res = c.step(y, i_T, r, slip, learn=False, features=self._feat)
         else:
-            c.step(y, i_T, r)
-        return controller_state(c)
+            res = c.step(y, i_T, r, slip)
+        return res.u
 
     def __exit__(self, *exc) -> None:
         if self._saved is not None:
@@ -447,6 +474,146 @@ def controller_affine_map(ctrl, m0: np.ndarray, index: dict, *, weights=None, fe
                          weights=f.weights.copy())
 
 
+class FrozenAdapter:
+    """The trainer's whole controller map ``m(k) -> (xi(k), a(k))`` with frozen weights (context manager).
+
+    ``fa(xi, m) -> (xi_new, a)`` does what ``MPCAdapter.act`` does with the controller's learning
+    or Bayesian update frozen (:class:`FrozenController`): the adapter's own ``_gather(m)`` (the
+    flat observation ``m`` -> ``y, I_T, r, slip``; in the voltage-oriented frame it reconstructs
+    ``theta = atan2(Id Ps - Iq Qs, Iq Ps + Id Qs)`` and rotates ``I_T`` by ``-(theta -
+    theta_ref)``), ONE frozen controller step from the state ``xi``, and the adapter's own
+    ``_write_action(u)`` (``u`` rotated by ``+(theta - theta_ref)`` into the env action). Calling
+    the adapter's methods, not a copy of them, keeps this map and the trainer's from drifting apart.
+
+    The adapter's held angle is reset before every call to its value on entry (it is only used
+    where ``|Ps + j Qs| < MPCAdapter.S_MIN``, far from any operating point); the adapter and its
+    controller are restored exactly on exit (``adapter.checkpoint()`` / ``restore``).
+
+    Parameters
+    ----------
+    adapter : trainers.controllers.MPCAdapter with one controlled generator (batch 1), float64
+    index : dict from :func:`measurement_index` (of the env's observation names)
+    weights, features : as :class:`FrozenController`
+    """
+
+    def __init__(self, adapter, index: dict, *, weights=None, features=None):
+        if getattr(adapter, "B", None) != 1:
+            raise EigStudyError(f"FrozenAdapter needs an adapter of one generator, got {getattr(adapter, 'B', None)}")
+        self.adapter = adapter
+        self._fc = FrozenController(adapter.ctrl, index, weights=weights, features=features)
+
+    def __enter__(self) -> "FrozenAdapter":
+        self._ackpt = self.adapter.checkpoint()
+        self._theta0 = self.adapter._theta.copy()
+        self._fc.__enter__()
+        self.xi0, self.S_u, self.weights = self._fc.xi0, self._fc.S_u, self._fc.weights
+        return self
+
+    def __call__(self, xi: np.ndarray, m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        ad = self.adapter
+        _state_put(ad.ctrl, xi)
+        ad._theta[:] = self._theta0
+        ad._gather(np.asarray(m, dtype=float))
+        u = self._fc.step_signals(ad._ty, ad._ti, ad._tr, ad._ts)
+        ad._write_action(u.detach().numpy())
+        return controller_state(ad.ctrl), ad._action.copy()
+
+    def frame_angle(self) -> float:
+        """``theta - theta_ref`` (rad) of the last call (0 without the voltage-oriented frame)."""
+        ad = self.adapter
+        return float(ad._theta[0] - ad.theta_ref) if ad._rotate else 0.0
+
+    def __exit__(self, *exc) -> None:
+        self._fc.__exit__(*exc)
+        self.adapter.restore(self._ackpt)
+        self.adapter._theta[:] = self._theta0
+
+
+def adapter_linear_map(adapter, m0: np.ndarray, a0: np.ndarray, index: dict, *, weights=None, features=None,
+                       step: float = 1e-5) -> tuple[AffineMap, float]:
+    """First-order map of the trainer's adapter (controller + voltage-oriented frame) at its equilibrium.
+
+    With the rotation the map ``(xi(k-1), m(k)) -> (xi(k), a(k))`` is affine in ``xi`` (the
+    rotation depends on the measurements only) but not in ``m``. It is linearised at the
+    equilibrium ``(xi*, m0)`` of the loop holding the plant at its operating point (``m0``, the
+    action ``a0`` held)::
+
+        xi(k) = Phi xi(k-1) + Gam m(k) + c,        a(k) = S_u xi(k) + D_c m(k) + c_a
+
+    (here ``S_u = R(theta0 - theta_ref) S_sel``, the identity rotation when ``theta_ref`` is the
+    operating angle). Steps (all by calling :class:`FrozenAdapter`): ``Phi`` and ``S_u`` by
+    central differences in ``xi`` at ``m0`` (exact: affine in ``xi``), the constant at ``m0``,
+    the equilibrium ``xi*`` (``xi* = Phi xi* + b(m0)``, ``S_u xi* = a0``, least squares as
+    :func:`controller_equilibrium`), then ``Gam`` and ``D_c`` by central differences in the
+    measurements the adapter reads at ``(xi*, m0)`` (truncation error O(step^2)).
+
+    To first order (derivation in the module docstring), with ``phi = theta - theta_ref`` and
+    ``J = [[0, -1], [1, 0]]`` (``dR(phi)/dphi = J R(phi)``)::
+
+        Gam = Gam_ctrl[:, y, r] + Gam_ctrl[:, i] (R(-phi0) E_i - J R(-phi0) I_T0 dtheta/dm)
+        D_c = J R(phi0) u* dtheta/dm,           u* = S_sel xi*
+
+    Returns
+    -------
+    (AffineMap, equilibrium_residual)
+        ``frame="adapter"``, ``xi_lin = xi*``, ``affine_error`` NaN (not affine; see the tests).
+        Without the voltage-oriented frame (``settings.voltage_oriented=False``) ``D_c`` is None:
+        the adapter then passes ``u`` through unchanged.
+    """
+    m0 = np.asarray(m0, dtype=float)
+    a0 = np.asarray(a0, dtype=float)
+    with FrozenAdapter(adapter, index, weights=weights, features=features) as f:
+        xb = f.xi0
+        nxi, nm = xb.size, m0.size
+        na = f(xb, m0)[1].size
+        Phi = np.zeros((nxi, nxi))
+        for j in range(nxi):
+            d = np.zeros(nxi)
+            d[j] = step
+            Phi[:, j] = (f(xb + d, m0)[0] - f(xb - d, m0)[0]) / (2 * step)
+        S_u = _action_selector(f, xb, m0)
+        b0 = f(xb, m0)[0] - Phi @ xb
+        M = np.vstack([np.eye(nxi) - Phi, S_u])
+        rhs = np.concatenate([b0, a0])
+        xs, *_ = np.linalg.lstsq(M, rhs, rcond=None)
+        eq_res = float(np.max(np.abs(M @ xs - rhs)))
+        used = sorted(set(index["y"]) | set(index["i"]) | set(index["r"]))
+        Gam = np.zeros((nxi, nm))
+        D_c = np.zeros((na, nm))
+        for j in used:
+            d = np.zeros(nm)
+            d[j] = step
+            xp, ap = f(xs, m0 + d)
+            xm, am = f(xs, m0 - d)
+            Gam[:, j] = (xp - xm) / (2 * step)
+            # a(k) = S_u xi(k) + D_c m(k): the m-derivative of a minus the part through xi(k)
+            D_c[:, j] = (ap - am) / (2 * step) - S_u @ Gam[:, j]
+        x1, a1 = f(xs, m0)
+        c = x1 - Phi @ xs - Gam @ m0
+        c_a = a1 - S_u @ x1 - D_c @ m0
+        if not adapter._rotate:     # the fixed frame: a = u exactly, no feedthrough (the old closed loop)
+            D_c, c_a = None, None
+        return AffineMap(Phi=Phi, Gam=Gam, c=c, S_u=S_u, names=_state_names(adapter.ctrl), affine_error=math.nan,
+                         weights=f.weights.copy(), D_c=D_c, c_a=c_a, xi_lin=xs, frame="adapter"), eq_res
+
+
+def _action_selector(f: "FrozenAdapter", xb: np.ndarray, m0: np.ndarray) -> np.ndarray:
+    """``S_u = da(k)/dxi(k)`` at ``m0``: the action is ``R(phi(m0)) S_sel xi(k)`` (the rotation of
+    the controller's ``u(k) = S_sel xi(k)``; ``S_sel`` from :class:`FrozenController`). The angle
+    ``phi(m0)`` is read from the adapter after a call at ``m0``, and ``R`` is applied to
+    ``S_sel`` the way ``_write_action`` applies it to ``u`` (by calling it on unit inputs)."""
+    ad = f.adapter
+    f(xb, m0)                                  # sets the adapter's cos/sin of phi(m0)
+    sel = f.S_u
+    out = np.zeros((ad._action.size, sel.shape[1]))
+    for j in range(sel.shape[0]):
+        e = np.zeros((1, sel.shape[0]))
+        e[0, j] = 1.0
+        ad._write_action(e)
+        out += np.outer(ad._action.copy(), sel[j])
+    return out
+
+
 def controller_equilibrium(amap: AffineMap, m0: np.ndarray, a0: np.ndarray) -> tuple[np.ndarray, float]:
     """The controller state that holds the plant at rest: ``xi = Phi xi + Gam m0 + c``, ``S_u xi = a0``.
 
@@ -463,19 +630,52 @@ def controller_equilibrium(amap: AffineMap, m0: np.ndarray, a0: np.ndarray) -> t
         exists, i.e. the controller is offset-free at this operating point.
     """
     n = amap.Phi.shape[0]
+    m0 = np.asarray(m0, dtype=float)
+    a_free = np.asarray(a0, dtype=float)
+    if amap.D_c is not None:      # a = S_u xi + D_c m + c_a
+        a_free = a_free - amap.D_c @ m0 - amap.c_a
     M = np.vstack([np.eye(n) - amap.Phi, amap.S_u])
-    rhs = np.concatenate([amap.Gam @ np.asarray(m0, dtype=float) + amap.c, np.asarray(a0, dtype=float)])
+    rhs = np.concatenate([amap.Gam @ m0 + amap.c, a_free])
     xi, *_ = np.linalg.lstsq(M, rhs, rcond=None)
     return xi, float(np.max(np.abs(M @ xi - rhs)))
 
 
 def closed_loop_matrix(Ad: np.ndarray, Bd: np.ndarray, C: np.ndarray, D: np.ndarray, amap: AffineMap) -> np.ndarray:
-    """The discrete closed loop ``z(k+1) = Acl z(k)``, ``z = [x(k); xi(k-1)]`` (module docstring)."""
+    """The discrete closed loop ``z(k+1) = Acl z(k)`` (module docstring).
+
+    Without feedthrough (``amap.D_c`` None: the controller alone) ``z = [x(k); xi(k-1)]`` and::
+
+        P = Phi + Gam D S_u,   Acl = [[Ad + Bd S_u Gam C, Bd S_u P], [Gam C, P]].
+
+    With the feedthrough ``a(k) = S_u xi(k) + D_c m(k)`` (the adapter in the voltage-oriented
+    frame) the held action ``a(k-1)`` depends on ``m(k-1)`` and becomes a state:
+    ``z = [x(k); xi(k-1); a(k-1)]``, ``K = S_u Gam + D_c``::
+
+        Acl = [[Ad + Bd K C, Bd S_u Phi, Bd K D],
+               [Gam C,       Phi,        Gam D ],
+               [K C,         S_u Phi,    K D   ]].
+
+    With ``D_c = 0`` this has the eigenvalues of the first form plus ``nu`` zeros (module docstring).
+    """
     G, S = amap.Gam, amap.S_u
-    P = amap.Phi + G @ D @ S
-    top = np.hstack([Ad + Bd @ S @ G @ C, Bd @ S @ P])
-    bot = np.hstack([G @ C, P])
-    return np.vstack([top, bot])
+    if amap.D_c is None:
+        P = amap.Phi + G @ D @ S
+        top = np.hstack([Ad + Bd @ S @ G @ C, Bd @ S @ P])
+        bot = np.hstack([G @ C, P])
+        return np.vstack([top, bot])
+    K = S @ G + amap.D_c
+    Ph = amap.Phi
+    return np.block([[Ad + Bd @ K @ C, Bd @ S @ Ph, Bd @ K @ D],
+                     [G @ C, Ph, G @ D],
+                     [K @ C, S @ Ph, K @ D]])
+
+
+def closed_loop_names(plant_names: Sequence[str], amap: AffineMap, action_names: Sequence[str]) -> tuple:
+    """State names of :func:`closed_loop_matrix`'s ``z`` (``hold.<action>`` for ``a(k-1)`` with ``D_c``)."""
+    names = tuple(plant_names) + tuple(amap.names)
+    if amap.D_c is not None:
+        names += tuple(f"hold.{a}" for a in action_names)
+    return names
 
 
 # ----------------------------------------------------------------------------- weights
@@ -628,19 +828,37 @@ def _analyse_slip(config: EigConfig, slip: float) -> dict:
     Ad, Bd = discretise_plant(ext.A_full, ext.B_full, Ts)
     idx = measurement_index(ext.measurement_names, config.generator)
     m0 = np.asarray(ext.y_full0, dtype=float)
+    a0 = np.asarray(ext.action0, dtype=float)
+
+    def loop(st, kind, weights, features, frame):
+        """(map, Acl, names, modal analysis, equilibrium residual) of one linearisation."""
+        if frame == "adapter":
+            amap, eq_res = adapter_linear_map(st.adapter, m0, a0, idx, weights=weights, features=features,
+                                              step=config.jacobian_step)
+        else:
+            amap = controller_affine_map(st.adapter.ctrl, m0, idx, weights=weights, features=features,
+                                         step=config.jacobian_step)
+            if amap.affine_error > config.affine_tol:
+                raise EigStudyError(f"{kind} at slip {slip}: the controller map is not affine (relative error "
+                                    f"{amap.affine_error:.3g} > {config.affine_tol:g}); an input bound may be active")
+            _, eq_res = controller_equilibrium(amap, m0, a0)
+        Acl = closed_loop_matrix(Ad, Bd, ext.C_full, ext.D_full, amap)
+        names = closed_loop_names(ext.state_names_full, amap, ext.action_names)
+        return amap, Acl, names, modal_analysis(Acl, names, sample_time=Ts), eq_res
+
+    main = "adapter" if config.frame_feedback else "controller"
+    other = "controller" if main == "adapter" else "adapter"
     for kind in mpcs:
         t0 = time.perf_counter()
         st = settle(kind, config.case, slip, config.generator, Ts, config.settle_time, config.settings)
-        amap = controller_affine_map(st.adapter.ctrl, m0, idx, weights=st.weights if kind == "bdm" else None,
-                                     features=st.features, step=config.jacobian_step)
-        if amap.affine_error > config.affine_tol:
-            raise EigStudyError(f"{kind} at slip {slip}: the controller map is not affine (relative error "
-                                f"{amap.affine_error:.3g} > {config.affine_tol:g}); an input bound may be active")
-        Acl = closed_loop_matrix(Ad, Bd, ext.C_full, ext.D_full, amap)
-        names = tuple(ext.state_names_full) + amap.names
-        ma = modal_analysis(Acl, names, sample_time=Ts)
+        w = st.weights if kind == "bdm" else None
+        amap, Acl, names, ma, eq_res = loop(st, kind, w, st.features, main)
         res = select_modes(ma, config.generator, config.band_hz)
-        _, eq_res = controller_equilibrium(amap, m0, np.asarray(ext.action0, dtype=float))
+        # the other linearisation, for comparison (with / without the frame's rotation feedback)
+        amap_o, Acl_o, _, ma_o, _ = loop(st, kind, w, st.features, other)
+        aff = (amap if main == "controller" else amap_o).affine_error
+        res["other_linearisation"] = {"frame": other, **select_modes(ma_o, config.generator, config.band_hz),
+                                      "n_states": int(Acl_o.shape[0])}
         if kind == "bdm":
             # the same controller with other frozen weights: the uniform limit of the Bayesian
             # recursion at a noise-free steady state, and the linear slip prior
@@ -649,18 +867,22 @@ def _analyse_slip(config: EigConfig, slip: float) -> dict:
 
             prior = slip_prior(torch.tensor([float(slip)], dtype=torch.float64), st.adapter.ctrl.bank.slips)
             variants = {}
-            for vname, w in (("uniform", np.full(st.weights.size, 1.0 / st.weights.size)),
-                             ("slip_prior", prior.numpy().reshape(-1))):
-                vm = controller_affine_map(st.adapter.ctrl, m0, idx, weights=w, step=config.jacobian_step)
-                va = modal_analysis(closed_loop_matrix(Ad, Bd, ext.C_full, ext.D_full, vm), names, sample_time=Ts)
-                variants[vname] = {"weights": [float(v) for v in w], **select_modes(va, config.generator, config.band_hz)}
+            for vname, wv in (("uniform", np.full(st.weights.size, 1.0 / st.weights.size)),
+                              ("slip_prior", prior.numpy().reshape(-1))):
+                va = loop(st, kind, wv, None, main)[3]
+                variants[vname] = {"weights": [float(v) for v in wv], **select_modes(va, config.generator, config.band_hz)}
             out["weights_variants"] = variants
+        dc = None if amap.D_c is None else amap.D_c
         res.update({
+            "frame": main,
+            "frame_feedback": main == "adapter",
             "equilibrium_residual": eq_res,
-            "weights": [float(w) for w in amap.weights],
-            "weights_settle_start": [float(w) for w in st.weights_history[0]],
+            "weights": [float(v) for v in amap.weights],
+            "weights_settle_start": [float(v) for v in st.weights_history[0]],
             "ps_error_rms_settle": st.ps_error_rms,
-            "affine_error": amap.affine_error,
+            "affine_error": aff,
+            "D_c_norm": None if dc is None else float(np.linalg.norm(dc, 2)),
+            "theta_ref": None if st.adapter.theta_ref is None else float(st.adapter.theta_ref),
             "n_states": int(Acl.shape[0]),
             "spectral_radius": float(np.max(np.abs(np.linalg.eigvals(Acl)))),
             "seconds": time.perf_counter() - t0,
