@@ -41,6 +41,52 @@ the equilibrium) this gives::
 
 whose eigenvalues ``z`` map to ``s = ln(z)/Ts`` (``envs.modal.discrete_to_continuous``).
 
+**The voltage-oriented frame (default, ``EigConfig.frame_feedback=True``).** The trainer does not
+feed the plant's signals to the controller directly: ``trainers.controllers.MPCAdapter``
+reconstructs at every sample the terminal-voltage angle from the local measurements (the inverse
+of Eq. 3)::
+
+    theta(m) = atan2(Id Ps - Iq Qs, Iq Ps + Id Qs),        phi = theta - theta_ref,
+
+gives the controller the current ``i' = R(-phi) I_T`` and applies ``a = R(phi) u`` (``R(phi) =
+[[cos, -sin], [sin, cos]]``, ``Ps, Qs`` and the references are rotation invariant). ``phi``
+depends on ``m(k)`` with no memory (the held angle only matters where ``|Ps + j Qs| < 1e-3``), so
+the whole map ``m(k) -> a(k)`` is, to first order at the equilibrium ``(xi*, m0)`` (``phi0 =
+phi(m0)``; 0 with the default ``theta_ref``; ``J = [[0, -1], [1, 0]]``, ``dR(phi)/dphi = J
+R(phi)``, ``g = dtheta/dm``, ``u* = S_sel xi*``)::
+
+    di' = R(-phi0) dI_T - J R(-phi0) I_T0 g dm        (rotating the current)
+    da  = R(phi0) du    + J R(phi0) u*    g dm        (rotating the input back)
+
+so ``xi(k) = Phi xi(k-1) + Gam m(k) + c`` with ``Gam = Gam_c[:, y, r] + Gam_c[:, i] (R(-phi0)
+E_i - J R(-phi0) I_T0 g)`` (``Gam_c``: the controller's own sensitivities) and the action has a
+direct feedthrough::
+
+    a(k) = S_u xi(k) + D_c m(k) + c_a,     S_u = R(phi0) S_sel,     D_c = J R(phi0) u* g.
+
+:func:`adapter_linear_map` obtains ``Phi, Gam, S_u, D_c`` by central differences of
+:class:`FrozenAdapter`, which calls the adapter's own ``_gather`` and ``_write_action`` around
+the frozen controller step (so it is the trainer's map, not a copy of it); the closed forms above
+are the test (``tests/test_eig_frame.py``). On ``rps`` ``|D_c| = 0.35`` at S = 0.1 (``u*`` is the
+0.11 pu rotor voltage, ``|g|`` about 3 per pu).
+
+*Closed loop with the feedthrough.* Now ``a(k-1) = S_u xi(k-1) + D_c m(k-1)`` depends on the
+previous measurement, so it is kept as a state: ``z(k) = [x(k); xi(k-1); a(k-1)]``. From
+``m(k) = C x(k) + D a(k-1)``, ``xi(k) = Phi xi(k-1) + Gam m(k)``, ``a(k) = S_u xi(k) + D_c m(k) =
+S_u Phi xi(k-1) + K m(k)`` with ``K = S_u Gam + D_c``, and ``x(k+1) = Ad x(k) + Bd a(k)``::
+
+    z(k+1) = [[Ad + Bd K C,  Bd S_u Phi,  Bd K D],
+              [Gam C,        Phi,         Gam D ],
+              [K C,          S_u Phi,     K D   ]] z(k).
+
+With ``D_c = 0`` the error ``e(k) = a(k-1) - S_u xi(k-1)`` obeys ``e(k+1) = a(k) - S_u xi(k) =
+D_c m(k) = 0``: ``nu`` eigenvalues are 0 and on ``e = 0`` (substitute ``a(k-1) = S_u xi(k-1)``)
+the matrix is the ``[x; xi(k-1)]`` form above, ``P = Phi + Gam D S_u``. ``frame_feedback=False``
+keeps that form with the controller alone on plant-frame signals (the analysis before the frame
+feedback was included; it is the adapter's map only when ``D_c`` and the ``Gam`` correction are
+neglected, and in the right frame only for ``theta_ref`` = the operating angle). Every result
+carries the other linearisation as ``other_linearisation``.
+
 **References.** The MPC's set points ``r = [Psref, Qsref]`` are read from the measurements (the
 trainer's adapter does so: ``Psref = Pref(omega_r) - Pr``, the paper's MPPT reference), so the
 MPPT feedback through ``omega_r`` and the rotor power is part of the loop, as it is inside the PI
@@ -85,8 +131,11 @@ Public API
 ``EigConfig``; ``run_eig(config, run_dir) -> metrics``; ``analyse_slip(config, slip) -> dict``;
 ``pi_modes(case, slip) -> ModalAnalysis``; ``discretise_plant(A, B, Ts) -> (Ad, Bd)``;
 ``controller_affine_map(ctrl, m0, index, weights=None, features=None) -> AffineMap``;
-``closed_loop_matrix(Ad, Bd, C, D, amap) -> numpy.ndarray``; ``FrozenController(ctrl, index,
-weights=, features=)`` (context manager; ``fc(xi, m) -> xi'``); ``controller_state(ctrl)``;
+``adapter_linear_map(adapter, m0, a0, index, weights=None, features=None) -> (AffineMap,
+residual)`` (with ``D_c``); ``closed_loop_matrix(Ad, Bd, C, D, amap) -> numpy.ndarray``;
+``closed_loop_names(plant_names, amap, action_names)``; ``FrozenController(ctrl, index,
+weights=, features=)`` (context manager; ``fc(xi, m) -> xi'``); ``FrozenAdapter(adapter, index,
+weights=, features=)`` (context manager; ``fa(xi, m) -> (xi', a)``); ``controller_state(ctrl)``;
 ``controller_equilibrium(amap, m0, a0) -> (xi, residual)``; ``derived_case(case, sg_control,
 folder)``; ``run_experiment(cfg, opts) -> [RunRecord]`` (registered as ``eig``); ``settle(kind, case, slip, ...) ->
 SettleResult``; ``select_modes(ma, generator, band_hz) -> dict``; ``PAPER_FIG4``.
@@ -107,7 +156,8 @@ import scipy.linalg
 
 from envs.modal import ELECTROMECHANICAL_BAND_HZ, ModalAnalysis, Mode, modal_analysis
 
-__all__ = ["EigConfig", "AffineMap", "FrozenController", "controller_state", "SettleResult", "PAPER_FIG4", "run_eig", "analyse_slip", "pi_modes",
+__all__ = ["EigConfig", "AffineMap", "FrozenController", "FrozenAdapter", "adapter_linear_map", "closed_loop_names",
+           "frame_table", "controller_state", "SettleResult", "PAPER_FIG4", "run_eig", "analyse_slip", "pi_modes",
            "discretise_plant", "controller_affine_map", "controller_equilibrium", "closed_loop_matrix", "settle", "select_modes",
            "measurement_index", "EigStudyError"]
 
@@ -934,6 +984,32 @@ def eig_table(results: Sequence[dict], controllers: Sequence[str], mode: str = "
     return "\n".join(lines)
 
 
+def frame_table(results: Sequence[dict], controllers: Sequence[str]) -> str:
+    """Markdown table: each MPC's modes with and without the voltage-oriented frame's feedback.
+
+    For the dominant, least-damped and DFIG modes: the study's linearisation (``frame``) next to
+    ``other_linearisation``. ``adapter`` = with the rotation feedback (:func:`adapter_linear_map`),
+    ``controller`` = the controller alone (:func:`controller_affine_map`).
+    """
+    def cell(m):
+        if m is None:
+            return "none"
+        re_, im = m["eigenvalue"]
+        return f"{re_:.3f} {im:+.3f}j ({m['damping']:.4f})"
+
+    lines = ["| slip | controller | mode | with frame feedback | controller alone (no frame feedback) |",
+             "|---|---|---|---|---|"]
+    for r in results:
+        for k in controllers:
+            if k not in ("bdm", "adm") or k not in r or "other_linearisation" not in r[k]:
+                continue
+            main, oth = r[k], r[k]["other_linearisation"]
+            w, wo = (main, oth) if main.get("frame") == "adapter" else (oth, main)
+            for mode in ("dominant", "least_damped", "dfig"):
+                lines.append(f"| {r['slip']:+.3f} | {LABELS[k]} | {mode} | {cell(w.get(mode))} | {cell(wo.get(mode))} |")
+    return "\n".join(lines)
+
+
 def plot_eigs(results: Sequence[dict], controllers: Sequence[str], path: Path, mode: str = "dominant",
               title: str = "", dpi: int = 80):
     """The chosen mode of every slip in the complex plane (Fig. 4 style: x PI, square BDM, dot ADM)."""
@@ -1036,12 +1112,19 @@ def run_eig(config: Optional[EigConfig] = None, run_dir="runs/eig", *, logger=No
     all_rows = sorted(per_slip, key=lambda r: -r["slip"])
     rows_kinds = list(cfg.controllers) + (["rotor_voltage_held"] if any("rotor_voltage_held" in r for r in per_slip) else [])
     tables = {mode: eig_table(table_rows, rows_kinds, mode) for mode in ("dominant", "least_damped", "dfig")}
+    lin = ("MPC linearised with the voltage-oriented frame's feedback (the trainer's whole adapter map)"
+           if cfg.frame_feedback else "MPC linearised without the frame feedback (the controller alone)")
     md = ["# eig study: closed-loop modes over slip (paper Sec. 4.1, Fig. 4)", "",
           f"case `{cfg.case}`, generator `{cfg.generator}`, control sample {cfg.control_dt:g} s, weights after "
-          f"{cfg.settle_time:g} s of closed loop at each slip (method: trainers/studies/eig.md).", "",
+          f"{cfg.settle_time:g} s of closed loop at each slip; {lin} (method: trainers/studies/eig.md).", "",
           f"## Dominant mode (least-damped oscillatory mode in {cfg.band_hz[0]:g}-{cfg.band_hz[1]:g} Hz)", "",
           tables["dominant"], "", "## Least-damped oscillatory mode overall", "", tables["least_damped"], "",
           "## DFIG mode (largest participation of the DFIG's omega_r, E'q, E'd)", "", tables["dfig"], ""]
+    if any(k in ("bdm", "adm") for k in cfg.controllers):
+        tables["frame"] = frame_table(table_rows, cfg.controllers)
+        md += ["## MPC modes with and without the voltage-oriented frame's feedback", "",
+               f"The tables above use the {'whole adapter map (with' if cfg.frame_feedback else 'controller alone (without'} "
+               "the rotation feedback); eigenvalue (damping ratio):", "", tables["frame"], ""]
     (out / "eig_table.md").write_text("\n".join(md))
     figs = {"eig": plot_eigs(all_rows, cfg.controllers, out / "eig.png", "dominant",
                              "dominant eigenvalue (0.1-3 Hz) over slip"),
