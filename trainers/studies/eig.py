@@ -67,8 +67,9 @@ direct feedthrough::
 :func:`adapter_linear_map` obtains ``Phi, Gam, S_u, D_c`` by central differences of
 :class:`FrozenAdapter`, which calls the adapter's own ``_gather`` and ``_write_action`` around
 the frozen controller step (so it is the trainer's map, not a copy of it); the closed forms above
-are the test (``tests/test_eig_frame.py``). On ``rps`` ``|D_c| = 0.35`` at S = 0.1 (``u*`` is the
-0.11 pu rotor voltage, ``|g|`` about 3 per pu).
+are the test (``tests/test_eig_frame.py``). ``|D_c| = |u*| |g|`` with ``|g|`` about
+``sqrt(2)/|I_T|`` (at ``Qs = 0``): on ``rps`` 0.51 at S = 0.1 (``u*`` 0.11 pu, ``|I_T|`` 0.31 pu),
+1.24 at S = 0.2, 0.06 near S = 0 (trainers/studies/eig.md).
 
 *Closed loop with the feedthrough.* Now ``a(k-1) = S_u xi(k-1) + D_c m(k-1)`` depends on the
 previous measurement, so it is kept as a state: ``z(k) = [x(k); xi(k-1); a(k-1)]``. From
