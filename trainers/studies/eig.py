@@ -628,7 +628,8 @@ def adapter_linear_map(adapter, m0: np.ndarray, a0: np.ndarray, index: dict, *, 
         rhs = np.concatenate([b0, a0])
         xs, *_ = np.linalg.lstsq(M, rhs, rcond=None)
         eq_res = float(np.max(np.abs(M @ xs - rhs)))
-        used = sorted(set(index["y"]) | set(index["i"]) | set(index["r"]))
+        # every signal the adapter reads (its _gather also reads omega_r for the slip feature)
+        used = sorted(set(index["y"]) | set(index["i"]) | set(index["r"]) | {index["omega"]})
         Gam = np.zeros((nxi, nm))
         D_c = np.zeros((na, nm))
         for j in used:
