@@ -44,8 +44,8 @@ voltage_angle=theta_ref)``), so the members and the controller frame agree on wh
 terminal voltage is. ``theta_ref`` is ``ControllerSettings.voltage_reference`` if given (0 = V_T on
 the q axis), by default the measured angle of the first controlled DFIG at the
 plant's operating point at construction: at that point the controller frame *is* the plant frame
-(the bumpless start and ``trainers.studies.eig``'s use of ``adapter.ctrl`` on plant-frame
-signals stay valid there; the eig study's linearisation does not include the angle feedback).
+(the bumpless start stays valid there; ``trainers.studies.eig`` linearises the whole adapter map,
+the angle feedback included, ``FrozenAdapter``).
 Up to this constant rotation it is the frame with ``V_T`` on the q axis. ``Ps, Qs`` are rotation
 invariant; the box bounds below act on the rotated components. ``voltage_oriented=False``: the
 old fixed-frame controller (for comparison).
@@ -154,13 +154,14 @@ class ControllerSettings:
     voltage_reference : float or None
         ``theta_ref`` (rad), the angle at which the controller frame holds the terminal voltage.
         None (default): the measured angle at the plant's operating point at construction (the
-        controller frame is then the plant frame there; ``trainers.studies.eig`` relies on it).
+        controller frame is then the plant frame there).
         0.0: ``V_T`` on the q axis. The choice changes the ADM sign matrix and the box bounds
         (README "Running experiments").
     prior_width : float, "auto" or None
         ADM-MPC: temper the network's softmax with a Gaussian slip prior of this standard
-        deviation (slip; ``torchmpc.controller.ControllerConfig.prior_width``; "auto" = half the
-        mean bank spacing, 0.05 for the default bank). None: the paper's network alone.
+        deviation (slip; ``torchmpc.controller.ControllerConfig.prior_width``; "auto" (default) =
+        half the mean bank spacing, 0.05 for the default bank). None: the paper's network alone
+        (README "Running experiments" has the runs that decided the default).
     """
 
     kind: str = "adm"
@@ -187,7 +188,7 @@ class ControllerSettings:
     seed: int = 0
     voltage_oriented: bool = True
     voltage_reference: Optional[float] = None
-    prior_width: Optional[object] = None
+    prior_width: Optional[object] = "auto"
 
     def __post_init__(self):
         if self.kind not in CONTROLLER_KINDS:
