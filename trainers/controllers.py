@@ -50,6 +50,21 @@ Up to this constant rotation it is the frame with ``V_T`` on the q axis. ``Ps, Q
 invariant; the box bounds below act on the rotated components. ``voltage_oriented=False``: the
 old fixed-frame controller (for comparison).
 
+Angle tracking (``pll_hz``). Used directly, the sample's reconstructed angle feeds the
+measurements straight through to the action (``a = R(theta(m)) u``: a feedthrough ``D_c =
+J R u* dtheta/dm`` of order ``|u*|``, largest at the extreme slips); at a 10 ms sample that
+destabilises the loop's 10-12 Hz E' modes for some weights (``trainers/studies/eig.md``). With
+``pll_hz`` set, a type-2 phase-locked loop tracks the reconstructed angle instead, per sample
+``Ts``::
+
+    pred = theta_hat + Ts w_hat,   e = wrap(theta_meas - pred)   (e = 0 while |Ps + jQs| < S_MIN)
+    theta_hat = pred + kp Ts e,    w_hat = w_hat + ki Ts e,     kp = sqrt(2) wn, ki = wn^2
+
+(``wn = 2 pi pll_hz``, damping 1/sqrt 2; the forward-Euler form of ``dtheta/dt = w + kp e``,
+``dw/dt = ki e``), and the rotation uses ``theta_hat``. Type 2: a constant frequency offset (an
+angle ramp) is tracked with zero steady-state error, and ``w_hat`` estimates the offset. Its
+two states are in the checkpoint and in the eig study's controller state.
+
 Input bounds: box bounds ``|Vqr|, |Vdr| <= v_rotor_max`` (pu, stator referred) over the control
 horizon. Default 0.5 pu: an ASSUMPTION standing for the rotor-side converter's voltage limit (the
 paper gives none; the plant has none). At the bank's slips the steady rotor voltage is
@@ -162,6 +177,11 @@ class ControllerSettings:
         deviation (slip; ``torchmpc.controller.ControllerConfig.prior_width``; "auto" (default) =
         half the mean bank spacing, 0.05 for the default bank). None: the paper's network alone
         (README "Running experiments" has the runs that decided the default).
+    pll_hz : float or None
+        Voltage-oriented frame only: track the reconstructed terminal-voltage angle with a
+        type-2 phase-locked loop of this natural frequency (Hz, damping 1/sqrt 2) instead of using
+        each sample's reconstruction directly (module docstring). None: no PLL (the angle of the
+        current sample, which feeds the measurement straight through to the action).
     """
 
     kind: str = "adm"
@@ -189,10 +209,14 @@ class ControllerSettings:
     voltage_oriented: bool = True
     voltage_reference: Optional[float] = None
     prior_width: Optional[object] = "auto"
+    pll_hz: Optional[float] = None
 
     def __post_init__(self):
         if self.kind not in CONTROLLER_KINDS:
             raise ControllerError(f"controller kind: expected one of {CONTROLLER_KINDS}, got {self.kind!r}")
+        if self.pll_hz is not None and not (isinstance(self.pll_hz, (int, float)) and math.isfinite(self.pll_hz)
+                                            and self.pll_hz > 0):
+            raise ControllerError(f"pll_hz: expected None or a positive frequency in Hz, got {self.pll_hz!r}")
         if self.gain_kind not in ("auto", "one_step", "horizon", "dc"):
             raise ControllerError(f"gain_kind: expected auto, one_step, horizon or dc, got {self.gain_kind!r}")
 
@@ -389,6 +413,12 @@ class MPCAdapter(Adapter):
             self._theta = np.zeros(B)
             self.theta_ref = None
         self._cos, self._sin = np.ones(B), np.zeros(B)
+        # the PLL (pll_hz): estimated angle in self._theta, estimated frequency offset (rad/s) here
+        self._w_pll = np.zeros(B)
+        self._pll = None
+        if self._rotate and settings.pll_hz is not None:
+            wn, Ts = 2 * math.pi * float(settings.pll_hz), float(env.control_dt)
+            self._pll = (math.sqrt(2.0) * wn * Ts, wn * wn * Ts, Ts)     # (kp Ts, ki Ts, Ts)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")   # the bank's RHP-member warnings are in bank_info.warnings
             bank, info = build_bank(case, gens[0], slips=slips, Ts=env.control_dt, Np=settings.Np, Nu=settings.Nu,
@@ -468,7 +498,16 @@ class MPCAdapter(Adapter):
         if self.B == 1:   # one machine: Python floats (a few times faster than numpy on 1-element arrays)
             ps, qs = float(y[0, 0]), float(y[0, 1])
             iq, id_ = float(i[0, 0]), float(i[0, 1])
-            if ps * ps + qs * qs >= self.S_MIN * self.S_MIN:
+            ok1 = ps * ps + qs * qs >= self.S_MIN * self.S_MIN
+            if self._pll is not None:
+                kp, ki, Ts = self._pll
+                pred = float(self._theta[0]) + Ts * float(self._w_pll[0])
+                e = 0.0
+                if ok1:
+                    e = math.remainder(math.atan2(id_ * ps - iq * qs, iq * ps + id_ * qs) - pred, 2 * math.pi)
+                self._theta[0] = pred + kp * e
+                self._w_pll[0] += ki * e
+            elif ok1:
                 self._theta[0] = math.atan2(id_ * ps - iq * qs, iq * ps + id_ * qs)
             phi = float(self._theta[0]) - self.theta_ref
             c, sn = math.cos(phi), math.sin(phi)
@@ -479,7 +518,14 @@ class MPCAdapter(Adapter):
         ps, qs, iq, id_ = y[:, 0], y[:, 1], i[:, 0], i[:, 1]
         ok = np.hypot(ps, qs) >= self.S_MIN
         th = np.arctan2(id_ * ps - iq * qs, iq * ps + id_ * qs)   # trainers.banks.voltage_angle
-        np.copyto(self._theta, th, where=ok)
+        if self._pll is not None:
+            kp, ki, Ts = self._pll
+            pred = self._theta + Ts * self._w_pll
+            e = np.where(ok, np.remainder(th - pred + np.pi, 2 * np.pi) - np.pi, 0.0)
+            self._theta[:] = pred + kp * e
+            self._w_pll += ki * e
+        else:
+            np.copyto(self._theta, th, where=ok)
         phi = self._theta - self.theta_ref
         np.cos(phi, out=self._cos)
         np.sin(phi, out=self._sin)
@@ -643,7 +689,7 @@ class MPCAdapter(Adapter):
         voltage angle (``theta``; the only state of the voltage-oriented frame)."""
         counters = {k: self._info[k] for k in ("skipped", "skipped_nonfinite", "skipped_limit", "updates")}
         return {"ctrl": self.ctrl.checkpoint(), "counters": counters, "action": self._action.copy(),
-                "warm": self._warm, "theta": self._theta.copy()}
+                "warm": self._warm, "theta": self._theta.copy(), "w_pll": self._w_pll.copy()}
 
     def restore(self, state: dict) -> None:
         self.ctrl.restore(state["ctrl"])
@@ -652,6 +698,8 @@ class MPCAdapter(Adapter):
         self._warm = bool(state.get("warm", True))
         if "theta" in state:
             self._theta[:] = state["theta"]
+        if "w_pll" in state:
+            self._w_pll[:] = state["w_pll"]
 
 
 def make_controller(kind: str, env, settings: Optional[ControllerSettings] = None, case=None) -> Adapter:

@@ -558,16 +558,41 @@ class FrozenAdapter:
         self._theta0 = self.adapter._theta.copy()
         self._fc.__enter__()
         self.xi0, self.S_u, self.weights = self._fc.xi0, self._fc.S_u, self._fc.weights
+        #: the adapter's PLL (``ControllerSettings.pll_hz``) adds its two states to xi:
+        #: ``[..., theta_hat (rad), w_hat (rad/s)]``; ``S_u`` stays the controller's selector of u
+        self.pll = getattr(self.adapter, "_pll", None) is not None
+        self.n_ctrl = self.xi0.size
+        if self.pll:
+            self.xi0 = np.concatenate([self.xi0, [float(self.adapter._theta[0]), float(self.adapter._w_pll[0])]])
         return self
 
     def __call__(self, xi: np.ndarray, m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         ad = self.adapter
-        _state_put(ad.ctrl, xi)
-        ad._theta[:] = self._theta0
+        xi = np.asarray(xi, dtype=float)
+        _state_put(ad.ctrl, xi[:self.n_ctrl])
+        if self.pll:
+            ad._theta[:] = xi[self.n_ctrl]
+            ad._w_pll[:] = xi[self.n_ctrl + 1]
+        else:
+            ad._theta[:] = self._theta0
         ad._gather(np.asarray(m, dtype=float))
         u = self._fc.step_signals(ad._ty, ad._ti, ad._tr, ad._ts)
         ad._write_action(u.detach().numpy())
-        return controller_state(ad.ctrl), ad._action.copy()
+        x = controller_state(ad.ctrl)
+        if self.pll:
+            x = np.concatenate([x, [float(ad._theta[0]), float(ad._w_pll[0])]])
+        return x, ad._action.copy()
+
+    def action_of_state(self, xi: np.ndarray) -> np.ndarray:
+        """The action the adapter applies for the controller state ``xi`` after a step: ``u =
+        S_sel xi`` rotated by the state's PLL angle (with a PLL, the action depends on the state
+        only, no feedthrough from the measurements)."""
+        ad = self.adapter
+        xi = np.asarray(xi, dtype=float)
+        phi = float(xi[self.n_ctrl]) - ad.theta_ref
+        ad._cos[0], ad._sin[0] = math.cos(phi), math.sin(phi)
+        ad._write_action((self.S_u @ xi[:self.n_ctrl]).reshape(1, -1))
+        return ad._action.copy()
 
     def frame_angle(self) -> float:
         """``theta - theta_ref`` (rad) of the last call (0 without the voltage-oriented frame)."""
@@ -622,12 +647,25 @@ def adapter_linear_map(adapter, m0: np.ndarray, a0: np.ndarray, index: dict, *, 
             d = np.zeros(nxi)
             d[j] = step
             Phi[:, j] = (f(xb + d, m0)[0] - f(xb - d, m0)[0]) / (2 * step)
-        S_u = _action_selector(f, xb, m0)
         b0 = f(xb, m0)[0] - Phi @ xb
-        M = np.vstack([np.eye(nxi) - Phi, S_u])
-        rhs = np.concatenate([b0, a0])
-        xs, *_ = np.linalg.lstsq(M, rhs, rcond=None)
-        eq_res = float(np.max(np.abs(M @ xs - rhs)))
+        if f.pll:
+            # a(k) = R(theta_hat(k) - theta_ref) S_sel xi(k): nonlinear in the state; linearise at
+            # the equilibrium (two passes: S_u at the start point, then at the equilibrium found)
+            xs = xb
+            for _ in range(2):
+                S_u = _state_jacobian(f.action_of_state, xs, step)
+                a_c = f.action_of_state(xs) - S_u @ xs
+                M = np.vstack([np.eye(nxi) - Phi, S_u])
+                rhs = np.concatenate([b0, a0 - a_c])
+                xs, *_ = np.linalg.lstsq(M, rhs, rcond=None)
+            eq_res = float(np.max(np.abs(M @ xs - rhs)))
+            S_u = _state_jacobian(f.action_of_state, xs, step)
+        else:
+            S_u = _action_selector(f, xb, m0)
+            M = np.vstack([np.eye(nxi) - Phi, S_u])
+            rhs = np.concatenate([b0, a0])
+            xs, *_ = np.linalg.lstsq(M, rhs, rcond=None)
+            eq_res = float(np.max(np.abs(M @ xs - rhs)))
         # every signal the adapter reads (its _gather also reads omega_r for the slip feature)
         used = sorted(set(index["y"]) | set(index["i"]) | set(index["r"]) | {index["omega"]})
         Gam = np.zeros((nxi, nm))
@@ -645,8 +683,20 @@ def adapter_linear_map(adapter, m0: np.ndarray, a0: np.ndarray, index: dict, *, 
         c_a = a1 - S_u @ x1 - D_c @ m0
         if not adapter._rotate:     # the fixed frame: a = u exactly, no feedthrough (the old closed loop)
             D_c, c_a = None, None
-        return AffineMap(Phi=Phi, Gam=Gam, c=c, S_u=S_u, names=_state_names(adapter.ctrl), affine_error=math.nan,
+        names = _state_names(adapter.ctrl) + (("pll.theta", "pll.omega") if f.pll else ())
+        return AffineMap(Phi=Phi, Gam=Gam, c=c, S_u=S_u, names=names, affine_error=math.nan,
                          weights=f.weights.copy(), D_c=D_c, c_a=c_a, xi_lin=xs, frame="adapter"), eq_res
+
+
+def _state_jacobian(fn, x: np.ndarray, step: float) -> np.ndarray:
+    """Central-difference Jacobian of ``fn`` (vector -> vector) at ``x``."""
+    f0 = fn(x)
+    J = np.zeros((f0.size, x.size))
+    for j in range(x.size):
+        d = np.zeros(x.size)
+        d[j] = step
+        J[:, j] = (fn(x + d) - fn(x - d)) / (2 * step)
+    return J
 
 
 def _action_selector(f: "FrozenAdapter", xb: np.ndarray, m0: np.ndarray) -> np.ndarray:

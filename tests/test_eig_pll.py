@@ -1,0 +1,89 @@
+"""The eig study's linearisation with the adapter's PLL (``ControllerSettings.pll_hz``).
+
+With the PLL the rotation uses the PLL's angle estimate, a controller state, so the action depends
+on the state only: the feedthrough ``D_c`` vanishes and the PLL's two states join ``xi``. Claims:
+``D_c`` ~ 0 (while it is O(1) without the PLL at the same point), and the one-step map of the
+nonlinear sampled loop (plant by DOP853, the adapter's own map) equals the linear closed loop to
+first order.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from trainers.studies import eig as E  # noqa: E402
+
+SLIP = 0.1
+TS = 0.01
+
+
+@pytest.fixture(scope="module")
+def setup():
+    from envs.linearize import linearize
+
+    with E._one_torch_thread():
+        ext = linearize("rps", slip=SLIP, external=["WF"])
+        idx = E.measurement_index(ext.measurement_names, "WF")
+        s = E.EigConfig(control_dt=TS).settings
+        st = {"pll": E.settle("bdm", "rps", SLIP, "WF", TS, 0.2, dataclasses.replace(s, pll_hz=2.0)),
+              "raw": E.settle("bdm", "rps", SLIP, "WF", TS, 0.2, s)}
+    return ext, idx, st
+
+
+def _maps(ext, idx, st, key):
+    ad = st[key].adapter
+    m0 = np.asarray(ext.y_full0, dtype=float)
+    a0 = np.asarray(ext.action0, dtype=float)
+    return E.adapter_linear_map(ad, m0, a0, idx, weights=st[key].weights)
+
+
+def test_pll_removes_the_feedthrough_and_adds_two_states(setup):
+    ext, idx, st = setup
+    with E._one_torch_thread():
+        (mp, res_p), (mr, _) = _maps(ext, idx, st, "pll"), _maps(ext, idx, st, "raw")
+    assert res_p < 1e-8
+    assert mp.Phi.shape[0] == mr.Phi.shape[0] + 2 and mp.names[-2:] == ("pll.theta", "pll.omega")
+    assert np.abs(mr.D_c).max() > 0.1                 # the raw angle feeds m straight to a
+    assert np.abs(mp.D_c).max() < 1e-6                # the PLL angle is a state
+
+
+def test_one_step_of_the_nonlinear_loop_with_the_pll(setup):
+    from scipy.integrate import solve_ivp
+
+    from envs.system import Plant
+
+    ext, idx, st = setup
+    plant = Plant.from_case("rps", slip=SLIP, external=["WF"])
+    t_pre = plant.switching_times[0] - 1.0 if plant.switching_times else 0.0
+    x0, a0 = plant.x0.copy(), np.asarray(plant.action0, dtype=float)
+    nx = x0.size
+    with E._one_torch_thread():
+        amap, _ = _maps(ext, idx, st, "pll")
+        Ad, Bd = E.discretise_plant(ext.A_full, ext.B_full, TS)
+        Acl = E.closed_loop_matrix(Ad, Bd, ext.C_full, ext.D_full, amap)
+        nxi = amap.Phi.shape[0]
+        with E.FrozenAdapter(st["pll"].adapter, idx, weights=st["pll"].weights) as fa:
+            def F(z):
+                x, xi, a_prev = z[:nx], z[nx:nx + nxi], z[nx + nxi:]
+                m = plant.measure_flat(t_pre, x, a_prev)
+                xi1, a = fa(xi, m)
+                sol = solve_ivp(lambda t, y: plant.rhs(t_pre, y, a), (0.0, TS), x, method="DOP853",
+                                rtol=1e-12, atol=1e-13)
+                return np.concatenate([sol.y[:, -1], xi1, a])
+
+            zb = np.concatenate([x0, amap.xi_lin, a0])
+            Fb = F(zb)
+            assert np.abs(Fb - zb).max() < 1e-8
+            rng = np.random.default_rng(3)
+            v = rng.standard_normal(zb.size) * np.maximum(1.0, np.abs(zb)) * 1e-2
+            v[:nx][np.asarray(plant.layout.names) == "WF.vdc"] *= 1e-3 * 1150.0
+            errs = []
+            for eps in (1e-2, 1e-3):
+                d = F(zb + eps * v) - Fb
+                lin = Acl @ (eps * v)
+                errs.append(np.linalg.norm(d - lin) / np.linalg.norm(lin))
+    assert errs[1] < 1e-4 and 5.0 < errs[0] / errs[1] < 20.0, errs
