@@ -51,7 +51,7 @@ def setup():
     with E._one_torch_thread():
         ext = linearize("rps", slip=SLIP, external=["WF"])
         idx = E.measurement_index(ext.measurement_names, "WF")
-        s = E.EigConfig(control_dt=TS).settings
+        s = dataclasses.replace(E.EigConfig(control_dt=TS).settings, pll_hz=None)   # the raw-angle frame
         st = {k: E.settle(k, "rps", SLIP, "WF", TS, 0.2, s) for k in ("bdm", "adm")}
         st["bdm-ref0"] = E.settle("bdm", "rps", SLIP, "WF", TS, 0.2, dataclasses.replace(s, voltage_reference=0.0))
     return ext, idx, st
@@ -328,6 +328,7 @@ def test_ringdown_with_the_real_adapter_follows_the_frame_feedback_model(setup, 
 def test_frame_feedback_option_selects_the_linearisation():
     """``frame_feedback=False`` reproduces the controller-only analysis; each run carries the other."""
     cfg = E.EigConfig(slips=(0.1,), extra_slips=(), settle_time=0.05, controllers=("bdm",))
+    cfg = dataclasses.replace(cfg, settings=dataclasses.replace(cfg.settings, pll_hz=None))   # raw angle
     on = E.analyse_slip(cfg, 0.1)["bdm"]
     off = E.analyse_slip(dataclasses.replace(cfg, frame_feedback=False), 0.1)["bdm"]
     assert on["frame"] == "adapter" and off["frame"] == "controller"
@@ -353,7 +354,7 @@ def test_frame_feedback_destabilises_the_member_at_its_own_slip_and_the_nonlinea
     with E._one_torch_thread():
         ext = linearize("rps", slip=slip, external=["WF"])
         idx = E.measurement_index(ext.measurement_names, "WF")
-        st = E.settle("bdm", "rps", slip, "WF", TS, 0.05, E.EigConfig().settings)
+        st = E.settle("bdm", "rps", slip, "WF", TS, 0.05, dataclasses.replace(E.EigConfig().settings, pll_hz=None))
         ad = st.adapter
         w = np.zeros(ad.n_models)
         w[int(np.argmin(np.abs(np.asarray(ad.ctrl.bank.slips, dtype=float) - slip)))] = 1.0

@@ -60,7 +60,7 @@ def test_pll_is_the_type2_recursion_and_tracks_a_frequency_offset():
 
 def test_without_pll_the_angle_is_the_sample_reconstruction():
     env = RPSEnv("rps", duration=1.0, control_dt=0.01, external=["WF"], slip=0.1)
-    ad = make_controller("bdm", env, ControllerSettings())
+    ad = make_controller("bdm", env, ControllerSettings(pll_hz=None))
     obs, _ = env.reset()
     th0 = float(ad._theta[0])
     ad._gather(_rot_obs(env, obs, 0.3))

@@ -132,7 +132,7 @@ def test_adapter_is_equivariant_under_a_rotation_of_the_phasors(kind):
     env = RPSEnv("rps", duration=0.3, control_dt=0.01, external=["WF"], slip=0.1)
     a = 0.6
     for vo in (True, False):
-        s = ControllerSettings(eta=5.0, voltage_oriented=vo)
+        s = ControllerSettings(eta=5.0, voltage_oriented=vo, pll_hz=None)   # the raw angle: exact equivariance
         A, B = make_controller(kind, env, s), make_controller(kind, env, s)
         obs, _ = env.reset()
         diffs = []
@@ -150,7 +150,7 @@ def test_adapter_is_equivariant_under_a_rotation_of_the_phasors(kind):
 def test_angle_is_held_without_power_and_resume_is_exact():
     env_a = RPSEnv("rps", duration=0.3, control_dt=0.01, external=["WF"], slip=0.1)
     env_b = RPSEnv("rps", duration=0.3, control_dt=0.01, external=["WF"], slip=0.1)
-    a = make_controller("adm", env_a, ControllerSettings(eta=5.0))
+    a = make_controller("adm", env_a, ControllerSettings(eta=5.0, pll_hz=None))
     obs, _ = env_a.reset()
     for _ in range(6):
         obs, *_ = env_a.step(a.act(obs))
@@ -166,7 +166,7 @@ def test_angle_is_held_without_power_and_resume_is_exact():
     a._gather(obs_r)
     assert a._theta[0] == pytest.approx(th[0] + 0.4, abs=1e-10)   # and follows a rotation
     ck = a.checkpoint()
-    b = make_controller("adm", env_b, ControllerSettings(eta=5.0, seed=3))
+    b = make_controller("adm", env_b, ControllerSettings(eta=5.0, seed=3, pll_hz=None))
     b.restore(ck)
     np.testing.assert_array_equal(b._theta, a._theta)
     o = _rotated_obs(env_a, obs, 0.1)
@@ -228,7 +228,7 @@ def test_gathered_current_is_the_measured_one_rotated_single_and_farm():
     names = [case.generators[k].name for k in case.dfig_idx]
     for external, c in ((["WF"], "rps"), (names, case)):
         env = RPSEnv(c, duration=0.1, control_dt=0.01, external=external, slip=0.1)
-        ad = make_controller("bdm", env, ControllerSettings(), case=c)
+        ad = make_controller("bdm", env, ControllerSettings(pll_hz=None), case=c)
         obs, _ = env.reset()
         o = obs.copy()
         for b, g in enumerate(external):

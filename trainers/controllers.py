@@ -180,8 +180,10 @@ class ControllerSettings:
     pll_hz : float or None
         Voltage-oriented frame only: track the reconstructed terminal-voltage angle with a
         type-2 phase-locked loop of this natural frequency (Hz, damping 1/sqrt 2) instead of using
-        each sample's reconstruction directly (module docstring). None: no PLL (the angle of the
-        current sample, which feeds the measurement straight through to the action).
+        each sample's reconstruction directly (module docstring). Default 2 Hz (README "Running
+        experiments": the eig study's least-damped MPC mode over the slips at 1, 2 and 5 Hz).
+        None: no PLL (the angle of the current sample, which feeds the measurement straight
+        through to the action).
     """
 
     kind: str = "adm"
@@ -209,7 +211,7 @@ class ControllerSettings:
     voltage_oriented: bool = True
     voltage_reference: Optional[float] = None
     prior_width: Optional[object] = "auto"
-    pll_hz: Optional[float] = None
+    pll_hz: Optional[float] = 2.0
 
     def __post_init__(self):
         if self.kind not in CONTROLLER_KINDS:
