@@ -34,6 +34,7 @@ def test_mppt_smoke(tmp_path, kind, capsys):
     assert m["steps"] == 50 and not m["terminated"]
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["plant"]["duration"] == 0.5 and cfg["plant"]["case"] == "rps"
+    assert cfg["controller"]["kind"] == kind          # the run folder's own controller
     tags = read_scalars(run)
     assert len(tags["tracking/p_err"]) == 10 and len(tags["tracking/q_err"]) == 10
     if kind != "pi":

@@ -372,7 +372,9 @@ def run_controller(kind: str, cfg: MPPTConfig, *, experiment: str = "mppt", resu
     adapter = make_controller(kind, env, settings, case=cfg.plant.case)
     logger = RunLogger(folder, tensorboard=cfg.run.tensorboard)
     try:
-        cfgmod.save_json(cfg, folder / "config.json")
+        # the run's own controller kind (``--controller all`` runs one folder per kind); eta stays
+        # the configured one: with tuning enabled a replay re-tunes it to the same value
+        cfgmod.save_json(dataclasses.replace(cfg, controller=replace_kind(cfg.controller, kind)), folder / "config.json")
         logger.write_json("tuning.json", tuning)
         logger.text("config", cfgmod.markdown_table(cfg))
         logger.text("tuning", "\n".join(f"- `{k}`: {v}" for k, v in tuning.items()))
