@@ -56,7 +56,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass, fields, replace
-from typing import Optional, Sequence
+from typing import NamedTuple, Optional, Sequence
 
 import numpy as np
 import scipy.linalg
@@ -66,7 +66,7 @@ from torch import Tensor
 from .errors import ModelBankError, ShapeError
 from .interaction import InteractionModel, coupling_terms
 
-__all__ = ["DEFAULT_SLIPS", "DisturbanceModel", "ModelBank", "ModelBankWarning", "discretise"]
+__all__ = ["DEFAULT_SLIPS", "DisturbanceModel", "ModelBank", "ModelBankWarning", "StatePrediction", "discretise"]
 
 #: Bank slips of the paper (Sec. 4.1); here they are only labels of the members.
 DEFAULT_SLIPS = (0.2, 0.1, 0.01, -0.1, -0.2)
@@ -161,6 +161,40 @@ def _detectable(F: np.ndarray, H: np.ndarray, tol: float = 1e-9) -> tuple[bool, 
             if sv[-1] <= 1e-9 * max(1.0, sv[0]):
                 bad.append(complex(lam))
     return (not bad), bad
+
+
+class StatePrediction(NamedTuple):
+    """Prediction matrices of selected (augmented) states over the horizon, one block per member.
+
+    The state analogue of the output prediction of Appendix B (``ModelBank.state_prediction``):
+    with the selector ``S`` (ns, nxa) in place of ``H`` and no output offset,
+
+        Xs_j = Phi_j x_j + Lam_j u_prev + Theta_j dU + Psi_j (E_j h_x,j) + c_j,
+
+    ``Xs_j = [S x_j(k+1|k); ...; S x_j(k+Np|k)]`` (``Np*ns`` rows, state index inner).
+
+    Attributes
+    ----------
+    Phi : Tensor (n, Np*ns, nxa)
+        Block p: ``S F^p``.
+    Theta : Tensor (n, Np*ns, Nu*nu)
+        ``Gam_s Se`` with ``Gam_s`` block (p, q) = ``S F^(p-1-q) G`` (q < p).
+    Lam : Tensor (n, Np*ns, nu)
+        ``Gam_s (1 kron I)`` (holding ``u_prev``).
+    Psi : Tensor (n, Np*ns, nxa)
+        Block p: ``S sum_{q<p} F^q`` (response to a constant additive state term).
+    c : Tensor (n, Np*ns)
+        ``Psi f`` (the affine term of the discrete model; a state has no output offset).
+    states : tuple of int
+        The selected augmented-state indices (rows of ``S``).
+    """
+
+    Phi: Tensor
+    Theta: Tensor
+    Lam: Tensor
+    Psi: Tensor
+    c: Tensor
+    states: tuple
 
 
 _TENSORS = ("F", "G", "E", "f", "H", "g", "Bd", "slips", "x_op", "u_op", "y_op", "i_op",
@@ -579,6 +613,67 @@ class ModelBank:
         return (torch.einsum("nra,Bna->Bnr", self.Phi, x) + torch.einsum("nru,Bu->Bnr", self.Lam, u_prev)
                 + torch.einsum("nrm,Bm->Bnr", self.Theta, dU) + torch.einsum("nra,Bna->Bnr", self.Psi, Eh)
                 + self.c + h_y.repeat(1, 1, self.Np))
+
+    def state_prediction(self, states: Sequence[int]) -> StatePrediction:
+        """Prediction matrices of the augmented states ``states`` over ``p = 1..Np`` (Appendix B).
+
+        The same construction as the output prediction (:func:`_prediction_matrices`) with the
+        selector ``S = I[states]`` (ns, nxa) in place of ``H`` and zero output offset, so that
+        ``S x_j(k+p|k) = S F^p x_j + sum_{q<p} S F^q (G u_{k+p-1-q} + E h_x,j + f)``; the input
+        sequence is ``u_{k+i} = u_prev + sum_{r <= min(i, Nu-1)} dU_r`` (moves after ``Nu`` zero).
+        Used by the state-regulator term of :class:`torchmpc.mpc.MultipleModelMPC` (Eq. 38).
+
+        Parameters
+        ----------
+        states : sequence of int
+            Distinct indices into the augmented state ``xa = [x; d; d_y]`` (``0 <= i < nxa``;
+            machine states are ``0 .. nx-1``, in the order of the models' ``x_op``).
+
+        Returns
+        -------
+        StatePrediction
+
+        Raises
+        ------
+        ShapeError
+            Empty, repeated or out-of-range indices.
+        """
+        try:
+            idx = tuple(int(i) for i in states)
+        except (TypeError, ValueError):
+            raise ShapeError(f"states: expected a sequence of int state indices, got {states!r}") from None
+        if not idx or len(set(idx)) != len(idx) or any(i < 0 or i >= self.nxa for i in idx):
+            raise ShapeError(f"states: expected distinct indices in [0, nxa={self.nxa}), got {tuple(states)!r}")
+        nxa, ns, nu, Np = self.nxa, len(idx), self.nu, int(self.Np)
+        S = np.zeros((ns, nxa))
+        S[np.arange(ns), idx] = 1.0
+        Se = self.Se.double().numpy()
+        one = np.kron(np.ones((Np, 1)), np.eye(nu))
+        Phis, Gams, Psis = [], [], []
+        for j in range(self.n):
+            F, G = self.F[j].double().numpy(), self.G[j].double().numpy()
+            Phi, Gam, Psi = _prediction_matrices(F, G, S, None, None, Np)
+            Phis.append(Phi); Gams.append(Gam); Psis.append(Psi)
+        Gam, Psi = np.stack(Gams), np.stack(Psis)
+        c = np.einsum("nrx,nx->nr", Psi, self.f.double().numpy())
+
+        def T(a):
+            return torch.as_tensor(np.ascontiguousarray(a), dtype=self.dtype)
+
+        return StatePrediction(Phi=T(np.stack(Phis)), Theta=T(Gam @ Se), Lam=T(Gam @ one), Psi=T(Psi), c=T(c),
+                               states=idx)
+
+    def rollout_states(self, x: Tensor, U: Tensor, h_x: Optional[Tensor] = None) -> Tensor:
+        """Step-by-step simulation of Eq. 27 returning the augmented states ``x_{k+1}..x_{k+T}``,
+        (batch, n, T, nxa) (reference for :meth:`state_prediction`)."""
+        if U.dim() != 3 or U.shape[2] != self.nu:
+            raise ShapeError(f"U: expected shape (batch, T, {self.nu}), got {tuple(U.shape)}")
+        h_x, _ = self._h(h_x, None, x.shape[0])
+        xs = []
+        for t in range(U.shape[1]):
+            x = self.step(x, U[:, t], h_x)
+            xs.append(x)
+        return torch.stack(xs, dim=2)
 
     def rollout(self, x: Tensor, U: Tensor, h_x: Optional[Tensor] = None, h_y: Optional[Tensor] = None) -> Tensor:
         """Step-by-step simulation of Eq. 27 (reference for :meth:`predict_stack`).

@@ -86,6 +86,17 @@ class ControllerConfig:
         Probability floor of the Bayesian weights.
     seed : int
         Seed of the network's initial parameters.
+    W_x : tuple of float
+        State-regulator weights (paper Eq. 38; ``torchmpc.mpc`` module docstring), one per entry of
+        ``x_states``, per unit^-2 of the state. Empty (default): no state term (output tracking
+        only, the results of the paper's Eq. 30).
+    x_states : tuple of int
+        Indices into the bank's augmented state of the regulated states (e.g. ``(0, 1, 2)`` =
+        ``[omega_r, E'q, E'd]`` of a DFIG, ``(2, 1)`` = ``[omega, E'q]`` of an SG).
+    x_ref : tuple of float or None
+        The regulated states' reference (pre-fault values, pu). None: the mean of the members'
+        operating points (``MultipleModelMPC.from_bank``); change it at run time with
+        ``ctrl.mpc.set_state_reference``.
     """
 
     W_y: tuple = (1.0, 1.0)
@@ -107,6 +118,9 @@ class ControllerConfig:
     bayes_K: Optional[float] = None
     bayes_delta: float = 1e-3
     seed: int = 0
+    W_x: tuple = ()
+    x_states: tuple = ()
+    x_ref: Optional[tuple] = None
 
     def __post_init__(self):
         if self.path not in GRADIENT_PATHS:
@@ -153,7 +167,9 @@ class _BankController(nn.Module):
         self.bank, self.config, self.B = bank, config, batch
         self.n, self.nu, self.ny, self.ni, self.Np = bank.n, bank.nu, bank.ny, bank.ni, int(bank.Np)
         self.mpc = MultipleModelMPC.from_bank(bank, W_y=config.W_y, W_u=config.W_u,
-                                              u_min=config.u_min, u_max=config.u_max)
+                                              u_min=config.u_min, u_max=config.u_max,
+                                              x_states=tuple(config.x_states), W_x=tuple(config.W_x),
+                                              x_ref=config.x_ref)
         self.kalman = KalmanBank(bank, batch=batch, noise=noise)
         dt = bank.dtype
         u0 = bank.u_op.mean(0).expand(batch, -1) if u0 is None else torch.as_tensor(u0, dtype=dt).expand(batch, self.nu)

@@ -349,6 +349,11 @@ class MPCResult(NamedTuple):
     active : Tensor (B, Nu, nu) of int8 or None
         -1 / +1 where the lower / upper input bound is active, 0 elsewhere (``None`` without
         bounds).
+    x_bar : Tensor (B, Np, ns) or None
+        With the state-regulator term (``W_x`` given): the weighted-average predicted regulated
+        states ``xbar(k+p|k) = sum_j w_j S x_j(k+p|k)``, p = 1..Np, under ``dU``; else None.
+    x_models : Tensor (B, n, Np, ns) or None
+        Each model's predicted regulated states under ``dU`` (with ``models=True`` and ``W_x``).
     """
 
     dU: Tensor
@@ -357,6 +362,8 @@ class MPCResult(NamedTuple):
     y_free: Tensor
     y_models: Optional[Tensor] = None
     active: Optional[Tensor] = None
+    x_bar: Optional[Tensor] = None
+    x_models: Optional[Tensor] = None
 
 
 def _shape(name: str, t: Tensor, shape: tuple) -> None:
@@ -381,7 +388,18 @@ class MultipleModelMPC(nn.Module):
     u_min, u_max : array-like (nu,), optional
         Box bounds on every cumulative input ``u(k+i)``, i < Nu (``-inf`` / ``inf`` allowed).
     learn_cost : bool
-        If True, ``W_y`` and ``W_u`` are ``nn.Parameter`` (differentiable); else buffers.
+        If True, ``W_y`` and ``W_u`` are ``nn.Parameter`` (differentiable); else buffers (``W_x``
+        is always a buffer).
+    state_prediction : torchmpc.bank.StatePrediction, optional
+        Prediction matrices of the regulated states (``ModelBank.state_prediction``): ``Phi
+        (n, Np*ns, nxa)``, ``Theta (n, Np*ns, Nu*nu)``, ``Lam (n, Np*ns, nu)``, ``Psi
+        (n, Np*ns, nxa)``, ``c (n, Np*ns)``. Needed when ``W_x`` is given.
+    W_x : array-like (ns,), optional
+        State-regulator weights (diagonal of ``Wx`` per regulated state, tiled over ``Np``),
+        >= 0; None or empty (default): no state term, the solution is the output-tracking one.
+    x_ref : array-like (ns,) or (B, ns), optional
+        The states' reference (pre-fault / operating values); required with ``W_x``
+        (:meth:`from_bank` supplies a default; :meth:`set_state_reference` changes it).
     qp_max_iter : int
         Maximum active-set iterations of the bounded solve.
     dtype : torch.dtype
@@ -390,6 +408,7 @@ class MultipleModelMPC(nn.Module):
 
     def __init__(self, Phi, Theta, Lam, Psi, c, E, *, Np: int, Nu: int, W_y, W_u,
                  u_min=None, u_max=None, learn_cost: bool = False, qp_max_iter: int = 50,
+                 state_prediction=None, W_x=None, x_ref=None,
                  dtype: torch.dtype = torch.float64):
         super().__init__()
         t = lambda a: torch.as_tensor(a, dtype=dtype).detach().clone()  # noqa: E731
@@ -414,11 +433,36 @@ class MultipleModelMPC(nn.Module):
         for name, a in (("Phi", Phi), ("Theta", Theta), ("Lam", Lam), ("Psi", Psi), ("c", c), ("E", E)):
             if not torch.isfinite(a).all():
                 raise NonFiniteError(f"{name} contains NaN or infinity")
+        # State-regulator rows (Eq. 38, module docstring): appended below the P output rows.
+        W_x = None if W_x is None else t(W_x).reshape(-1)
+        ns = 0 if W_x is None else int(W_x.numel())
+        Ty = torch.eye(ny, dtype=dtype).repeat(Np, 1).expand(n, P, ny)
+        if ns:
+            if state_prediction is None:
+                raise ShapeError("W_x given without state_prediction: pass the regulated states' prediction "
+                                 "matrices (ModelBank.state_prediction) or use MultipleModelMPC.from_bank(..., x_states=)")
+            Phx, Thx, Lmx, Psx, cx = (t(getattr(state_prediction, k)) for k in ("Phi", "Theta", "Lam", "Psi", "c"))
+            Px = Np * ns
+            _shape("state_prediction.Phi", Phx, (n, Px, nxa))
+            _shape("state_prediction.Theta", Thx, (n, Px, m))
+            _shape("state_prediction.Lam", Lmx, (n, Px, nu))
+            _shape("state_prediction.Psi", Psx, (n, Px, nxa))
+            _shape("state_prediction.c", cx, (n, Px))
+            for name, a in (("Phi", Phx), ("Theta", Thx), ("Lam", Lmx), ("Psi", Psx), ("c", cx)):
+                if not torch.isfinite(a).all():
+                    raise NonFiniteError(f"state_prediction.{name} contains NaN or infinity")
+            if x_ref is None:
+                raise ShapeError(f"x_ref: the state regulator needs the states' reference, shape ({ns},); got None")
+            Phi, Theta, Lam, Psi = (torch.cat(p, 1) for p in ((Phi, Phx), (Theta, Thx), (Lam, Lmx), (Psi, Psx)))
+            c = torch.cat((c, cx), 1)
+            Ty = torch.cat((Ty, torch.zeros(n, Px, ny, dtype=dtype)), 1)     # h_y does not enter the states
         self.n, self.P, self.nxa, self.nx, self.ny, self.nu = n, P, nxa, nx, ny, nu
+        #: number of regulated states (0: no state-regulator term) and internal rows P + Np*ns
+        self.ns, self.Pi = ns, P + Np * ns
         self.Np, self.Nu, self.m = int(Np), int(Nu), m
         self.qp_max_iter = int(qp_max_iter)
+        P = self.Pi           # below: the stacked (outputs + regulated states) rows
         # Free-response operator on z = [x_j, u_prev, h_x,j, h_y,j]: one einsum per call.
-        Ty = torch.eye(ny, dtype=dtype).repeat(Np, 1).expand(n, P, ny)
         Z = torch.cat((Phi, Lam, Psi @ E, Ty), dim=2)
         self.nz = Z.shape[2] + 1
         self.register_buffer("Z", Z.contiguous())
@@ -443,13 +487,21 @@ class MultipleModelMPC(nn.Module):
         _shape("W_y", W_y, (ny,))
         _shape("W_u", W_u, (nu,))
         self._check_cost(W_y, W_u)
+        W_x = torch.zeros(0, dtype=dtype) if W_x is None else W_x
+        self._check_cost(W_x, W_u)
+        # (W_x is configuration, rebuilt by the constructor; the reference is state when present)
+        self.register_buffer("W_x", W_x, persistent=False)
+        self.register_buffer("_wx_full", W_x.repeat(Np).unsqueeze(1), persistent=False)   # (Np*ns, 1)
+        self.register_buffer("_xr", torch.zeros(1, 0, dtype=dtype), persistent=bool(ns))
+        if ns:
+            self.set_state_reference(x_ref)
         if learn_cost:
             self.W_y = nn.Parameter(W_y)
             self.W_u = nn.Parameter(W_u)
         else:
             self.register_buffer("W_y", W_y)
             self.register_buffer("W_u", W_u)
-            self.register_buffer("_wy_full", W_y.repeat(Np).unsqueeze(1))
+            self.register_buffer("_wy_full", torch.cat((W_y.repeat(Np), W_x.repeat(Np))).unsqueeze(1))
             self.register_buffer("_Wu_diag", torch.diag(W_u.repeat(Nu)))
         self.learn_cost = bool(learn_cost)
         #: use the single-node solve with the hand-written backward (False: plain autograd ops)
@@ -472,14 +524,77 @@ class MultipleModelMPC(nn.Module):
 
     # ------------------------------------------------------------------ construction
     @classmethod
-    def from_bank(cls, bank, W_y, W_u, **kwargs) -> "MultipleModelMPC":
+    def from_bank(cls, bank, W_y, W_u, *, x_states=(), W_x=(), x_ref=None, **kwargs) -> "MultipleModelMPC":
         """Build from a model bank exposing ``Phi, Theta, Lam, Psi, c, E, Np, Nu`` (``torchmpc.bank.ModelBank``).
 
         The dtype defaults to the bank's.
+
+        State regulator (Eq. 38, module docstring): ``x_states`` (indices into the augmented
+        state, e.g. ``(0, 1, 2)`` = ``[omega_r, E'q, E'd]`` of a DFIG) and their weights ``W_x``
+        (same length) add the term ``sum_p ||Wx^1/2 (xbar(k+p|k) - x_ref)||^2``; the prediction
+        matrices come from ``bank.state_prediction(x_states)``. ``x_ref`` (ns,) defaults to the
+        mean over the members of their operating points ``x_op`` at those states (0 for a
+        disturbance state): exact for a one-member bank; for a multi-member bank set the actual
+        pre-fault state with :meth:`set_state_reference`. Empty ``W_x`` (default): no state term.
         """
         kwargs.setdefault("dtype", getattr(bank, "dtype", bank.Phi.dtype))
+        W_x = tuple(float(v) for v in torch.as_tensor(W_x, dtype=torch.float64).reshape(-1).tolist())
+        x_states = tuple(x_states)
+        sp = None
+        if W_x:
+            if len(x_states) != len(W_x):
+                raise ShapeError(f"x_states / W_x: expected one weight per regulated state, got "
+                                 f"{len(x_states)} states and {len(W_x)} weights")
+            sp = bank.state_prediction(x_states)
+            if x_ref is None:
+                nx = int(bank.x_op.shape[1])
+                x_ref = torch.stack([bank.x_op[:, i].mean() if i < nx else bank.x_op.new_zeros(())
+                                     for i in sp.states])
+        elif x_states:
+            raise ShapeError(f"x_states {x_states} given without W_x: give one weight per state")
         return cls(bank.Phi, bank.Theta, bank.Lam, bank.Psi, bank.c, bank.E,
-                   Np=int(bank.Np), Nu=int(bank.Nu), W_y=W_y, W_u=W_u, **kwargs)
+                   Np=int(bank.Np), Nu=int(bank.Nu), W_y=W_y, W_u=W_u,
+                   state_prediction=sp, W_x=W_x if W_x else None, x_ref=x_ref, **kwargs)
+
+    def set_state_reference(self, x_ref) -> None:
+        """Set the regulated states' reference ``x_ref``: (ns,) for every batch entry or (B, ns).
+
+        Raises
+        ------
+        ShapeError
+            No state-regulator term, or a wrong shape.
+        NonFiniteError
+            NaN or infinite entries.
+        """
+        if not self.ns:
+            raise ShapeError("set_state_reference: this MPC has no state-regulator term (W_x empty)")
+        xr = torch.as_tensor(x_ref, dtype=self._wx_full.dtype).detach().clone()
+        if xr.dim() == 1:
+            xr = xr.unsqueeze(0)
+        if xr.dim() != 2 or xr.shape[1] != self.ns:
+            raise ShapeError(f"x_ref: expected shape ({self.ns},) or (B, {self.ns}), got {tuple(torch.as_tensor(x_ref).shape)}")
+        if not torch.isfinite(xr).all():
+            raise NonFiniteError("x_ref contains NaN or infinity")
+        self._xr = xr.repeat(1, self.Np).contiguous()         # (1 or B, Np*ns), state index inner
+
+    @property
+    def x_ref(self) -> Optional[Tensor]:
+        """The regulated states' reference, (1 or B, ns), or None without the state term."""
+        return self._xr[:, :self.ns] if self.ns else None
+
+    def _state_rows(self, B: int, x_ref: Optional[Tensor]) -> Tensor:
+        """The reference rows of the regulated states, (B, Np*ns)."""
+        if x_ref is None:
+            xr = self._buffers["_xr"]
+            if xr.shape[0] != B:
+                if xr.shape[0] != 1:
+                    raise ShapeError(f"x_ref: set for batch {xr.shape[0]}, called with batch {B}")
+                xr = xr.expand(B, -1)
+            return xr
+        if x_ref.dim() == 1:
+            x_ref = x_ref.unsqueeze(0).expand(B, -1)
+        _shape("x_ref", x_ref, (B, self.ns))
+        return x_ref.repeat(1, self.Np)
 
     @staticmethod
     def _check_cost(W_y: Tensor, W_u: Tensor) -> None:
@@ -491,9 +606,28 @@ class MultipleModelMPC(nn.Module):
     # ------------------------------------------------------------------ pieces
     def free_response(self, x: Tensor, u_prev: Tensor, h_x: Tensor, h_y: Tensor) -> Tensor:
         """Each model's free response (``dU = 0``), shape (B, n, Np*ny)."""
+        Yf = self._free_all(x, u_prev, h_x, h_y)
+        return Yf[..., :self.P] if self.ns else Yf
+
+    def _free_all(self, x: Tensor, u_prev: Tensor, h_x: Tensor, h_y: Tensor) -> Tensor:
+        """Each model's free response over the stacked rows (outputs, then regulated states), (B, n, Pi)."""
         B = x.shape[0]
         z = torch.cat((x, u_prev.unsqueeze(1).expand(B, self.n, self.nu), h_x, h_y), dim=2)
         return torch.einsum("npz,bnz->bnp", self.Z, z) + self.c
+
+    def _models(self, x, u_prev, h_x, h_y, dU: Tensor, B: int):
+        """``(y_models (B, n, Np, ny), x_models (B, n, Np, ns) or None)`` under ``dU`` (B, m)."""
+        A = self._free_all(x, u_prev, h_x, h_y) + torch.einsum("npm,bm->bnp", self.Theta, dU)
+        if not self.ns:
+            return A.view(B, self.n, self.Np, self.ny), None
+        return (A[..., :self.P].reshape(B, self.n, self.Np, self.ny),
+                A[..., self.P:].reshape(B, self.n, self.Np, self.ns))
+
+    def _split(self, yb: Tensor, B: int):
+        """Stacked rows (B, Pi) -> ``(y (B, Np, ny), x (B, Np, ns) or None)``."""
+        if not self.ns:
+            return yb.view(B, self.Np, self.ny), None
+        return yb[:, :self.P].reshape(B, self.Np, self.ny), yb[:, self.P:].reshape(B, self.Np, self.ns)
 
     def one_step_gain(self) -> Tensor:
         """Each model's one-step input-output gain ``d y(k+1|k) / d u(k) = H_j G_j``, shape (n, ny, nu)."""
@@ -502,7 +636,7 @@ class MultipleModelMPC(nn.Module):
     # ------------------------------------------------------------------ forward
     def forward(self, weights: Tensor, x: Tensor, u_prev: Tensor, h_x: Tensor, h_y: Tensor,
                 r: Tensor, *, W_y: Optional[Tensor] = None, W_u: Optional[Tensor] = None,
-                models: bool = False) -> MPCResult:
+                models: bool = False, x_ref: Optional[Tensor] = None) -> MPCResult:
         """Solve Eq. 30 for a batch.
 
         Parameters
@@ -516,7 +650,11 @@ class MultipleModelMPC(nn.Module):
         W_y, W_u : optional (ny,) / (nu,) or (B, ny) / (B, nu)
             Cost weights overriding the module's (differentiable if they require grad).
         models : bool
-            Also return each model's prediction under ``dU`` (``y_models``).
+            Also return each model's prediction under ``dU`` (``y_models``; ``x_models`` with
+            the state term).
+        x_ref : optional (ns,) or (B, ns)
+            The regulated states' reference for this call (default: the module's,
+            :meth:`set_state_reference`); only with the state-regulator term.
 
         Returns
         -------
@@ -524,6 +662,7 @@ class MultipleModelMPC(nn.Module):
         """
         B = weights.shape[0]
         n, P, m, nu = self.n, self.P, self.m, self.nu
+        ns = self.ns
         if weights.dim() != 2 or weights.shape[1] != n:
             raise ShapeError(f"weights: expected (B, n={n}), got {tuple(weights.shape)}")
         _shape("x", x, (B, n, self.nxa))
@@ -536,6 +675,11 @@ class MultipleModelMPC(nn.Module):
         else:
             _shape("r", r, (B, self.Np, self.ny))
             R = r.reshape(B, P)
+        if ns:            # stacked reference [R; 1_Np kron x_ref] (module docstring, Eq. 38)
+            R = torch.cat((R, self._state_rows(B, x_ref)), 1)
+            P = self.Pi
+        elif x_ref is not None:
+            raise ShapeError("x_ref given, but this MPC has no state-regulator term (W_x empty)")
         # cost weights
         bf = self._buffers            # direct access: Module attribute lookup costs ~0.6 us each
         if W_y is None and W_u is None and not self.learn_cost:
@@ -544,6 +688,9 @@ class MultipleModelMPC(nn.Module):
             W_y = self.W_y if W_y is None else W_y
             W_u = self.W_u if W_u is None else W_u
             wy = W_y.repeat(self.Np).unsqueeze(1) if W_y.dim() == 1 else W_y.repeat(1, self.Np).unsqueeze(2)
+            if ns:
+                wx = bf["_wx_full"]
+                wy = torch.cat((wy, wx), 0) if wy.dim() == 2 else torch.cat((wy, wx.expand(B, -1, -1)), 1)
             Wu = torch.diag_embed(W_u.repeat(self.Nu) if W_u.dim() == 1 else W_u.repeat(1, self.Nu))
             rank_check = bool((W_u.detach() == 0).any())
         if rank_check:
@@ -584,14 +731,21 @@ class MultipleModelMPC(nn.Module):
                 if feasible:
                     active = torch.zeros(B, self.Nu, nu, dtype=torch.int8, device=dU.device)
             if not self.bounded or active is not None:
-                y_bar = yb.view(B, self.Np, self.ny)
-                y_models = None
+                if not ns:
+                    y_bar = yb.view(B, self.Np, self.ny)
+                    y_models = None
+                    if models:
+                        Yf = self.free_response(x, u_prev, h_x, h_y)
+                        y_models = (Yf + torch.einsum("npm,bm->bnp", self.Theta, dU.reshape(B, m))).view(
+                            B, n, self.Np, self.ny)
+                    return MPCResult(dU=dU, u=u, y_bar=y_bar, y_free=yf.view(B, self.Np, self.ny),
+                                     y_models=y_models, active=active)
+                y_bar, x_bar = self._split(yb, B)
+                y_models = x_models = None
                 if models:
-                    Yf = self.free_response(x, u_prev, h_x, h_y)
-                    y_models = (Yf + torch.einsum("npm,bm->bnp", self.Theta, dU.reshape(B, m))).view(
-                        B, n, self.Np, self.ny)
-                return MPCResult(dU=dU, u=u, y_bar=y_bar, y_free=yf.view(B, self.Np, self.ny), y_models=y_models,
-                                 active=active)
+                    y_models, x_models = self._models(x, u_prev, h_x, h_y, dU.reshape(B, m), B)
+                return MPCResult(dU=dU, u=u, y_bar=y_bar, y_free=self._split(yf, B)[0], y_models=y_models,
+                                 active=active, x_bar=x_bar, x_models=x_models)
         # Plain autograd composition (bounds active somewhere in the batch, or fused=False). Weighted free response in
         # one product: yf = sum_j w_j (Z_j z_j + c_j) with z_j = [x_j, u_prev, h_x,j, h_y,j, 1].
         if z is None:
@@ -607,15 +761,14 @@ class MultipleModelMPC(nn.Module):
             dU = _SPDSolve.apply(K, b)                                          # (B, m, 1)
             if self.bounded:
                 dU, active = self._bounded(K, b, dU, u_prev)
-        y_bar = torch.baddbmm(yf.unsqueeze(2), Th, dU).view(B, self.Np, self.ny)
+        y_bar, x_bar = self._split(torch.baddbmm(yf.unsqueeze(2), Th, dU).squeeze(2), B)
         dU = dU.view(B, self.Nu, nu)
         u = u_prev + dU[:, 0]
-        y_models = None
+        y_models = x_models = None
         if models:
-            Yf = self.free_response(x, u_prev, h_x, h_y)
-            y_models = (Yf + torch.einsum("npm,bm->bnp", self.Theta, dU.reshape(B, m))).view(B, n, self.Np, self.ny)
-        return MPCResult(dU=dU, u=u, y_bar=y_bar, y_free=yf.view(B, self.Np, self.ny),
-                         y_models=y_models, active=active)
+            y_models, x_models = self._models(x, u_prev, h_x, h_y, dU.reshape(B, m), B)
+        return MPCResult(dU=dU, u=u, y_bar=y_bar, y_free=self._split(yf, B)[0],
+                         y_models=y_models, active=active, x_bar=x_bar, x_models=x_models)
 
     @property
     def vjp_ready(self) -> bool:
@@ -638,8 +791,10 @@ class MultipleModelMPC(nn.Module):
         bf = self._buffers
         wy, Wu = bf["_wy_full"], bf["_Wu_diag"]
         R = R.reshape(B, self.P)
+        if self.ns:
+            R = torch.cat((R, self._state_rows(B, None)), 1)
         if self._rank_check:
-            Th0 = torch.bmm(weights.unsqueeze(0), bf["Theta_flat"]).view(B, self.P, self.m)
+            Th0 = torch.bmm(weights.unsqueeze(0), bf["Theta_flat"]).view(B, self.Pi, self.m)
             self._check_rank(torch.baddbmm(Wu, Th0.transpose(1, 2), wy * Th0))
         if B == 1:
             return self._solve_saved1(weights, _free1(x, u_prev, h_x, h_y, bf), R, u_prev, models)
@@ -648,13 +803,12 @@ class MultipleModelMPC(nn.Module):
         dU3, yb, yf, Th, L, _ = _core(weights, z, R, wy, Wu, Zc, Tf, self.m)
         dU = dU3.view(B, self.Nu, nu)
         u = u_prev + dU[:, 0]
-        y_models = None
+        y_models = x_models = None
         if models:
-            Yf = self.free_response(x, u_prev, h_x, h_y)
-            y_models = (Yf + torch.einsum("npm,bm->bnp", self.Theta, dU3.view(B, self.m))).view(
-                B, n, self.Np, self.ny)
-        res = MPCResult(dU=dU, u=u, y_bar=yb.view(B, self.Np, self.ny), y_free=yf.view(B, self.Np, self.ny),
-                        y_models=y_models, active=None)
+            y_models, x_models = self._models(x, u_prev, h_x, h_y, dU3.view(B, self.m), B)
+        y_bar, x_bar = self._split(yb, B)
+        res = MPCResult(dU=dU, u=u, y_bar=y_bar, y_free=self._split(yf, B)[0],
+                        y_models=y_models, active=None, x_bar=x_bar, x_models=x_models)
         return res, (weights, z, R, wy, Zc, Tf, dU3, yb, Th, L)
 
     def _solve_saved1(self, w: Tensor, Yf: Tensor, R: Tensor, u_prev: Tensor, models: bool):
@@ -663,16 +817,22 @@ class MultipleModelMPC(nn.Module):
         which :func:`_vjp1` uses. ``saved = (None, Th, WTh, L, dU (m, 1), Yf, We)``; the leading
         None marks the batch-1 layout."""
         bf = self._buffers
-        n, P = self.n, self.P
+        n, P = self.n, self.Pi
         dU, yb, yf, Yf, Th, WTh, L = _core1(w, Yf, R, bf["_wy_full"], bf["_Wu_diag"], bf["_Th2"])
         dUv = dU.view(1, self.Nu, self.nu)                                  # (m, 1) column -> (1, Nu, nu)
         We = bf["_wy_full"] * (R - yb).T                                    # Wy e, (P, 1)
         u = u_prev + dUv[:, 0]
-        y_models = None
+        y_models = x_models = None
         if models:
-            y_models = torch.addmm(Yf.view(n * P, 1), bf["_Th3"], dU).view(1, n, self.Np, self.ny)
-        res = MPCResult(dU=dUv, u=u, y_bar=yb.view(1, self.Np, self.ny),
-                        y_free=yf.view(1, self.Np, self.ny), y_models=y_models, active=None)
+            A = torch.addmm(Yf.view(n * P, 1), bf["_Th3"], dU).view(1, n, P)
+            if self.ns:
+                y_models = A[..., :self.P].reshape(1, n, self.Np, self.ny)
+                x_models = A[..., self.P:].reshape(1, n, self.Np, self.ns)
+            else:
+                y_models = A.view(1, n, self.Np, self.ny)
+        y_bar, x_bar = self._split(yb, 1)
+        res = MPCResult(dU=dUv, u=u, y_bar=y_bar, y_free=self._split(yf, 1)[0], y_models=y_models,
+                        active=None, x_bar=x_bar, x_models=x_models)
         return res, (None, Th, WTh, L, dU, Yf, We)
 
     def vjp_weights(self, saved, gu: Optional[Tensor], gybar: Optional[Tensor]) -> Tensor:
@@ -681,6 +841,8 @@ class MultipleModelMPC(nn.Module):
 
         Batched layout: :func:`_mpc_vjp` (the autograd node's backward). Batch 1: :func:`_vjp1`.
         """
+        if self.ns and gybar is not None:        # no cotangent on the regulated-state rows
+            gybar = torch.nn.functional.pad(gybar, (0, self.Pi - self.P))
         if saved[0] is None:
             return _vjp1(saved, self._buffers, gu, gybar)
         return _mpc_vjp(saved, False, False, _NEED_W, None, gybar, None, gu)[0]
