@@ -48,6 +48,45 @@ effect on the control law), and with ``c_bar`` added to the free response. The a
 by Cholesky; a failed factorisation (e.g. zero move weights with a rank-deficient
 ``Theta_bar``) raises :class:`~torchmpc.errors.SingularProblemError`.
 
+State regulator (Eq. 38; optional, off by default)
+--------------------------------------------------
+For its transient studies (Sec. 4.3) the paper rewrites the objective "into a state regulator":
+with the wind constant, the variation of ``X_i = [d omega, d E'q, d E'd]`` from its pre-fault
+steady state is minimised (Eq. 38). The layer optionally adds that term to Eq. 30::
+
+    J = (R - Ybar)' Wy (R - Ybar) + (Xr - Xbar)' Wx (Xr - Xbar) + dU' Wu dU
+
+with ``Xbar = sum_j w_j Xs_j`` the weighted average of the members' predicted *selected*
+states (the averaging Eq. 29 applies to the outputs), ``Xs_j = [S x_j(k+1|k); ...; S x_j(k+Np|k)]
+= Phis_j x_j + Lams_j u_prev + Thetas_j dU + Psis_j E_j h_x,j + cs_j`` (``ModelBank.state_prediction``:
+Appendix B with the selector ``S`` in place of ``H``, no output offset ``g``, no ``h_y``),
+``Xr = 1_Np kron x_ref`` and ``Wx = diag(1_Np kron W_x)``.
+
+Derivation. ``Xbar = Xfree_bar + Thetas_bar dU`` is affine in ``dU`` exactly as ``Ybar`` is, so
+``J`` is the least squares of Eq. 30 with extra rows: stacking ``Yt = [Ybar; Xbar]``,
+``Rt = [R; Xr]``, ``Wt = diag(Wy, Wx)``, ``Theta_t = [Theta_bar; Thetas_bar]``, the same
+stationarity condition as Eq. 31 gives::
+
+    dU = (Theta_t' Wt Theta_t + Wu)^-1 Theta_t' Wt (Rt - Yt_free)
+       = (Theta_bar' Wy Theta_bar + Thetas_bar' Wx Thetas_bar + Wu)^-1
+         (Theta_bar' Wy (R - Yfree_bar) + Thetas_bar' Wx (Xr - Xfree_bar)).
+
+Implementation: the state rows are appended below the ``P = Np*ny`` output rows of every
+operator (``Z, c, Zc, Theta``; ``Pi = P + Np*ns`` rows in all), so the analytic solve, the
+bounded QP (it only sees ``K`` and ``b``), the fused single-node backward and the batch-1 paths
+are the unchanged code on the stacked rows. ``y_bar``/``y_free``/``y_models`` are the output rows;
+``x_bar``/``x_models`` the state rows. The ADM gradient chain (Eq. 36: cotangents on ``u`` and
+``ybar``) goes through the weights as before, with a zero cotangent on the state rows; the state
+term still shapes that gradient through ``K`` and ``dU``. ``W_y = 0`` is the pure regulator of
+Eq. 38. (Eq. 38 writes the same quadratic form as ``(-Ybar)' Wy (-Ybar) = Sx' Wy* Sx + ...`` on
+the state free response; here the states are weighted directly, ``Wx`` playing the role of its
+``Wy*`` restricted to a diagonal on the selected states.) ``x_ref`` is the pre-fault (operating)
+value of the selected states: ``from_bank`` defaults it to the mean of the members' ``x_op``
+(exact for a one-member bank), :meth:`MultipleModelMPC.set_state_reference` sets it (``(ns,)``
+or ``(B, ns)``), ``forward(x_ref=...)`` overrides it for one call. With ``W_x`` empty (default)
+nothing changes (the code path is the old one); with ``W_x = 0`` the solution equals the
+output-tracking one to rounding (tested).
+
 Input bounds (beyond the paper)
 -------------------------------
 Optional box bounds ``u_min <= u(k+i) <= u_max`` on the cumulative inputs of all ``Nu`` moves
