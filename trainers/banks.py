@@ -21,7 +21,41 @@ in ``Pm`` (SG). The equations are affine in that input, so the difference is exa
 
 Default disturbance model: for a DFIG ``DisturbanceModel(torque=True, output=(1,))`` (a random-walk
 torque state plus an integrating disturbance on Qs: two integrators for two outputs, the
-offset-free choice, ``torchmpc/bank.py``); for an SG ``DisturbanceModel(torque=True, output=())``.
+offset-free choice, ``torchmpc/bank.py``); for an SG it depends on the SG model (below).
+
+SG local model (``sg_model``; the filter's detectability decides it)
+--------------------------------------------------------------------
+The controller's Kalman gain is designed on the *measured-current* pair
+(``torchmpc.estimation.estimator_pair``: the machine's Eq. 9 with the stator current ``I_T`` as a
+measured input). For an SG in its rotor frame (``envs/README.md``: ``Iq, Id`` in the rotor frame)
+that pair sees only ``E'q``: with the current given, ``Pe`` and ``Qe`` depend on ``E'q`` alone
+(``C1 = [0, c, 0]``), ``delta`` appears in no equation but its own (``A1``'s delta column is zero)
+and ``omega`` only in ``d delta/dt``. So ``delta``, ``omega`` and the random-walk torque state
+that drives ``omega`` are *unobservable*, with eigenvalues on the unit circle (pure
+integrators, ``D = 0``), and carry process noise: the filtering DARE has no stabilising solution
+(in exact arithmetic none exists; at a 10 ms sample ``scipy.linalg.solve_discrete_are`` says so,
+at 1 ms it returns a numerically "converged" P whose gains on the unobservable states are
+meaningless: about -650 on ``delta`` and -0.8 on the torque; in the closed loop the first fault
+innovation then drives the delta estimate to 2e4 rad and the speed estimate to 14 pu, and the
+MPC follows it: this, not the objective, is why the SG MPC lost synchronism for any fault).
+No disturbance model can fix that (the unobservable modes are the machine's own), so
+``sg_model`` changes the *states and outputs* of the SG member instead:
+
+``"electrical"`` (default): ``x = [E'q]``, ``y = [Pe, Qe]``, no disturbance state. Only what the
+    local signals observe. The mechanical states do not influence the held-current prediction
+    of ``Pe, Qe`` at all (``A1``'s E'q row and ``C1`` have no delta/omega entries); what is lost
+    is the current's response to the rotor angle over the horizon (``M_ii``'s delta column),
+    which the measured current re-supplies every sample (Eq. 23).
+``"speed"``: ``x = [E'q, omega]``, ``y = [Pe, Qe, omega]`` (the measured rotor speed added as an
+    output, the signal every PSS uses; the plant measures it), a random-walk torque state on
+    the speed row (observable through the speed: the governor's and load's mechanical-power
+    changes). Needed for a speed regulator (Eq. 38). ``delta`` is still dropped (it stays
+    unobservable and an estimation error in it has no effect on the held-current prediction:
+    ``A1 e_delta = 0``, ``C1 e_delta = 0``).
+``"full"``: ``x = [delta, E'q, omega]``, ``y = [Pe, Qe]``, torque disturbance: the previous
+    model, kept for comparison; its filter DARE is ill-posed (above).
+All three are detectable on both pairs; their DAREs have stabilising solutions at 1 ms and 10 ms
+except ``"full"`` (``tests/test_banks.py``).
 
 Operating points of an SG bank: the slips move the DFIG dispatch of the case (so an SG of ``rps``
 sees different loadings of the wind area); a case without DFIGs has a single operating point
@@ -65,7 +99,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 __all__ = ["BankInfo", "LocalModel", "build_bank", "local_model", "clear_cache", "DEFAULT_BANK_SLIPS",
-           "voltage_angle", "rotation", "voltage_frame"]
+           "voltage_angle", "rotation", "voltage_frame", "SG_MODELS", "sg_variant"]
 
 #: The paper's bank slips (Sec. 4.1).
 DEFAULT_BANK_SLIPS = (0.2, 0.1, 0.01, -0.1, -0.2)
@@ -242,6 +276,49 @@ def _unit(plant, generator: str):
     raise UnknownNameError(f"unknown generator {generator!r}; known: {list(plant.gen_names)}")
 
 
+#: SG local models of :func:`build_bank` (module docstring): kept states, added measured outputs
+SG_MODELS = {"electrical": (("Eq",), ()), "speed": (("Eq", "omega"), ("omega",)), "full": (("delta", "Eq", "omega"), ())}
+
+
+def sg_variant(lm: LocalModel, sg_model: str) -> LocalModel:
+    """The SG local model ``lm`` reduced to the states of ``sg_model`` and with its measured outputs.
+
+    Keeps the rows/columns of the named states in ``A1, A2, B, C1, M_ii, x0, Bd`` (the dropped
+    states' influence through ``M_ii`` is left to the measured current, Eq. 23) and appends, for
+    every added output, the row ``C1 = e_state``, ``C2 = 0`` with operating value ``x0[state]``.
+    A DFIG model is returned unchanged.
+
+    Raises
+    ------
+    ValueError
+        Unknown ``sg_model``.
+    """
+    import dataclasses
+
+    if sg_model not in SG_MODELS:
+        raise ValueError(f"sg_model: expected one of {tuple(SG_MODELS)}, got {sg_model!r}")
+    if lm.kind != "sg" or sg_model == "full":
+        return lm
+    keep, extra = SG_MODELS[sg_model]
+    short = [n.split(".", 1)[-1] for n in lm.state_names]
+    k = [short.index(n) for n in keep]
+    b = lm.blocks
+    C1 = b["C1"][:, k]
+    C2, y0 = b["C2"], b["y0"]
+    for name in extra:
+        row = np.zeros((1, len(k)))
+        row[0, keep.index(name)] = 1.0
+        C1 = np.vstack([C1, row])
+        C2 = np.vstack([C2, np.zeros((1, C2.shape[1]))])
+        y0 = np.append(y0, b["x0"][short.index(name)])
+    nb = dict(A1=b["A1"][np.ix_(k, k)], A2=b["A2"][k], B=b["B"][k], C1=C1, C2=C2, M_ii=b["M_ii"][:, k],
+              x0=b["x0"][k], u0=np.array(b["u0"], dtype=float), y0=np.asarray(y0, dtype=float),
+              I_T0=np.array(b["I_T0"], dtype=float), Bd=b["Bd"][k])
+    for v in nb.values():
+        v.setflags(write=False)
+    return dataclasses.replace(lm, blocks=nb, state_names=tuple(lm.state_names[i] for i in k))
+
+
 def _compute_local(case, slip: Optional[float], generator: str) -> LocalModel:
     from envs.linearize import linearize
     from envs.system import Plant
@@ -296,7 +373,7 @@ def clear_cache() -> None:
 
 def build_bank(case="rps", generator: str = "WF", slips: Optional[Sequence[float]] = DEFAULT_BANK_SLIPS,
                Ts: float = 1e-3, Np: int = 10, Nu: int = 3, disturbance=None, unstable: str = "warn",
-               voltage_angle: Optional[float] = None):
+               voltage_angle: Optional[float] = None, sg_model: str = "electrical"):
     """Build the model bank of one generator (module docstring).
 
     Parameters
@@ -313,13 +390,18 @@ def build_bank(case="rps", generator: str = "WF", slips: Optional[Sequence[float
     Np, Nu : int
         Prediction and control horizons (samples).
     disturbance : torchmpc.bank.DisturbanceModel, optional
-        Default: torque + Qs output disturbance for a DFIG, torque only for an SG.
+        Default: torque + Qs output disturbance for a DFIG; for an SG none with
+        ``sg_model="electrical"``, torque with ``"speed"`` and ``"full"``.
     unstable : {"warn", "error", "ignore"}
         Passed to ``ModelBank.from_continuous``.
     voltage_angle : float or None
         None (default): every member in the plant's fixed [q, d] frame. A float ``phi_ref`` (rad):
         every DFIG member in its own voltage-oriented frame with the operating terminal voltage at
         angle ``phi_ref`` (:func:`voltage_frame`, module docstring).
+    sg_model : {"electrical", "speed", "full"}
+        States and outputs of an SG member (module docstring): ``x = [E'q]``, ``y = [Pe, Qe]``
+        (default); ``x = [E'q, omega]``, ``y = [Pe, Qe, omega]``; or the previous
+        ``x = [delta, E'q, omega]``, ``y = [Pe, Qe]`` (ill-posed filter). Ignored for a DFIG.
 
     Returns
     -------
@@ -343,6 +425,9 @@ def build_bank(case="rps", generator: str = "WF", slips: Optional[Sequence[float
         raise ValueError("slips: expected at least one bank slip (or None for the case dispatch)")
     locs = [local_model(case, s, generator) for s in pts]
     kind = locs[0].kind
+    if sg_model not in SG_MODELS:
+        raise ValueError(f"sg_model: expected one of {tuple(SG_MODELS)}, got {sg_model!r}")
+    locs = [sg_variant(lm, sg_model) for lm in locs]
     member_angles = tuple(float(_angle(lm.blocks["y0"][0], lm.blocks["y0"][1], lm.blocks["I_T0"][0],
                                               lm.blocks["I_T0"][1])) if lm.kind == "dfig" else None
                           for lm in locs)
@@ -351,7 +436,10 @@ def build_bank(case="rps", generator: str = "WF", slips: Optional[Sequence[float
             raise ValueError(f"voltage_angle: expected a finite angle in rad or None, got {voltage_angle!r}")
         locs = [voltage_frame(lm, float(voltage_angle)) for lm in locs]
     if disturbance is None:
-        disturbance = DisturbanceModel(torque=True, output=(1,)) if kind == "dfig" else DisturbanceModel(torque=True)
+        if kind == "dfig":
+            disturbance = DisturbanceModel(torque=True, output=(1,))
+        else:
+            disturbance = DisturbanceModel(torque=sg_model != "electrical")
     models = []
     for lm in locs:
         b = lm.blocks
@@ -370,7 +458,7 @@ def build_bank(case="rps", generator: str = "WF", slips: Optional[Sequence[float
     if kind == "dfig":
         u_names, y_names = ("Vqr", "Vdr"), ("Ps", "Qs")
     else:
-        u_names, y_names = ("Efd",), ("Pe", "Qe")
+        u_names, y_names = ("Efd",), ("Pe", "Qe") + SG_MODELS[sg_model][1]
     info = BankInfo(
         case=locs[0].case, generator=generator, kind=kind, slips=tuple(labels),
         slips_reached=tuple(lm.slip_reached for lm in locs), Ts=float(Ts), Np=int(Np), Nu=int(Nu),

@@ -50,7 +50,10 @@ __all__ = [
     "cli_cct",
 ]
 
-#: the paper's Tables 2-3, seconds
+#: the MPC controller names (``trainers.studies.fault.MPC_KINDS``)
+MPC_KINDS = ("bdm", "adm", "bdm-eq38", "adm-eq38")
+#: the paper's Tables 2-3, seconds (its transient MPC is the Eq. 38 reading of its objective, so an
+#: ``-eq38`` row is compared with the same paper number as its plain row)
 PAPER_CCT = {("cps", "avr-pss"): 0.6103, ("cps", "bdm"): 0.6502, ("cps", "adm"): 0.6525,
              ("rps", "pi"): 0.6432, ("rps", "bdm"): 0.6651, ("rps", "adm"): 0.6684}
 
@@ -152,7 +155,9 @@ class CCTConfig:
     ----------
     runs : tuple of (str, str)
         (case, controller) pairs: ``cps`` with ``avr-pss`` / ``bdm`` / ``adm`` (MPC on SG3),
-        ``rps`` with ``pi`` / ``bdm`` / ``adm`` (MPC on the DFIG WF).
+        ``rps`` with ``pi`` / ``bdm`` / ``adm`` (MPC on the DFIG WF); ``bdm-eq38`` / ``adm-eq38``
+        on either: the same MPCs with the Eq. 38 state-regulator objective
+        (``trainers.studies.fault.run_controlled``; cct.md).
     bus : str
         Faulted bus (B3-1).
     resistance : float
@@ -169,6 +174,15 @@ class CCTConfig:
         Control interval of the MPC closed loop, s.
     dt : float or None
         Plant RK4 step, s (None: the plant's default).
+    eq38_scales : str
+        Scales of the Eq. 38 state weights (``W_x,i = 1/scale_i^2``): ``"baseline"`` each
+        regulated state's largest excursion under the built-in control (AVR+PSS / PI) in the
+        reference fault (below); ``"unit"`` 1 pu for every state.
+    eq38_reference_clearing_s : float
+        Clearing time of the reference fault (the study's fault, cleared after this many seconds,
+        simulated for ``post_fault_window`` more) whose baseline run gives the ``"baseline"``
+        scales; one set of weights for the whole bisection (weights that moved with the
+        candidate clearing time would make the stability test non-monotone).
     sensitivity_sg3_mw : float or None
         Also compute the CPS AVR+PSS CCT with SG3 dispatched at this many MW (default 700: SG2's
         dispatch, the other reading of "the same parameters with SG2"); reported as a separate,
@@ -177,8 +191,8 @@ class CCTConfig:
         Root of the run folder (``torchmpc run cct``).
     """
 
-    runs: tuple = (("cps", "avr-pss"), ("cps", "bdm"), ("cps", "adm"),
-                   ("rps", "pi"), ("rps", "bdm"), ("rps", "adm"))
+    runs: tuple = (("cps", "avr-pss"), ("cps", "bdm"), ("cps", "adm"), ("cps", "bdm-eq38"), ("cps", "adm-eq38"),
+                   ("rps", "pi"), ("rps", "bdm"), ("rps", "adm"), ("rps", "bdm-eq38"), ("rps", "adm-eq38"))
     bus: str = "B3-1"
     resistance: float = 0.0
     lower: float = 0.01
@@ -188,6 +202,8 @@ class CCTConfig:
     post_fault_window: float = 10.0
     control_dt: float = 0.001
     dt: float | None = None
+    eq38_scales: str = "baseline"
+    eq38_reference_clearing_s: float = 0.1
     sensitivity_sg3_mw: float | None = 700.0
     logdir: str = "runs"
 
@@ -196,7 +212,7 @@ class CCTConfig:
             runs = tuple((str(c), str(k)) for c, k in self.runs)
         except (TypeError, ValueError) as exc:
             raise ValueError(f"CCTConfig.runs: expected (case, controller) pairs, got {self.runs!r}") from exc
-        allowed = {("cps", "avr-pss"), ("cps", "bdm"), ("cps", "adm"), ("rps", "pi"), ("rps", "bdm"), ("rps", "adm")}
+        allowed = {("cps", "avr-pss"), ("rps", "pi")} | {(c, k) for c in ("cps", "rps") for k in MPC_KINDS}
         bad = [r for r in runs if r not in allowed]
         if bad or not runs:
             raise ValueError(f"CCTConfig.runs: unsupported (case, controller) pairs {bad}; expected some of {sorted(allowed)}")
@@ -209,6 +225,11 @@ class CCTConfig:
             raise ValueError(f"CCTConfig: expected lower < upper, got {self.lower!r}, {self.upper!r}")
         if self.tol <= 0 or self.post_fault_window <= 0:
             raise ValueError("CCTConfig: tol and post_fault_window must be > 0")
+        if self.eq38_scales not in ("baseline", "unit"):
+            raise ValueError(f"CCTConfig.eq38_scales: expected 'baseline' or 'unit', got {self.eq38_scales!r}")
+        r = self.eq38_reference_clearing_s
+        if not (isinstance(r, (int, float)) and math.isfinite(r) and r > 0):
+            raise ValueError(f"CCTConfig.eq38_reference_clearing_s: expected a positive number of seconds, got {r!r}")
 
 
 def classify_run(traj) -> tuple[bool, str | None]:
@@ -247,17 +268,38 @@ def critical_clearing_time(case: str, controller: str, config: CCTConfig | None 
         ``protection_trip_time_at_cct_s``, ``max_angle_spread_at_cct_deg``, ``wall_s``, ``paper_cct_s``.
     """
     from envs.faults import BusFault
-    from trainers.studies.fault import run_controlled
+    from trainers.studies.fault import REGULATED_STATES, CONTROLLED_GENERATOR, run_controlled, split_kind, state_scales
 
     cfg = config or CCTConfig()
     details: dict[float, dict] = {}
+    cname = case if isinstance(case, str) else case.name
+    base_kind, objective = split_kind(controller)
+    scales = None
+    if objective == "eq38" and simulator is None:
+        gen = CONTROLLED_GENERATOR[cname]
+        machine = "sg" if cname == "cps" else "dfig"
+        states = REGULATED_STATES[machine]
+        if cfg.eq38_scales == "unit":
+            scales = (1.0,) * len(states)
+        else:   # the built-in control's excursions in the reference fault
+            from envs.simulate import simulate
+
+            tr = cfg.eq38_reference_clearing_s
+            ref = simulate(case, events=[BusFault(cfg.bus, cfg.resistance, t_on=0.0, t_clear=tr)],
+                           duration=tr + cfg.post_fault_window)
+            scales = state_scales(ref, gen, states)
+    meta: dict = {}
 
     def sim(tc):
         if simulator is not None:
             return simulator(tc)
         ev = BusFault(cfg.bus, cfg.resistance, t_on=0.0, t_clear=tc)
-        return run_controlled(case, controller, [ev], tc + cfg.post_fault_window, control_dt=cfg.control_dt,
-                              dt=cfg.dt, stop_on_instability=True, controller_config=controller_config)
+        traj = run_controlled(case, controller, [ev], tc + cfg.post_fault_window, control_dt=cfg.control_dt,
+                              dt=cfg.dt, stop_on_instability=True, controller_config=controller_config,
+                              state_scales_pu=scales)
+        if "eq38" in traj.meta and not meta:
+            meta.update(traj.meta["eq38"], control_dt_s=traj.meta["control_dt_s"])
+        return traj
 
     def is_stable(tc):
         t0 = time.perf_counter()
@@ -285,8 +327,9 @@ def critical_clearing_time(case: str, controller: str, config: CCTConfig | None 
         "max_angle_spread_at_cct_deg": at_cct.get("max_angle_spread_deg"),
         "evaluations": evals, "n_evaluations": len(evals), "wall_s": wall,
         "mean_wall_per_simulation_s": wall / max(1, len(evals)),
-        "paper_cct_s": PAPER_CCT.get((case if isinstance(case, str) else case.name, controller)),
+        "paper_cct_s": PAPER_CCT.get((cname, base_kind)),
         "describe": res.describe(),
+        **({"eq38": meta} if meta else {}),
     }
 
 

@@ -71,6 +71,13 @@ __all__ = [
     "quick_config",
     "markdown_table",
     "plot_responses",
+    "MPC_KINDS",
+    "REGULATED_STATES",
+    "split_kind",
+    "state_scales",
+    "state_regulator_settings",
+    "sg_horizon_steps",
+    "capture_state_reference",
 ]
 
 #: the plant's built-in control of each built-in case's controlled generator
@@ -78,7 +85,20 @@ BUILTIN_CONTROL = {"rps": "pi", "rps-farm": "pi", "cps": "avr-pss"}
 #: the generator that the MPC controllers drive in each built-in case (the farm, or SG3 that replaced it)
 CONTROLLED_GENERATOR = {"rps": "WF", "cps": "SG3"}
 #: controller names as printed in tables and figures
-LABELS = {"pi": "PI", "avr-pss": "AVR+PSS", "bdm": "BDM-MPC", "adm": "ADM-MPC"}
+LABELS = {"pi": "PI", "avr-pss": "AVR+PSS", "bdm": "BDM-MPC", "adm": "ADM-MPC",
+          "bdm-eq38": "BDM-MPC (Eq. 38)", "adm-eq38": "ADM-MPC (Eq. 38)"}
+#: the MPC controllers of the studies: the trainer's adapter as configured (output tracking, Eq. 30)
+#: and the transient state regulator of Eq. 38 (:func:`state_regulator_settings`)
+MPC_KINDS = ("bdm", "adm", "bdm-eq38", "adm-eq38")
+#: the states Eq. 38 regulates, per machine kind (the paper's X_i = [d omega, d E'q, d E'd] of a DFIG;
+#: an SG has no E'd in the one-axis model)
+REGULATED_STATES = {"dfig": ("omega_r", "Eq", "Ed"), "sg": ("omega", "Eq")}
+#: control sample of the SG state regulator (s) and the fraction of its electromechanical period
+#: the prediction horizon covers (fault.md, "Eq. 38 objective")
+SG_EQ38_CONTROL_DT = 0.01
+SG_EQ38_HORIZON_PERIODS = 0.25
+#: the documented rules for the scales of the Eq. 38 weights (fault.md)
+EQ38_SCALES = ("baseline", "unit")
 
 
 class ControllerUnavailable(RuntimeError):
@@ -128,7 +148,12 @@ class FaultConfig:
     duration : float
         Simulated time of each run, s.
     controllers : tuple of str
-        ``pi``, ``bdm``, ``adm``.
+        ``pi``, ``bdm``, ``adm`` (output tracking, the trainer's adapter as configured),
+        ``bdm-eq38``, ``adm-eq38`` (the Eq. 38 state regulator, :func:`run_controlled`).
+    eq38_scales : str
+        Scales of the Eq. 38 state weights ``W_x,i = 1/scale_i^2`` (fault.md): ``"baseline"``
+        (default) each state's largest excursion under the PI in the same fault; ``"unit"``
+        1 pu for every state (the weight 1 pu^-2 of the outputs).
     control_dt : float
         Control interval of the MPC closed loop, s (the built-in PI is continuous).
     dt : float or None
@@ -147,7 +172,8 @@ class FaultConfig:
     t_on: float = 0.1
     fault_duration: float = 0.1
     duration: float = 3.0
-    controllers: tuple = ("pi", "bdm", "adm")
+    controllers: tuple = ("pi", "bdm", "adm", "bdm-eq38", "adm-eq38")
+    eq38_scales: str = "baseline"
     control_dt: float = 0.001
     dt: float | None = None
     figure_resistance: float | None = None
@@ -173,9 +199,11 @@ class FaultConfig:
             raise ValueError(f"FaultConfig.resistances: expected finite values >= 0 (pu), got {self.resistances!r}")
         object.__setattr__(self, "resistances", tuple(float(r) for r in self.resistances))
         object.__setattr__(self, "controllers", tuple(self.controllers))
-        bad = [c for c in self.controllers if c not in ("pi", "bdm", "adm")]
+        bad = [c for c in self.controllers if c not in ("pi",) + MPC_KINDS]
         if bad or not self.controllers:
-            raise ValueError(f"FaultConfig.controllers: expected some of ('pi', 'bdm', 'adm'), got {self.controllers!r}")
+            raise ValueError(f"FaultConfig.controllers: expected some of {('pi',) + MPC_KINDS}, got {self.controllers!r}")
+        if self.eq38_scales not in EQ38_SCALES:
+            raise ValueError(f"FaultConfig.eq38_scales: expected one of {EQ38_SCALES}, got {self.eq38_scales!r}")
 
     @property
     def scenario_list(self) -> tuple:
@@ -190,6 +218,132 @@ def _case_name(case: Any) -> str:
     return case if isinstance(case, str) else getattr(case, "name", str(case))
 
 
+def split_kind(controller: str) -> tuple[str, str]:
+    """``"adm-eq38"`` -> ``("adm", "eq38")``; ``"adm"`` -> ``("adm", "tracking")``."""
+    if controller.endswith("-eq38"):
+        return controller[:-5], "eq38"
+    return controller, "tracking"
+
+
+def state_scales(traj, generator: str, states: Sequence[str]) -> tuple:
+    """``max_t |x_i(t) - x_i(0)|`` of ``generator``'s ``states`` in ``traj`` (pu): the per-state scale
+    of the Eq. 38 weights (:func:`state_regulator_settings`)."""
+    out = []
+    for n in states:
+        x = traj.state(f"{generator}.{n}")
+        d = float(np.max(np.abs(x - x[0])))
+        if not (math.isfinite(d) and d > 0):
+            raise ValueError(f"state scale of {generator}.{n}: expected a positive finite excursion in the "
+                             f"baseline run, got {d!r}")
+        out.append(d)
+    return tuple(out)
+
+
+def sg_horizon_steps(case, generator: str, dt: float, periods: float = SG_EQ38_HORIZON_PERIODS) -> int:
+    """Prediction horizon (samples) covering ``periods`` of the SG's electromechanical mode.
+
+    The mode is the oscillatory eigenvalue of the machine's full local model ``A1 + A2 M_ii``
+    (``x = [delta, E'q, omega]``, the network seen through ``M_ii``: the swing against the rest
+    of the system); ``Np = round(periods * 2 pi / |Im lambda| / dt)``.
+    """
+    from trainers.banks import local_model
+
+    b = local_model(case, None, generator).blocks
+    lam = np.linalg.eigvals(b["A1"] + b["A2"] @ b["M_ii"])
+    wd = float(np.max(np.abs(lam.imag)))
+    if not wd > 0:
+        raise ValueError(f"{generator}: its local model has no oscillatory mode; eigenvalues {lam}")
+    return max(1, int(round(periods * 2.0 * math.pi / wd / dt)))
+
+
+def state_regulator_settings(machine: str, scales: Sequence[float], base=None, *, x_indices: Sequence[int],
+                             Np: int | None = None):
+    """``ControllerSettings`` of the Eq. 38 state regulator (fault.md, "Eq. 38 objective").
+
+    ``W_y = 0`` (the pure regulator), ``W_x,i = 1 / scale_i^2`` (Bryson's rule with each state's
+    excursion under the baseline controller as its scale), ``W_u`` and everything else from
+    ``base`` (default ``ControllerSettings()``: the move weights of the tracking MPC).
+    ``x_indices`` are the regulated states' indices in the controller's bank.
+    """
+    from dataclasses import replace
+
+    from trainers.controllers import ControllerSettings
+
+    base = base if base is not None else ControllerSettings()
+    ny = 3 if machine == "sg" else 2
+    kw = dict(W_y=(0.0,) * ny, W_x=tuple(1.0 / float(d) ** 2 for d in scales), x_ref_states=tuple(int(i) for i in x_indices))
+    if Np is not None:
+        kw["Np"] = int(Np)
+    return replace(base, **kw)
+
+
+def _speed_sg_adapter_class():
+    """An ``MPCAdapter`` for an SG whose bank measures the rotor speed and whose field voltage is bounded.
+
+    Two scoped substitutions while the trainer's adapter is built (``trainers.controllers``'s
+    settings have no field for them; fault.md): ``trainers.banks.build_bank`` is called with
+    ``sg_model="speed"`` (``x = [E'q, omega]``, ``y = [Pe, Qe, omega]``: the speed the regulator
+    needs is measured, the filter DARE is well posed), and the controller configuration gets the
+    box bounds ``Efd_min <= Efd <= Efd_max`` of the machine's own exciter (the limits the AVR of
+    the baseline has). The measured speed is gathered as the third output.
+    """
+    import functools
+
+    import torchmpc.controller as TMC
+    import trainers.banks as TB
+    from trainers.controllers import MPCAdapter
+
+    class SpeedMeasuredSGAdapter(MPCAdapter):
+        def __init__(self, kind, env, settings, case=None):
+            gens = sorted({n.split(".")[0] for n in env.action_names})
+            ep = [u for u in env.plant.sg_units if u.name == gens[0]][0].ep
+            orig_bank, orig_cfg = TB.build_bank, TMC.ControllerConfig
+            TB.build_bank = functools.partial(orig_bank, sg_model="speed")
+            TMC.ControllerConfig = functools.partial(orig_cfg, u_min=(float(ep.efd_min),), u_max=(float(ep.efd_max),))
+            try:
+                super().__init__(kind, env, settings, case=case)
+            finally:
+                TB.build_bank, TMC.ControllerConfig = orig_bank, orig_cfg
+
+        def _gather(self, obs):
+            if self._iy.shape[1] != self._y.shape[1]:        # [Pe, Qe] + the measured speed
+                self._iy = np.concatenate((self._iy, self._iw[:, None]), 1)
+            super()._gather(obs)
+
+    return SpeedMeasuredSGAdapter
+
+
+def capture_state_reference(adapter, obs) -> list:
+    """Set the Eq. 38 reference to the controller's own pre-fault steady state; returns it.
+
+    The adapter's warm start is run now on the steady-state observation ``obs`` (so ``act``
+    skips it; the same ``warm_start_s`` of filter-only steps), then ``x_ref = sum_j w_j
+    S x_j(k|k)`` with ``w`` the weights the controller starts from (the slip prior mixed with 5 %
+    uniform, what ADM's network is initialised to and BDM's probabilities are reset to with
+    ``init_from_slip``; uniform otherwise). Why not the plant's ``x0``: each member estimates the
+    state in its own model, so the weighted estimate at rest differs from the plant state (and
+    from other members' ``x_op``); a reference other than the controller's own rest point would
+    make it act before any fault (observed: a slow drift of Ps and E'd with ``x0`` as reference).
+    """
+    import torch
+
+    from torchmpc.weighting import slip_prior
+
+    ctrl, mpc = adapter.ctrl, adapter.ctrl.mpc
+    adapter.warm_start(obs, int(round(adapter.settings.warm_start_s / adapter.dt)))
+    adapter._gather(obs)
+    n = ctrl.n
+    if adapter.settings.init_from_slip and n > 1:
+        w = 0.95 * slip_prior(adapter._ts.clone(), ctrl.bank.slips, "linear") + 0.05 / n
+    else:
+        w = torch.full((adapter.B, n), 1.0 / n, dtype=ctrl.bank.dtype)
+    idx = [int(i) for i in adapter.settings.x_ref_states]
+    x = ctrl.kalman.x_post[:, :, idx]                         # (B, n, ns)
+    xr = torch.einsum("bn,bns->bs", w.to(x.dtype), x)
+    mpc.set_state_reference(xr)
+    return xr[0].tolist()
+
+
 def _make_adapter(kind: str, env, controller_config=None):
     """The trainer's controller adapter for ``kind`` on ``env`` (``trainers.controllers``)."""
     try:
@@ -199,8 +353,17 @@ def _make_adapter(kind: str, env, controller_config=None):
                                     f"which cannot be imported: {exc}") from exc
     from trainers.controllers import ControllerError
 
+    base, objective = split_kind(kind)
     try:
-        return make_controller(kind, env, controller_config)
+        if objective == "eq38" and env.plant.gen_kinds[list(env.plant.gen_names).index(
+                env.action_names[0].split(".")[0])] == "sg":
+            from dataclasses import replace
+
+            from trainers.controllers import ControllerSettings
+
+            st = replace(controller_config or ControllerSettings(), kind=base)
+            return _speed_sg_adapter_class()(base, env, st)
+        return make_controller(base, env, controller_config)
     except ControllerError as exc:  # e.g. no common plant-Jacobian sign pattern at this sample time
         raise ControllerUnavailable(f"controller {kind!r} cannot be built on this env: {exc}") from exc
 
@@ -226,7 +389,8 @@ def _without_protection(plant, stop_on_instability: bool) -> None:
 def run_controlled(case: Any, controller: str, events: Sequence[Any], duration: float, *,
                    slip: float | None = None, generator: str | None = None, control_dt: float = 0.001,
                    dt: float | None = None, stop_on_instability: bool = False, controller_config=None,
-                   save_every: int = 1, episode_runner: Callable | None = None):
+                   save_every: int = 1, episode_runner: Callable | None = None,
+                   state_scales_pu: Sequence[float] | None = None):
     """Simulate ``case`` under ``events`` with ``controller`` on its controlled generator.
 
     Parameters
@@ -238,6 +402,13 @@ def run_controlled(case: Any, controller: str, events: Sequence[Any], duration: 
         :func:`envs.simulate.simulate` at the plant step. ``bdm`` / ``adm``: ``generator`` becomes
         external and the trainer's adapter drives it every ``control_dt`` in a closed loop over
         :class:`envs.env.RPSEnv` (the other generators keep their built-in control).
+        ``bdm-eq38`` / ``adm-eq38``: the same controllers with the Eq. 38 state-regulator
+        objective (:func:`state_regulator_settings`; fault.md): on a DFIG the trainer's adapter
+        with ``W_y = 0`` and ``W_x`` on ``[omega_r, E'q, E'd]``; on an SG the speed-measuring,
+        field-voltage-bounded adapter (:func:`_speed_sg_adapter_class`) with ``W_x`` on
+        ``[omega, E'q]``, a control sample of :data:`SG_EQ38_CONTROL_DT` (overriding
+        ``control_dt``) and a horizon of :func:`sg_horizon_steps`. The regulated states'
+        reference is the plant's pre-fault state.
     events : sequence
         Fault events (``envs.faults``).
     duration : float
@@ -257,6 +428,10 @@ def run_controlled(case: Any, controller: str, events: Sequence[Any], duration: 
     episode_runner : callable, optional
         ``episode_runner(env, adapter) -> iterable of (obs, info)`` after each step; default the
         trainer's closed loop ``trainers.loop.run_episode`` (recording through its ``on_step``).
+    state_scales_pu : sequence of float, optional
+        Eq. 38 variants: the per-state scales of the weights (``W_x,i = 1/scale_i^2``, in the
+        order of :data:`REGULATED_STATES`); default: :func:`state_scales` of the built-in
+        controller's run of the same ``events`` (the baseline's excursion of each state).
 
     Returns
     -------
@@ -283,19 +458,47 @@ def run_controlled(case: Any, controller: str, events: Sequence[Any], duration: 
                         stop_on_instability=stop_on_instability, save_every=save_every)
         traj.meta["controller"] = controller
         return traj
-    if controller not in ("bdm", "adm"):
-        raise ValueError(f"unknown controller {controller!r}; expected one of 'pi', 'avr-pss', 'bdm', 'adm'")
+    if controller not in MPC_KINDS:
+        raise ValueError(f"unknown controller {controller!r}; expected one of 'pi', 'avr-pss', "
+                         + ", ".join(repr(k) for k in MPC_KINDS))
     from envs.env import RPSEnv
 
     gen = generator or CONTROLLED_GENERATOR.get(name)
     if gen is None:
         raise ValueError(f"case {name!r}: name the generator the MPC drives (generator=...)")
+    base_kind, objective = split_kind(controller)
+    eq38 = {}
+    if objective == "eq38":
+        from envs.system import Plant
+
+        from trainers.banks import SG_MODELS
+
+        probe = Plant.from_case(case, slip=slip)
+        machine = dict(zip(probe.gen_names, probe.gen_kinds))[gen]
+        states = REGULATED_STATES[machine]
+        if state_scales_pu is None:
+            builtin = {"dfig": "pi", "sg": "avr-pss"}[machine]
+            ref = simulate(case, events=events, duration=duration, dt=dt, slip=slip, save_every=1)
+            ref.meta["controller"] = builtin
+            state_scales_pu = state_scales(ref, gen, states)
+        order = ("omega_r", "Eq", "Ed") if machine == "dfig" else SG_MODELS["speed"][0]
+        Np = None
+        if machine == "sg":
+            control_dt = SG_EQ38_CONTROL_DT
+            Np = sg_horizon_steps(case, gen, control_dt)
+        controller_config = state_regulator_settings(machine, state_scales_pu, controller_config,
+                                                     x_indices=[order.index(n) for n in states], Np=Np)
+        eq38 = {"objective": "eq38", "regulated_states": list(states), "state_scales_pu": list(state_scales_pu),
+                "W_x": list(controller_config.W_x), "W_y": list(controller_config.W_y),
+                "W_u": list(controller_config.W_u), "Np": controller_config.Np, "Nu": controller_config.Nu}
     env = RPSEnv(case, events=events, duration=duration, control_dt=control_dt, dt=dt, slip=slip,
                  external=[gen], wind="constant")
     _without_protection(env.plant, stop_on_instability)
     plant = env.plant
     obs, info = env.reset(seed=0)  # the start (run_episode resets again: same state, constant wind)
     adapter = _make_adapter(controller, env, controller_config)
+    if eq38:
+        eq38["x_ref"] = capture_state_reference(adapter, obs)
     ts, xs, obs_list = [info["t"]], [info["x"]], [obs]
 
     def on_step(k, t, o, action, inf):
@@ -322,7 +525,7 @@ def run_controlled(case: Any, controller: str, events: Sequence[Any], duration: 
                       meta={"dt_s": env.dt, "control_dt_s": control_dt, "vdc_trip_v": plant.vdc_trip_v,
                             "slip": [float(s) for s in plant.slip0], "controller": controller,
                             "wind_speed_ms": [float(v) for v in plant.wind_speed],
-                            "stop_reason": reason})
+                            "stop_reason": reason, **({"eq38": eq38} if eq38 else {})})
 
 
 # --------------------------------------------------------------------------------------------
@@ -369,7 +572,8 @@ def fault_metrics(traj, generator: str | None = None) -> dict[str, Any]:
 # --------------------------------------------------------------------------------------------
 # figures
 # --------------------------------------------------------------------------------------------
-_STYLE = {"adm": dict(ls="-", lw=1.4, color="C0"), "bdm": dict(ls=":", lw=1.6, color="C1"),
+_STYLE = {"adm-eq38": dict(ls="-", lw=1.4, color="C3"), "bdm-eq38": dict(ls=":", lw=1.6, color="C4"),
+          "adm": dict(ls="-", lw=1.4, color="C0"), "bdm": dict(ls=":", lw=1.6, color="C1"),
           "pi": dict(ls="-.", lw=1.2, color="C2"), "avr-pss": dict(ls="-.", lw=1.2, color="C2")}
 
 
@@ -491,9 +695,11 @@ def run_fault(config: FaultConfig | None = None, out_dir: str | Path = "runs/fau
             for r in cfg.resistances:
                 ev = LineFault(sc.line, cfg.location, float(r), t_on=cfg.t_on, t_clear=cfg.t_on + cfg.fault_duration)
                 t0 = time.perf_counter()
+                scales = (1.0,) * 3 if (cfg.eq38_scales == "unit" and kind.endswith("-eq38")) else None
                 try:
                     traj = run_controlled(cfg.case, kind, [ev], cfg.duration, slip=sc.slip,
-                                          control_dt=cfg.control_dt, dt=cfg.dt, controller_config=controller_config)
+                                          control_dt=cfg.control_dt, dt=cfg.dt, controller_config=controller_config,
+                                          state_scales_pu=scales)
                 except ControllerUnavailable as exc:
                     not_run[kind] = str(exc)
                     break
@@ -507,6 +713,8 @@ def run_fault(config: FaultConfig | None = None, out_dir: str | Path = "runs/fau
                 m = fault_metrics(traj)
                 m.update(scenario=sc.key, line=sc.line, slip=sc.slip, resistance_pu=float(r), controller=kind,
                          wall_s=wall)
+                if "eq38" in traj.meta:
+                    m["eq38"] = traj.meta["eq38"]
                 runs.append(m)
                 table[sc.key].setdefault(kind, {})[_rkey(r)] = m
                 trajs_by_r.setdefault(float(r), {})[kind] = traj
@@ -592,9 +800,9 @@ def run_experiment(cfg: FaultConfig, opts=None) -> list:
     from trainers.logger import RunLogger, run_dir
 
     kinds = expand_controllers(getattr(opts, "controllers", ()) or (), cfg.controllers)
-    bad = [k for k in kinds if k not in ("pi", "bdm", "adm")]
+    bad = [k for k in kinds if k not in ("pi",) + MPC_KINDS]
     if bad:
-        raise ValueError(f"fault: controllers {bad} are not among pi, bdm, adm, all")
+        raise ValueError(f"fault: controllers {bad} are not among pi, {', '.join(MPC_KINDS)}, all")
     cfg = dataclasses.replace(cfg, controllers=kinds)
     folder = run_dir(cfg.logdir, "fault", "-".join(kinds), 0)
     with RunLogger(folder) as lg:
