@@ -113,3 +113,63 @@ def test_unknown_generator_and_bad_slip():
         build_bank("rps", "WF", slips=(0.9,), Ts=0.01)
     with pytest.raises(ValueError):
         build_bank("rps", "WF", slips=(), Ts=0.01)
+
+
+def _pbh_unobservable(F, H, tol=1e-9):
+    """Eigenvalues of F with |lambda| >= 1 - 1e-9 that fail the PBH rank test on (F, H)."""
+    bad = []
+    n = F.shape[0]
+    for lam in np.linalg.eigvals(F):
+        if abs(lam) >= 1 - 1e-9:
+            sv = np.linalg.svd(np.vstack([lam * np.eye(n) - F, H]), compute_uv=False)
+            if sv[-1] <= tol * sv[0]:
+                bad.append(lam)
+    return bad
+
+
+@pytest.mark.parametrize("Ts", [1e-3, 1e-2])
+def test_sg_models_and_their_filter_dare(Ts):
+    """Why the old SG member's filter failed, and that the new ones are well posed.
+
+    ``full`` ([delta, E'q, omega], y = [Pe, Qe]): on the measured-current pair the filter is
+    designed on, delta (and the torque state) are unobservable unit-circle modes (PBH test,
+    independent of the library's solver), so no stabilising DARE solution exists. ``electrical``
+    and ``speed``: no such mode, the DARE solves at 1 ms and 10 ms, and the error dynamics of the
+    filter as it is run ((I - L H_est) F_est) are strictly stable."""
+    from torchmpc.errors import ModelBankError
+    from torchmpc.estimation import KalmanBank, estimator_pair
+
+    bank, info = _bank("cps", "SG3", slips=None, Ts=Ts, sg_model="full")
+    Fe, He = (a[0] for a in estimator_pair(bank))
+    assert len(_pbh_unobservable(Fe, He)) >= 1
+    if Ts == 1e-2:
+        with pytest.raises(ModelBankError, match="DARE"):
+            KalmanBank(bank)
+    for sgm, names, ny in (("electrical", ("SG3.Eq",), 2), ("speed", ("SG3.Eq", "SG3.omega"), 3)):
+        bank, info = _bank("cps", "SG3", slips=None, Ts=Ts, sg_model=sgm)
+        assert bank.nx == len(names) and bank.ny == ny and info.models[0].state_names == names
+        Fe, He = (a[0] for a in estimator_pair(bank))
+        assert _pbh_unobservable(Fe, He) == []
+        L = KalmanBank(bank).L[0].numpy()
+        rho = np.max(np.abs(np.linalg.eigvals((np.eye(Fe.shape[0]) - L @ He) @ Fe)))
+        assert rho < 1.0
+
+
+def test_sg_speed_model_is_the_full_model_restricted():
+    """The reduced members keep the full model's rows/columns of their states, and the added speed
+    output is the speed state with the plant's operating value."""
+    full = local_model("cps", None, "SG3")
+    bank, info = _bank("cps", "SG3", slips=None, Ts=0.01, sg_model="speed")
+    b, k = full.blocks, [1, 2]
+    # A = A1 + A2 M_ii (Eq. 21) on the kept states: A1's block, A2's rows, M_ii's columns
+    np.testing.assert_allclose(bank.Ac[0].numpy(), b["A1"][np.ix_(k, k)] + b["A2"][k] @ b["M_ii"][:, k],
+                               rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(bank.Cc[0].numpy()[:2], b["C1"][:, k] + b["C2"] @ b["M_ii"][:, k], rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(bank.Cc[0].numpy()[2], [0.0, 1.0], atol=0)
+    plant = Plant.from_case("cps", external=["SG3"])
+    m = plant.measure(0.0, plant.x0, plant.action0)["SG3"]
+    np.testing.assert_allclose(info.y_op[0], [m["Pe"], m["Qe"], m["omega"]], atol=1e-9)
+    np.testing.assert_allclose(bank.x_op[0].numpy(), b["x0"][k], atol=0)
+    assert info.y_names == ("Pe", "Qe", "omega") and bank.disturbance.torque
+    with pytest.raises(ValueError, match="sg_model"):
+        build_bank("cps", "SG3", slips=None, Ts=0.01, sg_model="bogus")

@@ -127,3 +127,67 @@ def test_figure_resistance_is_the_most_severe_fault_all_controllers_survive():
     assert F._figure_resistance(F.FaultConfig(), {0.1: {"pi": bad}, 0.0: {"pi": bad}}) == 0.1
     assert F._figure_resistance(F.FaultConfig(figure_resistance=0.02), runs) == 0.02
     assert F._figure_resistance(F.FaultConfig(), {}) is None
+
+
+def test_state_regulator_settings_follow_the_documented_rule():
+    from trainers.controllers import ControllerSettings
+
+    assert F.split_kind("adm-eq38") == ("adm", "eq38") and F.split_kind("bdm") == ("bdm", "tracking")
+    st = F.state_regulator_settings("dfig", (0.5, 0.25, 2.0), ControllerSettings(W_u=(0.3, 0.4)), x_indices=(0, 1, 2))
+    assert st.W_x == (4.0, 16.0, 0.25) and st.W_y == (0.0, 0.0) and st.W_u == (0.3, 0.4)
+    assert st.x_ref_states == (0, 1, 2)
+    sg = F.state_regulator_settings("sg", (0.1, 0.2), x_indices=(1, 0), Np=7)
+    assert sg.W_y == (0.0, 0.0, 0.0) and sg.Np == 7 and sg.x_ref_states == (1, 0)
+    with pytest.raises(ValueError, match="eq38_scales"):
+        F.FaultConfig(eq38_scales="tuned")
+
+
+def test_sg_state_regulator_measures_the_speed_and_respects_the_exciter_limits():
+    """The SG Eq. 38 controller: speed-measuring bank, Efd inside the exciter's own limits during a
+    bolted fault (without the bounds its first move in this fault is ~66 pu), reference = its rest point."""
+    from envs.env import RPSEnv
+    from envs.faults import BusFault
+
+    ev = [BusFault("B3-1", t_on=0.0, t_clear=0.05)]
+    kw = dict(duration=0.3, control_dt=F.SG_EQ38_CONTROL_DT, external=["SG3"], wind="constant")
+    env = RPSEnv("cps", events=ev, **kw)
+    obs, _ = env.reset(seed=0)
+    clean = RPSEnv("cps", events=[], **kw)       # built and referenced before the fault (as run_controlled)
+    obs_clean, _ = clean.reset(seed=0)
+    st = F.state_regulator_settings("sg", (0.003, 0.07), x_indices=(1, 0), Np=F.sg_horizon_steps("cps", "SG3", 0.01))
+    ad = F._make_adapter("bdm-eq38", clean, st)
+    assert ad.bank_info.y_names == ("Pe", "Qe", "omega") and ad.ctrl.mpc.ns == 2 and ad.ctrl.mpc.bounded
+    x_ref = F.capture_state_reference(ad, obs_clean)
+    # the filter at rest estimates the plant's pre-fault omega and E'q (one member, the operating point)
+    x0 = env.plant.x0
+    np.testing.assert_allclose(x_ref, [x0[env.plant.layout.index("SG3.omega")], x0[env.plant.layout.index("SG3.Eq")]],
+                               atol=1e-6)
+    ep = [u for u in env.plant.sg_units if u.name == "SG3"][0].ep
+    efd = []
+    done = False
+    while not done:
+        a = ad.act(obs)
+        efd.append(float(a[0]))
+        obs, _, term, trunc, _ = env.step(a)
+        done = term or trunc
+    efd = np.array(efd)
+    assert efd.min() >= ep.efd_min - 1e-9 and efd.max() <= ep.efd_max + 1e-9
+    assert np.isclose(efd.max(), ep.efd_max) or np.isclose(efd.min(), ep.efd_min)   # the bound is reached
+
+
+def test_dfig_state_regulator_reference_is_the_controllers_rest_point():
+    from envs.env import RPSEnv
+    from torchmpc.weighting import slip_prior
+
+    env = RPSEnv("rps", duration=0.05, control_dt=0.001, slip=0.1, external=["WF"], wind="constant")
+    obs, _ = env.reset(seed=0)
+    st = F.state_regulator_settings("dfig", (0.01, 0.2, 0.2), x_indices=(0, 1, 2))
+    ad = F._make_adapter("adm-eq38", env, st)
+    x_ref = F.capture_state_reference(ad, obs)
+    kb = ad.ctrl.kalman
+    w = 0.95 * slip_prior(ad._ts.clone(), ad.bank.slips, "linear") + 0.05 / ad.bank.n
+    np.testing.assert_allclose(x_ref, (w[0, :, None] * kb.x_post[0, :, :3]).sum(0).numpy(), rtol=0, atol=1e-14)
+    # close to the plant's pre-fault state (the members' estimates differ from it by model mismatch only)
+    x0 = env.plant.x0
+    ref = [x0[env.plant.layout.index(f"WF.{n}")] for n in ("omega_r", "Eq", "Ed")]
+    np.testing.assert_allclose(x_ref, ref, atol=0.02)

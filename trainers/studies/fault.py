@@ -316,8 +316,8 @@ def _speed_sg_adapter_class():
 def capture_state_reference(adapter, obs) -> list:
     """Set the Eq. 38 reference to the controller's own pre-fault steady state; returns it.
 
-    The adapter's warm start is run now on the steady-state observation ``obs`` (so ``act``
-    skips it; the same ``warm_start_s`` of filter-only steps), then ``x_ref = sum_j w_j
+    Unless already done, the adapter's warm start is run now on the steady-state observation
+    ``obs`` (so ``act`` skips it; ``warm_start_s`` of filter-only steps), then ``x_ref = sum_j w_j
     S x_j(k|k)`` with ``w`` the weights the controller starts from (the slip prior mixed with 5 %
     uniform, what ADM's network is initialised to and BDM's probabilities are reset to with
     ``init_from_slip``; uniform otherwise). Why not the plant's ``x0``: each member estimates the
@@ -330,7 +330,9 @@ def capture_state_reference(adapter, obs) -> list:
     from torchmpc.weighting import slip_prior
 
     ctrl, mpc = adapter.ctrl, adapter.ctrl.mpc
-    adapter.warm_start(obs, int(round(adapter.settings.warm_start_s / adapter.dt)))
+    if not adapter._warm:
+        adapter.warm_start(obs, int(round(adapter.settings.warm_start_s / adapter.dt)))
+        adapter._warm = True
     adapter._gather(obs)
     n = ctrl.n
     if adapter.settings.init_from_slip and n > 1:
@@ -496,9 +498,19 @@ def run_controlled(case: Any, controller: str, events: Sequence[Any], duration: 
     _without_protection(env.plant, stop_on_instability)
     plant = env.plant
     obs, info = env.reset(seed=0)  # the start (run_episode resets again: same state, constant wind)
-    adapter = _make_adapter(controller, env, controller_config)
+    # The adapter is built and warm-started on the same plant WITHOUT the events: with a fault at
+    # t = 0 (the cct study) the env's first observation is already the faulted one, and the
+    # adapter would take its voltage-angle reference and run its filter warm start (documented
+    # "on the first (steady-state) measurement") on it. With a later fault (the fault study) the
+    # two first observations are identical, and so is everything that follows.
+    clean = RPSEnv(case, events=[], duration=duration, control_dt=control_dt, dt=dt, slip=slip,
+                   external=[gen], wind="constant")
+    obs_clean, _ = clean.reset(seed=0)
+    adapter = _make_adapter(controller, clean, controller_config)
+    adapter.warm_start(obs_clean, int(round(adapter.settings.warm_start_s / adapter.dt)))
+    adapter._warm = True
     if eq38:
-        eq38["x_ref"] = capture_state_reference(adapter, obs)
+        eq38["x_ref"] = capture_state_reference(adapter, obs_clean)
     ts, xs, obs_list = [info["t"]], [info["x"]], [obs]
 
     def on_step(k, t, o, action, inf):
