@@ -51,7 +51,7 @@ __all__ = [
 ]
 
 #: the MPC controller names (``trainers.studies.fault.MPC_KINDS``)
-MPC_KINDS = ("bdm", "adm", "bdm-eq38", "adm-eq38")
+MPC_KINDS = ("bdm", "adm", "bdm-eq38", "adm-eq38", "bdm-trk38", "adm-trk38")
 #: the paper's Tables 2-3, seconds (its transient MPC is the Eq. 38 reading of its objective, so an
 #: ``-eq38`` row is compared with the same paper number as its plain row)
 PAPER_CCT = {("cps", "avr-pss"): 0.6103, ("cps", "bdm"): 0.6502, ("cps", "adm"): 0.6525,
@@ -192,6 +192,7 @@ class CCTConfig:
     """
 
     runs: tuple = (("cps", "avr-pss"), ("cps", "bdm"), ("cps", "adm"), ("cps", "bdm-eq38"), ("cps", "adm-eq38"),
+                   ("cps", "bdm-trk38"), ("cps", "adm-trk38"),
                    ("rps", "pi"), ("rps", "bdm"), ("rps", "adm"), ("rps", "bdm-eq38"), ("rps", "adm-eq38"))
     bus: str = "B3-1"
     resistance: float = 0.0

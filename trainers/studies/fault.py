@@ -86,10 +86,14 @@ BUILTIN_CONTROL = {"rps": "pi", "rps-farm": "pi", "cps": "avr-pss"}
 CONTROLLED_GENERATOR = {"rps": "WF", "cps": "SG3"}
 #: controller names as printed in tables and figures
 LABELS = {"pi": "PI", "avr-pss": "AVR+PSS", "bdm": "BDM-MPC", "adm": "ADM-MPC",
-          "bdm-eq38": "BDM-MPC (Eq. 38)", "adm-eq38": "ADM-MPC (Eq. 38)"}
-#: the MPC controllers of the studies: the trainer's adapter as configured (output tracking, Eq. 30)
-#: and the transient state regulator of Eq. 38 (:func:`state_regulator_settings`)
-MPC_KINDS = ("bdm", "adm", "bdm-eq38", "adm-eq38")
+          "bdm-eq38": "BDM-MPC (Eq. 38)", "adm-eq38": "ADM-MPC (Eq. 38)",
+          "bdm-trk38": "BDM-MPC (tracking, Eq. 38 structure)", "adm-trk38": "ADM-MPC (tracking, Eq. 38 structure)"}
+#: the MPC controllers of the studies: the trainer's adapter as configured (output tracking, Eq. 30),
+#: the transient state regulator of Eq. 38 (:func:`state_regulator_settings`), and ``-trk38``: the
+#: tracking objective on the Eq. 38 controller structure (for an SG: the speed-measuring bank, the
+#: exciter's bounds, the 10 ms sample and long horizon; for a DFIG the same as the plain kind), so
+#: the objective's own effect can be told apart from the structure's (cct.md)
+MPC_KINDS = ("bdm", "adm", "bdm-eq38", "adm-eq38", "bdm-trk38", "adm-trk38")
 #: the states Eq. 38 regulates, per machine kind (the paper's X_i = [d omega, d E'q, d E'd] of a DFIG;
 #: an SG has no E'd in the one-axis model)
 REGULATED_STATES = {"dfig": ("omega_r", "Eq", "Ed"), "sg": ("omega", "Eq")}
@@ -219,9 +223,11 @@ def _case_name(case: Any) -> str:
 
 
 def split_kind(controller: str) -> tuple[str, str]:
-    """``"adm-eq38"`` -> ``("adm", "eq38")``; ``"adm"`` -> ``("adm", "tracking")``."""
-    if controller.endswith("-eq38"):
-        return controller[:-5], "eq38"
+    """``"adm-eq38"`` -> ``("adm", "eq38")``; ``"bdm-trk38"`` -> ``("bdm", "trk38")``;
+    ``"adm"`` -> ``("adm", "tracking")``."""
+    for suffix in ("eq38", "trk38"):
+        if controller.endswith("-" + suffix):
+            return controller[:-len(suffix) - 1], suffix
     return controller, "tracking"
 
 
@@ -357,7 +363,7 @@ def _make_adapter(kind: str, env, controller_config=None):
 
     base, objective = split_kind(kind)
     try:
-        if objective == "eq38" and env.plant.gen_kinds[list(env.plant.gen_names).index(
+        if objective in ("eq38", "trk38") and env.plant.gen_kinds[list(env.plant.gen_names).index(
                 env.action_names[0].split(".")[0])] == "sg":
             from dataclasses import replace
 
@@ -470,6 +476,19 @@ def run_controlled(case: Any, controller: str, events: Sequence[Any], duration: 
         raise ValueError(f"case {name!r}: name the generator the MPC drives (generator=...)")
     base_kind, objective = split_kind(controller)
     eq38 = {}
+    if objective == "trk38":
+        from dataclasses import replace
+
+        from envs.system import Plant
+
+        from trainers.controllers import ControllerSettings
+
+        probe = Plant.from_case(case, slip=slip)
+        if dict(zip(probe.gen_names, probe.gen_kinds))[gen] == "sg":
+            control_dt = SG_EQ38_CONTROL_DT
+            base = controller_config or ControllerSettings()
+            controller_config = replace(base, W_y=tuple(base.W_y)[:2] + (0.0,),
+                                        Np=sg_horizon_steps(case, gen, control_dt))
     if objective == "eq38":
         from envs.system import Plant
 
