@@ -100,3 +100,37 @@ def test_registered_and_runs_from_the_command_line(tmp_path):
     (folder,) = (tmp_path / "cct").iterdir()
     m = json.loads((folder / "metrics.json").read_text())
     assert [(r["case"], r["controller"]) for r in m["results"]] == [("cps", "avr-pss")]
+
+
+def test_eq38_rows_are_compared_with_the_papers_mpc_numbers():
+    from types import SimpleNamespace as NS
+
+    cfg = C.CCTConfig(runs=(("cps", "adm-eq38"), ("rps", "bdm-trk38")), lower=0.1, upper=1.0, tol=0.05)
+    with pytest.raises(ValueError):
+        C.CCTConfig(runs=(("cps", "lqr-eq38"),))
+    with pytest.raises(ValueError):
+        C.CCTConfig(eq38_scales="tuned")
+
+    def fake(tc):   # stable below 0.7 s
+        ok = tc <= 0.7
+        return NS(summary=lambda: {"stable": ok, "max_angle_spread_deg": 10.0 if ok else 200.0, "stop_reason": None,
+                                   "protection_trip_time_s": None, "t_end_s": tc})
+
+    r = C.critical_clearing_time("cps", "adm-eq38", cfg, simulator=fake)
+    assert r["paper_cct_s"] == 0.6525 and r["cct_s"] <= 0.7 < r["first_unstable_s"]
+    assert C.critical_clearing_time("rps", "bdm-trk38", cfg, simulator=fake)["paper_cct_s"] == 0.6651
+
+
+@pytest.mark.slow
+def test_cps_eq38_regulator_is_stable_for_a_short_fault_and_records_its_weights():
+    from trainers.studies.fault import run_controlled
+
+    tr = run_controlled("cps", "bdm-eq38", [BusFault("B3-1", t_on=0.0, t_clear=0.1)], 1.5, stop_on_instability=True)
+    ok, _ = C.classify_run(tr)
+    e = tr.meta["eq38"]
+    assert ok and e["regulated_states"] == ["omega", "Eq"] and e["W_y"] == [0.0, 0.0, 0.0]
+    # Bryson's rule on the AVR+PSS run of the same fault: W_x = 1 / scale^2
+    ref = simulate("cps", events=[BusFault("B3-1", t_on=0.0, t_clear=0.1)], duration=1.5)
+    for n, w in zip(("omega", "Eq"), e["W_x"]):
+        x = ref.state(f"SG3.{n}")
+        assert w == pytest.approx(1.0 / np.max(np.abs(x - x[0])) ** 2, rel=1e-12)

@@ -456,8 +456,12 @@ def markdown_table(metrics: dict) -> str:
 
 
 def quick_config() -> CCTConfig:
-    """A reduced study for tests and ``reproduce --quick``: every (case, controller), a 0.5 s window, 3 simulations each."""
-    return CCTConfig(post_fault_window=0.5, max_evaluations=3)
+    """A reduced study for tests and ``reproduce --quick``: a 0.5 s window, 3 simulations each, every
+    (case, controller) of the paper and one of each study variant (ADM-MPC Eq. 38 on CPS and RPS,
+    BDM-MPC tracking on the Eq. 38 structure on CPS)."""
+    runs = (("cps", "avr-pss"), ("cps", "bdm"), ("cps", "adm"), ("cps", "adm-eq38"), ("cps", "bdm-trk38"),
+            ("rps", "pi"), ("rps", "bdm"), ("rps", "adm"), ("rps", "adm-eq38"))
+    return CCTConfig(runs=runs, post_fault_window=0.5, max_evaluations=3)
 
 
 def run_experiment(cfg: CCTConfig, opts=None) -> list:

@@ -857,8 +857,9 @@ def cli_fault(args) -> int:
 
 
 def quick_config() -> FaultConfig:
-    """A reduced study for tests and ``reproduce --quick``: 0.4 s runs, two resistances."""
-    return FaultConfig(resistances=(0.05, 0.02), duration=0.4)
+    """A reduced study for tests and ``reproduce --quick``: 0.4 s runs, two resistances, PI, BDM-MPC,
+    ADM-MPC and ADM-MPC (Eq. 38)."""
+    return FaultConfig(resistances=(0.05, 0.02), duration=0.4, controllers=("pi", "bdm", "adm", "adm-eq38"))
 
 
 # registered with the trainer's experiment registry (``torchmpc run fault`` / ``torchmpc list``)
