@@ -28,6 +28,13 @@ Procedure (choices documented in ``trainers/studies/cct.md``):
 
 The DC-link protection (1900 V) is not acted on (the paper's runs do not model it); the first
 time it would have tripped in the run at the CCT is reported.
+
+MPC objectives: ``bdm`` / ``adm`` track the outputs (Eq. 30, the trainer's adapter);
+``bdm-eq38`` / ``adm-eq38`` are the Eq. 38 state regulator and ``bdm-trk38`` / ``adm-trk38`` the
+tracking objective on the same controller structure (``trainers.studies.fault.run_controlled``);
+the state weights come from one baseline run of a reference fault (:class:`CCTConfig`,
+``eq38_scales``, ``eq38_reference_clearing_s``). Every MPC is built and warm-started on the
+plant without the fault (the fault is on at t = 0).
 """
 from __future__ import annotations
 
