@@ -35,9 +35,10 @@ that drives ``omega`` are *unobservable*, with eigenvalues on the unit circle (p
 integrators, ``D = 0``), and carry process noise: the filtering DARE has no stabilising solution
 (in exact arithmetic none exists; at a 10 ms sample ``scipy.linalg.solve_discrete_are`` says so,
 at 1 ms it returns a numerically "converged" P whose gains on the unobservable states are
-meaningless: about -650 on ``delta`` and -0.8 on the torque; in the closed loop the first fault
-innovation then drives the delta estimate to 2e4 rad and the speed estimate to 14 pu, and the
-MPC follows it: this, not the objective, is why the SG MPC lost synchronism for any fault).
+meaningless: about -650 on ``delta`` and -0.8 on the torque; in the closed loop (cps, bolted
+B3-1 fault, filter warm-started before it) the first fault sample moves the delta estimate by
+600 rad and the speed estimate to 1.6 pu, 50 ms later they are 1.3e4 rad and 13 pu, and the
+MPC follows them: this, not the objective, is why the SG MPC lost synchronism for any fault).
 No disturbance model can fix that (the unobservable modes are the machine's own), so
 ``sg_model`` changes the *states and outputs* of the SG member instead:
 

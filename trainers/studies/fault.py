@@ -310,6 +310,11 @@ def _speed_sg_adapter_class():
                 super().__init__(kind, env, settings, case=case)
             finally:
                 TB.build_bank, TMC.ControllerConfig = orig_bank, orig_cfg
+            if self.bank_info.y_names != ("Pe", "Qe", "omega") or not self.ctrl.mpc.bounded:
+                # the substitutions did not take (the adapter no longer looks these names up at build time)
+                raise ControllerUnavailable(
+                    f"the speed-measuring, field-voltage-bounded SG MPC could not be built: bank outputs "
+                    f"{self.bank_info.y_names}, bounded={self.ctrl.mpc.bounded}; expected ('Pe', 'Qe', 'omega'), True")
 
         def _gather(self, obs):
             if self._iy.shape[1] != self._y.shape[1]:        # [Pe, Qe] + the measured speed
