@@ -84,19 +84,20 @@ class ControllerConfig:
         for innovations of ~1e-3 pu: the weights then barely move (observed on the synthetic bank).
     bayes_delta : float
         Probability floor of the Bayesian weights.
-    seed : int
-        Seed of the network's initial parameters.
     W_x : tuple of float
         State-regulator weights (paper Eq. 38; ``torchmpc.mpc`` module docstring), one per entry of
         ``x_states``, per unit^-2 of the state. Empty (default): no state term (output tracking
         only, the results of the paper's Eq. 30).
     x_states : tuple of int
         Indices into the bank's augmented state of the regulated states (e.g. ``(0, 1, 2)`` =
-        ``[omega_r, E'q, E'd]`` of a DFIG, ``(2, 1)`` = ``[omega, E'q]`` of an SG).
+        ``[omega_r, E'q, E'd]`` of a DFIG, ``(1, 0)`` = ``[omega, E'q]`` of an SG bank
+        with ``x = [E'q, omega]``).
     x_ref : tuple of float or None
         The regulated states' reference (pre-fault values, pu). None: the mean of the members'
         operating points (``MultipleModelMPC.from_bank``); change it at run time with
         ``ctrl.mpc.set_state_reference``.
+    seed : int
+        Seed of the network's initial parameters.
     """
 
     W_y: tuple = (1.0, 1.0)
@@ -117,10 +118,10 @@ class ControllerConfig:
     innovation_scale: float = 0.05
     bayes_K: Optional[float] = None
     bayes_delta: float = 1e-3
-    seed: int = 0
     W_x: tuple = ()
     x_states: tuple = ()
     x_ref: Optional[tuple] = None
+    seed: int = 0
 
     def __post_init__(self):
         if self.path not in GRADIENT_PATHS:

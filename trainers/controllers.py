@@ -147,6 +147,14 @@ class ControllerSettings:
         point instead of at each member's own operating point (module docstring). 0 = off.
     seed : int
         Seed of the network's initial parameters.
+    W_x : tuple of float
+        State-regulator weights of the MPC objective (paper Eq. 38, ``torchmpc.mpc``), one per
+        entry of ``x_ref_states``, pu^-2. Empty (default): no state term.
+    x_ref_states : tuple of int
+        Indices into the bank's state of the regulated states, in the bank's state order (DFIG
+        ``[omega_r, E'q, E'd]`` = 0, 1, 2; SG: ``trainers.banks.SG_MODELS``); their reference
+        defaults to the mean of the bank members' operating points
+        (``ctrl.mpc.set_state_reference`` changes it).
     voltage_oriented : bool
         DFIG MPC in the frame of the measured terminal voltage (module docstring); False = the
         plant's fixed [q, d] frame (the pre-fix behaviour, which collapses in ``mppt`` when the
@@ -157,13 +165,6 @@ class ControllerSettings:
         controller frame is then the plant frame there; ``trainers.studies.eig`` relies on it).
         0.0: ``V_T`` on the q axis. The choice changes the ADM sign matrix and the box bounds
         (README "Running experiments").
-    W_x : tuple of float
-        State-regulator weights of the MPC objective (paper Eq. 38, ``torchmpc.mpc``), one per
-        entry of ``x_ref_states``, pu^-2. Empty (default): no state term.
-    x_ref_states : tuple of int
-        Indices into the bank's state of the regulated states (DFIG ``[omega_r, E'q, E'd]`` =
-        0, 1, 2; SG ``[delta, E'q, omega]``); their reference defaults to the mean of the bank
-        members' operating points (``ctrl.mpc.set_state_reference`` changes it).
     """
 
     kind: str = "adm"
@@ -188,10 +189,10 @@ class ControllerSettings:
     r_noise: float = 1e-6
     warm_start_s: float = 2.0
     seed: int = 0
-    voltage_oriented: bool = True
-    voltage_reference: Optional[float] = None
     W_x: tuple = ()
     x_ref_states: tuple = ()
+    voltage_oriented: bool = True
+    voltage_reference: Optional[float] = None
 
     def __post_init__(self):
         if self.kind not in CONTROLLER_KINDS:
@@ -408,9 +409,10 @@ class MPCAdapter(Adapter):
         W_y = tuple(settings.W_y)[:bank.ny]
         W_u = tuple(settings.W_u)[:nu]
         cfg = ControllerConfig(W_y=W_y, W_u=W_u, eta=settings.eta, alpha=settings.alpha, path=settings.path,
+                               W_x=tuple(settings.W_x), x_states=tuple(settings.x_ref_states),
                                n_hidden=settings.n_hidden, gain_kind="one_step",
                                bayes_K=settings.bayes_K, bayes_delta=settings.bayes_delta, seed=settings.seed,
-                               W_x=tuple(settings.W_x), x_states=tuple(settings.x_ref_states), **bounds)
+                               **bounds)
         self.config = cfg
         noise = NoiseModel(q_machine=settings.q_machine, q_disturbance=settings.q_disturbance, r=settings.r_noise)
         # preallocated buffers shared with torch (torch.from_numpy: no copies per step)
