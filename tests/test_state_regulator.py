@@ -292,3 +292,19 @@ def test_default_reference_is_the_members_mean_operating_point(bank):
     mpc = MultipleModelMPC.from_bank(bank, W_Y, W_U, x_states=(2, 0, 3), W_x=(1.0, 1.0, 1.0))
     ref = torch.stack([bank.x_op[:, 2].mean(), bank.x_op[:, 0].mean(), torch.zeros((), dtype=DT)])
     torch.testing.assert_close(mpc.x_ref[0], ref, rtol=0, atol=0)
+
+
+def test_cost_overrides_and_learnable_cost_keep_the_state_rows(bank):
+    ref = MultipleModelMPC.from_bank(bank, W_y=W_Y, W_u=W_U, x_states=STATES, W_x=W_X)
+    learn = MultipleModelMPC.from_bank(bank, W_y=W_Y, W_u=W_U, x_states=STATES, W_x=W_X, learn_cost=True)
+    w, x, up, hx, hy, r, xr = inputs(bank, 3, seed=50)
+    a = ref(w, x, up, hx, hy, r, x_ref=xr)
+    b = learn(w, x, up, hx, hy, r, x_ref=xr)
+    c = ref(w, x, up, hx, hy, r, x_ref=xr, W_y=torch.tensor(W_Y, dtype=DT).expand(3, -1),
+            W_u=torch.tensor(W_U, dtype=DT).expand(3, -1))
+    for o in (b, c):
+        torch.testing.assert_close(o.dU, a.dU, rtol=0, atol=1e-12)
+        torch.testing.assert_close(o.x_bar, a.x_bar, rtol=0, atol=1e-12)
+    # the learnable output weights get a gradient that feels the state term
+    b.dU.sum().backward()
+    assert torch.isfinite(learn.W_y.grad).all() and learn.W_y.grad.abs().sum() > 0
