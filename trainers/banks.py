@@ -55,8 +55,10 @@ No disturbance model can fix that (the unobservable modes are the machine's own)
     ``A1 e_delta = 0``, ``C1 e_delta = 0``).
 ``"full"``: ``x = [delta, E'q, omega]``, ``y = [Pe, Qe]``, torque disturbance: the previous
     model, kept for comparison; its filter DARE is ill-posed (above).
-All three are detectable on both pairs; their DAREs have stabilising solutions at 1 ms and 10 ms
-except ``"full"`` (``tests/test_banks.py``).
+``"electrical"`` and ``"speed"`` have no unobservable unit-circle mode on either pair (PBH test);
+their DAREs have stabilising solutions at 1 ms and 10 ms and the filter's error dynamics with the
+measured current are strictly stable; ``"full"`` fails the PBH test on the measured-current pair
+(``tests/test_banks.py``).
 
 Operating points of an SG bank: the slips move the DFIG dispatch of the case (so an SG of ``rps``
 sees different loadings of the wind area); a case without DFIGs has a single operating point
