@@ -162,6 +162,14 @@ class ControllerSettings:
         point instead of at each member's own operating point (module docstring). 0 = off.
     seed : int
         Seed of the network's initial parameters.
+    W_x : tuple of float
+        State-regulator weights of the MPC objective (paper Eq. 38, ``torchmpc.mpc``), one per
+        entry of ``x_ref_states``, pu^-2. Empty (default): no state term.
+    x_ref_states : tuple of int
+        Indices into the bank's state of the regulated states, in the bank's state order (DFIG
+        ``[omega_r, E'q, E'd]`` = 0, 1, 2; SG: ``trainers.banks.SG_MODELS``); their reference
+        defaults to the mean of the bank members' operating points
+        (``ctrl.mpc.set_state_reference`` changes it).
     voltage_oriented : bool
         DFIG MPC in the frame of the measured terminal voltage (module docstring); False = the
         plant's fixed [q, d] frame (the pre-fix behaviour, which collapses in ``mppt`` when the
@@ -208,6 +216,8 @@ class ControllerSettings:
     r_noise: float = 1e-6
     warm_start_s: float = 2.0
     seed: int = 0
+    W_x: tuple = ()
+    x_ref_states: tuple = ()
     voltage_oriented: bool = True
     voltage_reference: Optional[float] = None
     prior_width: Optional[object] = "auto"
@@ -437,6 +447,7 @@ class MPCAdapter(Adapter):
         W_y = tuple(settings.W_y)[:bank.ny]
         W_u = tuple(settings.W_u)[:nu]
         cfg = ControllerConfig(W_y=W_y, W_u=W_u, eta=settings.eta, alpha=settings.alpha, path=settings.path,
+                               W_x=tuple(settings.W_x), x_states=tuple(settings.x_ref_states),
                                n_hidden=settings.n_hidden, gain_kind="one_step",
                                bayes_K=settings.bayes_K, bayes_delta=settings.bayes_delta, seed=settings.seed,
                                prior_width=settings.prior_width if kind == "adm" else None, **bounds)
