@@ -141,3 +141,30 @@ def test_move_weight_procedure_rise_time():
     assert all(a <= b for a, b in zip(taus, taus[1:])) and taus[-1] > taus[0]
     best, table = tune_move_weight(bank, 0, 0.1, grid=(1e2, 1e3, 1e4, 1e5))
     assert best == 1e4 and table[1e4] == pytest.approx(0.1)
+
+
+def test_sg_adapter_settings_speed_model_and_exciter_limits():
+    """``sg_model="speed"`` gathers the measured rotor speed as the third output; ``efd_limits``
+    bounds the MPC's field voltage to the machine's own exciter limits (or not)."""
+    import warnings
+
+    from envs.env import RPSEnv
+    from trainers.controllers import ControllerError, ControllerSettings, make_controller
+
+    env = RPSEnv("cps", duration=0.2, control_dt=0.001, external=["SG3"])
+    ep = [u for u in env.plant.sg_units if u.name == "SG3"][0].ep
+    obs, _ = env.reset(seed=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ad = make_controller("bdm", env, ControllerSettings(sg_model="speed"), case="cps")
+        free = make_controller("bdm", env, ControllerSettings(efd_limits="none"), case="cps")
+    assert ad.bank_info.y_names == ("Pe", "Qe", "omega") and ad.bank.ny == 3
+    ad.act(obs)
+    g, mn = env.observation_slices["SG3"], env.plant.measurement_names["SG3"]
+    assert ad._y[0, 2] == obs[g.start + mn.index("omega")]
+    assert ad.ctrl.mpc.bounded and not free.ctrl.mpc.bounded
+    lo, hi = ad.ctrl.mpc.lb, ad.ctrl.mpc.ub        # (Nu * nu,): the bounds of every move
+    assert (lo == ep.efd_min).all() and (hi == ep.efd_max).all()
+    for bad in (dict(sg_model="rotor"), dict(efd_limits="avr")):
+        with pytest.raises(ControllerError):
+            ControllerSettings(**bad)

@@ -170,6 +170,16 @@ class ControllerSettings:
         ``[omega_r, E'q, E'd]`` = 0, 1, 2; SG: ``trainers.banks.SG_MODELS``); their reference
         defaults to the mean of the bank members' operating points
         (``ctrl.mpc.set_state_reference`` changes it).
+    sg_model : str
+        Synchronous machine only: the bank member's states and outputs
+        (``trainers.banks.SG_MODELS``): ``"electrical"`` (default; ``x = [E'q]``, ``y = [Pe, Qe]``),
+        ``"speed"`` (``x = [E'q, omega]``, ``y = [Pe, Qe, omega]``: the measured rotor speed is
+        gathered as a third output, with output weight 0 unless ``W_y`` has a third entry) or ``"full"`` (``x = [delta, E'q, omega]``; its filter DARE has
+        no stabilising solution, ``trainers/banks.py``).
+    efd_limits : str
+        Synchronous machine only: ``"exciter"`` (default) bounds the MPC's field voltage to the
+        machine's own exciter limits ``Efd_min <= Efd <= Efd_max`` (``envs.sg_controls``: the
+        limits the AVR baseline has); ``"none"``: unbounded.
     voltage_oriented : bool
         DFIG MPC in the frame of the measured terminal voltage (module docstring); False = the
         plant's fixed [q, d] frame (the pre-fix behaviour, which collapses in ``mppt`` when the
@@ -218,6 +228,8 @@ class ControllerSettings:
     seed: int = 0
     W_x: tuple = ()
     x_ref_states: tuple = ()
+    sg_model: str = "electrical"
+    efd_limits: str = "exciter"
     voltage_oriented: bool = True
     voltage_reference: Optional[float] = None
     prior_width: Optional[object] = "auto"
@@ -229,6 +241,10 @@ class ControllerSettings:
         if self.pll_hz is not None and not (isinstance(self.pll_hz, (int, float)) and math.isfinite(self.pll_hz)
                                             and self.pll_hz > 0):
             raise ControllerError(f"pll_hz: expected None or a positive frequency in Hz, got {self.pll_hz!r}")
+        if self.sg_model not in ("electrical", "speed", "full"):
+            raise ControllerError(f"sg_model: expected electrical, speed or full, got {self.sg_model!r}")
+        if self.efd_limits not in ("exciter", "none"):
+            raise ControllerError(f"efd_limits: expected 'exciter' or 'none', got {self.efd_limits!r}")
         if self.gain_kind not in ("auto", "one_step", "horizon", "dc"):
             raise ControllerError(f"gain_kind: expected auto, one_step, horizon or dc, got {self.gain_kind!r}")
 
@@ -402,7 +418,10 @@ class MPCAdapter(Adapter):
             self._iw = idx("omega_r")[:, 0]
             self._ia = np.array([[an.index(f"{g}.Vqr"), an.index(f"{g}.Vdr")] for g in gens], dtype=np.intp)
         else:
-            self._iy, self._ii, self._ir = idx("Pe", "Qe"), idx("Iq", "Id"), None
+            from .banks import SG_MODELS
+
+            self._iy = idx("Pe", "Qe", *SG_MODELS[settings.sg_model][1])   # + measured omega ("speed")
+            self._ii, self._ir = idx("Iq", "Id"), None
             self._iw = idx("omega")[:, 0]
             self._ia = np.array([[an.index(f"{g}.Efd")] for g in gens], dtype=np.intp)
         # the plant's operating measurement and action of these generators (a bumpless start)
@@ -433,8 +452,9 @@ class MPCAdapter(Adapter):
             self._pll = (math.sqrt(2.0) * wn * Ts, wn * wn * Ts, Ts)     # (kp Ts, ki Ts, Ts)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")   # the bank's RHP-member warnings are in bank_info.warnings
+            extra = {} if self.machine == "dfig" else {"sg_model": settings.sg_model}
             bank, info = build_bank(case, gens[0], slips=slips, Ts=env.control_dt, Np=settings.Np, Nu=settings.Nu,
-                                    voltage_angle=self.theta_ref)
+                                    voltage_angle=self.theta_ref, **extra)
         self.bank, self.bank_info = bank, info
         self.n_models = bank.n
         if kind == "adm":
@@ -444,7 +464,11 @@ class MPCAdapter(Adapter):
         nu = bank.nu
         lim = settings.v_rotor_max if self.machine == "dfig" else 0.0
         bounds = dict(u_min=tuple([-lim] * nu), u_max=tuple([lim] * nu)) if lim > 0 else {}
+        if self.machine == "sg" and settings.efd_limits == "exciter":
+            eps = [u.ep for u in plant.sg_units if u.name in gens]
+            bounds = dict(u_min=(max(float(e.efd_min) for e in eps),), u_max=(min(float(e.efd_max) for e in eps),))
         W_y = tuple(settings.W_y)[:bank.ny]
+        W_y = W_y + (0.0,) * (bank.ny - len(W_y))   # extra measured outputs (sg_model="speed"): filter only
         W_u = tuple(settings.W_u)[:nu]
         cfg = ControllerConfig(W_y=W_y, W_u=W_u, eta=settings.eta, alpha=settings.alpha, path=settings.path,
                                W_x=tuple(settings.W_x), x_states=tuple(settings.x_ref_states),

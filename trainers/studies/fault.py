@@ -283,47 +283,6 @@ def state_regulator_settings(machine: str, scales: Sequence[float], base=None, *
     return replace(base, **kw)
 
 
-def _speed_sg_adapter_class():
-    """An ``MPCAdapter`` for an SG whose bank measures the rotor speed and whose field voltage is bounded.
-
-    Two scoped substitutions while the trainer's adapter is built (``trainers.controllers``'s
-    settings have no field for them; fault.md): ``trainers.banks.build_bank`` is called with
-    ``sg_model="speed"`` (``x = [E'q, omega]``, ``y = [Pe, Qe, omega]``: the speed the regulator
-    needs is measured, the filter DARE is well posed), and the controller configuration gets the
-    box bounds ``Efd_min <= Efd <= Efd_max`` of the machine's own exciter (the limits the AVR of
-    the baseline has). The measured speed is gathered as the third output.
-    """
-    import functools
-
-    import torchmpc.controller as TMC
-    import trainers.banks as TB
-    from trainers.controllers import MPCAdapter
-
-    class SpeedMeasuredSGAdapter(MPCAdapter):
-        def __init__(self, kind, env, settings, case=None):
-            gens = sorted({n.split(".")[0] for n in env.action_names})
-            ep = [u for u in env.plant.sg_units if u.name == gens[0]][0].ep
-            orig_bank, orig_cfg = TB.build_bank, TMC.ControllerConfig
-            TB.build_bank = functools.partial(orig_bank, sg_model="speed")
-            TMC.ControllerConfig = functools.partial(orig_cfg, u_min=(float(ep.efd_min),), u_max=(float(ep.efd_max),))
-            try:
-                super().__init__(kind, env, settings, case=case)
-            finally:
-                TB.build_bank, TMC.ControllerConfig = orig_bank, orig_cfg
-            if self.bank_info.y_names != ("Pe", "Qe", "omega") or not self.ctrl.mpc.bounded:
-                # the substitutions did not take (the adapter no longer looks these names up at build time)
-                raise ControllerUnavailable(
-                    f"the speed-measuring, field-voltage-bounded SG MPC could not be built: bank outputs "
-                    f"{self.bank_info.y_names}, bounded={self.ctrl.mpc.bounded}; expected ('Pe', 'Qe', 'omega'), True")
-
-        def _gather(self, obs):
-            if self._iy.shape[1] != self._y.shape[1]:        # [Pe, Qe] + the measured speed
-                self._iy = np.concatenate((self._iy, self._iw[:, None]), 1)
-            super()._gather(obs)
-
-    return SpeedMeasuredSGAdapter
-
-
 def capture_state_reference(adapter, obs) -> list:
     """Set the Eq. 38 reference to the controller's own pre-fault steady state; returns it.
 
@@ -374,8 +333,8 @@ def _make_adapter(kind: str, env, controller_config=None):
 
             from trainers.controllers import ControllerSettings
 
-            st = replace(controller_config or ControllerSettings(), kind=base)
-            return _speed_sg_adapter_class()(base, env, st)
+            st = replace(controller_config or ControllerSettings(), kind=base, sg_model="speed", efd_limits="exciter")
+            return make_controller(base, env, st)
         return make_controller(base, env, controller_config)
     except ControllerError as exc:  # e.g. no common plant-Jacobian sign pattern at this sample time
         raise ControllerUnavailable(f"controller {kind!r} cannot be built on this env: {exc}") from exc
@@ -418,7 +377,7 @@ def run_controlled(case: Any, controller: str, events: Sequence[Any], duration: 
         ``bdm-eq38`` / ``adm-eq38``: the same controllers with the Eq. 38 state-regulator
         objective (:func:`state_regulator_settings`; fault.md): on a DFIG the trainer's adapter
         with ``W_y = 0`` and ``W_x`` on ``[omega_r, E'q, E'd]``; on an SG the speed-measuring,
-        field-voltage-bounded adapter (:func:`_speed_sg_adapter_class`) with ``W_x`` on
+        field-voltage-bounded adapter (``ControllerSettings(sg_model="speed", efd_limits="exciter")``) with ``W_x`` on
         ``[omega, E'q]``, a control sample of :data:`SG_EQ38_CONTROL_DT` (overriding
         ``control_dt``) and a horizon of :func:`sg_horizon_steps`. The regulated states'
         reference is the plant's pre-fault state.
