@@ -329,6 +329,21 @@ class _BankController(nn.Module):
             if not bool(torch.isfinite(features).all()):
                 raise NonFiniteError("features contain NaN or infinity")
         loss = self._learn(y) if (learn and self.learns) else None
+        return self._step_core(y, i_T, R, slip, features, loss)
+
+    def step_trusted(self, y: Tensor, i_T: Tensor, R: Tensor, slip: Optional[Tensor] = None) -> StepResult:
+        """:meth:`step` with ``learn=False`` for inputs that are right by construction (hot path).
+
+        No shape, dtype or finiteness checks: ``y (B, ny)``, ``i_T (B, ni)``, ``R (B, Np, ny)`` (a
+        held reference: an expanded view is fine, it is copied where it is stored), ``slip (B,)``,
+        all finite, of the bank's dtype and without autograd history. For a caller that validated
+        its buffers once and checks finiteness itself (``trainers.controllers.MPCAdapter``); the
+        arithmetic is that of :meth:`step` (the same code after the checks), so the results are
+        identical.
+        """
+        return self._step_core(y, i_T, R, slip, None, None)
+
+    def _step_core(self, y, i_T, R, slip, features, loss) -> StepResult:
         h_x, h_y, x, e = self._estimate(y, i_T)
         w, feat, res = self._decide(y, R, slip, e, x, h_x, h_y, features)
         bf = self._buffers
@@ -401,6 +416,10 @@ class ADMMPC(_BankController):
     """
 
     learns = True
+    #: with box bounds, take the fast learning path at the samples where the unconstrained solution
+    #: is feasible (the layer's own answer and gradient there, :meth:`_predict`); False: always
+    #: autograd when bounded (the behaviour before; tested equal)
+    fast_bounded = True
 
     def __init__(self, bank: ModelBank, batch: int = 1, config: ControllerConfig = ControllerConfig(), *,
                  noise: NoiseModel = NoiseModel(), u0: Optional[Tensor] = None):
@@ -470,13 +489,29 @@ class ADMMPC(_BankController):
         """Weights and MPC solve; returns ``(w, res, saved)``.
 
         Fast path (:meth:`_fast_ok`): no autograd graph; ``saved`` holds the intermediates of the
-        hand-written vector-Jacobian products (``weighting._bp_vjp``, ``mpc._mpc_vjp``). Otherwise
-        (``saved = None``) the graph from the network parameters is recorded for autograd.
+        hand-written vector-Jacobian products (``weighting._bp_vjp``, ``mpc._mpc_vjp``). With box
+        bounds (:attr:`fast_bounded`) the same fast path is taken at every sample where the
+        unconstrained solution is feasible (the bounded layer returns exactly that solution and its
+        gradient there; the layer's own feasibility test decides). Otherwise (``saved = None``) the
+        graph from the network parameters is recorded for autograd.
         """
+        mpc = self._mpc
         if self._fast_ok():
             w, o_h, s = self._net.forward_saved(feat)
-            res, saved = self._mpc.solve_saved(w, x, up, hx, hy, R, models=self._models)
+            res, saved = mpc.solve_saved(w, x, up, hx, hy, R, models=self._models)
             return w, res, (feat, o_h, s, saved)
+        if self.fast and self.fast_bounded and self._net.fused and mpc.fused and mpc.bounded and not mpc.learn_cost:
+            # Box bounds: the layer returns the unconstrained solution (value and gradient) when it
+            # is feasible (torchmpc.mpc, "Gradient, exactly"), so the graph-free solve and the
+            # hand-written products apply there too; the same feasibility test as the layer's
+            # forward decides, and an infeasible point falls through to the general path.
+            w, o_h, s = self._net.forward_saved(feat)
+            res, saved = mpc.solve_saved(w, x, up, hx, hy, R, models=self._models)
+            B = up.shape[0]
+            bf = mpc._buffers
+            v = (up.unsqueeze(1) + torch.cumsum(res.dU, 1)).view(B, mpc.m)
+            if not bool(((v > bf["ub"]) | (v < bf["lb"])).any()):
+                return w, res, (feat, o_h, s, saved)
         with torch.enable_grad():
             w = self._net(feat)
             res = self._mpc(w, x, up, hx, hy, R, models=self._models)
@@ -504,7 +539,61 @@ class ADMMPC(_BankController):
             raise NonFiniteError("y contains NaN or infinity (measurements must be finite)")
         return self._learn(y)
 
+    def learn_guarded(self, y: Tensor, grad_limit: float = math.inf):
+        """The online update with ``y(k)`` (Eq. 34-35), taken only if its gradient is admissible.
+
+        The gradient of the configured path is computed first; the optimiser step is taken only if
+        the gradient is finite and its 2-norm is at most ``grad_limit``, so a skipped update never
+        touches the parameters or the momentum buffer (no snapshot and rollback). ``y`` is trusted
+        (shape ``(B, ny)``, finite, the bank's dtype; what :meth:`learn` checks). One host sync
+        (the norm) per update.
+
+        Returns
+        -------
+        (E, grad_norm, status)
+            ``E`` (B,) or None; ``grad_norm`` (float, NaN when no gradient was formed or it is not
+            finite); ``status``: ``"none"`` (no pending prediction), ``"updated"``, ``"nonfinite"``
+            (the update :meth:`learn` would refuse with :class:`NonFiniteError`; ``E`` None) or
+            ``"limit"`` (finite, norm above ``grad_limit``; ``E`` given).
+
+        The decisions are those of :meth:`learn` followed by the norm test: non-finite means a
+        non-finite gradient sum (as :meth:`_learn` tests); then ``grad_norm <= grad_limit``.
+        """
+        g = self._gradient(y)
+        if g is None:
+            return None, math.nan, "none"
+        E, grad = g
+        gn = torch.linalg.vector_norm(grad).item()
+        if not (gn <= grad_limit and gn < 1e300):
+            # rare path, exactly the old order of tests: is the sum finite (learn's test)? then the norm
+            # (below 1e300 the sum of the entries cannot overflow, so the fast test above is the same)
+            if not math.isfinite(grad.sum().item()):
+                return None, math.nan, "nonfinite"
+            if not gn <= grad_limit:
+                self._buffers["p_valid"] = self._false
+                return _nograd(E), gn, "limit"
+        self._apply_gradient(grad)
+        return _nograd(E), gn, "updated"
+
+    def _apply_gradient(self, grad: Tensor) -> None:
+        """Eq. 35: one momentum step with ``grad`` on theta; the prediction is consumed."""
+        self._net._parameters["theta"].grad = grad
+        momentum_step(self.optimizer)     # == self.optimizer.step(), bit for bit (tested)
+        self._buffers["p_valid"] = self._false
+
     def _learn(self, y: Tensor) -> Optional[Tensor]:
+        g = self._gradient(y)
+        if g is None:
+            return None
+        E, grad = g
+        if not math.isfinite(grad.sum().item()):
+            raise NonFiniteError("online learning produced a non-finite gradient; update skipped")
+        self._apply_gradient(grad)
+        return _nograd(E)
+
+    def _gradient(self, y: Tensor):
+        """``(E (B,), dE/dtheta)`` of the pending prediction through the configured path, or None
+        when there is none (before the first step, or already learned from)."""
         bf = self._buffers
         pv = bf["p_valid"]     # the step sets the shared flags _true/_false: test identity first (no sync)
         if pv is self._false or (pv is not self._true and not pv.item()):
@@ -539,12 +628,7 @@ class ADMMPC(_BankController):
                 cots.append(cw)
             with torch.enable_grad():   # one autograd call: the path's vector-Jacobian product
                 (grad,) = torch.autograd.grad(outs, theta, grad_outputs=cots)
-        if not math.isfinite(grad.sum().item()):
-            raise NonFiniteError("online learning produced a non-finite gradient; update skipped")
-        theta.grad = grad
-        momentum_step(self.optimizer)     # == self.optimizer.step(), bit for bit (tested)
-        bf["p_valid"] = self._false
-        return _nograd(E)
+        return E, grad
 
 
 class BDMMPC(_BankController):

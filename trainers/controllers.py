@@ -512,6 +512,34 @@ class MPCAdapter(Adapter):
         self._warm = True
 
     def _learn(self) -> None:
+        """The online update with ``y(k)`` (ADM-MPC), guarded (module docstring).
+
+        ``ADMMPC.learn_guarded`` forms the gradient, tests it (finite, norm <= ``grad_limit``)
+        and only then takes the optimiser step, so a skipped update leaves theta and the momentum
+        buffer untouched without a snapshot. The decisions, the counters, ``grad_norm`` and
+        ``last_error`` are those of the snapshot-and-rollback rule of :meth:`_learn_checked`
+        (tested step for step, ``tests/test_speed_paths.py``). Inputs trusted: :meth:`act` calls
+        it only after :meth:`_inputs_finite`.
+        """
+        ctrl, info = self.ctrl, self._info
+        loss, gn, status = ctrl.learn_guarded(self._ty, self.settings.grad_limit)
+        info["loss"], info["grad_norm"] = loss, gn
+        if status == "updated":
+            info["updates"] += 1
+        elif status != "none":
+            ctrl.network.theta.grad = None      # as after a rollback
+            info["skipped"] += 1
+            if status == "nonfinite":
+                info["skipped_nonfinite"] += 1
+                self.last_error = "online learning produced a non-finite gradient; update skipped"
+            else:
+                info["skipped_limit"] += 1
+                self.last_error = f"gradient norm {gn:.3g} above grad_limit {self.settings.grad_limit:.3g}"
+
+    def _learn_checked(self) -> None:
+        """The update through the validating ``ADMMPC.learn`` with snapshot and rollback: the path
+        for inputs that are not all finite (``learn`` refuses a non-finite ``y`` with
+        ``NonFiniteError``, counted as a non-finite skip, exactly as before)."""
         from torchmpc.errors import NonFiniteError
 
         ctrl, info = self.ctrl, self._info
@@ -555,20 +583,57 @@ class MPCAdapter(Adapter):
         theta.grad = None
 
     def act(self, obs: np.ndarray) -> np.ndarray:
-        """One controller step on the flat observation ``obs``; returns the env action."""
+        """One controller step on the flat observation ``obs``; returns the env action.
+
+        Hot path: the gathered buffers were shaped at construction (:meth:`_trusted_setup`), so
+        once they are finite (:meth:`_inputs_finite`) the controller is called without its
+        per-call validation (``ADMMPC.learn_guarded``, ``step_trusted``: the same arithmetic).
+        Otherwise the validating calls run (which raise the typed errors).
+        """
         if not self._warm:
             self.warm_start(obs, int(round(self.settings.warm_start_s / self.dt)))
             self._warm = True
         self._gather(obs)
-        if self.kind == "adm":
-            self._learn()
-            res = self.ctrl.step(self._ty, self._ti, self._tr, self._ts, learn=False)
+        ctrl = self.ctrl
+        tR = getattr(self, "_tR", None)
+        if tR is None:
+            tR = self._tR = self._trusted_setup()
+        if tR is not False and self._inputs_finite():
+            if self.kind == "adm":
+                self._learn()
+            res = ctrl.step_trusted(self._ty, self._ti, tR, self._ts)
+        elif self.kind == "adm":
+            self._learn_checked()
+            res = ctrl.step(self._ty, self._ti, self._tr, self._ts, learn=False)
         else:
-            res = self.ctrl.step(self._ty, self._ti, self._tr, self._ts)
+            res = ctrl.step(self._ty, self._ti, self._tr, self._ts)
         info = self._info
         info["weights"], info["innovations"] = res.weights, res.innovations
         self._write_action(res.u.numpy())
         return self._action
+
+    def _trusted_setup(self):
+        """The held reference over the horizon as a view of the reference buffer, ``(B, Np, ny)``
+        (what ``ADMMPC.step`` makes of a ``(B, ny)`` reference), if the buffers fit the controller
+        exactly (shapes, the bank's dtype); else False (the validating path is used)."""
+        ctrl, torch = self.ctrl, self._torch
+        dt = ctrl.u_prev.dtype
+        B, ny, ni = ctrl.B, ctrl.ny, ctrl.ni
+        ok = (self._ty.shape == (B, ny) and self._ti.shape == (B, ni) and self._tr.shape == (B, ny)
+              and self._ts.shape == (B,) and all(t.dtype == dt for t in (self._ty, self._ti, self._tr, self._ts)))
+        if not ok:
+            return False
+        return self._tr.unsqueeze(1).expand(B, ctrl.Np, ny)
+
+    def _inputs_finite(self) -> bool:
+        """All gathered controller inputs (y, I_T, r, slip) finite (a sum of finite values can only
+        overflow, which sends the sample to the validating path: never a wrong acceptance)."""
+        if self.B == 1 and self._y.shape[1] == 2 and self._i.shape[1] == 2:   # Python floats: ~1 us
+            y, i, r = self._y[0], self._i[0], self._r[0]
+            v = float(y[0]) + float(y[1]) + float(i[0]) + float(i[1]) + float(r[0]) + float(r[1]) + float(self._s[0])
+        else:
+            v = float(self._y.sum()) + float(self._i.sum()) + float(self._r.sum()) + float(self._s.sum())
+        return math.isfinite(v)
 
     # ------------------------------------------------------------------ rate calibration
     def calibrate(self, env, seed: int = 0) -> list:

@@ -1,0 +1,225 @@
+"""The speed paths give the results of the paths they replace (issue 4, "Speed").
+
+* ``MPCAdapter.act`` (guarded update ``ADMMPC.learn_guarded`` + ``ADMMPC.step_trusted``) against a
+  plain reference loop written here with the old semantics: snapshot theta and the momentum
+  buffer, ``ctrl.learn`` (validating, autograd path), the gradient norm against ``grad_limit``,
+  rollback on a skip, then the validating ``ctrl.step(learn=False)``. Inputs, weights, theta and
+  momentum must be bit-identical at every sample, skips included.
+* A skipped update (oversized or non-finite gradient) leaves theta and the momentum buffer
+  untouched.
+* The bounded MPC's fast learning path (``ADMMPC.fast_bounded``: graph-free where the
+  unconstrained solution is feasible) equals the autograd path (``fast_bounded = False``), with
+  samples of both kinds in the run.
+"""
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from envs.env import RPSEnv
+from torchmpc.benchmarks import AffinePlant, synthetic_model_bank
+from torchmpc.controller import ADMMPC, ControllerConfig
+from torchmpc.errors import NonFiniteError
+from trainers.controllers import ControllerSettings, make_controller
+
+warnings.filterwarnings("ignore", category=UserWarning)
+
+
+# ---------------------------------------------------------------------- reference loop (old rule)
+def _reference_act(ad, obs, info):
+    """One sample with the pre-speed-up semantics, on adapter ``ad``'s controller (autograd path)."""
+    ctrl = ad.ctrl
+    ad._gather(obs)
+    theta = ctrl.network.theta
+    st = ctrl.optimizer.state.get(theta, {})
+    buf = st.get("momentum_buffer")
+    snap, snap_buf = theta.detach().clone(), None if buf is None else buf.clone()
+
+    def rollback():
+        with torch.no_grad():
+            theta.copy_(snap)
+        if snap_buf is None:
+            ctrl.optimizer.state.get(theta, {}).pop("momentum_buffer", None)
+        else:
+            ctrl.optimizer.state[theta]["momentum_buffer"] = snap_buf
+        theta.grad = None
+
+    try:
+        loss = ctrl.learn(ad._ty)
+    except NonFiniteError:
+        rollback()
+        info["skipped_nonfinite"] += 1
+        loss, gn = None, math.nan
+    else:
+        gn = math.nan if loss is None else float(torch.linalg.vector_norm(theta.grad))
+        if loss is not None:
+            if gn <= ad.settings.grad_limit:
+                info["updates"] += 1
+            else:
+                rollback()
+                info["skipped_limit"] += 1
+    res = ctrl.step(ad._ty, ad._ti, ad._tr, ad._ts, learn=False)
+    ad._write_action(res.u.numpy())
+    return ad._action, res.weights, loss, gn
+
+
+def _momentum(ctrl):
+    return ctrl.optimizer.state.get(ctrl.network.theta, {}).get("momentum_buffer")
+
+
+def _pair(case, names, settings, control_dt, T):
+    envs = [RPSEnv(case, duration=T, control_dt=control_dt, external=names, slip=0.1, wind="turbulent")
+            for _ in range(2)]
+    ads = [make_controller("adm", e, settings, case=case) for e in envs]
+    ads[1].ctrl.fast = False          # the reference: autograd gradients (the old bounded path)
+    return envs, ads
+
+
+def _grad_norms(case, names, settings, control_dt, T):
+    env = RPSEnv(case, duration=T, control_dt=control_dt, external=names, slip=0.1, wind="turbulent")
+    ad = make_controller("adm", env, replace(settings, grad_limit=math.inf), case=case)
+    obs, _ = env.reset(seed=3)
+    out = []
+    while not env._done:
+        obs = env.step(ad.act(obs))[0]
+        if math.isfinite(ad.learn_info["grad_norm"]):
+            out.append(ad.learn_info["grad_norm"])
+    return np.array(out)
+
+
+@pytest.mark.parametrize("farm", [False, True])
+def test_adapter_hot_path_equals_the_reference_loop_bit_for_bit(farm):
+    """``adapter.act`` vs the old rule on twin plants: the same actions, weights, losses, gradient
+    norms, theta and momentum at every sample, with ``grad_limit`` at the median gradient norm of
+    a pilot run so that both updates and skips occur (single machine and a 3-turbine farm)."""
+    from envs.case import load_case
+
+    case = load_case("rps-farm", n_dfig=3) if farm else load_case("rps")
+    names = [case.generators[k].name for k in case.dfig_idx]
+    base = ControllerSettings(eta=20.0, warm_start_s=0.05)
+    T, dt = 0.3, 0.01
+    limit = float(np.median(_grad_norms(case, names, base, dt, T)))
+    settings = replace(base, grad_limit=limit)
+    (ea, eb), (a, b) = _pair(case, names, settings, dt, T)
+    oa, _ = ea.reset(seed=3)
+    ob, _ = eb.reset(seed=3)
+    b.warm_start(ob, int(round(settings.warm_start_s / b.dt)))
+    ref_info = {"updates": 0, "skipped_limit": 0, "skipped_nonfinite": 0}
+    saw_skip_unchanged = 0
+    while not ea._done:
+        th0 = a.ctrl.network.theta.detach().clone()
+        m0 = _momentum(a.ctrl)
+        m0 = None if m0 is None else m0.clone()
+        skipped0 = a.learn_info["skipped"]
+        ua = a.act(oa).copy()
+        ub, wb, lb, gb = _reference_act(b, ob, ref_info)
+        np.testing.assert_array_equal(ua, ub)
+        assert torch.equal(a.learn_info["weights"], wb)
+        la = a.learn_info["loss"]
+        assert (la is None) == (lb is None) and (la is None or torch.equal(la, lb))
+        ga = a.learn_info["grad_norm"]
+        assert (math.isnan(ga) and math.isnan(gb)) or ga == gb
+        assert torch.equal(a.ctrl.network.theta, b.ctrl.network.theta)
+        ma, mb = _momentum(a.ctrl), _momentum(b.ctrl)
+        assert (ma is None) == (mb is None) and (ma is None or torch.equal(ma, mb))
+        if a.learn_info["skipped"] > skipped0:          # this sample's update was skipped
+            assert torch.equal(a.ctrl.network.theta.detach(), th0)
+            assert (m0 is None and ma is None) or torch.equal(ma, m0)
+            saw_skip_unchanged += 1
+        oa = ea.step(ua)[0]
+        ob = eb.step(ub)[0]
+        np.testing.assert_array_equal(oa, ob)
+    for k in ("updates", "skipped_limit", "skipped_nonfinite"):
+        assert a.learn_info[k] == ref_info[k], k
+    assert a.learn_info["updates"] > 0 and a.learn_info["skipped_limit"] > 0 and saw_skip_unchanged > 0
+
+
+def test_nonfinite_gradient_leaves_theta_and_momentum_untouched(monkeypatch):
+    """A NaN gradient after momentum exists: status 'nonfinite', theta and momentum bit-identical,
+    counted; the next finite update goes on."""
+    import torchmpc.controller as C
+
+    env = RPSEnv("rps", duration=0.2, control_dt=0.01, external=["WF"], slip=0.1)
+    ad = make_controller("adm", env, ControllerSettings(eta=20.0, warm_start_s=0.05))
+    obs, _ = env.reset()
+    for _ in range(4):
+        obs = env.step(ad.act(obs))[0]
+    m0 = _momentum(ad.ctrl).clone()
+    th0 = ad.ctrl.network.theta.detach().clone()
+    real = C.path_cotangents
+    monkeypatch.setattr(C, "path_cotangents",
+                        lambda *a, **k: tuple(None if t is None else t * float("nan") for t in real(*a, **k)))
+    obs = env.step(ad.act(obs))[0]
+    assert ad.learn_info["skipped_nonfinite"] == 1 and math.isnan(ad.learn_info["grad_norm"])
+    assert torch.equal(ad.ctrl.network.theta.detach(), th0) and torch.equal(_momentum(ad.ctrl), m0)
+    assert ad.ctrl.network.theta.grad is None
+    monkeypatch.setattr(C, "path_cotangents", real)
+    n = ad.learn_info["updates"]
+    ad.act(obs)
+    assert ad.learn_info["updates"] == n + 1
+
+
+def test_learn_guarded_statuses_and_step_trusted_equals_step():
+    """``learn_guarded`` at the torchmpc level: 'none' before a prediction, 'limit' leaves theta and
+    momentum untouched, 'updated' equals ``learn``; ``step_trusted`` equals ``step`` bit for bit."""
+    bank = synthetic_model_bank()[0]
+    cfg = ControllerConfig(eta=300.0, seed=2)
+    a, b = ADMMPC(bank, batch=2, config=cfg), ADMMPC(bank, batch=2, config=cfg)
+    pa, pb = (AffinePlant(bank, [0, 0.3, 0.7, 0, 0], batch=2) for _ in range(2))
+    r = torch.tensor([[0.5, 0.1]], dtype=torch.float64).expand(2, 2)
+    R = r.unsqueeze(1).expand(2, a.Np, 2)
+    y, i_T, slip = pa.measure()
+    assert a.learn_guarded(y, 1e9)[2] == "none"
+    for k in range(8):
+        y, i_T, slip = pa.measure()
+        y2, i2, s2 = pb.measure()
+        if k == 4:   # an oversized step: nothing may move
+            th0, m0 = a.network.theta.detach().clone(), _momentum(a).clone()
+            E, gn, status = a.learn_guarded(y, 0.0)
+            assert status == "limit" and gn > 0 and E is not None
+            assert torch.equal(a.network.theta.detach(), th0) and torch.equal(_momentum(a), m0)
+            # the reference controller skips the same update by not learning at all
+            ra, rb = a.step_trusted(y, i_T, R, slip), b.step(y2, i2, r, slip=s2, learn=False)
+        else:
+            E, gn, status = a.learn_guarded(y, 1e9)
+            ra = a.step_trusted(y, i_T, R, slip)
+            rb = b.step(y2, i2, r, slip=s2)
+            if k > 0:
+                assert status == "updated" and torch.equal(E, rb.loss)
+                assert gn == float(torch.linalg.vector_norm(b.network.theta.grad))
+        for u, v in zip(ra[:6], rb[:6]):
+            assert torch.equal(u, v)
+        assert torch.equal(a.network.theta, b.network.theta)
+        pa.step(ra.u)
+        pb.step(rb.u)
+
+
+def test_bounded_fast_path_equals_the_autograd_path():
+    """Box bounds that bind at some samples and not at others: the fast path where the
+    unconstrained solution is feasible (``fast_bounded``) gives the same inputs, weights, gradients
+    and parameters, bit for bit, as autograd at every sample (``fast_bounded = False``)."""
+    bank = synthetic_model_bank()[0]
+    cfg = ControllerConfig(u_min=(-1.4, -1.4), u_max=(1.4, 1.4), eta=300.0, seed=1)
+    fast, slow = ADMMPC(bank, batch=1, config=cfg), ADMMPC(bank, batch=1, config=cfg)
+    slow.fast_bounded = False
+    pf, ps = AffinePlant(bank, [0, 0.3, 0.7, 0, 0]), AffinePlant(bank, [0, 0.3, 0.7, 0, 0])
+    kinds = set()
+    for k in range(30):
+        ph = (k // 6) % 2
+        r = torch.tensor([[0.5 + 0.3 * ph, 0.1 + 0.2 * (1 - ph)]], dtype=torch.float64)
+        (y, i_T, slip), (y2, i2, s2) = pf.measure(), ps.measure()
+        rf, rs = fast.step(y, i_T, r, slip=slip), slow.step(y2, i2, r, slip=s2)
+        kinds.add(fast._graph[2] is None)
+        assert slow._graph[2] is None
+        for a, b in zip(rf[:6], rs[:6]):
+            assert torch.equal(a, b)
+        assert (rf.loss is None and rs.loss is None) or torch.equal(rf.loss, rs.loss)
+        assert torch.equal(fast.network.theta, slow.network.theta)
+        pf.step(rf.u)
+        ps.step(rs.u)
+    assert kinds == {True, False}, "the run must visit feasible and bound-active samples"
