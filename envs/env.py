@@ -75,7 +75,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from envs.errors import ActionError
-from envs.integrate import integrate
+from envs.integrate import integrate_final
 
 __all__ = ["RPSEnv"]
 
@@ -136,6 +136,17 @@ class RPSEnv:
         self.action_names = self.plant.action_names
         self.action_shape = (len(self.action_names),)
         self._n_steps = int(math.ceil(self.duration / self.control_dt - 1e-9))
+        # observation indices of the default reward, per generator in plant order:
+        # DFIG (Ps, Psref, Qs, Qsref, None), SG (None, None, None, None, omega)
+        idx = []
+        sl, mn = self.observation_slices, self.plant.measurement_names
+        for g, kind in zip(self.plant.gen_names, self.plant.gen_kinds):
+            o, names = sl[g].start, mn[g]
+            if kind == "dfig":
+                idx.append(tuple(o + names.index(k) for k in ("Ps", "Psref", "Qs", "Qsref")) + (None,))
+            else:
+                idx.append((None, None, None, None, o + names.index("omega")))
+        self._reward_idx = tuple(idx)
         self._rng = np.random.default_rng()
         self._x = None
         self._k = 0
@@ -155,6 +166,11 @@ class RPSEnv:
 
     def _check_action(self, action) -> np.ndarray:
         n = self.action_shape[0]
+        if type(action) is np.ndarray and action.dtype == np.float64 and action.shape == (n,) and n:
+            # hot path (a float64 vector of the right shape, finite); anything else takes the
+            # full checks below, which raise the errors
+            if np.isfinite(action).all():
+                return action
         if action is None:
             if n == 0:
                 return np.zeros(0)
@@ -189,6 +205,19 @@ class RPSEnv:
         return self.plant.measure_flat(self.t, self._x, action)
 
     def _reward(self, obs: np.ndarray, info: dict) -> float:
+        if self.reward_fn is None:
+            # the loop below with the indices precomputed (the same float operations, in the same order)
+            r = 0.0
+            for i_p, i_pr, i_q, i_qr, i_w in self._reward_idx:
+                if i_w is None:
+                    r -= (obs[i_p] - obs[i_pr]) ** 2
+                    r -= (obs[i_q] - obs[i_qr]) ** 2
+                else:
+                    r -= (100.0 * (obs[i_w] - 1.0)) ** 2
+            return float(r)
+        return self._reward_slow(obs, info)
+
+    def _reward_slow(self, obs: np.ndarray, info: dict) -> float:
         d = self.split(obs)
         if self.reward_fn is not None:
             return float(self.reward_fn(d, info))
@@ -204,7 +233,7 @@ class RPSEnv:
         return float(r)
 
     def _stop_check(self, t, x) -> bool:
-        return self.plant.termination_reason(x) is not None
+        return self.plant.terminates(x)
 
     # ------------------------------------------------------------------ API
     def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
@@ -249,17 +278,17 @@ class RPSEnv:
         a = self._check_action(action)
         t0 = self._k * self.control_dt
         t1 = min((self._k + 1) * self.control_dt, self.duration)
-        self.plant.set_wind_speed(self._wind_fn(t0))
+        plant = self.plant
+        plant.set_wind_speed(self._wind_fn(t0))
         u = a if a.size else None
         # the termination conditions are checked after every plant step, so an episode ends at
         # the first step that loses synchronism or trips, not only at the end of the interval
-        ts, xs = integrate(lambda ta, tb: self.plant.segment_rhs(ta, tb, u), self._x, t0, t1, self.dt,
-                           breakpoints=self.plant.switching_times, save_every=10**9,
-                           callback=self._stop_check)
-        self._x = xs[-1]
-        self._time = float(ts[-1])
+        # (integrate_final: the steps of envs.integrate.integrate without the history)
+        t, self._x = integrate_final(lambda ta, tb: plant.segment_rhs(ta, tb, u), self._x, t0, t1, self.dt,
+                                     breakpoints=plant.switching_times, callback=self._stop_check)
+        self._time = float(t)
         self._k += 1
-        reason = self.plant.termination_reason(self._x)
+        reason = plant.termination_reason(self._x) if plant.terminates(self._x) else None
         terminated = reason is not None
         truncated = (not terminated) and self._k >= self._n_steps
         self._done = terminated or truncated

@@ -57,6 +57,7 @@ __all__ = [
     "max_stable_step",
     "segment_grid",
     "integrate",
+    "integrate_final",
     "reference_solve",
 ]
 
@@ -287,6 +288,46 @@ def integrate(rhs_for_segment: Callable[[float, float], Rhs], x0: np.ndarray, t0
         if stop:
             break
     return np.asarray(ts), np.asarray(xs)
+
+
+def integrate_final(rhs_for_segment: Callable[[float, float], Rhs], x0: np.ndarray, t0: float, t_end: float,
+                    dt: float, breakpoints: Sequence[float] = (),
+                    callback: Callable[[float, np.ndarray], bool | None] | None = None) -> tuple[float, np.ndarray]:
+    """:func:`integrate` without the history: returns only the last point ``(t, x)``.
+
+    The same segments, steps, RK4 arithmetic, non-finite check and ``callback`` (stop) rule, so
+    the result equals ``integrate(...)`` 's last point bit for bit (``tests/test_speed_paths.py``);
+    for a caller that steps one control interval at a time (``envs.env.RPSEnv.step``), where the
+    lists, the copies of every state and the final stacking of :func:`integrate` are pure
+    overhead. ``x0`` must be a finite 1-D float array (the caller's own state; it is not
+    modified).
+
+    Raises
+    ------
+    SimulationError
+        When the state becomes non-finite (the message gives the time).
+    """
+    x = x0
+    if breakpoints:
+        grid = segment_grid(t0, t_end, dt, breakpoints)
+    else:   # segment_grid with no cut: one segment (its checks inlined)
+        if not (math.isfinite(t0) and math.isfinite(t_end) and t_end > t0):
+            raise SimulationError(f"need finite t0 < t_end, got t0 = {t0!r}, t_end = {t_end!r}")
+        if not (math.isfinite(dt) and dt > 0):
+            raise SimulationError(f"the step must be a positive finite number of seconds, got {dt!r}")
+        grid = ((float(t0), float(t_end), max(1, math.ceil((t_end - t0) / dt - 1e-9))),)
+    t_new = float(t0)
+    for a, b, n in grid:
+        f = rhs_for_segment(a, b)
+        h = (b - a) / n
+        for k in range(n):
+            x = rk4_step(f, a + k * h, x, h)
+            t_new = b if k == n - 1 else a + (k + 1) * h
+            if not np.isfinite(x).all():
+                raise SimulationError(f"the state became non-finite at t = {t_new:.6g} s")
+            if callback is not None and callback(t_new, x):
+                return t_new, x
+    return t_new, x
 
 
 def reference_solve(rhs_for_segment: Callable[[float, float], Rhs], x0: np.ndarray, t0: float, t_end: float,

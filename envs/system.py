@@ -608,6 +608,9 @@ class Plant:
         self._vdc_idx = np.array([u.i_c.start for u in self.dfig_units], dtype=int)
         self._vdc_nom = np.array([u.cp.vdc_nom for u in self.dfig_units], dtype=float)
         self._build_fast()
+        # for terminates() and set_wind_speed()
+        self._delta_idx_l = self._delta_idx.tolist()
+        self._vdc_chk = tuple((u.i_c.start, float(u.cp.vdc_nom), float(u.cp.vdc_trip)) for u in self.dfig_units)
         self._eig0 = None
         self.set_events(())
 
@@ -659,6 +662,11 @@ class Plant:
 
     def set_wind_speed(self, v) -> None:
         """Set the wind speed (m/s) of every DFIG (one value for all, or one per DFIG)."""
+        ws = self.wind_speed
+        if (type(v) is np.ndarray and v.shape == ws.shape and ws.shape[0] and v.dtype == np.float64
+                and np.isfinite(v).all() and v.min() > 0):
+            ws[:] = v      # hot path (one value per DFIG given, all valid): the same checks, fewer calls
+            return
         v = np.broadcast_to(np.asarray(v, dtype=float), self.wind_speed.shape)
         if not np.all(np.isfinite(v)) or np.any(v <= 0):
             raise ValueError(f"wind speeds must be finite and > 0 m/s, got {v}")
@@ -1101,9 +1109,9 @@ class Plant:
         x = np.asarray(x, dtype=float)
         solver = self._topos[self.schedule.index(t)].solver
         if self.fast:
-            meas: dict = {}
+            meas = [()] * self.n_gen          # filled by position (= case order = self.units order)
             self._evaluate_fast(x, actions, solver, meas)
-            return np.array([v for u in self.units for v in meas[u.pos]], dtype=float)
+            return np.array([v for m in meas for v in m], dtype=float)
         return self._measure_ref(x, actions, solver)
 
     def _measure_ref(self, x, actions, solver) -> np.ndarray:
@@ -1151,6 +1159,32 @@ class Plant:
     def vdc_volts(self, x: np.ndarray) -> np.ndarray:
         """DC-link voltage of every DFIG, V."""
         return x[self._vdc_idx] * self._vdc_nom
+
+    def terminates(self, x: np.ndarray) -> bool:
+        """``termination_reason(x) is not None``, fast (the integrator calls it after every step).
+
+        The same tests on the same products (``x[vdc] * vdc_nom`` against ``vdc_trip`` and
+        against ``VDC_COLLAPSE * vdc_nom``); the angle spread only near its limit goes through
+        :meth:`termination_reason` (below 3 rad, 172 deg, it cannot exceed 180 deg). A
+        ``termination_reason`` or ``validity_reason`` replaced on the instance or overridden in a
+        subclass (``trainers.studies.fault`` does so) is always called instead.
+        """
+        d = self.__dict__
+        if ("termination_reason" in d or "validity_reason" in d or "VDC_COLLAPSE" in d
+                or type(self).termination_reason is not Plant.termination_reason
+                or type(self).validity_reason is not Plant.validity_reason):
+            return self.termination_reason(x) is not None
+        di = self._delta_idx_l
+        if len(di) >= 2:
+            dl = [float(x[i]) for i in di]
+            if max(dl) - min(dl) > 3.0:
+                return self.termination_reason(x) is not None
+        lows = self.VDC_COLLAPSE
+        for i, nom, trip in self._vdc_chk:
+            vg = float(x[i]) * nom
+            if vg > trip or vg < lows * nom:
+                return True
+        return False
 
     def termination_reason(self, x: np.ndarray) -> str | None:
         """Why an episode must end at ``x``, or None: loss of synchronism (SG rotor-angle spread

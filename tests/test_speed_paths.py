@@ -223,3 +223,115 @@ def test_bounded_fast_path_equals_the_autograd_path():
         pf.step(rf.u)
         ps.step(rs.u)
     assert kinds == {True, False}, "the run must visit feasible and bound-active samples"
+
+
+# ---------------------------------------------------------------------- plant
+def _reference_env_step(env, action):
+    """``RPSEnv.step`` as it was: the generic ``integrate`` with history, ``termination_reason``
+    after every step, ``measure_flat`` and the tracking reward through ``env.split``."""
+    from envs.integrate import integrate
+
+    plant = env.plant
+    a = np.asarray(action, dtype=float)
+    t0 = env._k * env.control_dt
+    t1 = min((env._k + 1) * env.control_dt, env.duration)
+    plant.set_wind_speed(env._wind_fn(t0))
+    u = a if a.size else None
+    ts, xs = integrate(lambda ta, tb: plant.segment_rhs(ta, tb, u), env._x, t0, t1, env.dt,
+                       breakpoints=plant.switching_times, save_every=10**9,
+                       callback=lambda t, x: plant.termination_reason(x) is not None)
+    env._x, env._time = xs[-1], float(ts[-1])
+    env._k += 1
+    reason = plant.termination_reason(env._x)
+    env._done = reason is not None or env._k >= env._n_steps
+    obs = plant.measure_flat(env._time, env._x, u)
+    d, r = env.split(obs), 0.0
+    for g, kind in zip(plant.gen_names, plant.gen_kinds):
+        m, names = d[g], plant.measurement_names[g]
+        if kind == "dfig":
+            r -= (m[names.index("Ps")] - m[names.index("Psref")]) ** 2
+            r -= (m[names.index("Qs")] - m[names.index("Qsref")]) ** 2
+        else:
+            r -= (100.0 * (m[names.index("omega")] - 1.0)) ** 2
+    return obs, float(r), reason is not None
+
+
+@pytest.mark.parametrize("control_dt,wind,n_dfig", [(1e-3, "turbulent", 0), (1e-2, "constant", 0),
+                                                    (1e-3, "constant", 3)])
+def test_env_step_equals_the_generic_integration_bit_for_bit(control_dt, wind, n_dfig):
+    """1 s of ``RPSEnv.step`` (history-free integration, fast termination test, precomputed reward
+    indices, checked fast paths) against the reference loop above: observations, rewards and
+    states identical, with a line fault switching inside a control interval and a varying action.
+    The same run with the component modules (``plant.fast = False``) agrees to 1e-9 (the fused
+    kernel's rounding, accumulated over 1 s)."""
+    from envs.case import load_case
+    from envs.faults import LineFault
+
+    case = load_case("rps-farm", n_dfig=n_dfig) if n_dfig else load_case("rps")
+    names = [case.generators[k].name for k in case.dfig_idx]
+    ev = [LineFault("L4", t_on=0.3005, t_clear=0.3855)]
+    envs = [RPSEnv(case, ev, duration=1.0, control_dt=control_dt, external=names, slip=0.1, wind=wind)
+            for _ in range(3)]
+    envs[2].plant.fast = False
+    obs = [e.reset(seed=1)[0] for e in envs]
+    a0 = envs[0].plant.action0.copy()
+    k = 0
+    while not envs[0]._done:
+        a = a0 * (1.0 + 0.05 * np.sin(0.05 * k))
+        o1, r1, te1, tr1, info = envs[0].step(a)
+        o2, r2, te2 = _reference_env_step(envs[1], a)
+        o3, r3, _, _, _ = envs[2].step(a)
+        np.testing.assert_array_equal(o1, o2)
+        assert r1 == r2 and te1 == te2 and envs[0]._time == envs[1]._time
+        np.testing.assert_array_equal(info["x"], envs[1]._x)
+        np.testing.assert_allclose(o3, o1, rtol=1e-9, atol=1e-9)
+        k += 1
+    assert k == round(1.0 / control_dt) and not te1
+
+
+def test_terminates_equals_termination_reason_near_every_limit():
+    """``Plant.terminates`` against ``termination_reason(x) is not None`` on states around the
+    DC-link trip (1900 V) and collapse (10 % of 1150 V) levels, one ulp either side, and around
+    the 180 deg angle spread; an instance override of the test is honoured."""
+    from envs.system import Plant
+
+    plant = Plant.from_case("rps", slip=0.1, external=["WF"])
+    u = plant.dfig_units[0]
+    i_v, nom = u.i_c.start, u.cp.vdc_nom
+    d1, d2 = plant._delta_idx
+    cases = []
+    for level in (u.cp.vdc_trip / nom, plant.VDC_COLLAPSE):
+        for v in (np.nextafter(level, 0), level, np.nextafter(level, 2), level * 0.999, level * 1.001):
+            x = plant.x0.copy()
+            x[i_v] = v
+            cases.append(x)
+    for spread_deg in (170.0, 179.999999, 180.0, 180.000001, 200.0, -185.0):
+        x = plant.x0.copy()
+        x[d2] = x[d1] + np.radians(spread_deg)
+        cases.append(x)
+    results = [plant.terminates(x) for x in cases]
+    assert results == [plant.termination_reason(x) is not None for x in cases]
+    assert any(results) and not all(results)
+    x = cases[0].copy()
+    x[i_v] = 2.0 * u.cp.vdc_trip / nom                  # a trip ...
+    assert plant.terminates(x)
+    plant.termination_reason = lambda x: None           # ... that an instance override ignores
+    assert not plant.terminates(x)
+
+
+def test_fast_input_checks_still_raise_typed_errors():
+    """The hot-path checks of the action and the wind keep the typed errors for bad input."""
+    from envs.errors import ActionError
+
+    env = RPSEnv("rps", duration=0.01, control_dt=0.001, external=["WF"], slip=0.1)
+    env.reset()
+    a = env.plant.action0.copy()
+    for bad in (np.array([np.nan, 0.0]), np.array([0.0, np.inf]), np.zeros(3), [0.1, "x"]):
+        with pytest.raises(ActionError):
+            env.step(bad)
+    assert env.step(a)[0].shape == (len(env.observation_names),)
+    for bad in (np.array([np.nan]), np.array([-1.0]), np.array([0.0]), np.array([np.inf])):
+        with pytest.raises(ValueError):
+            env.plant.set_wind_speed(bad)
+    env.plant.set_wind_speed(np.array([9.5]))
+    assert env.plant.wind_speed[0] == 9.5
