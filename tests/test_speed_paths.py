@@ -335,3 +335,33 @@ def test_fast_input_checks_still_raise_typed_errors():
             env.plant.set_wind_speed(bad)
     env.plant.set_wind_speed(np.array([9.5]))
     assert env.plant.wind_speed[0] == 9.5
+
+
+# ---------------------------------------------------------------------- loop metrics
+def test_loop_metrics_equal_an_independent_computation_from_every_sample():
+    """``run_episode``'s per-sample accumulation (Python floats for one machine) against the
+    metrics recomputed here from every observation and every E(k) (recorded by ``on_step``)."""
+    from trainers.loop import run_episode
+
+    env = RPSEnv("rps", duration=0.4, control_dt=0.01, external=["WF"], slip=0.1, wind="turbulent")
+    ad = make_controller("adm", env, ControllerSettings(eta=20.0))
+    names = list(env.observation_names)
+    obs_all, losses = [], []
+
+    def on_step(k, t, obs, action, info):
+        obs_all.append(obs.copy())
+        if ad.learn_info["loss"] is not None:
+            losses.append(float(ad.learn_info["loss"][0]))
+
+    r = run_episode(env, ad, None, seed=4, checkpoint_every_s=0.0, on_step=on_step).metrics
+    O = np.array(obs_all)
+    col = {n.split(".")[1]: O[:, names.index(n)] for n in names if n.startswith("WF.")}
+    ep, eq = col["Psref"] - col["Ps"], col["Qsref"] - col["Qs"]
+    assert r["steps"] == len(O) == 40
+    np.testing.assert_allclose(r["p_rmse"], np.sqrt(np.mean(ep ** 2)), rtol=1e-13)
+    np.testing.assert_allclose(r["q_rmse"], np.sqrt(np.mean(eq ** 2)), rtol=1e-13)
+    assert r["p_max_abs_err"] == np.abs(ep).max() and r["q_max_abs_err"] == np.abs(eq).max()
+    assert r["vt_min"] == col["Vt"].min()
+    assert r["vdc_max_v"] == col["Vdc"].max() and r["vdc_min_v"] == col["Vdc"].min()
+    assert r["updates"] == len(losses) > 0
+    np.testing.assert_allclose(r["mean_mismatch"], np.mean(losses), rtol=1e-13)

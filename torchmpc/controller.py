@@ -507,15 +507,39 @@ class ADMMPC(_BankController):
             # forward decides, and an infeasible point falls through to the general path.
             w, o_h, s = self._net.forward_saved(feat)
             res, saved = mpc.solve_saved(w, x, up, hx, hy, R, models=self._models)
-            B = up.shape[0]
-            bf = mpc._buffers
-            v = (up.unsqueeze(1) + torch.cumsum(res.dU, 1)).view(B, mpc.m)
-            if not bool(((v > bf["ub"]) | (v < bf["lb"])).any()):
+            if self._feasible(mpc, res.dU, up):
                 return w, res, (feat, o_h, s, saved)
         with torch.enable_grad():
             w = self._net(feat)
             res = self._mpc(w, x, up, hx, hy, R, models=self._models)
         return w, res, None
+
+    def _feasible(self, mpc, dU: Tensor, up: Tensor) -> bool:
+        """The bounded layer's feasibility test of the unconstrained moves: every cumulative input
+        ``u_prev + cumsum(dU)`` within ``[lb, ub]`` (``MultipleModelMPC.forward``). Batch 1 in
+        Python floats on the same sequential sums (bit-identical decisions; the bounds are read
+        again whenever their tensors change)."""
+        bf = mpc._buffers
+        lb, ub = bf["lb"], bf["ub"]
+        if up.shape[0] != 1:
+            v = (up.unsqueeze(1) + torch.cumsum(dU, 1)).view(up.shape[0], mpc.m)
+            return not bool(((v > ub) | (v < lb)).any())
+        key = (id(lb), lb._version, id(ub), ub._version)
+        cache = self.__dict__.get("_bounds_cache")
+        if cache is None or cache[0] != key:
+            cache = (key, lb.tolist(), ub.tolist())
+            object.__setattr__(self, "_bounds_cache", cache)
+        _, lo, hi = cache
+        acc = up.view(-1).tolist()            # u_prev + du(k) + ... + du(k+i), per input
+        nu = len(acc)
+        c = [0.0] * nu
+        for i, d in enumerate(dU.view(-1).tolist()):
+            j = i % nu
+            c[j] = d if i < nu else c[j] + d  # torch.cumsum: the same sequential sums
+            v = acc[j] + c[j]
+            if v > hi[i] or v < lo[i]:
+                return False
+        return True
 
     def _decide(self, y, R, slip, e, x, h_x, h_y, features=None):
         feat = self.features(y, R, slip, e) if features is None else features

@@ -228,6 +228,11 @@ def run_episode(env, adapter, logger=None, *, seed: int = 0, log_every: int = 10
 
     ps_i, qs_i, w_i, vt_i = sig.ps, sig.qs, sig.w, sig.vt
     vdc_i, pref_i = sig.vdc, sig.pref
+    one, dfig = B == 1, sig.dfig
+    if one:   # scalar indices of the one tracked machine
+        ps0, qs0, vt0 = int(ps_i[0]), int(qs_i[0]), int(vt_i[0])
+        vdc0 = None if vdc_i is None else int(vdc_i[0])
+        psr0, qsr0 = (int(sig.psref[0]), int(sig.qsref[0])) if dfig else (None, None)
     ctx = guard if own_guard else _null()
     with ctx:
         while not env._done:
@@ -243,32 +248,59 @@ def run_episode(env, adapter, logger=None, *, seed: int = 0, log_every: int = 10
             step += 1
             steps_here += 1
             # ---- metrics (every sample)
-            pr, qr = sig.refs(obs)
-            ep = pr - obs[ps_i]
-            eq = qr - obs[qs_i]
             acc["n"] += B
-            acc["sp2"] += float(ep @ ep)
-            acc["sq2"] += float(eq @ eq)
-            a = float(np.max(np.abs(ep)))
-            if a > acc["pmax"] or not math.isfinite(a):
-                acc["pmax"] = a
-            a = float(np.max(np.abs(eq)))
-            if a > acc["qmax"] or not math.isfinite(a):
-                acc["qmax"] = a
-            v = float(np.min(obs[vt_i]))
-            if v < acc["vt_min"]:
-                acc["vt_min"] = v
-            if vdc_i is not None:
-                vd = obs[vdc_i]
-                hi, lo = float(vd.max()), float(vd.min())
-                if hi > acc["vdc_max"]:
-                    acc["vdc_max"] = hi
-                if lo < acc["vdc_min"]:
-                    acc["vdc_min"] = lo
+            if one:
+                # one tracked machine: the same sums on Python floats (the (1,)-array reductions
+                # below are exactly these values; ~10x cheaper per sample)
+                ol = obs.tolist()
+                if dfig:
+                    e_p, e_q = ol[psr0] - ol[ps0], ol[qsr0] - ol[qs0]
+                else:
+                    pr, qr = sig.refs(obs)
+                    e_p, e_q = float(pr[0]) - ol[ps0], float(qr[0]) - ol[qs0]
+                acc["sp2"] += e_p * e_p
+                acc["sq2"] += e_q * e_q
+                a = abs(e_p)
+                if a > acc["pmax"] or not math.isfinite(a):
+                    acc["pmax"] = a
+                a = abs(e_q)
+                if a > acc["qmax"] or not math.isfinite(a):
+                    acc["qmax"] = a
+                v = ol[vt0]
+                if v < acc["vt_min"]:
+                    acc["vt_min"] = v
+                if vdc0 is not None:
+                    v = ol[vdc0]
+                    if v > acc["vdc_max"]:
+                        acc["vdc_max"] = v
+                    if v < acc["vdc_min"]:
+                        acc["vdc_min"] = v
+            else:
+                pr, qr = sig.refs(obs)
+                ep = pr - obs[ps_i]
+                eq = qr - obs[qs_i]
+                acc["sp2"] += float(ep @ ep)
+                acc["sq2"] += float(eq @ eq)
+                a = float(np.max(np.abs(ep)))
+                if a > acc["pmax"] or not math.isfinite(a):
+                    acc["pmax"] = a
+                a = float(np.max(np.abs(eq)))
+                if a > acc["qmax"] or not math.isfinite(a):
+                    acc["qmax"] = a
+                v = float(np.min(obs[vt_i]))
+                if v < acc["vt_min"]:
+                    acc["vt_min"] = v
+                if vdc_i is not None:
+                    vd = obs[vdc_i]
+                    hi, lo = float(vd.max()), float(vd.min())
+                    if hi > acc["vdc_max"]:
+                        acc["vdc_max"] = hi
+                    if lo < acc["vdc_min"]:
+                        acc["vdc_min"] = lo
             li = adapter.learn_info
             loss = li["loss"]
             if loss is not None:
-                acc["loss_sum"] += float(loss.mean())
+                acc["loss_sum"] += loss.item() if one and loss.numel() == 1 else float(loss.mean())
                 acc["loss_n"] += 1
             t = env._time
             if pending_samples and t >= pending_samples[0] - 1e-9:
@@ -282,6 +314,10 @@ def run_episode(env, adapter, logger=None, *, seed: int = 0, log_every: int = 10
                 on_step(step, t, obs, action, info)
             # ---- logging
             if step % log_every == 0 or term or trunc:
+                if one:
+                    pr, qr = sig.refs(obs)
+                    ep = pr - obs[ps_i]
+                    eq = qr - obs[qs_i]
                 if logger is not None:
                     _log(logger, sig, obs, pr, qr, ep, eq, li, env, n_models, B, step, t)
                 if step % history_every == 0 or term or trunc:
