@@ -241,6 +241,8 @@ class _BankController(nn.Module):
         bf, kbb = self._buffers, kb._buffers
         B, n, nx, nxa, ny = self.B, self.n, self._nx, self.bank.nxa, self.ny
         if bf["k"].item() > 0:
+            if "_est_split" not in self.__dict__:   # (derived once; not a buffer)
+                object.__setattr__(self, "_est_split", (nxa, ny, nxa, nx, ny))
             if B == 1:
                 # the same operator split in its shared columns [u(k-1), I_T(k), y(k)] (one product
                 # for all models, plus the constant column) and its per-model columns
@@ -253,9 +255,11 @@ class _BankController(nn.Module):
                 z = torch.cat((kbb["x_post"], bf["u_prev"].unsqueeze(1).expand(B, n, self.nu), bf["h_x_prev"], one,
                                i_T.unsqueeze(1).expand(B, n, self.ni), y.unsqueeze(1).expand(B, n, ny)), 2)
                 out = torch.matmul(bf["_Mall"], z.unsqueeze(3)).squeeze(3)
-            x_prior, e = out[:, :, :nxa], out[:, :, nxa:nxa + ny]
-            x_post, h = out[:, :, nxa + ny:2 * nxa + ny], out[:, :, 2 * nxa + ny:]
-            kbb["x_prior"] = x_prior
+            # the stacked [x_{k|k-1}; e_k; x_{k|k}; h_x,k; h_y,k] as views, in one call
+            x_prior, e, x_post, h_x, h_y = out.split(self._est_split, 2)
+            kbb["x_prior"], kbb["e"], kbb["x_post"] = x_prior, e, x_post
+            kbb["steps"].add_(1)
+            return h_x, h_y, x_post, e
         else:  # first step: no prediction
             one = bf["_one"].expand(B, n, 1)
             iT = i_T.unsqueeze(1).expand(B, n, self.ni)
