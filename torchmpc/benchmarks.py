@@ -290,6 +290,30 @@ def bench_controller(turbines=(1, 100), reps: int = 200):
     return rows
 
 
+def bench_controller_bounded(N: int = 1, reps: int = 200, bound: float = 10.0):
+    """Median microseconds of ``ADMMPC.step`` with box bounds that do not bind (+-``bound``, the
+    common case of the trainer's runs): the fast learning path where the unconstrained solution is
+    feasible (``fast_bounded = True``, default) and the autograd path (``False``, the behaviour
+    before), and the trainer's hot path (``learn_guarded`` + ``step_trusted``, no input checks)."""
+    from .controller import ControllerConfig
+
+    cfg = ControllerConfig(u_min=(-bound, -bound), u_max=(bound, bound))
+    out = {}
+    for name, fb in (("fast", True), ("autograd", False)):
+        ctrl, _, inp = synthetic_controller_inputs(N, cfg)
+        ctrl.fast_bounded = fb
+        out[name] = _median_us(lambda: ctrl.step(inp["y"], inp["i_T"], inp["r"], slip=inp["slip"]), reps)
+    ctrl, _, inp = synthetic_controller_inputs(N, cfg)
+    R = inp["r"].unsqueeze(1).expand(N, ctrl.Np, ctrl.ny)
+
+    def trusted():
+        ctrl.learn_guarded(inp["y"], 1e3)
+        ctrl.step_trusted(inp["y"], inp["i_T"], R, inp["slip"])
+
+    out["trusted"] = _median_us(trusted, reps)
+    return out
+
+
 def main(argv=None) -> None:
     """Print the benchmark table (one thread, float64)."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -329,6 +353,10 @@ def main(argv=None) -> None:
         print(f"| ADMMPC.step (Kalman bank, network, MPC, online update) | {N} | {t:.1f} | {t / N:.2f} |")
     for N, t, tb in rows:
         print(f"| BDMMPC.step (Kalman bank, Bayesian weights, MPC) | {N} | {tb:.1f} | {tb / N:.2f} |")
+    bb = bench_controller_bounded(reps=a.reps)
+    print(f"| ADMMPC.step, box bounds not binding, autograd learning (fast_bounded=False) | 1 | {bb['autograd']:.1f} | |")
+    print(f"| ADMMPC.step, box bounds not binding, fast learning (fast_bounded=True) | 1 | {bb['fast']:.1f} | |")
+    print(f"| learn_guarded + step_trusted (the trainer adapter's path), bounds not binding | 1 | {bb['trusted']:.1f} | |")
     print(f"load average at end: {_loadavg()}")
 
 
