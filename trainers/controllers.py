@@ -55,11 +55,13 @@ horizon. Default 0.5 pu: an ASSUMPTION standing for the rotor-side converter's v
 paper gives none; the plant has none). At the bank's slips the steady rotor voltage is
 ``|u_op| <= 0.22 pu`` (slip +-0.2), so 0.5 pu leaves a factor 2 for transients.
 
-Robust online learning (ADM-MPC): the update with ``y(k)`` is taken by :meth:`ADMMPC.learn` before
-the step. A non-finite gradient (``torchmpc.errors.NonFiniteError``) skips the update; so does a
-gradient whose norm exceeds ``grad_limit``: the parameters and momentum buffers are restored to
-their values before the update (a snapshot of the single parameter vector ``theta`` and its
-buffer). Each skip is counted (``skipped_nonfinite``, ``skipped_limit``) and the run goes on.
+Robust online learning (ADM-MPC): the update with ``y(k)`` is taken by ``ADMMPC.learn_guarded``
+before the step. A non-finite gradient (what ``ADMMPC.learn`` refuses with
+``torchmpc.errors.NonFiniteError``) skips the update; so does a gradient whose norm exceeds
+``grad_limit``: the gradient is tested before the optimiser step, so a skipped update leaves the
+parameters and the momentum buffer as they were (the same outcome as the earlier
+snapshot-and-rollback rule, tested step for step). Each skip is counted (``skipped_nonfinite``,
+``skipped_limit``) and the run goes on.
 
 Sign matrix of the plant Jacobian (Eq. 36): ``torchmpc.learning.jacobian_sign`` requires one sign
 pattern over the bank. On ``rps`` at a 1 ms sample the one-step gains ``H_j G_j`` do NOT share
