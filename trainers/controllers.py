@@ -449,6 +449,25 @@ class MPCAdapter(Adapter):
 
     # ------------------------------------------------------------------ hot path
     def _gather(self, obs: np.ndarray) -> None:
+        g1 = self.__dict__.get("_g1")
+        if g1 is None:
+            g1 = self._g1 = self._gather1_setup()
+        if g1 and type(obs) is np.ndarray:   # one machine: the same copies and rotation on Python floats
+            iy0, iy1, ii0, ii1, ir0, ir1, iw = g1
+            ol = obs.tolist()
+            ps, qs, iq, id_ = ol[iy0], ol[iy1], ol[ii0], ol[ii1]
+            y, i = self._y, self._i
+            y[0, 0], y[0, 1] = ps, qs
+            if ir0 is not None:
+                self._r[0, 0], self._r[0, 1] = ol[ir0], ol[ir1]
+            w = ol[iw]
+            self._w[0] = w
+            self._s[0] = 1.0 - w
+            if self._rotate:
+                i[0, 0], i[0, 1] = self._rotate1(ps, qs, iq, id_)
+            else:
+                i[0, 0], i[0, 1] = iq, id_
+            return
         np.take(obs, self._iy, out=self._y)
         np.take(obs, self._ii, out=self._i)
         if self._ir is not None:
@@ -462,15 +481,7 @@ class MPCAdapter(Adapter):
         """Update the held voltage angle from ``y, I_T`` and rotate ``I_T`` by ``-(theta - theta_ref)``."""
         y, i = self._y, self._i
         if self.B == 1:   # one machine: Python floats (a few times faster than numpy on 1-element arrays)
-            ps, qs = float(y[0, 0]), float(y[0, 1])
-            iq, id_ = float(i[0, 0]), float(i[0, 1])
-            if ps * ps + qs * qs >= self.S_MIN * self.S_MIN:
-                self._theta[0] = math.atan2(id_ * ps - iq * qs, iq * ps + id_ * qs)
-            phi = float(self._theta[0]) - self.theta_ref
-            c, sn = math.cos(phi), math.sin(phi)
-            self._cos[0], self._sin[0] = c, sn
-            i[0, 0] = c * iq + sn * id_
-            i[0, 1] = c * id_ - sn * iq
+            i[0, 0], i[0, 1] = self._rotate1(float(y[0, 0]), float(y[0, 1]), float(i[0, 0]), float(i[0, 1]))
             return
         ps, qs, iq, id_ = y[:, 0], y[:, 1], i[:, 0], i[:, 1]
         ok = np.hypot(ps, qs) >= self.S_MIN
@@ -484,6 +495,24 @@ class MPCAdapter(Adapter):
         id2 = c * id_ - sn * iq
         i[:, 0] = iq2
         i[:, 1] = id2
+
+    def _rotate1(self, ps: float, qs: float, iq: float, id_: float):
+        """One machine of :meth:`_to_voltage_frame`: update the held angle, return the rotated current."""
+        if ps * ps + qs * qs >= self.S_MIN * self.S_MIN:
+            self._theta[0] = math.atan2(id_ * ps - iq * qs, iq * ps + id_ * qs)
+        phi = float(self._theta[0]) - self.theta_ref
+        c, sn = math.cos(phi), math.sin(phi)
+        self._cos[0], self._sin[0] = c, sn
+        return c * iq + sn * id_, c * id_ - sn * iq
+
+    def _gather1_setup(self):
+        """Scalar observation indices ``(Ps|Pe, Qs|Qe, Iq, Id, Psref, Qsref, omega)`` for the float
+        path of :meth:`_gather` (one machine, two outputs and currents), else False."""
+        if not (self.B == 1 and self._y.shape == (1, 2) and self._i.shape == (1, 2) and self._w.shape == (1,)):
+            return False
+        ir = (None, None) if self._ir is None else (int(self._ir[0, 0]), int(self._ir[0, 1]))
+        return (int(self._iy[0, 0]), int(self._iy[0, 1]), int(self._ii[0, 0]), int(self._ii[0, 1])) + ir + (
+            int(self._iw[0]),)
 
     def _write_action(self, u: np.ndarray) -> None:
         """The controller's input ``u`` (B, nu) into the env action, rotated by ``+(theta - theta_ref)``."""
