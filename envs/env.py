@@ -283,9 +283,13 @@ class RPSEnv:
         u = a if a.size else None
         # the termination conditions are checked after every plant step, so an episode ends at
         # the first step that loses synchronism or trips, not only at the end of the interval
-        # (integrate_final: the steps of envs.integrate.integrate without the history)
-        t, self._x = integrate_final(lambda ta, tb: plant.segment_rhs(ta, tb, u), self._x, t0, t1, self.dt,
-                                     breakpoints=plant.switching_times, callback=self._stop_check)
+        # (Plant.advance / integrate_final: the steps of envs.integrate.integrate without the history)
+        plain = type(self)._stop_check is RPSEnv._stop_check and "_stop_check" not in self.__dict__
+        out = plant.advance(self._x, t0, t1, self.dt, u) if plain else None
+        if out is None:
+            out = integrate_final(lambda ta, tb: plant.segment_rhs(ta, tb, u), self._x, t0, t1, self.dt,
+                                  breakpoints=plant.switching_times, callback=self._stop_check)
+        t, self._x = out
         self._time = float(t)
         self._k += 1
         reason = plant.termination_reason(self._x) if plant.terminates(self._x) else None

@@ -46,6 +46,7 @@ Public API
 """
 from __future__ import annotations
 
+import math
 from math import cos, exp, sin, sqrt
 
 import numpy as np
@@ -866,10 +867,11 @@ class Plant:
         self._sn0 = [0.0] * self.n_gen
         self._to_mach_l = self._to_mach.tolist()
 
-    def _evaluate_fast(self, x, actions, solver, meas=None):
+    def _evaluate_fast(self, x, actions, solver, meas=None, as_list=False):
         """The fused kernel: the same right-hand side as :meth:`_evaluate_ref` (see
-        :meth:`_build_fast`). One numpy solve of (S1); the rest in float arithmetic."""
-        xl = x.tolist()
+        :meth:`_build_fast`). One numpy solve of (S1); the rest in float arithmetic. ``x`` may be
+        a list of floats; ``as_list`` returns ``dx`` as a list (:meth:`advance`)."""
+        xl = x if type(x) is list else x.tolist()
         n2 = 2 * self.n_gen
         # [E'_XY, I_src] side by side: the right-hand side of (S1) is [Y_red, -1] @ this
         v = [0.0] * (2 * n2)
@@ -1069,7 +1071,7 @@ class Plant:
                 vd = q_xq * iq
                 qe = eq * id_ - q_xdp * id_ * id_ - q_xq * iq * iq
                 meas[pos] = (pe, qe, sqrt(vq * vq + vd * vd), iq, id_, w)
-        return np.array(dx)
+        return dx if as_list else np.array(dx)
 
     # ------------------------------------------------------------------ measurements
     @property
@@ -1160,6 +1162,48 @@ class Plant:
         """DC-link voltage of every DFIG, V."""
         return x[self._vdc_idx] * self._vdc_nom
 
+    ADVANCE_MAX_STATES = 64
+    """Largest state for which :meth:`advance` steps on Python lists (beyond it numpy is faster)."""
+
+    def advance(self, x: np.ndarray, t0: float, t1: float, dt: float, actions=None):
+        """Integrate one control interval ``[t0, t1]`` with the fused kernel on Python lists.
+
+        Exactly ``envs.integrate.integrate_final(lambda a, b: self.segment_rhs(a, b, actions), x,
+        t0, t1, dt, breakpoints=self.switching_times, callback=lambda t, x: self.terminates(x))``:
+        the same segments and steps, the classical RK4 stages in the same floating-point
+        operations (``x + (h/2) k1``, ..., ``x + h/6 (k1 + 2 (k2 + k3) + k4)`` elementwise, here on
+        lists: numpy's elementwise float64 arithmetic is IEEE double, as Python's), the same
+        non-finite error and the stop after the first step at which :meth:`terminates`. Without
+        the per-stage array conversions and numpy calls it is ~7 us cheaper per RK4 step at
+        ``rps`` size. Returns ``(t, x)``, or None when it does not apply (reference kernel
+        ``fast = False``, or more than :attr:`ADVANCE_MAX_STATES` states): the caller then uses
+        ``integrate_final``. Tested bit-identical (``tests/test_speed_paths.py``).
+        """
+        if not self.fast or x.shape[0] > self.ADVANCE_MAX_STATES:
+            return None
+        from envs.errors import SimulationError
+        from envs.integrate import segment_grid
+
+        ev = self._evaluate_fast
+        xl = x.tolist()
+        t_new = float(t0)
+        for a, b, n in segment_grid(t0, t1, dt, self.switching_times):
+            solver = self._topos[self.schedule.index(0.5 * (a + b))].solver
+            h = (b - a) / n
+            hh, h6 = 0.5 * h, h / 6.0
+            for k in range(n):
+                k1 = ev(xl, actions, solver, None, True)
+                k2 = ev([xi + hh * ki for xi, ki in zip(xl, k1)], actions, solver, None, True)
+                k3 = ev([xi + hh * ki for xi, ki in zip(xl, k2)], actions, solver, None, True)
+                k4 = ev([xi + h * ki for xi, ki in zip(xl, k3)], actions, solver, None, True)
+                xl = [xi + h6 * (a1 + 2.0 * (a2 + a3) + a4) for xi, a1, a2, a3, a4 in zip(xl, k1, k2, k3, k4)]
+                t_new = b if k == n - 1 else a + (k + 1) * h
+                if not math.isfinite(sum(xl)) and not all(map(math.isfinite, xl)):   # (sum: overflow only)
+                    raise SimulationError(f"the state became non-finite at t = {t_new:.6g} s")
+                if self.terminates(xl):
+                    return t_new, np.array(xl)
+        return t_new, np.array(xl)
+
     def terminates(self, x: np.ndarray) -> bool:
         """``termination_reason(x) is not None``, fast (the integrator calls it after every step).
 
@@ -1173,12 +1217,12 @@ class Plant:
         if ("termination_reason" in d or "validity_reason" in d or "VDC_COLLAPSE" in d
                 or type(self).termination_reason is not Plant.termination_reason
                 or type(self).validity_reason is not Plant.validity_reason):
-            return self.termination_reason(x) is not None
+            return self.termination_reason(np.asarray(x, dtype=float)) is not None
         di = self._delta_idx_l
         if len(di) >= 2:
             dl = [float(x[i]) for i in di]
             if max(dl) - min(dl) > 3.0:
-                return self.termination_reason(x) is not None
+                return self.termination_reason(np.asarray(x, dtype=float)) is not None
         lows = self.VDC_COLLAPSE
         for i, nom, trip in self._vdc_chk:
             vg = float(x[i]) * nom

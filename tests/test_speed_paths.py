@@ -259,11 +259,11 @@ def _reference_env_step(env, action):
 @pytest.mark.parametrize("control_dt,wind,n_dfig", [(1e-3, "turbulent", 0), (1e-2, "constant", 0),
                                                     (1e-3, "constant", 3)])
 def test_env_step_equals_the_generic_integration_bit_for_bit(control_dt, wind, n_dfig):
-    """1 s of ``RPSEnv.step`` (history-free integration, fast termination test, precomputed reward
-    indices, checked fast paths) against the reference loop above: observations, rewards and
-    states identical, with a line fault switching inside a control interval and a varying action.
-    The same run with the component modules (``plant.fast = False``) agrees to 1e-9 (the fused
-    kernel's rounding, accumulated over 1 s)."""
+    """1 s of ``RPSEnv.step`` (``Plant.advance`` on lists, and ``integrate_final`` when advance is
+    disabled; fast termination test, precomputed reward indices, checked fast paths) against the
+    reference loop above: observations, rewards and states identical, with a line fault switching
+    inside a control interval and a varying action. The same run with the component modules
+    (``plant.fast = False``) agrees to 1e-9 (the fused kernel's rounding, accumulated over 1 s)."""
     from envs.case import load_case
     from envs.faults import LineFault
 
@@ -271,8 +271,10 @@ def test_env_step_equals_the_generic_integration_bit_for_bit(control_dt, wind, n
     names = [case.generators[k].name for k in case.dfig_idx]
     ev = [LineFault("L4", t_on=0.3005, t_clear=0.3855)]
     envs = [RPSEnv(case, ev, duration=1.0, control_dt=control_dt, external=names, slip=0.1, wind=wind)
-            for _ in range(3)]
+            for _ in range(4)]
     envs[2].plant.fast = False
+    envs[3].plant.ADVANCE_MAX_STATES = 0          # integrate_final instead of Plant.advance
+    assert envs[0].plant.advance(envs[0].plant.x0, 0.0, control_dt, envs[0].dt) is not None
     obs = [e.reset(seed=1)[0] for e in envs]
     a0 = envs[0].plant.action0.copy()
     k = 0
@@ -281,12 +283,42 @@ def test_env_step_equals_the_generic_integration_bit_for_bit(control_dt, wind, n
         o1, r1, te1, tr1, info = envs[0].step(a)
         o2, r2, te2 = _reference_env_step(envs[1], a)
         o3, r3, _, _, _ = envs[2].step(a)
+        o4, r4, te4, _, info4 = envs[3].step(a)
         np.testing.assert_array_equal(o1, o2)
+        np.testing.assert_array_equal(o4, o2)
+        assert r4 == r2 and te4 == te2
+        np.testing.assert_array_equal(info4["x"], envs[1]._x)
         assert r1 == r2 and te1 == te2 and envs[0]._time == envs[1]._time
         np.testing.assert_array_equal(info["x"], envs[1]._x)
         np.testing.assert_allclose(o3, o1, rtol=1e-9, atol=1e-9)
         k += 1
     assert k == round(1.0 / control_dt) and not te1
+
+
+def test_advance_stops_at_the_same_rk4_step_as_the_generic_integration():
+    """A DC-link collapse level raised to 0.96 pu (a subclass, so the fast comparisons run): the
+    episode terminates inside a 10 ms interval at the same RK4 step, time, state and observation
+    as the reference loop (generic ``integrate`` with ``termination_reason`` after every step)."""
+    from envs.system import Plant
+
+    class Strict(Plant):
+        VDC_COLLAPSE = 0.96
+
+    envs = [RPSEnv(plant=Strict.from_case("rps", slip=0.1, external=["WF"]), duration=1.0, control_dt=0.01)
+            for _ in range(2)]
+    for e in envs:
+        e.reset(seed=0)
+    a0 = envs[0].plant.action0.copy()
+    for k in range(30):
+        a = a0 * (1.0 + 0.2 * np.sin(0.3 * k))
+        o1, r1, te1, _, info = envs[0].step(a)
+        o2, r2, te2 = _reference_env_step(envs[1], a)
+        np.testing.assert_array_equal(o1, o2)
+        assert (r1, te1, envs[0]._time) == (r2, te2, envs[1]._time)
+        if te1:
+            break
+    assert te1 and "DC-link collapse" in info["reason"]
+    assert abs(envs[0]._time / 0.01 - round(envs[0]._time / 0.01)) > 1e-6   # stopped inside the interval
 
 
 def test_terminates_equals_termination_reason_near_every_limit():
@@ -311,6 +343,7 @@ def test_terminates_equals_termination_reason_near_every_limit():
         cases.append(x)
     results = [plant.terminates(x) for x in cases]
     assert results == [plant.termination_reason(x) is not None for x in cases]
+    assert results == [plant.terminates(x.tolist()) for x in cases]          # Plant.advance's lists
     assert any(results) and not all(results)
     x = cases[0].copy()
     x[i_v] = 2.0 * u.cp.vdc_trip / nom                  # a trip ...
