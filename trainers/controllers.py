@@ -450,8 +450,9 @@ class MPCAdapter(Adapter):
     # ------------------------------------------------------------------ hot path
     def _gather(self, obs: np.ndarray) -> None:
         g1 = self.__dict__.get("_g1")
-        if g1 is None:
-            g1 = self._g1 = self._gather1_setup()
+        if g1 is None or g1[0] is not self._iy or g1[1] is not self._ii or g1[2] is not self._ir:
+            g1 = self._g1 = (self._iy, self._ii, self._ir, self._gather1_setup())   # (re)derived if rebound
+        g1 = g1[3]
         if g1 and type(obs) is np.ndarray:   # one machine: the same copies and rotation on Python floats
             iy0, iy1, ii0, ii1, ir0, ir1, iw = g1
             ol = obs.tolist()
@@ -626,9 +627,10 @@ class MPCAdapter(Adapter):
             self._warm = True
         self._gather(obs)
         ctrl = self.ctrl
-        tR = getattr(self, "_tR", None)
-        if tR is None:
-            tR = self._tR = self._trusted_setup()
+        tc = self.__dict__.get("_tc")
+        if tc is None or tc[0] is not self._ty or tc[1] is not self._ti or tc[2] is not self._tr or tc[3] is not self._ts:
+            tc = self._tc = (self._ty, self._ti, self._tr, self._ts, self._trusted_setup())   # (re)derived if rebound
+        tR = tc[4]
         if tR is not False and self._inputs_finite():
             if self.kind == "adm":
                 self._learn()
