@@ -46,6 +46,7 @@ Public API
 """
 from __future__ import annotations
 
+import math
 from math import cos, exp, sin, sqrt
 
 import numpy as np
@@ -608,6 +609,9 @@ class Plant:
         self._vdc_idx = np.array([u.i_c.start for u in self.dfig_units], dtype=int)
         self._vdc_nom = np.array([u.cp.vdc_nom for u in self.dfig_units], dtype=float)
         self._build_fast()
+        # for terminates() and set_wind_speed()
+        self._delta_idx_l = self._delta_idx.tolist()
+        self._vdc_chk = tuple((u.i_c.start, float(u.cp.vdc_nom), float(u.cp.vdc_trip)) for u in self.dfig_units)
         self._eig0 = None
         self.set_events(())
 
@@ -659,6 +663,11 @@ class Plant:
 
     def set_wind_speed(self, v) -> None:
         """Set the wind speed (m/s) of every DFIG (one value for all, or one per DFIG)."""
+        ws = self.wind_speed
+        if (type(v) is np.ndarray and v.shape == ws.shape and ws.shape[0] and v.dtype == np.float64
+                and np.isfinite(v).all() and v.min() > 0):
+            ws[:] = v      # hot path (one value per DFIG given, all valid): the same checks, fewer calls
+            return
         v = np.broadcast_to(np.asarray(v, dtype=float), self.wind_speed.shape)
         if not np.all(np.isfinite(v)) or np.any(v <= 0):
             raise ValueError(f"wind speeds must be finite and > 0 m/s, got {v}")
@@ -858,10 +867,11 @@ class Plant:
         self._sn0 = [0.0] * self.n_gen
         self._to_mach_l = self._to_mach.tolist()
 
-    def _evaluate_fast(self, x, actions, solver, meas=None):
+    def _evaluate_fast(self, x, actions, solver, meas=None, as_list=False):
         """The fused kernel: the same right-hand side as :meth:`_evaluate_ref` (see
-        :meth:`_build_fast`). One numpy solve of (S1); the rest in float arithmetic."""
-        xl = x.tolist()
+        :meth:`_build_fast`). One numpy solve of (S1); the rest in float arithmetic. ``x`` may be
+        a list of floats; ``as_list`` returns ``dx`` as a list (:meth:`advance`)."""
+        xl = x if type(x) is list else x.tolist()
         n2 = 2 * self.n_gen
         # [E'_XY, I_src] side by side: the right-hand side of (S1) is [Y_red, -1] @ this
         v = [0.0] * (2 * n2)
@@ -1061,7 +1071,7 @@ class Plant:
                 vd = q_xq * iq
                 qe = eq * id_ - q_xdp * id_ * id_ - q_xq * iq * iq
                 meas[pos] = (pe, qe, sqrt(vq * vq + vd * vd), iq, id_, w)
-        return np.array(dx)
+        return dx if as_list else np.array(dx)
 
     # ------------------------------------------------------------------ measurements
     @property
@@ -1101,9 +1111,9 @@ class Plant:
         x = np.asarray(x, dtype=float)
         solver = self._topos[self.schedule.index(t)].solver
         if self.fast:
-            meas: dict = {}
+            meas = [()] * self.n_gen          # filled by position (= case order = self.units order)
             self._evaluate_fast(x, actions, solver, meas)
-            return np.array([v for u in self.units for v in meas[u.pos]], dtype=float)
+            return np.array([v for m in meas for v in m], dtype=float)
         return self._measure_ref(x, actions, solver)
 
     def _measure_ref(self, x, actions, solver) -> np.ndarray:
@@ -1151,6 +1161,74 @@ class Plant:
     def vdc_volts(self, x: np.ndarray) -> np.ndarray:
         """DC-link voltage of every DFIG, V."""
         return x[self._vdc_idx] * self._vdc_nom
+
+    ADVANCE_MAX_STATES = 64
+    """Largest state for which :meth:`advance` steps on Python lists (beyond it numpy is faster)."""
+
+    def advance(self, x: np.ndarray, t0: float, t1: float, dt: float, actions=None):
+        """Integrate one control interval ``[t0, t1]`` with the fused kernel on Python lists.
+
+        Exactly ``envs.integrate.integrate_final(lambda a, b: self.segment_rhs(a, b, actions), x,
+        t0, t1, dt, breakpoints=self.switching_times, callback=lambda t, x: self.terminates(x))``:
+        the same segments and steps, the classical RK4 stages in the same floating-point
+        operations (``x + (h/2) k1``, ..., ``x + h/6 (k1 + 2 (k2 + k3) + k4)`` elementwise, here on
+        lists: numpy's elementwise float64 arithmetic is IEEE double, as Python's), the same
+        non-finite error and the stop after the first step at which :meth:`terminates`. Without
+        the per-stage array conversions and numpy calls it is ~7 us cheaper per RK4 step at
+        ``rps`` size. Returns ``(t, x)``, or None when it does not apply (reference kernel
+        ``fast = False``, or more than :attr:`ADVANCE_MAX_STATES` states): the caller then uses
+        ``integrate_final``. Tested bit-identical (``tests/test_speed_paths.py``).
+        """
+        if not self.fast or x.shape[0] > self.ADVANCE_MAX_STATES:
+            return None
+        from envs.errors import SimulationError
+        from envs.integrate import segment_grid
+
+        ev = self._evaluate_fast
+        xl = x.tolist()
+        t_new = float(t0)
+        for a, b, n in segment_grid(t0, t1, dt, self.switching_times):
+            solver = self._topos[self.schedule.index(0.5 * (a + b))].solver
+            h = (b - a) / n
+            hh, h6 = 0.5 * h, h / 6.0
+            for k in range(n):
+                k1 = ev(xl, actions, solver, None, True)
+                k2 = ev([xi + hh * ki for xi, ki in zip(xl, k1)], actions, solver, None, True)
+                k3 = ev([xi + hh * ki for xi, ki in zip(xl, k2)], actions, solver, None, True)
+                k4 = ev([xi + h * ki for xi, ki in zip(xl, k3)], actions, solver, None, True)
+                xl = [xi + h6 * (a1 + 2.0 * (a2 + a3) + a4) for xi, a1, a2, a3, a4 in zip(xl, k1, k2, k3, k4)]
+                t_new = b if k == n - 1 else a + (k + 1) * h
+                if not math.isfinite(sum(xl)) and not all(map(math.isfinite, xl)):   # (sum: overflow only)
+                    raise SimulationError(f"the state became non-finite at t = {t_new:.6g} s")
+                if self.terminates(xl):
+                    return t_new, np.array(xl)
+        return t_new, np.array(xl)
+
+    def terminates(self, x: np.ndarray) -> bool:
+        """``termination_reason(x) is not None``, fast (the integrator calls it after every step).
+
+        The same tests on the same products (``x[vdc] * vdc_nom`` against ``vdc_trip`` and
+        against ``VDC_COLLAPSE * vdc_nom``); the angle spread only near its limit goes through
+        :meth:`termination_reason` (below 3 rad, 172 deg, it cannot exceed 180 deg). A
+        ``termination_reason`` or ``validity_reason`` replaced on the instance or overridden in a
+        subclass (``trainers.studies.fault`` does so) is always called instead.
+        """
+        d = self.__dict__
+        if ("termination_reason" in d or "validity_reason" in d or "VDC_COLLAPSE" in d
+                or type(self).termination_reason is not Plant.termination_reason
+                or type(self).validity_reason is not Plant.validity_reason):
+            return self.termination_reason(np.asarray(x, dtype=float)) is not None
+        di = self._delta_idx_l
+        if len(di) >= 2:
+            dl = [float(x[i]) for i in di]
+            if max(dl) - min(dl) > 3.0:
+                return self.termination_reason(np.asarray(x, dtype=float)) is not None
+        lows = self.VDC_COLLAPSE
+        for i, nom, trip in self._vdc_chk:
+            vg = float(x[i]) * nom
+            if vg > trip or vg < lows * nom:
+                return True
+        return False
 
     def termination_reason(self, x: np.ndarray) -> str | None:
         """Why an episode must end at ``x``, or None: loss of synchronism (SG rotor-angle spread

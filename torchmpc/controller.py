@@ -268,6 +268,8 @@ class _BankController(nn.Module):
         bf, kbb = self._buffers, kb._buffers
         B, n, nx, nxa, ny = self.B, self.n, self._nx, self.bank.nxa, self.ny
         if bf["k"].item() > 0:
+            if "_est_split" not in self.__dict__:   # (derived once; not a buffer)
+                object.__setattr__(self, "_est_split", (nxa, ny, nxa, nx, ny))
             if B == 1:
                 # the same operator split in its shared columns [u(k-1), I_T(k), y(k)] (one product
                 # for all models, plus the constant column) and its per-model columns
@@ -280,9 +282,11 @@ class _BankController(nn.Module):
                 z = torch.cat((kbb["x_post"], bf["u_prev"].unsqueeze(1).expand(B, n, self.nu), bf["h_x_prev"], one,
                                i_T.unsqueeze(1).expand(B, n, self.ni), y.unsqueeze(1).expand(B, n, ny)), 2)
                 out = torch.matmul(bf["_Mall"], z.unsqueeze(3)).squeeze(3)
-            x_prior, e = out[:, :, :nxa], out[:, :, nxa:nxa + ny]
-            x_post, h = out[:, :, nxa + ny:2 * nxa + ny], out[:, :, 2 * nxa + ny:]
-            kbb["x_prior"] = x_prior
+            # the stacked [x_{k|k-1}; e_k; x_{k|k}; h_x,k; h_y,k] as views, in one call
+            x_prior, e, x_post, h_x, h_y = out.split(self._est_split, 2)
+            kbb["x_prior"], kbb["e"], kbb["x_post"] = x_prior, e, x_post
+            kbb["steps"].add_(1)
+            return h_x, h_y, x_post, e
         else:  # first step: no prediction
             one = bf["_one"].expand(B, n, 1)
             iT = i_T.unsqueeze(1).expand(B, n, self.ni)
@@ -356,6 +360,21 @@ class _BankController(nn.Module):
             if not bool(torch.isfinite(features).all()):
                 raise NonFiniteError("features contain NaN or infinity")
         loss = self._learn(y) if (learn and self.learns) else None
+        return self._step_core(y, i_T, R, slip, features, loss)
+
+    def step_trusted(self, y: Tensor, i_T: Tensor, R: Tensor, slip: Optional[Tensor] = None) -> StepResult:
+        """:meth:`step` with ``learn=False`` for inputs that are right by construction (hot path).
+
+        No shape, dtype or finiteness checks: ``y (B, ny)``, ``i_T (B, ni)``, ``R (B, Np, ny)`` (a
+        held reference: an expanded view is fine, it is copied where it is stored), ``slip (B,)``,
+        all finite, of the bank's dtype and without autograd history. For a caller that validated
+        its buffers once and checks finiteness itself (``trainers.controllers.MPCAdapter``); the
+        arithmetic is that of :meth:`step` (the same code after the checks), so the results are
+        identical.
+        """
+        return self._step_core(y, i_T, R, slip, None, None)
+
+    def _step_core(self, y, i_T, R, slip, features, loss) -> StepResult:
         h_x, h_y, x, e = self._estimate(y, i_T)
         w, feat, res = self._decide(y, R, slip, e, x, h_x, h_y, features)
         bf = self._buffers
@@ -428,6 +447,10 @@ class ADMMPC(_BankController):
     """
 
     learns = True
+    #: with box bounds, take the fast learning path at the samples where the unconstrained solution
+    #: is feasible (the layer's own answer and gradient there, :meth:`_predict`); False: always
+    #: autograd when bounded (the behaviour before; tested equal)
+    fast_bounded = True
 
     def __init__(self, bank: ModelBank, batch: int = 1, config: ControllerConfig = ControllerConfig(), *,
                  noise: NoiseModel = NoiseModel(), u0: Optional[Tensor] = None):
@@ -508,17 +531,57 @@ class ADMMPC(_BankController):
         """Weights and MPC solve; returns ``(w, res, saved)``.
 
         Fast path (:meth:`_fast_ok`): no autograd graph; ``saved`` holds the intermediates of the
-        hand-written vector-Jacobian products (``weighting._bp_vjp``, ``mpc._mpc_vjp``). Otherwise
-        (``saved = None``) the graph from the network parameters is recorded for autograd.
+        hand-written vector-Jacobian products (``weighting._bp_vjp``, ``mpc._mpc_vjp``). With box
+        bounds (:attr:`fast_bounded`) the same fast path is taken at every sample where the
+        unconstrained solution is feasible (the bounded layer returns exactly that solution and its
+        gradient there; the layer's own feasibility test decides). Otherwise (``saved = None``) the
+        graph from the network parameters is recorded for autograd.
         """
+        mpc = self._mpc
         if self._fast_ok():
             w, o_h, s = self._net.forward_saved(feat)
-            res, saved = self._mpc.solve_saved(w, x, up, hx, hy, R, models=self._models)
+            res, saved = mpc.solve_saved(w, x, up, hx, hy, R, models=self._models)
             return w, res, (feat, o_h, s, saved)
+        if self.fast and self.fast_bounded and self._net.fused and mpc.fused and mpc.bounded and not mpc.learn_cost:
+            # Box bounds: the layer returns the unconstrained solution (value and gradient) when it
+            # is feasible (torchmpc.mpc, "Gradient, exactly"), so the graph-free solve and the
+            # hand-written products apply there too; the same feasibility test as the layer's
+            # forward decides, and an infeasible point falls through to the general path.
+            w, o_h, s = self._net.forward_saved(feat)
+            res, saved = mpc.solve_saved(w, x, up, hx, hy, R, models=self._models)
+            if self._feasible(mpc, res.dU, up):
+                return w, res, (feat, o_h, s, saved)
         with torch.enable_grad():
             w = self._net(feat)
             res = self._mpc(w, x, up, hx, hy, R, models=self._models)
         return w, res, None
+
+    def _feasible(self, mpc, dU: Tensor, up: Tensor) -> bool:
+        """The bounded layer's feasibility test of the unconstrained moves: every cumulative input
+        ``u_prev + cumsum(dU)`` within ``[lb, ub]`` (``MultipleModelMPC.forward``). Batch 1 in
+        Python floats on the same sequential sums (bit-identical decisions; the bounds are read
+        again whenever their tensors change)."""
+        bf = mpc._buffers
+        lb, ub = bf["lb"], bf["ub"]
+        if up.shape[0] != 1:
+            v = (up.unsqueeze(1) + torch.cumsum(dU, 1)).view(up.shape[0], mpc.m)
+            return not bool(((v > ub) | (v < lb)).any())
+        key = (id(lb), lb._version, id(ub), ub._version)
+        cache = self.__dict__.get("_bounds_cache")
+        if cache is None or cache[0] != key:
+            cache = (key, lb.tolist(), ub.tolist())
+            object.__setattr__(self, "_bounds_cache", cache)
+        _, lo, hi = cache
+        acc = up.view(-1).tolist()            # u_prev + du(k) + ... + du(k+i), per input
+        nu = len(acc)
+        c = [0.0] * nu
+        for i, d in enumerate(dU.view(-1).tolist()):
+            j = i % nu
+            c[j] = d if i < nu else c[j] + d  # torch.cumsum: the same sequential sums
+            v = acc[j] + c[j]
+            if v > hi[i] or v < lo[i]:
+                return False
+        return True
 
     def _decide(self, y, R, slip, e, x, h_x, h_y, features=None):
         feat = self.features(y, R, slip, e) if features is None else features
@@ -542,7 +605,61 @@ class ADMMPC(_BankController):
             raise NonFiniteError("y contains NaN or infinity (measurements must be finite)")
         return self._learn(y)
 
+    def learn_guarded(self, y: Tensor, grad_limit: float = math.inf):
+        """The online update with ``y(k)`` (Eq. 34-35), taken only if its gradient is admissible.
+
+        The gradient of the configured path is computed first; the optimiser step is taken only if
+        the gradient is finite and its 2-norm is at most ``grad_limit``, so a skipped update never
+        touches the parameters or the momentum buffer (no snapshot and rollback). ``y`` is trusted
+        (shape ``(B, ny)``, finite, the bank's dtype; what :meth:`learn` checks). One host sync
+        (the norm) per update.
+
+        Returns
+        -------
+        (E, grad_norm, status)
+            ``E`` (B,) or None; ``grad_norm`` (float, NaN when no gradient was formed or it is not
+            finite); ``status``: ``"none"`` (no pending prediction), ``"updated"``, ``"nonfinite"``
+            (the update :meth:`learn` would refuse with :class:`NonFiniteError`; ``E`` None) or
+            ``"limit"`` (finite, norm above ``grad_limit``; ``E`` given).
+
+        The decisions are those of :meth:`learn` followed by the norm test: non-finite means a
+        non-finite gradient sum (as :meth:`_learn` tests); then ``grad_norm <= grad_limit``.
+        """
+        g = self._gradient(y)
+        if g is None:
+            return None, math.nan, "none"
+        E, grad = g
+        gn = torch.linalg.vector_norm(grad).item()
+        if not (gn <= grad_limit and gn < 1e300):
+            # rare path, exactly the old order of tests: is the sum finite (learn's test)? then the norm
+            # (below 1e300 the sum of the entries cannot overflow, so the fast test above is the same)
+            if not math.isfinite(grad.sum().item()):
+                return None, math.nan, "nonfinite"
+            if not gn <= grad_limit:
+                self._buffers["p_valid"] = self._false
+                return _nograd(E), gn, "limit"
+        self._apply_gradient(grad)
+        return _nograd(E), gn, "updated"
+
+    def _apply_gradient(self, grad: Tensor) -> None:
+        """Eq. 35: one momentum step with ``grad`` on theta; the prediction is consumed."""
+        self._net._parameters["theta"].grad = grad
+        momentum_step(self.optimizer)     # == self.optimizer.step(), bit for bit (tested)
+        self._buffers["p_valid"] = self._false
+
     def _learn(self, y: Tensor) -> Optional[Tensor]:
+        g = self._gradient(y)
+        if g is None:
+            return None
+        E, grad = g
+        if not math.isfinite(grad.sum().item()):
+            raise NonFiniteError("online learning produced a non-finite gradient; update skipped")
+        self._apply_gradient(grad)
+        return _nograd(E)
+
+    def _gradient(self, y: Tensor):
+        """``(E (B,), dE/dtheta)`` of the pending prediction through the configured path, or None
+        when there is none (before the first step, or already learned from)."""
         bf = self._buffers
         pv = bf["p_valid"]     # the step sets the shared flags _true/_false: test identity first (no sync)
         if pv is self._false or (pv is not self._true and not pv.item()):
@@ -577,12 +694,7 @@ class ADMMPC(_BankController):
                 cots.append(cw)
             with torch.enable_grad():   # one autograd call: the path's vector-Jacobian product
                 (grad,) = torch.autograd.grad(outs, theta, grad_outputs=cots)
-        if not math.isfinite(grad.sum().item()):
-            raise NonFiniteError("online learning produced a non-finite gradient; update skipped")
-        theta.grad = grad
-        momentum_step(self.optimizer)     # == self.optimizer.step(), bit for bit (tested)
-        bf["p_valid"] = self._false
-        return _nograd(E)
+        return E, grad
 
 
 class BDMMPC(_BankController):

@@ -70,11 +70,13 @@ horizon. Default 0.5 pu: an ASSUMPTION standing for the rotor-side converter's v
 paper gives none; the plant has none). At the bank's slips the steady rotor voltage is
 ``|u_op| <= 0.22 pu`` (slip +-0.2), so 0.5 pu leaves a factor 2 for transients.
 
-Robust online learning (ADM-MPC): the update with ``y(k)`` is taken by :meth:`ADMMPC.learn` before
-the step. A non-finite gradient (``torchmpc.errors.NonFiniteError``) skips the update; so does a
-gradient whose norm exceeds ``grad_limit``: the parameters and momentum buffers are restored to
-their values before the update (a snapshot of the single parameter vector ``theta`` and its
-buffer). Each skip is counted (``skipped_nonfinite``, ``skipped_limit``) and the run goes on.
+Robust online learning (ADM-MPC): the update with ``y(k)`` is taken by ``ADMMPC.learn_guarded``
+before the step. A non-finite gradient (what ``ADMMPC.learn`` refuses with
+``torchmpc.errors.NonFiniteError``) skips the update; so does a gradient whose norm exceeds
+``grad_limit``: the gradient is tested before the optimiser step, so a skipped update leaves the
+parameters and the momentum buffer as they were (the same outcome as the earlier
+snapshot-and-rollback rule, tested step for step). Each skip is counted (``skipped_nonfinite``,
+``skipped_limit``) and the run goes on.
 
 Sign matrix of the plant Jacobian (Eq. 36): ``torchmpc.learning.jacobian_sign`` requires one sign
 pattern over the bank. On ``rps`` at a 1 ms sample the one-step gains ``H_j G_j`` do NOT share
@@ -520,6 +522,26 @@ class MPCAdapter(Adapter):
 
     # ------------------------------------------------------------------ hot path
     def _gather(self, obs: np.ndarray) -> None:
+        g1 = self.__dict__.get("_g1")
+        if g1 is None or g1[0] is not self._iy or g1[1] is not self._ii or g1[2] is not self._ir:
+            g1 = self._g1 = (self._iy, self._ii, self._ir, self._gather1_setup())   # (re)derived if rebound
+        g1 = g1[3]
+        if g1 and type(obs) is np.ndarray:   # one machine: the same copies and rotation on Python floats
+            iy0, iy1, ii0, ii1, ir0, ir1, iw = g1
+            ol = obs.tolist()
+            ps, qs, iq, id_ = ol[iy0], ol[iy1], ol[ii0], ol[ii1]
+            y, i = self._y, self._i
+            y[0, 0], y[0, 1] = ps, qs
+            if ir0 is not None:
+                self._r[0, 0], self._r[0, 1] = ol[ir0], ol[ir1]
+            w = ol[iw]
+            self._w[0] = w
+            self._s[0] = 1.0 - w
+            if self._rotate:
+                i[0, 0], i[0, 1] = self._rotate1(ps, qs, iq, id_)
+            else:
+                i[0, 0], i[0, 1] = iq, id_
+            return
         np.take(obs, self._iy, out=self._y)
         np.take(obs, self._ii, out=self._i)
         if self._ir is not None:
@@ -533,24 +555,7 @@ class MPCAdapter(Adapter):
         """Update the held voltage angle from ``y, I_T`` and rotate ``I_T`` by ``-(theta - theta_ref)``."""
         y, i = self._y, self._i
         if self.B == 1:   # one machine: Python floats (a few times faster than numpy on 1-element arrays)
-            ps, qs = float(y[0, 0]), float(y[0, 1])
-            iq, id_ = float(i[0, 0]), float(i[0, 1])
-            ok1 = ps * ps + qs * qs >= self.S_MIN * self.S_MIN
-            if self._pll is not None:
-                kp, ki, Ts = self._pll
-                pred = float(self._theta[0]) + Ts * float(self._w_pll[0])
-                e = 0.0
-                if ok1:
-                    e = math.remainder(math.atan2(id_ * ps - iq * qs, iq * ps + id_ * qs) - pred, 2 * math.pi)
-                self._theta[0] = pred + kp * e
-                self._w_pll[0] += ki * e
-            elif ok1:
-                self._theta[0] = math.atan2(id_ * ps - iq * qs, iq * ps + id_ * qs)
-            phi = float(self._theta[0]) - self.theta_ref
-            c, sn = math.cos(phi), math.sin(phi)
-            self._cos[0], self._sin[0] = c, sn
-            i[0, 0] = c * iq + sn * id_
-            i[0, 1] = c * id_ - sn * iq
+            i[0, 0], i[0, 1] = self._rotate1(float(y[0, 0]), float(y[0, 1]), float(i[0, 0]), float(i[0, 1]))
             return
         ps, qs, iq, id_ = y[:, 0], y[:, 1], i[:, 0], i[:, 1]
         ok = np.hypot(ps, qs) >= self.S_MIN
@@ -571,6 +576,34 @@ class MPCAdapter(Adapter):
         id2 = c * id_ - sn * iq
         i[:, 0] = iq2
         i[:, 1] = id2
+
+    def _rotate1(self, ps: float, qs: float, iq: float, id_: float):
+        """One machine of :meth:`_to_voltage_frame`: update the held angle (or the PLL), return the
+        rotated current."""
+        ok1 = ps * ps + qs * qs >= self.S_MIN * self.S_MIN
+        if self._pll is not None:
+            kp, ki, Ts = self._pll
+            pred = float(self._theta[0]) + Ts * float(self._w_pll[0])
+            e = 0.0
+            if ok1:
+                e = math.remainder(math.atan2(id_ * ps - iq * qs, iq * ps + id_ * qs) - pred, 2 * math.pi)
+            self._theta[0] = pred + kp * e
+            self._w_pll[0] += ki * e
+        elif ok1:
+            self._theta[0] = math.atan2(id_ * ps - iq * qs, iq * ps + id_ * qs)
+        phi = float(self._theta[0]) - self.theta_ref
+        c, sn = math.cos(phi), math.sin(phi)
+        self._cos[0], self._sin[0] = c, sn
+        return c * iq + sn * id_, c * id_ - sn * iq
+
+    def _gather1_setup(self):
+        """Scalar observation indices ``(Ps|Pe, Qs|Qe, Iq, Id, Psref, Qsref, omega)`` for the float
+        path of :meth:`_gather` (one machine, two outputs and currents), else False."""
+        if not (self.B == 1 and self._y.shape == (1, 2) and self._i.shape == (1, 2) and self._w.shape == (1,)):
+            return False
+        ir = (None, None) if self._ir is None else (int(self._ir[0, 0]), int(self._ir[0, 1]))
+        return (int(self._iy[0, 0]), int(self._iy[0, 1]), int(self._ii[0, 0]), int(self._ii[0, 1])) + ir + (
+            int(self._iw[0]),)
 
     def _write_action(self, u: np.ndarray) -> None:
         """The controller's input ``u`` (B, nu) into the env action, rotated by ``+(theta - theta_ref)``."""
@@ -601,6 +634,34 @@ class MPCAdapter(Adapter):
         self._warm = True
 
     def _learn(self) -> None:
+        """The online update with ``y(k)`` (ADM-MPC), guarded (module docstring).
+
+        ``ADMMPC.learn_guarded`` forms the gradient, tests it (finite, norm <= ``grad_limit``)
+        and only then takes the optimiser step, so a skipped update leaves theta and the momentum
+        buffer untouched without a snapshot. The decisions, the counters, ``grad_norm`` and
+        ``last_error`` are those of the snapshot-and-rollback rule of :meth:`_learn_checked`
+        (tested step for step, ``tests/test_speed_paths.py``). Inputs trusted: :meth:`act` calls
+        it only after :meth:`_inputs_finite`.
+        """
+        ctrl, info = self.ctrl, self._info
+        loss, gn, status = ctrl.learn_guarded(self._ty, self.settings.grad_limit)
+        info["loss"], info["grad_norm"] = loss, gn
+        if status == "updated":
+            info["updates"] += 1
+        elif status != "none":
+            ctrl.network.theta.grad = None      # as after a rollback
+            info["skipped"] += 1
+            if status == "nonfinite":
+                info["skipped_nonfinite"] += 1
+                self.last_error = "online learning produced a non-finite gradient; update skipped"
+            else:
+                info["skipped_limit"] += 1
+                self.last_error = f"gradient norm {gn:.3g} above grad_limit {self.settings.grad_limit:.3g}"
+
+    def _learn_checked(self) -> None:
+        """The update through the validating ``ADMMPC.learn`` with snapshot and rollback: the path
+        for inputs that are not all finite (``learn`` refuses a non-finite ``y`` with
+        ``NonFiniteError``, counted as a non-finite skip, exactly as before)."""
         from torchmpc.errors import NonFiniteError
 
         ctrl, info = self.ctrl, self._info
@@ -644,20 +705,58 @@ class MPCAdapter(Adapter):
         theta.grad = None
 
     def act(self, obs: np.ndarray) -> np.ndarray:
-        """One controller step on the flat observation ``obs``; returns the env action."""
+        """One controller step on the flat observation ``obs``; returns the env action.
+
+        Hot path: the gathered buffers were shaped at construction (:meth:`_trusted_setup`), so
+        once they are finite (:meth:`_inputs_finite`) the controller is called without its
+        per-call validation (``ADMMPC.learn_guarded``, ``step_trusted``: the same arithmetic).
+        Otherwise the validating calls run (which raise the typed errors).
+        """
         if not self._warm:
             self.warm_start(obs, int(round(self.settings.warm_start_s / self.dt)))
             self._warm = True
         self._gather(obs)
-        if self.kind == "adm":
-            self._learn()
-            res = self.ctrl.step(self._ty, self._ti, self._tr, self._ts, learn=False)
+        ctrl = self.ctrl
+        tc = self.__dict__.get("_tc")
+        if tc is None or tc[0] is not self._ty or tc[1] is not self._ti or tc[2] is not self._tr or tc[3] is not self._ts:
+            tc = self._tc = (self._ty, self._ti, self._tr, self._ts, self._trusted_setup())   # (re)derived if rebound
+        tR = tc[4]
+        if tR is not False and self._inputs_finite():
+            if self.kind == "adm":
+                self._learn()
+            res = ctrl.step_trusted(self._ty, self._ti, tR, self._ts)
+        elif self.kind == "adm":
+            self._learn_checked()
+            res = ctrl.step(self._ty, self._ti, self._tr, self._ts, learn=False)
         else:
-            res = self.ctrl.step(self._ty, self._ti, self._tr, self._ts)
+            res = ctrl.step(self._ty, self._ti, self._tr, self._ts)
         info = self._info
         info["weights"], info["innovations"] = res.weights, res.innovations
         self._write_action(res.u.numpy())
         return self._action
+
+    def _trusted_setup(self):
+        """The held reference over the horizon as a view of the reference buffer, ``(B, Np, ny)``
+        (what ``ADMMPC.step`` makes of a ``(B, ny)`` reference), if the buffers fit the controller
+        exactly (shapes, the bank's dtype); else False (the validating path is used)."""
+        ctrl, torch = self.ctrl, self._torch
+        dt = ctrl.u_prev.dtype
+        B, ny, ni = ctrl.B, ctrl.ny, ctrl.ni
+        ok = (self._ty.shape == (B, ny) and self._ti.shape == (B, ni) and self._tr.shape == (B, ny)
+              and self._ts.shape == (B,) and all(t.dtype == dt for t in (self._ty, self._ti, self._tr, self._ts)))
+        if not ok:
+            return False
+        return self._tr.unsqueeze(1).expand(B, ctrl.Np, ny)
+
+    def _inputs_finite(self) -> bool:
+        """All gathered controller inputs (y, I_T, r, slip) finite (a sum of finite values can only
+        overflow, which sends the sample to the validating path: never a wrong acceptance)."""
+        if self.B == 1 and self._y.shape[1] == 2 and self._i.shape[1] == 2:   # Python floats: ~1 us
+            y, i, r = self._y[0], self._i[0], self._r[0]
+            v = float(y[0]) + float(y[1]) + float(i[0]) + float(i[1]) + float(r[0]) + float(r[1]) + float(self._s[0])
+        else:
+            v = float(self._y.sum()) + float(self._i.sum()) + float(self._r.sum()) + float(self._s.sum())
+        return math.isfinite(v)
 
     # ------------------------------------------------------------------ rate calibration
     def calibrate(self, env, seed: int = 0) -> list:
