@@ -26,12 +26,12 @@ for ADM-MPC, BDM-MPC and PI. Each controller gets its own run folder
 TensorBoard events, checkpoints and a figure. The DFIG starts at the steady state of the first
 plateau (slip ``1 - mppt_speed(v(0))``).
 
-Control sample: the default ``plant.control_dt`` of ``mppt`` is 10 ms, NOT the issue's 1 ms,
-because ADM-MPC with online learning costs ~1 ms of wall time per step on this machine (the
-torchmpc step at batch 1 is ~0.6 ms plus the adapter and the plant, ``python -m
-trainers.benchmarks``), so 600 s at 1 ms takes ~10-15 min, outside "a few minutes"; at 10 ms the
-same run takes ~1-2 min. The 1 ms setting is ``--set plant.control_dt=0.001`` (the bank is then
-built at 1 ms; Np = 10 samples is then a 10 ms horizon).
+Control sample: the default ``plant.control_dt`` of ``mppt`` is 10 ms, NOT the issue's 1 ms:
+ADM-MPC with online learning in this loop costs ~0.55 ms of wall time per sample (plant ~0.17 ms,
+adapter + controller ~0.38 ms; ``python -m trainers.benchmarks``, README "Speed"), so 600 s at
+1 ms takes ~6 min, outside "a few minutes"; at 10 ms the same run takes ~1-2 min. The 1 ms
+setting is ``--set plant.control_dt=0.001`` (the bank is then built at 1 ms; Np = 10 samples is
+then a 10 ms horizon).
 
 ``metrics.json`` keys: those of ``trainers.loop.METRIC_KEYS`` plus ``table1`` (rows ``t``,
 ``setpoint_paper`` (Table 1), ``pref`` (the plant's MPPT set point at that time), ``p_total``
