@@ -198,6 +198,11 @@ def _git_commit(out_dir: Path | None = None) -> str:
     return f"`{head}`" + (f" + uncommitted changes in {len(dirty)} tracked files" if dirty else "")
 
 
+def _sci(v) -> str:
+    """Three significant digits (small tracking errors must not print as 0.000)."""
+    return "-" if v is None else f"{float(v):.3g}"
+
+
 def _fmt(v, nd=4):
     if v is None:
         return "-"
@@ -330,8 +335,8 @@ def _mppt_section(res: dict, quick: bool, out_dir: Path) -> list[str]:
                 lines.append("")
                 lines.append(f"- {lab}: max |Pref - P| at the sample times "
                              f"{(f'{max(errs):.2e}' if errs else '- (no sample time reached)')} pu (paper: "
-                             f"{max(pe):.1e} pu); whole-run RMS tracking error of Ps {_fmt(runs[k].get('p_rmse'), 3)} "
-                             f"pu, max {_fmt(runs[k].get('p_max_abs_err'), 3)} pu; Vdc {_fmt(runs[k].get('vdc_min_v'), 1)}"
+                             f"{max(pe):.1e} pu); whole-run RMS tracking error of Ps {_sci(runs[k].get('p_rmse'))} "
+                             f"pu, max {_sci(runs[k].get('p_max_abs_err'))} pu; Vdc {_fmt(runs[k].get('vdc_min_v'), 1)}"
                              f"-{_fmt(runs[k].get('vdc_max_v'), 1)} V; wall {_fmt(runs[k].get('wall_s'), 1)} s, "
                              f"{_fmt(runs[k].get('real_time_factor'), 1)}x real time"
                              + (f"; ended: {runs[k]['reason']}" if runs[k].get("reason") else "") + ".")
@@ -348,8 +353,9 @@ def _mppt_section(res: dict, quick: bool, out_dir: Path) -> list[str]:
                       "above (the project README's \"Running experiments\" section documents the first-ramp "
                       "collapse and what was tried); nothing here was changed to avoid it.", ""]
     lines += ["Where ours differ and why: our wind profile (`envs.wind.paper_wind_profile`) is built so that the "
-              "plant's MPPT set point equals Table 1's at those times, so the set-point row matches by construction; "
-              "the controllers' rows are what the closed loop gave. The experiment's choices (10 ms control sample, "
+              "plant's MPPT set point equals Table 1's on each plateau at steady state; at the sample times, 75 s "
+              "after a ramp, the rotor speed (slow MPPT mode) has not fully settled, so `Pref` is up to 0.01 pu "
+              "below the paper's set point (the row above); the controllers' rows are what the closed loop gave. The experiment's choices (10 ms control sample, "
               "rate tuning) are documented in `trainers/experiments.py`.", ""]
     return lines
 
@@ -459,7 +465,7 @@ def _summary(results: dict) -> list[str]:
         for k, r in (m.get("runs") or {}).items():
             end = f"ended at {r.get('duration_s', 0):.1f} s: {r['reason'].split(':')[0]}" if r.get("reason") else \
                 f"completed {r.get('duration_s', 0):.0f} s"
-            parts.append(f"{LABELS.get(k, k)} {end}, RMS Ps error {_fmt(r.get('p_rmse'), 4)} pu")
+            parts.append(f"{LABELS.get(k, k)} {end}, RMS Ps error {_sci(r.get('p_rmse'))} pu")
         if parts:
             out.append(f"- **mppt** ({m.get('duration_s')} s requested): " + "; ".join(parts) + ".")
     except Exception:
