@@ -94,3 +94,11 @@ def test_seed_option_seeds_the_network_too():
     args.seed = None
     assert MPPTConfig().controller.seed == 0
     assert apply_overrides(MPPTConfig(), _cli_overrides(MPPTConfig(), args)).controller.seed == 0
+
+
+def test_logdir_that_is_a_file_is_a_clean_error(tmp_path, capsys):
+    f = tmp_path / "not-a-dir"
+    f.write_text("x")
+    assert main(["run", "mppt", "--duration", "0.1", "--logdir", str(f), "--no-progress"] + FAST) == 1
+    err = capsys.readouterr().err
+    assert "LogDirError" in err and "not-a-dir" in err and "Traceback" not in err

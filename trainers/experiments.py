@@ -601,7 +601,7 @@ def cli_run(args) -> int:
         from torchmpc.errors import ModelBankError
 
         known = (ControllerError, CheckpointError, cfgmod.ConfigError, CaseError, UnknownNameError,
-                 PowerFlowError, SimulationError, ModelBankError, ValueError, KeyError, FileNotFoundError)
+                 PowerFlowError, SimulationError, ModelBankError, ValueError, KeyError, OSError)
         if isinstance(exc, known):
             msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
             print(f"torchmpc run {args.experiment}: {type(exc).__name__}: {msg}", file=sys.stderr)

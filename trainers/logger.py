@@ -29,10 +29,19 @@ from typing import Any, Mapping
 TAG_PREFIXES = ("weights/", "tracking/", "model/", "plant/", "train/")
 
 
+class LogDirError(OSError):
+    """The run folder cannot be created (``logdir`` is a file, not writable, ...)."""
+
+
 def run_dir(logdir: str | Path, experiment: str, controller: str, seed: int, stamp: str | None = None) -> Path:
     """The folder of one run, ``<logdir>/<experiment>/<stamp>_<controller>_s<seed>``, created.
 
     If the folder already exists (two runs in the same second), a suffix ``-2``, ``-3``... is added.
+
+    Raises
+    ------
+    LogDirError
+        The folder cannot be created; the message names it and the reason.
     """
     stamp = stamp or time.strftime("%Y%m%d-%H%M%S")
     base = Path(logdir) / experiment / f"{stamp}_{controller}_s{seed}"
@@ -40,7 +49,11 @@ def run_dir(logdir: str | Path, experiment: str, controller: str, seed: int, sta
     while path.exists():
         k += 1
         path = base.with_name(f"{base.name}-{k}")
-    path.mkdir(parents=True)
+    try:
+        path.mkdir(parents=True)
+    except OSError as exc:
+        raise LogDirError(f"cannot create the run folder {path} under logdir {str(logdir)!r}: "
+                          f"{exc.strerror or exc} (expected a writable directory)") from exc
     return path
 
 
