@@ -95,6 +95,17 @@ def test_logged_scalars_read_back_with_every_point(tmp_path):
     assert steps[-1] == n - 1 and values[-1] == pytest.approx(0.5 + n - 1)
 
 
+def test_non_finite_scalars_are_written_as_nan(tmp_path):
+    import math
+
+    with RunLogger(tmp_path) as log:
+        for k, v in enumerate((1.0, float("inf"), float("nan"), -2.0)):
+            log.record("train/grad_norm", v)
+            log.dump(k)
+    vals = [v for _, v in read_scalars(tmp_path)["train/grad_norm"]]
+    assert vals[0] == 1.0 and math.isnan(vals[1]) and math.isnan(vals[2]) and vals[3] == -2.0
+
+
 def test_tags_outside_the_scheme_are_refused(tmp_path):
     log = RunLogger(tmp_path, tensorboard=False)
     with pytest.raises(ValueError, match="scheme"):

@@ -95,7 +95,9 @@ class RunLogger:
         if tensorboard:
             from torch.utils.tensorboard import SummaryWriter
 
-            self._writer = SummaryWriter(log_dir=str(self.path), flush_secs=flush_secs)
+            # max_queue: a full queue blocks the loop on the writer thread (measured: ~8 % of an mppt run
+            # at the default 10); the events still reach the file every flush_secs
+            self._writer = SummaryWriter(log_dir=str(self.path), flush_secs=flush_secs, max_queue=1000)
             self._writer.add_custom_scalars(custom_scalars_layout())
 
     # -- scalars -------------------------------------------------------------------------------
@@ -111,10 +113,20 @@ class RunLogger:
 
     def dump(self, step: int, sim_time: float | None = None) -> None:
         """Write the buffered scalars at ``step``; non-finite values are written as NaN, not dropped."""
-        if self._writer is not None:
+        if self._writer is not None and self._pending:
             walltime = None if sim_time is None else float(sim_time)
-            for tag, value in self._pending.items():
-                self._writer.add_scalar(tag, value if math.isfinite(value) else float("nan"), step, walltime=walltime)
+            vals = [(tag, value if math.isfinite(value) else float("nan")) for tag, value in self._pending.items()]
+            fw = getattr(self._writer, "_get_file_writer", None)
+            if fw is not None:
+                # one event holding every scalar of this step (the format add_scalar writes, one
+                # Summary.Value per tag; ~25x fewer events and protobuf objects than a call per tag)
+                from tensorboard.compat.proto.summary_pb2 import Summary
+
+                summ = Summary(value=[Summary.Value(tag=tag, simple_value=v) for tag, v in vals])
+                fw().add_summary(summ, step, walltime)
+            else:   # pragma: no cover - another SummaryWriter implementation
+                for tag, v in vals:
+                    self._writer.add_scalar(tag, v, step, walltime=walltime)
         self._pending.clear()
 
     # -- text, figures, metrics ----------------------------------------------------------------

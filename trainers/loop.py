@@ -375,12 +375,12 @@ def _log(logger, sig, obs, pr, qr, ep, eq, li, env, n_models, B, step, t):
         rec("tracking/q_err_farm", float(np.mean(np.abs(eq))))
     w = li["weights"]
     if w is not None:
-        w0 = w[0]
+        w0 = w[0].tolist()
         for j in range(n_models):
             rec(f"weights/model_{j}", w0[j])
     e = li["innovations"]
     if e is not None:
-        en = e[0].norm(dim=1)
+        en = e[0].norm(dim=1).tolist()
         for j in range(n_models):
             rec(f"model/innovation_{j}", en[j])
     loss = li["loss"]
