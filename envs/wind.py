@@ -154,12 +154,25 @@ class PaperWindProfile:
         self.ramp = float(ramp)
 
     def __call__(self, t):
+        if isinstance(t, (float, int)) or (isinstance(t, np.generic) and np.ndim(t) == 0):
+            return self._scalar(float(t))
         t = np.asarray(t, dtype=float)
         v = np.full(t.shape, self.plateaus[0])
         for k, t0 in enumerate(self.ramp_starts):
             tau = np.clip((t - t0) / self.ramp, 0.0, 1.0)
             v = v + (self.plateaus[k + 1] - self.plateaus[k]) * 0.5 * (1.0 - np.cos(math.pi * tau))
         return float(v) if v.ndim == 0 else v
+
+    def _scalar(self, t: float) -> float:
+        """The same arithmetic on Python floats (one call per control sample in the trainer; the
+        array path costs ~30 numpy calls). ``tests/test_wind.py`` checks it equals the array path."""
+        pl = self._pl = getattr(self, "_pl", None) or (self.plateaus.tolist(), self.ramp_starts.tolist())
+        plateaus, starts = pl
+        v = plateaus[0]
+        for k, t0 in enumerate(starts):
+            tau = min(max((t - t0) / self.ramp, 0.0), 1.0)
+            v = v + (plateaus[k + 1] - plateaus[k]) * 0.5 * (1.0 - math.cos(math.pi * tau))
+        return v
 
 
 def paper_wind_profile(tp: TurbineParams = TurbineParams(), p_loss: float | Callable = 0.0,

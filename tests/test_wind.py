@@ -170,3 +170,16 @@ def test_closed_loop_mppt_reproduces_table1_setpoints():
     for k, pk in enumerate(TABLE1_SETPOINTS):
         assert abs(p_elec(sol.y[:, k]) - pk) < 1e-3, (k, p_elec(sol.y[:, k]), pk)
         assert abs(sol.y[9, k] - 1.0) < 1e-3
+
+
+def test_paper_profile_scalar_path_equals_the_array_path():
+    """The float path (one call per control sample) is the same arithmetic as the array path."""
+    import numpy as np
+
+    from envs.wind import paper_wind_profile
+
+    w = paper_wind_profile()
+    ts = np.linspace(-5.0, 650.0, 20001)
+    arr = w(ts)
+    assert all(w(float(t)) == a for t, a in zip(ts, arr))
+    assert w(np.float64(123.4)) == w(np.array([123.4]))[0] and isinstance(w(100), float)
