@@ -347,46 +347,19 @@ def test_frame_feedback_destabilises_the_member_at_its_own_slip_and_the_nonlinea
     1e-7 kick of E'q, grows at that mode's rate: the matrix-pencil fit of E'q over 0.3-1 s finds
     the predicted eigenvalue within 0.1 % of |s| (the response is also the linear model's within
     its first-order remainder)."""
-    from envs.env import RPSEnv
-    from envs.linearize import linearize
+    from ringdown import single_member_loop
 
-    slip = 0.2
+    r = single_member_loop(E, dataclasses.replace(E.EigConfig().settings, pll_hz=None), 0.2, 1e-7, 1.0, TS)
+    ext, idx, ad, w, ev, X, L = r["ext"], r["idx"], r["ad"], r["w"], r["ev"], r["X"], r["L"]
     with E._one_torch_thread():
-        ext = linearize("rps", slip=slip, external=["WF"])
-        idx = E.measurement_index(ext.measurement_names, "WF")
-        st = E.settle("bdm", "rps", slip, "WF", TS, 0.05, dataclasses.replace(E.EigConfig().settings, pll_hz=None))
-        ad = st.adapter
-        w = np.zeros(ad.n_models)
-        w[int(np.argmin(np.abs(np.asarray(ad.ctrl.bank.slips, dtype=float) - slip)))] = 1.0
-        m0, a0 = np.asarray(ext.y_full0, dtype=float), np.asarray(ext.action0, dtype=float)
-        amap, _ = E.adapter_linear_map(ad, m0, a0, idx, weights=w)
+        m0 = np.asarray(ext.y_full0, dtype=float)
         cmap = E.controller_affine_map(ad.ctrl, m0, idx, weights=w)
         Ad, Bd = E.discretise_plant(ext.A_full, ext.B_full, TS)
-        A = E.closed_loop_matrix(Ad, Bd, ext.C_full, ext.D_full, amap)
-        ev = modal_analysis(A, E.closed_loop_names(ext.state_names_full, amap, ext.action_names), sample_time=TS).eigenvalues
         ev_c = modal_analysis(E.closed_loop_matrix(Ad, Bd, ext.C_full, ext.D_full, cmap),
                               tuple(ext.state_names_full) + cmap.names, sample_time=TS).eigenvalues
-        lam = ev[int(np.argmax(ev.real))]
-        assert ev_c.real.max() < 1e-6                        # without the frame feedback: stable
-        assert lam.real > 1.0 and 5.0 < abs(lam.imag) / (2 * np.pi) < 15.0, lam
-        T = 1.0
-        env = RPSEnv("rps", slip=slip, external=["WF"], control_dt=TS, duration=T + 1.0)
-        x0 = env.plant.x0.copy()
-        ieq = list(env.plant.layout.names).index("WF.Eq")
-        x_init = x0.copy()
-        x_init[ieq] += 1e-7
-        obs, _ = env.reset(seed=0, options={"x0": x_init})
-        z = np.concatenate([x_init - x0, np.zeros(amap.Phi.shape[0] + a0.size)])
-        X, L = [], []
-        with E.FrozenAdapter(ad, idx, weights=w):
-            E._state_put(ad.ctrl, amap.xi_lin)
-            for _ in range(int(round(T / TS))):
-                obs, _, term, _, info = env.step(ad.act(obs).copy())
-                assert not term
-                z = A @ z
-                X.append(info["x"][ieq] - x0[ieq])
-                L.append(z[ieq])
-    X, L = np.asarray(X), np.asarray(L)
+    lam = ev[int(np.argmax(ev.real))]
+    assert ev_c.real.max() < 1e-6                        # without the frame feedback: stable
+    assert lam.real > 1.0 and 5.0 < abs(lam.imag) / (2 * np.pi) < 15.0, lam
     assert np.abs(X[-10:]).max() > 100 * 1e-7                     # it grows ...
     assert np.linalg.norm(X - L) / np.linalg.norm(L) < 0.05        # ... as the linear model says
     t = TS * np.arange(1, X.size + 1)

@@ -94,46 +94,12 @@ def test_pll_stabilises_the_member_at_its_own_slip_and_the_nonlinear_loop_agrees
     with all the weight on the S = 0.2 member, an unstable 11 Hz E' mode): with the 2 Hz PLL the
     linear closed loop is stable, and ``RPSEnv`` with the real ``adapter.act`` after a 1e-5 kick of
     E'q decays and follows the linear model."""
-    from envs.env import RPSEnv
-    from envs.linearize import linearize
-    from envs.modal import modal_analysis
+    from ringdown import single_member_loop
 
-    slip = 0.2
-    with E._one_torch_thread():
-        ext = linearize("rps", slip=slip, external=["WF"])
-        idx = E.measurement_index(ext.measurement_names, "WF")
-        st = E.settle("bdm", "rps", slip, "WF", TS, 0.05, dataclasses.replace(E.EigConfig().settings, pll_hz=2.0))
-        ad = st.adapter
-        w = np.zeros(ad.n_models)
-        w[int(np.argmin(np.abs(np.asarray(ad.ctrl.bank.slips, dtype=float) - slip)))] = 1.0
-        m0, a0 = np.asarray(ext.y_full0, dtype=float), np.asarray(ext.action0, dtype=float)
-        amap, _ = E.adapter_linear_map(ad, m0, a0, idx, weights=w)
-        Ad, Bd = E.discretise_plant(ext.A_full, ext.B_full, TS)
-        A = E.closed_loop_matrix(Ad, Bd, ext.C_full, ext.D_full, amap)
-        ev = modal_analysis(A, E.closed_loop_names(ext.state_names_full, amap, ext.action_names),
-                            sample_time=TS).eigenvalues
-        assert ev.real.max() < 1e-6, ev[np.argmax(ev.real)]          # stable (zeros: integrators)
-        band = ev[(np.abs(ev.imag) / (2 * np.pi) > 5.0) & (np.abs(ev.imag) / (2 * np.pi) < 15.0)]
-        assert band.size and band.real.max() < -1.0, band                # the E' modes damped
-        T = 1.0
-        env = RPSEnv("rps", slip=slip, external=["WF"], control_dt=TS, duration=T + 1.0)
-        x0 = env.plant.x0.copy()
-        ieq = list(env.plant.layout.names).index("WF.Eq")
-        x_init = x0.copy()
-        x_init[ieq] += 1e-5
-        obs, _ = env.reset(seed=0, options={"x0": x_init})
-        z = np.concatenate([x_init - x0, np.zeros(amap.Phi.shape[0] + a0.size)])
-        X, L = [], []
-        with E.FrozenAdapter(ad, idx, weights=w) as fa:
-            E._state_put(ad.ctrl, amap.xi_lin[:fa.n_ctrl])
-            ad._theta[:] = amap.xi_lin[fa.n_ctrl]
-            ad._w_pll[:] = amap.xi_lin[fa.n_ctrl + 1]
-            for _ in range(int(round(T / TS))):
-                obs, _, term, _, info = env.step(ad.act(obs).copy())
-                assert not term
-                z = A @ z
-                X.append(info["x"][ieq] - x0[ieq])
-                L.append(z[ieq])
-    X, L = np.asarray(X), np.asarray(L)
+    r = single_member_loop(E, dataclasses.replace(E.EigConfig().settings, pll_hz=2.0), 0.2, 1e-5, 1.0, TS)
+    ev, X, L = r["ev"], r["X"], r["L"]
+    assert ev.real.max() < 1e-6, ev[np.argmax(ev.real)]          # stable (zeros: integrators)
+    band = ev[(np.abs(ev.imag) / (2 * np.pi) > 5.0) & (np.abs(ev.imag) / (2 * np.pi) < 15.0)]
+    assert band.size and band.real.max() < -1.0, band                # the E' modes damped
     assert np.abs(X[-10:]).max() < 0.3 * np.abs(X[:10]).max()     # it decays ...
     assert np.linalg.norm(X - L) / np.linalg.norm(L) < 0.05        # ... as the linear model says
