@@ -49,3 +49,44 @@ def single_member_loop(E, settings, slip: float, kick: float, T: float, TS: floa
                 X.append(info["x"][ieq] - x0[ieq])
                 L.append(z[ieq])
     return dict(ext=ext, idx=idx, ad=ad, w=w, amap=amap, A=A, ev=ev, X=np.asarray(X), L=np.asarray(L))
+
+
+def one_step_remainders(fa, amap, Acls: dict, slip: float, TS: float, eps=(1e-2, 1e-3), seed: int = 3):
+    """Relative remainders ``|F(z* + e v) - F(z*) - A e v| / |A e v|`` of the nonlinear sampled
+    loop's one-step map ``F`` against each closed-loop matrix in ``Acls``, for each ``e``.
+
+    ``z = [x; xi; a(k-1)]``; ``F``: the measurement ``m(k) = C x(k) + D a(k-1)`` of the nonlinear
+    plant, the adapter map ``fa(xi, m)`` (a :class:`FrozenAdapter`), and the plant integrated over
+    one sample by DOP853 (rtol 1e-12). Asserts that ``z*`` (``amap.xi_lin``) is an equilibrium.
+    Returns ``{key: [remainder at each e]}``.
+    """
+    from scipy.integrate import solve_ivp
+
+    from envs.system import Plant
+
+    plant = Plant.from_case("rps", slip=slip, external=["WF"])
+    t_pre = plant.switching_times[0] - 1.0 if plant.switching_times else 0.0
+    x0, a0 = plant.x0.copy(), np.asarray(plant.action0, dtype=float)
+    nx, nxi = x0.size, amap.Phi.shape[0]
+
+    def F(z):
+        x, xi, a_prev = z[:nx], z[nx:nx + nxi], z[nx + nxi:]
+        m = plant.measure_flat(t_pre, x, a_prev)
+        xi1, a = fa(xi, m)
+        sol = solve_ivp(lambda t, y: plant.rhs(t_pre, y, a), (0.0, TS), x, method="DOP853",
+                        rtol=1e-12, atol=1e-13)
+        return np.concatenate([sol.y[:, -1], xi1, a])
+
+    zb = np.concatenate([x0, amap.xi_lin, a0])
+    Fb = F(zb)
+    assert np.abs(Fb - zb).max() < 1e-8                 # z* is an equilibrium of the nonlinear loop
+    rng = np.random.default_rng(seed)
+    v = rng.standard_normal(zb.size) * np.maximum(1.0, np.abs(zb)) * 1e-2
+    v[:nx][np.asarray(plant.layout.names) == "WF.vdc"] *= 1e-3 * 1150.0   # volts: scale like pu
+    errs = {k: [] for k in Acls}
+    for e in eps:
+        d = F(zb + e * v) - Fb
+        for k, A in Acls.items():
+            lin = A @ (e * v)
+            errs[k].append(float(np.linalg.norm(d - lin) / np.linalg.norm(lin)))
+    return errs

@@ -204,39 +204,13 @@ def _loop_variants(ext, idx, st, kind):
 def test_one_step_of_the_nonlinear_loop_with_the_adapter(setup, kind):
     """z = [x; xi; a(k-1)]: F_nl(z* + e v) - F_nl(z*) = Acl e v + O(e^2) with the frame feedback;
     without D_c (or with the controller-only map) the remainder is O(e): the test fails there."""
-    from scipy.integrate import solve_ivp
-
-    from envs.system import Plant
+    from ringdown import one_step_remainders
 
     ext, idx, st = setup
-    plant = Plant.from_case("rps", slip=SLIP, external=["WF"])
-    t_pre = plant.switching_times[0] - 1.0 if plant.switching_times else 0.0
-    x0, a0 = plant.x0.copy(), np.asarray(plant.action0, dtype=float)
-    nx = x0.size
     with E._one_torch_thread():
         amap, Acls = _loop_variants(ext, idx, st, kind)
-        nxi = amap.Phi.shape[0]
         with E.FrozenAdapter(st[kind].adapter, idx, **_kw(st, kind)) as fa:
-            def F(z):
-                x, xi, a_prev = z[:nx], z[nx:nx + nxi], z[nx + nxi:]
-                m = plant.measure_flat(t_pre, x, a_prev)       # m(k) = C x(k) + D a(k-1)
-                xi1, a = fa(xi, m)
-                sol = solve_ivp(lambda t, y: plant.rhs(t_pre, y, a), (0.0, TS), x, method="DOP853",
-                                rtol=1e-12, atol=1e-13)
-                return np.concatenate([sol.y[:, -1], xi1, a])
-
-            zb = np.concatenate([x0, amap.xi_lin, a0])
-            Fb = F(zb)
-            assert np.abs(Fb - zb).max() < 1e-8                 # z* is an equilibrium of the nonlinear loop
-            rng = np.random.default_rng(3)
-            v = rng.standard_normal(zb.size) * np.maximum(1.0, np.abs(zb)) * 1e-2
-            v[:nx][np.asarray(plant.layout.names) == "WF.vdc"] *= 1e-3 * 1150.0   # volts: scale like pu
-            errs = {k: [] for k in Acls}
-            for eps in (1e-2, 1e-3):
-                d = F(zb + eps * v) - Fb
-                for k, A in Acls.items():
-                    lin = A @ (eps * v)
-                    errs[k].append(np.linalg.norm(d - lin) / np.linalg.norm(lin))
+            errs = one_step_remainders(fa, amap, Acls, SLIP, TS)
     full = errs["full"]
     assert full[1] < 1e-4 and 5.0 < full[0] / full[1] < 20.0, errs       # first order
     for k in ("no_Dc", "controller_only"):

@@ -52,40 +52,15 @@ def test_pll_removes_the_feedthrough_and_adds_two_states(setup):
 
 
 def test_one_step_of_the_nonlinear_loop_with_the_pll(setup):
-    from scipy.integrate import solve_ivp
-
-    from envs.system import Plant
+    from ringdown import one_step_remainders
 
     ext, idx, st = setup
-    plant = Plant.from_case("rps", slip=SLIP, external=["WF"])
-    t_pre = plant.switching_times[0] - 1.0 if plant.switching_times else 0.0
-    x0, a0 = plant.x0.copy(), np.asarray(plant.action0, dtype=float)
-    nx = x0.size
     with E._one_torch_thread():
         amap, _ = _maps(ext, idx, st, "pll")
         Ad, Bd = E.discretise_plant(ext.A_full, ext.B_full, TS)
         Acl = E.closed_loop_matrix(Ad, Bd, ext.C_full, ext.D_full, amap)
-        nxi = amap.Phi.shape[0]
         with E.FrozenAdapter(st["pll"].adapter, idx, weights=st["pll"].weights) as fa:
-            def F(z):
-                x, xi, a_prev = z[:nx], z[nx:nx + nxi], z[nx + nxi:]
-                m = plant.measure_flat(t_pre, x, a_prev)
-                xi1, a = fa(xi, m)
-                sol = solve_ivp(lambda t, y: plant.rhs(t_pre, y, a), (0.0, TS), x, method="DOP853",
-                                rtol=1e-12, atol=1e-13)
-                return np.concatenate([sol.y[:, -1], xi1, a])
-
-            zb = np.concatenate([x0, amap.xi_lin, a0])
-            Fb = F(zb)
-            assert np.abs(Fb - zb).max() < 1e-8
-            rng = np.random.default_rng(3)
-            v = rng.standard_normal(zb.size) * np.maximum(1.0, np.abs(zb)) * 1e-2
-            v[:nx][np.asarray(plant.layout.names) == "WF.vdc"] *= 1e-3 * 1150.0
-            errs = []
-            for eps in (1e-2, 1e-3):
-                d = F(zb + eps * v) - Fb
-                lin = Acl @ (eps * v)
-                errs.append(np.linalg.norm(d - lin) / np.linalg.norm(lin))
+            errs = one_step_remainders(fa, amap, {"pll": Acl}, SLIP, TS)["pll"]
     assert errs[1] < 1e-4 and 5.0 < errs[0] / errs[1] < 20.0, errs
 
 
