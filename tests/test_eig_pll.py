@@ -78,3 +78,23 @@ def test_pll_stabilises_the_member_at_its_own_slip_and_the_nonlinear_loop_agrees
     assert band.size and band.real.max() < -1.0, band                # the E' modes damped
     assert np.abs(X[-10:]).max() < 0.3 * np.abs(X[:10]).max()     # it decays ...
     assert np.linalg.norm(X - L) / np.linalg.norm(L) < 0.05        # ... as the linear model says
+
+
+def test_the_auto_rule_follows_the_measured_stability_at_1_and_10_ms():
+    """``pll_hz="auto"``: the PLL at 10 ms, the raw angle at 1 ms. The measured basis: the
+    single-member loop at S = -0.2 (all weight on the S = -0.2 member) is unstable with the raw
+    angle at 10 ms and with the PLL at 1 ms, stable the other two ways."""
+    from ringdown import single_member_loop
+
+    from trainers.controllers import resolve_pll_hz
+
+    assert resolve_pll_hz("auto", 0.01) == 2.0 and resolve_pll_hz("auto", 0.001) is None
+    assert resolve_pll_hz(None, 0.01) is None and resolve_pll_hz(5, 0.001) == 5.0
+    base = E.EigConfig().settings
+    growth = {}
+    for pll in (2.0, None):
+        for ts in (0.001, 0.01):
+            ev = single_member_loop(E, dataclasses.replace(base, pll_hz=pll), -0.2, 1e-6, 2 * ts, ts)["ev"]
+            growth[(pll, ts)] = float(ev.real.max())
+    assert growth[(2.0, 0.001)] > 1.0 and growth[(None, 0.01)] > 1.0, growth
+    assert growth[(None, 0.001)] < 1e-6 and growth[(2.0, 0.01)] < 1e-6, growth

@@ -197,13 +197,17 @@ class ControllerSettings:
         deviation (slip; ``torchmpc.controller.ControllerConfig.prior_width``; "auto" (default) =
         half the mean bank spacing, 0.05 for the default bank). None: the paper's network alone
         (README "Running experiments" has the runs that decided the default).
-    pll_hz : float or None
+    pll_hz : float, "auto" or None
         Voltage-oriented frame only: track the reconstructed terminal-voltage angle with a
         type-2 phase-locked loop of this natural frequency (Hz, damping 1/sqrt 2) instead of using
-        each sample's reconstruction directly (module docstring). Default 2 Hz (README "Running
-        experiments": the eig study's least-damped MPC mode over the slips at 1, 2 and 5 Hz).
-        None: no PLL (the angle of the current sample, which feeds the measurement straight
-        through to the action).
+        each sample's reconstruction directly (module docstring). None: no PLL (the angle of the
+        current sample, which feeds the measurement straight through to the action). ``"auto"``
+        (default): 2 Hz at control samples of :data:`PLL_AUTO_MIN_DT` (3 ms) and longer, None at
+        shorter ones. Measured at the two samples the project uses (README "Running
+        experiments", eig study): at 10 ms the raw angle leaves ADM-MPC's loop unstable at
+        S = -0.2 and the 2 Hz PLL stabilises every slip (1, 2, 5 Hz tried); at 1 ms it is the
+        other way round (the PLL destabilises a 133 Hz mode at S = -0.2, the raw angle is stable
+        at every slip). 3 ms is the geometric middle of the two, not a measured boundary.
     """
 
     kind: str = "adm"
@@ -235,20 +239,31 @@ class ControllerSettings:
     voltage_oriented: bool = True
     voltage_reference: Optional[float] = None
     prior_width: Optional[object] = "auto"
-    pll_hz: Optional[float] = 2.0
+    pll_hz: Optional[object] = "auto"
 
     def __post_init__(self):
         if self.kind not in CONTROLLER_KINDS:
             raise ControllerError(f"controller kind: expected one of {CONTROLLER_KINDS}, got {self.kind!r}")
-        if self.pll_hz is not None and not (isinstance(self.pll_hz, (int, float)) and math.isfinite(self.pll_hz)
-                                            and self.pll_hz > 0):
-            raise ControllerError(f"pll_hz: expected None or a positive frequency in Hz, got {self.pll_hz!r}")
+        if self.pll_hz is not None and self.pll_hz != "auto" and not (
+                isinstance(self.pll_hz, (int, float)) and math.isfinite(self.pll_hz) and self.pll_hz > 0):
+            raise ControllerError(f"pll_hz: expected None, 'auto' or a positive frequency in Hz, got {self.pll_hz!r}")
         if self.sg_model not in ("electrical", "speed", "full"):
             raise ControllerError(f"sg_model: expected electrical, speed or full, got {self.sg_model!r}")
         if self.efd_limits not in ("exciter", "none"):
             raise ControllerError(f"efd_limits: expected 'exciter' or 'none', got {self.efd_limits!r}")
         if self.gain_kind not in ("auto", "one_step", "horizon", "dc"):
             raise ControllerError(f"gain_kind: expected auto, one_step, horizon or dc, got {self.gain_kind!r}")
+
+
+#: ``pll_hz="auto"``: the PLL (2 Hz) at control samples of this length (s) and longer, none below
+PLL_AUTO_MIN_DT = 0.003
+
+
+def resolve_pll_hz(pll_hz, control_dt: float):
+    """The PLL natural frequency (Hz) or None that ``ControllerSettings.pll_hz`` means at ``control_dt``."""
+    if pll_hz == "auto":
+        return 2.0 if control_dt >= PLL_AUTO_MIN_DT else None
+    return None if pll_hz is None else float(pll_hz)
 
 
 def external_generators(case, settings: ControllerSettings) -> list:
@@ -449,8 +464,9 @@ class MPCAdapter(Adapter):
         # the PLL (pll_hz): estimated angle in self._theta, estimated frequency offset (rad/s) here
         self._w_pll = np.zeros(B)
         self._pll = None
-        if self._rotate and settings.pll_hz is not None:
-            wn, Ts = 2 * math.pi * float(settings.pll_hz), float(env.control_dt)
+        self.pll_hz = resolve_pll_hz(settings.pll_hz, float(env.control_dt)) if self._rotate else None
+        if self.pll_hz is not None:
+            wn, Ts = 2 * math.pi * float(self.pll_hz), float(env.control_dt)
             self._pll = (math.sqrt(2.0) * wn * Ts, wn * wn * Ts, Ts)     # (kp Ts, ki Ts, Ts)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")   # the bank's RHP-member warnings are in bank_info.warnings
