@@ -63,7 +63,10 @@ destabilises the loop's 10-12 Hz E' modes for some weights (``trainers/studies/e
 (``wn = 2 pi pll_hz``, damping 1/sqrt 2; the forward-Euler form of ``dtheta/dt = w + kp e``,
 ``dw/dt = ki e``), and the rotation uses ``theta_hat``. Type 2: a constant frequency offset (an
 angle ramp) is tracked with zero steady-state error, and ``w_hat`` estimates the offset. Its
-two states are in the checkpoint and in the eig study's controller state.
+two states are in the checkpoint and in the eig study's controller state. At a 1 ms sample the
+PLL is the destabilising choice instead (a 133 Hz mode at S = -0.2) and the raw angle is stable;
+``pll_hz="auto"`` (default) therefore uses the PLL at samples of ``PLL_AUTO_MIN_DT`` and longer
+only (``resolve_pll_hz``; the adapter's ``pll_hz`` attribute holds the resolved value).
 
 Input bounds: box bounds ``|Vqr|, |Vdr| <= v_rotor_max`` (pu, stator referred) over the control
 horizon. Default 0.5 pu: an ASSUMPTION standing for the rotor-side converter's voltage limit (the
