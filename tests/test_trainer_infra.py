@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from trainers.checkpoint import CheckpointError, InterruptGuard, load_checkpoint, save_checkpoint
-from trainers.config import ConfigError, apply_overrides, from_dict, load_json, markdown_table, save_json, to_dict
+from trainers.config import ConfigError, apply_overrides, from_dict, load_json, markdown_table, save_json
 from trainers.logger import RunLogger, read_scalars, run_dir
 
 

@@ -55,7 +55,7 @@ averages these per-model *predictions* (Eq. 29), not the matrices' underlying mo
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, replace
 from typing import NamedTuple, Optional, Sequence
 
 import numpy as np

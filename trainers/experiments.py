@@ -44,10 +44,9 @@ import dataclasses
 import functools
 import importlib
 import math
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Optional
+from typing import Callable, Optional
 
 import numpy as np
 

@@ -155,7 +155,7 @@ from typing import Optional, Sequence
 import numpy as np
 import scipy.linalg
 
-from envs.modal import ELECTROMECHANICAL_BAND_HZ, ModalAnalysis, Mode, modal_analysis
+from envs.modal import ELECTROMECHANICAL_BAND_HZ, ModalAnalysis, modal_analysis
 
 __all__ = ["EigConfig", "AffineMap", "FrozenController", "FrozenAdapter", "adapter_linear_map", "closed_loop_names",
            "frame_table", "controller_state", "SettleResult", "PAPER_FIG4", "run_eig", "analyse_slip", "pi_modes",
