@@ -44,20 +44,16 @@ Generator convention: ``p_mw`` and ``q`` leave the generator.
 from __future__ import annotations
 
 import copy
+import dataclasses
+import difflib
 import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import MappingProxyType
-from typing import Any, Mapping
+from typing import Any, Iterable, Iterator, Mapping
 
+from envs.constants import F_NOMINAL, S_BASE
 from envs.errors import CaseError, UnknownNameError
-
-S_BASE = 100.0
-"""System base power in MVA."""
-
-F_NOMINAL = 60.0
-"""Nominal frequency in Hz (the paper's)."""
 
 CASES_DIR = Path(__file__).resolve().parent / "cases"
 
@@ -76,6 +72,37 @@ Q_MODES = ("voltage", "pf")
 # --------------------------------------------------------------------------------------------
 # Frozen case objects
 # --------------------------------------------------------------------------------------------
+class FrozenMap(Mapping):
+    """A read-only, hashable, picklable mapping (the case's dictionaries: generator ``params``
+    and control blocks, ``Case.source``). Equal to any mapping with the same items."""
+
+    __slots__ = ("_d",)
+
+    def __init__(self, items: Mapping | None = None):
+        object.__setattr__(self, "_d", dict(items or {}))
+
+    def __getitem__(self, key: Any) -> Any:
+        return self._d[key]
+
+    def __iter__(self) -> Iterator:
+        return iter(self._d)
+
+    def __len__(self) -> int:
+        return len(self._d)
+
+    def __hash__(self) -> int:
+        return hash(tuple(sorted(self._d.items(), key=lambda kv: str(kv[0]))))
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        raise AttributeError("FrozenMap is read-only")
+
+    def __reduce__(self):
+        return (FrozenMap, (self._d,))
+
+    def __repr__(self) -> str:
+        return f"FrozenMap({self._d!r})"
+
+
 @dataclass(frozen=True)
 class Bus:
     """A network bus.
@@ -220,11 +247,18 @@ class Generator:
         Power factor for ``q_mode = "pf"`` (default 1.0): ``Q = P tan(acos|pf|)``, positive pf
         = lagging (Q generated), negative = leading (Q absorbed).
     control : str
-        Name of the built-in controller (``"pi"``, ``"avr-pss"``, ``"avr"``, ``"external"``,
-        ...): interpreted by the dynamic plant, not here.
+        Name of the built-in controller (``"pi"``, ``"avr-pss"``, ``"avr"``, ``"external"``):
+        checked and interpreted by the dynamic plant (``envs.system.Plant.BUILTIN_CONTROLS``).
     params : Mapping[str, float]
-        Parameter overrides on the machine's own base (read-only mapping; names are those of the
-        machine model, e.g. ``H``, ``Xd``).
+        Machine-model overrides on the machine's own base, as written in the case (read-only;
+        names are fields of ``envs.sg.SGParams`` / ``envs.dfig.DFIGParams``, case-insensitive,
+        e.g. ``H``, ``Xd``). :meth:`overrides` gives them under the model's field names.
+    blocks : Mapping[str, Mapping[str, float] or None]
+        Every parameter block of the generator (:data:`GENERATOR_BLOCKS`: ``params`` and, for a
+        synchronous machine, ``exciter``, ``pss``, ``governor``; for a DFIG ``rsc``,
+        ``converter``) under the component's field names: the overrides the case gives (empty:
+        the component's defaults), or None for a block the case switches off
+        (``"governor": null``).
     n_turbines : int or None
         DFIG only: number of aggregated turbines.
     turbine_mva : float or None
@@ -246,17 +280,23 @@ class Generator:
     q_mode: str = "voltage"
     pf: float = 1.0
     control: str = "external"
-    params: Mapping[str, float] = field(default_factory=lambda: MappingProxyType({}))
+    params: Mapping[str, float] = field(default_factory=FrozenMap)
     n_turbines: int | None = None
     turbine_mva: float | None = None
     wind_ms: float | None = None
     q_min_mvar: float | None = None
     q_max_mvar: float | None = None
+    blocks: Mapping[str, Mapping[str, float] | None] = field(default_factory=FrozenMap)
 
-    def __hash__(self) -> int:  # params is a read-only mapping: hash its items
-        return hash((self.name, self.kind, self.bus, self.mva, self.p_mw, self.v_pu, self.q_mode,
-                     self.pf, self.control, tuple(sorted(self.params.items())), self.n_turbines,
-                     self.turbine_mva, self.wind_ms, self.q_min_mvar, self.q_max_mvar))
+    def overrides(self, block: str) -> dict | None:
+        """The field overrides of parameter block ``block`` (a dict, empty for the defaults), or
+        None when the case switches the block off. ``block`` is one of
+        ``GENERATOR_BLOCKS[kind]``."""
+        if block not in GENERATOR_BLOCKS[self.kind]:
+            raise UnknownNameError(f"generator {self.name} ({self.kind}) has no parameter block "
+                                   f"{block!r}; its blocks: {', '.join(GENERATOR_BLOCKS[self.kind])}")
+        v = self.blocks.get(block, FrozenMap())
+        return None if v is None else dict(v)
 
     @property
     def p_pu(self) -> float:
@@ -287,9 +327,10 @@ class Case:
     buses, branches, loads, shunts, generators : tuple
         In file order (generator order = the order of every per-generator array).
     s_base : float
-        System base in MVA (always 100).
+        System base in MVA (always 100: ``envs.constants.S_BASE``).
     f_hz : float
-        Nominal frequency in Hz.
+        Nominal frequency in Hz (always 60: ``envs.constants.F_NOMINAL``, the frequency of the
+        plant's models).
     source : Mapping
         The validated dictionary the case was built from (read-only; ``to_dict()`` gives a
         mutable deep copy).
@@ -304,7 +345,7 @@ class Case:
     generators: tuple[Generator, ...]
     s_base: float = S_BASE
     f_hz: float = F_NOMINAL
-    source: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}), repr=False, compare=False)
+    source: Mapping[str, Any] = field(default_factory=FrozenMap, repr=False, compare=False)
 
     # ---- look-ups ---------------------------------------------------------------------------
     @property
@@ -332,7 +373,7 @@ class Case:
         for i, b in enumerate(self.buses):
             if b.name == name:
                 return i
-        raise UnknownNameError(f"unknown bus {name!r}; known buses: {', '.join(self.bus_names)}")
+        raise UnknownNameError(_unknown("bus", name, self.bus_names))
 
     def bus(self, name: str) -> Bus:
         return self.buses[self.bus_index(name)]
@@ -342,22 +383,20 @@ class Case:
         for br in self.branches:
             if br.name == name:
                 return br
-        raise UnknownNameError(
-            f"unknown branch {name!r}; known branches: {', '.join(b.name for b in self.branches)}")
+        raise UnknownNameError(_unknown("branch", name, [b.name for b in self.branches]))
 
     def line(self, name: str) -> Branch:
         """The line called ``name``; UnknownNameError lists the lines."""
         for br in self.branches:
             if br.name == name and br.kind == "line":
                 return br
-        raise UnknownNameError(f"unknown line {name!r}; known lines: {', '.join(self.line_names)}")
+        raise UnknownNameError(_unknown("line", name, self.line_names))
 
     def generator(self, name: str) -> Generator:
         for g in self.generators:
             if g.name == name:
                 return g
-        raise UnknownNameError(
-            f"unknown generator {name!r}; known generators: {', '.join(self.generator_names)}")
+        raise UnknownNameError(_unknown("generator", name, self.generator_names))
 
     def generator_index(self, name: str) -> int:
         return self.generators.index(self.generator(name))
@@ -386,19 +425,19 @@ class Case:
         """A new case with generator ``name``'s JSON fields changed.
 
         ``changes`` are keys of the generator's JSON entry (``mva``, ``n_turbines``, ``p_mw``,
-        ``p_pu``, ``v_pu``, ``q_mode``, ``pf``, ``control``, ``params``, ``kind``, ``bus``,
-        ``wind_ms``, ...). Setting ``p_mw`` drops a ``p_pu`` dispatch and vice versa; a DFIG's
+        ``p_pu``, ``v_pu``, ``q_mode``, ``pf``, ``control``, ``params`` and the other parameter
+        blocks of :data:`GENERATOR_BLOCKS`, ``kind``, ``bus``, ``wind_ms``, ...). Setting ``p_mw`` drops a ``p_pu`` dispatch and vice versa; a DFIG's
         ``n_turbines`` rescales its rating and every transformer rated by ``mva_of`` it; changing
         ``q_mode`` also switches its (non-slack) terminal bus between PV (``"voltage"``) and PQ
-        (``"pf"``). The result is validated like a file.
+        (``"pf"``). A value of None removes the field, except for a block that can be switched
+        off (``governor=None``: no governor). The result is validated like a file.
         """
         d = self.to_dict()
         for g in d["generators"]:
             if g.get("name") == name:
                 break
         else:
-            raise UnknownNameError(
-                f"unknown generator {name!r}; known generators: {', '.join(self.generator_names)}")
+            raise UnknownNameError(_unknown("generator", name, self.generator_names))
         disp = g.setdefault("dispatch", {})
         for key, value in changes.items():
             if key in _DISPATCH_KEYS:
@@ -413,7 +452,7 @@ class Case:
             elif key == "n_turbines":
                 g["n_turbines"] = value
                 g.pop("mva", None)
-            elif value is None:
+            elif value is None and key not in _NULLABLE_BLOCKS:
                 g.pop(key, None)
             else:
                 g[key] = value
@@ -481,10 +520,110 @@ def _list(d: Mapping, key: str, *, required: bool = True) -> list:
     return v
 
 
+def nearest_name(name: Any, known: "Iterable[str]") -> str | None:
+    """The known name closest to ``name`` (``difflib.get_close_matches``, cutoff 0.4), or None."""
+    m = difflib.get_close_matches(str(name), list(known), n=1, cutoff=0.4)
+    return m[0] if m else None
+
+
+def _unknown(what: str, name: Any, known: "Iterable[str]") -> str:
+    """``unknown <what> 'x'; did you mean 'y'? (known: ...)``."""
+    known = sorted(known)
+    near = nearest_name(name, known)
+    hint = f"; did you mean {near!r}?" if near is not None else ""
+    return f"unknown {what} {name!r}{hint} (known: {', '.join(known)})"
+
+
 def _check_keys(d: Mapping, allowed: set[str], path: str) -> None:
     for k in d:
         if k not in allowed:
-            raise CaseError(f"{path}.{k}: unknown field (allowed: {', '.join(sorted(allowed))})")
+            raise CaseError(f"{path}.{k}: {_unknown('field', k, allowed)}")
+
+
+def _block_schema() -> dict:
+    """Per generator kind, each parameter block: (component dataclass, {field: why the case may
+    not set it}). The fields left are exactly what the plant reads from the block."""
+    from envs.converter import ConverterParams
+    from envs.dfig import DFIGParams
+    from envs.rsc_pi import RSCPIParams
+    from envs.sg import SGParams
+    from envs.sg_controls import ExciterParams, GovernorParams, PSSParams
+
+    rated = "set by the generator's mva (and n_turbines, turbine_mva)"
+    return {
+        "sg": {"params": (SGParams, {"s_mva": rated, "v_rated_kv": "not used by the plant (the "
+                                     "terminal bus kv is the voltage base)"}),
+               "exciter": (ExciterParams, {}), "pss": (PSSParams, {}), "governor": (GovernorParams, {})},
+        "dfig": {"params": (DFIGParams, {"s_rated_mva": rated, "n_turbines": rated,
+                                         "v_rated_kv": "not used by the plant (the terminal bus kv "
+                                         "is the voltage base)"}),
+                 "rsc": (RSCPIParams, {"mode": "set by dispatch.q_mode", "power_factor": "set by dispatch.pf",
+                                       "pf_sign": "set by dispatch.pf"}),
+                 "converter": (ConverterParams, {"s_rated_mva": rated, "x_choke": "not used by the "
+                                                 "current-source GSC model"})},
+    }
+
+
+GENERATOR_BLOCKS = {"sg": ("params", "exciter", "pss", "governor"),
+                    "dfig": ("params", "rsc", "converter")}
+"""Parameter blocks a generator of each kind may carry in its JSON entry. ``params``: the machine
+model (``envs.sg.SGParams`` / ``envs.dfig.DFIGParams``); ``exciter``, ``pss``, ``governor``:
+``envs.sg_controls.ExciterParams``, ``PSSParams``, ``GovernorParams``; ``rsc``: the rotor-side PI
+(``envs.rsc_pi.RSCPIParams``); ``converter``: DC link and grid-side converter
+(``envs.converter.ConverterParams``). Only ``governor`` may be ``null`` (no governor: constant
+mechanical power); the exciter, PSS and rotor-side PI are chosen by ``control``."""
+
+_NULLABLE_BLOCKS = {"governor"}
+_RSC_VOLTAGE_LOOP = {"alpha_v", "x_droop", "x_th"}
+"""Rotor-side PI fields only the voltage loop (``q_mode: "voltage"``) reads."""
+_BLOCK_USED_BY = {"pss": ("avr-pss",), "rsc": ("pi",)}
+"""Blocks the plant builds only for these controls (a block given for another control would be
+ignored, so it is an error)."""
+
+
+def _read_block(raw: Any, kind: str, block: str, path: str, control: str) -> FrozenMap | None:
+    """Validate one parameter block of a generator: a JSON object of overrides (field names of the
+    component, case-insensitive; ``notes`` allowed) or None where the block may be switched off.
+    Returns the overrides under the component's field names."""
+    cls, barred = _block_schema()[kind][block]
+    if raw is None:
+        if block not in _NULLABLE_BLOCKS:
+            raise CaseError(f"{path}: expected an object of {cls.__name__} fields, got null (only "
+                            f"{', '.join(sorted(_NULLABLE_BLOCKS))} can be switched off with null)")
+        return None
+    raw = _obj(raw, path)
+    if block in _BLOCK_USED_BY and raw and control not in _BLOCK_USED_BY[block]:
+        raise CaseError(f"{path}: the plant builds this block only for control "
+                        f"{' or '.join(map(repr, _BLOCK_USED_BY[block]))}, got control {control!r}")
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.name not in barred}
+    lower = {n.lower(): n for n in fields}
+    out: dict[str, Any] = {}
+    for k, v in raw.items():
+        if k == "notes":
+            continue
+        if str(k) in barred or str(k).lower() in barred:
+            raise CaseError(f"{path}.{k}: not a case parameter ({barred.get(k, barred.get(str(k).lower()))})")
+        name = lower.get(str(k).lower())
+        if name is None:
+            home = [b for b, (c, bar) in _block_schema()[kind].items() if b != block
+                    and str(k).lower() in {f.name for f in dataclasses.fields(c)} - set(bar)]
+            where = f"; {k!r} is a field of the {home[0]!r} block" if home else ""
+            raise CaseError(f"{path}.{k}: {_unknown(f'{cls.__name__} field', k, fields)}{where}")
+        if name in out:
+            raise CaseError(f"{path}.{k}: {name!r} given twice")
+        if isinstance(fields[name].default, bool):
+            if not isinstance(v, bool):
+                raise CaseError(f"{path}.{k}: expected true or false, got {v!r}")
+            out[name] = v
+        else:
+            if not _is_number(v):
+                raise CaseError(f"{path}.{k}: expected a number, got {v!r}")
+            out[name] = float(v)
+    try:
+        cls(**out)  # the component's own range checks
+    except (ValueError, TypeError) as exc:
+        raise CaseError(f"{path}: {exc}") from None
+    return FrozenMap(out)
 
 
 def _obj(v: Any, path: str) -> Mapping:
@@ -495,7 +634,7 @@ def _obj(v: Any, path: str) -> Mapping:
 
 def _freeze(v: Any) -> Any:
     if isinstance(v, Mapping):
-        return MappingProxyType({k: _freeze(x) for k, x in v.items()})
+        return FrozenMap({k: _freeze(x) for k, x in v.items()})
     if isinstance(v, (list, tuple)):
         return tuple(_freeze(x) for x in v)
     return v
@@ -520,7 +659,7 @@ _BRANCH_KEYS = ({"name", "kind", "from", "to", "length_km", "mva", "mva_of", "ra
 _LOAD_KEYS = {"name", "bus", "mw", "mvar", "notes"}
 _SHUNT_KEYS = {"name", "bus", "mvar", "mw", "notes"}
 _GEN_KEYS = {"name", "kind", "bus", "mva", "n_turbines", "turbine_mva", "dispatch", "control",
-             "params", "notes"}
+             "notes"}
 _DISPATCH_KEYS = {"p_mw", "p_pu", "v_pu", "q_mode", "pf", "wind_ms", "q_min_mvar", "q_max_mvar"}
 
 
@@ -537,8 +676,13 @@ def case_from_dict(d: Mapping[str, Any], *, name: str | None = None) -> Case:
         raise CaseError(f"description: expected a string, got {description!r}")
     s_base = _num(d, "s_base_mva", "case", kind="positive", default=S_BASE)
     if s_base != S_BASE:
-        raise CaseError(f"case.s_base_mva: expected {S_BASE:g} (the project's system base), got {s_base:g}")
+        raise CaseError(f"case.s_base_mva: expected {S_BASE:g} (the project's system base, "
+                        f"envs.constants.S_BASE), got {s_base:g}")
     f_hz = _num(d, "frequency_hz", "case", kind="positive", default=F_NOMINAL)
+    if f_hz != F_NOMINAL:
+        raise CaseError(f"case.frequency_hz: expected {F_NOMINAL:g} (the plant's machine, converter "
+                        f"and control models are written for OMEGA0 = 2 pi {F_NOMINAL:g} rad/s, "
+                        f"envs.constants), got {f_hz:g}")
 
     # ---- buses --------------------------------------------------------------------------
     buses: list[Bus] = []
@@ -560,7 +704,7 @@ def case_from_dict(d: Mapping[str, Any], *, name: str | None = None) -> Case:
     def bus_ref(raw: Mapping, key: str, p: str) -> str:
         bn = _str(raw, key, p)
         if bn not in kv_of:
-            raise CaseError(f"{p}.{key}: unknown bus {bn!r} (known buses: {', '.join(kv_of)})")
+            raise CaseError(f"{p}.{key}: {_unknown('bus', bn, kv_of)}")
         return bn
 
     # ---- generators first (transformers may take their rating from one) -----------------
@@ -570,11 +714,11 @@ def case_from_dict(d: Mapping[str, Any], *, name: str | None = None) -> Case:
     for i, raw in enumerate(_list(d, "generators")):
         p = f"generators[{i}]"
         raw = _obj(raw, p)
-        _check_keys(raw, _GEN_KEYS, p)
+        kind = _str(raw, "kind", p, choices=GEN_KINDS)
+        _check_keys(raw, _GEN_KEYS | set(GENERATOR_BLOCKS[kind]), p)
         gname = _str(raw, "name", p)
         if gname in gen_mva:
             raise CaseError(f"{p}.name: duplicate generator name {gname!r}")
-        kind = _str(raw, "kind", p, choices=GEN_KINDS)
         gbus = bus_ref(raw, "bus", p)
         if gbus in gen_on_bus:
             raise CaseError(f"{p}.bus: bus {gbus!r} already has generator {gen_on_bus[gbus]!r} "
@@ -626,12 +770,8 @@ def case_from_dict(d: Mapping[str, Any], *, name: str | None = None) -> Case:
         elif btype != "PQ":
             raise CaseError(f"{p}.bus: generator {gname!r} has q_mode 'pf' but bus {gbus!r} is {btype} (expected PQ)")
         control = _str(raw, "control", p, default="external")
-        params_raw = _obj(raw.get("params", {}), f"{p}.params")
-        params = {}
-        for k, v in params_raw.items():
-            if not _is_number(v):
-                raise CaseError(f"{p}.params.{k}: expected a number, got {v!r}")
-            params[k] = float(v)
+        blocks = {b: _read_block(raw.get(b, {}), kind, b, f"{p}.{b}", control) for b in GENERATOR_BLOCKS[kind]}
+        params = {k: float(v) for k, v in _obj(raw.get("params", {}), f"{p}.params").items() if k != "notes"}
         wind = _num(disp, "wind_ms", pd, kind="positive", default=None)
         if wind is not None and kind != "dfig":
             raise CaseError(f"{pd}.wind_ms: only a dfig has a wind speed")
@@ -641,8 +781,13 @@ def case_from_dict(d: Mapping[str, Any], *, name: str | None = None) -> Case:
             raise CaseError(f"{pd}.q_min_mvar: reactive limits apply to a voltage-regulating generator only")
         if q_min is not None and q_max is not None and not q_min < q_max:
             raise CaseError(f"{pd}.q_max_mvar: expected q_max_mvar > q_min_mvar = {q_min:g}, got {q_max:g}")
+        if kind == "dfig" and q_mode != "voltage" and blocks["rsc"]:
+            unused = sorted(set(blocks["rsc"]) & _RSC_VOLTAGE_LOOP)
+            if unused:
+                raise CaseError(f"{p}.rsc.{unused[0]}: a parameter of the voltage loop, which "
+                                f"dispatch.q_mode {q_mode!r} does not have (only 'voltage')")
         gens.append(Generator(gname, kind, gbus, mva, p_mw, v_pu, q_mode, pf, control,
-                              MappingProxyType(params), n_turb, t_mva, wind, q_min, q_max))
+                              FrozenMap(params), n_turb, t_mva, wind, q_min, q_max, FrozenMap(blocks)))
         gen_mva[gname] = mva
         gen_on_bus[gbus] = gname
 
@@ -713,7 +858,7 @@ def case_from_dict(d: Mapping[str, Any], *, name: str | None = None) -> Case:
             else:
                 ref = _str(raw, "mva_of", p)
                 if ref not in gen_mva:
-                    raise CaseError(f"{p}.mva_of: unknown generator {ref!r} (known generators: {', '.join(gen_mva)})")
+                    raise CaseError(f"{p}.mva_of: {_unknown('generator', ref, gen_mva)}")
                 mva = gen_mva[ref]
             r = _num(raw, "r", p, kind="nonneg")
             x = _num(raw, "x", p, kind="positive")
@@ -970,7 +1115,7 @@ def load_case(name_or_path: "str | Path | Mapping[str, Any] | Case", **overrides
             path = Path(s)
             name = path.stem
         else:
-            raise UnknownNameError(f"unknown case {s!r}; built-in cases: {', '.join(list_cases())}")
+            raise UnknownNameError(_unknown("case", s, list_cases()) + "; or give a path to a JSON file")
         try:
             text = path.read_text()
         except OSError as exc:

@@ -26,3 +26,20 @@ class ActionError(ValueError):
 
 class SimulationError(RuntimeError):
     """The integration produced non-finite states or the step is too large for the fastest mode."""
+
+
+class OutputPathError(ValueError):
+    """An output path cannot be written (a file where a folder is expected or the reverse, a
+    missing or unwritable parent); the message names the path and what was expected."""
+
+
+def exit_code(exc: BaseException) -> int:
+    """The exit code of a command that stopped on ``exc``: 2 for bad input (``ValueError`` such
+    as ``CaseError`` or ``OutputPathError``, and ``LookupError`` such as ``UnknownNameError``),
+    1 for a failure of the run itself (``PowerFlowError``, ``SimulationError``,
+    ``SingularNetworkError``, numpy's ``LinAlgError`` and anything else)."""
+    import numpy as np
+
+    if isinstance(exc, np.linalg.LinAlgError):
+        return 1
+    return 2 if isinstance(exc, (ValueError, LookupError)) else 1

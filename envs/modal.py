@@ -414,11 +414,19 @@ def cli_eig(args) -> int:
     """``torchmpc eig --case NAME --slip S --json FILE``: table on stdout, JSON to FILE.
 
     The whole-system state matrix (plant with its built-in controls, numerical Jacobian) from
-    :func:`envs.linearize.linearize`. Errors print one line on stderr and return 1.
+    :func:`envs.linearize.linearize`. The ``--json`` path and the slip are checked first. Errors
+    print one line on stderr and return 2 for bad input (case, names, slip, path), 1 for a failed
+    computation (``envs.errors.exit_code``); a failed run writes nothing.
     """
+    from envs.errors import exit_code
+    from envs.paths import check_output_path, write_atomic
+
+    out = getattr(args, "json", None)
     try:
         from envs.linearize import linearize
 
+        if out is not None:
+            check_output_path(out, "file")
         slip = getattr(args, "slip", None)
         if slip is not None and not math.isfinite(float(slip)):
             raise ValueError(f"--slip must be a finite number, got {slip!r}")
@@ -437,8 +445,7 @@ def cli_eig(args) -> int:
         print(f"machine-only model A1 + A2 M (Eq. 12 + 18; inputs held): {text}; "
               f"{n_unst} eigenvalue(s) with Re > 0, largest {ma_m.eigenvalues[i_max].real:.4f} "
               f"{ma_m.eigenvalues[i_max].imag:+.4f}j")
-        out = getattr(args, "json", None)
-        if out:
+        if out is not None:
             doc = {
                 "case": str(getattr(args, "case", "rps")),
                 "slip": model.slip if model.slip is None or isinstance(model.slip, float) else list(model.slip),
@@ -447,13 +454,15 @@ def cli_eig(args) -> int:
                 "whole_system": ma.to_json(),
                 "machine_only": ma_m.to_json(),
             }
-            with open(out, "w", encoding="utf-8") as fh:
-                json.dump(doc, fh, indent=1)
+            def write(tmp):
+                with open(tmp, "w", encoding="utf-8") as fh:
+                    json.dump(doc, fh, indent=1)
+            write_atomic(out, write)
             print(f"wrote {out}")
         return 0
-    except Exception as exc:  # the CLI boundary: one clear line, exit 1
+    except Exception as exc:  # the CLI boundary: one clear line
         print(f"torchmpc eig: error: {type(exc).__name__}: {exc}", file=sys.stderr)
-        return 1
+        return exit_code(exc)
 
 
 __all__ = [

@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from envs.case import Case, S_BASE, load_case
-from envs.errors import CaseError, PowerFlowError, UnknownNameError
+from envs.errors import PowerFlowError
 from envs.network import build_ybus
 
 
@@ -325,20 +325,29 @@ def solve_power_flow(case: Case, tol: float = 1e-10, max_iter: int = 30, *,
 
 def cli_pflow(args) -> int:
     """``torchmpc pflow --case NAME|FILE [--json FILE]``: print the solution, optionally write
-    it as JSON. Returns 0, or 1 with a message on stderr for a bad case, an unknown name or a
-    power flow that does not converge."""
+    it as JSON. The output path and the case are checked first. Returns 0; 2 with a message on
+    stderr for bad input (a bad case, an unknown name, an unwritable ``--json`` path); 1 for a
+    power flow that does not converge (nothing is written then)."""
+    from envs.errors import exit_code
+    from envs.paths import check_output_path, write_atomic
+
+    out = getattr(args, "json", None)
     try:
+        if out is not None:
+            check_output_path(out, "file")
         case = load_case(args.case)
         pf = solve_power_flow(case)
-    except (CaseError, UnknownNameError, PowerFlowError) as exc:
+    except (ValueError, LookupError, PowerFlowError) as exc:
         print(f"torchmpc pflow: error: {exc}", file=sys.stderr)
-        return 1
-    if getattr(args, "json", None):
-        try:
-            with open(args.json, "w") as fh:
+        return exit_code(exc)
+    if out is not None:
+        def write(tmp):
+            with open(tmp, "w") as fh:
                 json.dump(pf.to_dict(), fh, indent=2)
+        try:
+            write_atomic(out, write)
         except OSError as exc:
-            print(f"torchmpc pflow: error: cannot write {args.json}: {exc.strerror or exc}", file=sys.stderr)
+            print(f"torchmpc pflow: error: cannot write {out}: {exc.strerror or exc}", file=sys.stderr)
             return 1
     try:
         print(pf.report())

@@ -120,7 +120,8 @@ class Trajectory:
         for g, d in self.measurements.items():
             for name, arr in d.items():
                 arrays[f"{g}/{name}"] = arr
-        np.savez_compressed(path, **arrays)
+        with open(path, "wb") as fh:  # the exact name (np.savez on a name would append .npz)
+            np.savez_compressed(fh, **arrays)
 
 
 def simulate(case: Any = "rps", events: Sequence[Any] = (), duration: float = 5.0, dt: float | None = None,
@@ -246,15 +247,37 @@ def _events_from_args(args) -> list:
 def cli_simulate(args) -> int:
     """``torchmpc simulate``: run, print a short summary, write ``summary.json`` and ``trajectory.npz``.
 
-    Errors print one line on stderr and return 1.
+    The inputs (``--out``, the fault and time arguments, the case, the slip, the step) are checked
+    before the integration starts. Errors print one line on stderr and return 2 for bad input,
+    1 for a failed run (``envs.errors.exit_code``); a failed run writes nothing.
     """
+    from envs.errors import SimulationError, exit_code
+    from envs.paths import check_output_path, write_atomic
+    from envs.system import Plant
+
+    out = getattr(args, "out", None)
+    case_arg = getattr(args, "case", "rps")
     try:
+        if out is not None:
+            check_output_path(out, "dir")
         events = _events_from_args(args)
+        duration = float(getattr(args, "duration", 5.0))
+        if not (math.isfinite(duration) and duration > 0):
+            raise ValueError(f"--duration must be a positive number of seconds, got {duration!r}")
         dt = getattr(args, "dt", None)
-        traj = simulate(getattr(args, "case", "rps"), events=events, duration=float(getattr(args, "duration", 5.0)),
-                        dt=dt, slip=getattr(args, "slip", None))
+        plant = Plant.from_case(case_arg, slip=getattr(args, "slip", None))
+        plant.set_events(events)
+        try:
+            plant.checked_step(dt)
+        except SimulationError as exc:  # the step the user gave does not fit the plant
+            raise ValueError(f"--dt {dt}: {exc}") from None
+    except Exception as exc:  # the CLI boundary: one clear line
+        print(f"torchmpc simulate: error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return exit_code(exc)
+    try:
+        traj = simulate(events=events, duration=duration, dt=dt, plant=plant)
         summ = traj.summary()
-        summ["case"] = str(getattr(args, "case", "rps"))
+        summ["case"] = str(case_arg)
         summ["events"] = [repr(e) for e in events]
         print(f"case {summ['case']}: {len(traj.t) - 1} recorded steps to t = {summ['t_end_s']:.3f} s "
               f"(dt {summ['dt_s'] * 1e3:.3g} ms); events: {', '.join(summ['events']) or 'none'}")
@@ -263,14 +286,27 @@ def cli_simulate(args) -> int:
               + (f"max Vdc {summ['max_vdc_v']:.1f} V" if summ["max_vdc_v"] is not None else "no DFIG")
               + (f"; Vdc above the trip level at t = {summ['protection_trip_time_s']:.4f} s (not acted on)"
                  if summ["protection_trip_time_s"] is not None else ""))
-        out = getattr(args, "out", None)
-        if out:
-            os.makedirs(out, exist_ok=True)
-            with open(os.path.join(out, "summary.json"), "w", encoding="utf-8") as fh:
-                json.dump(summ, fh, indent=1)
-            traj.save_npz(os.path.join(out, "trajectory.npz"))
-            print(f"wrote {os.path.join(out, 'summary.json')} and {os.path.join(out, 'trajectory.npz')}")
-        return 0
-    except Exception as exc:  # the CLI boundary: one clear line, exit 1
+    except Exception as exc:  # the CLI boundary: one clear line
         print(f"torchmpc simulate: error: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
+    if out is not None:
+        made = not os.path.isdir(out)
+        try:
+            os.makedirs(out, exist_ok=True)
+            write_atomic(os.path.join(out, "trajectory.npz"), traj.save_npz)
+            write_atomic(os.path.join(out, "summary.json"), lambda tmp: _write_json(tmp, summ))
+        except OSError as exc:
+            for name in ("trajectory.npz", "summary.json"):
+                if made and os.path.exists(os.path.join(out, name)):
+                    os.unlink(os.path.join(out, name))
+            if made and os.path.isdir(out) and not os.listdir(out):
+                os.rmdir(out)
+            print(f"torchmpc simulate: error: cannot write {out}: {exc.strerror or exc}", file=sys.stderr)
+            return 1
+        print(f"wrote {os.path.join(out, 'summary.json')} and {os.path.join(out, 'trajectory.npz')}")
+    return 0
+
+
+def _write_json(path: str, doc: Any) -> None:
+    with open(path, "w", encoding="utf-8") as fh:
+        json.dump(doc, fh, indent=1)

@@ -261,25 +261,17 @@ _CONV_NAMES = ("vdc", "dc_xi", "igq", "igd")
 _PITCH_NAMES = ("beta", "pitch_xi")
 
 
-def _params_from_case(cls, gen, **extra):
-    """A machine-parameter dataclass from a case generator: ``params`` overrides (case-insensitive
-    field names) on top of the defaults, plus ``extra`` fields."""
-    import dataclasses
-
+def _params_from_case(cls, gen, block, **extra):
+    """A component-parameter dataclass from a case generator's parameter block ``block``
+    (``Generator.overrides``: validated by ``envs.case``) on top of the defaults, plus ``extra``
+    fields the plant sets itself (ratings, modes)."""
     from envs.errors import CaseError
 
-    fields = {f.name: f.name for f in dataclasses.fields(cls)}
-    lower = {k.lower(): k for k in fields}
-    kw = dict(extra)
-    for k, v in dict(gen.params).items():
-        name = lower.get(str(k).lower())
-        if name is None:
-            continue  # parameters of other components (controls, converter) are read there
-        kw[name] = v
+    kw = {**gen.overrides(block), **extra}
     try:
         return cls(**kw)
-    except TypeError as exc:
-        raise CaseError(f"generator {gen.name}: bad parameters for {cls.__name__}: {exc}") from None
+    except (TypeError, ValueError) as exc:
+        raise CaseError(f"generator {gen.name}: bad {block} parameters for {cls.__name__}: {exc}") from None
 
 
 class _Topology:
@@ -318,7 +310,8 @@ class _DfigUnit:
 
 
 class _SgUnit:
-    """One synchronous machine with exciter/AVR, optional PSS and governor."""
+    """One synchronous machine with exciter/AVR, optional PSS and optional governor (``governor``
+    None: constant mechanical power ``p_ref``)."""
 
     kind = "sg"
 
@@ -334,14 +327,15 @@ class _SgUnit:
             b.append((f"{self.name}/avr", ("avr_vm",)))
             if self.sp is not None:
                 b.append((f"{self.name}/pss", ("pss_xw", "pss_x1", "pss_x2")))
-        b.append((f"{self.name}/gov", ("gov_pgv", "gov_pm")))
+        if self.gp is not None:
+            b.append((f"{self.name}/gov", ("gov_pgv", "gov_pm")))
         return b
 
     def bind(self, layout):
         self.i_m = layout.block(f"{self.name}/sg")
         self.i_a = layout.block(f"{self.name}/avr") if not self.external else None
         self.i_s = layout.block(f"{self.name}/pss") if (not self.external and self.sp is not None) else None
-        self.i_g = layout.block(f"{self.name}/gov")
+        self.i_g = layout.block(f"{self.name}/gov") if self.gp is not None else None
 
 
 class Plant:
@@ -372,6 +366,8 @@ class Plant:
         The wind speed (m/s) applied to each DFIG now; ``wind_speed0`` the initial one.
     slip0 : (n_dfig,) array
         Initial slip of each DFIG.
+    slip_iterations : int
+        Passes of the slip fixed point of :meth:`from_case` (0 without ``slip``).
     switching_times : tuple of float
         Times (s) at which the network changes under the current events.
     fast : bool
@@ -380,13 +376,25 @@ class Plant:
         equal to rounding (``tests/test_system.py``).
     """
 
+    CHOKE_LOSS_TOL = 1e-14
+    """Both choke-loss fixed points of the initialisation (the DFIG operating point, and
+    :meth:`from_case` with ``slip``) stop when the loss (pu, machine base, ~1e-5) changes by less
+    than this between passes. Reachable in float64: the loss moves by ~1e-3 of a change of the
+    power-flow solution, which repeats to the bit once the dispatch does (measured: 0 after 4-5
+    passes on ``rps`` at S = -0.2 ... 0.2). The initial slip then equals the requested one to the
+    power flow's accuracy (1e-12 on ``rps``: its 1e-10 pu mismatch tolerance), not better."""
+
+    SLIP_MAX_ITER = 20
+    """Passes of the :meth:`from_case` slip fixed point before a ``PowerFlowError``."""
+
     DEFAULT_DT = 0.002
     """Default RK4 step (s); every run checks it against the fastest mode (``checked_step``)."""
 
     BUILTIN_CONTROLS = {"dfig": ("pi",), "sg": ("avr-pss", "avr")}
     """Case ``control`` names the plant implements (besides ``external``): the rotor-side PI
-    cascade for a DFIG; exciter/AVR with (``avr-pss``) or without (``avr``) the PSS for an SG (the
-    governor is always on)."""
+    cascade for a DFIG; exciter/AVR with (``avr-pss``) or without (``avr``) the PSS for an SG. The
+    governor follows the case (``"governor": null`` in a generator's entry: none), whatever the
+    control."""
 
     DFIG_MEASUREMENTS = ("Ps", "Qs", "Vt", "Iq", "Id", "omega_r", "Vdc", "Pref", "Psref", "Qsref")
     SG_MEASUREMENTS = ("Pe", "Qe", "Vt", "Iq", "Id", "omega")
@@ -417,17 +425,23 @@ class Plant:
         if slip is None:
             return cls(c, solve_power_flow(c), external=external, fast=fast)
         # the requested speed fixes Ps + Pr = Pref(omega_r); the power flow sees that minus the
-        # GSC choke loss, which depends on the solution: a short fixed point (the loss is ~1e-5 pu)
+        # GSC choke loss, which depends on the solution: a short fixed point on the loss (~1e-5
+        # pu; it contracts by ~1e-3 per pass), stopped when the loss repeats to CHOKE_LOSS_TOL
+        from envs.errors import PowerFlowError
+
         target = cls._slip_targets(c, slip)
         loss = np.zeros(len(target))
-        for _ in range(20):
+        for it in range(1, cls.SLIP_MAX_ITER + 1):
             c2 = cls._case_at_slip(c, target, loss)
             plant = cls(c2, solve_power_flow(c2), external=external, fast=fast)
             new = np.array([u.choke_loss for u in plant.dfig_units])
-            if np.max(np.abs(plant.slip0 - target)) < 1e-13:
+            if np.max(np.abs(new - loss)) < cls.CHOKE_LOSS_TOL:
+                plant.slip_iterations = it
                 return plant
             loss = new
-        return plant
+        raise PowerFlowError(f"slip {list(target)}: the choke-loss fixed point did not settle in "
+                             f"{cls.SLIP_MAX_ITER} passes (last change {np.max(np.abs(new - loss)):.2e} "
+                             f"pu, tolerance {cls.CHOKE_LOSS_TOL:g})")
 
     @staticmethod
     def _slip_targets(case, slip):
@@ -503,22 +517,24 @@ class Plant:
         nd = self.dfig_pos.size
         self.wind_speed0 = np.zeros(nd)
         self.slip0 = np.zeros(nd)
+        self.slip_iterations = 0
         for k, g in enumerate(gens):
             v = v_gen[k]
             if g.kind == "dfig":
                 nt = g.n_turbines
                 if nt is not None and float(nt).is_integer():
                     st = g.turbine_mva or g.mva / nt
-                    p = _params_from_case(DFIGParams, g, n_turbines=int(nt), s_rated_mva=st)
+                    p = _params_from_case(DFIGParams, g, "params", n_turbines=int(nt), s_rated_mva=st)
                 else:  # a fractional aggregate: one "turbine" of the whole rating (same per-unit model)
                     st = g.turbine_mva or g.mva
-                    p = _params_from_case(DFIGParams, g, n_turbines=1, s_rated_mva=g.mva)
+                    p = _params_from_case(DFIGParams, g, "params", n_turbines=1, s_rated_mva=g.mva)
                 tp, pp = TurbineParams(), PitchParams()
-                cp_ = _params_from_case(ConverterParams, g, s_rated_mva=st)
+                cp_ = _params_from_case(ConverterParams, g, "converter", s_rated_mva=st)
                 if g.q_mode == "voltage":
-                    rp = RSCPIParams(mode="voltage")
+                    rp = _params_from_case(RSCPIParams, g, "rsc", mode="voltage")
                 else:
-                    rp = RSCPIParams(mode="pf", power_factor=abs(g.pf), pf_sign=1.0 if g.pf > 0 else -1.0)
+                    rp = _params_from_case(RSCPIParams, g, "rsc", mode="pf", power_factor=abs(g.pf),
+                                           pf_sign=1.0 if g.pf > 0 else -1.0)
                 u = _DfigUnit(g.name, k, p, tp, pp, cp_, rp, g.name in ext)
                 v_qd = np.array([v.real, -v.imag])
                 p_grid = s_gen[k].real  # Ps + Pc at the terminal (the power flow's P)
@@ -532,7 +548,7 @@ class Plant:
                     op = dfig_initialise_total(v_qd, pe, s_gen[k].imag, omega, p)
                     zc = converter_initialise(op.v_t, op.pr, cp_)
                     new = cp_.r_choke * (zc[2] ** 2 + zc[3] ** 2)
-                    if abs(new - loss) < 1e-14:
+                    if abs(new - loss) < self.CHOKE_LOSS_TOL:
                         break
                     loss = new
                 j = len(self.dfig_units)
@@ -552,9 +568,10 @@ class Plant:
                 u.z_sys = dfig_z_dq(p) * S_BASE / g.mva
                 self.dfig_units.append(u)
             else:
-                p = _params_from_case(SGParams, g, s_mva=g.mva)
-                ep, gp = ExciterParams(), GovernorParams()
-                sp = PSSParams() if "pss" in g.control else None
+                p = _params_from_case(SGParams, g, "params", s_mva=g.mva)
+                ep = _params_from_case(ExciterParams, g, "exciter")
+                sp = _params_from_case(PSSParams, g, "pss") if g.control == "avr-pss" else None
+                gp = None if g.overrides("governor") is None else _params_from_case(GovernorParams, g, "governor")
                 u = _SgUnit(g.name, k, p, ep, sp, gp, g.name in ext)
                 op = sg_initialise([v.real, v.imag], s_gen[k].real, s_gen[k].imag, p)
                 u.op = op
@@ -566,8 +583,11 @@ class Plant:
                     x0_parts[f"{g.name}/avr"] = za
                     if sp is not None:
                         x0_parts[f"{g.name}/pss"] = pss_initialise(sp)
-                zg, u.p_ref = governor_initialise(float(op.pm), gp)
-                x0_parts[f"{g.name}/gov"] = zg
+                if gp is not None:
+                    zg, u.p_ref = governor_initialise(float(op.pm), gp)
+                    x0_parts[f"{g.name}/gov"] = zg
+                else:  # no governor: the mechanical power stays at its operating-point value
+                    u.p_ref = float(op.pm)
                 u.z_sys = sg_z_dq(p) * S_BASE / g.mva
                 self.sg_units.append(u)
             self.units.append(u)
@@ -788,11 +808,15 @@ class Plant:
                     vs = 0.0
                 efd = float(exciter_efd(za, vs, u.v_ref, u.ep))
                 dx[u.i_a] = exciter_derivatives(za, float(np.hypot(vt[0], vt[1])), u.ep)
-            zg = x[u.i_g]
-            dx[u.i_g] = governor_derivatives(zg, omega, u.p_ref, u.gp)
-            dx[u.i_m] = sg_derivatives(xm, it, np.array([efd]), zg[1], u.p)
+            if u.gp is not None:
+                zg = x[u.i_g]
+                dx[u.i_g] = governor_derivatives(zg, omega, u.p_ref, u.gp)
+                pm = zg[1]
+            else:
+                pm = u.p_ref
+            dx[u.i_m] = sg_derivatives(xm, it, np.array([efd]), pm, u.p)
             v_t[u.pos] = vt
-            rec[u.name] = (efd, zg[1])
+            rec[u.name] = (efd, pm)
         if out is not None:
             out.update(i_t=i_t, v_t=v_t, rec=rec)
         return dx
@@ -848,14 +872,16 @@ class Plant:
             p, ep, sp, gp = u.p, u.ep, u.sp, u.gp
             self._fs.append(dict(
                 pos=u.pos, m=u.i_m.start, av=None if u.external else u.i_a.start,
-                ps=None if u.i_s is None else u.i_s.start, gv=u.i_g.start, act=u.act, ext=u.external,
+                ps=None if u.i_s is None else u.i_s.start, gv=None if u.i_g is None else u.i_g.start,
+                act=u.act, ext=u.external,
                 a=1.0 / p.td0p, xdd=p.xd - p.xdp, xqd=p.xq - p.xdp, inv2h=0.5 / p.h, d=p.d, xdp=p.xdp, xq=p.xq,
                 ka=ep.ka, tr=ep.tr, emax=ep.efd_max, emin=ep.efd_min, vref=u.v_ref,
                 pss=sp is not None,
                 kst=sp.kstab if sp else 0.0, tw=sp.tw if sp else 1.0, r1=sp.t1 / sp.t2 if sp else 0.0,
                 t2=sp.t2 if sp else 1.0, r2=sp.t3 / sp.t4 if sp else 0.0, t4=sp.t4 if sp else 1.0,
                 vsmax=sp.vs_max if sp else 0.0,
-                pref=u.p_ref, rdroop=gp.r, tg=gp.tg, tt=gp.tt, gmax=gp.p_max, gmin=gp.p_min,
+                pref=u.p_ref, rdroop=gp.r if gp else 1.0, tg=gp.tg if gp else 1.0, tt=gp.tt if gp else 1.0,
+                gmax=gp.p_max if gp else 0.0, gmin=gp.p_min if gp else 0.0,
             ))
         # the kernel unpacks each unit's constants from a tuple in this (insertion) order
         self._fd_t = [tuple(q.values()) for q in self._fd]
@@ -1056,12 +1082,15 @@ class Plant:
                 efd = q_emax if efd > q_emax else (q_emin if efd < q_emin else efd)
                 dx[av] = (vmag - xl[av]) / q_tr
             g0 = q_gv
-            gv, pm = xl[g0], xl[g0 + 1]
-            dgv = (q_pref - dw / q_rdroop - gv) / q_tg
-            if (gv >= q_gmax and dgv > 0) or (gv <= q_gmin and dgv < 0):
-                dgv = 0.0
-            dx[g0] = dgv
-            dx[g0 + 1] = (gv - pm) / q_tt
+            if g0 is None:  # no governor
+                pm = q_pref
+            else:
+                gv, pm = xl[g0], xl[g0 + 1]
+                dgv = (q_pref - dw / q_rdroop - gv) / q_tg
+                if (gv >= q_gmax and dgv > 0) or (gv <= q_gmin and dgv < 0):
+                    dgv = 0.0
+                dx[g0] = dgv
+                dx[g0 + 1] = (gv - pm) / q_tt
             pe = (eq + q_xqd * id_) * iq
             dx[m] = OMEGA0 * dw
             dx[m + 1] = (efd - eq - q_xdd * id_) * q_a

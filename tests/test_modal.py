@@ -250,10 +250,10 @@ def test_cli_eig_prints_a_table_and_writes_json(tmp_path, capsys):
     (["eig", "--case", "rps", "--slip", "nan"], "finite"),
     (["eig", "--case", "cps", "--slip", "0.1"], "DFIG"),
 ])
-def test_cli_eig_errors_go_to_stderr_with_exit_1(argv, message, capsys):
+def test_cli_eig_bad_input_goes_to_stderr_with_exit_2(argv, message, capsys):
     from trainers.cli import main
 
-    assert main(argv) == 1
+    assert main(argv) == 2
     err = capsys.readouterr().err
     assert "error" in err and message in err
 

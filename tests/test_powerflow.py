@@ -157,8 +157,8 @@ def test_cli_prints_tables_and_writes_json(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("arg, msg", [("ieee14", "unknown case"), ("nowhere/x.json", "cannot read")])
-def test_cli_errors_exit_1_without_traceback(arg, msg, capsys):
-    assert main(["pflow", "--case", arg]) == 1
+def test_cli_bad_case_exits_2_without_traceback(arg, msg, capsys):
+    assert main(["pflow", "--case", arg]) == 2
     err = capsys.readouterr().err
     assert msg in err and "Traceback" not in err
 

@@ -56,9 +56,10 @@ def test_cli_writes_summary_and_trajectory(tmp_path, capsys):
     (["--fault", "L3-1", "--fault-bus", "B3-1"], "not both"),
     (["--slip", "0.5"], "MPPT range"),
 ])
-def test_cli_errors_print_a_message_and_exit_1(argv, msg, capsys):
-    assert main(["simulate", "--duration", "0.1", *argv]) == 1
-    assert msg in capsys.readouterr().err
+def test_cli_bad_input_prints_a_message_and_exits_2(argv, msg, capsys):
+    assert main(["simulate", "--duration", "0.1", *argv]) == 2
+    err = capsys.readouterr().err
+    assert msg in err and "Traceback" not in err
 
 
 def test_a_wind_profile_is_sampled_and_drives_the_turbine():
