@@ -172,3 +172,19 @@ def test_the_documented_slip_tolerance_is_the_code_s():
     text = (Path(__file__).resolve().parents[1] / "envs" / "README.md").read_text()
     assert f"CHOKE_LOSS_TOL = {Plant.CHOKE_LOSS_TOL:g}" in text
     assert "1e-13" not in text.split("### State layout")[0]
+
+
+def _x0_in_worker(case):
+    return Plant.from_case(case).x0
+
+
+def test_a_case_is_sent_to_a_worker_process_and_builds_the_same_plant_there():
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    case = load_case("rps").replace_generator("SG2", governor=None)
+    methods = multiprocessing.get_all_start_methods()
+    ctx = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
+    with ProcessPoolExecutor(max_workers=1, mp_context=ctx) as pool:  # the case crosses by pickle
+        x0 = pool.submit(_x0_in_worker, case).result(timeout=120)
+    np.testing.assert_array_equal(x0, Plant.from_case(case).x0)
