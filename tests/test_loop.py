@@ -35,6 +35,7 @@ def test_resume_equals_uninterrupted_run(tmp_path, kind):
     run_episode(env_b, ad_b, None, seed=5, checkpoint_every_s=0.0, checkpoint_dir=tmp_path / "b", max_steps=100)
     step, _ = load_checkpoint(tmp_path / "b")
     assert step == 100
+    torch.load(tmp_path / "b" / "latest.pt", weights_only=True)     # tensors and plain containers only
     env_c, ad_c = _setup(kind, seed_net=99)         # different initial network: the checkpoint rules
     rc = run_episode(env_c, ad_c, None, seed=5, checkpoint_every_s=0.0, checkpoint_dir=tmp_path / "b",
                      resume_from=tmp_path / "b")

@@ -41,7 +41,9 @@ updates), ``final_weights`` (list per turbine, or None), ``duration_s`` (simulat
 Checkpoints (``trainers.checkpoint``) hold everything the rest of the run depends on: the plant
 state, time and step counter, the env's random generator state, the last observation, the
 controller (``adapter.checkpoint()``: network, momentum, filter states, previous input and the
-stored inputs of the last prediction), the metric accumulators and the figure history. Resuming
+stored inputs of the last prediction), the metric accumulators and the figure history, as
+tensors and plain containers (``torch.load(weights_only=True)``), with ``checkpoint_meta`` and the
+simulated time as the checkpoint's ``meta``. Resuming
 (``resume_from``) rebuilds the env with ``env.reset(seed)`` (the same wind series) and overwrites
 that state: the rest of the run is bit-identical to the uninterrupted one (tested).
 
@@ -58,7 +60,7 @@ from typing import Callable, Optional, Sequence
 
 import numpy as np
 
-from .checkpoint import InterruptGuard, load_checkpoint, save_checkpoint
+from .checkpoint import CHECKPOINT_SUBDIR, InterruptGuard, load_checkpoint, save_checkpoint
 
 __all__ = ["EpisodeResult", "run_episode", "METRIC_KEYS", "env_state", "restore_env_state"]
 
@@ -146,7 +148,7 @@ def run_episode(env, adapter, logger=None, *, seed: int = 0, log_every: int = 10
                 checkpoint_dir: Optional[str | Path] = None, resume_from: Optional[str | Path] = None,
                 sample_times: Sequence[float] = (), progress=None, guard: Optional[InterruptGuard] = None,
                 max_steps: Optional[int] = None, history_every: Optional[int] = None,
-                on_step: Optional[Callable] = None) -> EpisodeResult:
+                on_step: Optional[Callable] = None, checkpoint_meta: Optional[dict] = None) -> EpisodeResult:
     """Run the closed loop to the end of the env's scenario (module docstring).
 
     Parameters
@@ -163,6 +165,9 @@ def run_episode(env, adapter, logger=None, *, seed: int = 0, log_every: int = 10
         Simulated seconds between checkpoints (0 or inf: only at an interrupt).
     checkpoint_dir : path, optional
         Where checkpoints go (default ``<logger.path>/checkpoints``; None without a logger: none).
+    checkpoint_meta : dict, optional
+        Stored in every checkpoint's ``meta`` (``trainers.checkpoint.read_run_manifest``) with the
+        simulated ``time`` of the checkpoint; plain values only (numbers, strings, lists, dicts).
     resume_from : path, optional
         A checkpoint file or folder (``latest.pt``) of the same configuration.
     sample_times : sequence of float
@@ -186,7 +191,7 @@ def run_episode(env, adapter, logger=None, *, seed: int = 0, log_every: int = 10
         raise ValueError(f"log_every must be a positive number of samples, got {log_every!r}")
     history_every = history_every or log_every
     ckdir = Path(checkpoint_dir) if checkpoint_dir is not None else (
-        Path(logger.path) / "checkpoints" if logger is not None else None)
+        Path(logger.path) / CHECKPOINT_SUBDIR if logger is not None else None)
     sig = _Signals(env, adapter)
     B = sig.B
     obs, info = env.reset(seed=seed)
@@ -224,7 +229,7 @@ def run_episode(env, adapter, logger=None, *, seed: int = 0, log_every: int = 10
         payload = {"env": env_state(env), "obs": obs.copy(), "adapter": adapter.checkpoint(),
                    "acc": {**acc, "wall": wall_before + time.perf_counter() - t_wall0}, "hist": hist,
                    "p0": None if sig.p0 is None else (sig.p0.copy(), sig.q0.copy())}
-        save_checkpoint(ckdir, k, payload)
+        save_checkpoint(ckdir, k, payload, meta={**(checkpoint_meta or {}), "time": float(env.t)})
 
     ps_i, qs_i, w_i, vt_i = sig.ps, sig.qs, sig.w, sig.vt
     vdc_i, pref_i = sig.vdc, sig.pref
@@ -416,6 +421,6 @@ def _hist(hist, sig, obs, pr, qr, li, env, t):
         hist["wind"].append(float(np.asarray(env.plant.wind_speed)[sig.wind_pos[0]]))
     w = li["weights"]
     if w is not None:
-        hist["weights"].append(w[0].numpy().copy())
+        hist["weights"].append(w[0].tolist())
     loss = li["loss"]
     hist["mismatch"].append(float(loss[0]) if loss is not None else math.nan)
