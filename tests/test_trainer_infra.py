@@ -142,3 +142,131 @@ def test_interrupt_guard_turns_sigint_into_a_flag():
         os.kill(os.getpid(), signal.SIGINT)
         assert guard.stop
     assert signal.getsignal(signal.SIGINT) is before
+
+
+def test_concurrent_run_dirs_are_distinct(tmp_path):
+    """40 threads claim a run folder of the same name at once (10 rounds): all get one, all
+    distinct."""
+    import threading
+
+    n = 40
+    for r in range(10):
+        root = tmp_path / str(r)
+        barrier = threading.Barrier(n)
+        got, errors = [], []
+
+        def start():
+            barrier.wait()
+            try:
+                got.append(run_dir(root, "mppt", "adm", 0, stamp="20260101-000000"))
+            except Exception as exc:  # noqa: BLE001 - collected for the assertion
+                errors.append(exc)
+
+        threads = [threading.Thread(target=start) for _ in range(n)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        assert errors == []
+        assert len(set(got)) == n and all(p.is_dir() for p in got)
+        assert len(list((root / "mppt").iterdir())) == n
+
+
+def test_run_dir_claims_the_name_with_mkdir(tmp_path):
+    """A name that does not "exist" but cannot be created (a dangling symlink, as a folder another
+    process claimed between a check and a create) is skipped, not an error."""
+    (tmp_path / "mppt").mkdir()
+    (tmp_path / "mppt" / "20260101-000000_adm_s0").symlink_to(tmp_path / "nowhere")
+    path = run_dir(tmp_path, "mppt", "adm", 0, stamp="20260101-000000")
+    assert path.name == "20260101-000000_adm_s0-2" and path.is_dir()
+
+
+def test_check_logdir_refuses_files_and_creates_nothing(tmp_path):
+    from trainers.logger import LogDirError, check_logdir
+
+    assert check_logdir(tmp_path / "new" / "deeper") == tmp_path / "new" / "deeper"
+    assert not (tmp_path / "new").exists()
+    (tmp_path / "f").write_text("x")
+    for bad in (tmp_path / "f", tmp_path / "f" / "sub"):
+        with pytest.raises(LogDirError, match="is not a directory"):
+            check_logdir(bad)
+
+
+def test_checkpoint_holds_tensors_and_plain_containers_only(tmp_path):
+    """numpy arrays, numpy scalars, tuples and a generator state survive a save and a
+    ``torch.load(weights_only=True)``; load_checkpoint gives the arrays back bit for bit."""
+    import numpy as np
+
+    rng = np.random.default_rng(7)
+    payload = {"x": rng.standard_normal(4), "mask": np.array([True, False]), "k": np.int64(3),
+               "pair": (np.arange(2.0), None), "rng": rng.bit_generator.state, "t": torch.ones(2),
+               "hist": [[0.1, 0.2], [0.3, 0.4]]}
+    save_checkpoint(tmp_path, 9, payload, meta={"controller": "bdm", "config": {"a": [1, 2]}})
+    raw = torch.load(tmp_path / "latest.pt", weights_only=True)
+    assert raw["format"] == "torchmpc-checkpoint-v2" and raw["meta"]["controller"] == "bdm"
+    step, back = load_checkpoint(tmp_path)
+    assert step == 9
+    for key in ("x", "mask"):
+        assert back[key].dtype == payload[key].dtype
+        np.testing.assert_array_equal(back[key], payload[key])
+    assert back["k"] == 3 and isinstance(back["pair"], tuple) and back["pair"][1] is None
+    assert back["rng"] == payload["rng"] and back["hist"] == payload["hist"]
+    with pytest.raises(TypeError, match=r"payload\.obj.*object"):
+        save_checkpoint(tmp_path, 10, {"obj": object()})
+
+
+def test_truncated_or_foreign_checkpoint_is_a_checkpoint_error(tmp_path):
+    save_checkpoint(tmp_path, 1, {"x": torch.arange(1000.0)})
+    data = (tmp_path / "latest.pt").read_bytes()
+    (tmp_path / "latest.pt").write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match="truncated, damaged or foreign"):
+        load_checkpoint(tmp_path)
+    (tmp_path / "latest.pt").write_text("not a checkpoint\n")
+    with pytest.raises(CheckpointError, match="truncated, damaged or foreign"):
+        load_checkpoint(tmp_path)
+    with pytest.raises(CheckpointError, match="no checkpoint"):
+        load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_run_configs_pickle():
+    import pickle
+
+    from trainers.controllers import ControllerSettings
+    from trainers.experiments import MPPTConfig, PlantConfig
+    from trainers.studies.cct import CCTConfig
+    from trainers.studies.eig import EigConfig
+    from trainers.studies.fault import FaultConfig
+
+    for cfg in (MPPTConfig(plant=PlantConfig(duration=3.0)), ControllerSettings(kind="bdm", eta=2.5),
+                EigConfig(), FaultConfig(), CCTConfig()):
+        back = pickle.loads(pickle.dumps(cfg))
+        assert back == cfg and type(back) is type(cfg)
+
+
+def test_truncate_events_keeps_the_steps_up_to_the_cut(tmp_path):
+    """The event file is cut to steps <= 9; a logger resumed there writes 10.. once each."""
+    from trainers.logger import truncate_events
+
+    with RunLogger(tmp_path) as log:
+        for k in range(20):
+            log.record("train/grad_norm", float(k))
+            log.dump(k)
+    assert truncate_events(tmp_path, 9) == 10
+    assert [s for s, _ in read_scalars(tmp_path)["train/grad_norm"]] == list(range(10))
+    with RunLogger(tmp_path, resume_step=14) as log:
+        for k in range(15, 20):
+            log.record("train/grad_norm", -float(k))
+            log.dump(k)
+    pts = read_scalars(tmp_path)["train/grad_norm"]
+    assert [s for s, _ in pts] == list(range(10)) + list(range(15, 20))
+    assert [v for _, v in pts][-1] == -19.0
+
+
+def test_status_file(tmp_path):
+    from trainers.logger import read_status, write_status
+
+    write_status(tmp_path, "failed", reason="boom", time=0.5)
+    st = read_status(tmp_path)
+    assert st["status"] == "failed" and st["reason"] == "boom" and st["pid"] == os.getpid()
+    with pytest.raises(ValueError, match="expected one of running"):
+        write_status(tmp_path, "done")

@@ -54,7 +54,7 @@ from .controllers import ControllerSettings
 
 __all__ = ["Experiment", "RunOptions", "RunRecord", "register", "get", "names", "describe", "load_studies",
            "PlantConfig", "RunConfig", "TuningConfig", "MPPTConfig", "run_mppt", "UnknownExperimentError",
-           "build_env", "run_controller", "STUDY_MODULES"]
+           "build_env", "run_controller", "check_resume", "STUDY_MODULES"]
 
 STUDY_MODULES = ("trainers.studies.eig", "trainers.studies.fault", "trainers.studies.cct")
 
@@ -343,44 +343,131 @@ def tune_rate(kind: str, cfg: MPPTConfig) -> tuple[ControllerSettings, dict]:
     return settings, report
 
 
+def check_resume(manifest: dict, kind: str, cfg: MPPTConfig) -> None:
+    """Check that resuming the run of ``manifest`` (``trainers.checkpoint.read_run_manifest``) as
+    controller ``kind`` with configuration ``cfg`` continues what the checkpoint saved.
+
+    The controller kind must be the checkpoint's, and every configuration value the checkpoint's,
+    except ``plant.duration``: a longer duration extends the run; one shorter than the
+    checkpoint's simulated time is refused.
+
+    Raises
+    ------
+    ResumeError
+        The kind, a configuration value or the duration contradicts the checkpoint; the message
+        names both values.
+    CheckpointError
+        The checkpoint does not say which controller and configuration wrote it.
+    """
+    from .checkpoint import CheckpointError, ResumeError
+    from .config import to_dict
+
+    where = manifest.get("path", "the checkpoint")
+    if not all(k in manifest for k in ("controller", "config", "eta", "time")):
+        raise CheckpointError(f"{where}: the checkpoint does not name the controller and configuration of its run "
+                              f"(expected a checkpoint written by a run of run_controller / torchmpc run)")
+    if kind != manifest["controller"]:
+        raise ResumeError(f"resume {where}: controller {kind!r} was given, but the checkpoint is of a "
+                          f"{manifest['controller']!r} run (resume it with its own controller: leave out "
+                          f"--controller or give --controller {manifest['controller']})")
+    given = _flatten(to_dict(dataclasses.replace(cfg, controller=replace_kind(cfg.controller, kind))))
+    saved = _flatten(manifest["config"])
+    absent = "<absent>"
+    diffs = [f"{k}: checkpoint {saved.get(k, absent)!r}, given {given.get(k, absent)!r}"
+             for k in sorted(set(given) | set(saved))
+             if k != "plant.duration" and given.get(k, absent) != saved.get(k, absent)]
+    if diffs:
+        raise ResumeError(f"resume {where}: the configuration differs from the checkpoint's (a resumed run keeps "
+                          f"its configuration; only plant.duration may be longer): " + "; ".join(diffs))
+    t = float(manifest["time"])
+    if cfg.plant.duration < t - 1e-9:
+        raise ResumeError(f"resume {where}: plant.duration {cfg.plant.duration:g} s is shorter than the checkpoint's "
+                          f"simulated time {t:g} s (expected a duration of at least {t:g} s; a longer one extends "
+                          f"the run)")
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = list(v) if isinstance(v, tuple) else v
+    return out
+
+
+def _last_checkpoint(folder: Path) -> Optional[dict]:
+    """The newest checkpoint of a run folder for ``status.json`` (None: none readable)."""
+    from .checkpoint import CHECKPOINT_SUBDIR, CheckpointError, read_run_manifest
+
+    try:
+        man = read_run_manifest(folder / CHECKPOINT_SUBDIR)
+    except CheckpointError:
+        return None
+    return {"path": str(Path(man["path"]).relative_to(folder)), "step": man["step"], "time": man.get("time")}
+
+
 def run_controller(kind: str, cfg: MPPTConfig, *, experiment: str = "mppt", resume: Optional[str] = None,
-                   progress: Optional[bool] = None, sample_times=()) -> RunRecord:
-    """One closed-loop run of ``kind`` with logging, checkpoints, metrics and figure."""
+                   progress: Optional[bool] = None, sample_times=(), on_step: Optional[Callable] = None) -> RunRecord:
+    """One closed-loop run of ``kind`` with logging, checkpoints, metrics, figure and status file.
+
+    Nothing is written before the inputs are checked and the plant and controller are built: a
+    new run checks that ``cfg.run.logdir`` can take a run folder (``trainers.logger.check_logdir``)
+    before the rate tuning, and claims its folder (``trainers.logger.run_dir``) only then. Every
+    checkpoint carries the experiment, ``kind``, the full configuration, the tuning report and
+    the learning rate the run uses (``trainers.checkpoint.read_run_manifest``). The folder's
+    ``status.json`` says ``running`` during the run, then ``completed``, ``interrupted`` or
+    ``failed`` (with the reason, the last simulated time and the newest checkpoint; the events
+    written so far are flushed and kept).
+
+    ``resume``: a run folder or checkpoint file; the run continues from its newest checkpoint
+    with the checkpoint's learning rate, after :func:`check_resume` (same kind and configuration;
+    ``plant.duration`` may be longer). Its TensorBoard log is cut to the checkpoint's step first,
+    so every step is logged once. ``on_step`` is passed to ``trainers.loop.run_episode``.
+    """
     from . import config as cfgmod
+    from .checkpoint import read_run_manifest
     from .controllers import make_controller
-    from .logger import RunLogger, run_dir
+    from .logger import RunLogger, check_logdir, run_dir, write_status
     from .loop import run_episode
     from .progress import SimProgress
 
+    manifest = None
     if resume is not None:
-        folder = Path(resume)
-        if folder.is_file():
-            folder = folder.parent.parent
-        tuning = _read_json(folder / "metrics.json").get("tuning") if (folder / "metrics.json").exists() else None
-        if tuning is None:
-            tuning = _read_json(folder / "tuning.json") if (folder / "tuning.json").exists() else {}
-        settings = replace_kind(cfg.controller, kind)
-        if tuning.get("eta"):
-            settings = dataclasses.replace(settings, eta=float(tuning["eta"]))
-        ckpt = resume if Path(resume).is_file() else folder / "checkpoints"
+        manifest = read_run_manifest(resume)
+        check_resume(manifest, kind, cfg)
+        folder = Path(manifest["path"]).parent.parent
+        tuning = manifest["tuning"]
+        settings = dataclasses.replace(replace_kind(cfg.controller, kind), eta=float(manifest["eta"]))
     else:
+        check_logdir(cfg.run.logdir)
         settings, tuning = tune_rate(kind, cfg)
-        folder = run_dir(cfg.run.logdir, experiment, kind, cfg.run.seed)
-        ckpt = None
+        folder = None
     env = build_env(cfg.plant, kind, settings)
     adapter = make_controller(kind, env, settings, case=cfg.plant.case)
-    logger = RunLogger(folder, tensorboard=cfg.run.tensorboard)
+    if folder is None:
+        folder = run_dir(cfg.run.logdir, experiment, kind, cfg.run.seed)
+    # the run's own controller kind (``--controller all`` runs one folder per kind); eta stays
+    # the configured one (the learning rate the run uses is the manifest's ``eta``)
+    run_cfg = dataclasses.replace(cfg, controller=replace_kind(cfg.controller, kind))
+    meta = {"experiment": experiment, "controller": kind, "config": cfgmod.to_dict(run_cfg), "tuning": tuning,
+            "eta": float(settings.eta)}
+    ident = {"experiment": experiment, "controller": kind}
+    logger = RunLogger(folder, tensorboard=cfg.run.tensorboard,
+                       resume_step=None if manifest is None else manifest["step"])
     try:
-        # the run's own controller kind (``--controller all`` runs one folder per kind); eta stays
-        # the configured one: with tuning enabled a replay re-tunes it to the same value
-        cfgmod.save_json(dataclasses.replace(cfg, controller=replace_kind(cfg.controller, kind)), folder / "config.json")
+        write_status(folder, "running", **ident, time=0.0 if manifest is None else manifest["time"],
+                     resumed_from=None if manifest is None else _last_checkpoint(folder))
+        cfgmod.save_json(run_cfg, folder / "config.json")
         logger.write_json("tuning.json", tuning)
-        logger.text("config", cfgmod.markdown_table(cfg))
-        logger.text("tuning", "\n".join(f"- `{k}`: {v}" for k, v in tuning.items()))
+        logger.text("config", cfgmod.markdown_table(run_cfg), step=0 if manifest is None else manifest["step"])
+        if manifest is None:
+            logger.text("tuning", "\n".join(f"- `{k}`: {v}" for k, v in tuning.items()))
         bar = SimProgress(cfg.plant.duration, label=f"{experiment}/{kind}", enabled=progress)
         result = run_episode(env, adapter, logger, seed=cfg.run.seed, log_every=cfg.run.log_every,
-                             checkpoint_every_s=cfg.run.checkpoint_every_s, resume_from=ckpt,
-                             sample_times=sample_times, progress=bar)
+                             checkpoint_every_s=cfg.run.checkpoint_every_s,
+                             resume_from=None if manifest is None else manifest["path"],
+                             sample_times=sample_times, progress=bar, on_step=on_step, checkpoint_meta=meta)
         bar.close()
         m = dict(result.metrics)
         m["controller"] = kind
@@ -392,15 +479,16 @@ def run_controller(kind: str, cfg: MPPTConfig, *, experiment: str = "mppt", resu
         logger.write_json("metrics.json", m)
         if cfg.run.figures:
             _figure(logger, result.history, kind, m)
-    finally:
+    except BaseException as exc:
         logger.close()
+        write_status(folder, "interrupted" if isinstance(exc, KeyboardInterrupt) else "failed", **ident,
+                     reason=f"{type(exc).__name__}: {exc}", time=env.t, checkpoint=_last_checkpoint(folder))
+        raise
+    logger.close()
+    write_status(folder, "interrupted" if m["reason"] == "interrupted" else "completed", **ident,
+                 reason=m["reason"], terminated=m["terminated"], time=m["duration_s"], steps=m["steps"],
+                 checkpoint=_last_checkpoint(folder))
     return RunRecord(kind, folder, m)
-
-
-def _read_json(path) -> dict:
-    import json
-
-    return json.loads(Path(path).read_text())
 
 
 def _table1(samples: dict) -> list:
@@ -469,7 +557,13 @@ def run_mppt(cfg: MPPTConfig, opts: RunOptions = RunOptions()) -> list:
     """The ``mppt`` experiment (module docstring): one run per controller; returns RunRecords."""
     from envs.wind import TABLE1_TIMES
 
-    kinds = _expand(opts.controllers)
+    controllers = opts.controllers
+    if opts.resume is not None and not controllers:
+        # a resumed run continues with its own controller, which its checkpoint names
+        from .checkpoint import read_run_manifest
+
+        controllers = (read_run_manifest(opts.resume)["controller"],)
+    kinds = _expand(controllers)
     for k in kinds:
         if k not in ("adm", "bdm", "pi"):
             from .controllers import ControllerError

@@ -1,7 +1,8 @@
 """Run folders and the logging facade in front of TensorBoard.
 
-A run lives in ``<logdir>/<experiment>/<YYYYmmdd-HHMMSS>_<controller>_s<seed>/`` and holds the
-TensorBoard event file, ``config.json``, ``metrics.json`` and checkpoints. Tags follow one scheme:
+A run lives in ``<logdir>/<experiment>/<YYYYmmdd-HHMMSS>_<controller>_s<seed>/`` (claimed
+atomically, :func:`run_dir`) and holds the TensorBoard event file, ``config.json``,
+``metrics.json``, ``status.json`` (:func:`write_status`) and checkpoints. Tags follow one scheme:
 
 =================  ==========================================================
 prefix             what
@@ -22,6 +23,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import time
 from pathlib import Path
 from typing import Any, Mapping
@@ -36,7 +38,9 @@ class LogDirError(OSError):
 def run_dir(logdir: str | Path, experiment: str, controller: str, seed: int, stamp: str | None = None) -> Path:
     """The folder of one run, ``<logdir>/<experiment>/<stamp>_<controller>_s<seed>``, created.
 
-    If the folder already exists (two runs in the same second), a suffix ``-2``, ``-3``... is added.
+    The folder is claimed with one atomic ``os.mkdir``: if the name is taken (two runs in the same
+    second, or concurrent starts), the next free suffix ``-2``, ``-3``... is claimed the same way,
+    so concurrent callers always get distinct folders.
 
     Raises
     ------
@@ -46,14 +50,41 @@ def run_dir(logdir: str | Path, experiment: str, controller: str, seed: int, sta
     stamp = stamp or time.strftime("%Y%m%d-%H%M%S")
     base = Path(logdir) / experiment / f"{stamp}_{controller}_s{seed}"
     path, k = base, 1
-    while path.exists():
-        k += 1
-        path = base.with_name(f"{base.name}-{k}")
     try:
-        path.mkdir(parents=True)
+        base.parent.mkdir(parents=True, exist_ok=True)
+        while True:
+            try:
+                os.mkdir(path)
+                return path
+            except FileExistsError:
+                k += 1
+                path = base.with_name(f"{base.name}-{k}")
     except OSError as exc:
         raise LogDirError(f"cannot create the run folder {path} under logdir {str(logdir)!r}: "
                           f"{exc.strerror or exc} (expected a writable directory)") from exc
+
+
+def check_logdir(logdir: str | Path) -> Path:
+    """Check, without creating anything, that run folders can be created under ``logdir``.
+
+    ``logdir`` may not exist yet: its nearest existing ancestor must then be a writable
+    directory. Returns ``logdir`` as a path.
+
+    Raises
+    ------
+    LogDirError
+        ``logdir`` (or an ancestor) is a file, or the directory is not writable.
+    """
+    path = Path(logdir)
+    probe = path.absolute()
+    while not os.path.lexists(probe) and probe != probe.parent:
+        probe = probe.parent
+    if not probe.is_dir():
+        raise LogDirError(f"logdir {str(logdir)!r}: {probe} is not a directory (expected a writable directory "
+                          f"for the run folders)")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise LogDirError(f"logdir {str(logdir)!r}: {probe} is not writable (expected a writable directory "
+                          f"for the run folders)")
     return path
 
 
@@ -84,9 +115,15 @@ class RunLogger:
     tensorboard:
         Write TensorBoard events (default True). With False only ``metrics.json`` and the
         in-memory history are kept (useful in tests).
+    resume_step:
+        Continue the log of a run resumed from its checkpoint at this step: the event files
+        already in ``path`` are cut to the steps up to ``resume_step`` first
+        (:func:`truncate_events`), so the resumed run writes every later step exactly once; the
+        custom-scalars layout is already there and is not written again.
     """
 
-    def __init__(self, path: str | Path, tensorboard: bool = True, flush_secs: int = 10):
+    def __init__(self, path: str | Path, tensorboard: bool = True, flush_secs: int = 10,
+                 resume_step: int | None = None):
         self.path = Path(path)
         self.path.mkdir(parents=True, exist_ok=True)
         self._pending: dict[str, float] = {}
@@ -95,10 +132,13 @@ class RunLogger:
         if tensorboard:
             from torch.utils.tensorboard import SummaryWriter
 
+            if resume_step is not None:
+                truncate_events(self.path, resume_step)
             # max_queue: a full queue blocks the loop on the writer thread (measured: ~8 % of an mppt run
             # at the default 10); the events still reach the file every flush_secs
             self._writer = SummaryWriter(log_dir=str(self.path), flush_secs=flush_secs, max_queue=1000)
-            self._writer.add_custom_scalars(custom_scalars_layout())
+            if resume_step is None:
+                self._writer.add_custom_scalars(custom_scalars_layout())
 
     # -- scalars -------------------------------------------------------------------------------
     def record(self, tag: str, value: float) -> None:
@@ -130,9 +170,9 @@ class RunLogger:
         self._pending.clear()
 
     # -- text, figures, metrics ----------------------------------------------------------------
-    def text(self, tag: str, markdown: str) -> None:
+    def text(self, tag: str, markdown: str, step: int = 0) -> None:
         if self._writer is not None:
-            self._writer.add_text(tag, markdown, 0)
+            self._writer.add_text(tag, markdown, step)
 
     def figure(self, tag: str, fig: Any, step: int = 0) -> None:
         """Add a matplotlib figure as an image (and close it)."""
@@ -146,6 +186,10 @@ class RunLogger:
         tmp.write_text(json.dumps(_jsonable(data), indent=2, sort_keys=True) + "\n")
         tmp.replace(target)
         return target
+
+    def write_status(self, status: str, **fields: Any) -> Path:
+        """Write ``status.json`` (:func:`write_status`)."""
+        return write_status(self.path, status, **fields)
 
     def flush(self) -> None:
         if self._writer is not None:
@@ -165,6 +209,71 @@ class RunLogger:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+#: the values of ``status.json``'s ``status``
+RUN_STATUSES = ("running", "completed", "failed", "interrupted")
+
+
+def write_status(folder: str | Path, status: str, **fields: Any) -> Path:
+    """Write ``<folder>/status.json`` atomically: ``{"status": status, "updated": <UTC ISO time>,
+    "pid": <this process>, **fields}``.
+
+    ``status`` is one of :data:`RUN_STATUSES`: ``running`` (written when the run starts; a run
+    killed without a chance to clean up keeps it), ``completed``, ``failed`` (an error ended the
+    run; ``reason`` names it) or ``interrupted`` (Ctrl-C; resumable from its checkpoint).
+    """
+    if status not in RUN_STATUSES:
+        raise ValueError(f"run status {status!r}: expected one of {', '.join(RUN_STATUSES)}")
+    data = {"status": status, "updated": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "pid": os.getpid(),
+            **fields}
+    target = Path(folder) / "status.json"
+    tmp = target.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(_jsonable(data), indent=2, sort_keys=True) + "\n")
+    tmp.replace(target)
+    return target
+
+
+def read_status(folder: str | Path) -> dict:
+    """``status.json`` of a run folder (:func:`write_status`)."""
+    return json.loads((Path(folder) / "status.json").read_text())
+
+
+def truncate_events(folder: str | Path, last_step: int) -> int:
+    """Cut the TensorBoard event files in ``folder`` to the summaries at steps ``<= last_step``.
+
+    Each file that holds a later summary is rewritten atomically (temporary file, fsync, rename)
+    with every other record as it was; a record cut short by a killed writer ends the file.
+    Returns the number of summaries removed.
+    """
+    from tensorboard.backend.event_processing.event_file_loader import RawEventFileLoader
+    from tensorboard.compat.proto.event_pb2 import Event
+    from tensorboard.summary.writer.record_writer import RecordWriter
+
+    removed = 0
+    for path in sorted(Path(folder).glob("events.out.tfevents.*")):
+        if not path.is_file() or path.name.endswith(".tmp"):
+            continue
+        keep, cut = [], 0
+        for raw in RawEventFileLoader(str(path)).Load():
+            ev = Event.FromString(raw)
+            if ev.HasField("summary") and ev.step > last_step:
+                cut += 1
+            else:
+                keep.append(raw)
+        if not cut:
+            continue
+        # the temporary name holds no "tfevents": TensorBoard never reads a leftover one
+        tmp = path.with_name(".cut-" + path.name.replace("events.out.tfevents.", "", 1) + ".tmp")
+        with open(tmp, "wb") as fh:
+            rw = RecordWriter(fh)
+            for raw in keep:
+                rw.write(raw)
+            fh.flush()
+            os.fsync(fh.fileno())
+        tmp.replace(path)
+        removed += cut
+    return removed
 
 
 def _jsonable(obj: Any) -> Any:
