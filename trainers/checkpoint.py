@@ -38,6 +38,7 @@ FORMAT = "torchmpc-checkpoint-v2"
 #: the checkpoint folder inside a run folder
 CHECKPOINT_SUBDIR = "checkpoints"
 _ARRAY = "__ndarray__"
+_PLAIN = (float, int, bool, str, type(None))
 
 
 def _encode(obj: Any, where: str) -> Any:
@@ -54,6 +55,8 @@ def _encode(obj: Any, where: str) -> Any:
     if isinstance(obj, dict):
         return type(obj)((k, _encode(v, f"{where}.{k}")) for k, v in obj.items())
     if isinstance(obj, (list, tuple)):
+        if all(type(v) in _PLAIN for v in obj):   # the long float lists of a history: stored as they are
+            return obj
         return type(obj)(_encode(v, f"{where}[{i}]") for i, v in enumerate(obj))
     raise TypeError(f"checkpoint payload {where}: cannot store a {type(obj).__name__} (expected tensors, "
                     f"numpy arrays, numbers, strings, None and lists, tuples or dicts of those)")
