@@ -30,8 +30,8 @@ symmetric collector, so their local blocks differ only through the network diago
 (Eq. 23). Stated here because it is an approximation.
 
 Voltage-oriented frame (``voltage_oriented=True``, default; DFIG only). The plant's [q, d] frame
-is fixed at 60 Hz while the ``rps`` system frequency drifts with the farm's power (no SG
-governor), so every DFIG phasor keeps rotating in it and a bank linearised in that frame fails
+is fixed at 60 Hz while the ``rps`` system frequency settles off 60 Hz with the farm's power (SG
+droop governors, no secondary control), so every DFIG phasor keeps rotating in it and a bank linearised in that frame fails
 after tens of degrees (README "Running experiments"). The adapter therefore works in the frame
 of the measured terminal voltage: every sample it reconstructs, per DFIG, the angle
 ``theta(k) = atan2(Vd, Vq)`` from its local measurements ``Ps, Qs, Iq, Id``
