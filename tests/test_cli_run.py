@@ -54,9 +54,9 @@ def test_list_and_errors(capsys):
     assert "controller.eta" in capsys.readouterr().err
     assert main(["run", "mppt", "--set", "nokey=1"]) == 2
     assert main(["run", "mppt", "--set", "noequals"]) == 2
-    assert main(["run", "mppt", "--controller", "lqr", "--duration", "0.1"]) == 1
+    assert main(["run", "mppt", "--controller", "lqr", "--duration", "0.1"]) == 2
     assert "lqr" in capsys.readouterr().err
-    assert main(["run", "mppt", "--case", "no-such-case", "--duration", "0.1"]) == 1
+    assert main(["run", "mppt", "--case", "no-such-case", "--duration", "0.1"]) == 2
     assert "no-such-case" in capsys.readouterr().err
 
 
@@ -99,6 +99,6 @@ def test_seed_option_seeds_the_network_too():
 def test_logdir_that_is_a_file_is_a_clean_error(tmp_path, capsys):
     f = tmp_path / "not-a-dir"
     f.write_text("x")
-    assert main(["run", "mppt", "--duration", "0.1", "--logdir", str(f), "--no-progress"] + FAST) == 1
+    assert main(["run", "mppt", "--duration", "0.1", "--logdir", str(f), "--no-progress"] + FAST) == 2
     err = capsys.readouterr().err
     assert "LogDirError" in err and "not-a-dir" in err and "Traceback" not in err

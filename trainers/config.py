@@ -4,17 +4,27 @@ Every run folder gets a ``config.json`` written with :func:`to_dict`, and
 :func:`from_dict` reads it back into the same dataclass, so a run can be repeated from its folder.
 Overrides use dotted paths, as on the command line: ``--set controller.eta=0.05``.
 
-Unknown keys, wrong types and malformed overrides raise :class:`ConfigError`, naming the key.
+Unknown keys, wrong types, NaN and infinite numbers and malformed overrides raise
+:class:`ConfigError`, naming the key. A float field accepts ``inf`` only if it is annotated
+:data:`FloatOrInf` (e.g. a limit whose "no limit" is ``inf``). Tuple fields are checked item by
+item against their annotation (``tuple[float, ...]``; a fixed ``tuple[str, float]`` also checks
+the length). :func:`check` applies the same checks to a configuration built in Python.
 """
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import typing
 from pathlib import Path
-from typing import Any, Mapping, TypeVar
+from typing import Annotated, Any, Mapping, TypeVar
 
 T = TypeVar("T")
+
+#: marker of a float field for which ``inf`` is a meaning (e.g. "no limit"); NaN is never accepted
+INF_ALLOWED = "inf allowed"
+#: the annotation of such a field
+FloatOrInf = Annotated[float, INF_ALLOWED]
 
 
 class ConfigError(ValueError):
@@ -40,6 +50,10 @@ def _coerce(value: Any, annotation: Any, path: str) -> Any:
     """Check ``value`` against a field annotation and convert lists to tuples, ints to floats."""
     origin = typing.get_origin(annotation)
     args = typing.get_args(annotation)
+    if origin is Annotated:
+        if args[0] is float and INF_ALLOWED in args[1:]:
+            return _number(value, path, allow_inf=True)
+        return _coerce(value, args[0], path)
     if dataclasses.is_dataclass(annotation):
         if not isinstance(value, Mapping):
             raise ConfigError(f"{path}: expected an object (mapping), got {value!r}")
@@ -63,12 +77,14 @@ def _coerce(value: Any, annotation: Any, path: str) -> Any:
     if origin is tuple:
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{path}: expected a list, got {value!r}")
+        if args and args[-1] is not Ellipsis:       # fixed length, one type per place
+            if len(value) != len(args):
+                raise ConfigError(f"{path}: expected {len(args)} items, got {value!r}")
+            return tuple(_coerce(v, a, f"{path}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
         item_type = args[0] if args else Any
         return tuple(_coerce(v, item_type, f"{path}[{i}]") for i, v in enumerate(value))
     if annotation is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{path}: expected a number, got {value!r}")
-        return float(value)
+        return _number(value, path, allow_inf=False)
     if annotation is int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise ConfigError(f"{path}: expected an integer, got {value!r}")
@@ -84,6 +100,15 @@ def _coerce(value: Any, annotation: Any, path: str) -> Any:
     return value
 
 
+def _number(value: Any, path: str, *, allow_inf: bool) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f"{path}: expected a number, got {value!r}")
+    value = float(value)
+    if math.isnan(value) or (math.isinf(value) and not allow_inf):
+        raise ConfigError(f"{path}: expected a finite number, got {value!r}")
+    return value
+
+
 def from_dict(cls: type[T], data: Mapping[str, Any], _path: str = "") -> T:
     """Build the dataclass ``cls`` from a mapping, checking names and types.
 
@@ -91,14 +116,15 @@ def from_dict(cls: type[T], data: Mapping[str, Any], _path: str = "") -> T:
     """
     if not isinstance(data, Mapping):
         raise ConfigError(f"{_path or 'config'}: expected an object (mapping), got {data!r}")
-    hints = typing.get_type_hints(cls)
+    hints = typing.get_type_hints(cls, include_extras=True)
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - names)
     if unknown:
         where = f"{_path}." if _path else ""
-        raise ConfigError(
-            f"unknown configuration key {where}{unknown[0]!s}; known keys: {', '.join(sorted(names))}"
-        )
+        from .validation import nearest
+
+        raise ConfigError(f"unknown configuration key {where}{unknown[0]!s}; nearest: "
+                          f"{where}{nearest(unknown[0], names)}; known keys: {', '.join(sorted(names))}")
     kwargs = {}
     for name, value in data.items():
         kwargs[name] = _coerce(value, hints[name], f"{_path}.{name}" if _path else name)
@@ -106,6 +132,19 @@ def from_dict(cls: type[T], data: Mapping[str, Any], _path: str = "") -> T:
         return cls(**kwargs)
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"{_path or cls.__name__}: {exc}") from exc
+
+
+def check(cfg: T) -> T:
+    """Check a configuration built in Python as :func:`from_dict` checks a file: every field's type
+    (tuple items included), no NaN or infinite number (unless :data:`FloatOrInf`), the
+    dataclasses' own checks. Returns the configuration rebuilt from its dictionary.
+
+    Raises
+    ------
+    ConfigError
+        The first bad field, by its dotted key.
+    """
+    return from_dict(type(cfg), to_dict(cfg))
 
 
 def load_json(cls: type[T], path: str | Path) -> T:
@@ -148,10 +187,15 @@ def apply_overrides(cfg: T, overrides: list[str] | tuple[str, ...]) -> T:
         node = data
         for part in parts[:-1]:
             if not isinstance(node.get(part), dict):
-                raise ConfigError(f"override {item!r}: {part!r} is not a configuration section")
+                sections = sorted(k for k, v in node.items() if isinstance(v, dict))
+                raise ConfigError(f"override {item!r}: {part!r} is not a configuration section; "
+                                  f"sections: {', '.join(sections) or 'none'}")
             node = node[part]
         if parts[-1] not in node:
-            raise ConfigError(f"override {item!r}: unknown key {key!r}; known: {', '.join(sorted(node))}")
+            from .validation import nearest
+
+            near = ".".join(parts[:-1] + [nearest(parts[-1], node) or ""])
+            raise ConfigError(f"override {item!r}: unknown key {key!r}; nearest: {near}; known: {', '.join(sorted(node))}")
         node[parts[-1]] = value
     return from_dict(type(cfg), data)
 

@@ -106,10 +106,14 @@ from typing import Optional
 
 import numpy as np
 
+from .config import FloatOrInf
+
 __all__ = ["ControllerSettings", "Adapter", "BuiltinAdapter", "MPCAdapter", "make_controller",
            "CONTROLLER_KINDS", "external_generators", "ControllerError"]
 
 CONTROLLER_KINDS = ("adm", "bdm", "pi", "avr-pss")
+#: the learning rate of ``ControllerSettings(eta=None)`` where no tuning sets it (pu^-2)
+DEFAULT_ETA = 100.0
 
 
 class ControllerError(ValueError):
@@ -136,8 +140,10 @@ class ControllerSettings:
         Move weights on [dVqr, dVdr] (pu^-2); tuning procedure in README "Running experiments".
     v_rotor_max : float
         Box bound on each rotor-voltage component (pu, stator referred); 0 or negative = none.
-    eta : float
-        Learning rate of Eq. 35 (pu^-2 of output error).
+    eta : float or None
+        Learning rate of Eq. 35 (pu^-2 of output error). None (default): not given; the ``mppt``
+        experiment tunes it (``trainers.experiments.TuningConfig``), everything else uses
+        :data:`DEFAULT_ETA`. A value given is used as it is (the tuning is skipped).
     alpha : float
         Momentum factor of Eq. 35 (dimensionless, 0 <= alpha < 1).
     path : str
@@ -214,14 +220,14 @@ class ControllerSettings:
     """
 
     kind: str = "adm"
-    generators: tuple = ()
-    bank_slips: tuple = (0.2, 0.1, 0.01, -0.1, -0.2)
+    generators: tuple[str, ...] = ()
+    bank_slips: tuple[float, ...] = (0.2, 0.1, 0.01, -0.1, -0.2)
     Np: int = 10
     Nu: int = 3
-    W_y: tuple = (1.0, 1.0)
-    W_u: tuple = (0.1, 0.1)
+    W_y: tuple[float, ...] = (1.0, 1.0)
+    W_u: tuple[float, ...] = (0.1, 0.1)
     v_rotor_max: float = 0.5
-    eta: float = 100.0
+    eta: Optional[float] = None
     alpha: float = 0.5
     path: str = "paper"
     n_hidden: int = 8
@@ -229,14 +235,14 @@ class ControllerSettings:
     bayes_K: Optional[float] = None
     bayes_delta: float = 1e-3
     init_from_slip: bool = True
-    grad_limit: float = 1e3
+    grad_limit: FloatOrInf = 1e3
     q_machine: float = 1e-8
     q_disturbance: float = 1e-6
     r_noise: float = 1e-6
     warm_start_s: float = 2.0
     seed: int = 0
-    W_x: tuple = ()
-    x_ref_states: tuple = ()
+    W_x: tuple[float, ...] = ()
+    x_ref_states: tuple[int, ...] = ()
     sg_model: str = "electrical"
     efd_limits: str = "exciter"
     voltage_oriented: bool = True
@@ -491,7 +497,7 @@ class MPCAdapter(Adapter):
         W_y = tuple(settings.W_y)[:bank.ny]
         W_y = W_y + (0.0,) * (bank.ny - len(W_y))   # extra measured outputs (sg_model="speed"): filter only
         W_u = tuple(settings.W_u)[:nu]
-        cfg = ControllerConfig(W_y=W_y, W_u=W_u, eta=settings.eta, alpha=settings.alpha, path=settings.path,
+        cfg = ControllerConfig(W_y=W_y, W_u=W_u, eta=DEFAULT_ETA if settings.eta is None else settings.eta, alpha=settings.alpha, path=settings.path,
                                W_x=tuple(settings.W_x), x_states=tuple(settings.x_ref_states),
                                n_hidden=settings.n_hidden, gain_kind="one_step",
                                bayes_K=settings.bayes_K, bayes_delta=settings.bayes_delta, seed=settings.seed,

@@ -2,7 +2,7 @@
 
 Registry
 --------
-``register(name, description, config_cls, run_fn)`` adds an experiment; ``get(name)``,
+``register(name, description, config_cls, run_fn, validate)`` adds an experiment; ``get(name)``,
 ``names()`` and ``describe()`` read the registry (``torchmpc list``). Studies in other modules
 register themselves when imported: :data:`STUDY_MODULES` are imported by :func:`load_studies`
 (a missing module is skipped; any other import error is raised).
@@ -10,7 +10,9 @@ register themselves when imported: :data:`STUDY_MODULES` are imported by :func:`
 ``config_cls`` is a frozen dataclass with defaults (``trainers.config`` loads it from JSON and
 applies ``--set`` overrides). ``run_fn(cfg, opts) -> list[RunRecord]`` runs it, where ``opts`` is
 a :class:`RunOptions` (controllers from ``--controller``, ``resume`` from ``--resume``, whether to
-show a progress bar). The command line maps ``--case``, ``--duration``, ``--seed``, ``--logdir``
+show a progress bar). ``validate(cfg, opts) -> cfg`` checks everything the run will use before any
+work and writes nothing (``trainers.validation``): the command line calls it before the run (exit
+2 on a failure) and ``run_fn`` calls it first, so the Python API gets the same checks. The command line maps ``--case``, ``--duration``, ``--seed``, ``--logdir``
 onto the config fields ``plant.case`` / ``case``, ``plant.duration`` / ``duration``,
 ``run.seed`` / ``seed`` and ``run.logdir`` / ``logdir``, whichever exists; ``--seed`` also sets
 ``controller.seed`` (the initial parameters of the ADM network) where the configuration has it,
@@ -50,6 +52,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
+from .config import FloatOrInf
 from .controllers import ControllerSettings
 
 __all__ = ["Experiment", "RunOptions", "RunRecord", "register", "get", "names", "describe", "load_studies",
@@ -68,12 +71,14 @@ class UnknownExperimentError(KeyError):
 
 @dataclass(frozen=True)
 class Experiment:
-    """A registered experiment: ``name``, one-line ``description``, ``config_cls``, ``run_fn``."""
+    """A registered experiment: ``name``, one-line ``description``, ``config_cls``, ``run_fn``,
+    ``validate`` (module docstring)."""
 
     name: str
     description: str
     config_cls: type
     run_fn: Callable
+    validate: Callable
 
 
 @dataclass(frozen=True)
@@ -108,11 +113,11 @@ class RunRecord:
 _REGISTRY: dict[str, Experiment] = {}
 
 
-def register(name: str, description: str, config_cls: type, run_fn: Callable) -> Experiment:
+def register(name: str, description: str, config_cls: type, run_fn: Callable, validate: Callable) -> Experiment:
     """Register (or replace) an experiment; returns it."""
     if not dataclasses.is_dataclass(config_cls):
         raise TypeError(f"config_cls of {name!r} must be a dataclass, got {config_cls!r}")
-    exp = Experiment(name, description, config_cls, run_fn)
+    exp = Experiment(name, description, config_cls, run_fn, validate)
     _REGISTRY[name] = exp
     return exp
 
@@ -177,7 +182,8 @@ class PlantConfig:
         if self.wind not in ("paper", "constant", "turbulent"):
             raise ValueError(f"plant.wind: expected paper, constant or turbulent, got {self.wind!r}")
         if not (self.duration > 0 and self.control_dt > 0):
-            raise ValueError("plant.duration and plant.control_dt must be positive (s)")
+            raise ValueError(f"plant.duration and plant.control_dt: expected positive seconds, got "
+                             f"{self.duration!r} and {self.control_dt!r}")
 
 
 @dataclass(frozen=True)
@@ -202,7 +208,7 @@ class RunConfig:
 
     seed: int = 0
     logdir: str = "runs"
-    checkpoint_every_s: float = 30.0
+    checkpoint_every_s: FloatOrInf = 30.0
     log_every: int = 10
     tensorboard: bool = True
     figures: bool = True
@@ -215,7 +221,10 @@ class TuningConfig:
     Attributes
     ----------
     enabled : bool
-        Tune the ADM learning rate ``eta`` before the run (else use ``controller.eta``).
+        Tune the ADM learning rate ``eta`` before the run when ``controller.eta`` is not given
+        (None). A given ``controller.eta`` is used as it is and the tuning is skipped (``tuning.json``
+        says so); with ``enabled`` false and no ``controller.eta``,
+        ``trainers.controllers.DEFAULT_ETA``.
     target : float
         Wanted median of ``||dw||_1`` of one update (fraction of the unit weight sum).
     seconds : float
@@ -315,16 +324,25 @@ def tune_rate(kind: str, cfg: MPPTConfig) -> tuple[ControllerSettings, dict]:
     their start), and record for each update the weight change per unit learning rate,
     ``s_k = ||w(theta - eps g_k) - w(theta)||_1 / eps`` (the first step of Eq. 35 is
     ``dtheta = -eta g``). ``eta = target / median_k s_k``: the first updates change the weights by
-    ``target`` (2 %) in the median. BDM-MPC: its convergence factor is the Gaussian likelihood's
+    ``target`` (2 %) in the median. A given ``controller.eta`` (not None) is used as it is: no
+    calibration. BDM-MPC: its convergence factor is the Gaussian likelihood's
     (``S_j^-1``), not tuned down; the same calibration episode measures its median first-update
     change ``||dw||_1`` for the report (so the two rates can be compared).
     """
     from .controllers import make_controller
 
+    from .controllers import DEFAULT_ETA
+
     settings = replace_kind(cfg.controller, kind)
     report: dict = {"procedure": "median first-update weight change = target", "target": cfg.tuning.target}
+    if kind == "adm" and settings.eta is not None:
+        report.update(enabled=False, eta=settings.eta, note="controller.eta given: used as it is, not tuned")
+        return settings, report
     if kind not in ("adm", "bdm") or not cfg.tuning.enabled:
         report["enabled"] = False
+        if kind == "adm":
+            settings = dataclasses.replace(settings, eta=DEFAULT_ETA)
+            report["eta"] = DEFAULT_ETA
         return settings, report
     env = build_env(cfg.plant, kind, settings, wind="turbulent", duration=cfg.tuning.seconds)
     adapter = make_controller(kind, env, settings, case=cfg.plant.case)
@@ -333,9 +351,9 @@ def tune_rate(kind: str, cfg: MPPTConfig) -> tuple[ControllerSettings, dict]:
     report.update(n_updates=int(s.size), median_change_per_unit=float(np.median(s)) if s.size else None)
     if kind == "adm":
         if s.size == 0:
-            report["eta"] = settings.eta
-            report["note"] = "no informative update in the calibration episode; controller.eta kept"
-            return settings, report
+            report["eta"] = DEFAULT_ETA
+            report["note"] = "no informative update in the calibration episode; the default eta used"
+            return dataclasses.replace(settings, eta=DEFAULT_ETA), report
         eta = cfg.tuning.target / float(np.median(s))
         report["eta"] = eta
         return dataclasses.replace(settings, eta=eta), report
@@ -371,11 +389,12 @@ def run_controller(kind: str, cfg: MPPTConfig, *, experiment: str = "mppt", resu
     adapter = make_controller(kind, env, settings, case=cfg.plant.case)
     logger = RunLogger(folder, tensorboard=cfg.run.tensorboard)
     try:
-        # the run's own controller kind (``--controller all`` runs one folder per kind); eta stays
-        # the configured one: with tuning enabled a replay re-tunes it to the same value
-        cfgmod.save_json(dataclasses.replace(cfg, controller=replace_kind(cfg.controller, kind)), folder / "config.json")
+        # what the run uses: its own controller kind (``--controller all`` runs one folder per
+        # kind) and the eta it runs with (tuned or given), so a replay of config.json runs it again
+        used = dataclasses.replace(cfg, controller=settings)
+        cfgmod.save_json(used, folder / "config.json")
         logger.write_json("tuning.json", tuning)
-        logger.text("config", cfgmod.markdown_table(cfg))
+        logger.text("config", cfgmod.markdown_table(used))
         logger.text("tuning", "\n".join(f"- `{k}`: {v}" for k, v in tuning.items()))
         bar = SimProgress(cfg.plant.duration, label=f"{experiment}/{kind}", enabled=progress)
         result = run_episode(env, adapter, logger, seed=cfg.run.seed, log_every=cfg.run.log_every,
@@ -456,36 +475,63 @@ def _figure(logger, hist: dict, kind: str, metrics: dict) -> None:
     logger.figure("figures/run", fig)
 
 
-def _expand(controllers: tuple, default: tuple = ("adm",), every: tuple = ("adm", "bdm", "pi")) -> tuple:
-    out = []
-    for c in controllers or default:
-        for k in (every if c == "all" else (c,)):
-            if k not in out:
-                out.append(k)
-    return tuple(out)
+#: the controllers of ``mppt`` (``all``: every one) and its default
+MPPT_CONTROLLERS = ("adm", "bdm", "pi")
+
+
+def _kinds(opts: RunOptions) -> tuple:
+    from .validation import expand_controllers
+
+    return expand_controllers(opts.controllers, default=("adm",), every=MPPT_CONTROLLERS)
+
+
+def validate_mppt(cfg: MPPTConfig, opts: RunOptions = RunOptions()) -> MPPTConfig:
+    """The checks of an ``mppt`` run before any work (``trainers.validation``); writes nothing.
+
+    Types (no NaN or infinity), the controllers (adm, bdm, pi, all; one for ``--resume``), the case
+    (loaded and validated), positive durations and samples, slips on the MPPT characteristic,
+    the controller settings against the case, and ``run.logdir`` (writable, not a file) or the
+    resume folder.
+    """
+    from .config import check
+    from .controllers import ControllerError
+    from .validation import check_case, check_number, check_output_dir, check_resume, check_settings, check_slip
+
+    cfg = check(cfg)
+    kinds = _kinds(opts)
+    if opts.resume is not None and len(kinds) != 1:
+        raise ControllerError(f"--resume continues one run: give the controller of that run, got {', '.join(kinds)}")
+    case = check_case(cfg.plant.case, "plant.case")
+    p = cfg.plant
+    for key, v in (("plant.duration", p.duration), ("plant.control_dt", p.control_dt), ("plant.dt", p.dt),
+                   ("tuning.seconds", cfg.tuning.seconds), ("tuning.target", cfg.tuning.target)):
+        check_number(v, key, minimum=0.0, low_open=True, none=key == "plant.dt")
+    if p.slip0 is not None:
+        check_slip(p.slip0, "plant.slip0")
+    check_number(cfg.run.log_every, "run.log_every", minimum=1, integer=True)
+    check_number(cfg.run.checkpoint_every_s, "run.checkpoint_every_s", minimum=0.0)
+    check_settings(cfg.controller, case, "controller", kinds)
+    if opts.resume is not None:
+        check_resume(opts.resume)
+    else:
+        check_output_dir(cfg.run.logdir, "run.logdir")
+    return cfg
 
 
 def run_mppt(cfg: MPPTConfig, opts: RunOptions = RunOptions()) -> list:
-    """The ``mppt`` experiment (module docstring): one run per controller; returns RunRecords."""
+    """The ``mppt`` experiment (module docstring): one run per controller; returns RunRecords.
+    :func:`validate_mppt` first."""
     from envs.wind import TABLE1_TIMES
 
-    kinds = _expand(opts.controllers)
-    for k in kinds:
-        if k not in ("adm", "bdm", "pi"):
-            from .controllers import ControllerError
-
-            raise ControllerError(f"mppt: controller {k!r} is not one of adm, bdm, pi, all")
-    if opts.resume is not None and len(kinds) != 1:
-        from .controllers import ControllerError
-
-        raise ControllerError("--resume continues one run: give the controller of that run")
+    cfg = validate_mppt(cfg, opts)
+    kinds = _kinds(opts)
     times = [t for t in TABLE1_TIMES if t <= cfg.plant.duration + 1e-9] if cfg.plant.wind == "paper" else []
     return [run_controller(k, cfg, experiment="mppt", resume=opts.resume, progress=opts.progress,
                            sample_times=times) for k in kinds]
 
 
 register("mppt", "600 s of the paper wind profile on rps: ADM-MPC (or --controller all: ADM, BDM, PI), "
-         "Table 1 analogue, tracking errors, Vdc, weights", MPPTConfig, run_mppt)
+         "Table 1 analogue, tracking errors, Vdc, weights", MPPTConfig, run_mppt, validate_mppt)
 
 
 # ============================================================================ command line
@@ -557,8 +603,14 @@ def summary_table(records: list, experiment: str, logdir: str) -> str:
 
 
 def cli_run(args) -> int:
-    """``torchmpc run``: exit 0 on success, 2 on a bad experiment name or configuration, 1 on a
-    run-time error (unknown case or controller, a plant or controller error); no traceback."""
+    """``torchmpc run``: the experiment's configuration, its validation, then the run.
+
+    Exit codes: 0 the run finished; 2 bad input, found before any work and with nothing written
+    (an unknown experiment, controller, case, generator, line or bus name, a bad configuration
+    value or ``--set``, an output path that is a file or not writable, a ``--resume`` folder that
+    does not exist or conflicts); 1 a run-time failure (a plant or controller error during the
+    run); 130 interrupted. Errors are one line on standard error, no traceback.
+    """
     import sys
 
     import torch
@@ -566,6 +618,7 @@ def cli_run(args) -> int:
     from . import config as cfgmod
     from .checkpoint import CheckpointError
     from .controllers import ControllerError
+    from .validation import check_resume
 
     torch.set_num_threads(max(1, int(args.threads)))
     try:
@@ -573,23 +626,22 @@ def cli_run(args) -> int:
     except UnknownExperimentError as exc:
         print(f"torchmpc run: {exc}", file=sys.stderr)
         return 2
+    bad_input = (ValueError, KeyError, TypeError, OSError, CheckpointError)
     try:
         if args.resume:
-            src = Path(args.resume)
-            folder = src.parent.parent if src.is_file() else src
-            if not (folder / "config.json").exists():
-                raise CheckpointError(f"--resume {args.resume}: no config.json in {folder} (expected a run folder)")
-            cfg = cfgmod.load_json(exp.config_cls, folder / "config.json")
+            cfg = cfgmod.load_json(exp.config_cls, check_resume(args.resume) / "config.json")
         elif args.config:
             cfg = cfgmod.load_json(exp.config_cls, args.config)
         else:
             cfg = exp.config_cls()
         cfg = cfgmod.apply_overrides(cfg, _cli_overrides(cfg, args) + list(args.set or []))
-    except (cfgmod.ConfigError, CheckpointError, ValueError, TypeError) as exc:
-        print(f"torchmpc run {args.experiment}: bad configuration: {exc}", file=sys.stderr)
+        opts = RunOptions(controllers=tuple(args.controller or ()), resume=args.resume,
+                          progress=False if args.no_progress else None)
+        exp.validate(cfg, opts)
+    except bad_input as exc:
+        msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
+        print(f"torchmpc run {args.experiment}: {type(exc).__name__}: {msg}", file=sys.stderr)
         return 2
-    progress = False if args.no_progress else None
-    opts = RunOptions(controllers=tuple(args.controller or ()), resume=args.resume, progress=progress)
     try:
         records = exp.run_fn(cfg, opts)
     except KeyboardInterrupt:

@@ -198,7 +198,7 @@ class CCTConfig:
         Root of the run folder (``torchmpc run cct``).
     """
 
-    runs: tuple = (("cps", "avr-pss"), ("cps", "bdm"), ("cps", "adm"), ("cps", "bdm-eq38"), ("cps", "adm-eq38"),
+    runs: tuple[tuple[str, str], ...] = (("cps", "avr-pss"), ("cps", "bdm"), ("cps", "adm"), ("cps", "bdm-eq38"), ("cps", "adm-eq38"),
                    ("cps", "bdm-trk38"), ("cps", "adm-trk38"),
                    ("rps", "pi"), ("rps", "bdm"), ("rps", "adm"), ("rps", "bdm-eq38"), ("rps", "adm-eq38"))
     bus: str = "B3-1"
@@ -471,23 +471,48 @@ def quick_config() -> CCTConfig:
     return CCTConfig(runs=runs, post_fault_window=0.5, max_evaluations=3)
 
 
-def run_experiment(cfg: CCTConfig, opts=None) -> list:
-    """``torchmpc run cct``: the study in one run folder; returns one ``RunRecord``.
+def validate(cfg: CCTConfig, opts=None) -> CCTConfig:
+    """The checks of ``torchmpc run cct`` before any work (``trainers.validation``); writes nothing.
 
-    ``opts.controllers`` (``--controller``) keeps only the (case, controller) pairs of those
-    controllers (``all``: every pair of ``cfg.runs``).
+    Types (no NaN or infinity), the controllers (``opts.controllers``, ``--controller``: those of
+    ``cfg.runs``, ``all`` = every pair; only their pairs are kept), every case and the faulted
+    ``bus`` in it (else the nearest and the list), ``max_evaluations`` (null or >= 2),
+    ``sensitivity_sg3_mw`` (null or positive), positive ``dt``, and ``logdir`` (writable, not a
+    file). Returns the configuration the study runs.
     """
     import dataclasses
 
+    from trainers.config import check
+    from trainers.validation import check_case, check_name, check_number, check_output_dir, expand_controllers
+
+    cfg = check(cfg)
+    wanted = tuple(getattr(opts, "controllers", ()) or ())
+    if wanted:
+        present = tuple(dict.fromkeys(k for _, k in cfg.runs))
+        kinds = expand_controllers(wanted, default=present, every=present)
+        cfg = dataclasses.replace(cfg, runs=tuple(r for r in cfg.runs if r[1] in kinds))
+    for case in dict.fromkeys(c for c, _ in cfg.runs):
+        check_name("bus", cfg.bus, check_case(case, "runs").bus_names, "bus")
+    check_number(cfg.max_evaluations, "max_evaluations", minimum=2, integer=True, none=True)
+    check_number(cfg.sensitivity_sg3_mw, "sensitivity_sg3_mw", minimum=0.0, low_open=True, none=True)
+    check_number(cfg.dt, "dt", minimum=0.0, low_open=True, none=True)
+    check_number(cfg.control_dt, "control_dt", minimum=0.0, low_open=True)
+    check_output_dir(cfg.logdir, "logdir")
+    return cfg
+
+
+def run_experiment(cfg: CCTConfig, opts=None) -> list:
+    """``torchmpc run cct``: the study in one run folder; returns one ``RunRecord``.
+
+    :func:`validate` first; ``opts.controllers`` (``--controller``) keeps only the (case,
+    controller) pairs of those controllers (``all``: every pair of ``cfg.runs``).
+    """
     from trainers.config import markdown_table as cfg_table, save_json
     from trainers.experiments import RunRecord
     from trainers.logger import RunLogger, run_dir
 
-    wanted = tuple(getattr(opts, "controllers", ()) or ())
-    runs = cfg.runs if (not wanted or "all" in wanted) else tuple(r for r in cfg.runs if r[1] in wanted)
-    if not runs:
-        raise ValueError(f"cct: no (case, controller) pair of {cfg.runs} uses the controllers {wanted}")
-    cfg = dataclasses.replace(cfg, runs=runs)
+    cfg = validate(cfg, opts)
+    runs = cfg.runs
     label = "-".join(dict.fromkeys(k for _, k in runs))
     folder = run_dir(cfg.logdir, "cct", label, 0)
     with RunLogger(folder) as lg:
@@ -514,4 +539,5 @@ except ImportError:  # pragma: no cover - the registry is part of the package
     _register = None
 if _register is not None:
     _register("cct", "critical clearing time by bisection, bolted fault at B3-1: CPS (AVR+PSS, BDM-MPC, ADM-MPC "
-              "on SG3) and RPS (PI, BDM-MPC, ADM-MPC on the DFIG) (paper Tables 2-3)", CCTConfig, run_experiment)
+              "on SG3) and RPS (PI, BDM-MPC, ADM-MPC on the DFIG) (paper Tables 2-3)", CCTConfig, run_experiment,
+              validate)

@@ -233,12 +233,12 @@ class EigConfig:
 
     case: str = "rps"
     generator: str = "WF"
-    slips: tuple = (0.2, 0.1, 0.01, -0.02, -0.1, -0.2)
-    extra_slips: tuple = (0.15, 0.05, -0.05, -0.15)
-    controllers: tuple = ("pi", "bdm", "adm")
+    slips: tuple[float, ...] = (0.2, 0.1, 0.01, -0.02, -0.1, -0.2)
+    extra_slips: tuple[float, ...] = (0.15, 0.05, -0.05, -0.15)
+    controllers: tuple[str, ...] = ("pi", "bdm", "adm")
     control_dt: float = 0.01
     settle_time: float = 2.0
-    band_hz: tuple = ELECTROMECHANICAL_BAND_HZ
+    band_hz: tuple[float, float] = ELECTROMECHANICAL_BAND_HZ
     jacobian_step: float = 1e-5
     affine_tol: float = 1e-7
     settings: "ControllerSettings" = field(default_factory=lambda: _default_settings())
@@ -1098,8 +1098,8 @@ def plot_eigs(results: Sequence[dict], controllers: Sequence[str], path: Path, m
     return fig
 
 
-def derived_case(case: str, sg_control: str, folder) -> Path:
-    """Write ``case`` with every synchronous machine's ``control`` set to ``sg_control`` as JSON."""
+def derived_case_dict(case: str, sg_control: str) -> dict:
+    """``case`` as a dictionary with every synchronous machine's ``control`` set to ``sg_control``."""
     from envs.case import load_case
 
     data = load_case(case).to_dict()
@@ -1108,8 +1108,13 @@ def derived_case(case: str, sg_control: str, folder) -> Path:
             g["control"] = sg_control
     data["name"] = f"{data.get('name', case)}-{sg_control}"
     data["description"] = f"{data.get('description', '')} [eig study variant: SG control {sg_control}]"
+    return data
+
+
+def derived_case(case: str, sg_control: str, folder) -> Path:
+    """Write :func:`derived_case_dict` as ``case_<sg_control>.json`` into ``folder``."""
     path = Path(folder) / f"case_{sg_control}.json"
-    path.write_text(json.dumps(data, indent=1))
+    path.write_text(json.dumps(derived_case_dict(case, sg_control), indent=1))
     return path
 
 
@@ -1205,28 +1210,55 @@ def run_eig(config: Optional[EigConfig] = None, run_dir="runs/eig", *, logger=No
     return metrics
 
 
+#: the controllers of the study (``--controller all``: every one)
+CONTROLLERS = ("pi", "bdm", "adm")
+
+
+def validate(cfg: EigConfig, opts=None) -> EigConfig:
+    """The checks of ``torchmpc run eig`` before any work (``trainers.validation``); writes nothing.
+
+    Types (no NaN or infinity), the controllers (``opts.controllers``, ``--controller``: pi, bdm,
+    adm, all; they replace ``cfg.controllers``), the case and ``generator`` (a DFIG of it), every
+    slip on the MPPT characteristic, ``band_hz`` an increasing pair, ``affine_tol`` positive, the
+    ``sg_control`` variant (a valid case), the MPC settings and ``logdir`` (writable, not a file).
+    Returns the configuration the study runs.
+    """
+    from trainers.config import ConfigError, check
+    from trainers.validation import (check_case, check_name, check_number, check_output_dir, check_settings,
+                                     check_slip, expand_controllers)
+
+    cfg = check(cfg)
+    kinds = expand_controllers(getattr(opts, "controllers", ()) or (), default=cfg.controllers, every=CONTROLLERS)
+    cfg = dataclasses.replace(cfg, controllers=kinds)
+    case = check_case(cfg.case, "case")
+    check_name("DFIG", cfg.generator, [case.generators[k].name for k in case.dfig_idx], "generator")
+    for key in ("slips", "extra_slips"):
+        for i, s in enumerate(getattr(cfg, key)):
+            check_slip(s, f"{key}[{i}]")
+    lo, hi = cfg.band_hz
+    if not (0.0 <= lo < hi):
+        raise ConfigError(f"band_hz: expected 0 <= low < high (Hz), got {list(cfg.band_hz)}")
+    check_number(cfg.affine_tol, "affine_tol", minimum=0.0, low_open=True)
+    if cfg.sg_control is not None:
+        check_case(derived_case_dict(cfg.case, cfg.sg_control), "sg_control")
+    check_settings(cfg.settings, case, "settings", [k for k in kinds if k != "pi"])
+    check_output_dir(cfg.logdir, "logdir")
+    return cfg
+
+
 def run_experiment(cfg: EigConfig, opts=None) -> list:
     """``torchmpc run eig``: one run folder ``<logdir>/eig/<stamp>_<controllers>_s<seed>/``.
 
-    ``opts.controllers`` (``--controller``; ``all`` = pi, bdm, adm) overrides
-    ``cfg.controllers``. Writes ``config.json``, ``metrics.json``, ``eig_table.md``, ``eig.png``,
-    ``eig_dfig.png`` and TensorBoard events (the tables as text, the figures as images).
-    Returns ``[RunRecord]`` for the command line's summary.
+    :func:`validate` first; ``opts.controllers`` (``--controller``; ``all`` = pi, bdm, adm)
+    overrides ``cfg.controllers``. Writes ``config.json``, ``metrics.json``, ``eig_table.md``,
+    ``eig.png``, ``eig_dfig.png`` and TensorBoard events (the tables as text, the figures as
+    images). Returns ``[RunRecord]`` for the command line's summary.
     """
-    import dataclasses
-
     from trainers.config import save_json
     from trainers.experiments import RunRecord
     from trainers.logger import RunLogger, run_dir
 
-    wanted = tuple(getattr(opts, "controllers", ()) or ())
-    if wanted:
-        kinds = []
-        for c in wanted:
-            for k in (("pi", "bdm", "adm") if c == "all" else (c,)):
-                if k not in kinds:
-                    kinds.append(k)
-        cfg = dataclasses.replace(cfg, controllers=tuple(kinds))
+    cfg = validate(cfg, opts)
     label = "all" if set(cfg.controllers) == {"pi", "bdm", "adm"} else "-".join(cfg.controllers)
     folder = run_dir(cfg.logdir, "eig", label, cfg.seed)
     save_json(cfg, folder / "config.json")
@@ -1255,4 +1287,4 @@ except ImportError:  # pragma: no cover - the registry is part of the package
     _register = None
 if _register is not None:
     _register("eig", "closed-loop dominant eigenvalues and damping over slip for PI, BDM-MPC, ADM-MPC "
-              "(paper Sec. 4.1, Fig. 4)", EigConfig, run_experiment)
+              "(paper Sec. 4.1, Fig. 4)", EigConfig, run_experiment, validate)

@@ -170,13 +170,13 @@ class FaultConfig:
     """
 
     case: str = "rps"
-    scenarios: tuple = (("L3-1", 0.1), ("L1-1", -0.02))
-    resistances: tuple = (0.1, 0.05, 0.02, 0.01, 0.0)
+    scenarios: tuple[tuple[str, float], ...] = (("L3-1", 0.1), ("L1-1", -0.02))
+    resistances: tuple[float, ...] = (0.1, 0.05, 0.02, 0.01, 0.0)
     location: float = 0.5
     t_on: float = 0.1
     fault_duration: float = 0.1
     duration: float = 3.0
-    controllers: tuple = ("pi", "bdm", "adm", "bdm-eq38", "adm-eq38")
+    controllers: tuple[str, ...] = ("pi", "bdm", "adm", "bdm-eq38", "adm-eq38")
     eq38_scales: str = "baseline"
     control_dt: float = 0.001
     dt: float | None = None
@@ -771,34 +771,53 @@ def markdown_table(metrics: dict) -> str:
     return "\n".join(lines)
 
 
-def expand_controllers(requested, default: tuple) -> tuple:
-    """``--controller`` values (``all`` = the default set) as a tuple of kinds, in order."""
-    out = []
-    for c in requested or default:
-        for k in (default if c == "all" else (c,)):
-            if k not in out:
-                out.append(k)
-    return tuple(out)
+def validate(cfg: FaultConfig, opts=None) -> FaultConfig:
+    """The checks of ``torchmpc run fault`` before any work (``trainers.validation``); writes nothing.
+
+    Types (no NaN or infinity), the controllers (``opts.controllers``, ``--controller``: pi and
+    :data:`MPC_KINDS`, ``all`` = ``cfg.controllers``; they replace ``cfg.controllers``), the case,
+    every scenario's line (a line of the case, else the nearest and the list) and slip (on the
+    MPPT characteristic), ``location`` in [0, 1], positive ``control_dt`` and ``dt``,
+    ``figure_resistance`` one of ``resistances``, and ``logdir`` (writable, not a file). Returns
+    the configuration the study runs.
+    """
+    import dataclasses
+
+    from trainers.config import ConfigError, check
+    from trainers.validation import check_case, check_name, check_number, check_output_dir, check_slip, \
+        expand_controllers
+
+    cfg = check(cfg)
+    kinds = expand_controllers(getattr(opts, "controllers", ()) or (), default=cfg.controllers,
+                               every=cfg.controllers, allowed=("pi",) + MPC_KINDS)
+    cfg = dataclasses.replace(cfg, controllers=kinds)
+    case = check_case(cfg.case, "case")
+    for i, (line, slip) in enumerate(cfg.scenarios):
+        check_name("line", line, case.line_names, f"scenarios[{i}][0]")
+        check_slip(slip, f"scenarios[{i}][1]")
+    check_number(cfg.location, "location", minimum=0.0, maximum=1.0)
+    check_number(cfg.control_dt, "control_dt", minimum=0.0, low_open=True)
+    check_number(cfg.dt, "dt", minimum=0.0, low_open=True, none=True)
+    if cfg.figure_resistance is not None and float(cfg.figure_resistance) not in cfg.resistances:
+        raise ConfigError(f"figure_resistance: expected null or one of resistances {list(cfg.resistances)}, "
+                          f"got {cfg.figure_resistance!r}")
+    check_output_dir(cfg.logdir, "logdir")
+    return cfg
 
 
 def run_experiment(cfg: FaultConfig, opts=None) -> list:
     """``torchmpc run fault``: the study in one run folder; returns one ``RunRecord``.
 
-    ``opts.controllers`` (``--controller``) replaces ``cfg.controllers`` (``all``: pi, bdm, adm).
-    The folder holds ``config.json``, ``metrics.json``, the figures and TensorBoard events with
-    the configuration as text and the figures as images.
+    :func:`validate` first; ``opts.controllers`` (``--controller``) replaces ``cfg.controllers``
+    (``all``: ``cfg.controllers``). The folder holds ``config.json``, ``metrics.json``, the figures
+    and TensorBoard events with the configuration as text and the figures as images.
     """
-    import dataclasses
-
     from trainers.config import markdown_table as cfg_table, save_json
     from trainers.experiments import RunRecord
     from trainers.logger import RunLogger, run_dir
 
-    kinds = expand_controllers(getattr(opts, "controllers", ()) or (), cfg.controllers)
-    bad = [k for k in kinds if k not in ("pi",) + MPC_KINDS]
-    if bad:
-        raise ValueError(f"fault: controllers {bad} are not among pi, {', '.join(MPC_KINDS)}, all")
-    cfg = dataclasses.replace(cfg, controllers=kinds)
+    cfg = validate(cfg, opts)
+    kinds = cfg.controllers
     folder = run_dir(cfg.logdir, "fault", "-".join(kinds), 0)
     with RunLogger(folder) as lg:
         save_json(cfg, folder / "config.json")
@@ -833,4 +852,5 @@ except ImportError:  # pragma: no cover - the registry is part of the package
     _register = None
 if _register is not None:
     _register("fault", "mid-line three-phase faults on L3-1 (S = 0.1) and L1-1 (S = -0.02) with stepped "
-              "resistance, PI / BDM-MPC / ADM-MPC overlaid (paper Sec. 4.3, Figs. 6-7)", FaultConfig, run_experiment)
+              "resistance, PI / BDM-MPC / ADM-MPC overlaid (paper Sec. 4.3, Figs. 6-7)", FaultConfig, run_experiment,
+              validate)
