@@ -329,9 +329,7 @@ def tune_rate(kind: str, cfg: MPPTConfig) -> tuple[ControllerSettings, dict]:
     (``S_j^-1``), not tuned down; the same calibration episode measures its median first-update
     change ``||dw||_1`` for the report (so the two rates can be compared).
     """
-    from .controllers import make_controller
-
-    from .controllers import DEFAULT_ETA
+    from .controllers import DEFAULT_ETA, make_controller
 
     settings = replace_kind(cfg.controller, kind)
     report: dict = {"procedure": "median first-update weight change = target", "target": cfg.tuning.target}

@@ -120,6 +120,30 @@ RUNNERS: dict[str, Callable[[Path, bool], dict]] = {"eig": _run_eig, "mppt": _ru
                                                     "cct": _run_cct}
 
 
+def validate(out_dir: str | Path, studies=STUDIES) -> Path:
+    """The checks of ``torchmpc reproduce`` before any work; writes nothing. Returns ``out_dir`` as a Path.
+
+    Raises
+    ------
+    trainers.config.ConfigError
+        A study name not in :data:`STUDIES` (the nearest and the list).
+    trainers.logger.LogDirError
+        ``out_dir`` (or, with ``mppt``, its work folder beside it) is a file, under a file or not
+        writable.
+    """
+    from trainers.config import ConfigError
+    from trainers.validation import check_output_dir, nearest
+
+    for s in studies:
+        if s not in STUDIES:
+            raise ConfigError(f"--only: unknown study {s!r}; nearest: {nearest(s, STUDIES)!r}; "
+                              f"expected some of {', '.join(STUDIES)}")
+    out = check_output_dir(out_dir, "--out")
+    if "mppt" in studies:
+        check_output_dir(_work_dir(out), "the mppt work folder (beside --out)")
+    return out
+
+
 def run_reproduce(out_dir: str | Path = "runs/reference", *, quick: bool = False, studies=STUDIES,
                   progress: Callable[[str], None] | None = None, runners: dict | None = None) -> dict[str, Any]:
     """Run the studies and write ``REPORT.md``; return ``{study: {"metrics", "error", "wall_s"}}``.
@@ -138,10 +162,7 @@ def run_reproduce(out_dir: str | Path = "runs/reference", *, quick: bool = False
     runners : dict, optional
         Replacement runners ``{study: fn(out: Path, quick: bool) -> metrics}`` (tests).
     """
-    unknown = [s for s in studies if s not in STUDIES]
-    if unknown:
-        raise ValueError(f"unknown studies {unknown}; expected some of {list(STUDIES)}")
-    out = Path(out_dir)
+    out = validate(out_dir, studies)
     out.mkdir(parents=True, exist_ok=True)
     table = dict(RUNNERS, **(runners or {}))
     results: dict[str, Any] = {}
@@ -527,14 +548,20 @@ def render_report(results: dict, *, quick: bool, out_dir: Path, notes: str | Non
 
 
 def cli_reproduce(args) -> int:
-    """``torchmpc reproduce``: 0 if every requested study ran, 1 otherwise (the report is written anyway)."""
+    """``torchmpc reproduce``: 0 if every requested study ran, 1 otherwise (the report is written
+    anyway), 2 on bad input before any work (:func:`validate`, ``--threads`` below 1)."""
     only = getattr(args, "only", None)
     studies = tuple(s.strip() for s in only.split(",")) if only else STUDIES
-    unknown = [s for s in studies if s not in STUDIES]
-    if unknown:
-        print(f"torchmpc reproduce: error: unknown studies {unknown}; expected some of {list(STUDIES)}", file=sys.stderr)
+    threads = getattr(args, "threads", 1)
+    try:
+        validate(getattr(args, "out", "runs/reference"), studies)
+        if threads is None or threads < 1:
+            from trainers.config import ConfigError
+
+            raise ConfigError(f"--threads: expected a positive number of threads, got {threads!r}")
+    except (ValueError, OSError) as exc:
+        print(f"torchmpc reproduce: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 2
-    threads = int(getattr(args, "threads", 1) or 1)
     try:
         import torch
 
