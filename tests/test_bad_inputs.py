@@ -78,6 +78,8 @@ CLI_CASES = {
     "zero tuning episode": (["mppt", "--set", "tuning.seconds=0"], "ConfigError", "tuning.seconds: expected a value in (0"),
     "zero fault control sample": (["fault", "--set", "control_dt=0"], "ConfigError", "control_dt: expected a value in (0"),
     "negative learning rate": (["mppt", "--set", "controller.eta=-1"], "ConfigError", "controller.eta: expected a value in (0"),
+    "unknown gradient path": (["mppt", "--set", "controller.path=ful"], "ConfigError",
+                              "controller.path: unknown value 'ful'; nearest: 'full'"),
     "zero horizon": (["mppt", "--set", "controller.Np=0"], "ConfigError", "controller.Np: expected a value in [1"),
     "slips not a list": (["eig", "--set", "slips=abc"], "ConfigError", "slips: expected a list, got 'abc'"),
     "slip off the characteristic": (["eig", "--set", "slips=[0.7]"], "ConfigError",

@@ -30,7 +30,7 @@ from typing import Any, Iterable, Optional, Sequence
 
 from .config import ConfigError
 
-__all__ = ["nearest", "check_case", "check_name", "expand_controllers", "check_number", "check_slip",
+__all__ = ["nearest", "check_choice", "check_case", "check_name", "expand_controllers", "check_number", "check_slip",
            "check_settings", "check_output_dir", "check_resume"]
 
 
@@ -53,6 +53,14 @@ def check_name(what: str, name: Any, known: Sequence[str], key: str) -> str:
     if name not in known:
         raise UnknownNameError(_unknown(what, name, list(known), key))
     return name
+
+
+def check_choice(value: Any, choices: Sequence[Any], key: str) -> Any:
+    """``value`` if it is one of ``choices`` (an option of the configuration), else
+    :class:`ConfigError` naming the nearest."""
+    if value not in choices:
+        raise ConfigError(_unknown("value", value, list(choices), key))
+    return value
 
 
 def check_case(case: Any, key: str = "case"):
@@ -146,6 +154,11 @@ def check_settings(settings, case, key: str, kinds: Sequence[str] = ()) -> None:
 
     from .controllers import external_generators
 
+    from torchmpc.learning import GRADIENT_PATHS
+
+    check_choice(settings.path, GRADIENT_PATHS, f"{key}.path")
+    if settings.prior_width != "auto":
+        check_number(settings.prior_width, f"{key}.prior_width", minimum=0.0, low_open=True, none=True)
     check_number(settings.eta, f"{key}.eta", minimum=0.0, low_open=True, none=True)
     check_number(settings.alpha, f"{key}.alpha", minimum=0.0, maximum=1.0, high_open=True)
     for name in ("Np", "Nu", "n_hidden"):
