@@ -211,6 +211,22 @@ def test_api_bad_input_raises_typed_error_and_writes_nothing(name, work):
     assert _tree(work) == before
 
 
+def test_study_runners_validate_before_their_folder(work):
+    """The studies' own runners (``run_eig``, ``run_fault``, ``run_cct``, used by ``reproduce``)
+    validate before creating their output folder."""
+    from trainers.studies import cct, eig, fault
+
+    with pytest.raises(ConfigError, match="slips: expected a list"):
+        eig.run_eig(_eig(slips="abc"), work / "out")
+    with pytest.raises(UnknownNameError, match="unknown line 'L9'"):
+        fault.run_fault(_fault(scenarios=(("L9", 0.1),)), work / "out")
+    with pytest.raises(UnknownNameError, match="unknown bus 'B33'"):
+        cct.run_cct(_cct(bus="B33"), work / "out")
+    with pytest.raises(LogDirError, match="out_dir: 'afile/x' is under the file 'afile'"):
+        fault.run_fault(_fault(), "afile/x")
+    assert not (work / "out").exists()
+
+
 def test_api_unknown_experiment_and_config_key():
     with pytest.raises(UnknownExperimentError, match="unknown experiment 'mpt'"):
         get("mpt")

@@ -343,7 +343,9 @@ def critical_clearing_time(case: str, controller: str, config: CCTConfig | None 
 
 def run_cct(config: CCTConfig | None = None, out_dir: str | Path = "runs/cct", *, logger=None,
             controller_config=None, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """Run every (case, controller) of the study; write ``metrics.json`` and ``cct.png``.
+    """Run every (case, controller) of the study; write ``metrics.json`` and ``cct.png``
+    (:func:`validate` first: a bad configuration, e.g. an unknown bus, raises before ``out_dir`` is
+    created).
 
     A controller that cannot be built (``ControllerUnavailable``) or whose simulation raises (a
     controller error mid-run) is recorded under ``not_run`` with the reason; the others go on.
@@ -354,7 +356,7 @@ def run_cct(config: CCTConfig | None = None, out_dir: str | Path = "runs/cct", *
     from trainers.logger import _jsonable
     from trainers.studies.fault import ControllerUnavailable
 
-    cfg = config or CCTConfig()
+    cfg = validate(config or CCTConfig(), out_dir=out_dir)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     results, not_run = [], {}
@@ -471,7 +473,7 @@ def quick_config() -> CCTConfig:
     return CCTConfig(runs=runs, post_fault_window=0.5, max_evaluations=3)
 
 
-def validate(cfg: CCTConfig, opts=None) -> CCTConfig:
+def validate(cfg: CCTConfig, opts=None, *, out_dir=None) -> CCTConfig:
     """The checks of ``torchmpc run cct`` before any work (``trainers.validation``); writes nothing.
 
     Types (no NaN or infinity), the controllers (``opts.controllers``, ``--controller``: those of
@@ -479,6 +481,8 @@ def validate(cfg: CCTConfig, opts=None) -> CCTConfig:
     ``bus`` in it (else the nearest and the list), ``max_evaluations`` (null or >= 2),
     ``sensitivity_sg3_mw`` (null or positive), positive ``dt``, and ``logdir`` (writable, not a
     file). Returns the configuration the study runs.
+    With ``out_dir`` (the study's own runner, :func:`run_cct`) that folder is checked
+    instead of ``logdir``.
     """
     import dataclasses
 
@@ -497,7 +501,10 @@ def validate(cfg: CCTConfig, opts=None) -> CCTConfig:
     check_number(cfg.sensitivity_sg3_mw, "sensitivity_sg3_mw", minimum=0.0, low_open=True, none=True)
     check_number(cfg.dt, "dt", minimum=0.0, low_open=True, none=True)
     check_number(cfg.control_dt, "control_dt", minimum=0.0, low_open=True)
-    check_output_dir(cfg.logdir, "logdir")
+    if out_dir is None:
+        check_output_dir(cfg.logdir, "logdir")
+    else:
+        check_output_dir(out_dir, "out_dir")
     return cfg
 
 

@@ -1119,7 +1119,8 @@ def derived_case(case: str, sg_control: str, folder) -> Path:
 
 
 def run_eig(config: Optional[EigConfig] = None, run_dir="runs/eig", *, logger=None, progress=None) -> dict:
-    """Run the study; write ``metrics.json``, ``eig_table.md``, ``eig.png`` into ``run_dir``.
+    """Run the study; write ``metrics.json``, ``eig_table.md``, ``eig.png`` into ``run_dir``
+    (:func:`validate` first: a bad configuration raises before ``run_dir`` is created).
 
     Parameters
     ----------
@@ -1141,7 +1142,7 @@ def run_eig(config: Optional[EigConfig] = None, run_dir="runs/eig", *, logger=No
     """
     from trainers.config import to_dict
 
-    cfg = config or EigConfig()
+    cfg = validate(config or EigConfig(), out_dir=run_dir)
     out = Path(run_dir)
     out.mkdir(parents=True, exist_ok=True)
     if cfg.sg_control is not None:
@@ -1214,7 +1215,7 @@ def run_eig(config: Optional[EigConfig] = None, run_dir="runs/eig", *, logger=No
 CONTROLLERS = ("pi", "bdm", "adm")
 
 
-def validate(cfg: EigConfig, opts=None) -> EigConfig:
+def validate(cfg: EigConfig, opts=None, *, out_dir=None) -> EigConfig:
     """The checks of ``torchmpc run eig`` before any work (``trainers.validation``); writes nothing.
 
     Types (no NaN or infinity), the controllers (``opts.controllers``, ``--controller``: pi, bdm,
@@ -1222,6 +1223,8 @@ def validate(cfg: EigConfig, opts=None) -> EigConfig:
     slip on the MPPT characteristic, ``band_hz`` an increasing pair, ``affine_tol`` positive, the
     ``sg_control`` variant (a valid case), the MPC settings and ``logdir`` (writable, not a file).
     Returns the configuration the study runs.
+    With ``out_dir`` (the study's own runner, :func:`run_eig`) that folder is checked
+    instead of ``logdir``.
     """
     from trainers.config import ConfigError, check
     from trainers.validation import (check_case, check_name, check_number, check_output_dir, check_settings,
@@ -1242,7 +1245,10 @@ def validate(cfg: EigConfig, opts=None) -> EigConfig:
     if cfg.sg_control is not None:
         check_case(derived_case_dict(cfg.case, cfg.sg_control), "sg_control")
     check_settings(cfg.settings, case, "settings", [k for k in kinds if k != "pi"])
-    check_output_dir(cfg.logdir, "logdir")
+    if out_dir is None:
+        check_output_dir(cfg.logdir, "logdir")
+    else:
+        check_output_dir(out_dir, "out_dir")
     return cfg
 
 

@@ -657,7 +657,9 @@ def _figure_resistance(cfg: FaultConfig, trajs_by_r: dict) -> float | None:
 
 def run_fault(config: FaultConfig | None = None, out_dir: str | Path = "runs/fault", *, logger=None,
               controller_config=None, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """Run the fault study, write figures and ``metrics.json`` into ``out_dir``, return the metrics.
+    """Run the fault study, write figures and ``metrics.json`` into ``out_dir``, return the metrics
+    (:func:`validate` first: a bad configuration, e.g. an unknown line, raises before ``out_dir`` is
+    created).
 
     A controller that cannot be built (:class:`ControllerUnavailable`) is recorded under
     ``not_run`` with the reason instead of stopping the study; a run that raises (a controller
@@ -678,7 +680,7 @@ def run_fault(config: FaultConfig | None = None, out_dir: str | Path = "runs/fau
     """
     from envs.faults import LineFault
 
-    cfg = config or FaultConfig()
+    cfg = validate(config or FaultConfig(), out_dir=out_dir)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     runs, table, not_run, figures, failed = [], {}, {}, [], []
@@ -771,7 +773,7 @@ def markdown_table(metrics: dict) -> str:
     return "\n".join(lines)
 
 
-def validate(cfg: FaultConfig, opts=None) -> FaultConfig:
+def validate(cfg: FaultConfig, opts=None, *, out_dir=None) -> FaultConfig:
     """The checks of ``torchmpc run fault`` before any work (``trainers.validation``); writes nothing.
 
     Types (no NaN or infinity), the controllers (``opts.controllers``, ``--controller``: pi and
@@ -780,6 +782,8 @@ def validate(cfg: FaultConfig, opts=None) -> FaultConfig:
     MPPT characteristic), ``location`` in [0, 1], positive ``control_dt`` and ``dt``,
     ``figure_resistance`` one of ``resistances``, and ``logdir`` (writable, not a file). Returns
     the configuration the study runs.
+    With ``out_dir`` (the study's own runner, :func:`run_fault`) that folder is checked
+    instead of ``logdir``.
     """
     import dataclasses
 
@@ -801,7 +805,10 @@ def validate(cfg: FaultConfig, opts=None) -> FaultConfig:
     if cfg.figure_resistance is not None and float(cfg.figure_resistance) not in cfg.resistances:
         raise ConfigError(f"figure_resistance: expected null or one of resistances {list(cfg.resistances)}, "
                           f"got {cfg.figure_resistance!r}")
-    check_output_dir(cfg.logdir, "logdir")
+    if out_dir is None:
+        check_output_dir(cfg.logdir, "logdir")
+    else:
+        check_output_dir(out_dir, "out_dir")
     return cfg
 
 
