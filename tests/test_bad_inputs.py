@@ -102,6 +102,7 @@ CLI_CASES = {
     "logdir is a file": (["mppt", "--logdir", "afile"], "LogDirError", "'afile' is a file"),
     "logdir under a file": (["eig", "--logdir", "afile/sub"], "LogDirError", "is under the file 'afile'"),
     "fault logdir under a file": (["fault", "--logdir", "afile/sub"], "LogDirError", "is under the file 'afile'"),
+    "zero threads": (["mppt", "--threads", "0"], "ConfigError", "--threads: expected a positive number of threads"),
     "resume of a missing folder": (["mppt", "--resume", "no-such-run"], "CheckpointError",
                                    "--resume 'no-such-run': no such run folder"),
     "resume of a folder without a run": (["mppt", "--resume", "."], "CheckpointError", "no config.json"),

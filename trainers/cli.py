@@ -3,7 +3,17 @@
 Each sub-command is a small function ``add_<name>(subparsers)`` that declares its arguments and
 names the function that runs it as ``"module:function"``; the module is imported only when that
 sub-command runs, so ``torchmpc --help`` stays fast and a plant-only command never imports torch.
-A runner takes the parsed ``argparse.Namespace`` and returns the process exit code.
+A runner takes the parsed ``argparse.Namespace`` and returns the process exit code:
+
+====  ==========================================================================================
+0     the command finished
+1     a run-time failure: a plant, solver or controller error while the work ran
+2     bad input, found before any work and with nothing written: an unknown command, experiment,
+      controller, case, generator, line, bus or configuration key, a bad value (type, NaN or
+      infinite, out of range), an output path that is a file or not writable, a resume folder
+      that does not exist or conflicts with the flags
+130   interrupted (Ctrl-C)
+====  ==========================================================================================
 """
 from __future__ import annotations
 

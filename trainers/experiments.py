@@ -618,12 +618,16 @@ def cli_run(args) -> int:
     from .controllers import ControllerError
     from .validation import check_resume
 
-    torch.set_num_threads(max(1, int(args.threads)))
     try:
         exp = get(args.experiment)
     except UnknownExperimentError as exc:
         print(f"torchmpc run: {exc}", file=sys.stderr)
         return 2
+    if args.threads < 1:
+        print(f"torchmpc run {args.experiment}: ConfigError: --threads: expected a positive number of threads, "
+              f"got {args.threads}", file=sys.stderr)
+        return 2
+    torch.set_num_threads(int(args.threads))
     bad_input = (ValueError, KeyError, TypeError, OSError, CheckpointError)
     try:
         if args.resume:
