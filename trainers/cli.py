@@ -14,6 +14,10 @@ A runner takes the parsed ``argparse.Namespace`` and returns the process exit co
       that does not exist or conflicts with the flags
 130   interrupted (Ctrl-C)
 ====  ==========================================================================================
+
+``run``, ``list`` and ``reproduce`` follow it; the plant commands (``pflow``, ``simulate``,
+``eig``, runners in ``envs``) return 1 on any error after their arguments parse, bad input
+included. Malformed arguments exit 2 (argparse) for every command.
 """
 from __future__ import annotations
 
