@@ -78,14 +78,14 @@ def check_output_path(path: "str | os.PathLike", kind: str) -> Path:
     what = "output folder"
     if p.exists():
         if not p.is_dir():
-            raise OutputPathError(f"{what} {str(p)!r}: is a file, expected a folder (or a path to create one)")
+            raise OutputPathError(f"{what} {str(p)!r} is a file, expected a folder (or a path to create one)")
         _probe_writable(p, p, what)
         return p
     anc = p.parent
     while not anc.exists() and anc != anc.parent:
         anc = anc.parent
     if not anc.is_dir():
-        raise OutputPathError(f"{what} {str(p)!r}: cannot be created, {str(anc)!r} is a file")
+        raise OutputPathError(f"{what} {str(p)!r} cannot be created: it is under the file {str(anc)!r}")
     _probe_writable(anc, p, what)
     return p
 

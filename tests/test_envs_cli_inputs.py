@@ -28,8 +28,8 @@ BAD_PATHS = [
     (["pflow", "--json", "{afile}/pf.json"], "'{afile}' is not a folder"),
     (["eig", "--json", "{adir}"], "'{adir}': is a folder, expected a file path"),
     (["eig", "--json", "{afile}/eig.json"], "'{afile}' is not a folder"),
-    (["simulate", "--duration", "0.05", "--out", "{afile}"], "'{afile}': is a file, expected a folder"),
-    (["simulate", "--duration", "0.05", "--out", "{afile}/run"], "cannot be created, '{afile}' is a file"),
+    (["simulate", "--duration", "0.05", "--out", "{afile}"], "'{afile}' is a file, expected a folder"),
+    (["simulate", "--duration", "0.05", "--out", "{afile}/run"], "cannot be created: it is under the file '{afile}'"),
 ]
 
 

@@ -72,7 +72,7 @@ def test_unwritable_logdir_is_refused_before_the_tuning(tmp_path):
     first (the tuning would build the plant and fail on the case)."""
     (tmp_path / "file").write_text("x")
     cfg = dataclasses.replace(_cfg(tmp_path / "file" / "logs", case="no-such-case"), tuning=TuningConfig())
-    with pytest.raises(LogDirError, match="not a directory") as err:
+    with pytest.raises(LogDirError, match="is under the file") as err:
         run_controller("adm", cfg)
     assert "\n" not in str(err.value)
     assert _files(tmp_path) == ["file"]

@@ -181,15 +181,17 @@ def test_run_dir_claims_the_name_with_mkdir(tmp_path):
     assert path.name == "20260101-000000_adm_s0-2" and path.is_dir()
 
 
-def test_check_logdir_refuses_files_and_creates_nothing(tmp_path):
-    from trainers.logger import LogDirError, check_logdir
+def test_check_output_dir_refuses_files_and_creates_nothing(tmp_path):
+    from trainers.logger import LogDirError
+    from trainers.validation import check_output_dir
 
-    assert check_logdir(tmp_path / "new" / "deeper") == tmp_path / "new" / "deeper"
+    assert check_output_dir(tmp_path / "new" / "deeper", "run.logdir") == tmp_path / "new" / "deeper"
     assert not (tmp_path / "new").exists()
     (tmp_path / "f").write_text("x")
-    for bad in (tmp_path / "f", tmp_path / "f" / "sub"):
-        with pytest.raises(LogDirError, match="is not a directory"):
-            check_logdir(bad)
+    for bad, what in ((tmp_path / "f", "is a file"), (tmp_path / "f" / "sub", "is under the file")):
+        with pytest.raises(LogDirError, match=f"^run.logdir: output folder .* {what}"):
+            check_output_dir(bad, "run.logdir")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["f"]
 
 
 def test_checkpoint_holds_tensors_and_plain_containers_only(tmp_path):

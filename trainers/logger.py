@@ -64,30 +64,6 @@ def run_dir(logdir: str | Path, experiment: str, controller: str, seed: int, sta
                           f"{exc.strerror or exc} (expected a writable directory)") from exc
 
 
-def check_logdir(logdir: str | Path) -> Path:
-    """Check, without creating anything, that run folders can be created under ``logdir``.
-
-    ``logdir`` may not exist yet: its nearest existing ancestor must then be a writable
-    directory. Returns ``logdir`` as a path.
-
-    Raises
-    ------
-    LogDirError
-        ``logdir`` (or an ancestor) is a file, or the directory is not writable.
-    """
-    path = Path(logdir)
-    probe = path.absolute()
-    while not os.path.lexists(probe) and probe != probe.parent:
-        probe = probe.parent
-    if not probe.is_dir():
-        raise LogDirError(f"logdir {str(logdir)!r}: {probe} is not a directory (expected a writable directory "
-                          f"for the run folders)")
-    if not os.access(probe, os.W_OK | os.X_OK):
-        raise LogDirError(f"logdir {str(logdir)!r}: {probe} is not writable (expected a writable directory "
-                          f"for the run folders)")
-    return path
-
-
 def custom_scalars_layout(n_models: int | None = None) -> dict:
     """The TensorBoard custom-scalars layout: all model weights on one chart, set point vs output."""
     return {
