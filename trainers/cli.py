@@ -15,9 +15,8 @@ A runner takes the parsed ``argparse.Namespace`` and returns the process exit co
 130   interrupted (Ctrl-C)
 ====  ==========================================================================================
 
-``run``, ``list`` and ``reproduce`` follow it; the plant commands (``pflow``, ``simulate``,
-``eig``, runners in ``envs``) return 1 on any error after their arguments parse, bad input
-included. Malformed arguments exit 2 (argparse) for every command.
+Every sub-command follows it; the plant commands (``pflow``, ``simulate``, ``eig``, runners in
+``envs``) map their errors with ``envs.errors.exit_code``. Malformed arguments exit 2 (argparse).
 """
 from __future__ import annotations
 
