@@ -129,22 +129,24 @@ def _pbh_unobservable(F, H, tol=1e-9):
 
 @pytest.mark.parametrize("Ts", [1e-3, 1e-2])
 def test_sg_models_and_their_filter_dare(Ts):
-    """Why the old SG member's filter failed, and that the new ones are well posed.
+    """Why the ``full`` SG member's filter fails, and that the reduced ones are well posed.
 
     ``full`` ([delta, E'q, omega], y = [Pe, Qe]): on the measured-current pair the filter is
     designed on, delta (and the torque state) are unobservable unit-circle modes (PBH test,
-    independent of the library's solver), so no stabilising DARE solution exists. ``electrical``
-    and ``speed``: no such mode, the DARE solves at 1 ms and 10 ms, and the error dynamics of the
-    filter as it is run ((I - L H_est) F_est) are strictly stable."""
+    independent of the library's solver), so no stabilising DARE solution exists: KalmanBank
+    rejects the member at 1 ms and at 10 ms (whatever scipy's DARE returns on this CPU), naming
+    the member and the eigenvalue 1. ``electrical`` and ``speed``: no such mode, the DARE solves
+    at 1 ms and 10 ms, and the error dynamics of the filter as it is run ((I - L H_est) F_est)
+    are stable with the default margin."""
     from torchmpc.errors import ModelBankError
     from torchmpc.estimation import KalmanBank, estimator_pair
+    from torchmpc.stability import DEFAULT_STABILITY_MARGIN
 
     bank, info = _bank("cps", "SG3", slips=None, Ts=Ts, sg_model="full")
     Fe, He = (a[0] for a in estimator_pair(bank))
     assert len(_pbh_unobservable(Fe, He)) >= 1
-    if Ts == 1e-2:
-        with pytest.raises(ModelBankError, match="DARE"):
-            KalmanBank(bank)
+    with pytest.raises(ModelBankError, match=r"^model 0 \(slip 0.0.*DARE.*unobservable.*lambda = 1\+0j"):
+        KalmanBank(bank)
     for sgm, names, ny in (("electrical", ("SG3.Eq",), 2), ("speed", ("SG3.Eq", "SG3.omega"), 3)):
         bank, info = _bank("cps", "SG3", slips=None, Ts=Ts, sg_model=sgm)
         assert bank.nx == len(names) and bank.ny == ny and info.models[0].state_names == names
@@ -152,7 +154,7 @@ def test_sg_models_and_their_filter_dare(Ts):
         assert _pbh_unobservable(Fe, He) == []
         L = KalmanBank(bank).L[0].numpy()
         rho = np.max(np.abs(np.linalg.eigvals((np.eye(Fe.shape[0]) - L @ He) @ Fe)))
-        assert rho < 1.0
+        assert rho <= 1.0 - DEFAULT_STABILITY_MARGIN
 
 
 def test_sg_speed_model_is_the_full_model_restricted():

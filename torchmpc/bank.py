@@ -65,6 +65,7 @@ from torch import Tensor
 
 from .errors import ModelBankError, ShapeError
 from .interaction import InteractionModel, coupling_terms
+from .stability import DEFAULT_STABILITY_MARGIN, undetectable_modes
 
 __all__ = ["DEFAULT_SLIPS", "DisturbanceModel", "ModelBank", "ModelBankWarning", "StatePrediction", "discretise"]
 
@@ -148,19 +149,6 @@ def _prediction_matrices(F, G, H, f, g, Np: int):
         for q in range(p):
             Gam[rows, q * nu:(q + 1) * nu] = HFkG[p - 1 - q]
     return Phi, Gam, Psi
-
-
-def _detectable(F: np.ndarray, H: np.ndarray, tol: float = 1e-9) -> tuple[bool, list]:
-    """PBH test: ``rank([lam I - F; H]) = nxa`` for every eigenvalue with ``|lam| >= 1 - tol``."""
-    nxa = F.shape[0]
-    bad = []
-    for lam in np.linalg.eigvals(F):
-        if abs(lam) >= 1.0 - tol:
-            mat = np.vstack([lam * np.eye(nxa) - F, H.astype(complex)])
-            sv = np.linalg.svd(mat, compute_uv=False)
-            if sv[-1] <= 1e-9 * max(1.0, sv[0]):
-                bad.append(complex(lam))
-    return (not bad), bad
 
 
 class StatePrediction(NamedTuple):
@@ -322,7 +310,7 @@ class ModelBank:
                         slips: Optional[Sequence[float]] = None,
                         disturbance: DisturbanceModel = DisturbanceModel(),
                         unstable: str = "warn", max_exponent_norm: float = 1e3,
-                        stability_tol: float = 1e-9,
+                        stability_tol: float = DEFAULT_STABILITY_MARGIN,
                         dtype: torch.dtype = torch.float64) -> "ModelBank":
         """Discretise and augment each member and precompute its prediction matrices.
 
@@ -346,7 +334,12 @@ class ModelBank:
             beyond it ``dt`` is far outside the model's time scales and the exponential (and the
             powers F^p) are ill-conditioned -> :class:`ModelBankError`.
         stability_tol : float
-            Tolerance on the spectral radius test.
+            A member is unstable when the spectral radius of the machine part of ``F`` exceeds
+            ``1 + stability_tol``; the same tolerance is the margin of the detectability test
+            (every mode with ``|lambda| > 1 - stability_tol`` must be observable,
+            :func:`torchmpc.stability.undetectable_modes`). Default
+            :data:`torchmpc.stability.DEFAULT_STABILITY_MARGIN`: a marginal mode (an integrator)
+            is computed within rounding of 1, far inside it, and is not reported as unstable.
         dtype : torch.dtype
             dtype of the stored tensors (computation is float64 numpy).
 
@@ -446,8 +439,8 @@ class ModelBank:
                 if unstable == "error":
                     raise ModelBankError(msg)
                 warnings.warn(msg, ModelBankWarning, stacklevel=2)
-            ok, bad = _detectable(F, Ha)
-            if not ok:
+            bad = undetectable_modes(F, Ha, stability_tol)
+            if bad:
                 raise ModelBankError(
                     f"model {k} (slip {slips[k]}): augmented pair (F, H) is not detectable "
                     f"(unobservable modes {bad}); use at most ny={ny} integrating disturbances and "

@@ -13,7 +13,9 @@ solved independently for every member::
     P = F P F' - F P H' (H P H' + R)^-1 H P F' + Q       (P: a-priori covariance)
     S = H P H' + R,   L = P H' S^-1,   P_post = P - L S L'
 
-(``scipy.linalg.solve_discrete_are(F', H', Q, R)``). Predictor / corrector (Eq. 28)::
+(``scipy.linalg.solve_discrete_are(F', H', Q, R)``), accepted only if the filter is stabilising
+with a stated margin (:func:`steady_state_gains`, :mod:`torchmpc.stability`). Predictor /
+corrector (Eq. 28)::
 
     x_{k|k-1} = F x_{k-1|k-1} + G u_{k-1} + E h_x,k-1 + f                   (predict)
     e_k       = y_k - (H x_{k|k-1} + g + h_y,k)                             (innovation)
@@ -60,6 +62,7 @@ from torch import Tensor
 from .bank import ModelBank
 from .errors import ModelBankError, NonFiniteError, ShapeError, UnknownOptionError
 from .interaction import coupling_terms
+from .stability import DEFAULT_STABILITY_MARGIN, check_margin, require_schur_stable, undetectable_modes
 
 __all__ = ["GAIN_MODELS", "NoiseModel", "KalmanBank", "estimator_pair", "steady_state_gains"]
 
@@ -110,15 +113,30 @@ def _per_model(name: str, M, n: int, shape: tuple) -> np.ndarray:
     return a
 
 
-def steady_state_gains(F: np.ndarray, H: np.ndarray, Q: np.ndarray, R: np.ndarray):
+def steady_state_gains(F: np.ndarray, H: np.ndarray, Q: np.ndarray, R: np.ndarray,
+                       margin: float = DEFAULT_STABILITY_MARGIN):
     """Steady-state Kalman filter of one model: ``(P, P_post, L, S)`` (float64 numpy).
+
+    Accepted only if the filter is stabilising with ``margin``: the pair ``(F, H)`` has no
+    unobservable mode with ``|lambda| > 1 - margin`` (checked before the DARE, so the answer does
+    not depend on what the solver makes of an ill-posed equation) and the error dynamics of the
+    filter as it is run, ``e+ = (I - L H) F e`` (the a-posteriori error; the a-priori error
+    ``F - F L H`` has the same eigenvalues), have spectral radius at most ``1 - margin``
+    (:func:`torchmpc.stability.require_schur_stable`).
 
     Raises
     ------
     ModelBankError
-        If the DARE has no stabilising solution or the solution is not finite / symmetric
-        positive semi-definite, or its residual is large.
+        An undetectable mode (named by its eigenvalue), no DARE solution, a solution that is not
+        finite / symmetric positive semi-definite or has a large residual, or error dynamics
+        outside the margin (each offending eigenvalue, its modulus and by how much).
     """
+    bad = undetectable_modes(F, H, margin)
+    if bad:
+        modes = "; ".join(f"lambda = {lam:.10g} (|lambda| = {abs(lam):.16g}, "
+                          f"{abs(lam) - (1.0 - margin):.3g} above 1 - margin)" for lam in bad)
+        raise ModelBankError(f"filtering DARE has no stabilising solution with margin {margin:g}: "
+                             f"unobservable mode(s) of (F, H) that no gain moves: {modes}")
     try:
         P = scipy.linalg.solve_discrete_are(F.T, H.T, Q, R)
     except (np.linalg.LinAlgError, ValueError) as exc:
@@ -128,6 +146,8 @@ def steady_state_gains(F: np.ndarray, H: np.ndarray, Q: np.ndarray, R: np.ndarra
     P = 0.5 * (P + P.T)
     S = H @ P @ H.T + R
     L = np.linalg.solve(S, H @ P).T  # P H' S^-1 (S symmetric)
+    require_schur_stable((np.eye(F.shape[0]) - L @ H) @ F, margin,
+                         "filtering DARE: the filter error dynamics (I - L H) F")
     resid = F @ P @ F.T - F @ L @ S @ L.T @ F.T + Q - P
     scale = max(1.0, np.linalg.norm(P), np.linalg.norm(Q))
     if np.linalg.norm(resid) > 1e-8 * scale:
@@ -197,6 +217,18 @@ class KalmanBank(torch.nn.Module):
         ``"measured_current"`` (default) when ``h`` is computed from the filter's own estimate
         (:meth:`step_measured`, or :meth:`coupling` fed to predict / correct); ``"interaction"``
         when ``h`` is exogenous.
+    stability_margin : float in (0, 1)
+        Every member's filter is accepted only if its error dynamics have spectral radius at
+        most ``1 - stability_margin`` and no undetectable mode lies outside that radius
+        (:func:`steady_state_gains`; default
+        :data:`torchmpc.stability.DEFAULT_STABILITY_MARGIN`, whose choice is explained in
+        :mod:`torchmpc.stability`).
+
+    Raises
+    ------
+    ModelBankError
+        A member without an accepted filter: the message names the member (index and slip), the
+        offending mode (eigenvalue) and by how much it misses the margin.
 
     Attributes (buffers)
     --------------------
@@ -212,11 +244,13 @@ class KalmanBank(torch.nn.Module):
 
     def __init__(self, bank: ModelBank, batch: int = 1, noise: NoiseModel = NoiseModel(), *,
                  Q=None, R=None, x0: Optional[Tensor] = None,
-                 gain_model: str = "measured_current") -> None:
+                 gain_model: str = "measured_current",
+                 stability_margin: float = DEFAULT_STABILITY_MARGIN) -> None:
         super().__init__()
         if gain_model not in GAIN_MODELS:
             raise UnknownOptionError(f"gain_model: expected one of {GAIN_MODELS}, got {gain_model!r}")
         self.gain_model = gain_model
+        self.stability_margin = check_margin(stability_margin)
         if not isinstance(bank, ModelBank):
             raise ModelBankError(f"bank: expected a ModelBank, got {type(bank).__name__}")
         if not (isinstance(batch, int) and batch >= 1):
@@ -231,9 +265,10 @@ class KalmanBank(torch.nn.Module):
         out = []
         for j in range(n):
             try:
-                out.append(steady_state_gains(F_est[j], H_est[j], Qn[j], Rn[j]))
+                out.append(steady_state_gains(F_est[j], H_est[j], Qn[j], Rn[j], self.stability_margin))
             except ModelBankError as exc:
-                raise ModelBankError(f"model {j} (slip {float(bank.slips[j])}): {exc}") from exc
+                raise ModelBankError(f"model {j} (slip {float(bank.slips[j])}, gain_model "
+                                     f"{gain_model!r}): {exc}") from exc
         P, P_post, L, S = (np.stack(a) for a in zip(*out))
         T = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=dtype)
         for name, t in (("F", bank.F), ("G", bank.G), ("E", bank.E), ("f", bank.f), ("H", bank.H),

@@ -33,9 +33,12 @@ that pair sees only ``E'q``: with the current given, ``Pe`` and ``Qe`` depend on
 and ``omega`` only in ``d delta/dt``. So ``delta``, ``omega`` and the random-walk torque state
 that drives ``omega`` are *unobservable*, with eigenvalues on the unit circle (pure
 integrators, ``D = 0``), and carry process noise: the filtering DARE has no stabilising solution
-(in exact arithmetic none exists; at a 10 ms sample ``scipy.linalg.solve_discrete_are`` says so,
-at 1 ms it returns a numerically "converged" P whose gains on the unobservable states are
-meaningless: about -650 on ``delta`` and -0.8 on the torque; in the closed loop (cps, bolted
+(in exact arithmetic none exists; ``torchmpc.estimation.KalmanBank`` rejects such a member at
+every sample time, naming the unobservable eigenvalue 1, by the PBH test with its stability margin,
+``torchmpc/stability.py``; left to itself, ``scipy.linalg.solve_discrete_are`` may raise or
+return a numerically "converged" P, depending on the sample time and the CPU's rounding, whose
+gains on the unobservable states are meaningless: about -650 on ``delta`` and -0.8 on the
+torque at 1 ms; with such a gain in the closed loop (cps, bolted
 B3-1 fault, filter warm-started before it) the first fault sample moves the delta estimate by
 600 rad and the speed estimate to 1.6 pu, 50 ms later they are 1.3e4 rad and 13 pu, and the
 MPC follows them: this, not the objective, is why the SG MPC lost synchronism for any fault).
@@ -53,8 +56,9 @@ No disturbance model can fix that (the unobservable modes are the machine's own)
     changes). Needed for a speed regulator (Eq. 38). ``delta`` is still dropped (it stays
     unobservable and an estimation error in it has no effect on the held-current prediction:
     ``A1 e_delta = 0``, ``C1 e_delta = 0``).
-``"full"``: ``x = [delta, E'q, omega]``, ``y = [Pe, Qe]``, torque disturbance: the previous
-    model, kept for comparison; its filter DARE is ill-posed (above).
+``"full"``: ``x = [delta, E'q, omega]``, ``y = [Pe, Qe]``, torque disturbance: kept for
+    comparison of the banks; its filter DARE is ill-posed (above) and ``KalmanBank`` (so any
+    controller) rejects it with ``ModelBankError``.
 ``"electrical"`` and ``"speed"`` have no unobservable unit-circle mode on either pair (PBH test);
 their DAREs have stabilising solutions at 1 ms and 10 ms and the filter's error dynamics with the
 measured current are strictly stable; ``"full"`` fails the PBH test on the measured-current pair
@@ -403,8 +407,8 @@ def build_bank(case="rps", generator: str = "WF", slips: Optional[Sequence[float
         angle ``phi_ref`` (:func:`voltage_frame`, module docstring).
     sg_model : {"electrical", "speed", "full"}
         States and outputs of an SG member (module docstring): ``x = [E'q]``, ``y = [Pe, Qe]``
-        (default); ``x = [E'q, omega]``, ``y = [Pe, Qe, omega]``; or the previous
-        ``x = [delta, E'q, omega]``, ``y = [Pe, Qe]`` (ill-posed filter). Ignored for a DFIG.
+        (default); ``x = [E'q, omega]``, ``y = [Pe, Qe, omega]``; or ``x = [delta, E'q, omega]``,
+        ``y = [Pe, Qe]`` (ill-posed filter: ``KalmanBank`` rejects it). Ignored for a DFIG.
 
     Returns
     -------
