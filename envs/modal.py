@@ -8,10 +8,25 @@ Definitions (Kundur, *Power System Stability and Control*, Sec. 12.2; the same a
 - Damping ratio ``zeta_i = -sigma_i / |lambda_i|`` (1 for a real negative eigenvalue, negative
   for an unstable one, undefined -- NaN here -- for an eigenvalue that is exactly zero).
 - Frequency ``f_i = |omega_i| / (2 pi)`` in Hz.
-- Participation factor of state ``k`` in mode ``i``: ``p_ki = V[k, i] * W[i, k]`` (complex). With
-  ``W V = I`` every mode's participations sum to exactly 1, and ``p_ki = d lambda_i / d A[k, k]``
-  (the eigenvalue sensitivity to the k-th diagonal entry), which is what the tests check. For
-  ranking states we use the normalised magnitudes ``|p_ki| / sum_k |p_ki|`` (also summing to 1).
+- Participation factor of state ``k`` in mode ``i``: ``p_ki = V[k, i] * W[i, k]`` (complex), with
+  the left eigenvector of each mode from ``scipy.linalg.eig(left=True)`` normalised per mode,
+  ``W[i] V[:, i] = 1`` (no inverse of ``V`` is formed). Every mode's participations sum to 1,
+  and ``p_ki = d lambda_i / d A[k, k]`` (the eigenvalue sensitivity to the k-th diagonal entry),
+  which is what the tests check. For ranking states we use the normalised magnitudes
+  ``|p_ki| / sum_k |p_ki|`` (also summing to 1).
+- **Defective and repeated eigenvalues.** The normalisation divides by ``w_i^H v_i``, which is
+  zero for a defective eigenvalue (a Jordan block: e.g. the angle-reference and frequency modes of
+  a system of undamped machines without governors, ``delta' = omega_b (omega - 1)``,
+  ``omega' = 0`` for a common speed change) and arbitrary for a repeated one (identical
+  decoupled machines, several classical machines' constant ``E'``). Such a mode has eigenvalue
+  condition number ``kappa_i = ||w_i|| ||v_i|| / |w_i^H v_i|`` above ``max_condition``
+  (default :data:`MAX_MODE_CONDITION` = 1e6: rounding makes a 2 x 2 Jordan block's ``kappa``
+  about 1e7 or more, a well-separated mode of these plants has ``kappa`` below 1e3). It is
+  grouped with its nearest eigenvalues, one at a time, until the spectral projector ``Pi`` of
+  the group (ordered Schur form and a Sylvester equation: well defined for a Jordan block) has
+  ``||Pi||_2 <= max_condition``; each of the group's ``m`` modes gets the participations
+  ``diag(Pi) / m`` (they sum to 1; for a single simple mode ``diag(Pi)`` is exactly its
+  ``p_ki``). ``ModalAnalysis.groups`` lists the groups.
 - **Dominant mode** (the rule of this project, used by ``torchmpc eig`` and the experiments):
   the least-damped *oscillatory* mode (``Im lambda > 0``, one of each conjugate pair) whose
   frequency lies in the electromechanical band ``band_hz = (0.1, 3.0)`` Hz by default; ties on the
@@ -32,6 +47,10 @@ from typing import Sequence
 
 import numpy as np
 import scipy.linalg
+
+#: Largest eigenvalue condition number of a mode whose participation factors are its own
+#: (module docstring, "Defective and repeated eigenvalues").
+MAX_MODE_CONDITION = 1e6
 
 #: The default electromechanical band for the dominant mode, in Hz.
 ELECTROMECHANICAL_BAND_HZ: tuple[float, float] = (0.1, 3.0)
@@ -143,16 +162,23 @@ class ModalAnalysis:
     right : numpy.ndarray of complex, shape (n, n)
         Right eigenvectors, column ``i`` for eigenvalue ``i``, unit 2-norm.
     left : numpy.ndarray of complex, shape (n, n)
-        Left eigenvectors, row ``i`` for eigenvalue ``i``, with ``left @ right = I``.
+        Left eigenvectors, row ``i`` for eigenvalue ``i``, normalised so that
+        ``left[i] @ right[:, i] = 1`` (so ``left @ right = I`` when no mode is in a group). For a
+        mode of a group (``groups``) the row is the unit-norm left eigenvector (its product with
+        the right eigenvector is about zero: what makes the mode defective).
     damping : numpy.ndarray, shape (n,)
         Damping ratios.
     frequency_hz : numpy.ndarray, shape (n,)
         Frequencies in Hz.
     participation : numpy.ndarray of complex, shape (n_states, n_modes)
-        ``P[k, i] = right[k, i] * left[i, k]``; each column sums to 1.
+        ``P[k, i] = right[k, i] * left[i, k]``; for a mode of a group of ``m`` modes,
+        ``diag(Pi)[k] / m`` with ``Pi`` the group's spectral projector. Each column sums to 1.
     participation_abs : numpy.ndarray, shape (n_states, n_modes)
         ``|P| `` normalised so each column sums to 1 (for ranking states).
     state_names : tuple of str, length n
+    groups : tuple of tuple of int
+        Modes (indices into ``eigenvalues``) analysed together because their eigenvalues are
+        defective or repeated (module docstring); empty for a matrix with well-conditioned modes.
     """
 
     A: np.ndarray
@@ -164,6 +190,7 @@ class ModalAnalysis:
     participation: np.ndarray
     participation_abs: np.ndarray
     state_names: tuple[str, ...]
+    groups: tuple[tuple[int, ...], ...] = ()
 
     @property
     def n(self) -> int:
@@ -184,6 +211,19 @@ class ModalAnalysis:
             frequency_hz=float(self.frequency_hz[i]),
             participation=tuple((self.state_names[k], float(p[k])) for k in order),
         )
+
+    def unstable(self, threshold: float = 1e-9) -> np.ndarray:
+        """Indices of the modes with ``Re lambda > threshold`` (1/s).
+
+        A mode of a group (``groups``) counts with the mean eigenvalue of its group: rounding
+        splits a defective eigenvalue into a cluster of radius about ``(eps ||A||)^(1/m)`` (1e-7
+        for a 2 x 2 Jordan block at zero), while the cluster's mean (the trace of ``A`` on the
+        group's invariant subspace divided by ``m``) is as accurate as a simple eigenvalue.
+        """
+        re = self.eigenvalues.real.copy()
+        for g in self.groups:
+            re[list(g)] = float(np.mean(self.eigenvalues[list(g)].real))
+        return np.flatnonzero(re > float(threshold))
 
     def oscillatory(self, band_hz: tuple[float, float] | None = None, min_imag: float = 1e-9) -> np.ndarray:
         """Indices of oscillatory modes (``Im lambda > min_imag``), optionally within ``band_hz``."""
@@ -237,7 +277,8 @@ def _check_band(band_hz) -> tuple[float, float]:
 
 
 def modal_analysis(A: np.ndarray, state_names: Sequence[str] | None = None, *,
-                   sample_time: float | None = None) -> ModalAnalysis:
+                   sample_time: float | None = None,
+                   max_condition: float = MAX_MODE_CONDITION) -> ModalAnalysis:
     """Eigenvalues, eigenvectors, damping, frequencies and participation factors of ``A``.
 
     Parameters
@@ -252,6 +293,10 @@ def modal_analysis(A: np.ndarray, state_names: Sequence[str] | None = None, *,
         mapped to ``s = ln(z) / Ts`` (:func:`discrete_to_continuous`) and every modal quantity is
         computed from ``s`` (the eigenvectors and participation factors of ``F`` are those of the
         continuous modes). ``ModalAnalysis.A`` keeps the matrix given.
+    max_condition : float, >= 1
+        A mode whose eigenvalue condition number ``||w|| ||v|| / |w^H v|`` exceeds it is
+        (numerically) defective or repeated and is analysed with its group (module docstring,
+        "Defective and repeated eigenvalues"; default :data:`MAX_MODE_CONDITION`).
 
     Returns
     -------
@@ -260,10 +305,7 @@ def modal_analysis(A: np.ndarray, state_names: Sequence[str] | None = None, *,
     Raises
     ------
     ValueError
-        Non-square, empty or non-finite ``A``; wrong number of names.
-    numpy.linalg.LinAlgError
-        If the eigenvector matrix is singular (a defective ``A``): participation factors are then
-        undefined.
+        Non-square, empty or non-finite ``A``; wrong number of names; ``max_condition`` < 1.
     """
     A = _check_square(A)
     n = A.shape[0]
@@ -273,22 +315,20 @@ def modal_analysis(A: np.ndarray, state_names: Sequence[str] | None = None, *,
         names = tuple(str(s) for s in state_names)
         if len(names) != n:
             raise ValueError(f"state_names has {len(names)} names for a {n}-state matrix")
-    lam, V = scipy.linalg.eig(A, right=True, left=False)
+    lam, Wl, V = scipy.linalg.eig(A, left=True, right=True)
+    V = V / np.linalg.norm(V, axis=0, keepdims=True)
+    P, W, groups = _participation(A, lam, V, Wl, float(max_condition))
     if sample_time is not None:
         lam = discrete_to_continuous(lam, sample_time)
     # Sort: largest real part first, then positive imaginary part first within a pair.
     order = np.lexsort((-lam.imag, -np.round(lam.real, 12)))
     lam = lam[order]
     V = V[:, order]
-    V = V / np.linalg.norm(V, axis=0, keepdims=True)
-    cond = np.linalg.cond(V)
-    if not np.isfinite(cond) or cond > 1e12:
-        raise np.linalg.LinAlgError(
-            f"the eigenvector matrix is (nearly) singular (cond {cond:.3g}): A is defective, "
-            "participation factors are undefined"
-        )
-    W = np.linalg.solve(V, np.eye(n))
-    P = V * W.T  # P[k, i] = V[k, i] * W[i, k]
+    W = W[order]
+    P = P[:, order]
+    position = np.empty(n, dtype=int)
+    position[order] = np.arange(n)
+    groups = tuple(sorted(tuple(sorted(int(position[i]) for i in g)) for g in groups))
     Pabs = np.abs(P)
     Pabs = Pabs / Pabs.sum(axis=0, keepdims=True)
     return ModalAnalysis(
@@ -301,7 +341,83 @@ def modal_analysis(A: np.ndarray, state_names: Sequence[str] | None = None, *,
         participation=P,
         participation_abs=Pabs,
         state_names=names,
+        groups=groups,
     )
+
+
+def _spectral_projector(A: np.ndarray, lam: np.ndarray, members: Sequence[int]):
+    """Spectral projector of ``A`` onto the invariant subspace of the eigenvalues ``lam[members]``.
+
+    Ordered complex Schur form ``A = Z T Z^H`` with the group's eigenvalues first (a Schur
+    eigenvalue belongs to the group when its nearest entry of ``lam`` does), ``T11 X - X T22 =
+    -T12`` (Sylvester) and ``Pi = Z [[I, -X], [0, 0]] Z^H``. None if the ordering does not select
+    exactly ``len(members)`` eigenvalues or the Sylvester equation has no finite solution (the
+    group's eigenvalues are not separated from the others).
+    """
+    n, m = A.shape[0], len(members)
+    if m == n:
+        return np.eye(n, dtype=complex)
+    sel = set(int(i) for i in members)
+    T, Z, sdim = scipy.linalg.schur(np.asarray(A, dtype=complex), output="complex",
+                                    sort=lambda z: int(np.argmin(np.abs(lam - z))) in sel)
+    if sdim != m:
+        return None
+    try:
+        X = scipy.linalg.solve_sylvester(T[:m, :m], -T[m:, m:], -T[:m, m:])
+    except (np.linalg.LinAlgError, ValueError):
+        return None
+    if not np.all(np.isfinite(X)):
+        return None
+    Pt = np.zeros((n, n), dtype=complex)
+    Pt[:m, :m] = np.eye(m)
+    Pt[:m, m:] = -X
+    return Z @ Pt @ Z.conj().T
+
+
+def _participation(A: np.ndarray, lam: np.ndarray, V: np.ndarray, Wl: np.ndarray, max_condition: float):
+    """Participation factors ``P`` (n, n), left-eigenvector rows ``W`` and the defective groups.
+
+    ``V``: unit right eigenvectors (columns); ``Wl``: left eigenvectors as returned by
+    ``scipy.linalg.eig(left=True)`` (``Wl[:, i]^H A = lam_i Wl[:, i]^H``). Module docstring,
+    "Defective and repeated eigenvalues".
+    """
+    if not (math.isfinite(max_condition) and max_condition >= 1.0):
+        raise ValueError(f"max_condition must be a finite number >= 1, got {max_condition!r}")
+    n = A.shape[0]
+    wv = np.einsum("ki,ki->i", Wl.conj(), V)  # w_i^H v_i
+    wn = np.linalg.norm(Wl, axis=0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        kappa = np.where(np.abs(wv) > 0.0, wn / np.abs(wv), np.inf)  # ||w|| ||v|| / |w^H v|, ||v|| = 1
+    ok = np.isfinite(kappa) & (kappa <= max_condition)
+    W = np.empty((n, n), dtype=complex)
+    W[ok] = (Wl[:, ok].conj() / wv[ok]).T
+    W[~ok] = (Wl[:, ~ok].conj() / wn[~ok]).T
+    P = V * W.T  # P[k, i] = V[k, i] * W[i, k]
+    groups: list[list[int]] = []
+    in_group = {}
+    for i in np.argsort(-np.where(np.isfinite(kappa), kappa, np.inf), kind="stable"):
+        i = int(i)
+        if ok[i] or i in in_group:
+            continue
+        members = [i]
+        by_distance = [int(j) for j in np.argsort(np.abs(lam - lam[i]), kind="stable") if j != i]
+        while True:
+            Pi = _spectral_projector(A, lam, members)
+            if Pi is not None and np.linalg.norm(Pi, 2) <= max_condition:
+                break
+            nxt = next(j for j in by_distance if j not in members)
+            new = [nxt]
+            if nxt in in_group:  # an existing group joins as a whole
+                g = groups.pop(in_group[nxt])
+                new = [j for j in g if j not in members]
+                in_group = {j: k for k, grp in enumerate(groups) for j in grp}
+            members.extend(new)
+        diag = np.diagonal(Pi) / len(members)
+        for j in members:
+            P[:, j] = diag
+        groups.append(sorted(members))
+        in_group = {j: k for k, grp in enumerate(groups) for j in grp}
+    return P, W, groups
 
 
 @dataclass(frozen=True)
@@ -398,7 +514,7 @@ def format_table(ma: ModalAnalysis, count: int = 10, top: int = 3,
         lines.append(f"{m.index:>4} {m.eigenvalue.real:>12.4f} {m.eigenvalue.imag:>13.4f} "
                      f"{m.frequency_hz:>8.3f} {m.damping:>8.4f}  {parts}")
     dom = ma.dominant(band_hz, top=top)
-    n_unstable = int(np.sum(ma.eigenvalues.real > 1e-9))
+    n_unstable = int(ma.unstable(1e-9).size)
     lines.append(f"states: {ma.n}; eigenvalues with Re > 1e-9: {n_unstable}; "
                  f"max real part {float(ma.eigenvalues.real.max()):.4g}")
     if dom is None:
@@ -430,7 +546,7 @@ def cli_eig(args) -> int:
         print(format_table(ma))
         ma_m = modal_analysis(model.A_sys, model.state_names_machine)
         dom_m = ma_m.dominant()
-        n_unst = int(np.sum(ma_m.eigenvalues.real > 1e-9))
+        n_unst = int(ma_m.unstable(1e-9).size)
         i_max = int(np.argmax(ma_m.eigenvalues.real))
         text = "no oscillatory mode in the band" if dom_m is None else (
             f"dominant {dom_m.eigenvalue.real:.4f} {dom_m.eigenvalue.imag:+.4f}j, damping {dom_m.damping:.4f}")

@@ -131,8 +131,8 @@ def test_bad_input_raises_clear_errors():
         modal_analysis(np.array([[1.0, np.nan], [0.0, 1.0]]))
     with pytest.raises(ValueError, match="names"):
         modal_analysis(np.eye(2), ["a"])
-    with pytest.raises(np.linalg.LinAlgError, match="defective"):
-        modal_analysis(np.array([[0.0, 1.0], [0.0, 0.0]]))
+    with pytest.raises(ValueError, match="max_condition"):
+        modal_analysis(np.eye(2), max_condition=0.5)
 
 
 def test_json_and_table_round_trip():
@@ -267,3 +267,74 @@ def test_discrete_closed_loop_modal_analysis_equals_the_continuous_one():
     np.testing.assert_allclose(md.damping, mc.damping, atol=1e-10)
     np.testing.assert_allclose(md.participation_abs, mc.participation_abs, atol=1e-9)
     assert md.dominant().damping == pytest.approx(0.1)
+
+
+def test_participation_equals_the_inverse_eigenvector_computation_on_a_simple_system():
+    """Left eigenvectors normalised per mode give the same participations as ``V^-1`` (independent
+    computation) on a non-defective matrix, and no mode is grouped."""
+    A = random_matrix(6, 7)
+    ma = modal_analysis(A)
+    assert ma.groups == ()
+    W = np.linalg.inv(ma.right)
+    np.testing.assert_allclose(ma.participation, ma.right * W.T, atol=1e-12)
+
+
+def test_defective_eigenvalue_gets_the_participation_of_its_spectral_projector():
+    """A = S J S^-1 with J = [[0, 1], [0, 0]] (+) [-1] (+) [-3]: the double eigenvalue 0 is defective
+    (the eigenvector matrix is singular). Its two modes form a group whose participations are
+    diag(Pi) / 2, Pi = S diag(1, 1, 0, 0) S^-1 the spectral projector (computed here from S);
+    the simple modes keep their own (sensitivity) participations; every column sums to 1."""
+    rng = np.random.default_rng(3)
+    J = scipy.linalg.block_diag([[0.0, 1.0], [0.0, 0.0]], [[-1.0]], [[-3.0]])
+    S = rng.standard_normal((4, 4)) + 3 * np.eye(4)
+    Si = np.linalg.inv(S)
+    A = S @ J @ Si
+    ma = modal_analysis(A, ["a", "b", "c", "d"])
+    assert len(ma.groups) == 1 and len(ma.groups[0]) == 2
+    g = list(ma.groups[0])
+    assert np.all(np.abs(ma.eigenvalues[g]) < 1e-6)
+    Pi = S @ np.diag([1.0, 1.0, 0.0, 0.0]) @ Si
+    for i in g:
+        np.testing.assert_allclose(ma.participation[:, i], np.diagonal(Pi) / 2, atol=1e-8)
+    for lam_true, col in ((-1.0, 2), (-3.0, 3)):
+        i = int(np.argmin(np.abs(ma.eigenvalues - lam_true)))
+        np.testing.assert_allclose(ma.participation[:, i], S[:, col] * Si[col, :], atol=1e-10)
+    np.testing.assert_allclose(ma.participation.sum(axis=0), np.ones(4), atol=1e-10)
+    np.testing.assert_allclose(ma.participation_abs.sum(axis=0), np.ones(4), atol=1e-12)
+    assert ma.unstable().size == 0   # the split of the Jordan pair (about +-1e-8) is not "unstable"
+
+
+def _classical_case(tmp_path):
+    """cps with every synchronous machine classical: constant E' (T'd0 = 1e9 s, no exciter: the
+    field voltage is held) and no saliency (Xq = X'd)."""
+    from pathlib import Path
+
+    doc = json.loads((Path(__file__).resolve().parents[1] / "envs" / "cases" / "cps.json").read_text())
+    for g in doc["generators"]:
+        g["control"] = "external"
+        g["params"] = {"td0p": 1e9, "xq": 0.3}
+    path = tmp_path / "cps-classical.json"
+    path.write_text(json.dumps(doc))
+    return path
+
+
+def test_all_classical_case_participation_factors(tmp_path):
+    """The machine-only model of an all-classical case has a defective zero eigenvalue (angle
+    reference and common speed of undamped machines, D = 0, inputs held) next to three E' modes at
+    -1e-9: its participation factors are grouped, sum to 1 for every mode, and ``torchmpc eig``
+    succeeds on the case."""
+    from envs.linearize import linearize
+    from trainers.cli import main
+
+    path = _classical_case(tmp_path)
+    model = linearize(str(path))
+    for A, names in ((model.A_sys, model.state_names_machine), (model.A_full, model.state_names_full)):
+        ma = modal_analysis(A, names)
+        np.testing.assert_allclose(ma.participation.sum(axis=0), np.ones(ma.n), atol=1e-9)
+        np.testing.assert_allclose(ma.participation_abs.sum(axis=0), np.ones(ma.n), atol=1e-12)
+        assert np.all(np.isfinite(ma.participation))
+    ma = modal_analysis(model.A_sys, model.state_names_machine)
+    assert ma.groups and all(np.all(np.abs(ma.eigenvalues[list(g)]) < 1e-5) for g in ma.groups)
+    out = tmp_path / "eig.json"
+    assert main(["eig", "--case", str(path), "--json", str(out)]) == 0
+    assert json.loads(out.read_text())["machine_only"]["n_states"] == ma.n
