@@ -212,23 +212,32 @@ class ModalAnalysis:
             participation=tuple((self.state_names[k], float(p[k])) for k in order),
         )
 
-    def unstable(self, threshold: float = 1e-9) -> np.ndarray:
-        """Indices of the modes with ``Re lambda > threshold`` (1/s).
+    def representative(self) -> np.ndarray:
+        """Each mode's eigenvalue, with a mode of a group (``groups``) replaced by its group's mean.
 
-        A mode of a group (``groups``) counts with the mean eigenvalue of its group: rounding
-        splits a defective eigenvalue into a cluster of radius about ``(eps ||A||)^(1/m)`` (1e-7
-        for a 2 x 2 Jordan block at zero), while the cluster's mean (the trace of ``A`` on the
-        group's invariant subspace divided by ``m``) is as accurate as a simple eigenvalue.
+        Rounding splits a defective eigenvalue into a cluster of radius about
+        ``(eps ||A||)^(1/m)`` (1e-7 for a 2 x 2 Jordan block at zero: a spurious "oscillation" of
+        negative damping), while the cluster's mean (the trace of ``A`` on the group's invariant
+        subspace divided by ``m``) is as accurate as a simple eigenvalue. :meth:`unstable` and
+        :meth:`oscillatory` decide on these values.
         """
-        re = self.eigenvalues.real.copy()
+        lam = self.eigenvalues.copy()
         for g in self.groups:
-            re[list(g)] = float(np.mean(self.eigenvalues[list(g)].real))
-        return np.flatnonzero(re > float(threshold))
+            lam[list(g)] = np.mean(self.eigenvalues[list(g)])
+        return lam
+
+    def unstable(self, threshold: float = 1e-9) -> np.ndarray:
+        """Indices of the modes with ``Re lambda > threshold`` (1/s) (grouped modes: :meth:`representative`)."""
+        return np.flatnonzero(self.representative().real > float(threshold))
 
     def oscillatory(self, band_hz: tuple[float, float] | None = None, min_imag: float = 1e-9) -> np.ndarray:
-        """Indices of oscillatory modes (``Im lambda > min_imag``), optionally within ``band_hz``."""
+        """Indices of oscillatory modes (``Im lambda > min_imag``), optionally within ``band_hz``.
+
+        A mode of a group is oscillatory only if its group's mean eigenvalue is
+        (:meth:`representative`).
+        """
         lam = self.eigenvalues
-        sel = lam.imag > min_imag
+        sel = (lam.imag > min_imag) & (self.representative().imag > min_imag)
         if band_hz is not None:
             lo, hi = _check_band(band_hz)
             sel &= (self.frequency_hz >= lo) & (self.frequency_hz <= hi)
@@ -516,7 +525,7 @@ def format_table(ma: ModalAnalysis, count: int = 10, top: int = 3,
     dom = ma.dominant(band_hz, top=top)
     n_unstable = int(ma.unstable(1e-9).size)
     lines.append(f"states: {ma.n}; eigenvalues with Re > 1e-9: {n_unstable}; "
-                 f"max real part {float(ma.eigenvalues.real.max()):.4g}")
+                 f"max real part {float(ma.representative().real.max()):.4g}")
     if dom is None:
         lines.append(f"dominant mode: none (no oscillatory mode in {band_hz} Hz)")
     else:
@@ -574,6 +583,7 @@ def cli_eig(args) -> int:
 
 __all__ = [
     "ELECTROMECHANICAL_BAND_HZ",
+    "MAX_MODE_CONDITION",
     "Mode",
     "ModalAnalysis",
     "cli_eig",

@@ -301,7 +301,9 @@ def test_defective_eigenvalue_gets_the_participation_of_its_spectral_projector()
         np.testing.assert_allclose(ma.participation[:, i], S[:, col] * Si[col, :], atol=1e-10)
     np.testing.assert_allclose(ma.participation.sum(axis=0), np.ones(4), atol=1e-10)
     np.testing.assert_allclose(ma.participation_abs.sum(axis=0), np.ones(4), atol=1e-12)
-    assert ma.unstable().size == 0   # the split of the Jordan pair (about +-1e-8) is not "unstable"
+    # the rounding split of the Jordan pair (about 1e-8) is neither "unstable" nor "oscillatory"
+    assert ma.unstable().size == 0 and ma.oscillatory().size == 0
+    np.testing.assert_allclose(ma.representative()[g], 0.0, atol=1e-12)
 
 
 def _classical_case(tmp_path):
@@ -335,6 +337,9 @@ def test_all_classical_case_participation_factors(tmp_path):
         assert np.all(np.isfinite(ma.participation))
     ma = modal_analysis(model.A_sys, model.state_names_machine)
     assert ma.groups and all(np.all(np.abs(ma.eigenvalues[list(g)]) < 1e-5) for g in ma.groups)
+    # the zero cluster is not listed as an "oscillation" (its split is about 1e-7 rad/s)
+    assert all(m.frequency_hz > 0.1 for m in ma.least_damped(count=ma.n))
+    assert ma.unstable().size == 0
     out = tmp_path / "eig.json"
     assert main(["eig", "--case", str(path), "--json", str(out)]) == 0
     assert json.loads(out.read_text())["machine_only"]["n_states"] == ma.n
