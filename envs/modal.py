@@ -20,8 +20,10 @@ Definitions (Kundur, *Power System Stability and Control*, Sec. 12.2; the same a
   ``omega' = 0`` for a common speed change) and arbitrary for a repeated one (identical
   decoupled machines, several classical machines' constant ``E'``). Such a mode has eigenvalue
   condition number ``kappa_i = ||w_i|| ||v_i|| / |w_i^H v_i|`` above ``max_condition``
-  (default :data:`MAX_MODE_CONDITION` = 1e6: rounding makes a 2 x 2 Jordan block's ``kappa``
-  about 1e7 or more, a well-separated mode of these plants has ``kappa`` below 1e3). It is
+  (default :data:`MAX_MODE_CONDITION` = 1e6: rounding leaves a 2 x 2 Jordan block's ``kappa``
+  near ``1/sqrt(eps)`` or above, 7e7 in ``tests/test_modal.py`` and 4e9 for the zero pair of the
+  ``cps`` machine-only model; the simple modes of the ``rps``, ``rps-farm`` and ``cps`` whole-
+  system and machine-only models have ``kappa`` below 2e3). It is
   grouped with its nearest eigenvalues, one at a time, until the spectral projector ``Pi`` of
   the group (ordered Schur form and a Sylvester equation: well defined for a Jordan block) has
   ``||Pi||_2 <= max_condition``; each of the group's ``m`` modes gets the participations
