@@ -266,9 +266,12 @@ def _jsonable(obj: Any) -> Any:
 
 
 def read_scalars(path: str | Path) -> dict[str, list[tuple[int, float]]]:
-    """Read every scalar of a run folder back: ``{tag: [(step, value), ...]}`` (all points kept)."""
+    """Read every scalar of a run folder back: ``{tag: [(step, value), ...]}``, all points kept, in
+    step order (a resumed run's event file can be read before the first one: files written in
+    the same second are ordered by the writer's process id and counter)."""
     from tensorboard.backend.event_processing.event_accumulator import SCALARS, EventAccumulator
 
     acc = EventAccumulator(str(path), size_guidance={SCALARS: 0})
     acc.Reload()
-    return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+    return {tag: sorted(((e.step, e.value) for e in acc.Scalars(tag)), key=lambda p: p[0])
+            for tag in acc.Tags()["scalars"]}
