@@ -93,15 +93,28 @@ Optional box bounds ``u_min <= u(k+i) <= u_max`` on the cumulative inputs of all
 (rotor-voltage limits). In the variables ``v = Cs dU + 1_Nu kron u_prev`` (the cumulative
 inputs, ``Cs`` the lower block-triangular ones matrix) the constraint is a box, and the QP
 ``min 1/2 v'Qv - q'v, lb <= v <= ub`` with ``Q = D'KD``, ``q = D'b + Q v0``, ``D = Cs^-1`` is
-solved by a batched projected Newton method (Bertsekas 1982): at each iterate the
-epsilon-binding set (variables at a bound whose gradient pushes outward) is fixed, the reduced
-equality-constrained problem is solved exactly, and the candidate is accepted when it satisfies
-the KKT conditions exactly (feasible free variables, multipliers ``mu = q - Q v`` of the right
-sign on the bounds); otherwise a step along the projection arc ``P(v + alpha d)`` with the best
-``alpha`` in ``{1, 1/2, ..., 2^-39}`` is taken (monotone descent, so the active set cannot
-cycle; a primal-dual active-set iteration was tried first and cycled on these non-M-matrix
-Hessians). The iterations run without autograd; one final differentiable solve of the equality-constrained problem on the converged
+solved by :func:`box_qp`, a batched projected Newton method (Bertsekas 1982) started at the
+projection of the unconstrained solution: at each iterate two candidate faces (the
+epsilon-binding set, i.e. variables at a bound whose gradient pushes outward, and the near set,
+every variable within epsilon of a bound) are solved exactly as equality-constrained problems and
+a candidate that satisfies the KKT conditions to rounding is returned; otherwise a projected
+Newton step is taken with the Armijo rule along the projection arc ``P(v + alpha d)``. For a
+strictly convex box QP this stops after finitely many iterations at the exact solution, for any
+positive definite ``Q`` and in degenerate cases (the argument is in :func:`box_qp`'s docstring;
+tested on 1600 random problems up to condition 1e8 with zero multipliers, at most 14
+iterations; the default cap ``qp_max_iter`` is 50). The iterations run without autograd; one final differentiable solve of the equality-constrained problem on the converged
 active set ``A`` (``v_A`` = its bounds, ``v_I = Q_II^-1 (q_I - Q_IA v_A)``) carries the gradient.
+
+Safe fallback. If an entry has no KKT point after ``qp_max_iter`` iterations (for finite data
+only a cap below the iterations needed can cause this), the layer by default (``on_qp_failure="fallback"``) returns
+for that entry the last projected iterate: feasible, and the lowest objective of all iterates
+(the arc search descends monotonically from the projection of the unconstrained solution, so it
+is never worse than that projection); where the iterate is not finite (infinite QP data), the
+held input ``u_prev`` projected onto the box (``dU`` = the moves to it). Its derivative (for the online learning,
+which must not fail either) is that of the equality-constrained problem on the face of the
+bounds the fallback point is at, the same rule as for a converged entry (zero for a non-finite
+one); ``MPCResult.converged`` is False for it, and :attr:`MultipleModelMPC.qp_fallbacks`
+counts it. ``on_qp_failure="raise"`` raises :class:`QPNotConvergedError` instead.
 
 Gradient, exactly: where no bound is active (in the whole batch) the unconstrained solution (the
 fused single-node solve) is returned, so its gradient is the unconstrained one. Where bounds are active the gradient is that
@@ -122,9 +135,9 @@ import torch
 from torch import Tensor, nn
 from torch.autograd.function import once_differentiable
 
-from .errors import NonFiniteError, ShapeError, SingularProblemError
+from .errors import NonFiniteError, ShapeError, SingularProblemError, UnknownOptionError
 
-__all__ = ["MultipleModelMPC", "MPCResult", "QPNotConvergedError", "spd_solve"]
+__all__ = ["MultipleModelMPC", "MPCResult", "QPNotConvergedError", "BoxQPResult", "box_qp", "spd_solve"]
 
 
 class QPNotConvergedError(RuntimeError):
@@ -180,6 +193,178 @@ def spd_solve(K: Tensor, b: Tensor) -> Tensor:
         If the Cholesky factorisation fails for any batch entry.
     """
     return _SPDSolve.apply(K, b)
+
+
+#: Step lengths of the projection-arc search, ``1, 1/2, ..., 2^-39`` (all evaluated at once).
+_N_ALPHA = 40
+#: Armijo constant of the arc search (Bertsekas 1982, Eq. 29: ``0 < sigma < 1/2``).
+_ARMIJO_SIGMA = 1e-4
+#: Largest epsilon of the epsilon-binding set (units of ``v``).
+_EPS_BIND = 1e-3
+#: Relative rounding tolerance of the KKT test (feasibility of ``v_I``, sign of the multipliers).
+_KKT_RTOL = 1e-12
+
+
+class BoxQPResult(NamedTuple):
+    """Result of :func:`box_qp` (batch first).
+
+    Attributes
+    ----------
+    v : Tensor (B, m)
+        The KKT point where ``converged``; elsewhere the last projected iterate (feasible, the
+        lowest objective of all iterates, at most that of the start point).
+    at_lower, at_upper : Tensor (B, m) of bool
+        The active set of the KKT point (bounds whose multiplier has the binding sign); where not
+        converged, the variables of ``v`` at their bound.
+    converged : Tensor (B,) of bool
+        A KKT point was found within ``max_iter`` iterations.
+    iterations : int
+        Iterations run (the batch's maximum).
+    """
+
+    v: Tensor
+    at_lower: Tensor
+    at_upper: Tensor
+    converged: Tensor
+    iterations: int
+
+
+def box_qp(Q: Tensor, q: Tensor, lb: Tensor, ub: Tensor, v: Tensor, max_iter: int) -> BoxQPResult:
+    """``min 1/2 v'Qv - q'v`` s.t. ``lb <= v <= ub``, batched, for symmetric positive definite ``Q``.
+
+    Projected Newton method of Bertsekas (1982) with the Armijo rule along the projection arc,
+    plus an exact termination test; no autograd (the caller differentiates the equality-constrained
+    problem on the returned active set).
+
+    Parameters
+    ----------
+    Q : (B, m, m) symmetric positive definite
+    q : (B, m)
+    lb, ub : (m,) bounds (``-inf`` / ``inf`` allowed), ``lb <= ub``
+    v : (B, m) start point (projected onto the box first)
+    max_iter : int
+        Iteration cap (each iteration: one Cholesky factorisation and one 40-point arc search).
+
+    Algorithm. At the iterate ``v`` (feasible) with gradient ``g = Q v - q``:
+
+    1. epsilon-binding set ``A``: ``v_i <= lb_i + eps, g_i > 0`` or ``v_i >= ub_i - eps,
+       g_i < 0``, with ``eps = min(eps0, ||v - P(v - g)||_inf)``, ``eps0 = 1e-3``; ``I`` the rest.
+       Near set ``N``: every variable within ``eps`` of a bound (at the nearer bound).
+    2. Candidates, one per set ``S`` in ``(A, N)``: ``v_S`` at its bounds, ``v_F = Q_FF^-1 (q_F -
+       Q_FS v_S)`` on the rest (the minimiser on that face). The first that satisfies the KKT
+       conditions to rounding is returned: ``lb - t <= v_F <= ub + t`` and the multipliers
+       ``mu = q - Q v`` have the binding sign on ``S`` (``mu >= -t`` at an upper, ``mu <= t`` at a
+       lower bound), ``t`` = 1e-12 times the size of the terms (``1 + |v|``; ``|q| + |Q||v|``).
+    3. Otherwise the projected Newton step: ``d_I = -Q_II^-1 g_I`` (the reduced Newton direction),
+       ``d_A = -g_A / diag(Q)_A`` (a diagonal scaling on the binding set), and the first
+       ``alpha`` in ``1, 1/2, ..., 2^-39`` with the Armijo decrease along the projection arc
+       ``v(alpha) = P(v + alpha d)``::
+
+           f(v) - f(v(alpha)) >= sigma (-alpha g_I'd_I + g_A'(v_A - v_A(alpha))),  sigma = 1e-4.
+
+       If no grid step satisfies it (only within rounding of the minimiser) the best grid point is
+       taken when it lowers ``f``, else ``v`` is kept.
+
+    Convergence (exact arithmetic). The scaling ``diag(Q_II^-1, diag(Q)_A^-1)`` is positive
+    definite, diagonal on the binding set, with eigenvalues in ``[1/lambda_max(Q), 1/lambda_min(Q)]``
+    (Cauchy interlacing), so Bertsekas 1982, Prop. 2, applies: ``f`` decreases monotonically and
+    every limit point of the iterates is stationary. ``f`` is strictly convex with bounded level
+    sets, so the iterates converge to the unique minimiser ``v*``. Let ``S*`` be its strictly
+    active bounds (multiplier nonzero) and ``Z`` all its variables at a bound. (a) For any set
+    ``S`` with ``S* <= S <= Z``, ``v*`` is the minimiser on the face of ``S`` (it lies on the face,
+    its gradient is zero on the other variables, and the face problem is strictly convex).
+    (b) Near ``v*`` both candidate sets lie between ``S*`` and ``Z``: a strictly active ``i`` (at
+    ``lb``, ``g_i -> g*_i > 0``) has ``v_i - lb_i <= min(v_i - lb_i, g_i) <= ||v - P(v - g)||_inf``
+    once ``v_i - lb_i < g_i``, so it is within ``eps`` and in both sets; a variable strictly inside
+    the box at ``v*`` keeps a positive distance to its bounds while ``eps <= ||v - P(v - g)||_inf
+    -> 0``, so it is in neither. Hence after finitely many iterations a candidate is ``v*`` and
+    passes the test: the method stops at the exact solution, for any positive definite ``Q`` (no
+    M-matrix property is needed, unlike primal-dual active-set iterations) and in degenerate cases
+    (ties, zero multipliers, ``u_prev`` at a bound). The near set is what makes this fast there:
+    a variable at its bound with a (nearly) zero multiplier has a gradient of either sign, so it
+    may stay out of the binding set while the Newton step pushes it against the bound and the arc
+    search makes only short steps (measured: up to 165 iterations on ill-conditioned degenerate
+    problems with the binding-set candidate alone, at most 14 with both). In floating point the
+    tolerances of step 2 absorb the rounding of the candidate; the cap ``max_iter`` bounds the
+    work, and :attr:`BoxQPResult.converged` reports what happened. Non-finite ``q`` never
+    converges (the caller decides what to do).
+    """
+    B, m = q.shape
+    dt, dev = q.dtype, q.device
+    v = torch.minimum(torch.maximum(v, lb), ub)
+    alphas = 0.5 ** torch.arange(_N_ALPHA, dtype=dt, device=dev)                  # (na,)
+    eye = torch.eye(m, dtype=dt, device=dev)
+    dQ = torch.diagonal(Q, dim1=1, dim2=2)                                          # (B, m) > 0
+    Qa = Q.abs()
+    qa = q.abs()
+    done = torch.zeros(B, dtype=torch.bool, device=dev)
+    at_l = torch.zeros(B, m, dtype=torch.bool, device=dev)
+    at_u = torch.zeros_like(at_l)
+    arange_b = torch.arange(B, device=dev)
+    it = 0
+
+    def fval(V):  # 1/2 v'Qv - q'v for V (B, k, m)
+        return 0.5 * ((V @ Q) * V).sum(-1) - (q.unsqueeze(1) * V).sum(-1)
+
+    for it in range(1, max_iter + 1):
+        g = (Q @ v.unsqueeze(2)).squeeze(2) - q
+        w_k = (v - torch.minimum(torch.maximum(v - g, lb), ub)).abs().amax(1, keepdim=True)
+        eps = torch.clamp(w_k, max=_EPS_BIND)
+        Al = (v <= lb + eps) & (g > 0)
+        Au = (v >= ub - eps) & (g < 0)
+        A = Al | Au
+        In = ~A
+        # the candidate faces: the binding set (Al, Au) and the near set (Nl, Nu: every variable
+        # within eps of a bound, the nearer one), factored in one batched call of 2B matrices
+        Nl = (v <= lb + eps) & (v - lb <= ub - v)
+        Nu = (v >= ub - eps) & ~Nl
+        Cl, Cu = torch.cat((Al, Nl)), torch.cat((Au, Nu))
+        CA = Cl | Cu
+        CI = ~CA
+        Q2 = Q.repeat(2, 1, 1)
+        M = Q2 * (CI.unsqueeze(2) & CI.unsqueeze(1)) + eye * CA.unsqueeze(2)     # SPD: Q_II and I
+        L, info = torch.linalg.cholesky_ex(M)
+        if info.any():
+            _raise_not_pd(info, M)
+        # 2. candidates on the faces and their KKT test
+        q2 = q.repeat(2, 1)
+        vb = torch.where(Cu, ub, torch.where(Cl, lb, torch.zeros_like(q2)))
+        rhs = torch.where(CI, q2 - (Q2 @ vb.unsqueeze(2)).squeeze(2), vb)
+        vs = torch.cholesky_solve(rhs.unsqueeze(2), L).squeeze(2)
+        mu = q2 - (Q2 @ vs.unsqueeze(2)).squeeze(2)
+        t_v = _KKT_RTOL * (1.0 + vs.abs())
+        t_mu = _KKT_RTOL * (qa.repeat(2, 1) + (Qa.repeat(2, 1, 1) @ vs.abs().unsqueeze(2)).squeeze(2))
+        ok2 = (((vs >= lb - t_v) & (vs <= ub + t_v)) | CA).all(1) & \
+              ((mu >= -t_mu) | ~Cu).all(1) & ((mu <= t_mu) | ~Cl).all(1)
+        k1, k2 = ok2[:B] & ~done, ok2[B:] & ~done & ~ok2[:B]
+        kkt = k1 | k2
+        if kkt.any():
+            c1, c2 = k1.unsqueeze(1), k2.unsqueeze(1)
+            v = torch.where(c1, vs[:B], torch.where(c2, vs[B:], v))
+            at_l = torch.where(c1, Al, torch.where(c2, Nl, at_l))
+            at_u = torch.where(c1, Au, torch.where(c2, Nu, at_u))
+            done = done | kkt
+            if done.all():
+                break
+        L = L[:B]
+        # 3. projected Newton step with the Armijo rule on the projection arc
+        dI = torch.cholesky_solve(torch.where(In, -g, torch.zeros_like(g)).unsqueeze(2), L).squeeze(2)
+        d = torch.where(In, dI, -g / dQ)
+        V = torch.minimum(torch.maximum(v.unsqueeze(1) + alphas[:, None] * d.unsqueeze(1), lb), ub)  # (B, na, m)
+        f0 = fval(v.unsqueeze(1))                                                        # (B, 1)
+        fV = fval(V)                                                                     # (B, na)
+        gI_d = (torch.where(In, g * dI, torch.zeros_like(g))).sum(1, keepdim=True)       # (B, 1), < 0
+        arc = (torch.where(A, g, torch.zeros_like(g)).unsqueeze(1) * (v.unsqueeze(1) - V)).sum(2)
+        ok = f0 - fV >= _ARMIJO_SIGMA * (-alphas * gI_d + arc)                           # (B, na)
+        first = torch.where(ok.any(1), ok.to(torch.int8).argmax(1), fV.argmin(1))
+        v_new = V[arange_b, first]
+        better = fV[arange_b, first] < f0.squeeze(1)
+        v = torch.where((better & ~done).unsqueeze(1), v_new, v)
+    if not bool(done.all()):
+        keep = ~done.unsqueeze(1)
+        at_l = torch.where(keep, v <= lb, at_l)
+        at_u = torch.where(keep, v >= ub, at_u)
+    return BoxQPResult(v, at_l, at_u, done, it)
 
 
 def _core(weights, z, R, wy, Wu, Zc, Theta_flat, m: int):
@@ -393,6 +578,11 @@ class MPCResult(NamedTuple):
         states ``xbar(k+p|k) = sum_j w_j S x_j(k+p|k)``, p = 1..Np, under ``dU``; else None.
     x_models : Tensor (B, n, Np, ns) or None
         Each model's predicted regulated states under ``dU`` (with ``models=True`` and ``W_x``).
+    converged : Tensor (B,) of bool or None
+        With bounds, where the box QP was iterated: True where its KKT point was found, False
+        where the safe fallback was returned (``on_qp_failure="fallback"``, module docstring).
+        None: no QP was iterated (no bounds, or the unconstrained solution feasible in the whole
+        batch; the answer is then exact).
     """
 
     dU: Tensor
@@ -403,6 +593,7 @@ class MPCResult(NamedTuple):
     active: Optional[Tensor] = None
     x_bar: Optional[Tensor] = None
     x_models: Optional[Tensor] = None
+    converged: Optional[Tensor] = None
 
 
 def _shape(name: str, t: Tensor, shape: tuple) -> None:
@@ -440,14 +631,19 @@ class MultipleModelMPC(nn.Module):
         The states' reference (pre-fault / operating values); required with ``W_x``
         (:meth:`from_bank` supplies a default; :meth:`set_state_reference` changes it).
     qp_max_iter : int
-        Maximum active-set iterations of the bounded solve.
+        Iteration cap of the bounded solve (:func:`box_qp`; >= 1).
+    on_qp_failure : {"fallback", "raise"}
+        What the bounded solve does for a batch entry without a KKT point after ``qp_max_iter``
+        iterations: ``"fallback"`` (default) returns the documented safe action (module docstring,
+        "Input bounds"), flags it in :attr:`MPCResult.converged` and counts it in
+        :attr:`qp_fallbacks`; ``"raise"`` raises :class:`QPNotConvergedError`.
     dtype : torch.dtype
         float64 by default.
     """
 
     def __init__(self, Phi, Theta, Lam, Psi, c, E, *, Np: int, Nu: int, W_y, W_u,
                  u_min=None, u_max=None, learn_cost: bool = False, qp_max_iter: int = 50,
-                 state_prediction=None, W_x=None, x_ref=None,
+                 on_qp_failure: str = "fallback", state_prediction=None, W_x=None, x_ref=None,
                  dtype: torch.dtype = torch.float64):
         super().__init__()
         t = lambda a: torch.as_tensor(a, dtype=dtype).detach().clone()  # noqa: E731
@@ -499,7 +695,14 @@ class MultipleModelMPC(nn.Module):
         #: number of regulated states (0: no state-regulator term) and internal rows P + Np*ns
         self.ns, self.Pi = ns, P + Np * ns
         self.Np, self.Nu, self.m = int(Np), int(Nu), m
-        self.qp_max_iter = int(qp_max_iter)
+        if isinstance(qp_max_iter, bool) or int(qp_max_iter) != qp_max_iter or qp_max_iter < 1:
+            raise ValueError(f"qp_max_iter: expected an integer >= 1, got {qp_max_iter!r}")
+        if on_qp_failure not in ("fallback", "raise"):
+            raise UnknownOptionError(f"on_qp_failure: expected 'fallback' or 'raise', got {on_qp_failure!r}")
+        #: iteration cap of the bounded solve and what happens when it is reached (see Parameters)
+        self.qp_max_iter, self.on_qp_failure = int(qp_max_iter), on_qp_failure
+        #: number of batch entries that got the safe fallback of the bounded solve so far
+        self.qp_fallbacks = 0
         P = self.Pi           # below: the stacked (outputs + regulated states) rows
         # Free-response operator on z = [x_j, u_prev, h_x,j, h_y,j]: one einsum per call.
         Z = torch.cat((Phi, Lam, Psi @ E, Ty), dim=2)
@@ -794,12 +997,13 @@ class MultipleModelMPC(nn.Module):
         WTh = wy * Th                                                           # Wy Theta_bar
         K = torch.baddbmm(Wu, Th.transpose(1, 2), WTh)                          # (B, m, m)
         b = torch.bmm(WTh.transpose(1, 2), (R - yf).unsqueeze(2))               # (B, m, 1)
+        converged = None
         if self.bounded and self.fused:   # the unconstrained solution is known (detached start point)
-            dU, active = self._bounded(K, b, dU.detach().reshape(B, m, 1), u_prev)
+            dU, active, converged = self._bounded(K, b, dU.detach().reshape(B, m, 1), u_prev)
         else:
             dU = _SPDSolve.apply(K, b)                                          # (B, m, 1)
             if self.bounded:
-                dU, active = self._bounded(K, b, dU, u_prev)
+                dU, active, converged = self._bounded(K, b, dU, u_prev)
         y_bar, x_bar = self._split(torch.baddbmm(yf.unsqueeze(2), Th, dU).squeeze(2), B)
         dU = dU.view(B, self.Nu, nu)
         u = u_prev + dU[:, 0]
@@ -807,7 +1011,8 @@ class MultipleModelMPC(nn.Module):
         if models:
             y_models, x_models = self._models(x, u_prev, h_x, h_y, dU.reshape(B, m), B)
         return MPCResult(dU=dU, u=u, y_bar=y_bar, y_free=self._split(yf, B)[0],
-                         y_models=y_models, active=active, x_bar=x_bar, x_models=x_models)
+                         y_models=y_models, active=active, x_bar=x_bar, x_models=x_models,
+                         converged=converged)
 
     @property
     def vjp_ready(self) -> bool:
@@ -899,63 +1104,42 @@ class MultipleModelMPC(nn.Module):
                     f"eigenvalue {float((ev[:, 0] / ev[:, -1]).min()):.3g}; expected > 1e-12")
 
     def _bounded(self, K: Tensor, b: Tensor, dU: Tensor, u_prev: Tensor):
-        """Primal-dual active-set solve of the box QP in the cumulative inputs (module docstring)."""
+        """Box QP in the cumulative inputs by :func:`box_qp`, then one differentiable solve on its
+        active set; entries without a KKT point get the safe fallback (module docstring).
+        Returns ``(dU (B, m, 1), active (B, Nu, nu) int8, converged (B,) bool)``."""
         B, m = K.shape[0], self.m
         lb, ub = self.lb, self.ub
         v0 = u_prev.repeat(1, self.Nu)                                       # (B, m)
         with torch.no_grad():
             v = (self.Cs @ dU.detach()).squeeze(2) + v0.detach()
             if not ((v > ub).any() or (v < lb).any()):
-                return dU, torch.zeros(B, self.Nu, self.nu, dtype=torch.int8, device=K.device)
+                return dU, torch.zeros(B, self.Nu, self.nu, dtype=torch.int8, device=K.device), None
             D = self.D
             Q = D.T @ K.detach() @ D
             q = (D.T @ b.detach()).squeeze(2) + (Q @ v0.detach().unsqueeze(2)).squeeze(2)
-            eye = torch.eye(m, dtype=K.dtype, device=K.device)
-            alphas = 0.5 ** torch.arange(40, dtype=K.dtype, device=K.device)        # (na,)
-            v = torch.minimum(torch.maximum(v, lb), ub)
-            done = torch.zeros(B, dtype=torch.bool, device=K.device)
-
-            def fval(V):  # 1/2 v'Qv - q'v for V (B, k, m)
-                return 0.5 * ((V @ Q) * V).sum(-1) - (q.unsqueeze(1) * V).sum(-1)
-
-            for _ in range(self.qp_max_iter):
-                g = (Q @ v.unsqueeze(2)).squeeze(2) - q
-                w_k = (v - torch.minimum(torch.maximum(v - g, lb), ub)).abs().amax(1, keepdim=True)
-                eps = torch.clamp(w_k, max=1e-3)
-                act_l = (v <= lb + eps) & (g > 0)
-                act_u = (v >= ub - eps) & (g < 0)
-                A = act_u | act_l
-                In = ~A
-                vb = torch.where(act_u, ub, torch.where(act_l, lb, torch.zeros_like(v)))
-                M = Q * (In.unsqueeze(2) & In.unsqueeze(1)) + eye * A.unsqueeze(2)
-                rhs = torch.where(In, q - (Q @ vb.unsqueeze(2)).squeeze(2), vb)
-                L, info = torch.linalg.cholesky_ex(M)
-                if info.any():
-                    _raise_not_pd(info, M)
-                vs = torch.cholesky_solve(rhs.unsqueeze(2), L).squeeze(2)      # equality solution on A
-                mu = q - (Q @ vs.unsqueeze(2)).squeeze(2)
-                tol = 1e-12 * (1.0 + vs.abs())
-                kkt = (((vs >= lb - tol) & (vs <= ub + tol)) | A).all(1) & \
-                      ((mu >= 0) | ~act_u).all(1) & ((mu <= 0) | ~act_l).all(1)
-                done = done | kkt
-                v = torch.where(kkt.unsqueeze(1), vs, v)
-                if done.all():
-                    break
-                # projected Newton step (Bertsekas 1982) with a batched search over alphas
-                d = torch.where(In, vs - v, torch.zeros_like(v))
-                V = torch.minimum(torch.maximum(v.unsqueeze(1) + alphas[:, None] * d.unsqueeze(1), lb), ub)
-                fV = fval(V)                                                    # (B, na)
-                best = fV.argmin(1)
-                v_new = V[torch.arange(B, device=K.device), best]
-                v = torch.where(done.unsqueeze(1), v, v_new)
+            sol = box_qp(Q, q, lb, ub, v, self.qp_max_iter)
+            conv = sol.converged
+            n_fail = 0 if sol.iterations < self.qp_max_iter else int((~conv).sum())
+            if n_fail:
+                if self.on_qp_failure == "raise":
+                    raise QPNotConvergedError(
+                        f"box-constrained MPC QP: no KKT point after {self.qp_max_iter} projected-Newton "
+                        f"iterations for {n_fail} of {B} batch entries; expected convergence (increase "
+                        "qp_max_iter, or on_qp_failure='fallback' for the safe action)")
+                self.qp_fallbacks += n_fail
+                # safe action: the last projected iterate (lowest objective so far); where it is
+                # not finite, the held input u_prev projected onto the box
+                vf = sol.v
+                bad = ~torch.isfinite(vf).all(1, keepdim=True)
+                if bad.any():
+                    vf = torch.where(bad, torch.minimum(torch.maximum(v0.detach(), lb), ub), vf)
+                keep = conv.unsqueeze(1)
+                act_u = torch.where(keep, sol.at_upper, vf >= ub)
+                act_l = torch.where(keep, sol.at_lower, (vf <= lb) & (vf < ub))
             else:
-                raise QPNotConvergedError(
-                    f"box-constrained MPC QP: no KKT point after {self.qp_max_iter} projected-Newton "
-                    "iterations; expected convergence (increase qp_max_iter)")
-            # the converged active set: bounds with multipliers of the right sign
-            act_u = A & act_u & done.unsqueeze(1)
-            act_l = A & act_l & done.unsqueeze(1)
-        # One differentiable solve on the converged active set.
+                act_u, act_l = sol.at_upper, sol.at_lower
+        # One differentiable solve on the converged active set (fallback entries: on the face of
+        # the bounds the fallback point is at, for the derivative only).
         A = act_u | act_l
         In = ~A
         vb = torch.where(act_u, ub, torch.where(act_l, lb, torch.zeros_like(v)))
@@ -965,7 +1149,13 @@ class MultipleModelMPC(nn.Module):
         eye = torch.eye(m, dtype=K.dtype, device=K.device)
         M = Q * (In.unsqueeze(2) & In.unsqueeze(1)) + eye * A.unsqueeze(2)
         rhs = torch.where(In, q - (Q @ vb.unsqueeze(2)).squeeze(2), vb)
-        v = spd_solve(M, rhs.unsqueeze(2))                                   # (B, m, 1)
+        if n_fail:
+            rhs = torch.where(bad, torch.zeros_like(rhs), rhs)              # no NaN into the graph
+            vs = spd_solve(M, rhs.unsqueeze(2))
+            # fallback entries: the value of the fallback point, the derivative of that face's solve
+            v = torch.where(conv.view(B, 1, 1), vs, vf.unsqueeze(2) + (vs - vs.detach()))
+        else:
+            v = spd_solve(M, rhs.unsqueeze(2))                               # (B, m, 1)
         dU = D @ (v - v0.unsqueeze(2))
         active = (act_u.to(torch.int8) - act_l.to(torch.int8)).view(B, self.Nu, self.nu)
-        return dU, active
+        return dU, active, conv

@@ -304,7 +304,9 @@ class Adapter:
     learn_info : dict
         After :meth:`act`: ``weights`` (B, n) or None, ``loss`` E(k) (B,) or None,
         ``innovations`` (B, n, ny) or None, ``grad_norm`` (float, NaN when no update),
-        ``skipped`` (total), ``skipped_nonfinite``, ``skipped_limit``, ``updates``.
+        ``skipped`` (total), ``skipped_nonfinite``, ``skipped_limit``, ``updates``; MPC adapters
+        also ``qp_fallbacks`` (samples whose bounded MPC solve took the safe fallback of
+        ``torchmpc.mpc`` at its iteration cap, counted per controlled generator).
     """
 
     kind = ""
@@ -540,7 +542,11 @@ class MPCAdapter(Adapter):
             prior = (1 - 0.05) * prior + 0.05 / bank.n          # the same mix as ADM's init
             self.ctrl.weighting.reset(prior)
         self._info = {"weights": None, "loss": None, "innovations": None, "grad_norm": math.nan,
-                      "skipped": 0, "skipped_nonfinite": 0, "skipped_limit": 0, "updates": 0}
+                      "skipped": 0, "skipped_nonfinite": 0, "skipped_limit": 0, "updates": 0,
+                      "qp_fallbacks": 0}
+        # the bounded MPC's count of safe fallbacks (torchmpc.mpc) already seen by act()
+        self._mpc = self.ctrl.mpc
+        self._qp_seen = self._mpc.qp_fallbacks
         self.last_error: Optional[str] = None
         self.dt = float(env.control_dt)
         self._warm = False
@@ -757,6 +763,12 @@ class MPCAdapter(Adapter):
             res = ctrl.step(self._ty, self._ti, self._tr, self._ts)
         info = self._info
         info["weights"], info["innovations"] = res.weights, res.innovations
+        n = self._mpc.qp_fallbacks
+        if n != self._qp_seen:      # the box QP hit its cap: the safe fallback was applied
+            info["qp_fallbacks"] += n - self._qp_seen
+            self._qp_seen = n
+            self.last_error = (f"box-constrained MPC QP: no KKT point in {self._mpc.qp_max_iter} iterations; "
+                               "safe fallback applied (torchmpc.mpc, 'Safe fallback')")
         self._write_action(res.u.numpy())
         return self._action
 
@@ -848,7 +860,8 @@ class MPCAdapter(Adapter):
     def checkpoint(self) -> dict:
         """Controller state (network, momentum, filters, buffers), the skip counters and the held
         voltage angle (``theta``; the only state of the voltage-oriented frame)."""
-        counters = {k: self._info[k] for k in ("skipped", "skipped_nonfinite", "skipped_limit", "updates")}
+        counters = {k: self._info[k] for k in ("skipped", "skipped_nonfinite", "skipped_limit", "updates",
+                                                "qp_fallbacks")}
         return {"ctrl": self.ctrl.checkpoint(), "counters": counters, "action": self._action.copy(),
                 "warm": self._warm, "theta": self._theta.copy(), "w_pll": self._w_pll.copy()}
 

@@ -25,6 +25,7 @@ Tags (``trainers.logger``; for a farm, of turbine 0, plus ``*_farm`` means over 
 ``plant/pref``               MPPT set point ``Pref(omega_r)`` (pu)
 ``train/grad_norm``          gradient norm of the last online update
 ``train/skipped``            skipped updates so far (NaN / oversized gradients)
+``train/qp_fallback``        bounded MPC solves so far that took the safe fallback (iteration cap)
 ==========================  ==============================================================
 
 For a case without DFIGs (an SG controller on ``cps``) the tracking tags are those of the first
@@ -33,7 +34,9 @@ controlled SG: ``p_out = Pe``, ``q_out = Qe``, references = the values at t = 0.
 Metrics (``EpisodeResult.metrics``, documented keys, every sample counted): ``p_rmse``,
 ``q_rmse`` (RMS of the tracking errors over all samples and turbines, pu), ``p_max_abs_err``,
 ``q_max_abs_err`` (pu), ``vdc_max_v``, ``vdc_min_v`` (V), ``vt_min`` (pu), ``skipped_updates``,
-``skipped_nonfinite``, ``skipped_limit``, ``updates``, ``mean_mismatch`` (mean E(k) of the
+``skipped_nonfinite``, ``skipped_limit``, ``updates``, ``qp_fallbacks`` (bounded MPC solves that
+took the safe fallback at the QP's iteration cap, ``torchmpc.mpc``; 0 without an MPC),
+``mean_mismatch`` (mean E(k) of the
 updates), ``final_weights`` (list per turbine, or None), ``duration_s`` (simulated), ``steps``,
 ``wall_s``, ``real_time_factor`` (simulated / wall), ``terminated``, ``reason`` (None,
 ``"interrupted"`` or the plant's termination reason), ``samples`` (values at requested times).
@@ -65,7 +68,7 @@ from .checkpoint import CHECKPOINT_SUBDIR, InterruptGuard, load_checkpoint, save
 __all__ = ["EpisodeResult", "run_episode", "METRIC_KEYS", "env_state", "restore_env_state"]
 
 METRIC_KEYS = ("p_rmse", "q_rmse", "p_max_abs_err", "q_max_abs_err", "vdc_max_v", "vdc_min_v", "vt_min",
-               "skipped_updates", "skipped_nonfinite", "skipped_limit", "updates", "mean_mismatch",
+               "skipped_updates", "skipped_nonfinite", "skipped_limit", "updates", "qp_fallbacks", "mean_mismatch",
                "final_weights", "duration_s", "steps", "wall_s", "real_time_factor", "terminated", "reason",
                "samples")
 
@@ -349,6 +352,7 @@ def run_episode(env, adapter, logger=None, *, seed: int = 0, log_every: int = 10
         "vt_min": acc["vt_min"] if math.isfinite(acc["vt_min"]) else None,
         "skipped_updates": int(li["skipped"]), "skipped_nonfinite": int(li["skipped_nonfinite"]),
         "skipped_limit": int(li["skipped_limit"]), "updates": int(li["updates"]),
+        "qp_fallbacks": int(li.get("qp_fallbacks", 0)),
         "mean_mismatch": acc["loss_sum"] / acc["loss_n"] if acc["loss_n"] else None,
         "final_weights": None if w is None else w.numpy().tolist(),
         "duration_s": float(env._time), "steps": int(step), "wall_s": wall,
@@ -403,6 +407,7 @@ def _log(logger, sig, obs, pr, qr, ep, eq, li, env, n_models, B, step, t):
     if n_models:
         rec("train/grad_norm", li["grad_norm"])
         rec("train/skipped", li["skipped"])
+        rec("train/qp_fallback", li.get("qp_fallbacks", 0))
     logger.dump(step, t)
 
 
