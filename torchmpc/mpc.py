@@ -243,7 +243,8 @@ def box_qp(Q: Tensor, q: Tensor, lb: Tensor, ub: Tensor, v: Tensor, max_iter: in
     lb, ub : (m,) bounds (``-inf`` / ``inf`` allowed), ``lb <= ub``
     v : (B, m) start point (projected onto the box first)
     max_iter : int
-        Iteration cap (each iteration: one Cholesky factorisation and one 40-point arc search).
+        Iteration cap (each iteration: one batched factorisation of the two candidate systems and
+        one 40-point arc search).
 
     Algorithm. At the iterate ``v`` (feasible) with gradient ``g = Q v - q``:
 
@@ -262,8 +263,9 @@ def box_qp(Q: Tensor, q: Tensor, lb: Tensor, ub: Tensor, v: Tensor, max_iter: in
 
            f(v) - f(v(alpha)) >= sigma (-alpha g_I'd_I + g_A'(v_A - v_A(alpha))),  sigma = 1e-4.
 
-       If no grid step satisfies it (only within rounding of the minimiser) the best grid point is
-       taken when it lowers ``f``, else ``v`` is kept.
+       If no grid step satisfies it (only within rounding of the minimiser) ``v`` is kept. A
+       failed factorisation (possible only by rounding: ``Q_FF`` is a principal submatrix of a
+       positive definite matrix) gives a non-finite candidate and step, which fail every test.
 
     Convergence (exact arithmetic). The scaling ``diag(Q_II^-1, diag(Q)_A^-1)`` is positive
     definite, diagonal on the binding set, with eigenvalues in ``[1/lambda_max(Q), 1/lambda_min(Q)]``
@@ -295,71 +297,60 @@ def box_qp(Q: Tensor, q: Tensor, lb: Tensor, ub: Tensor, v: Tensor, max_iter: in
     alphas = 0.5 ** torch.arange(_N_ALPHA, dtype=dt, device=dev)                  # (na,)
     eye = torch.eye(m, dtype=dt, device=dev)
     dQ = torch.diagonal(Q, dim1=1, dim2=2)                                          # (B, m) > 0
-    Qa = Q.abs()
-    qa = q.abs()
+    Q2, q2 = Q.repeat(2, 1, 1), q.repeat(2, 1)            # the two candidate systems, stacked
+    Qa2, qa2 = Q2.abs(), q2.abs()
+    q2x = (2.0 * q).unsqueeze(1)
+    zero = torch.zeros_like(q2)
     done = torch.zeros(B, dtype=torch.bool, device=dev)
     at_l = torch.zeros(B, m, dtype=torch.bool, device=dev)
     at_u = torch.zeros_like(at_l)
     arange_b = torch.arange(B, device=dev)
     it = 0
-
-    def fval(V):  # 1/2 v'Qv - q'v for V (B, k, m)
-        return 0.5 * ((V @ Q) * V).sum(-1) - (q.unsqueeze(1) * V).sum(-1)
-
     for it in range(1, max_iter + 1):
-        g = (Q @ v.unsqueeze(2)).squeeze(2) - q
-        w_k = (v - torch.minimum(torch.maximum(v - g, lb), ub)).abs().amax(1, keepdim=True)
-        eps = torch.clamp(w_k, max=_EPS_BIND)
-        Al = (v <= lb + eps) & (g > 0)
-        Au = (v >= ub - eps) & (g < 0)
-        A = Al | Au
-        In = ~A
-        # the candidate faces: the binding set (Al, Au) and the near set (Nl, Nu: every variable
-        # within eps of a bound, the nearer one), factored in one batched call of 2B matrices
-        Nl = (v <= lb + eps) & (v - lb <= ub - v)
-        Nu = (v >= ub - eps) & ~Nl
+        g = torch.baddbmm(q.unsqueeze(2), Q, v.unsqueeze(2), beta=-1).squeeze(2)    # Q v - q
+        eps = torch.clamp((v - torch.minimum(torch.maximum(v - g, lb), ub)).abs().amax(1, keepdim=True),
+                          max=_EPS_BIND)
+        nl, nu_ = v <= lb + eps, v >= ub - eps
+        Al, Au = nl & (g > 0), nu_ & (g < 0)            # 1. the binding set
+        Nl = nl & (v - lb <= ub - v)                     # the near set, at the nearer bound
+        Nu = nu_ & ~Nl
+        # 2. both candidate faces in one batched factorisation of 2B matrices (Q_FF and I: SPD)
         Cl, Cu = torch.cat((Al, Nl)), torch.cat((Au, Nu))
         CA = Cl | Cu
         CI = ~CA
-        Q2 = Q.repeat(2, 1, 1)
-        M = Q2 * (CI.unsqueeze(2) & CI.unsqueeze(1)) + eye * CA.unsqueeze(2)     # SPD: Q_II and I
-        L, info = torch.linalg.cholesky_ex(M)
-        if info.any():
-            _raise_not_pd(info, M)
-        # 2. candidates on the faces and their KKT test
-        q2 = q.repeat(2, 1)
-        vb = torch.where(Cu, ub, torch.where(Cl, lb, torch.zeros_like(q2)))
-        rhs = torch.where(CI, q2 - (Q2 @ vb.unsqueeze(2)).squeeze(2), vb)
-        vs = torch.cholesky_solve(rhs.unsqueeze(2), L).squeeze(2)
-        mu = q2 - (Q2 @ vs.unsqueeze(2)).squeeze(2)
-        t_v = _KKT_RTOL * (1.0 + vs.abs())
-        t_mu = _KKT_RTOL * (qa.repeat(2, 1) + (Qa.repeat(2, 1, 1) @ vs.abs().unsqueeze(2)).squeeze(2))
+        L = torch.linalg.cholesky_ex(Q2 * (CI.unsqueeze(2) & CI.unsqueeze(1)) + eye * CA.unsqueeze(2))[0]
+        vb = torch.where(Cu, ub, torch.where(Cl, lb, zero))
+        rhs = torch.where(CI, torch.baddbmm(q2.unsqueeze(2), Q2, vb.unsqueeze(2), beta=1, alpha=-1).squeeze(2), vb)
+        vs = torch.cholesky_solve(rhs.unsqueeze(2), L)                               # (2B, m, 1)
+        mu = torch.baddbmm(q2.unsqueeze(2), Q2, vs, alpha=-1).squeeze(2)            # q - Q v
+        t_mu = torch.baddbmm(qa2.unsqueeze(2), Qa2, vs.abs()).squeeze(2).mul_(_KKT_RTOL)
+        vs = vs.squeeze(2)
+        t_v = (vs.abs() + 1.0).mul_(_KKT_RTOL)
+        # NaN-safe form (a NaN candidate fails every test)
         ok2 = (((vs >= lb - t_v) & (vs <= ub + t_v)) | CA).all(1) & \
               ((mu >= -t_mu) | ~Cu).all(1) & ((mu <= t_mu) | ~Cl).all(1)
-        k1, k2 = ok2[:B] & ~done, ok2[B:] & ~done & ~ok2[:B]
-        kkt = k1 | k2
+        k1 = ok2[:B] & ~done
+        kkt = k1 | (ok2[B:] & ~done)
         if kkt.any():
-            c1, c2 = k1.unsqueeze(1), k2.unsqueeze(1)
+            c1, c2 = k1.unsqueeze(1), kkt.unsqueeze(1)
             v = torch.where(c1, vs[:B], torch.where(c2, vs[B:], v))
             at_l = torch.where(c1, Al, torch.where(c2, Nl, at_l))
             at_u = torch.where(c1, Au, torch.where(c2, Nu, at_u))
             done = done | kkt
             if done.all():
                 break
-        L = L[:B]
-        # 3. projected Newton step with the Armijo rule on the projection arc
-        dI = torch.cholesky_solve(torch.where(In, -g, torch.zeros_like(g)).unsqueeze(2), L).squeeze(2)
-        d = torch.where(In, dI, -g / dQ)
-        V = torch.minimum(torch.maximum(v.unsqueeze(1) + alphas[:, None] * d.unsqueeze(1), lb), ub)  # (B, na, m)
-        f0 = fval(v.unsqueeze(1))                                                        # (B, 1)
-        fV = fval(V)                                                                     # (B, na)
-        gI_d = (torch.where(In, g * dI, torch.zeros_like(g))).sum(1, keepdim=True)       # (B, 1), < 0
-        arc = (torch.where(A, g, torch.zeros_like(g)).unsqueeze(1) * (v.unsqueeze(1) - V)).sum(2)
-        ok = f0 - fV >= _ARMIJO_SIGMA * (-alphas * gI_d + arc)                           # (B, na)
-        first = torch.where(ok.any(1), ok.to(torch.int8).argmax(1), fV.argmin(1))
-        v_new = V[arange_b, first]
-        better = fV[arange_b, first] < f0.squeeze(1)
-        v = torch.where((better & ~done).unsqueeze(1), v_new, v)
+        # 3. projected Newton step, Armijo rule on the projection arc (first grid step that passes)
+        In = ~(Al | Au)
+        gI = torch.where(In, g, zero[:B])
+        dI = torch.cholesky_solve(gI.unsqueeze(2), L[:B]).squeeze(2)                 # Q_II^-1 g_I
+        d = torch.where(In, dI, g / dQ).neg_()
+        V = torch.minimum(torch.maximum(torch.addcmul(v.unsqueeze(1), alphas[:, None], d.unsqueeze(1)), lb), ub)
+        fV = 0.5 * ((V @ Q - q2x) * V).sum(2)                                         # (B, na)
+        f0 = 0.5 * ((g - q) * v).sum(1, keepdim=True)                                 # f(v)
+        pred = (gI * dI).sum(1, keepdim=True) * alphas + ((g - gI).unsqueeze(1) * (v.unsqueeze(1) - V)).sum(2)
+        ok = (f0 - fV) >= _ARMIJO_SIGMA * pred                                        # (B, na)
+        step = ok.any(1) & ~done
+        v = torch.where(step.unsqueeze(1), V[arange_b, ok.to(torch.int8).argmax(1)], v)
     if not bool(done.all()):
         keep = ~done.unsqueeze(1)
         at_l = torch.where(keep, v <= lb, at_l)
