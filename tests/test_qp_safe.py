@@ -192,3 +192,34 @@ def test_closed_loop_counts_qp_fallbacks_in_metrics_and_tensorboard(tmp_path):
     pts = [v for _, v in tags["train/qp_fallback"]]
     assert pts[-1] == r.metrics["qp_fallbacks"] and pts == sorted(pts)
     assert r.metrics["steps"] == 10 and "safe fallback" in ad.last_error
+
+
+def test_bounded_solve_converges_on_dfig_bank_hessians_with_saturated_weights():
+    """The QPs of the rps DFIG bank's MPC (default settings) at saturated weights (softmax of
+    logits of spread 30, as a locked-out network gives) with u_prev at or inside its 0.5 pu bound:
+    every entry converges to the enumerated solution."""
+    from envs.env import RPSEnv
+    from trainers.controllers import ControllerSettings, make_controller
+
+    env = RPSEnv("rps", duration=0.02, control_dt=0.01, external=["WF"], slip=0.1)
+    real = make_controller("adm", env, ControllerSettings(eta=1.0)).ctrl.mpc
+    assert float(real.ub[0]) == UB and float(real.lb[0]) == LB and real.m == M
+    g = torch.Generator().manual_seed(0)
+    B = 200
+    w = torch.softmax(30 * torch.randn(B, real.n, generator=g, dtype=DT), 1)
+    Th = torch.einsum("bn,npm->bpm", w, real.Theta)
+    wy = torch.cat((real.W_y.repeat(real.Np), real.W_x.repeat(real.Np)))
+    K = Th.transpose(1, 2) @ (wy[:, None] * Th) + torch.diag(real.W_u.repeat(real.Nu))
+    up = torch.rand(B, NU_IN, generator=g, dtype=DT) - 0.5
+    up = torch.where(torch.rand(B, NU_IN, generator=g, dtype=DT) < 0.5, UB * torch.sign(up), up)
+    b = 10 ** (3 * torch.rand(B, 1, generator=g, dtype=DT) - 1) * torch.randn(B, M, generator=g, dtype=DT)
+    D = real.D
+    Q = D.T @ K @ D
+    q = b @ D + (Q @ up.repeat(1, NU).unsqueeze(2)).squeeze(2)          # D'b + Q v0
+    mpc, ins = layer_for(Q.numpy(), q.numpy())
+    with torch.no_grad():
+        res = mpc(*ins)
+    assert res.converged is not None and bool(res.converged.all())
+    v = cumulative(res.dU)
+    for i in range(0, B, 25):
+        np.testing.assert_allclose(v[i], enumerate_box_qp(Q[i].numpy(), q[i].numpy()), atol=1e-8, rtol=0)
