@@ -263,7 +263,7 @@ def box_qp(Q: Tensor, q: Tensor, lb: Tensor, ub: Tensor, v: Tensor, max_iter: in
 
            f(v) - f(v(alpha)) >= sigma (-alpha g_I'd_I + g_A'(v_A - v_A(alpha))),  sigma = 1e-4.
 
-       If no grid step satisfies it (only within rounding of the minimiser) ``v`` is kept. A
+       If no grid step satisfies it ``v`` is kept (seen only within rounding of the minimiser). A
        failed factorisation (possible only by rounding: ``Q_FF`` is a principal submatrix of a
        positive definite matrix) gives a non-finite candidate and step, which fail every test.
 
