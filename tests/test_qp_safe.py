@@ -135,6 +135,19 @@ def test_box_qp_iterations_on_hard_problems():
     torch.testing.assert_close(r.v, vstar, atol=1e-8, rtol=0)
 
 
+def test_box_qp_converges_in_float32():
+    """The KKT test's tolerance follows the dtype (64 units in the last place in float32): the
+    well-conditioned hard problems (condition below 1e4) in float32 all reach a KKT point, inside
+    the box to that tolerance."""
+    Q, q, _ = hard_problems(400, seed=3)
+    sel = [i for i in range(400) if i % 4 in (0, 2) and np.linalg.cond(Q[i]) < 1e4]
+    Q, q = (torch.tensor(a[sel], dtype=torch.float32) for a in (Q, q))
+    r = box_qp(Q, q, torch.full((M,), LB), torch.full((M,), UB), torch.linalg.solve(Q, q), 50)
+    assert len(sel) > 100 and bool(r.converged.all())
+    tol = 64 * torch.finfo(torch.float32).eps * (1 + UB)
+    assert bool(((r.v >= LB - tol) & (r.v <= UB + tol)).all())
+
+
 def test_fallback_at_the_iteration_cap_is_feasible_counted_and_differentiable():
     """qp_max_iter = 1: the entries without a KKT point get the last projected iterate (feasible,
     objective no worse than the projected unconstrained solution), flagged and counted, with a

@@ -201,7 +201,8 @@ _N_ALPHA = 40
 _ARMIJO_SIGMA = 1e-4
 #: Largest epsilon of the epsilon-binding set (units of ``v``).
 _EPS_BIND = 1e-3
-#: Relative rounding tolerance of the KKT test (feasibility of ``v_I``, sign of the multipliers).
+#: Relative rounding tolerance of the KKT test (feasibility of ``v_I``, sign of the multipliers);
+#: at least 64 units in the last place of the dtype (7.6e-6 in float32).
 _KKT_RTOL = 1e-12
 
 
@@ -255,7 +256,8 @@ def box_qp(Q: Tensor, q: Tensor, lb: Tensor, ub: Tensor, v: Tensor, max_iter: in
        Q_FS v_S)`` on the rest (the minimiser on that face). The first that satisfies the KKT
        conditions to rounding is returned: ``lb - t <= v_F <= ub + t`` and the multipliers
        ``mu = q - Q v`` have the binding sign on ``S`` (``mu >= -t`` at an upper, ``mu <= t`` at a
-       lower bound), ``t`` = 1e-12 times the size of the terms (``1 + |v|``; ``|q| + |Q||v|``).
+       lower bound), ``t`` = 1e-12 times the size of the terms (``1 + |v|``; ``|q| + |Q||v|``),
+       or 64 units in the last place where that is larger (float32: 7.6e-6).
     3. Otherwise the projected Newton step: ``d_I = -Q_II^-1 g_I`` (the reduced Newton direction),
        ``d_A = -g_A / diag(Q)_A`` (a diagonal scaling on the binding set), and the first
        ``alpha`` in ``1, 1/2, ..., 2^-39`` with the Armijo decrease along the projection arc
@@ -293,6 +295,7 @@ def box_qp(Q: Tensor, q: Tensor, lb: Tensor, ub: Tensor, v: Tensor, max_iter: in
     """
     B, m = q.shape
     dt, dev = q.dtype, q.device
+    rtol = max(_KKT_RTOL, 64 * torch.finfo(dt).eps)
     v = torch.minimum(torch.maximum(v, lb), ub)
     alphas = 0.5 ** torch.arange(_N_ALPHA, dtype=dt, device=dev)                  # (na,)
     eye = torch.eye(m, dtype=dt, device=dev)
@@ -323,9 +326,9 @@ def box_qp(Q: Tensor, q: Tensor, lb: Tensor, ub: Tensor, v: Tensor, max_iter: in
         rhs = torch.where(CI, torch.baddbmm(q2.unsqueeze(2), Q2, vb.unsqueeze(2), beta=1, alpha=-1).squeeze(2), vb)
         vs = torch.cholesky_solve(rhs.unsqueeze(2), L)                               # (2B, m, 1)
         mu = torch.baddbmm(q2.unsqueeze(2), Q2, vs, alpha=-1).squeeze(2)            # q - Q v
-        t_mu = torch.baddbmm(qa2.unsqueeze(2), Qa2, vs.abs()).squeeze(2).mul_(_KKT_RTOL)
+        t_mu = torch.baddbmm(qa2.unsqueeze(2), Qa2, vs.abs()).squeeze(2).mul_(rtol)
         vs = vs.squeeze(2)
-        t_v = (vs.abs() + 1.0).mul_(_KKT_RTOL)
+        t_v = (vs.abs() + 1.0).mul_(rtol)
         # NaN-safe form (a NaN candidate fails every test)
         ok2 = (((vs >= lb - t_v) & (vs <= ub + t_v)) | CA).all(1) & \
               ((mu >= -t_mu) | ~Cu).all(1) & ((mu <= t_mu) | ~Cl).all(1)
