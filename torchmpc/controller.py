@@ -657,6 +657,27 @@ class ADMMPC(_BankController):
         self._apply_gradient(grad)
         return _nograd(E)
 
+    def record_gradient_paths(self, paths=()) -> None:
+        """Diagnostics: at each online update also form the gradients of ``paths`` (names of
+        ``torchmpc.learning.GRADIENT_PATHS``), without applying them; after the update they are in
+        :attr:`last_path_gradients` (``{path: dE/dtheta (N, P)}``, the layout of
+        ``network.theta``). The configured path's update is unchanged (the recorded gradients
+        are formed from the same prediction). Empty (default): nothing recorded.
+
+        Raises
+        ------
+        UnknownOptionError
+            A name that is not a gradient path.
+        """
+        paths = tuple(paths)
+        bad = [p for p in paths if p not in GRADIENT_PATHS]
+        if bad:
+            raise UnknownOptionError(f"record_gradient_paths: expected names of {GRADIENT_PATHS}, got {bad!r}")
+        self._record = paths
+        # the "model" path needs each member's one-step prediction from the MPC solve
+        self._models = self._path == "model" or "model" in paths
+        self.last_path_gradients = {}
+
     def _gradient(self, y: Tensor):
         """``(E (B,), dE/dtheta)`` of the pending prediction through the configured path, or None
         when there is none (before the first step, or already learned from)."""
@@ -668,9 +689,17 @@ class ADMMPC(_BankController):
             self._graph = self._predict(self.p_feat, self.p_x, self.p_up, self.p_hx, self.p_hy, self.p_R)
         w, res, saved = self._graph
         object.__setattr__(self, "_graph", None)
+        record = self.__dict__.get("_record")
+        if record:
+            self.last_path_gradients = {p: self._path_gradient(y, w, res, saved, p, retain=True)[1] for p in record}
+        return self._path_gradient(y, w, res, saved, self._path)
+
+    def _path_gradient(self, y: Tensor, w, res, saved, path: str, retain: bool = False):
+        """``(E, dE/dtheta)`` of the prediction ``(w, res, saved)`` through ``path``."""
+        bf = self._buffers
         ym1 = None if res.y_models is None else res.y_models[:, :, 0]
-        yb1 = res.y_bar[:, 0] if ym1 is None else torch.bmm(w.detach().unsqueeze(1), ym1.detach()).squeeze(1)
-        E, cu, cy, cw = path_cotangents(y, yb1, bf["J_sign"], self._path, y_models1=ym1)
+        yb1 = torch.bmm(w.detach().unsqueeze(1), ym1.detach()).squeeze(1) if path == "model" else res.y_bar[:, 0]
+        E, cu, cy, cw = path_cotangents(y, yb1, bf["J_sign"], path, y_models1=ym1)
         theta = self._net._parameters["theta"]
         if saved is not None:
             # the same vector-Jacobian product by the hand-written backward formulas, no engine
@@ -693,7 +722,7 @@ class ADMMPC(_BankController):
                 outs.append(w)
                 cots.append(cw)
             with torch.enable_grad():   # one autograd call: the path's vector-Jacobian product
-                (grad,) = torch.autograd.grad(outs, theta, grad_outputs=cots)
+                (grad,) = torch.autograd.grad(outs, theta, grad_outputs=cots, retain_graph=retain)
         return E, grad
 
 
