@@ -104,6 +104,10 @@ class ControllerConfig:
         of this standard deviation (slip units; ``torchmpc.weighting.SlipPriorTempering``), so
         ``w_l ∝ pi_l(S) exp(net^O_l)``. ``"auto"`` = half the mean bank-slip spacing
         (``default_prior_width``). None (default): the paper's network.
+    output_bound : float or None
+        ADM-MPC only, beyond the paper: bound the network's own pre-softmax outputs to
+        ``(-c, c)`` (``torchmpc.weighting.BPWeightingNetwork(output_bound=c)``), so the weights
+        cannot saturate on one model. None (default): the paper's unbounded outputs.
     """
 
     W_y: tuple = (1.0, 1.0)
@@ -129,6 +133,7 @@ class ControllerConfig:
     x_ref: Optional[tuple] = None
     seed: int = 0
     prior_width: Optional[object] = None
+    output_bound: Optional[float] = None
 
     def __post_init__(self):
         if self.path not in GRADIENT_PATHS:
@@ -136,6 +141,9 @@ class ControllerConfig:
         pw = self.prior_width
         if pw is not None and pw != "auto" and not (isinstance(pw, (int, float)) and math.isfinite(pw) and pw > 0):
             raise UnknownOptionError(f"prior_width: expected None, 'auto' or a positive slip, got {pw!r}")
+        ob = self.output_bound
+        if ob is not None and not (isinstance(ob, (int, float)) and math.isfinite(ob) and ob > 0):
+            raise ValueError(f"output_bound: expected None or a positive finite number, got {ob!r}")
 
 
 class StepResult(NamedTuple):
@@ -463,7 +471,8 @@ class ADMMPC(_BankController):
             prior = SlipPriorTempering(tuple(float(v) for v in bank.slips), width, 0, config.slip_scale)
         self.network = BPWeightingNetwork(M, config.n_hidden, self.n, hidden=config.hidden, output=config.output,
                                           w_min=config.w_min, n_networks=batch if config.per_generator_networks else 1,
-                                          seed=config.seed, dtype=bank.dtype, prior=prior)
+                                          seed=config.seed, dtype=bank.dtype, prior=prior,
+                                          output_bound=config.output_bound)
         gains = one_step_gains(bank, config.gain_kind)
         self.register_buffer("J_sign", jacobian_sign(gains))
         c = config

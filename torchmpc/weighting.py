@@ -184,12 +184,20 @@ class BPWeightingNetwork(nn.Module):
         ``log pi`` depends on the input only, so the back-propagation formulas of Eq. 32 are
         unchanged (``s`` = the tempered softmax); the input gradient gains the prior's slip
         derivative (:func:`_bp_vjp`). None (default): the paper's network.
+    output_bound : float, optional
+        A bound ``c > 0`` on the network's own pre-softmax outputs (beyond the paper;
+        ``output="softmax"`` only): ``net^O = c tanh((W^O O^H + b^O) / c)`` (+ ``log pi(S)`` with a
+        prior), so ``|net^O_l| < c`` and no weight can fall below ``e^{-2c}`` times its share
+        under the prior alone: the softmax cannot saturate on one model, and the learning cannot
+        lock the others out (``trainers/studies/lockout.md`` for the lock-out this prevents).
+        The back-propagation gains the factor ``1 - (net^O / c)^2`` (:func:`_bp_vjp`). None
+        (default): the paper's unbounded outputs.
     """
 
     def __init__(self, n_features: int, n_hidden: int, n_models: int, *, hidden: str = "tanh",
                  output: str = "softmax", w_min: float = 0.0, bias: bool = True, n_networks: int = 1,
                  seed: int = 0, init_scale: float = 1.0, dtype: torch.dtype = DT,
-                 prior: Optional["SlipPriorTempering"] = None):
+                 prior: Optional["SlipPriorTempering"] = None, output_bound: Optional[float] = None):
         super().__init__()
         if hidden not in _HIDDEN:
             raise UnknownOptionError(f"hidden activation: expected one of {sorted(_HIDDEN)}, got {hidden!r}")
@@ -206,6 +214,13 @@ class BPWeightingNetwork(nn.Module):
                 raise ShapeError(f"prior: expected {n_models} bank slips (one per model), got {len(prior.bank_slips)}")
             if not 0 <= prior.feature_index < n_features:
                 raise ShapeError(f"prior.feature_index: expected 0 <= index < {n_features}, got {prior.feature_index}")
+        if output_bound is not None:
+            if output != "softmax":
+                raise UnknownOptionError(f"output_bound needs output='softmax', got {output!r}")
+            if not (isinstance(output_bound, (int, float)) and math.isfinite(output_bound) and output_bound > 0):
+                raise ValueError(f"output_bound: expected None or a positive finite number, got {output_bound!r}")
+            output_bound = float(output_bound)
+        self.output_bound = output_bound
         self.prior = prior
         self._prior_S = None if prior is None else torch.tensor(prior.bank_slips, dtype=dtype)
         self.M, self.Q, self.n, self.N = int(n_features), int(n_hidden), int(n_models), int(n_networks)
@@ -268,6 +283,16 @@ class BPWeightingNetwork(nn.Module):
             out["b_H"] = out["b_O"] = None
         return out
 
+    def output_layer(self, o_h: Tensor, theta: Optional[Tensor] = None) -> Tensor:
+        """The output layer before any bound or prior, ``W^O O^H + b^O`` (B, n), for the hidden
+        outputs ``o_h`` (B, Q) (``theta`` as in :meth:`layers`)."""
+        P = self.unflatten(self._parameters["theta"] if theta is None else theta)
+        if self.N == 1:
+            out = o_h @ P["W_O"][0].T
+        else:
+            out = torch.matmul(P["W_O"], o_h.unsqueeze(2)).squeeze(2)
+        return out if P["b_O"] is None else out + P["b_O"]
+
     @property
     def W_H(self) -> Tensor:
         """Hidden-layer weights ``w^H`` (N, Q, M) (a view of ``theta``)."""
@@ -305,8 +330,9 @@ class BPWeightingNetwork(nn.Module):
     def layers(self, x: Tensor, theta: Optional[Tensor] = None):
         """Return ``(net^H, O^H, net^O, w)`` for inputs ``x`` (B, M) (Eq. 32-33).
 
-        ``theta`` (N, P) replaces the module's parameters if given. With a tempering ``prior``,
-        ``net^O`` includes ``log pi(S)`` (the argument of the softmax).
+        ``theta`` (N, P) replaces the module's parameters if given. ``net^O`` is the argument of
+        the softmax: with ``output_bound`` the bounded ``c tanh(. / c)``, with a tempering
+        ``prior`` plus ``log pi(S)``.
         """
         if x.dim() != 2 or x.shape[1] != self.M or (self.N != 1 and x.shape[0] != self.N):
             raise ShapeError(f"network input: expected (B, M={self.M})"
@@ -339,6 +365,9 @@ class BPWeightingNetwork(nn.Module):
             net_h = torch.matmul(P["W_H"], x.unsqueeze(2)).squeeze(2)
             o_h = self._f(net_h)
             net_o = torch.matmul(P["W_O"], o_h.unsqueeze(2)).squeeze(2)
+        c = self.output_bound
+        if c is not None:
+            net_o = c * torch.tanh(net_o / c)
         if self.prior is not None:
             net_o = net_o + self.log_prior(x)
         if self.output == "softmax":
@@ -410,8 +439,21 @@ class BPWeightingNetwork(nn.Module):
             target = torch.logit(p)
         b_O = self.b_O                      # a view of theta: in-place edits reach theta
         b_O.zero_()
-        net_o = self.layers(torch.as_tensor(x0, dtype=self.theta.dtype).reshape(-1, self.M))[2]
-        b_O.copy_((target - net_o).expand_as(b_O))
+        x0 = torch.as_tensor(x0, dtype=self.theta.dtype).reshape(-1, self.M)
+        _, o_h, net_o, _ = self.layers(x0)
+        c = self.output_bound
+        if c is None:
+            b_O.copy_((target - net_o).expand_as(b_O))
+            return
+        # bounded outputs: the network's part of net^O, centred (the softmax ignores a shift per
+        # row), must lie inside (-c, c); its pre-image under c tanh(. / c) gives the biases
+        v = target - self.log_prior(x0)
+        v = v - v.mean(1, keepdim=True)
+        if (v.abs() >= c).any():
+            raise ValueError(f"prior: the network's part of net^O would need |net^O| up to {float(v.abs().max()):.4g}, "
+                             f"expected below output_bound = {c} (a prior closer to the tempering prior, or a larger "
+                             f"output_bound)")
+        b_O.copy_((c * torch.atanh(v / c) - self.output_layer(o_h)).expand_as(b_O))
 
 
 class _BPNetFunction(torch.autograd.Function):
@@ -423,6 +465,7 @@ class _BPNetFunction(torch.autograd.Function):
         g_neto = O (g_w' - <g_w', O>)                     softmax, O = softmax(net^O)
                = s (1 - s) (g_w' - <g_w', w'>) / sum(s)   normalized_g, s = sigmoid(net^O)
                = s (1 - s) g_w'                           raw_g
+        g_neto <- g_neto (1 - tanh^2(raw / c))            with output_bound c (raw = W^O O^H + b^O)
         g_W^O  = g_neto O^H',   g_b^O = g_neto,   g_O^H = W^O' g_neto
         g_neth = g_O^H f'(net^H)   (tanh: 1 - O^H^2; sigmoid: O^H (1 - O^H))
         g_W^H  = g_neth x',     g_b^H = g_neth,   g_x = W^H' g_neth
@@ -462,6 +505,11 @@ def _bp_vjp(net, theta, x, o_h, s, gw, need_x: bool = False):
         g_neto = s * (1 - s) * (g - (g * wp).sum(1, keepdim=True)) / S
     else:
         g_neto = s * (1 - s) * g
+    g_full = g_neto          # the gradient of the softmax argument (what the prior's term receives)
+    c = net.output_bound
+    if c is not None:        # through net^O = c tanh(raw / c): the factor 1 - tanh^2
+        t = torch.tanh(net.output_layer(o_h, theta.detach()) / c)
+        g_neto = g_neto * (1 - t * t)
     dfdn = 1 - o_h * o_h if net.hidden == "tanh" else o_h * (1 - o_h)
     if net.N == 1 and x.shape[0] == 1 and net.bias and "W_O0" in P:
         # one sample: every entry of g_theta is one product of [g_neth, g_neto] and [x, O^H, 1]
@@ -471,7 +519,7 @@ def _bp_vjp(net, theta, x, o_h, s, gw, need_x: bool = False):
         idx, one = net._outer_index(x.dtype)
         outer = torch.mm(torch.cat((g_neth, g_neto), 1).T, torch.cat((x, o_h, one), 1))
         if need_x and net.prior is not None:
-            gx = gx + _prior_x_grad(net, x, g_neto)
+            gx = gx + _prior_x_grad(net, x, g_full)
         return outer.view(1, -1).index_select(1, idx), gx, None
     if net.N == 1:
         g_oh = g_neto @ P["W_O"][0]
@@ -491,7 +539,7 @@ def _bp_vjp(net, theta, x, o_h, s, gw, need_x: bool = False):
         gtheta = torch.cat([p.reshape(B, -1) for p in parts], 1)
         gx = torch.bmm(g_neth.unsqueeze(1), P["W_H"]).squeeze(1) if need_x else None
     if need_x and net.prior is not None:
-        gx = gx + _prior_x_grad(net, x, g_neto)
+        gx = gx + _prior_x_grad(net, x, g_full)
     return gtheta, gx, None
 
 

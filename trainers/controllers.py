@@ -217,6 +217,11 @@ class ControllerSettings:
         S = -0.2 and the 2 Hz PLL stabilises every slip (1, 2, 5 Hz tried); at 1 ms it is the
         other way round (the PLL destabilises a 133 Hz mode at S = -0.2, the raw angle is stable
         at every slip). 3 ms is the geometric middle of the two, not a measured boundary.
+    output_bound : float or None
+        ADM-MPC: bound on the weighting network's own pre-softmax outputs, ``|net^O_l| < c``
+        (``torchmpc.weighting.BPWeightingNetwork(output_bound=c)``), against the lock-out of the
+        weights onto one model under turbulent wind (``trainers/studies/lockout.md``). None: the
+        paper's unbounded network.
     """
 
     kind: str = "adm"
@@ -249,6 +254,7 @@ class ControllerSettings:
     voltage_reference: Optional[float] = None
     prior_width: Optional[object] = "auto"
     pll_hz: Optional[object] = "auto"
+    output_bound: Optional[float] = 2.0
 
     def __post_init__(self):
         if self.kind not in CONTROLLER_KINDS:
@@ -260,6 +266,10 @@ class ControllerSettings:
             raise ControllerError(f"sg_model: expected electrical, speed or full, got {self.sg_model!r}")
         if self.efd_limits not in ("exciter", "none"):
             raise ControllerError(f"efd_limits: expected 'exciter' or 'none', got {self.efd_limits!r}")
+        ob = self.output_bound
+        if ob is not None and not (isinstance(ob, (int, float)) and not isinstance(ob, bool) and math.isfinite(ob)
+                                   and ob > 0):
+            raise ControllerError(f"output_bound: expected None or a positive finite number, got {ob!r}")
         if self.gain_kind not in ("auto", "one_step", "horizon", "dc"):
             raise ControllerError(f"gain_kind: expected auto, one_step, horizon or dc, got {self.gain_kind!r}")
 
@@ -501,7 +511,8 @@ class MPCAdapter(Adapter):
                                W_x=tuple(settings.W_x), x_states=tuple(settings.x_ref_states),
                                n_hidden=settings.n_hidden, gain_kind="one_step",
                                bayes_K=settings.bayes_K, bayes_delta=settings.bayes_delta, seed=settings.seed,
-                               prior_width=settings.prior_width if kind == "adm" else None, **bounds)
+                               prior_width=settings.prior_width if kind == "adm" else None,
+                               output_bound=settings.output_bound if kind == "adm" else None, **bounds)
         self.config = cfg
         noise = NoiseModel(q_machine=settings.q_machine, q_disturbance=settings.q_disturbance, r=settings.r_noise)
         # preallocated buffers shared with torch (torch.from_numpy: no copies per step)
