@@ -110,6 +110,12 @@ def test_bounded_init_from_prior_and_errors():
             BPWeightingNetwork(6, 4, 5, output_bound=bad)
     with pytest.raises(UnknownOptionError, match="softmax"):
         BPWeightingNetwork(6, 4, 5, output="normalized_g", output_bound=1.0)
+    from trainers.controllers import ControllerError, ControllerSettings
+
+    assert ControllerSettings().output_bound == 2.0 and ControllerSettings(output_bound=None).output_bound is None
+    for bad in (0.0, -1.0, math.inf, math.nan, True):
+        with pytest.raises(ControllerError, match="output_bound"):
+            ControllerSettings(output_bound=bad)
 
 
 def test_record_gradient_paths_leaves_the_run_unchanged():
