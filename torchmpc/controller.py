@@ -104,6 +104,10 @@ class ControllerConfig:
         of this standard deviation (slip units; ``torchmpc.weighting.SlipPriorTempering``), so
         ``w_l ∝ pi_l(S) exp(net^O_l)``. ``"auto"`` = half the mean bank-slip spacing
         (``default_prior_width``). None (default): the paper's network.
+    output_bound : float or None
+        ADM-MPC only, beyond the paper: bound the network's own pre-softmax outputs to
+        ``(-c, c)`` (``torchmpc.weighting.BPWeightingNetwork(output_bound=c)``), so the weights
+        cannot saturate on one model. None (default): the paper's unbounded outputs.
     """
 
     W_y: tuple = (1.0, 1.0)
@@ -129,6 +133,7 @@ class ControllerConfig:
     x_ref: Optional[tuple] = None
     seed: int = 0
     prior_width: Optional[object] = None
+    output_bound: Optional[float] = None
 
     def __post_init__(self):
         if self.path not in GRADIENT_PATHS:
@@ -136,6 +141,9 @@ class ControllerConfig:
         pw = self.prior_width
         if pw is not None and pw != "auto" and not (isinstance(pw, (int, float)) and math.isfinite(pw) and pw > 0):
             raise UnknownOptionError(f"prior_width: expected None, 'auto' or a positive slip, got {pw!r}")
+        ob = self.output_bound
+        if ob is not None and not (isinstance(ob, (int, float)) and math.isfinite(ob) and ob > 0):
+            raise ValueError(f"output_bound: expected None or a positive finite number, got {ob!r}")
 
 
 class StepResult(NamedTuple):
@@ -463,7 +471,8 @@ class ADMMPC(_BankController):
             prior = SlipPriorTempering(tuple(float(v) for v in bank.slips), width, 0, config.slip_scale)
         self.network = BPWeightingNetwork(M, config.n_hidden, self.n, hidden=config.hidden, output=config.output,
                                           w_min=config.w_min, n_networks=batch if config.per_generator_networks else 1,
-                                          seed=config.seed, dtype=bank.dtype, prior=prior)
+                                          seed=config.seed, dtype=bank.dtype, prior=prior,
+                                          output_bound=config.output_bound)
         gains = one_step_gains(bank, config.gain_kind)
         self.register_buffer("J_sign", jacobian_sign(gains))
         c = config
@@ -657,6 +666,27 @@ class ADMMPC(_BankController):
         self._apply_gradient(grad)
         return _nograd(E)
 
+    def record_gradient_paths(self, paths=()) -> None:
+        """Diagnostics: at each online update also form the gradients of ``paths`` (names of
+        ``torchmpc.learning.GRADIENT_PATHS``), without applying them; after the update they are in
+        :attr:`last_path_gradients` (``{path: dE/dtheta (N, P)}``, the layout of
+        ``network.theta``). The configured path's update is unchanged (the recorded gradients
+        are formed from the same prediction). Empty (default): nothing recorded.
+
+        Raises
+        ------
+        UnknownOptionError
+            A name that is not a gradient path.
+        """
+        paths = tuple(paths)
+        bad = [p for p in paths if p not in GRADIENT_PATHS]
+        if bad:
+            raise UnknownOptionError(f"record_gradient_paths: expected names of {GRADIENT_PATHS}, got {bad!r}")
+        self._record = paths
+        # the "model" path needs each member's one-step prediction from the MPC solve
+        self._models = self._path == "model" or "model" in paths
+        self.last_path_gradients = {}
+
     def _gradient(self, y: Tensor):
         """``(E (B,), dE/dtheta)`` of the pending prediction through the configured path, or None
         when there is none (before the first step, or already learned from)."""
@@ -668,9 +698,17 @@ class ADMMPC(_BankController):
             self._graph = self._predict(self.p_feat, self.p_x, self.p_up, self.p_hx, self.p_hy, self.p_R)
         w, res, saved = self._graph
         object.__setattr__(self, "_graph", None)
+        record = self.__dict__.get("_record")
+        if record:
+            self.last_path_gradients = {p: self._path_gradient(y, w, res, saved, p, retain=True)[1] for p in record}
+        return self._path_gradient(y, w, res, saved, self._path)
+
+    def _path_gradient(self, y: Tensor, w, res, saved, path: str, retain: bool = False):
+        """``(E, dE/dtheta)`` of the prediction ``(w, res, saved)`` through ``path``."""
+        bf = self._buffers
         ym1 = None if res.y_models is None else res.y_models[:, :, 0]
-        yb1 = res.y_bar[:, 0] if ym1 is None else torch.bmm(w.detach().unsqueeze(1), ym1.detach()).squeeze(1)
-        E, cu, cy, cw = path_cotangents(y, yb1, bf["J_sign"], self._path, y_models1=ym1)
+        yb1 = torch.bmm(w.detach().unsqueeze(1), ym1.detach()).squeeze(1) if path == "model" else res.y_bar[:, 0]
+        E, cu, cy, cw = path_cotangents(y, yb1, bf["J_sign"], path, y_models1=ym1)
         theta = self._net._parameters["theta"]
         if saved is not None:
             # the same vector-Jacobian product by the hand-written backward formulas, no engine
@@ -693,7 +731,7 @@ class ADMMPC(_BankController):
                 outs.append(w)
                 cots.append(cw)
             with torch.enable_grad():   # one autograd call: the path's vector-Jacobian product
-                (grad,) = torch.autograd.grad(outs, theta, grad_outputs=cots)
+                (grad,) = torch.autograd.grad(outs, theta, grad_outputs=cots, retain_graph=retain)
         return E, grad
 
 
