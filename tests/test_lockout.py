@@ -12,6 +12,7 @@ import math
 import pytest
 import torch
 
+from fused_check import assert_fused_backward_equals_autograd
 from torchmpc.benchmarks import AffinePlant, synthetic_model_bank
 from torchmpc.controller import ADMMPC, ControllerConfig
 from torchmpc.errors import UnknownOptionError
@@ -45,17 +46,7 @@ def test_bounded_outputs_by_hand():
 @pytest.mark.parametrize("N,w_min,prior", [(1, 0.0, True), (3, 0.01, True), (3, 0.0, False)])
 def test_bounded_fused_backward_equals_autograd(N, w_min, prior):
     net = _net(0.8, N=N, w_min=w_min, prior=prior)
-    g = torch.Generator().manual_seed(5)
-    x = torch.randn(3, 6, generator=g, dtype=DT, requires_grad=True)
-    gw = torch.randn(3, 5, generator=g, dtype=DT)
-    w = net(x)
-    gt, gx = torch.autograd.grad(w, (net.theta, x), grad_outputs=gw)
-    net.fused = False
-    wa = net(x)
-    gta, gxa = torch.autograd.grad(wa, (net.theta, x), grad_outputs=gw)
-    torch.testing.assert_close(w, wa, rtol=0, atol=1e-15)
-    torch.testing.assert_close(gt, gta, rtol=1e-12, atol=1e-14)
-    torch.testing.assert_close(gx, gxa, rtol=1e-12, atol=1e-14)
+    x, gw = assert_fused_backward_equals_autograd(net)
     _, o_h, s = net.forward_saved(x.detach())
     gf = _bp_vjp(net, net.theta, x[:1].detach(), o_h[:1], s[:1], gw[:1])[0] if N == 1 else None
     if gf is not None:     # the batch-1 branch of the controller's fast path

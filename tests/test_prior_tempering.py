@@ -12,7 +12,8 @@ import torch
 from torchmpc.controller import ADMMPC, ControllerConfig
 from torchmpc.benchmarks import synthetic_model_bank
 from torchmpc.errors import ShapeError, UnknownOptionError
-from torchmpc.weighting import BPWeightingNetwork, SlipPriorTempering, _bp_vjp, default_prior_width
+from fused_check import assert_fused_backward_equals_autograd
+from torchmpc.weighting import BPWeightingNetwork, SlipPriorTempering, default_prior_width
 
 DT = torch.float64
 SLIPS = (0.2, 0.1, 0.01, -0.1, -0.2)
@@ -56,20 +57,7 @@ def test_far_members_are_suppressed_unless_the_network_overrides():
 
 @pytest.mark.parametrize("N", [1, 3])
 def test_fused_backward_equals_autograd_with_input_gradient(N):
-    net = _net(N=N, w_min=0.01)
-    g = torch.Generator().manual_seed(5)
-    x = torch.randn(3, 6, generator=g, dtype=DT, requires_grad=True)
-    gw = torch.randn(3, 5, generator=g, dtype=DT)
-    w = net(x)                                 # fused autograd node
-    gt, gx = torch.autograd.grad(w, (net.theta, x), grad_outputs=gw)
-    net.fused = False                          # plain autograd graph of layers()
-    wa = net(x)
-    gta, gxa = torch.autograd.grad(wa, (net.theta, x), grad_outputs=gw)
-    torch.testing.assert_close(w, wa, rtol=0, atol=1e-15)
-    torch.testing.assert_close(gt, gta, rtol=1e-12, atol=1e-14)
-    torch.testing.assert_close(gx, gxa, rtol=1e-12, atol=1e-14)
-    w2, o_h, s = net.forward_saved(x.detach())
-    torch.testing.assert_close(_bp_vjp(net, net.theta, x.detach(), o_h, s, gw)[0], gta, rtol=1e-12, atol=1e-14)
+    assert_fused_backward_equals_autograd(_net(N=N, w_min=0.01))
 
 
 def test_gradcheck_through_the_prior():
