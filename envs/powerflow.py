@@ -338,7 +338,7 @@ def cli_pflow(args) -> int:
         case = load_case(args.case)
         pf = solve_power_flow(case)
     except (ValueError, LookupError, PowerFlowError) as exc:
-        print(f"torchmpc pflow: error: {exc}", file=sys.stderr)
+        print(f"torchmpc pflow: error: {type(exc).__name__}: {exc}", file=sys.stderr)
         return exit_code(exc)
     if out is not None:
         def write(tmp):
