@@ -520,9 +520,9 @@ def _list(d: Mapping, key: str, *, required: bool = True) -> list:
     return v
 
 
-def nearest_name(name: Any, known: "Iterable[str]") -> str | None:
-    """The known name closest to ``name`` (``difflib.get_close_matches``, cutoff 0.4), or None."""
-    m = difflib.get_close_matches(str(name), list(known), n=1, cutoff=0.4)
+def nearest_name(name: Any, known: "Iterable[str]", cutoff: float = 0.4) -> str | None:
+    """The known name closest to ``name`` (``difflib.get_close_matches`` with ``cutoff``), or None."""
+    m = difflib.get_close_matches(str(name), [str(k) for k in known], n=1, cutoff=cutoff)
     return m[0] if m else None
 
 

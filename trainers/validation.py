@@ -22,7 +22,6 @@ error                  raised for
 """
 from __future__ import annotations
 
-import difflib
 import math
 import os
 from pathlib import Path
@@ -35,9 +34,11 @@ __all__ = ["nearest", "check_choice", "check_case", "check_name", "expand_contro
 
 
 def nearest(name: Any, known: Iterable[str]) -> Optional[str]:
-    """The known name closest to ``name`` (``difflib`` similarity), None if there is none."""
-    close = difflib.get_close_matches(str(name), [str(k) for k in known], n=1, cutoff=0.0)
-    return close[0] if close else None
+    """The known name closest to ``name`` however far (``envs.case.nearest_name`` without a
+    similarity cutoff), None only if ``known`` is empty."""
+    from envs.case import nearest_name
+
+    return nearest_name(name, known, cutoff=0.0)
 
 
 def _unknown(what: str, name: Any, known: Sequence[str], key: str) -> str:
