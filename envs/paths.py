@@ -8,7 +8,8 @@ temporary file in the folder that would receive the output (so it holds for root
 read-only file systems alike, where permission bits do not tell).
 
 ``write_atomic(path, write)`` writes a file through a temporary file in the same folder, renamed
-into place only when the writer has finished: a failed write leaves no file behind.
+into place only when the writer has finished: a failed write leaves no file behind. The run
+folders of ``trainers`` (checkpoints, ``status.json``, cut event files) are written with it too.
 """
 from __future__ import annotations
 
@@ -91,14 +92,18 @@ def check_output_path(path: "str | os.PathLike", kind: str) -> Path:
 
 
 def write_atomic(path: "str | os.PathLike", write: Callable[[str], None]) -> None:
-    """Write ``path`` through ``write(tmp_path)`` on a temporary file in the same folder, then
-    rename it into place; on any failure the temporary file is removed and ``path`` is left as
-    it was."""
+    """Write ``path`` through ``write(tmp_path)`` on a temporary file in the same folder, flushed
+    to disk (fsync) and then renamed into place; on any failure the temporary file is removed
+    and ``path`` is left as it was. The temporary name (``.torchmpc-*.tmp``) does not contain
+    the target's name, so a reader that globs for it (TensorBoard's ``*tfevents*``) never
+    picks up a leftover."""
     p = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=p.parent if str(p.parent) else ".", prefix=f".{p.name}.", suffix=".tmp")
+    fd, tmp = tempfile.mkstemp(dir=p.parent if str(p.parent) else ".", prefix=".torchmpc-", suffix=".tmp")
     os.close(fd)
     try:
         write(tmp)
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
         os.replace(tmp, p)
     except BaseException:
         if os.path.exists(tmp):

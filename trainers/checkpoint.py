@@ -17,13 +17,14 @@ learning rate the run used, and the simulated time); :func:`read_run_manifest` r
 """
 from __future__ import annotations
 
-import os
 import signal
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+
+from envs.paths import write_atomic
 
 
 class CheckpointError(RuntimeError):
@@ -89,12 +90,7 @@ def save_checkpoint(folder: str | Path, step: int, payload: dict[str, Any], keep
     folder.mkdir(parents=True, exist_ok=True)
     target = folder / f"ckpt_{int(step):09d}.pt"
     for path in (target, folder / "latest.pt"):
-        tmp = path.with_suffix(".pt.tmp")
-        with open(tmp, "wb") as fh:
-            torch.save(data, fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        tmp.replace(path)
+        write_atomic(path, lambda tmp: torch.save(data, tmp))
     old = sorted(folder.glob("ckpt_*.pt"))[:-keep] if keep > 0 else []
     for path in old:
         path.unlink(missing_ok=True)

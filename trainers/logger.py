@@ -203,10 +203,11 @@ def write_status(folder: str | Path, status: str, **fields: Any) -> Path:
         raise ValueError(f"run status {status!r}: expected one of {', '.join(RUN_STATUSES)}")
     data = {"status": status, "updated": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "pid": os.getpid(),
             **fields}
+    from envs.paths import write_atomic
+
     target = Path(folder) / "status.json"
-    tmp = target.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(_jsonable(data), indent=2, sort_keys=True) + "\n")
-    tmp.replace(target)
+    text = json.dumps(_jsonable(data), indent=2, sort_keys=True) + "\n"
+    write_atomic(target, lambda tmp: Path(tmp).write_text(text))
     return target
 
 
@@ -226,6 +227,8 @@ def truncate_events(folder: str | Path, last_step: int) -> int:
     from tensorboard.compat.proto.event_pb2 import Event
     from tensorboard.summary.writer.record_writer import RecordWriter
 
+    from envs.paths import write_atomic
+
     removed = 0
     for path in sorted(Path(folder).glob("events.out.tfevents.*")):
         if not path.is_file() or path.name.endswith(".tmp"):
@@ -239,15 +242,12 @@ def truncate_events(folder: str | Path, last_step: int) -> int:
                 keep.append(raw)
         if not cut:
             continue
-        # the temporary name holds no "tfevents": TensorBoard never reads a leftover one
-        tmp = path.with_name(".cut-" + path.name.replace("events.out.tfevents.", "", 1) + ".tmp")
-        with open(tmp, "wb") as fh:
-            rw = RecordWriter(fh)
-            for raw in keep:
-                rw.write(raw)
-            fh.flush()
-            os.fsync(fh.fileno())
-        tmp.replace(path)
+        def write(tmp, keep=keep):
+            with open(tmp, "wb") as fh:
+                rw = RecordWriter(fh)
+                for raw in keep:
+                    rw.write(raw)
+        write_atomic(path, write)
         removed += cut
     return removed
 
