@@ -39,8 +39,8 @@ from .errors import NonFiniteError, ShapeError, UnknownOptionError
 from .estimation import KalmanBank, NoiseModel
 from .learning import GRADIENT_PATHS, jacobian_sign, momentum_sgd, momentum_step, one_step_gains, path_cotangents
 from .mpc import MultipleModelMPC
-from .weighting import (BayesianWeighting, BPWeightingNetwork, SlipPriorTempering, _bp_vjp, default_prior_width,
-                        n_weighting_features, slip_prior)
+from .weighting import (BayesianWeighting, BPWeightingNetwork, SlipPriorTempering, _bp_vjp, check_output_bound,
+                        default_prior_width, n_weighting_features, slip_prior)
 
 __all__ = ["ControllerConfig", "StepResult", "ADMMPC", "BDMMPC"]
 
@@ -141,9 +141,7 @@ class ControllerConfig:
         pw = self.prior_width
         if pw is not None and pw != "auto" and not (isinstance(pw, (int, float)) and math.isfinite(pw) and pw > 0):
             raise UnknownOptionError(f"prior_width: expected None, 'auto' or a positive slip, got {pw!r}")
-        ob = self.output_bound
-        if ob is not None and not (isinstance(ob, (int, float)) and math.isfinite(ob) and ob > 0):
-            raise ValueError(f"output_bound: expected None or a positive finite number, got {ob!r}")
+        check_output_bound(self.output_bound)
 
 
 class StepResult(NamedTuple):
@@ -483,6 +481,8 @@ class ADMMPC(_BankController):
         object.__setattr__(self, "_net", self.network)
         object.__setattr__(self, "_mpc", self.mpc)
         self._path, self._models = config.path, config.path == "model"
+        self._record: tuple = ()        # record_gradient_paths
+        self.last_path_gradients: dict = {}
         dt = bank.dtype
         B, n = batch, self.n
         # stored inputs of the last prediction (to rebuild its graph after restore)
@@ -698,9 +698,9 @@ class ADMMPC(_BankController):
             self._graph = self._predict(self.p_feat, self.p_x, self.p_up, self.p_hx, self.p_hy, self.p_R)
         w, res, saved = self._graph
         object.__setattr__(self, "_graph", None)
-        record = self.__dict__.get("_record")
-        if record:
-            self.last_path_gradients = {p: self._path_gradient(y, w, res, saved, p, retain=True)[1] for p in record}
+        if self._record:
+            self.last_path_gradients = {p: self._path_gradient(y, w, res, saved, p, retain=True)[1]
+                                        for p in self._record}
         return self._path_gradient(y, w, res, saved, self._path)
 
     def _path_gradient(self, y: Tensor, w, res, saved, path: str, retain: bool = False):

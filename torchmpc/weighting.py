@@ -21,7 +21,7 @@ from torch.autograd.function import once_differentiable
 
 from .errors import NonFiniteError, ShapeError, UnknownOptionError
 
-__all__ = ["BPWeightingNetwork", "SlipPriorTempering", "default_prior_width", "BayesianWeighting",
+__all__ = ["BPWeightingNetwork", "SlipPriorTempering", "default_prior_width", "check_output_bound", "BayesianWeighting",
            "FixedWeighting", "SlipScheduledWeighting",
            "weighting_features", "n_weighting_features", "slip_prior"]
 
@@ -129,6 +129,16 @@ class SlipPriorTempering(NamedTuple):
     feature_scale: float = 0.2
 
 
+def check_output_bound(c) -> Optional[float]:
+    """An ``output_bound`` (:class:`BPWeightingNetwork`) as a float, or None; ``ValueError`` unless
+    it is None or a positive finite number."""
+    if c is None:
+        return None
+    if isinstance(c, bool) or not isinstance(c, (int, float)) or not (math.isfinite(c) and c > 0):
+        raise ValueError(f"output_bound: expected None or a positive finite number, got {c!r}")
+    return float(c)
+
+
 def default_prior_width(bank_slips: Sequence[float]) -> float:
     """Half the mean spacing of the bank slips (the default width of :func:`slip_prior`)."""
     S = sorted(float(v) for v in bank_slips)
@@ -214,12 +224,9 @@ class BPWeightingNetwork(nn.Module):
                 raise ShapeError(f"prior: expected {n_models} bank slips (one per model), got {len(prior.bank_slips)}")
             if not 0 <= prior.feature_index < n_features:
                 raise ShapeError(f"prior.feature_index: expected 0 <= index < {n_features}, got {prior.feature_index}")
-        if output_bound is not None:
-            if output != "softmax":
-                raise UnknownOptionError(f"output_bound needs output='softmax', got {output!r}")
-            if not (isinstance(output_bound, (int, float)) and math.isfinite(output_bound) and output_bound > 0):
-                raise ValueError(f"output_bound: expected None or a positive finite number, got {output_bound!r}")
-            output_bound = float(output_bound)
+        output_bound = check_output_bound(output_bound)
+        if output_bound is not None and output != "softmax":
+            raise UnknownOptionError(f"output_bound needs output='softmax', got {output!r}")
         self.output_bound = output_bound
         self.prior = prior
         self._prior_S = None if prior is None else torch.tensor(prior.bank_slips, dtype=dtype)

@@ -266,10 +266,12 @@ class ControllerSettings:
             raise ControllerError(f"sg_model: expected electrical, speed or full, got {self.sg_model!r}")
         if self.efd_limits not in ("exciter", "none"):
             raise ControllerError(f"efd_limits: expected 'exciter' or 'none', got {self.efd_limits!r}")
-        ob = self.output_bound
-        if ob is not None and not (isinstance(ob, (int, float)) and not isinstance(ob, bool) and math.isfinite(ob)
-                                   and ob > 0):
-            raise ControllerError(f"output_bound: expected None or a positive finite number, got {ob!r}")
+        from torchmpc.weighting import check_output_bound
+
+        try:
+            check_output_bound(self.output_bound)
+        except ValueError as exc:
+            raise ControllerError(str(exc)) from None
         if self.gain_kind not in ("auto", "one_step", "horizon", "dc"):
             raise ControllerError(f"gain_kind: expected auto, one_step, horizon or dc, got {self.gain_kind!r}")
 
