@@ -30,7 +30,7 @@ from typing import Any, Iterable, Optional, Sequence
 from .config import ConfigError
 
 __all__ = ["nearest", "check_choice", "check_case", "check_name", "expand_controllers", "check_number", "check_slip",
-           "check_settings", "check_output_dir", "check_resume_folder"]
+           "check_settings", "check_output_dir", "check_study_output", "check_resume_folder"]
 
 
 def nearest(name: Any, known: Iterable[str]) -> Optional[str]:
@@ -201,6 +201,12 @@ def check_output_dir(path: Any, key: str) -> Path:
         return check_output_path(path, "dir")
     except OutputPathError as exc:
         raise LogDirError(f"{key}: {exc}") from None
+
+
+def check_study_output(logdir: Any, out_dir: Any = None) -> Path:
+    """The output folder of a study run: ``out_dir`` if given (the study writes there directly),
+    else the run folders' root ``logdir`` (:func:`check_output_dir`, keyed by the argument)."""
+    return check_output_dir(logdir, "logdir") if out_dir is None else check_output_dir(out_dir, "out_dir")
 
 
 def check_resume_folder(resume: Any, key: str = "--resume") -> Path:

@@ -487,7 +487,7 @@ def validate(cfg: CCTConfig, opts=None, *, out_dir=None) -> CCTConfig:
     import dataclasses
 
     from trainers.config import check
-    from trainers.validation import check_case, check_name, check_number, check_output_dir, expand_controllers
+    from trainers.validation import check_case, check_name, check_number, check_study_output, expand_controllers
 
     cfg = check(cfg)
     wanted = tuple(getattr(opts, "controllers", ()) or ())
@@ -501,10 +501,7 @@ def validate(cfg: CCTConfig, opts=None, *, out_dir=None) -> CCTConfig:
     check_number(cfg.sensitivity_sg3_mw, "sensitivity_sg3_mw", minimum=0.0, low_open=True, none=True)
     check_number(cfg.dt, "dt", minimum=0.0, low_open=True, none=True)
     check_number(cfg.control_dt, "control_dt", minimum=0.0, low_open=True)
-    if out_dir is None:
-        check_output_dir(cfg.logdir, "logdir")
-    else:
-        check_output_dir(out_dir, "out_dir")
+    check_study_output(cfg.logdir, out_dir)
     return cfg
 
 

@@ -1227,7 +1227,7 @@ def validate(cfg: EigConfig, opts=None, *, out_dir=None) -> EigConfig:
     instead of ``logdir``.
     """
     from trainers.config import ConfigError, check
-    from trainers.validation import (check_case, check_name, check_number, check_output_dir, check_settings,
+    from trainers.validation import (check_case, check_name, check_number, check_study_output, check_settings,
                                      check_slip, expand_controllers)
 
     cfg = check(cfg)
@@ -1245,10 +1245,7 @@ def validate(cfg: EigConfig, opts=None, *, out_dir=None) -> EigConfig:
     if cfg.sg_control is not None:
         check_case(derived_case_dict(cfg.case, cfg.sg_control), "sg_control")
     check_settings(cfg.settings, case, "settings", [k for k in kinds if k != "pi"])
-    if out_dir is None:
-        check_output_dir(cfg.logdir, "logdir")
-    else:
-        check_output_dir(out_dir, "out_dir")
+    check_study_output(cfg.logdir, out_dir)
     return cfg
 
 

@@ -788,7 +788,7 @@ def validate(cfg: FaultConfig, opts=None, *, out_dir=None) -> FaultConfig:
     import dataclasses
 
     from trainers.config import ConfigError, check
-    from trainers.validation import check_case, check_name, check_number, check_output_dir, check_slip, \
+    from trainers.validation import check_case, check_name, check_number, check_study_output, check_slip, \
         expand_controllers
 
     cfg = check(cfg)
@@ -805,10 +805,7 @@ def validate(cfg: FaultConfig, opts=None, *, out_dir=None) -> FaultConfig:
     if cfg.figure_resistance is not None and float(cfg.figure_resistance) not in cfg.resistances:
         raise ConfigError(f"figure_resistance: expected null or one of resistances {list(cfg.resistances)}, "
                           f"got {cfg.figure_resistance!r}")
-    if out_dir is None:
-        check_output_dir(cfg.logdir, "logdir")
-    else:
-        check_output_dir(out_dir, "out_dir")
+    check_study_output(cfg.logdir, out_dir)
     return cfg
 
 

@@ -25,7 +25,6 @@ trace.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import math
 from typing import Optional
 
