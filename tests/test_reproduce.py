@@ -25,14 +25,17 @@ def test_reproduce_quick_writes_every_section(tmp_path):
     res = R.run_reproduce(tmp_path, quick=True, runners={"eig": _stub("eig"), "mppt": boom})
     text = (tmp_path / "REPORT.md").read_text()
     assert "QUICK RUN" in text.splitlines()[0]
-    for title in ("## 1. eig", "## 2. mppt", "## 3. fault", "## 4. cct"):
+    for title in ("## 1. eig", "## 2. mppt", "## 3. fault", "## 4. cct", "## 5. soak"):
         assert title in text
     # every section carries the quick label
-    assert text.count("**QUICK RUN: reduced study, not the reference numbers.**") == 4
+    assert text.count("**QUICK RUN: reduced study, not the reference numbers.**") == 5
     # a failing study is reported, not hidden, and the others still ran
     assert "Not available: RuntimeError: mppt runner exploded" in text
     assert res["mppt"]["error"] and (tmp_path / "mppt" / "error.txt").exists()
-    assert res["fault"]["error"] is None and res["cct"]["error"] is None
+    assert res["fault"]["error"] is None and res["cct"]["error"] is None and res["soak"]["error"] is None
+    # the soak table is the study's own, from its metrics
+    soak = json.loads((tmp_path / "soak" / "metrics.json").read_text())
+    assert f"| ADM-MPC | {soak['summary']['adm']['completed']} / 1 |" in text
     # the paper's numbers sit beside ours
     assert "| CPS | AVR+PSS | 0.6103 |" in text and "0.8981" in text
     # every figure link resolves to a file written by this run
@@ -68,7 +71,7 @@ def test_reproduce_quick_end_to_end_with_every_real_runner(tmp_path):
     rc = main(["reproduce", "--quick", "--out", str(tmp_path / "ref")])
     text = (tmp_path / "ref" / "REPORT.md").read_text()
     assert rc == 0 and "QUICK RUN" in text.splitlines()[0]
-    for study in ("eig", "mppt", "fault", "cct"):
+    for study in ("eig", "mppt", "fault", "cct", "soak"):
         assert (tmp_path / "ref" / study / "metrics.json").is_file()
     assert "Not available" not in text
     # the bulky run folders (events, checkpoints) are written beside the report folder, not inside it

@@ -59,7 +59,7 @@ __all__ = ["Experiment", "RunOptions", "RunRecord", "register", "get", "names", 
            "PlantConfig", "RunConfig", "TuningConfig", "MPPTConfig", "run_mppt", "UnknownExperimentError",
            "build_env", "run_controller", "check_resume", "STUDY_MODULES"]
 
-STUDY_MODULES = ("trainers.studies.eig", "trainers.studies.fault", "trainers.studies.cct")
+STUDY_MODULES = ("trainers.studies.eig", "trainers.studies.fault", "trainers.studies.cct", "trainers.studies.soak")
 
 
 class UnknownExperimentError(KeyError):
@@ -103,11 +103,14 @@ class RunOptions:
 
 @dataclass
 class RunRecord:
-    """One finished run for the summary table: controller, folder, headline metrics."""
+    """One finished run for the summary table: controller, folder, headline metrics, and the
+    decimated history of the run (``trainers.loop.EpisodeResult.history``; empty when the
+    experiment does not keep it)."""
 
     controller: str
     run_dir: Optional[Path]
     metrics: dict = field(default_factory=dict)
+    history: dict = field(default_factory=dict)
 
 
 _REGISTRY: dict[str, Experiment] = {}
@@ -509,7 +512,7 @@ def run_controller(kind: str, cfg: MPPTConfig, *, experiment: str = "mppt", resu
     write_status(folder, "interrupted" if m["reason"] == "interrupted" else "completed", **ident,
                  reason=m["reason"], terminated=m["terminated"], time=m["duration_s"], steps=m["steps"],
                  checkpoint=_last_checkpoint(folder))
-    return RunRecord(kind, folder, m)
+    return RunRecord(kind, folder, m, result.history)
 
 
 def _table1(samples: dict) -> list:

@@ -28,7 +28,7 @@ import time
 from pathlib import Path
 from typing import Any, Mapping
 
-TAG_PREFIXES = ("weights/", "tracking/", "model/", "plant/", "train/")
+TAG_PREFIXES = ("weights/", "tracking/", "model/", "plant/", "train/", "study/")
 
 
 class LogDirError(OSError):

@@ -1,6 +1,6 @@
 """``torchmpc reproduce``: run the paper's four Section-4 studies and write ``REPORT.md``.
 
-``torchmpc reproduce [--quick] [--out DIR] [--only eig,mppt,fault,cct]`` runs
+``torchmpc reproduce [--quick] [--out DIR] [--only eig,mppt,fault,cct,soak]`` runs
 
 =======  ===========================================  ============================================
 study    runner                                       paper
@@ -10,6 +10,8 @@ mppt     the ``mppt`` experiment of                   Table 1 (Sec. 4.2): 600 s 
          ``trainers.experiments``
 fault    ``trainers.studies.fault.run_fault``         Figs. 6-7 (Sec. 4.3, Case 1)
 cct      ``trainers.studies.cct.run_cct``             Tables 2-3 (Sec. 4.3, Case 2)
+soak     ``trainers.studies.soak.run_soak``           not in the paper: every DFIG controller over
+                                                      20 seeds of turbulent wind (lock-out check)
 =======  ===========================================  ============================================
 
 each into ``DIR/<study>/`` (its ``metrics.json`` and small PNG figures), and writes
@@ -37,7 +39,7 @@ from typing import Any, Callable
 
 __all__ = ["PAPER", "STUDIES", "run_reproduce", "render_report", "cli_reproduce"]
 
-STUDIES = ("eig", "mppt", "fault", "cct")
+STUDIES = ("eig", "mppt", "fault", "cct", "soak")
 
 #: the paper's headline numbers (reference-data.md section 1)
 PAPER = {
@@ -116,8 +118,15 @@ def _run_cct(out: Path, quick: bool) -> dict:
     return cct.run_cct(cct.quick_config() if quick else cct.CCTConfig(), out)
 
 
+def _run_soak(out: Path, quick: bool) -> dict:
+    from trainers.studies import soak
+
+    cfg = soak.quick_config() if quick else soak.SoakConfig()
+    return soak.run_soak(cfg, out, work_dir=_work_dir(out) / "soak")
+
+
 RUNNERS: dict[str, Callable[[Path, bool], dict]] = {"eig": _run_eig, "mppt": _run_mppt, "fault": _run_fault,
-                                                    "cct": _run_cct}
+                                                    "cct": _run_cct, "soak": _run_soak}
 
 
 def validate(out_dir: str | Path, studies=STUDIES) -> Path:
@@ -139,8 +148,8 @@ def validate(out_dir: str | Path, studies=STUDIES) -> Path:
             raise ConfigError(f"--only: unknown study {s!r}; nearest: {nearest(s, STUDIES)!r}; "
                               f"expected some of {', '.join(STUDIES)}")
     out = check_output_dir(out_dir, "--out")
-    if "mppt" in studies:
-        check_output_dir(_work_dir(out), "the mppt work folder (beside --out)")
+    if "mppt" in studies or "soak" in studies:
+        check_output_dir(_work_dir(out), "the work folder of the mppt and soak runs (beside --out)")
     return out
 
 
@@ -462,6 +471,26 @@ def _cct_section(res: dict, quick: bool, out_dir: Path) -> list[str]:
     return lines
 
 
+def _soak_section(res: dict, quick: bool, out_dir: Path) -> list[str]:
+    from trainers.studies import soak as S
+
+    lines = _section_header("soak", "5. soak: every DFIG controller under turbulent wind (not in the paper)",
+                            res, quick)
+    lines += ["The paper runs one deterministic wind profile (Table 1). This study runs each DFIG controller on "
+              "many seeds of turbulent wind (`trainers/studies/soak.py`): ADM-MPC with the trainer's default bound "
+              "on the network's outputs, and with the paper's literal rule (no bound), whose weights lock onto "
+              "one model (`trainers/studies/lockout.md`). The bound was chosen on seeds 0-9; these seeds were "
+              "not used for it.", ""]
+    m = res["metrics"]
+    if m:
+        lines += [f"{len(m['seeds'])} seeds ({m['seeds'][0]}-{m['seeds'][-1]}) x {m['duration_s']:g} s, control "
+                  f"interval {m['control_dt_s']} s, case `{m['case']}`; ADM learning rates (tuned once per "
+                  "variant by the mppt procedure): " + ", ".join(f"{k} {v:.3g}" for k, v in m["eta"].items())
+                  + ".", "", S.markdown_table(m), ""]
+        lines += _figs(m, "soak", out_dir) + [""]
+    return lines
+
+
 def _summary(results: dict) -> list[str]:
     """Headline comparisons, generated from the metrics (never typed in)."""
     from trainers.studies.fault import LABELS
@@ -515,6 +544,17 @@ def _summary(results: dict) -> list[str]:
             out.append("- **cct**: " + "; ".join(parts) + ".")
     except Exception:
         pass
+    try:
+        from trainers.studies.soak import LABELS as SOAK_LABELS
+
+        m = results.get("soak", {}).get("metrics") or {}
+        parts = [f"{SOAK_LABELS.get(k, k)} {s['completed']}/{s['runs']} completed, median RMS P error "
+                 f"{_sci(s['p_rmse_median'])} pu" for k, s in (m.get("summary") or {}).items()]
+        if parts:
+            out.append(f"- **soak** ({len(m['seeds'])} seeds x {m['duration_s']:g} s of turbulent wind): "
+                       + "; ".join(parts) + ".")
+    except Exception:
+        pass
     return (["## Summary", ""] + out + [""]) if out else []
 
 
@@ -544,6 +584,7 @@ def render_report(results: dict, *, quick: bool, out_dir: Path, notes: str | Non
     lines += _mppt_section(results.get("mppt", empty), quick, out_dir)
     lines += _fault_section(results.get("fault", empty), quick, out_dir)
     lines += _cct_section(results.get("cct", empty), quick, out_dir)
+    lines += _soak_section(results.get("soak", empty), quick, out_dir)
     return "\n".join(lines) + "\n"
 
 
