@@ -48,6 +48,7 @@ from functools import cached_property
 import numpy as np
 
 from envs.dfig import _check_positive, _finite_scalar, _finite_vec, _flt, _one, _out
+from envs.scalar import njit, python_form
 from envs.errors import CaseError
 
 __all__ = ["ConverterParams", "converter_derivatives", "gsc_current", "gsc_power", "gsc_dc_power",
@@ -96,6 +97,16 @@ class ConverterParams:
         return 0.5 * self.c_farad * self.vdc_nom ** 2 / (self.s_rated_mva * 1e6)
 
     @cached_property
+    def packed(self) -> np.ndarray:
+        """The parameter vector of the compiled equations (read-only float64, at the ``C_*``
+        indices): ``vdc_ref, Kp, Ki``, feed-forward (1.0/0.0), ``q_current, r_choke, 2 H_dc,
+        t_current, vdc_nom, vdc_trip``."""
+        v = np.array([self.vdc_ref, self.kp, self.ki, 1.0 if self.feedforward else 0.0, self.q_current,
+                      self.r_choke, 2.0 * self.h_dc, self.t_current, self.vdc_nom, self.vdc_trip])
+        v.flags.writeable = False
+        return v
+
+    @cached_property
     def kp(self) -> float:
         """DC-loop proportional gain ``4 zeta omega_n H_dc`` (pu current per pu voltage)."""
         return 4.0 * self.dc_zeta * self.dc_omega_n * self.h_dc
@@ -128,18 +139,29 @@ def gsc_dc_power(z, v_t, p: ConverterParams):
     return v_t[..., 0] * iq + v_t[..., 1] * id_ + p.r_choke * (iq * iq + id_ * id_)
 
 
-def _conv_core(vdc, xi, iq, id_, vq, vd, pr, p):
-    vm = (vq * vq + vd * vd) ** 0.5
-    e = vdc - p.vdc_ref
-    ip = p.kp * e + p.ki * xi
-    if p.feedforward:
+C_VDC_REF, C_KP, C_KI, C_FF, C_IQ, C_RCH, C_HDC2, C_TCUR, C_VDC_NOM, C_VDC_TRIP = range(10)
+"""Positions in :attr:`ConverterParams.packed`."""
+
+
+@njit
+def converter_derivatives_s(vdc, xi, iq, id_, vq, vd, pr, c):
+    """:func:`converter_derivatives` on scalars; ``c`` = :attr:`ConverterParams.packed`."""
+    vm = np.sqrt(vq * vq + vd * vd)
+    e = vdc - c[C_VDC_REF]
+    ip = c[C_KP] * e + c[C_KI] * xi
+    if c[C_FF] != 0.0:
         ip = ip + pr / vm
-    ir = p.q_current
+    ir = c[C_IQ]
     iq_ref = (ip * vq - ir * vd) / vm
     id_ref = (ip * vd + ir * vq) / vm
-    pc = vq * iq + vd * id_ + p.r_choke * (iq * iq + id_ * id_)
-    return ((pr - pc) / (2.0 * p.h_dc * vdc), e, (iq_ref - iq) / p.t_current,
-            (id_ref - id_) / p.t_current)
+    pc = vq * iq + vd * id_ + c[C_RCH] * (iq * iq + id_ * id_)
+    return ((pr - pc) / (c[C_HDC2] * vdc), e, (iq_ref - iq) / c[C_TCUR], (id_ref - id_) / c[C_TCUR])
+
+
+@njit
+def dc_overvoltage_s(vdc, c):
+    """:func:`dc_overvoltage` on one DC voltage ``vdc`` (pu of ``vdc_nom``)."""
+    return vdc * c[C_VDC_NOM] > c[C_VDC_TRIP]
 
 
 def converter_derivatives(z, v_t, pr, p: ConverterParams):
@@ -156,9 +178,10 @@ def converter_derivatives(z, v_t, pr, p: ConverterParams):
     if _one(z) and _one(v_t) and np.size(pr) == 1:
         vdc, xi, iq, id_ = z.ravel().tolist()
         vq, vd = v_t.ravel().tolist()
-        return _out(_conv_core(vdc, xi, iq, id_, vq, vd, _flt(pr), p), z.shape[:-1], True)
-    return _out(_conv_core(z[..., 0], z[..., 1], z[..., 2], z[..., 3], v_t[..., 0], v_t[..., 1],
-                           np.asarray(pr, dtype=float), p), None, False)
+        return _out(converter_derivatives_s(vdc, xi, iq, id_, vq, vd, _flt(pr), p.packed), z.shape[:-1], True)
+    return _out(python_form(converter_derivatives_s)(z[..., 0], z[..., 1], z[..., 2], z[..., 3], v_t[..., 0],
+                                                     v_t[..., 1], np.asarray(pr, dtype=float), p.packed),
+                None, False)
 
 
 def converter_initialise(v_t, pr, p: ConverterParams) -> np.ndarray:
@@ -189,4 +212,4 @@ def converter_initialise(v_t, pr, p: ConverterParams) -> np.ndarray:
 
 def dc_overvoltage(z, p: ConverterParams):
     """True where the DC voltage exceeds the trip level ``vdc_trip`` (1900 V)."""
-    return np.asarray(z)[..., 0] * p.vdc_nom > p.vdc_trip
+    return python_form(dc_overvoltage_s)(np.asarray(z)[..., 0], p.packed)

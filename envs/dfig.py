@@ -75,6 +75,7 @@ import numpy as np
 
 from envs.constants import OMEGA0
 from envs.errors import CaseError
+from envs.scalar import njit, python_form
 
 __all__ = [
     "DFIGParams", "DFIGOperatingPoint", "SmallSignalBlocks",
@@ -162,10 +163,18 @@ class DFIGParams:
         return self.n_turbines * self.s_rated_mva
 
     @cached_property
-    def _c(self) -> tuple:
-        # (1/T0', Xss - X', OMEGA0 Xm/Xrr, 1/(2H), F, Rs, X') for the hot path
-        return (1.0 / self.t0p, self.xss - self.xp, OMEGA0 * self.xm / self.xrr,
-                0.5 / self.h, self.f, self.rs, self.xp)
+    def packed(self) -> np.ndarray:
+        """The parameter vector of the compiled equations (read-only float64), entries at the
+        module's ``D_*`` indices: ``1/T0'``, ``Xss - X'``, ``OMEGA0 Xm/Xrr``, ``1/(2H)``, ``F``,
+        ``Rs``, ``X'``, ``Xm``, ``Xm/Xrr``, ``Xrr/Xm``."""
+        v = np.array([1.0 / self.t0p, self.xss - self.xp, OMEGA0 * self.xm / self.xrr, 0.5 / self.h,
+                      self.f, self.rs, self.xp, self.xm, self.xm / self.xrr, self.xrr / self.xm])
+        v.flags.writeable = False
+        return v
+
+
+D_A, D_XD, D_K, D_INV2H, D_F, D_RS, D_XP, D_XM, D_G, D_KFF = range(10)
+"""Positions in :attr:`DFIGParams.packed`."""
 
 
 class DFIGOperatingPoint(NamedTuple):
@@ -211,9 +220,9 @@ def dfig_emf(x: np.ndarray, p: DFIGParams | None = None) -> np.ndarray:
     return np.asarray(x)[..., 1:3]
 
 
-# Hot-path helpers. Every hot function has one arithmetic core that works on Python floats and on
-# numpy arrays alike; a single machine (one leading element) is evaluated on floats (about five
-# times faster than numpy on tiny arrays), a batch on the columns. Tests check both paths agree.
+# Array front ends. Every equation is one compiled scalar function (``*_s``, ``envs.scalar``); a
+# single machine (one leading element) calls it on floats, a batch applies its plain-Python form
+# to the columns (the equations have no branch).
 def _one(a: np.ndarray) -> bool:
     return a.ndim == 0 or a.size == a.shape[-1]
 
@@ -231,8 +240,10 @@ def _out(vals, lead_shape, single):
     return np.stack(vals, axis=-1) if isinstance(vals, tuple) else vals
 
 
-def _tv_core(eq, ed, iq, id_, rs, xp):
-    return (eq - rs * iq - xp * id_, ed + xp * iq - rs * id_)
+@njit
+def dfig_terminal_voltage_s(eq, ed, iq, id_, c):
+    """Eq. 2 on scalars: ``(Vq, Vd) = E' - Z_dq I_T``; ``c`` = :attr:`DFIGParams.packed`."""
+    return (eq - c[D_RS] * iq - c[D_XP] * id_, ed + c[D_XP] * iq - c[D_RS] * id_)
 
 
 def dfig_terminal_voltage(x: np.ndarray, i_t: np.ndarray, p: DFIGParams) -> np.ndarray:
@@ -242,11 +253,14 @@ def dfig_terminal_voltage(x: np.ndarray, i_t: np.ndarray, p: DFIGParams) -> np.n
     if _one(x) and _one(i_t):
         _, eq, ed = x.ravel().tolist()
         iq, id_ = i_t.ravel().tolist()
-        return _out(_tv_core(eq, ed, iq, id_, p.rs, p.xp), x.shape[:-1], True)
-    return _out(_tv_core(x[..., 1], x[..., 2], i_t[..., 0], i_t[..., 1], p.rs, p.xp), None, False)
+        return _out(dfig_terminal_voltage_s(eq, ed, iq, id_, p.packed), x.shape[:-1], True)
+    return _out(python_form(dfig_terminal_voltage_s)(x[..., 1], x[..., 2], i_t[..., 0], i_t[..., 1], p.packed),
+                None, False)
 
 
-def _sp_core(vq, vd, iq, id_):
+@njit
+def stator_power_s(vq, vd, iq, id_):
+    """Eq. 3 on scalars: ``(P, Q) = (Vq Iq + Vd Id, Vq Id - Vd Iq)``."""
     return (vq * iq + vd * id_, vq * id_ - vd * iq)
 
 
@@ -260,13 +274,15 @@ def stator_power(v_t: np.ndarray, i_t: np.ndarray) -> np.ndarray:
     if _one(v_t) and _one(i_t):
         vq, vd = v_t.ravel().tolist()
         iq, id_ = i_t.ravel().tolist()
-        return _out(_sp_core(vq, vd, iq, id_), v_t.shape[:-1], True)
-    return _out(_sp_core(v_t[..., 0], v_t[..., 1], i_t[..., 0], i_t[..., 1]), None, False)
+        return _out(stator_power_s(vq, vd, iq, id_), v_t.shape[:-1], True)
+    return _out(python_form(stator_power_s)(v_t[..., 0], v_t[..., 1], i_t[..., 0], i_t[..., 1]), None, False)
 
 
-def _y_core(eq, ed, iq, id_, rs, xp):
+@njit
+def dfig_outputs_s(eq, ed, iq, id_, c):
+    """:func:`dfig_outputs` on scalars."""
     i2 = iq * iq + id_ * id_
-    return (eq * iq + ed * id_ - rs * i2, eq * id_ - ed * iq - xp * i2)
+    return (eq * iq + ed * id_ - c[D_RS] * i2, eq * id_ - ed * iq - c[D_XP] * i2)
 
 
 def dfig_outputs(x: np.ndarray, i_t: np.ndarray, p: DFIGParams) -> np.ndarray:
@@ -280,8 +296,8 @@ def dfig_outputs(x: np.ndarray, i_t: np.ndarray, p: DFIGParams) -> np.ndarray:
     if _one(x) and _one(i_t):
         _, eq, ed = x.ravel().tolist()
         iq, id_ = i_t.ravel().tolist()
-        return _out(_y_core(eq, ed, iq, id_, p.rs, p.xp), x.shape[:-1], True)
-    return _out(_y_core(x[..., 1], x[..., 2], i_t[..., 0], i_t[..., 1], p.rs, p.xp), None, False)
+        return _out(dfig_outputs_s(eq, ed, iq, id_, p.packed), x.shape[:-1], True)
+    return _out(python_form(dfig_outputs_s)(x[..., 1], x[..., 2], i_t[..., 0], i_t[..., 1], p.packed), None, False)
 
 
 def dfig_electrical_torque(x: np.ndarray, i_t: np.ndarray) -> np.ndarray:
@@ -291,10 +307,14 @@ def dfig_electrical_torque(x: np.ndarray, i_t: np.ndarray) -> np.ndarray:
     return x[..., 1] * i_t[..., 0] + x[..., 2] * i_t[..., 1]
 
 
-def _rhs_core(w, eq, ed, iq, id_, vqr, vdr, tm, c):
-    a, xd, k, inv2h, f, _, _ = c
+@njit
+def dfig_derivatives_s(w, eq, ed, iq, id_, vqr, vdr, tm, c):
+    """Eq. 1 on scalars: ``(domega_r/dt, dE'q/dt, dE'd/dt)``; ``c`` = :attr:`DFIGParams.packed`."""
+    a = c[D_A]
+    xd = c[D_XD]
+    k = c[D_K]
     s0 = (1.0 - w) * OMEGA0
-    return ((tm - eq * iq - ed * id_ - f * w) * inv2h,
+    return ((tm - eq * iq - ed * id_ - c[D_F] * w) * c[D_INV2H],
             -a * (eq + xd * id_) - s0 * ed + k * vdr,
             -a * (ed - xd * iq) + s0 * eq - k * vqr)
 
@@ -321,13 +341,16 @@ def dfig_derivatives(x: np.ndarray, i_t: np.ndarray, u: np.ndarray, tm, p: DFIGP
         w, eq, ed = x.ravel().tolist()
         iq, id_ = i_t.ravel().tolist()
         vqr, vdr = u.ravel().tolist()
-        return _out(_rhs_core(w, eq, ed, iq, id_, vqr, vdr, _flt(tm), p._c), x.shape[:-1], True)
-    return _out(_rhs_core(x[..., 0], x[..., 1], x[..., 2], i_t[..., 0], i_t[..., 1], u[..., 0],
-                          u[..., 1], np.asarray(tm, dtype=float), p._c), None, False)
+        return _out(dfig_derivatives_s(w, eq, ed, iq, id_, vqr, vdr, _flt(tm), p.packed), x.shape[:-1], True)
+    return _out(python_form(dfig_derivatives_s)(x[..., 0], x[..., 1], x[..., 2], i_t[..., 0], i_t[..., 1],
+                                                u[..., 0], u[..., 1], np.asarray(tm, dtype=float), p.packed),
+                None, False)
 
 
-def _ir_core(eq, ed, iq, id_, xm, g):
-    return (-ed / xm + g * iq, eq / xm + g * id_)
+@njit
+def dfig_rotor_current_s(eq, ed, iq, id_, c):
+    """:func:`dfig_rotor_current` on scalars: ``(iqr, idr)``."""
+    return (-ed / c[D_XM] + c[D_G] * iq, eq / c[D_XM] + c[D_G] * id_)
 
 
 def dfig_rotor_current(x: np.ndarray, i_t: np.ndarray, p: DFIGParams) -> np.ndarray:
@@ -337,16 +360,18 @@ def dfig_rotor_current(x: np.ndarray, i_t: np.ndarray, p: DFIGParams) -> np.ndar
     """
     x = np.asarray(x, dtype=float)
     i_t = np.asarray(i_t, dtype=float)
-    g = p.xm / p.xrr
     if _one(x) and _one(i_t):
         _, eq, ed = x.ravel().tolist()
         iq, id_ = i_t.ravel().tolist()
-        return _out(_ir_core(eq, ed, iq, id_, p.xm, g), x.shape[:-1], True)
-    return _out(_ir_core(x[..., 1], x[..., 2], i_t[..., 0], i_t[..., 1], p.xm, g), None, False)
+        return _out(dfig_rotor_current_s(eq, ed, iq, id_, p.packed), x.shape[:-1], True)
+    return _out(python_form(dfig_rotor_current_s)(x[..., 1], x[..., 2], i_t[..., 0], i_t[..., 1], p.packed),
+                None, False)
 
 
-def _pr_core(eq, ed, iq, id_, vqr, vdr, xm, g):
-    iqr, idr = _ir_core(eq, ed, iq, id_, xm, g)
+@njit
+def dfig_rotor_power_s(eq, ed, iq, id_, vqr, vdr, c):
+    """:func:`dfig_rotor_power` on scalars."""
+    iqr, idr = dfig_rotor_current_s(eq, ed, iq, id_, c)
     return -(vqr * iqr + vdr * idr)
 
 
@@ -356,13 +381,13 @@ def dfig_rotor_power(x: np.ndarray, i_t: np.ndarray, u: np.ndarray, p: DFIGParam
     x = np.asarray(x, dtype=float)
     i_t = np.asarray(i_t, dtype=float)
     u = np.asarray(u, dtype=float)
-    g = p.xm / p.xrr
     if _one(x) and _one(i_t) and _one(u):
         _, eq, ed = x.ravel().tolist()
         iq, id_ = i_t.ravel().tolist()
         vqr, vdr = u.ravel().tolist()
-        return _out(_pr_core(eq, ed, iq, id_, vqr, vdr, p.xm, g), x.shape[:-1], True)
-    return _pr_core(x[..., 1], x[..., 2], i_t[..., 0], i_t[..., 1], u[..., 0], u[..., 1], p.xm, g)
+        return _out(dfig_rotor_power_s(eq, ed, iq, id_, vqr, vdr, p.packed), x.shape[:-1], True)
+    ir = python_form(dfig_rotor_current_s)(x[..., 1], x[..., 2], i_t[..., 0], i_t[..., 1], p.packed)
+    return -(u[..., 0] * ir[0] + u[..., 1] * ir[1])
 
 
 def _finite_vec(name, v, n):
@@ -415,7 +440,8 @@ def dfig_initialise(v_qd, ps, qs, omega_r, p: DFIGParams) -> DFIGOperatingPoint:
     id_ = (v[1] * ps + v[0] * qs) / v2
     i_t = np.array([iq, id_])
     e = v + dfig_z_dq(p) @ i_t
-    a, xd, k, _, f, _, _ = p._c
+    c = p.packed
+    a, xd, k, f = c[D_A], c[D_XD], c[D_K], c[D_F]
     s0 = (1.0 - w) * OMEGA0
     vdr = (a * (e[0] + xd * id_) + s0 * e[1]) / k
     vqr = (-a * (e[1] - xd * iq) + s0 * e[0]) / k
@@ -499,7 +525,8 @@ def dfig_small_signal(x0, i0, u0, p: DFIGParams) -> SmallSignalBlocks:
     x0 = _finite_vec("x0", x0, 3)
     i0 = _finite_vec("i0", i0, 2)
     _finite_vec("u0", u0, 2)
-    a, xd, k, inv2h, f, rs, xp = p._c
+    c = p.packed
+    a, xd, k, inv2h, f, rs, xp = (c[D_A], c[D_XD], c[D_K], c[D_INV2H], c[D_F], c[D_RS], c[D_XP])
     w, eq, ed = x0
     iq, id_ = i0
     s0 = (1.0 - w) * OMEGA0

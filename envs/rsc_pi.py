@@ -51,11 +51,13 @@ from typing import NamedTuple
 import numpy as np
 
 from envs.constants import OMEGA0
-from envs.dfig import DFIGOperatingPoint, DFIGParams, _flt, _one, _out, dfig_rotor_current
+from envs.dfig import D_KFF, DFIGOperatingPoint, DFIGParams, _flt, _one, _out, dfig_rotor_current, dfig_rotor_current_s
 from envs.errors import CaseError
+from envs.scalar import njit, python_form
 
 __all__ = ["RSCPIParams", "RSCPIGains", "RSCPIInit", "rsc_pi_gains", "rsc_pi_evaluate",
-           "rsc_pi_output", "rsc_pi_derivatives", "rsc_pi_initialise", "N_STATES"]
+           "rsc_pi_output", "rsc_pi_derivatives", "rsc_pi_initialise", "N_STATES", "rsc_pi_pack",
+           "rsc_pi_s", "rsc_pi_q_reference_s"]
 
 N_STATES = 6
 MODES = ("pf", "voltage")
@@ -133,23 +135,77 @@ def rsc_pi_gains(dp: DFIGParams, p: RSCPIParams) -> RSCPIGains:
                       l_i=l_i, r_i=r_i, k_o=k_o)
 
 
-_GAINS: dict = {}
+R_VMODE, R_TANPHI, R_XDROOP, R_KP_I, R_KI_I, R_KP_O, R_KI_O, R_KP_V, R_KI_V, R_TPR = range(10)
+"""Positions in :func:`rsc_pi_pack`."""
 
 
-def _gains(dp, p):
-    """``rsc_pi_gains`` memoised by object identity (cheaper than hashing two dataclasses)."""
-    hit = _GAINS.get((id(dp), id(p)))
+def rsc_pi_pack(dp: DFIGParams, p: RSCPIParams) -> np.ndarray:
+    """The parameter vector of :func:`rsc_pi_s` (read-only float64, at the ``R_*`` indices):
+    voltage mode (1.0) or pf mode (0.0), ``tan(phi)``, ``X_droop`` and the gains of
+    :func:`rsc_pi_gains` ``Kp_i, Ki_i, Kp_o, Ki_o, Kp_v, Ki_v``, then ``T_pr``."""
+    g = rsc_pi_gains(dp, p)
+    v = np.array([1.0 if p.mode == "voltage" else 0.0, p.tan_phi, p.x_droop, g.kp_i, g.ki_i, g.kp_o,
+                  g.ki_o, g.kp_v, g.ki_v, p.t_pr])
+    v.flags.writeable = False
+    return v
+
+
+_PACKED: dict = {}
+
+
+def _packed(dp, p):
+    """``rsc_pi_pack`` memoised by object identity (cheaper than hashing two dataclasses)."""
+    hit = _PACKED.get((id(dp), id(p)))
     if hit is not None and hit[0] is dp and hit[1] is p:
         return hit[2]
-    if len(_GAINS) > 256:
-        _GAINS.clear()
-    g = rsc_pi_gains(dp, p)
-    _GAINS[(id(dp), id(p))] = (dp, p, g)
-    return g
+    if len(_PACKED) > 256:
+        _PACKED.clear()
+    c = rsc_pi_pack(dp, p)
+    _PACKED[(id(dp), id(p))] = (dp, p, c)
+    return c
+
+
+@njit
+def rsc_pi_q_reference_s(p_ref, v_ref, vm, qs, xi_v, voltage_mode, rc):
+    """The reactive-power reference and the voltage-loop error ``(Qs_ref, e_v)``: voltage mode
+    (``voltage_mode`` true) ``e_v = V_ref - |V| - X_droop Qs``, ``Qs_ref = Kp_v e_v + Ki_v xi_v``;
+    else ``Qs_ref = tan(phi) Pref`` and ``e_v = 0``."""
+    if voltage_mode:
+        e_v = v_ref - vm - rc[R_XDROOP] * qs
+        return rc[R_KP_V] * e_v + rc[R_KI_V] * xi_v, e_v
+    return rc[R_TANPHI] * p_ref, 0.0 * qs
+
+
+@njit
+def rsc_pi_s(xi_p, xi_q, xi_v, xi_ip, xi_in, pr_f, om, eq, ed, iq, id_, vq, vd, p_ref, v_ref, dc, rc):
+    """The cascade on scalars: ``(Vqr, Vdr, dxi_p, dxi_q, dxi_v, dxi_ip, dxi_in, dpr_f)``;
+    ``dc`` = ``DFIGParams.packed``, ``rc`` = :func:`rsc_pi_pack`."""
+    vm = np.sqrt(vq * vq + vd * vd)
+    cq, cd = vq / vm, vd / vm            # e_p = [cq, cd], e_n = [-cd, cq]
+    ps = vq * iq + vd * id_
+    qs = vq * id_ - vd * iq
+    ps_ref = p_ref - pr_f
+    qs_ref, e_v = rsc_pi_q_reference_s(p_ref, v_ref, vm, qs, xi_v, rc[R_VMODE] != 0.0, rc)
+    e_p = ps_ref - ps
+    e_q = qs_ref - qs
+    irp_ref = rc[R_KP_O] * e_p + rc[R_KI_O] * xi_p
+    irn_ref = rc[R_KP_O] * e_q + rc[R_KI_O] * xi_q
+    iqr, idr = dfig_rotor_current_s(eq, ed, iq, id_, dc)
+    irp = iqr * cq + idr * cd
+    irn = -iqr * cd + idr * cq
+    kff = (1.0 - om) * dc[D_KFF]
+    e_ip = irp_ref - irp
+    e_in = irn_ref - irn
+    vrp = rc[R_KP_I] * e_ip + rc[R_KI_I] * xi_ip
+    vrn = rc[R_KP_I] * e_in + rc[R_KI_I] * xi_in
+    vqr = vrp * cq - vrn * cd + kff * eq
+    vdr = vrp * cd + vrn * cq + kff * ed
+    pr = -(vqr * iqr + vdr * idr)
+    return vqr, vdr, e_p, e_q, e_v, e_ip, e_in, (pr - pr_f) / rc[R_TPR]
 
 
 def rsc_pi_evaluate(w, x, i_t, v_t, p_ref, v_ref, dp: DFIGParams, p: RSCPIParams):
-    """Rotor voltage and controller derivatives in one pass.
+    """Rotor voltage and controller derivatives in one pass (:func:`rsc_pi_s`).
 
     Parameters
     ----------
@@ -164,7 +220,8 @@ def rsc_pi_evaluate(w, x, i_t, v_t, p_ref, v_ref, dp: DFIGParams, p: RSCPIParams
     -------
     u : (..., 2) ``[Vqr, Vdr]``; dw : (..., 6) ``dw/dt``.
     """
-    g = _gains(dp, p)
+    rc = _packed(dp, p)
+    dc = dp.packed
     w = np.asarray(w, dtype=float)
     x = np.asarray(x, dtype=float)
     i_t = np.asarray(i_t, dtype=float)
@@ -174,49 +231,15 @@ def rsc_pi_evaluate(w, x, i_t, v_t, p_ref, v_ref, dp: DFIGParams, p: RSCPIParams
         om, eq, ed = x.ravel().tolist()
         iq, id_ = i_t.ravel().tolist()
         vq, vd = v_t.ravel().tolist()
-        vr = None if (v_ref is None or p.mode == "pf") else _flt(v_ref)
-        u, dw = _rsc_core(xi_p, xi_q, xi_v, xi_ip, xi_in, pr_f, om, eq, ed, iq, id_, vq, vd,
-                          _flt(p_ref), vr, g, dp, p)
+        vr = 0.0 if (v_ref is None or p.mode == "pf") else _flt(v_ref)
+        r = rsc_pi_s(xi_p, xi_q, xi_v, xi_ip, xi_in, pr_f, om, eq, ed, iq, id_, vq, vd, _flt(p_ref), vr, dc, rc)
         lead = x.shape[:-1]
-        return _out(u, lead, True), _out(dw, lead, True)
-    u, dw = _rsc_core(w[..., 0], w[..., 1], w[..., 2], w[..., 3], w[..., 4], w[..., 5],
-                      x[..., 0], x[..., 1], x[..., 2], i_t[..., 0], i_t[..., 1], v_t[..., 0],
-                      v_t[..., 1], np.asarray(p_ref, dtype=float),
-                      None if p.mode == "pf" else np.asarray(v_ref, dtype=float), g, dp, p)
-    return _out(u, None, False), _out(dw, None, False)
-
-
-def _rsc_core(xi_p, xi_q, xi_v, xi_ip, xi_in, pr_f, om, eq, ed, iq, id_, vq, vd, p_ref, v_ref,
-              g, dp, p):
-    vm = (vq * vq + vd * vd) ** 0.5
-    cq, cd = vq / vm, vd / vm            # e_p = [cq, cd], e_n = [-cd, cq]
-    ps = vq * iq + vd * id_
-    qs = vq * id_ - vd * iq
-    ps_ref = p_ref - pr_f
-    if p.mode == "pf":
-        qs_ref = p.tan_phi * p_ref
-        e_v = 0.0 * ps
-    else:
-        e_v = v_ref - vm - p.x_droop * qs
-        qs_ref = g.kp_v * e_v + g.ki_v * xi_v
-    e_p = ps_ref - ps
-    e_q = qs_ref - qs
-    irp_ref = g.kp_o * e_p + g.ki_o * xi_p
-    irn_ref = g.kp_o * e_q + g.ki_o * xi_q
-    gx = dp.xm / dp.xrr
-    iqr = -ed / dp.xm + gx * iq
-    idr = eq / dp.xm + gx * id_
-    irp = iqr * cq + idr * cd
-    irn = -iqr * cd + idr * cq
-    kff = (1.0 - om) * dp.xrr / dp.xm
-    e_ip = irp_ref - irp
-    e_in = irn_ref - irn
-    vrp = g.kp_i * e_ip + g.ki_i * xi_ip
-    vrn = g.kp_i * e_in + g.ki_i * xi_in
-    vqr = vrp * cq - vrn * cd + kff * eq
-    vdr = vrp * cd + vrn * cq + kff * ed
-    pr = -(vqr * iqr + vdr * idr)
-    return (vqr, vdr), (e_p, e_q, e_v, e_ip, e_in, (pr - pr_f) / p.t_pr)
+        return _out(r[:2], lead, True), _out(r[2:], lead, True)
+    r = python_form(rsc_pi_s)(w[..., 0], w[..., 1], w[..., 2], w[..., 3], w[..., 4], w[..., 5],
+                              x[..., 0], x[..., 1], x[..., 2], i_t[..., 0], i_t[..., 1], v_t[..., 0],
+                              v_t[..., 1], np.asarray(p_ref, dtype=float),
+                              0.0 if p.mode == "pf" else np.asarray(v_ref, dtype=float), dc, rc)
+    return _out(r[:2], None, False), _out(r[2:], None, False)
 
 
 def rsc_pi_output(w, x, i_t, v_t, p_ref, v_ref, dp: DFIGParams, p: RSCPIParams):

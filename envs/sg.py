@@ -49,6 +49,7 @@ import numpy as np
 
 from envs.constants import OMEGA0
 from envs.dfig import SmallSignalBlocks, _check_positive, _finite_scalar, _finite_vec, _flt, _one, _out
+from envs.scalar import njit, python_form
 from envs.errors import CaseError
 
 __all__ = ["SGParams", "SGOperatingPoint", "sg_emf", "sg_z_dq", "sg_derivatives",
@@ -85,10 +86,17 @@ class SGParams:
             raise CaseError(f"SGParams.xdp must not exceed xd, got xdp={self.xdp}, xd={self.xd}")
 
     @cached_property
-    def _c(self) -> tuple:
-        # (1/T'd0, Xd - X'd, Xq - X'd, 1/(2H), D, X'd, Xq)
-        return (1.0 / self.td0p, self.xd - self.xdp, self.xq - self.xdp, 0.5 / self.h, self.d,
-                self.xdp, self.xq)
+    def packed(self) -> np.ndarray:
+        """The parameter vector of the compiled equations (read-only float64, at the ``S_*``
+        indices): ``1/T'd0, Xd - X'd, Xq - X'd, 1/(2H), D, X'd, Xq``."""
+        v = np.array([1.0 / self.td0p, self.xd - self.xdp, self.xq - self.xdp, 0.5 / self.h, self.d,
+                      self.xdp, self.xq])
+        v.flags.writeable = False
+        return v
+
+
+S_A, S_XDD, S_XQD, S_INV2H, S_D, S_XDP, S_XQ = range(7)
+"""Positions in :attr:`SGParams.packed`."""
 
 
 class SGOperatingPoint(NamedTuple):
@@ -127,12 +135,28 @@ def sg_terminal_voltage(x: np.ndarray, i_t: np.ndarray, p: SGParams) -> np.ndarr
     if _one(x) and _one(i_t):
         eq = x.ravel().tolist()[1]
         iq, id_ = i_t.ravel().tolist()
-        return _out((eq - p.xdp * id_, p.xq * iq), x.shape[:-1], True)
-    return np.stack([x[..., 1] - p.xdp * i_t[..., 1], p.xq * i_t[..., 0]], axis=-1)
+        return _out(sg_terminal_voltage_s(eq, iq, id_, p.packed), x.shape[:-1], True)
+    return _out(python_form(sg_terminal_voltage_s)(x[..., 1], i_t[..., 0], i_t[..., 1], p.packed), None, False)
 
 
-def _sgy_core(eq, iq, id_, xdp, xq):
-    return ((eq + (xq - xdp) * id_) * iq, eq * id_ - xdp * id_ * id_ - xq * iq * iq)
+@njit
+def sg_terminal_voltage_s(eq, iq, id_, c):
+    """Eq. 5 on scalars: ``(Vq, Vd) = (E'q - X'd Id, Xq Iq)``; ``c`` = :attr:`SGParams.packed`."""
+    return eq - c[S_XDP] * id_, c[S_XQ] * iq
+
+
+@njit
+def sg_outputs_s(eq, iq, id_, c):
+    """Eq. 6 on scalars: ``(Pe, Qe) = ((E'q + (Xq - X'd) Id) Iq, E'q Id - X'd Id^2 - Xq Iq^2)``."""
+    return (eq + c[S_XQD] * id_) * iq, eq * id_ - c[S_XDP] * id_ * id_ - c[S_XQ] * iq * iq
+
+
+@njit
+def sg_derivatives_s(eq, w, iq, id_, efd, pm, c):
+    """Eq. 4 on scalars: ``(ddelta/dt, dE'q/dt, domega/dt)``."""
+    dw = w - 1.0
+    pe = sg_outputs_s(eq, iq, id_, c)[0]
+    return OMEGA0 * dw, (efd - eq - c[S_XDD] * id_) * c[S_A], (pm - pe - c[S_D] * dw) * c[S_INV2H]
 
 
 def sg_outputs(x: np.ndarray, i_t: np.ndarray, p: SGParams) -> np.ndarray:
@@ -142,14 +166,8 @@ def sg_outputs(x: np.ndarray, i_t: np.ndarray, p: SGParams) -> np.ndarray:
     if _one(x) and _one(i_t):
         eq = x.ravel().tolist()[1]
         iq, id_ = i_t.ravel().tolist()
-        return _out(_sgy_core(eq, iq, id_, p.xdp, p.xq), x.shape[:-1], True)
-    return _out(_sgy_core(x[..., 1], i_t[..., 0], i_t[..., 1], p.xdp, p.xq), None, False)
-
-
-def _sgrhs_core(eq, w, iq, id_, efd, pm, c):
-    a, xdd, xqd, inv2h, d, _, _ = c
-    pe = (eq + xqd * id_) * iq
-    return (OMEGA0 * (w - 1.0), (efd - eq - xdd * id_) * a, (pm - pe - d * (w - 1.0)) * inv2h)
+        return _out(sg_outputs_s(eq, iq, id_, p.packed), x.shape[:-1], True)
+    return _out(python_form(sg_outputs_s)(x[..., 1], i_t[..., 0], i_t[..., 1], p.packed), None, False)
 
 
 def sg_derivatives(x: np.ndarray, i_t: np.ndarray, u, pm, p: SGParams) -> np.ndarray:
@@ -168,10 +186,10 @@ def sg_derivatives(x: np.ndarray, i_t: np.ndarray, u, pm, p: SGParams) -> np.nda
     if _one(x) and _one(i_t) and u.size == 1 and np.size(pm) == 1:
         _, eq, w = x.ravel().tolist()
         iq, id_ = i_t.ravel().tolist()
-        return _out(_sgrhs_core(eq, w, iq, id_, _flt(u), _flt(pm), p._c), x.shape[:-1], True)
+        return _out(sg_derivatives_s(eq, w, iq, id_, _flt(u), _flt(pm), p.packed), x.shape[:-1], True)
     efd = u[..., 0] if u.ndim else u
-    return _out(_sgrhs_core(x[..., 1], x[..., 2], i_t[..., 0], i_t[..., 1], efd,
-                            np.asarray(pm, dtype=float), p._c), None, False)
+    return _out(python_form(sg_derivatives_s)(x[..., 1], x[..., 2], i_t[..., 0], i_t[..., 1], efd,
+                                              np.asarray(pm, dtype=float), p.packed), None, False)
 
 
 def sg_initialise(v_xy, pe, qe, p: SGParams) -> SGOperatingPoint:
@@ -234,7 +252,7 @@ def sg_small_signal(x0, i0, u0, p: SGParams) -> SmallSignalBlocks:
     x0 = _finite_vec("x0", x0, 3)
     i0 = _finite_vec("i0", i0, 2)
     _finite_vec("u0", u0, 1)
-    a, xdd, xqd, inv2h, d, xdp, xq = p._c
+    a, xdd, xqd, inv2h, d, xdp, xq = p.packed.tolist()
     eq = x0[1]
     iq, id_ = i0
     A1 = np.array([[0.0, 0.0, OMEGA0],

@@ -43,11 +43,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
 from envs.dfig import _check_positive
 from envs.errors import CaseError
+from envs.scalar import elementwise, njit, python_form
 
 __all__ = ["ExciterParams", "exciter_efd", "exciter_derivatives", "exciter_initialise",
            "PSSParams", "pss_output", "pss_derivatives", "pss_initialise", "pss_transfer_function",
@@ -75,17 +77,41 @@ class ExciterParams:
         if not self.efd_min < self.efd_max:
             raise CaseError(f"ExciterParams: efd_min ({self.efd_min}) must be below efd_max ({self.efd_max})")
 
+    @cached_property
+    def packed(self) -> np.ndarray:
+        """The parameter vector of the compiled equations: ``[ka, tr, efd_max, efd_min]`` (``E_*``)."""
+        v = np.array([self.ka, self.tr, self.efd_max, self.efd_min], dtype=float)
+        v.flags.writeable = False
+        return v
+
+
+E_KA, E_TR, E_MAX, E_MIN = range(4)
+"""Positions in :attr:`ExciterParams.packed`."""
+
+
+@njit
+def exciter_efd_s(v_m, v_s, v_ref, c):
+    """:func:`exciter_efd` on scalars."""
+    efd = c[E_KA] * (v_ref - v_m + v_s)
+    return c[E_MAX] if efd > c[E_MAX] else (c[E_MIN] if efd < c[E_MIN] else efd)
+
+
+@njit
+def exciter_derivatives_s(v_m, v_mag, c):
+    """:func:`exciter_derivatives` on scalars: ``dv_m/dt``."""
+    return (v_mag - v_m) / c[E_TR]
+
 
 def exciter_efd(z, v_s, v_ref, p: ExciterParams):
     """Field voltage ``Efd = clip(KA (V_ref - v_m + v_s), Efd_min, Efd_max)``; ``z = [v_m]``."""
-    z = np.asarray(z)
-    return np.clip(p.ka * (v_ref - z[..., 0] + v_s), p.efd_min, p.efd_max)
+    z = np.asarray(z, dtype=float)
+    return elementwise(exciter_efd_s, z[..., 0], v_s, v_ref, const=(p.packed,))
 
 
 def exciter_derivatives(z, v_mag, p: ExciterParams):
     """``d[v_m]/dt = (|V_t| - v_m)/TR``; shape (..., 1)."""
-    z = np.asarray(z)
-    return ((np.asarray(v_mag) - z[..., 0]) / p.tr)[..., None]
+    z = np.asarray(z, dtype=float)
+    return python_form(exciter_derivatives_s)(z[..., 0], np.asarray(v_mag, dtype=float), p.packed)[..., None]
 
 
 def exciter_initialise(v_mag: float, efd: float, p: ExciterParams):
@@ -120,29 +146,44 @@ class PSSParams:
     def __post_init__(self):
         _check_positive(self, ["kstab", "tw", "t1", "t2", "t3", "t4", "vs_max"])
 
+    @cached_property
+    def packed(self) -> np.ndarray:
+        """The parameter vector of :func:`pss_s` (``X_*``): ``KSTAB, TW, T1/T2, T2, T3/T4, T4, vs_max``."""
+        v = np.array([self.kstab, self.tw, self.t1 / self.t2, self.t2, self.t3 / self.t4, self.t4, self.vs_max],
+                     dtype=float)
+        v.flags.writeable = False
+        return v
 
-def _pss_chain(z, omega, p: PSSParams):
+
+X_KST, X_TW, X_R1, X_T2, X_R2, X_T4, X_VSMAX = range(7)
+"""Positions in :attr:`PSSParams.packed`."""
+
+
+@njit
+def pss_s(x_w, x_1, x_2, omega, c):
+    """The PSS chain on scalars: ``(v_s, dx_w/dt, dx_1/dt, dx_2/dt)``; ``c`` = :attr:`PSSParams.packed`."""
+    u0 = c[X_KST] * (omega - 1.0)
+    y1 = u0 - x_w
+    y2 = c[X_R1] * y1 + (1.0 - c[X_R1]) * x_1
+    y3 = c[X_R2] * y2 + (1.0 - c[X_R2]) * x_2
+    lim = c[X_VSMAX]
+    vs = lim if y3 > lim else (-lim if y3 < -lim else y3)
+    return vs, (u0 - x_w) / c[X_TW], (y1 - x_1) / c[X_T2], (y2 - x_2) / c[X_T4]
+
+
+def _pss(z, omega, p: PSSParams):
     z = np.asarray(z, dtype=float)
-    dw = np.asarray(omega, dtype=float) - 1.0
-    u0 = p.kstab * dw
-    y1 = u0 - z[..., 0]
-    r1 = p.t1 / p.t2
-    y2 = r1 * y1 + (1.0 - r1) * z[..., 1]
-    r2 = p.t3 / p.t4
-    y3 = r2 * y2 + (1.0 - r2) * z[..., 2]
-    return u0, y1, y2, y3
+    return elementwise(pss_s, z[..., 0], z[..., 1], z[..., 2], omega, const=(p.packed,))
 
 
 def pss_output(z, omega, p: PSSParams):
     """Stabilising signal ``v_s`` (pu), limited to +-vs_max; ``z = [x_w, x_1, x_2]``."""
-    return np.clip(_pss_chain(z, omega, p)[3], -p.vs_max, p.vs_max)
+    return _pss(z, omega, p)[0]
 
 
 def pss_derivatives(z, omega, p: PSSParams):
     """``dz/dt`` of the PSS chain; shape (..., 3)."""
-    z = np.asarray(z, dtype=float)
-    u0, y1, y2, _ = _pss_chain(z, omega, p)
-    return np.stack([(u0 - z[..., 0]) / p.tw, (y1 - z[..., 1]) / p.t2, (y2 - z[..., 2]) / p.t4], axis=-1)
+    return np.stack(_pss(z, omega, p)[1:], axis=-1)
 
 
 def pss_initialise(p: PSSParams | None = None) -> np.ndarray:
@@ -179,14 +220,32 @@ class GovernorParams:
         if not (math.isfinite(self.p_min) and self.p_min < self.p_max):
             raise CaseError(f"GovernorParams.p_min must be finite and below p_max, got {self.p_min!r}")
 
+    @cached_property
+    def packed(self) -> np.ndarray:
+        """The parameter vector of :func:`governor_derivatives_s` (``G_*``): ``r, tg, tt, p_max, p_min``."""
+        v = np.array([self.r, self.tg, self.tt, self.p_max, self.p_min], dtype=float)
+        v.flags.writeable = False
+        return v
+
+
+G_R, G_TG, G_TT, G_PMAX, G_PMIN = range(5)
+"""Positions in :attr:`GovernorParams.packed`."""
+
+
+@njit
+def governor_derivatives_s(p_gv, pm, omega, p_ref, c):
+    """:func:`governor_derivatives` on scalars: ``(dP_gv/dt, dPm/dt)``; ``c`` = :attr:`GovernorParams.packed`."""
+    dgv = (p_ref - (omega - 1.0) / c[G_R] - p_gv) / c[G_TG]
+    if (p_gv >= c[G_PMAX] and dgv > 0) or (p_gv <= c[G_PMIN] and dgv < 0):
+        dgv = 0.0
+    return dgv, (p_gv - pm) / c[G_TT]
+
 
 def governor_derivatives(z, omega, p_ref, p: GovernorParams):
     """``d[P_gv, Pm]/dt``; the valve is held at its limits (no integration beyond them)."""
     z = np.asarray(z, dtype=float)
-    gv = z[..., 0]
-    dgv = (p_ref - (np.asarray(omega) - 1.0) / p.r - gv) / p.tg
-    dgv = np.where(((gv >= p.p_max) & (dgv > 0)) | ((gv <= p.p_min) & (dgv < 0)), 0.0, dgv)
-    return np.stack([dgv, (gv - z[..., 1]) / p.tt], axis=-1)
+    return np.stack(elementwise(governor_derivatives_s, z[..., 0], z[..., 1], omega, p_ref, const=(p.packed,)),
+                    axis=-1)
 
 
 def governor_initialise(pm: float, p: GovernorParams):

@@ -57,7 +57,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cached_property, lru_cache
 from typing import NamedTuple
 
 import numpy as np
@@ -65,6 +65,7 @@ from scipy.optimize import brentq, minimize_scalar
 
 from envs.dfig import _flt
 from envs.errors import CaseError
+from envs.scalar import elementwise, njit, python_form
 
 __all__ = ["TurbineParams", "cp", "cp_partials", "cp_max", "tip_speed_ratio", "aero_power",
            "aero_torque", "aero_torque_partials", "mppt_power", "mppt_power_slope",
@@ -122,15 +123,58 @@ class TurbineParams:
         """Optimal-lambda coefficient K_opt = p_base_wind/omega_base^3 (turbine pu / pu speed^3)."""
         return self.p_base_wind / self.omega_base ** 3
 
+    @cached_property
+    def packed(self) -> np.ndarray:
+        """The parameter vector of the compiled equations (read-only float64, at the ``T_*``
+        indices): ``c1..c6``, ``lambda_nom v_base/omega_base`` (tip-speed ratio per
+        ``omega_r/v``), ``p_rated_mach p_base_wind/(Cp_nom v_base^3)`` (aerodynamic power per
+        ``Cp v^3``), ``p_rated_mach``, the tracking points ``A, B, C, D``, ``K_opt``,
+        ``K_opt B^3``, ``K_opt C^3`` and ``power_d``."""
+        lam_n, cp_n = cp_max(self)
+        k = self.k_opt
+        v = np.array([*self.c, lam_n * self.v_base / self.omega_base,
+                      self.p_rated_mach * self.p_base_wind / (cp_n * self.v_base ** 3), self.p_rated_mach,
+                      self.speed_a, self.speed_b, self.speed_c, self.speed_d, k, k * self.speed_b ** 3,
+                      k * self.speed_c ** 3, self.power_d], dtype=float)
+        v.flags.writeable = False
+        return v
+
+
+(T_C1, T_C2, T_C3, T_C4, T_C5, T_C6, T_LAM, T_PAERO, T_PRATED, T_A, T_B, T_C, T_D, T_KOPT, T_PB, T_PC,
+ T_PD) = range(17)
+"""Positions in :attr:`TurbineParams.packed`."""
+
 
 # --------------------------------------------------------------------------- aerodynamics
+@njit
+def cp_s(lam, beta, c):
+    """Power coefficient Cp(lambda, beta) on scalars (beta in degrees); ``c`` = :attr:`TurbineParams.packed`."""
+    inv_li = 1.0 / (lam + 0.08 * beta) - 0.035 / (beta * beta * beta + 1.0)
+    return c[T_C1] * (c[T_C2] * inv_li - c[T_C3] * beta - c[T_C4]) * np.exp(-c[T_C5] * inv_li) + c[T_C6] * lam
+
+
+@njit
+def tip_speed_ratio_s(omega, v, c):
+    """``lambda = lambda_nom (omega/omega_base) (v_base/v)`` on scalars."""
+    return c[T_LAM] * omega / v
+
+
+@njit
+def aero_power_s(omega, v, beta, c):
+    """Aerodynamic power on the machine base (pu) on scalars: ``p_rated_mach p_base_wind
+    (Cp/Cp_nom) (v/v_base)^3``."""
+    return c[T_PAERO] * cp_s(tip_speed_ratio_s(omega, v, c), beta, c) * v * v * v
+
+
+@njit
+def aero_torque_s(omega, v, beta, c):
+    """Mechanical torque ``Tm = P_aero/omega_r`` (pu) on scalars."""
+    return aero_power_s(omega, v, beta, c) / omega
+
+
 def cp(lam, beta, p: TurbineParams = TurbineParams()):
-    """Power coefficient Cp(lambda, beta) (beta in degrees); vectorised."""
-    c1, c2, c3, c4, c5, c6 = p.c
-    lam = np.asarray(lam, dtype=float)
-    beta = np.asarray(beta, dtype=float)
-    inv_li = 1.0 / (lam + 0.08 * beta) - 0.035 / (beta ** 3 + 1.0)
-    return c1 * (c2 * inv_li - c3 * beta - c4) * np.exp(-c5 * inv_li) + c6 * lam
+    """Power coefficient Cp(lambda, beta) (beta in degrees); vectorised (:func:`cp_s`)."""
+    return python_form(cp_s)(np.asarray(lam, dtype=float), np.asarray(beta, dtype=float), p.packed)
 
 
 def cp_partials(lam, beta, p: TurbineParams = TurbineParams()):
@@ -150,37 +194,33 @@ def cp_partials(lam, beta, p: TurbineParams = TurbineParams()):
 @lru_cache(maxsize=32)
 def cp_max(p: TurbineParams = TurbineParams()) -> tuple:
     """``(lambda_nom, Cp_nom)``: the maximiser and maximum of Cp(., beta=0) (bounded search)."""
-    res = minimize_scalar(lambda l: -float(cp(l, 0.0, p)), bounds=(2.0, 20.0), method="bounded",
+    c = np.array([*p.c], dtype=float)   # the Cp coefficients lead TurbineParams.packed (T_C1..T_C6)
+    res = minimize_scalar(lambda l: -float(cp_s(l, 0.0, c)), bounds=(2.0, 20.0), method="bounded",
                           options={"xatol": 1e-10})
     return float(res.x), float(-res.fun)
 
 
 def tip_speed_ratio(omega, v, p: TurbineParams = TurbineParams()):
     """``lambda = lambda_nom (omega/omega_base) (v_base/v)``."""
-    lam_n, _ = cp_max(p)
-    return lam_n * (np.asarray(omega, float) / p.omega_base) * (p.v_base / np.asarray(v, float))
+    return python_form(tip_speed_ratio_s)(np.asarray(omega, float), np.asarray(v, float), p.packed)
 
 
 def aero_power(omega, v, beta, p: TurbineParams = TurbineParams()):
     """Aerodynamic (mechanical) power on the machine base (pu); vectorised."""
-    _, cp_n = cp_max(p)
-    lam = tip_speed_ratio(omega, v, p)
-    return p.p_rated_mach * p.p_base_wind * (cp(lam, beta, p) / cp_n) * (np.asarray(v, float) / p.v_base) ** 3
+    if np.size(omega) == 1 and np.size(v) == 1 and np.size(beta) == 1:
+        r = aero_power_s(_flt(omega), _flt(v), _flt(beta), p.packed)
+        return np.full(np.shape(omega), r) if np.ndim(omega) else r
+    return python_form(aero_power_s)(np.asarray(omega, float), np.asarray(v, float), np.asarray(beta, float),
+                                     p.packed)
 
 
 def aero_torque(omega, v, beta, p: TurbineParams = TurbineParams()):
     """Mechanical torque on the generator shaft ``Tm = P_aero/omega_r`` (pu, machine base)."""
     if np.size(omega) == 1 and np.size(v) == 1 and np.size(beta) == 1:
-        # one turbine: the same formula on Python floats (the plant's hot path)
-        w, vv, b = _flt(omega), _flt(v), _flt(beta)
-        lam_n, cp_n = cp_max(p)
-        c1, c2, c3, c4, c5, c6 = p.c
-        lam = lam_n * (w / p.omega_base) * (p.v_base / vv)
-        inv_li = 1.0 / (lam + 0.08 * b) - 0.035 / (b ** 3 + 1.0)
-        cpv = c1 * (c2 * inv_li - c3 * b - c4) * math.exp(-c5 * inv_li) + c6 * lam
-        t = p.p_rated_mach * p.p_base_wind * (cpv / cp_n) * (vv / p.v_base) ** 3 / w
+        t = aero_torque_s(_flt(omega), _flt(v), _flt(beta), p.packed)
         return np.full(np.shape(omega), t) if np.ndim(omega) else t
-    return aero_power(omega, v, beta, p) / np.asarray(omega, float)
+    return python_form(aero_torque_s)(np.asarray(omega, float), np.asarray(v, float), np.asarray(beta, float),
+                                      p.packed)
 
 
 def aero_torque_partials(omega, v, beta, p: TurbineParams = TurbineParams()):
@@ -200,40 +240,32 @@ def aero_torque_partials(omega, v, beta, p: TurbineParams = TurbineParams()):
 
 
 # --------------------------------------------------------------------------- MPPT
-def _char(omega, p: TurbineParams):
-    w = np.asarray(omega, dtype=float)
-    k = p.k_opt
-    pb, pc = k * p.speed_b ** 3, k * p.speed_c ** 3
-    out = np.where(w < p.speed_a, 0.0,
-          np.where(w < p.speed_b, pb * (w - p.speed_a) / (p.speed_b - p.speed_a),
-          np.where(w < p.speed_c, k * w ** 3,
-          np.where(w < p.speed_d, pc + (p.power_d - pc) * (w - p.speed_c) / (p.speed_d - p.speed_c),
-                   p.power_d))))
-    return out
-
-
-def _char1(w: float, p: TurbineParams) -> float:
-    k = p.k_opt
-    if w < p.speed_a:
-        return 0.0
-    if w < p.speed_b:
-        return k * p.speed_b ** 3 * (w - p.speed_a) / (p.speed_b - p.speed_a)
-    if w < p.speed_c:
-        return k * w ** 3
-    if w < p.speed_d:
-        pc = k * p.speed_c ** 3
-        return pc + (p.power_d - pc) * (w - p.speed_c) / (p.speed_d - p.speed_c)
-    return p.power_d
+@njit
+def mppt_power_s(omega, c):
+    """Tracking characteristic ``Pref(omega_r)`` (machine pu) on a scalar; ``c`` =
+    :attr:`TurbineParams.packed`."""
+    if omega < c[T_A]:
+        ch = 0.0
+    elif omega < c[T_B]:
+        ch = c[T_PB] * (omega - c[T_A]) / (c[T_B] - c[T_A])
+    elif omega < c[T_C]:
+        ch = c[T_KOPT] * omega * omega * omega
+    elif omega < c[T_D]:
+        ch = c[T_PC] + (c[T_PD] - c[T_PC]) * (omega - c[T_C]) / (c[T_D] - c[T_C])
+    else:
+        ch = c[T_PD]
+    return c[T_PRATED] * ch
 
 
 def mppt_power(omega, p: TurbineParams = TurbineParams()):
-    """Tracking characteristic ``Pref(omega_r)`` (machine pu): the set point for Ps + Pr.
+    """Tracking characteristic ``Pref(omega_r)`` (machine pu): the set point for Ps + Pr
+    (:func:`mppt_power_s`).
 
     A float for a float (or 0-d) input, else an array of the input's shape."""
     if np.size(omega) == 1:
-        r = p.p_rated_mach * _char1(_flt(omega), p)
+        r = mppt_power_s(_flt(omega), p.packed)
         return np.full(np.shape(omega), r) if np.ndim(omega) else r
-    return p.p_rated_mach * _char(omega, p)
+    return elementwise(mppt_power_s, omega, const=(p.packed,))
 
 
 def mppt_power_slope(omega, p: TurbineParams = TurbineParams()):
@@ -406,35 +438,57 @@ class PitchParams:
             if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
                 raise CaseError(f"PitchParams.{name} must be a finite number > 0, got {v!r}")
 
+    @cached_property
+    def packed(self) -> np.ndarray:
+        """The parameter vector of the compiled equations (read-only float64, at the ``P_*``
+        indices): ``kp, ki, omega_ref, beta_max, rate_max, t_servo``."""
+        v = np.array([self.kp, self.ki, self.omega_ref, self.beta_max, self.rate_max, self.t_servo], dtype=float)
+        v.flags.writeable = False
+        return v
+
+
+P_KP, P_KI, P_WREF, P_BMAX, P_RATE, P_TSERVO = range(6)
+"""Positions in :attr:`PitchParams.packed`."""
+
+
+@njit
+def pitch_command_s(xi, omega, c):
+    """``(raw, beta_cmd)``: the unclipped command ``Kp (omega - omega_ref) + xi`` and the command
+    clipped to ``[0, beta_max]`` (deg); ``c`` = :attr:`PitchParams.packed`."""
+    raw = c[P_KP] * (omega - c[P_WREF]) + xi
+    bmax = c[P_BMAX]
+    return raw, (0.0 if raw < 0.0 else (bmax if raw > bmax else raw))
+
+
+@njit
+def pitch_derivatives_s(beta, xi, omega, c):
+    """:func:`pitch_derivatives` on scalars: ``(dbeta/dt, dxi/dt)``."""
+    e = omega - c[P_WREF]
+    raw, cmd = pitch_command_s(xi, omega, c)
+    hold = (raw >= c[P_BMAX] and e > 0) or (raw <= 0.0 and e < 0)
+    db = (cmd - beta) / c[P_TSERVO]
+    rate = c[P_RATE]
+    return (rate if db > rate else (-rate if db < -rate else db)), (0.0 if hold else c[P_KI] * e)
+
 
 def pitch_command(z, omega, p: PitchParams):
     """Commanded pitch ``clip(Kp (omega - omega_ref) + xi, 0, beta_max)`` (deg); ``z = [beta, xi]``."""
-    z = np.asarray(z)
-    return np.clip(p.kp * (np.asarray(omega) - p.omega_ref) + z[..., 1], 0.0, p.beta_max)
+    z = np.asarray(z, dtype=float)
+    return elementwise(pitch_command_s, z[..., 1], omega, const=(p.packed,))[1]
 
 
 def pitch_derivatives(z, omega, p: PitchParams):
     """``d[beta, xi]/dt`` of the pitch loop; states ``z = [beta (deg), xi (deg)]``.
 
     ``dxi/dt = Ki e`` unless the unclipped command is beyond a limit and ``e`` pushes further
-    (conditional integration); ``dbeta/dt = clip((beta_cmd - beta)/T_servo, +-rate_max)``.
+    (conditional integration); ``dbeta/dt = clip((beta_cmd - beta)/T_servo, +-rate_max)``
+    (:func:`pitch_derivatives_s`).
     """
     z = np.asarray(z, dtype=float)
     if z.size == 2 and np.size(omega) == 1:
         beta, xi = z.ravel().tolist()
-        e1 = _flt(omega) - p.omega_ref
-        raw1 = p.kp * e1 + xi
-        hold1 = (raw1 >= p.beta_max and e1 > 0) or (raw1 <= 0.0 and e1 < 0)
-        cmd1 = min(max(raw1, 0.0), p.beta_max)
-        db = min(max((cmd1 - beta) / p.t_servo, -p.rate_max), p.rate_max)
-        return np.array([db, 0.0 if hold1 else p.ki * e1]).reshape(z.shape)
-    e = np.asarray(omega, dtype=float) - p.omega_ref
-    raw = p.kp * e + z[..., 1]
-    hold = ((raw >= p.beta_max) & (e > 0)) | ((raw <= 0.0) & (e < 0))
-    dxi = np.where(hold, 0.0, p.ki * e)
-    cmd = np.clip(raw, 0.0, p.beta_max)
-    dbeta = np.clip((cmd - z[..., 0]) / p.t_servo, -p.rate_max, p.rate_max)
-    return np.stack([dbeta, dxi], axis=-1)
+        return np.array(pitch_derivatives_s(beta, xi, _flt(omega), p.packed)).reshape(z.shape)
+    return np.stack(elementwise(pitch_derivatives_s, z[..., 0], z[..., 1], omega, const=(p.packed,)), axis=-1)
 
 
 def pitch_initialise(beta0: float, omega0: float, p: PitchParams) -> np.ndarray:
