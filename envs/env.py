@@ -75,7 +75,6 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from envs.errors import ActionError
-from envs.integrate import integrate_final
 
 __all__ = ["RPSEnv"]
 
@@ -205,35 +204,17 @@ class RPSEnv:
         return self.plant.measure_flat(self.t, self._x, action)
 
     def _reward(self, obs: np.ndarray, info: dict) -> float:
-        if self.reward_fn is None:
-            # the loop below with the indices precomputed (the same float operations, in the same order)
-            r = 0.0
-            for i_p, i_pr, i_q, i_qr, i_w in self._reward_idx:
-                if i_w is None:
-                    r -= (obs[i_p] - obs[i_pr]) ** 2
-                    r -= (obs[i_q] - obs[i_qr]) ** 2
-                else:
-                    r -= (100.0 * (obs[i_w] - 1.0)) ** 2
-            return float(r)
-        return self._reward_slow(obs, info)
-
-    def _reward_slow(self, obs: np.ndarray, info: dict) -> float:
-        d = self.split(obs)
         if self.reward_fn is not None:
-            return float(self.reward_fn(d, info))
+            return float(self.reward_fn(self.split(obs), info))
+        # -(Ps - Psref)^2 - (Qs - Qsref)^2 per DFIG, -(100 (omega - 1))^2 per SG (indices precomputed)
         r = 0.0
-        for g, kind in zip(self.plant.gen_names, self.plant.gen_kinds):
-            m = d[g]
-            names = self.plant.measurement_names[g]
-            if kind == "dfig":
-                r -= (m[names.index("Ps")] - m[names.index("Psref")]) ** 2
-                r -= (m[names.index("Qs")] - m[names.index("Qsref")]) ** 2
+        for i_p, i_pr, i_q, i_qr, i_w in self._reward_idx:
+            if i_w is None:
+                r -= (obs[i_p] - obs[i_pr]) ** 2
+                r -= (obs[i_q] - obs[i_qr]) ** 2
             else:
-                r -= (100.0 * (m[names.index("omega")] - 1.0)) ** 2
+                r -= (100.0 * (obs[i_w] - 1.0)) ** 2
         return float(r)
-
-    def _stop_check(self, t, x) -> bool:
-        return self.plant.terminates(x)
 
     # ------------------------------------------------------------------ API
     def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
@@ -281,18 +262,13 @@ class RPSEnv:
         plant = self.plant
         plant.set_wind_speed(self._wind_fn(t0))
         u = a if a.size else None
-        # the termination conditions are checked after every plant step, so an episode ends at
-        # the first step that loses synchronism or trips, not only at the end of the interval
-        # (Plant.advance / integrate_final: the steps of envs.integrate.integrate without the history)
-        plain = type(self)._stop_check is RPSEnv._stop_check and "_stop_check" not in self.__dict__
-        out = plant.advance(self._x, t0, t1, self.dt, u) if plain else None
-        if out is None:
-            out = integrate_final(lambda ta, tb: plant.segment_rhs(ta, tb, u), self._x, t0, t1, self.dt,
-                                  breakpoints=plant.switching_times, callback=self._stop_check)
-        t, self._x = out
+        # the termination conditions are checked after every plant step (Plant.advance), so an
+        # episode ends at the first step that loses synchronism or trips, not only at the end of
+        # the interval
+        t, self._x = plant.advance(self._x, t0, t1, self.dt, u)
         self._time = float(t)
         self._k += 1
-        reason = plant.termination_reason(self._x) if plant.terminates(self._x) else None
+        reason = plant.termination_reason(self._x)
         terminated = reason is not None
         truncated = (not terminated) and self._k >= self._n_steps
         self._done = terminated or truncated

@@ -135,3 +135,42 @@ def test_a_wind_callable_is_sampled_each_interval_with_the_episode_generator():
     ref = np.random.default_rng(5)
     expected = [plant.wind_speed0[0] + ref.uniform(0.0, 0.5) for _ in range(4)][1:]
     np.testing.assert_allclose(w, expected)
+
+
+def test_reward_is_minus_the_squared_tracking_errors_and_speed_deviations():
+    """The default reward, from the observation by name: ``-(Ps - Psref)^2 - (Qs - Qsref)^2`` per
+    DFIG and ``-(100 (omega - 1))^2`` per SG, on a 3-turbine farm with the action moved off rest."""
+    from envs.case import load_case
+
+    case = load_case("rps-farm", n_dfig=3)
+    names = [case.generators[k].name for k in case.dfig_idx]
+    env = RPSEnv(case, duration=0.05, control_dt=0.01, external=names, slip=0.1)
+    env.reset(seed=0)
+    a = env.plant.action0 * 1.05
+    for _ in range(3):
+        obs, r, _, _, _ = env.step(a)
+        d, want = env.split(obs), 0.0
+        for g, kind in zip(env.plant.gen_names, env.plant.gen_kinds):
+            m = dict(zip(env.plant.measurement_names[g], d[g]))
+            want -= ((m["Ps"] - m["Psref"]) ** 2 + (m["Qs"] - m["Qsref"]) ** 2 if kind == "dfig"
+                     else (100.0 * (m["omega"] - 1.0)) ** 2)
+        assert r == pytest.approx(want, rel=1e-14) and r < 0.0
+
+
+def test_set_termination_without_protection_runs_past_the_trip():
+    """``plant.set_termination(protection=False)``: an over-voltage no longer ends the episode;
+    the DC-link collapse (model validity) still does; a non-bool is a TypeError."""
+    env = RPSEnv("rps", duration=0.1, control_dt=0.05)
+    _, info = env.reset(seed=0)
+    x = info["x"].copy()
+    i = env.plant.layout.index("WF.vdc")
+    x[i] = 2000.0 / 1150.0
+    env.plant.set_termination(protection=False)
+    assert env.plant.termination_reason(x) is None and not env.plant.terminates(x)
+    env.reset(options={"x0": x})
+    _, _, term, _, _ = env.step(None)
+    assert not term
+    x[i] = 0.05
+    assert "collapse" in env.plant.termination_reason(x) and env.plant.terminates(x)
+    with pytest.raises(TypeError, match="bool"):
+        env.plant.set_termination(protection="no")

@@ -203,25 +203,6 @@ def test_plant_solve_equals_an_all_bus_solve_at_a_random_state(rps):
     rps.set_events(())
 
 
-@pytest.mark.parametrize("name,external", [("rps", None), ("cps", None), ("rps", ["WF"]), ("rps", ["SG2"])])
-def test_fast_kernel_equals_the_component_modules(name, external):
-    plant = Plant.from_case(name, external=external)
-    plant.set_events([LineFault("L3-1", t_on=0.1, t_clear=0.2)])
-    rng = np.random.default_rng(7)
-    act = None if not plant.action_names else plant.action0 + rng.normal(size=plant.action0.size) * 0.05
-    plant.set_wind_speed(plant.wind_speed0 * 1.05)
-    for t in (0.0, 0.15):
-        solver = plant._topos[plant.schedule.index(t)].solver
-        for _ in range(5):
-            x = plant.x0 + rng.normal(size=plant.x0.size) * 0.05
-            ref = plant._evaluate_ref(x, act, solver)
-            fast = plant._evaluate_fast(x, act, solver)
-            np.testing.assert_allclose(fast, ref, rtol=1e-11, atol=1e-11)
-            # and the measurements (every DFIG and SG signal of the observation)
-            np.testing.assert_allclose(plant.measure_flat(t, x, act), plant._measure_ref(x, act, solver),
-                                       rtol=1e-11, atol=1e-11)
-
-
 def test_rk4_matches_radau_on_a_2_s_fault_case():
     # 0.1 s fault on L3-1 (mid-line, 0.02 pu resistance) at the paper's slip S = 0.1, the same
     # right-hand side integrated by Radau at rtol 1e-10 (restarted at the switching times)

@@ -341,21 +341,13 @@ def _make_adapter(kind: str, env, controller_config=None):
 
 
 def _without_protection(plant, stop_on_instability: bool) -> None:
-    """Replace this plant *instance's* termination test by one that ignores the protection trip.
+    """Make this plant's termination test ignore the protection trip (``Plant.set_termination``).
 
     ``RPSEnv`` ends an episode on ``plant.termination_reason(x)``; the paper's fault runs do not
-    model the protection. The replacement keeps the model-validity check (a collapsed DC link:
-    Eq. 37 divides by Vdc) and, if asked, loss of synchronism. Only this instance is changed.
+    model the protection. The model-validity check (a collapsed DC link: Eq. 37 divides by Vdc)
+    stays and, if asked, loss of synchronism. Only this instance is changed.
     """
-
-    def termination_reason(x, _plant=plant):
-        if stop_on_instability:
-            spread = _plant.angle_spread_deg(x)
-            if spread > 180.0:
-                return f"loss of synchronism: SG rotor-angle spread {spread:.1f} deg > 180 deg"
-        return _plant.validity_reason(x)
-
-    plant.termination_reason = termination_reason
+    plant.set_termination(protection=False, synchronism=stop_on_instability)
 
 
 def run_controlled(case: Any, controller: str, events: Sequence[Any], duration: float, *,

@@ -1,0 +1,268 @@
+"""The compiled plant: the right-hand side over all units, the RK4 step of a control interval and
+the termination test, composed of the components' compiled scalar equations.
+
+Nothing here states a component equation: every machine, control, converter and turbine equation
+is the component module's scalar function (``envs.dfig``, ``envs.rsc_pi``, ``envs.converter``,
+``envs.turbine``, ``envs.sg``, ``envs.sg_controls``); the stator-network solve (S1) is
+``envs.stator_network.network_currents``. This module only wires them: which state feeds which
+function, where each derivative goes. ``envs.system.Plant`` builds the tables (:class:`Units`)
+once and calls :func:`plant_rhs`, :func:`plant_advance` and :func:`plant_termination`; the
+same functions run as plain Python with ``NUMBA_DISABLE_JIT=1`` (``tests/test_plant_kernel.py``).
+
+Tables (one row per unit, in the plant's DFIG / SG order)
+--------------------------------------------------------
+``d_idx`` (nd, 7) int64: generator position, first index of the machine, RSC (-1: external),
+converter and pitch blocks, and the two action indices (-1: built-in control);
+``d_par``: the packed parameters of the machine (``DFIGParams.packed``), RSC
+(``rsc_pi_pack``), converter (``ConverterParams.packed``), turbine (``TurbineParams.packed``)
+and pitch (``PitchParams.packed``), each (nd, k); ``d_aux`` (nd, 2): ``S_mach/S_BASE`` and the
+RSC's voltage reference. ``s_idx`` (ns, 6): position, machine, AVR (-1: external), PSS (-1:
+none), governor (-1: none), action index (-1); ``s_par``: ``SGParams``, ``ExciterParams``,
+``PSSParams``, ``GovernorParams`` packed (zeros where absent); ``s_aux`` (ns, 2): voltage
+reference and mechanical-power reference. ``to_mach`` (n_gen,): ``S_BASE/S_mach``. ``m_off``
+(n_gen,): each generator's first entry in the measurement vector.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from envs.converter import C_VDC_NOM, converter_derivatives_s, dc_overvoltage_s
+from envs.dfig import dfig_derivatives_s, dfig_rotor_power_s, dfig_terminal_voltage_s, stator_power_s
+from envs.rsc_pi import rsc_pi_q_reference_s, rsc_pi_s
+from envs.scalar import njit
+from envs.sg import sg_derivatives_s, sg_outputs_s, sg_terminal_voltage_s
+from envs.sg_controls import exciter_derivatives_s, exciter_efd_s, governor_derivatives_s, pss_s
+from envs.stator_network import network_currents
+from envs.turbine import aero_torque_s, mppt_power_s, pitch_derivatives_s
+
+__all__ = ["Units", "Networks", "plant_rhs", "plant_advance", "plant_termination",
+           "OK", "TERMINATED", "NON_FINITE", "SINGULAR",
+           "NONE", "SYNCHRONISM", "TRIP", "COLLAPSE"]
+
+OK, TERMINATED, NON_FINITE, SINGULAR = 0, 1, 2, 3
+"""Status of :func:`plant_rhs` / :func:`plant_advance`: done; stopped by the termination test;
+the state became non-finite; the network matrix is singular."""
+
+NONE, SYNCHRONISM, TRIP, COLLAPSE = 0, 1, 2, 3
+"""Codes of :func:`plant_termination`: none; SG rotor-angle spread above 180 degrees; a DC-link
+voltage above its trip level; a DC-link voltage below the model's validity."""
+
+
+class Units(NamedTuple):
+    """The unit tables of the module docstring (numpy arrays, read by the compiled functions)."""
+
+    d_idx: np.ndarray
+    d_dfig: np.ndarray
+    d_rsc: np.ndarray
+    d_conv: np.ndarray
+    d_turb: np.ndarray
+    d_pitch: np.ndarray
+    d_aux: np.ndarray
+    s_idx: np.ndarray
+    s_sg: np.ndarray
+    s_exc: np.ndarray
+    s_pss: np.ndarray
+    s_gov: np.ndarray
+    s_aux: np.ndarray
+    to_mach: np.ndarray
+    m_off: np.ndarray
+
+
+class Networks(NamedTuple):
+    """Every network configuration of the event schedule, stacked on the first axis
+    (``envs.stator_network.StatorNetworkSolver`` of each): ``y_src`` (nt, 2n, 4n), ``m0_inv``
+    (nt, 2n, 2n; zeros where not factorised), ``stack`` (nt, 1 + 2 n_rot, 4 n^2), ``has_inv``
+    (nt,) bool, and the positions ``rot`` (n_rot,) of the rotating generators."""
+
+    y_src: np.ndarray
+    m0_inv: np.ndarray
+    stack: np.ndarray
+    has_inv: np.ndarray
+    rot: np.ndarray
+
+
+@njit
+def plant_rhs(x, a, wind, u, net, k, dx, meas, rec, want):
+    """``dx/dt`` of the plant at ``x`` with the network configuration ``k`` into ``dx``.
+
+    ``a`` the actions, ``wind`` (nd,) the wind speeds (m/s), ``u`` :class:`Units`, ``net``
+    :class:`Networks`. With ``want`` true, also the measurements into ``meas`` (order
+    ``Plant.measurement_names_flat``) and ``[Iq, Id, Vq, Vd]`` of every generator (machine
+    frame, machine base) into ``rec`` (n_gen, 4). Returns :data:`OK` or :data:`SINGULAR`.
+    """
+    n = u.to_mach.shape[0]
+    cs = np.ones(n)
+    sn = np.zeros(n)
+    e_src = np.zeros(4 * n)              # [E'_XY, I_src] (system base); (S1): (1 + Y Z) I = [Y, -1] e_src
+    d_idx = u.d_idx
+    for j in range(d_idx.shape[0]):
+        pos, m, cb = d_idx[j, 0], d_idx[j, 1], d_idx[j, 3]
+        e_src[2 * pos] = x[m + 1]        # T(0) [E'q, E'd] = [E'q, -E'd]
+        e_src[2 * pos + 1] = -x[m + 2]
+        sc = u.d_aux[j, 0]
+        e_src[2 * n + 2 * pos] = x[cb + 2] * sc        # GSC current [X, Y] = [igq, -igd]
+        e_src[2 * n + 2 * pos + 1] = -x[cb + 3] * sc
+    s_idx = u.s_idx
+    for i in range(s_idx.shape[0]):
+        pos, m = s_idx[i, 0], s_idx[i, 1]
+        c = np.cos(x[m])
+        s = np.sin(x[m])
+        cs[pos] = c
+        sn[pos] = s
+        e_src[2 * pos] = c * x[m + 1]    # T(delta) [E'q, 0]
+        e_src[2 * pos + 1] = s * x[m + 1]
+    ixy = np.empty(2 * n)
+    if not network_currents(e_src, cs, sn, net.rot, net.y_src[k], net.m0_inv[k], net.stack[k], net.has_inv[k], ixy):
+        return 3
+    tm = u.to_mach
+
+    for j in range(d_idx.shape[0]):
+        pos, m, r, cb, pt, a0, a1 = (d_idx[j, 0], d_idx[j, 1], d_idx[j, 2], d_idx[j, 3], d_idx[j, 4],
+                                     d_idx[j, 5], d_idx[j, 6])
+        dc = u.d_dfig[j]
+        rc = u.d_rsc[j]
+        cc = u.d_conv[j]
+        tc = u.d_turb[j]
+        iq = ixy[2 * pos] * tm[pos]
+        id_ = -ixy[2 * pos + 1] * tm[pos]
+        w, eq, ed = x[m], x[m + 1], x[m + 2]
+        vq, vd = dfig_terminal_voltage_s(eq, ed, iq, id_, dc)
+        pref = mppt_power_s(w, tc)
+        if r < 0:
+            vqr, vdr = a[a0], a[a1]
+        else:
+            vqr, vdr, dx[r], dx[r + 1], dx[r + 2], dx[r + 3], dx[r + 4], dx[r + 5] = rsc_pi_s(
+                x[r], x[r + 1], x[r + 2], x[r + 3], x[r + 4], x[r + 5], w, eq, ed, iq, id_, vq, vd, pref,
+                u.d_aux[j, 1], dc, rc)
+        pr = dfig_rotor_power_s(eq, ed, iq, id_, vqr, vdr, dc)
+        dx[cb], dx[cb + 1], dx[cb + 2], dx[cb + 3] = converter_derivatives_s(
+            x[cb], x[cb + 1], x[cb + 2], x[cb + 3], vq, vd, pr, cc)
+        tmech = aero_torque_s(w, wind[j], x[pt], tc)
+        dx[pt], dx[pt + 1] = pitch_derivatives_s(x[pt], x[pt + 1], w, u.d_pitch[j])
+        dx[m], dx[m + 1], dx[m + 2] = dfig_derivatives_s(w, eq, ed, iq, id_, vqr, vdr, tmech, dc)
+        if want:    # Plant.DFIG_MEASUREMENTS
+            ps, qs = stator_power_s(vq, vd, iq, id_)
+            vm = np.sqrt(vq * vq + vd * vd)
+            qref = rsc_pi_q_reference_s(pref, u.d_aux[j, 1], vm, qs, x[r + 2] if r >= 0 else 0.0,
+                                        r >= 0 and rc[0] != 0.0, rc)[0]
+            o = u.m_off[pos]
+            meas[o], meas[o + 1], meas[o + 2], meas[o + 3], meas[o + 4] = ps, qs, vm, iq, id_
+            meas[o + 5], meas[o + 6], meas[o + 7] = w, x[cb] * cc[C_VDC_NOM], pref
+            meas[o + 8] = pref - (pr if r < 0 else x[r + 5])
+            meas[o + 9] = qref
+            rec[pos, 0], rec[pos, 1], rec[pos, 2], rec[pos, 3] = iq, id_, vq, vd
+
+    for i in range(s_idx.shape[0]):
+        pos, m, av, ps_, gv, act = s_idx[i, 0], s_idx[i, 1], s_idx[i, 2], s_idx[i, 3], s_idx[i, 4], s_idx[i, 5]
+        sc_ = u.s_sg[i]
+        ix, iy = ixy[2 * pos], ixy[2 * pos + 1]
+        c, s = cs[pos], sn[pos]
+        iq = (c * ix + s * iy) * tm[pos]            # [q, d] = T(delta) [X, Y]
+        id_ = (s * ix - c * iy) * tm[pos]
+        eq, w = x[m + 1], x[m + 2]
+        vq, vd = sg_terminal_voltage_s(eq, iq, id_, sc_)
+        if av < 0:
+            efd = a[act]
+        else:
+            vs = 0.0
+            if ps_ >= 0:
+                vs, dx[ps_], dx[ps_ + 1], dx[ps_ + 2] = pss_s(x[ps_], x[ps_ + 1], x[ps_ + 2], w, u.s_pss[i])
+            efd = exciter_efd_s(x[av], vs, u.s_aux[i, 0], u.s_exc[i])
+            dx[av] = exciter_derivatives_s(x[av], np.sqrt(vq * vq + vd * vd), u.s_exc[i])
+        if gv < 0:
+            pm = u.s_aux[i, 1]
+        else:
+            pm = x[gv + 1]
+            dx[gv], dx[gv + 1] = governor_derivatives_s(x[gv], pm, w, u.s_aux[i, 1], u.s_gov[i])
+        dx[m], dx[m + 1], dx[m + 2] = sg_derivatives_s(eq, w, iq, id_, efd, pm, sc_)
+        if want:    # Plant.SG_MEASUREMENTS
+            pe, qe = sg_outputs_s(eq, iq, id_, sc_)
+            o = u.m_off[pos]
+            meas[o], meas[o + 1], meas[o + 2] = pe, qe, np.sqrt(vq * vq + vd * vd)
+            meas[o + 3], meas[o + 4], meas[o + 5] = iq, id_, w
+            rec[pos, 0], rec[pos, 1], rec[pos, 2], rec[pos, 3] = iq, id_, vq, vd
+    return 0
+
+
+@njit
+def plant_termination(x, u, delta_idx, collapse, protection, synchronism):
+    """``(code, unit)``: why an episode must end at ``x`` (the codes :data:`NONE`,
+    :data:`SYNCHRONISM`, :data:`TRIP`, :data:`COLLAPSE`) and the DFIG row concerned (-1).
+
+    In this order: the SG rotor-angle spread above 180 degrees (``synchronism``), a DC-link
+    voltage above its trip level (``protection``, ``envs.converter.dc_overvoltage_s``), a
+    DC-link voltage below ``collapse`` times nominal (always: outside the converter model).
+    """
+    if synchronism and delta_idx.shape[0] >= 2:
+        lo = x[delta_idx[0]]
+        hi = lo
+        for i in delta_idx:
+            lo = min(lo, x[i])
+            hi = max(hi, x[i])
+        if (hi - lo) * (180.0 / np.pi) > 180.0:
+            return 1, -1
+    d_idx = u.d_idx
+    if protection:
+        for j in range(d_idx.shape[0]):
+            if dc_overvoltage_s(x[d_idx[j, 3]], u.d_conv[j]):
+                return 2, j
+    for j in range(d_idx.shape[0]):
+        nom = u.d_conv[j, C_VDC_NOM]
+        if x[d_idx[j, 3]] * nom < collapse * nom:
+            return 3, j
+    return 0, -1
+
+
+@njit
+def plant_advance(x, a, wind, u, net, seg_a, seg_b, seg_n, seg_k, delta_idx, collapse, protection,
+                  synchronism, out):
+    """Classical RK4 over the segments ``(seg_a[i], seg_b[i])`` (``seg_n[i]`` equal steps each,
+    network configuration ``seg_k[i]``; ``envs.integrate.segment_grid``), from ``x`` into
+    ``out``; the same stage arithmetic as ``envs.integrate.rk4_step``. After every step: a
+    non-finite state stops with :data:`NON_FINITE`, a :func:`plant_termination` reason with
+    :data:`TERMINATED`. Returns ``(status, t)``, ``t`` the time reached.
+    """
+    nx = x.shape[0]
+    k1 = np.empty(nx)
+    k2 = np.empty(nx)
+    k3 = np.empty(nx)
+    k4 = np.empty(nx)
+    xs = np.empty(nx)
+    meas = np.empty(0)
+    rec = np.empty((0, 4))
+    out[:] = x
+    t_new = seg_a[0]
+    for g in range(seg_a.shape[0]):
+        ta, tb, ns, k = seg_a[g], seg_b[g], seg_n[g], seg_k[g]
+        h = (tb - ta) / ns
+        hh = 0.5 * h
+        h6 = h / 6.0
+        for step in range(ns):
+            if plant_rhs(out, a, wind, u, net, k, k1, meas, rec, False) != 0:
+                return 3, t_new
+            for i in range(nx):
+                xs[i] = out[i] + hh * k1[i]
+            if plant_rhs(xs, a, wind, u, net, k, k2, meas, rec, False) != 0:
+                return 3, t_new
+            for i in range(nx):
+                xs[i] = out[i] + hh * k2[i]
+            if plant_rhs(xs, a, wind, u, net, k, k3, meas, rec, False) != 0:
+                return 3, t_new
+            for i in range(nx):
+                xs[i] = out[i] + h * k3[i]
+            if plant_rhs(xs, a, wind, u, net, k, k4, meas, rec, False) != 0:
+                return 3, t_new
+            finite = True
+            for i in range(nx):
+                v = out[i] + h6 * (k1[i] + 2.0 * (k2[i] + k3[i]) + k4[i])
+                out[i] = v
+                if not np.isfinite(v):
+                    finite = False
+            t_new = tb if step == ns - 1 else ta + (step + 1) * h
+            if not finite:
+                return 2, t_new
+            if plant_termination(out, u, delta_idx, collapse, protection, synchronism)[0] != 0:
+                return 1, t_new
+    return 0, t_new
