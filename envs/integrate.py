@@ -47,6 +47,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from envs.errors import SimulationError
+from envs.scalar import njit
 
 __all__ = [
     "rk4_step",
@@ -57,7 +58,8 @@ __all__ = [
     "max_stable_step",
     "segment_grid",
     "integrate",
-    "integrate_final",
+    "rk4_stage",
+    "rk4_combine",
     "reference_solve",
 ]
 
@@ -67,13 +69,40 @@ RK4_REAL_AXIS_LIMIT = 2.785293563405282
 """Where the RK4 stability region meets the negative real axis (``R(-2.7853) = 1``)."""
 
 
+@njit
+def rk4_stage(x, c, k, out):
+    """An RK4 stage point ``out = x + c k`` (``c`` = h/2 or h), elementwise into ``out``."""
+    for i in range(x.shape[0]):
+        out[i] = x[i] + c * k[i]
+
+
+@njit
+def rk4_combine(x, h, k1, k2, k3, k4, out):
+    """The RK4 update ``out = x + (h/6) (k1 + 2 (k2 + k3) + k4)``, elementwise into ``out``."""
+    h6 = h / 6.0
+    for i in range(x.shape[0]):
+        out[i] = x[i] + h6 * (k1[i] + 2.0 * (k2[i] + k3[i]) + k4[i])
+
+
 def rk4_step(f: Rhs, t: float, x: np.ndarray, h: float) -> np.ndarray:
-    """One classical RK4 step of size ``h`` from ``(t, x)``; returns the new state (a new array)."""
-    k1 = f(t, x)
-    k2 = f(t + 0.5 * h, x + (0.5 * h) * k1)
-    k3 = f(t + 0.5 * h, x + (0.5 * h) * k2)
-    k4 = f(t + h, x + h * k3)
-    return x + (h / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
+    """One classical RK4 step of size ``h`` from ``(t, x)`` (1-D ``x``): :func:`rk4_stage` and
+    :func:`rk4_combine` around four evaluations of ``f``; returns the new state (a new array).
+    ``envs.plant_kernel.plant_advance`` takes the same steps inside the compiled plant."""
+    x = np.ascontiguousarray(x, dtype=float)
+    hh = 0.5 * h
+
+    def stage(c, k):
+        out = np.empty_like(x)
+        rk4_stage(x, c, k, out)
+        return out
+
+    k1 = np.ascontiguousarray(f(t, x), dtype=float)
+    k2 = np.ascontiguousarray(f(t + hh, stage(hh, k1)), dtype=float)
+    k3 = np.ascontiguousarray(f(t + hh, stage(hh, k2)), dtype=float)
+    k4 = np.ascontiguousarray(f(t + h, stage(h, k3)), dtype=float)
+    out = np.empty_like(x)
+    rk4_combine(x, h, k1, k2, k3, k4, out)
+    return out
 
 
 def rk4_amplification(z: np.ndarray | complex) -> np.ndarray:
@@ -288,46 +317,6 @@ def integrate(rhs_for_segment: Callable[[float, float], Rhs], x0: np.ndarray, t0
         if stop:
             break
     return np.asarray(ts), np.asarray(xs)
-
-
-def integrate_final(rhs_for_segment: Callable[[float, float], Rhs], x0: np.ndarray, t0: float, t_end: float,
-                    dt: float, breakpoints: Sequence[float] = (),
-                    callback: Callable[[float, np.ndarray], bool | None] | None = None) -> tuple[float, np.ndarray]:
-    """:func:`integrate` without the history: returns only the last point ``(t, x)``.
-
-    The same segments, steps, RK4 arithmetic, non-finite check and ``callback`` (stop) rule, so
-    the result equals ``integrate(...)`` 's last point bit for bit (``tests/test_speed_paths.py``);
-    for a caller that steps one control interval at a time (``envs.env.RPSEnv.step``), where the
-    lists, the copies of every state and the final stacking of :func:`integrate` are pure
-    overhead. ``x0`` must be a finite 1-D float array (the caller's own state; it is not
-    modified).
-
-    Raises
-    ------
-    SimulationError
-        When the state becomes non-finite (the message gives the time).
-    """
-    x = x0
-    if breakpoints:
-        grid = segment_grid(t0, t_end, dt, breakpoints)
-    else:   # segment_grid with no cut: one segment (its checks inlined)
-        if not (math.isfinite(t0) and math.isfinite(t_end) and t_end > t0):
-            raise SimulationError(f"need finite t0 < t_end, got t0 = {t0!r}, t_end = {t_end!r}")
-        if not (math.isfinite(dt) and dt > 0):
-            raise SimulationError(f"the step must be a positive finite number of seconds, got {dt!r}")
-        grid = ((float(t0), float(t_end), max(1, math.ceil((t_end - t0) / dt - 1e-9))),)
-    t_new = float(t0)
-    for a, b, n in grid:
-        f = rhs_for_segment(a, b)
-        h = (b - a) / n
-        for k in range(n):
-            x = rk4_step(f, a + k * h, x, h)
-            t_new = b if k == n - 1 else a + (k + 1) * h
-            if not np.isfinite(x).all():
-                raise SimulationError(f"the state became non-finite at t = {t_new:.6g} s")
-            if callback is not None and callback(t_new, x):
-                return t_new, x
-    return t_new, x
 
 
 def reference_solve(rhs_for_segment: Callable[[float, float], Rhs], x0: np.ndarray, t0: float, t_end: float,

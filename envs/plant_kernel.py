@@ -29,6 +29,7 @@ from typing import NamedTuple
 import numpy as np
 
 from envs.converter import C_VDC_NOM, converter_derivatives_s, dc_overvoltage_s
+from envs.integrate import rk4_combine, rk4_stage
 from envs.dfig import dfig_derivatives_s, dfig_rotor_power_s, dfig_terminal_voltage_s, stator_power_s
 from envs.rsc_pi import rsc_pi_q_reference_s, rsc_pi_s
 from envs.scalar import njit
@@ -220,7 +221,7 @@ def plant_advance(x, a, wind, u, net, seg_a, seg_b, seg_n, seg_k, delta_idx, col
                   synchronism, out):
     """Classical RK4 over the segments ``(seg_a[i], seg_b[i])`` (``seg_n[i]`` equal steps each,
     network configuration ``seg_k[i]``; ``envs.integrate.segment_grid``), from ``x`` into
-    ``out``; the same stage arithmetic as ``envs.integrate.rk4_step``. After every step: a
+    ``out``, by ``envs.integrate.rk4_stage`` / ``rk4_combine`` (as ``envs.integrate.rk4_step``). After every step: a
     non-finite state stops with :data:`NON_FINITE`, a :func:`plant_termination` reason with
     :data:`TERMINATED`. Returns ``(status, t)``, ``t`` the time reached.
     """
@@ -238,27 +239,23 @@ def plant_advance(x, a, wind, u, net, seg_a, seg_b, seg_n, seg_k, delta_idx, col
         ta, tb, ns, k = seg_a[g], seg_b[g], seg_n[g], seg_k[g]
         h = (tb - ta) / ns
         hh = 0.5 * h
-        h6 = h / 6.0
         for step in range(ns):
             if plant_rhs(out, a, wind, u, net, k, k1, meas, rec, False) != 0:
                 return 3, t_new
-            for i in range(nx):
-                xs[i] = out[i] + hh * k1[i]
+            rk4_stage(out, hh, k1, xs)
             if plant_rhs(xs, a, wind, u, net, k, k2, meas, rec, False) != 0:
                 return 3, t_new
-            for i in range(nx):
-                xs[i] = out[i] + hh * k2[i]
+            rk4_stage(out, hh, k2, xs)
             if plant_rhs(xs, a, wind, u, net, k, k3, meas, rec, False) != 0:
                 return 3, t_new
-            for i in range(nx):
-                xs[i] = out[i] + h * k3[i]
+            rk4_stage(out, h, k3, xs)
             if plant_rhs(xs, a, wind, u, net, k, k4, meas, rec, False) != 0:
                 return 3, t_new
+            rk4_combine(out, h, k1, k2, k3, k4, xs)
+            out[:] = xs
             finite = True
             for i in range(nx):
-                v = out[i] + h6 * (k1[i] + 2.0 * (k2[i] + k3[i]) + k4[i])
-                out[i] = v
-                if not np.isfinite(v):
+                if not np.isfinite(out[i]):
                     finite = False
             t_new = tb if step == ns - 1 else ta + (step + 1) * h
             if not finite:

@@ -490,57 +490,43 @@ class Plant:
         self.set_events(())
 
     def _unit_tables(self) -> Units:
-        """The kernel's unit tables (``envs.plant_kernel``), built from each component's packed
-        parameters."""
+        """The kernel's unit tables (``envs.plant_kernel.Units``), built from each component's
+        packed parameters (a defaults object gives a table's width when no unit has it)."""
         from envs.constants import S_BASE
-        from envs.rsc_pi import rsc_pi_pack
-
-        def rows(vals, width):
-            return np.array(vals, dtype=float).reshape(len(vals), width)
-
-        d_idx, dd, dr, dc, dt, dp, daux = [], [], [], [], [], [], []
-        for u in self.dfig_units:
-            act = u.act if u.external else (-1, -1)
-            d_idx.append((u.pos, u.i_m.start, -1 if u.external else u.i_r.start, u.i_c.start, u.i_p.start, *act))
-            dd.append(u.p.packed)
-            dr.append(rsc_pi_pack(u.p, u.rp))
-            dc.append(u.cp.packed)
-            dt.append(u.tp.packed)
-            dp.append(u.pp.packed)
-            daux.append((self.s_mach[u.pos] / S_BASE, u.v_ref))
-        s_idx, ss, se, sx, sg, saux = [], [], [], [], [], []
-        from envs.sg_controls import ExciterParams, GovernorParams, PSSParams
-
-        for u in self.sg_units:
-            s_idx.append((u.pos, u.i_m.start, -1 if u.i_a is None else u.i_a.start,
-                          -1 if u.i_s is None else u.i_s.start, -1 if u.i_g is None else u.i_g.start,
-                          u.act if u.external else -1))
-            ss.append(u.p.packed)
-            se.append(u.ep.packed)
-            sx.append(u.sp.packed if u.sp is not None else np.zeros(len(PSSParams().packed)))
-            sg.append(u.gp.packed if u.gp is not None else np.zeros(len(GovernorParams().packed)))
-            saux.append((u.v_ref, u.p_ref))
         from envs.converter import ConverterParams
         from envs.dfig import DFIGParams
-        from envs.rsc_pi import RSCPIParams
+        from envs.rsc_pi import RSCPIParams, rsc_pi_pack
         from envs.sg import SGParams
+        from envs.sg_controls import ExciterParams, GovernorParams, PSSParams
         from envs.turbine import PitchParams, TurbineParams
 
-        def width(obj):
-            return len(obj)
+        def table(vals, default):
+            return np.array(vals, dtype=float).reshape(len(vals), len(default))
 
+        dfig, sg = self.dfig_units, self.sg_units
+        d_idx = [(u.pos, u.i_m.start, -1 if u.external else u.i_r.start, u.i_c.start, u.i_p.start,
+                  *(u.act if u.external else (-1, -1))) for u in dfig]
+        s_idx = [(u.pos, u.i_m.start, -1 if u.i_a is None else u.i_a.start, -1 if u.i_s is None else u.i_s.start,
+                  -1 if u.i_g is None else u.i_g.start, u.act if u.external else -1) for u in sg]
+        pss0, gov0 = PSSParams().packed, GovernorParams().packed
         m_off = np.zeros(self.n_gen, dtype=np.int64)
         for g, sl in self.measurement_slices.items():
             m_off[self.gen_names.index(g)] = sl.start
         return Units(
-            d_idx=np.array(d_idx, dtype=np.int64).reshape(len(d_idx), 7),
-            d_dfig=rows(dd, width(DFIGParams().packed)), d_rsc=rows(dr, width(rsc_pi_pack(DFIGParams(), RSCPIParams()))),
-            d_conv=rows(dc, width(ConverterParams().packed)), d_turb=rows(dt, width(TurbineParams().packed)),
-            d_pitch=rows(dp, width(PitchParams().packed)), d_aux=rows(daux, 2),
-            s_idx=np.array(s_idx, dtype=np.int64).reshape(len(s_idx), 6),
-            s_sg=rows(ss, width(SGParams().packed)), s_exc=rows(se, width(ExciterParams().packed)),
-            s_pss=rows(sx, width(PSSParams().packed)), s_gov=rows(sg, width(GovernorParams().packed)),
-            s_aux=rows(saux, 2), to_mach=np.ascontiguousarray(self._to_mach, dtype=float), m_off=m_off)
+            d_idx=np.array(d_idx, dtype=np.int64).reshape(len(dfig), 7),
+            d_dfig=table([u.p.packed for u in dfig], DFIGParams().packed),
+            d_rsc=table([rsc_pi_pack(u.p, u.rp) for u in dfig], rsc_pi_pack(DFIGParams(), RSCPIParams())),
+            d_conv=table([u.cp.packed for u in dfig], ConverterParams().packed),
+            d_turb=table([u.tp.packed for u in dfig], TurbineParams().packed),
+            d_pitch=table([u.pp.packed for u in dfig], PitchParams().packed),
+            d_aux=table([(self.s_mach[u.pos] / S_BASE, u.v_ref) for u in dfig], (0.0, 0.0)),
+            s_idx=np.array(s_idx, dtype=np.int64).reshape(len(sg), 6),
+            s_sg=table([u.p.packed for u in sg], SGParams().packed),
+            s_exc=table([u.ep.packed for u in sg], ExciterParams().packed),
+            s_pss=table([u.sp.packed if u.sp is not None else np.zeros_like(pss0) for u in sg], pss0),
+            s_gov=table([u.gp.packed if u.gp is not None else np.zeros_like(gov0) for u in sg], gov0),
+            s_aux=table([(u.v_ref, u.p_ref) for u in sg], (0.0, 0.0)),
+            to_mach=np.ascontiguousarray(self._to_mach, dtype=float), m_off=m_off)
 
     def _networks(self, solvers) -> Networks:
         """The kernel's stacked network configurations (``envs.plant_kernel.Networks``)."""

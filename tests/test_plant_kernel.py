@@ -97,3 +97,21 @@ def test_the_kernel_comparison_sees_a_one_part_in_1e10_change(tmp_path, python_r
     """The comparison above fails when one side's input moves by 1e-10 (the wind speed)."""
     with pytest.raises(AssertionError):
         _compare(_run(tmp_path, jit=True, perturb=1.0 + 1e-10), python_run)
+
+
+def test_advance_takes_the_steps_of_the_generic_integrator():
+    """``Plant.advance`` over 0.1 s with a line fault switching inside a step interval equals the
+    last point of ``envs.integrate.integrate`` on ``segment_rhs`` (same segments, steps, RK4)."""
+    from envs.faults import LineFault
+    from envs.integrate import integrate
+    from envs.system import Plant
+
+    plant = Plant.from_case("rps", slip=0.1, external=["WF"])
+    plant.set_events([LineFault("L4", t_on=0.0305, t_clear=0.0555)])
+    a = plant.action0 * 1.02
+    t, x = plant.advance(plant.x0, 0.0, 0.1, 1e-3, a)
+    ts, xs = integrate(lambda ta, tb: plant.segment_rhs(ta, tb, a), plant.x0, 0.0, 0.1, 1e-3,
+                       breakpoints=plant.switching_times)
+    assert t == ts[-1] == 0.1
+    np.testing.assert_array_equal(x, xs[-1])
+    assert np.abs(x - plant.x0).max() > 1e-3
