@@ -38,7 +38,7 @@ from envs.sg_controls import exciter_derivatives_s, exciter_efd_s, governor_deri
 from envs.stator_network import network_currents
 from envs.turbine import aero_torque_s, mppt_power_s, pitch_derivatives_s
 
-__all__ = ["Units", "Networks", "plant_rhs", "plant_advance", "plant_termination",
+__all__ = ["Units", "Networks", "pack_plant", "unpack_plant", "plant_rhs", "plant_advance", "plant_termination",
            "OK", "TERMINATED", "NON_FINITE", "SINGULAR",
            "NONE", "SYNCHRONISM", "TRIP", "COLLAPSE"]
 
@@ -84,15 +84,83 @@ class Networks(NamedTuple):
     rot: np.ndarray
 
 
+_N_FLOAT = 15    # float tables: the 12 of Units (field order), then y_src, m0_inv, stack of Networks
+_N_INT = 5       # int tables: d_idx, s_idx, m_off of Units, then has_inv, rot of Networks
+
+
+def pack_plant(units: Units, nets: Networks):
+    """``(fp, ip)``: every table of ``units`` and ``nets`` in one float64 and one int64 vector
+    (a compiled call checks the type of each argument, ~0.3 us per array: two vectors instead of
+    twenty). ``ip`` starts with a header: ``(offset, rows, columns)`` of each float table in
+    ``fp`` and of each int table in ``ip``, then ``(n_topologies, 2 n_gen, 1 + 2 n_rot)``;
+    :func:`unpack_plant` returns the views."""
+    def two_d(t):
+        return t if t.ndim == 2 else t.reshape(1, t.size) if t.ndim == 1 else t.reshape(t.shape[0], -1)
+
+    ftabs = [two_d(t) for t in units if t.dtype.kind == "f"]
+    ftabs += [two_d(nets.y_src), two_d(nets.m0_inv), two_d(nets.stack)]
+    itabs = [two_d(t) for t in units if t.dtype.kind != "f"]
+    itabs += [two_d(nets.has_inv.astype(np.int64)), two_d(nets.rot)]
+    if len(ftabs) != _N_FLOAT or len(itabs) != _N_INT:
+        raise TypeError(f"pack_plant: expected {_N_FLOAT} float and {_N_INT} int tables, got {len(ftabs)} "
+                        f"and {len(itabs)}")
+    head, off = [], 0
+    for t in ftabs:
+        head += [off, t.shape[0], t.shape[1]]
+        off += t.size
+    ioff = 3 * (_N_FLOAT + _N_INT + 1)
+    for t in itabs:
+        head += [ioff, t.shape[0], t.shape[1]]
+        ioff += t.size
+    head += [nets.y_src.shape[0], nets.y_src.shape[1], nets.stack.shape[1]]
+    fp = np.concatenate([np.ascontiguousarray(t, dtype=float).ravel() for t in ftabs])
+    ip = np.concatenate([np.array(head, dtype=np.int64)]
+                        + [np.ascontiguousarray(t, dtype=np.int64).ravel() for t in itabs])
+    return fp, ip
+
+
 @njit
-def plant_rhs(x, a, wind, u, net, k, dx, meas, rec, want):
+def _ftab(fp, ip, i):
+    o, r, c = ip[3 * i], ip[3 * i + 1], ip[3 * i + 2]
+    return fp[o:o + r * c].reshape((r, c))
+
+
+@njit
+def _itab(ip, j):
+    h = 3 * (_N_FLOAT + j)
+    o, r, c = ip[h], ip[h + 1], ip[h + 2]
+    return ip[o:o + r * c].reshape((r, c))
+
+
+@njit
+def unpack_plant(fp, ip):
+    """``(Units, Networks)``: views into the vectors of :func:`pack_plant`."""
+    h = 3 * (_N_FLOAT + _N_INT)
+    nt, n2, nk = ip[h], ip[h + 1], ip[h + 2]
+    u = Units(_itab(ip, 0), _ftab(fp, ip, 0), _ftab(fp, ip, 1), _ftab(fp, ip, 2), _ftab(fp, ip, 3),
+              _ftab(fp, ip, 4), _ftab(fp, ip, 5), _itab(ip, 1), _ftab(fp, ip, 6), _ftab(fp, ip, 7),
+              _ftab(fp, ip, 8), _ftab(fp, ip, 9), _ftab(fp, ip, 10), _ftab(fp, ip, 11)[0], _itab(ip, 2)[0])
+    net = Networks(_ftab(fp, ip, 12).reshape((nt, n2, 2 * n2)), _ftab(fp, ip, 13).reshape((nt, n2, n2)),
+                   _ftab(fp, ip, 14).reshape((nt, nk, n2 * n2)), _itab(ip, 3)[0] != 0, _itab(ip, 4)[0])
+    return u, net
+
+
+@njit
+def plant_rhs(x, a, wind, fp, ip, k, dx, meas, rec, want):
     """``dx/dt`` of the plant at ``x`` with the network configuration ``k`` into ``dx``.
 
-    ``a`` the actions, ``wind`` (nd,) the wind speeds (m/s), ``u`` :class:`Units`, ``net``
-    :class:`Networks`. With ``want`` true, also the measurements into ``meas`` (order
+    ``a`` the actions, ``wind`` (nd,) the wind speeds (m/s), ``fp, ip`` the tables of
+    :func:`pack_plant`. With ``want`` true, also the measurements into ``meas`` (order
     ``Plant.measurement_names_flat``) and ``[Iq, Id, Vq, Vd]`` of every generator (machine
     frame, machine base) into ``rec`` (n_gen, 4). Returns :data:`OK` or :data:`SINGULAR`.
     """
+    u, net = unpack_plant(fp, ip)
+    return _rhs(x, a, wind, u, net, k, dx, meas, rec, want)
+
+
+@njit
+def _rhs(x, a, wind, u, net, k, dx, meas, rec, want):
+    """:func:`plant_rhs` on the unpacked tables."""
     n = u.to_mach.shape[0]
     cs = np.ones(n)
     sn = np.zeros(n)
@@ -188,7 +256,7 @@ def plant_rhs(x, a, wind, u, net, k, dx, meas, rec, want):
 
 
 @njit
-def plant_termination(x, u, delta_idx, collapse, protection, synchronism):
+def plant_termination(x, fp, ip, delta_idx, collapse, protection, synchronism):
     """``(code, unit)``: why an episode must end at ``x`` (the codes :data:`NONE`,
     :data:`SYNCHRONISM`, :data:`TRIP`, :data:`COLLAPSE`) and the DFIG row concerned (-1).
 
@@ -196,6 +264,12 @@ def plant_termination(x, u, delta_idx, collapse, protection, synchronism):
     voltage above its trip level (``protection``, ``envs.converter.dc_overvoltage_s``), a
     DC-link voltage below ``collapse`` times nominal (always: outside the converter model).
     """
+    return _termination(x, unpack_plant(fp, ip)[0], delta_idx, collapse, protection, synchronism)
+
+
+@njit
+def _termination(x, u, delta_idx, collapse, protection, synchronism):
+    """:func:`plant_termination` on the unpacked tables."""
     if synchronism and delta_idx.shape[0] >= 2:
         lo = x[delta_idx[0]]
         hi = lo
@@ -217,14 +291,14 @@ def plant_termination(x, u, delta_idx, collapse, protection, synchronism):
 
 
 @njit
-def plant_advance(x, a, wind, u, net, seg_a, seg_b, seg_n, seg_k, delta_idx, collapse, protection,
-                  synchronism, out):
-    """Classical RK4 over the segments ``(seg_a[i], seg_b[i])`` (``seg_n[i]`` equal steps each,
-    network configuration ``seg_k[i]``; ``envs.integrate.segment_grid``), from ``x`` into
+def plant_advance(x, a, wind, fp, ip, segs, delta_idx, collapse, protection, synchronism, out):
+    """Classical RK4 over the segments ``segs[i] = (a, b, n, k)`` (``n`` equal steps from ``a``
+    to ``b`` with network configuration ``k``; ``envs.integrate.segment_grid``), from ``x`` into
     ``out``, by ``envs.integrate.rk4_stage`` / ``rk4_combine`` (as ``envs.integrate.rk4_step``). After every step: a
     non-finite state stops with :data:`NON_FINITE`, a :func:`plant_termination` reason with
     :data:`TERMINATED`. Returns ``(status, t)``, ``t`` the time reached.
     """
+    u, net = unpack_plant(fp, ip)
     nx = x.shape[0]
     k1 = np.empty(nx)
     k2 = np.empty(nx)
@@ -234,22 +308,22 @@ def plant_advance(x, a, wind, u, net, seg_a, seg_b, seg_n, seg_k, delta_idx, col
     meas = np.empty(0)
     rec = np.empty((0, 4))
     out[:] = x
-    t_new = seg_a[0]
-    for g in range(seg_a.shape[0]):
-        ta, tb, ns, k = seg_a[g], seg_b[g], seg_n[g], seg_k[g]
+    t_new = segs[0, 0]
+    for g in range(segs.shape[0]):
+        ta, tb, ns, k = segs[g, 0], segs[g, 1], int(segs[g, 2]), int(segs[g, 3])
         h = (tb - ta) / ns
         hh = 0.5 * h
         for step in range(ns):
-            if plant_rhs(out, a, wind, u, net, k, k1, meas, rec, False) != 0:
+            if _rhs(out, a, wind, u, net, k, k1, meas, rec, False) != 0:
                 return 3, t_new
             rk4_stage(out, hh, k1, xs)
-            if plant_rhs(xs, a, wind, u, net, k, k2, meas, rec, False) != 0:
+            if _rhs(xs, a, wind, u, net, k, k2, meas, rec, False) != 0:
                 return 3, t_new
             rk4_stage(out, hh, k2, xs)
-            if plant_rhs(xs, a, wind, u, net, k, k3, meas, rec, False) != 0:
+            if _rhs(xs, a, wind, u, net, k, k3, meas, rec, False) != 0:
                 return 3, t_new
             rk4_stage(out, h, k3, xs)
-            if plant_rhs(xs, a, wind, u, net, k, k4, meas, rec, False) != 0:
+            if _rhs(xs, a, wind, u, net, k, k4, meas, rec, False) != 0:
                 return 3, t_new
             rk4_combine(out, h, k1, k2, k3, k4, xs)
             out[:] = xs
@@ -260,6 +334,6 @@ def plant_advance(x, a, wind, u, net, seg_a, seg_b, seg_n, seg_k, delta_idx, col
             t_new = tb if step == ns - 1 else ta + (step + 1) * h
             if not finite:
                 return 2, t_new
-            if plant_termination(out, u, delta_idx, collapse, protection, synchronism)[0] != 0:
+            if _termination(out, u, delta_idx, collapse, protection, synchronism)[0] != 0:
                 return 1, t_new
     return 0, t_new

@@ -27,7 +27,7 @@ from __future__ import annotations
 import numpy as np
 
 from envs.errors import SimulationError, SingularNetworkError
-from envs.plant_kernel import (COLLAPSE, SINGULAR, SYNCHRONISM, TRIP, Networks, Units, plant_advance,
+from envs.plant_kernel import (COLLAPSE, SINGULAR, SYNCHRONISM, TRIP, Networks, Units, pack_plant, plant_advance,
                                plant_rhs, plant_termination)
 from envs.scalar import python_form
 from envs.stator_network import StatorNetworkSolver, rotation_t
@@ -558,6 +558,7 @@ class Plant:
         self._topos = topos
         self._topo_k = [next(i for i, t in enumerate(unique) if t is tp) for tp in topos]
         self._nets = self._networks([t.solver for t in unique])
+        self._fp, self._ip = pack_plant(self._units, self._nets)
         self.switching_times = tuple(sched.times)
 
     def topology_index(self, t: float) -> int:
@@ -617,32 +618,33 @@ class Plant:
         wind speed is :attr:`wind_speed`. This is the function to differentiate for a
         linearisation (LIN: ``envs.linearize``).
         """
-        return self._evaluate(x, actions, self._nets, self._topo_k[self.schedule.index(t)])[0]
+        return self._evaluate(x, actions, (self._fp, self._ip), self._topo_k[self.schedule.index(t)])[0]
 
     def segment_rhs(self, a: float, b: float, actions: np.ndarray | None = None):
         """``f(t, x)`` with the network of the open interval ``(a, b)`` fixed (for ``integrate``)."""
         k = self._topo_k[self.schedule.index(0.5 * (a + b))]
-        nets = self._nets
-        return lambda t, x: self._evaluate(x, actions, nets, k)[0]
+        packed = (self._fp, self._ip)
+        return lambda t, x: self._evaluate(x, actions, packed, k)[0]
 
     def network_solution(self, x: np.ndarray, t: float = 0.0):
         """The stator-network solve at ``(t, x)``: ``(I_T, V_T)`` per generator, each ``(n_gen, 2)``
         in the machine's own [q, d] frame (currents on the machine base)."""
-        rec = self._evaluate(x, None, self._nets, self._topo_k[self.schedule.index(t)], want=True)[2]
+        rec = self._evaluate(x, None, (self._fp, self._ip), self._topo_k[self.schedule.index(t)], want=True)[2]
         return rec[:, :2].copy(), rec[:, 2:].copy()
 
     def _actions(self, actions) -> np.ndarray:
         return self.action0 if actions is None else np.ascontiguousarray(actions, dtype=float)
 
-    def _evaluate(self, x, actions, nets, k, want=False):
+    def _evaluate(self, x, actions, packed, k, want=False):
         """``(dx, meas, rec)`` of ``envs.plant_kernel.plant_rhs`` (compiled, or its Python form when
-        not :attr:`fast`) at ``x`` with network configuration ``k`` of ``nets``."""
+        not :attr:`fast`) at ``x`` with network configuration ``k`` of ``packed``
+        (``pack_plant``'s ``(fp, ip)``)."""
         x = np.ascontiguousarray(x, dtype=float)
         dx = np.zeros_like(x)
         meas = np.empty(self._n_meas if want else 0)
         rec = np.zeros((self.n_gen if want else 0, 4))
         fn = plant_rhs if self.fast else python_form(plant_rhs)
-        if fn(x, self._actions(actions), self.wind_speed, self._units, nets, k, dx, meas, rec, want) == SINGULAR:
+        if fn(x, self._actions(actions), self.wind_speed, *packed, k, dx, meas, rec, want) == SINGULAR:
             raise SingularNetworkError("the stator-network matrix (1 + Y_red Z) is singular at this state")
         return dx, meas, rec
 
@@ -680,7 +682,7 @@ class Plant:
         reactive reference: ``tan(phi) Pref`` in pf mode). SG: ``Pe, Qe`` (Eq. 6), ``Vt``,
         ``Iq, Id``, ``omega`` (``envs.plant_kernel.plant_rhs``).
         """
-        return self._evaluate(x, actions, self._nets, self._topo_k[self.schedule.index(t)], want=True)[1]
+        return self._evaluate(x, actions, (self._fp, self._ip), self._topo_k[self.schedule.index(t)], want=True)[1]
 
     def measure_history(self, ts, xs, actions=None) -> dict[str, dict[str, np.ndarray]]:
         """Measurements along a trajectory: ``{gen: {name: (m,) array}}``."""
@@ -718,16 +720,13 @@ class Plant:
         """
         from envs.integrate import segment_grid
 
-        grid = segment_grid(t0, t1, dt, self.switching_times)
-        seg_a = np.array([g[0] for g in grid])
-        seg_b = np.array([g[1] for g in grid])
-        seg_n = np.array([g[2] for g in grid], dtype=np.int64)
-        seg_k = np.array([self._topo_k[self.schedule.index(0.5 * (g[0] + g[1]))] for g in grid], dtype=np.int64)
+        segs = np.array([(a, b, n, self._topo_k[self.schedule.index(0.5 * (a + b))])
+                         for a, b, n in segment_grid(t0, t1, dt, self.switching_times)], dtype=float)
         x = np.ascontiguousarray(x, dtype=float)
         out = np.empty_like(x)
         fn = plant_advance if self.fast else python_form(plant_advance)
-        status, t = fn(x, self._actions(actions), self.wind_speed, self._units, self._nets, seg_a, seg_b, seg_n,
-                       seg_k, self._delta_idx, float(self.VDC_COLLAPSE), self._protection, self._synchronism, out)
+        status, t = fn(x, self._actions(actions), self.wind_speed, self._fp, self._ip, segs, self._delta_idx,
+                       float(self.VDC_COLLAPSE), self._protection, self._synchronism, out)
         if status == SINGULAR:
             raise SingularNetworkError("the stator-network matrix (1 + Y_red Z) is singular at this state")
         if status == 2:
@@ -746,7 +745,8 @@ class Plant:
 
     def _termination(self, x, protection, synchronism):
         x = np.ascontiguousarray(x, dtype=float)
-        return plant_termination(x, self._units, self._delta_idx, float(self.VDC_COLLAPSE), protection, synchronism)
+        return plant_termination(x, self._fp, self._ip, self._delta_idx, float(self.VDC_COLLAPSE), protection,
+                                 synchronism)
 
     def terminates(self, x: np.ndarray) -> bool:
         """``termination_reason(x) is not None`` (the compiled test that :meth:`advance` applies
@@ -798,8 +798,9 @@ class Plant:
         if self._eig0 is None:
             from envs.integrate import numerical_jacobian
 
-            nets = self._networks([_Topology(self.schedule.pre, self._z_sys, self._rotating).solver])
-            self._eig0 = np.linalg.eigvals(numerical_jacobian(lambda y: self._evaluate(y, None, nets, 0)[0], self.x0))
+            packed = pack_plant(self._units, self._networks([_Topology(self.schedule.pre, self._z_sys,
+                                                                        self._rotating).solver]))
+            self._eig0 = np.linalg.eigvals(numerical_jacobian(lambda y: self._evaluate(y, None, packed, 0)[0], self.x0))
         return self._eig0
 
     def step_check(self, dt: float):
