@@ -11,16 +11,60 @@ Compilation: ``numba.njit(cache=True)`` (compiled once per machine, cached on di
 ``fastmath`` or ``parallel``: IEEE float64 arithmetic in the written order, independent of the
 thread count. ``NUMBA_DISABLE_JIT=1`` runs the same functions as plain Python (the equality test
 of the kernel, ``tests/test_plant_kernel.py``).
+
+Cache: numba re-compiles a cached function when its own file changes, not when a function it
+calls (in another file) does; the plant kernel calls every component module. So the compiled
+plant functions are cached in a folder named by a hash of all the modules in
+:data:`COMPILED_MODULES` (:func:`cache_dir`): an edit of any equation starts a fresh cache.
 """
 from __future__ import annotations
+
+import hashlib
+import os
 
 import numba
 import numpy as np
 
-__all__ = ["njit", "elementwise", "python_form"]
+__all__ = ["njit", "elementwise", "python_form", "cache_dir", "COMPILED_MODULES"]
 
-njit = numba.njit(cache=True)
-"""The decorator of every compiled plant function (``numba.njit(cache=True)``, no fastmath)."""
+COMPILED_MODULES = ("scalar", "dfig", "rsc_pi", "converter", "turbine", "sg", "sg_controls", "stator_network",
+                    "integrate", "plant_kernel")
+"""The ``envs`` modules whose compiled functions call each other (the key of :func:`cache_dir`)."""
+
+
+def cache_dir(sources, base: str | None = None) -> str:
+    """The cache folder of the compiled plant functions for the given module source texts
+    (bytes): ``<base>/envs-<sha256 of the sources, 16 hex digits>``; ``base`` defaults to
+    ``$NUMBA_CACHE_DIR`` or ``~/.cache/torchmpc/numba``."""
+    h = hashlib.sha256()
+    for src in sources:
+        h.update(hashlib.sha256(src).digest())
+    if base is None:
+        base = os.environ.get("NUMBA_CACHE_DIR") or os.path.join(os.path.expanduser("~"), ".cache", "torchmpc", "numba")
+    return os.path.join(base, "envs-" + h.hexdigest()[:16])
+
+
+def _module_sources():
+    here = os.path.dirname(os.path.abspath(__file__))
+    out = []
+    for m in COMPILED_MODULES:
+        with open(os.path.join(here, m + ".py"), "rb") as f:
+            out.append(f.read())
+    return out
+
+
+_CACHE_DIR = cache_dir(_module_sources())
+
+
+def njit(fn):
+    """The decorator of every compiled plant function: ``numba.njit(cache=True)`` (no fastmath),
+    cached under :func:`cache_dir` of the present sources."""
+    old = numba.config.CACHE_DIR
+    numba.config.CACHE_DIR = _CACHE_DIR
+    try:
+        return numba.njit(cache=True)(fn)
+    finally:
+        numba.config.CACHE_DIR = old
 
 
 def elementwise(fn, *args, const=()):

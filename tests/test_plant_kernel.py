@@ -115,3 +115,17 @@ def test_advance_takes_the_steps_of_the_generic_integrator():
     assert t == ts[-1] == 0.1
     np.testing.assert_array_equal(x, xs[-1])
     assert np.abs(x - plant.x0).max() > 1e-3
+
+
+def test_the_compiled_cache_is_keyed_by_every_compiled_module():
+    """An edit of any one compiled module (here the DFIG's) moves the cache folder, so the plant
+    kernel is never served from a cache compiled against an older component equation."""
+    from envs.scalar import COMPILED_MODULES, _module_sources, cache_dir
+
+    src = _module_sources()
+    here = cache_dir(src, base="b")
+    i = COMPILED_MODULES.index("dfig")
+    edited = src[:i] + [src[i] + b"\n# edit\n"] + src[i + 1:]
+    assert cache_dir(edited, base="b") != here and cache_dir(list(src), base="b") == here
+    assert set(COMPILED_MODULES) >= {"dfig", "rsc_pi", "converter", "turbine", "sg", "sg_controls",
+                                     "stator_network", "integrate", "plant_kernel"}
