@@ -3,7 +3,8 @@
 Prints, for a case (``rps`` by default) at the plant's default RK4 step:
 
 - the step check (fastest mode of the numerical linearisation, the largest stable step);
-- the cost of one right-hand-side evaluation (median of repeated timings);
+- the cost of one right-hand-side evaluation and of ``Plant.advance`` over one 1 ms control
+  interval (medians of repeated timings);
 - the **real-time factor** (simulated seconds per wall-clock second) of the plant alone, for a
   run without events and for a run with a 0.1 s mid-line fault on ``L3-1`` (RK4 only: no
   measurement post-processing, one core);
@@ -61,6 +62,9 @@ def run(case: str = "rps", duration: float = 5.0, dt: float | None = None, fault
     t_rhs = _median_time(lambda: [f(0.0, x0) for _ in range(n_rep)], 5) / n_rep
     res["rhs_us"] = t_rhs * 1e6
     print(f"one rhs evaluation: {t_rhs * 1e6:.1f} us (4 per RK4 step)", file=out)
+    t_adv = _median_time(lambda: [plant.advance(x0, 0.0, 1e-3, h) for _ in range(n_rep)], 5) / n_rep
+    res["advance_1ms_us"] = t_adv * 1e6
+    print(f"Plant.advance over one 1 ms control interval: {t_adv * 1e6:.1f} us", file=out)
 
     def timed(events, T):
         plant.set_events(events)

@@ -1,7 +1,7 @@
 """The assembled dynamic plant: machines, controls, turbines, converters and the network.
 
 See the section "The assembled plant" of ``envs/README.md`` for the state layout, the solve, the
-fused kernel, the integrator's step and the choices made.
+compiled kernel, the integrator's step and the choices made.
 
 The stator-network solve (S1) is ``envs.stator_network``; the compiled right-hand side, RK4
 step and termination test that compose the components' equations are ``envs.plant_kernel``.
@@ -123,7 +123,7 @@ class Plant:
         external : sequence of str, optional
             Generators driven by actions (default: those whose case control is ``external``).
         fast : bool
-            Use the fused kernel in :meth:`rhs` (see the class docstring).
+            Run the compiled plant kernel (default), else its Python form (see the class docstring).
         """
         from envs.case import Case, load_case
         from envs.powerflow import solve_power_flow
