@@ -74,17 +74,19 @@ class Units(NamedTuple):
 class Networks(NamedTuple):
     """Every network configuration of the event schedule, stacked on the first axis
     (``envs.stator_network.StatorNetworkSolver`` of each): ``y_src`` (nt, 2n, 4n), ``m0_inv``
-    (nt, 2n, 2n; zeros where not factorised), ``stack`` (nt, 1 + 2 n_rot, 4 n^2), ``has_inv``
+    (nt, 2n, 2n; zeros where not factorised), ``g_rot`` (nt, 2 n_rot, 2n, 2), ``stack``
+    (nt, 1 + 2 n_rot, 4 n^2), ``has_inv``
     (nt,) bool, and the positions ``rot`` (n_rot,) of the rotating generators."""
 
     y_src: np.ndarray
     m0_inv: np.ndarray
+    g_rot: np.ndarray
     stack: np.ndarray
     has_inv: np.ndarray
     rot: np.ndarray
 
 
-_N_FLOAT = 15    # float tables: the 12 of Units (field order), then y_src, m0_inv, stack of Networks
+_N_FLOAT = 16    # float tables: the 12 of Units (field order), then y_src, m0_inv, g_rot, stack of Networks
 _N_INT = 5       # int tables: d_idx, s_idx, m_off of Units, then has_inv, rot of Networks
 
 
@@ -95,10 +97,10 @@ def pack_plant(units: Units, nets: Networks):
     ``fp`` and of each int table in ``ip``, then ``(n_topologies, 2 n_gen, 1 + 2 n_rot)``;
     :func:`unpack_plant` returns the views."""
     def two_d(t):
-        return t if t.ndim == 2 else t.reshape(1, t.size) if t.ndim == 1 else t.reshape(t.shape[0], -1)
+        return t if t.ndim == 2 else t.reshape(1, t.size) if t.ndim == 1 else t.reshape(t.shape[0], t[0].size)
 
     ftabs = [two_d(t) for t in units if t.dtype.kind == "f"]
-    ftabs += [two_d(nets.y_src), two_d(nets.m0_inv), two_d(nets.stack)]
+    ftabs += [two_d(nets.y_src), two_d(nets.m0_inv), two_d(nets.g_rot), two_d(nets.stack)]
     itabs = [two_d(t) for t in units if t.dtype.kind != "f"]
     itabs += [two_d(nets.has_inv.astype(np.int64)), two_d(nets.rot)]
     if len(ftabs) != _N_FLOAT or len(itabs) != _N_INT:
@@ -140,8 +142,10 @@ def unpack_plant(fp, ip):
     u = Units(_itab(ip, 0), _ftab(fp, ip, 0), _ftab(fp, ip, 1), _ftab(fp, ip, 2), _ftab(fp, ip, 3),
               _ftab(fp, ip, 4), _ftab(fp, ip, 5), _itab(ip, 1), _ftab(fp, ip, 6), _ftab(fp, ip, 7),
               _ftab(fp, ip, 8), _ftab(fp, ip, 9), _ftab(fp, ip, 10), _ftab(fp, ip, 11)[0], _itab(ip, 2)[0])
+    nr = (nk - 1) // 2
     net = Networks(_ftab(fp, ip, 12).reshape((nt, n2, 2 * n2)), _ftab(fp, ip, 13).reshape((nt, n2, n2)),
-                   _ftab(fp, ip, 14).reshape((nt, nk, n2 * n2)), _itab(ip, 3)[0] != 0, _itab(ip, 4)[0])
+                   _ftab(fp, ip, 14).reshape((nt, 2 * nr, n2, 2)), _ftab(fp, ip, 15).reshape((nt, nk, n2 * n2)),
+                   _itab(ip, 3)[0] != 0, _itab(ip, 4)[0])
     return u, net
 
 
@@ -183,7 +187,8 @@ def _rhs(x, a, wind, u, net, k, dx, meas, rec, want):
         e_src[2 * pos] = c * x[m + 1]    # T(delta) [E'q, 0]
         e_src[2 * pos + 1] = s * x[m + 1]
     ixy = np.empty(2 * n)
-    if not network_currents(e_src, cs, sn, net.rot, net.y_src[k], net.m0_inv[k], net.stack[k], net.has_inv[k], ixy):
+    if not network_currents(e_src, cs, sn, net.rot, net.y_src[k], net.m0_inv[k], net.g_rot[k], net.stack[k],
+                            net.has_inv[k], ixy):
         return 3
     tm = u.to_mach
 

@@ -302,6 +302,7 @@ def networks(solvers) -> Networks:
     return Networks(
         y_src=np.stack([s.y_src for s in solvers]),
         m0_inv=np.stack([s.m0_inv if s.m0_inv is not None else np.zeros((n2, n2)) for s in solvers]),
+        g_rot=np.stack([s.g_rot for s in solvers]),
         stack=np.stack([s.stack_ext for s in solvers]),
         has_inv=np.array([s.m0_inv is not None for s in solvers], dtype=np.bool_),
         rot=np.ascontiguousarray(solvers[0].rot_idx, dtype=np.int64))

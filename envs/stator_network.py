@@ -23,9 +23,10 @@ equals ``R W R^T`` with ``W = D Z D``. Split ``W`` into its rotation-invariant p
 ``2 theta``:
 ``R W R^T = a 1 + b J + cos(2 theta) [[p, q], [q, -p]] + sin(2 theta) [[-q, p], [p, q]]``.
 So the system matrix of (S1) is ``M = M0 + sum_k (cos 2theta_k C_k + sin 2theta_k S_k)`` with
-``M0, C_k, S_k`` precomputed once per network topology; only a weighted sum and one dense solve
-remain per evaluation. DFIG frames are fixed (theta = 0), so with no rotating machine ``M0`` is
-factorised (inverted) once per topology.
+``M0, C_k, S_k`` precomputed once per network topology. ``C_k, S_k`` are non-zero only on the
+two columns of generator k, so with ``M0`` factorised once (inverted) ``M = M0 (1 + G)`` needs
+one solve of size ``2 n_rot`` per evaluation (:func:`network_currents`). DFIG frames are fixed
+(theta = 0), so with no rotating machine ``M = M0``.
 
 The per-evaluation part, ``M = M0 + sum_k (cos 2theta_k C_k + sin 2theta_k S_k)`` and the solve
 (or the product with ``M0^-1``), is the compiled :func:`network_currents`, called by the plant
@@ -82,13 +83,18 @@ def lu_solve(a, b):
 
 
 @njit
-def network_currents(e_src, cos_t, sin_t, rot, y_src, m0_inv, stack, has_inv, out):
+def network_currents(e_src, cos_t, sin_t, rot, y_src, m0_inv, g_rot, stack, has_inv, out):
     """The stator currents ``I_XY`` (2n,) of (S1) into ``out``; False if the matrix is singular.
 
     ``e_src`` (4n,) is ``[E'_XY, I_src]`` (system pu); ``cos_t, sin_t`` (n,) the frame angles'
     cosines and sines (only the rotating generators ``rot`` enter the matrix); ``y_src``
-    ``[Y_red, -1]``; ``m0_inv`` ``M0^-1`` when ``has_inv`` (no rotating generator), else
-    ``stack`` ``[M0; C_k...; S_k...]`` flattened row-wise (1 + 2 n_rot, 4 n^2).
+    ``[Y_red, -1]``. With ``has_inv`` (``M0`` invertible): ``m0_inv`` is ``M0^-1`` and ``g_rot``
+    (2 n_rot, 2n, 2) holds ``M0^-1 C_k`` and ``M0^-1 S_k`` on the two columns of rotating
+    generator k (the only non-zero ones): ``M = M0 (1 + G)`` with ``G`` non-zero on those
+    ``q = 2 n_rot`` columns ``P`` only, so ``(1 + G) z = M0^-1 rhs`` is one ``q x q`` solve for
+    ``z_P`` and ``z = M0^-1 rhs - G[:, P] z_P``. Without: ``stack`` ``[M0; C_k...; S_k...]``
+    flattened row-wise (1 + 2 n_rot, 4 n^2), summed (:func:`network_matrix`) and solved
+    (:func:`lu_solve`).
     """
     n2 = y_src.shape[0]
     rhs = np.zeros(n2)
@@ -97,11 +103,38 @@ def network_currents(e_src, cos_t, sin_t, rot, y_src, m0_inv, stack, has_inv, ou
         for j in range(y_src.shape[1]):
             acc += y_src[i, j] * e_src[j]
         rhs[i] = acc
+    nr = rot.shape[0]
     if has_inv:
         for i in range(n2):
             acc = 0.0
             for j in range(n2):
                 acc += m0_inv[i, j] * rhs[j]
+            out[i] = acc
+        if nr == 0:
+            return True
+        q = 2 * nr
+        gp = np.empty((n2, q))              # G[:, P]
+        for r in range(nr):
+            c = cos_t[rot[r]]
+            s = sin_t[rot[r]]
+            c2 = c * c - s * s              # cos 2 theta
+            s2 = 2.0 * s * c                # sin 2 theta
+            for i in range(n2):
+                for j in range(2):
+                    gp[i, 2 * r + j] = c2 * g_rot[r, i, j] + s2 * g_rot[nr + r, i, j]
+        small = np.empty((q, q))            # 1 + G[P, P]
+        zp = np.empty(q)
+        for a in range(q):
+            ia = 2 * rot[a // 2] + a % 2
+            zp[a] = out[ia]
+            for b in range(q):
+                small[a, b] = gp[ia, b] + (1.0 if a == b else 0.0)
+        if not lu_solve(small, zp):
+            return False
+        for i in range(n2):
+            acc = out[i]
+            for b in range(q):
+                acc -= gp[i, b] * zp[b]
             out[i] = acc
         return True
     mat = np.empty(n2 * n2)
@@ -192,14 +225,23 @@ class StatorNetworkSolver:
         self.m0 = m0
         n_rot = self.rot_idx.size
         stack = np.concatenate([np.asarray(cs), np.asarray(sn)]).reshape(2 * n_rot, -1) if n_rot else None
+        # M0^-1 when M0 is well conditioned (always needed without a rotating machine: M = M0)
         self.m0_inv = None
-        if n_rot == 0:
-            try:
-                self.m0_inv = np.linalg.inv(m0)
-            except np.linalg.LinAlgError as exc:
-                raise SingularNetworkError("the stator-network matrix (1 + Y_red Z) is singular") from exc
-            if not np.all(np.isfinite(self.m0_inv)) or np.linalg.cond(m0) > 1e14:
-                raise SingularNetworkError("the stator-network matrix (1 + Y_red Z) is singular")
+        try:
+            inv = np.linalg.inv(m0)
+            if np.all(np.isfinite(inv)) and np.linalg.cond(m0) <= 1e14:
+                self.m0_inv = inv
+        except np.linalg.LinAlgError:
+            pass
+        if n_rot == 0 and self.m0_inv is None:
+            raise SingularNetworkError("the stator-network matrix (1 + Y_red Z) is singular")
+        # M0^-1 C_k and M0^-1 S_k on generator k's two columns (network_currents)
+        self.g_rot = np.zeros((2 * n_rot, 2 * n, 2))
+        if self.m0_inv is not None:
+            for r, k in enumerate(self.rot_idx):
+                blk = slice(2 * k, 2 * k + 2)
+                self.g_rot[r] = self.m0_inv @ cs[r][:, blk]
+                self.g_rot[n_rot + r] = self.m0_inv @ sn[r][:, blk]
         # the compiled solve's operands: [Y_red, -1] (rhs of S1 from [E'_XY, I_src]), [M0; C_k; S_k]
         self.y_src = np.hstack([y_xy, -np.eye(2 * n)])
         self.stack_ext = m0.reshape(1, -1) if stack is None else np.vstack([m0.reshape(1, -1), stack])
@@ -232,7 +274,7 @@ class StatorNetworkSolver:
             e_src[2 * n:] = i_src
         out = np.empty(2 * n)
         m0_inv = self.m0_inv if self.m0_inv is not None else np.zeros((2 * n, 2 * n))
-        if not network_currents(e_src, c, s, self.rot_idx, self.y_src, m0_inv, self.stack_ext,
+        if not network_currents(e_src, c, s, self.rot_idx, self.y_src, m0_inv, self.g_rot, self.stack_ext,
                                 self.m0_inv is not None, out):
             raise SingularNetworkError("the stator-network matrix (1 + Y_red Z) is singular at this state")
         return out
