@@ -94,6 +94,16 @@ def test_stator_network_solve_equals_an_all_bus_solve(seed):
     for k in range(3):
         z_full[2 * k:2 * k + 2, 2 * k:2 * k + 2] = z_xy[k]
     np.testing.assert_allclose(solver.matrix(theta), np.eye(6) + _real(y_red) @ z_full, atol=1e-12)
+    # both algorithms of network_currents: M0 factorised (M = M0 (1 + G), a 2 n_rot solve) and the
+    # full elimination of the summed matrix (the path for a singular M0) give the independent currents
+    from envs.stator_network import network_currents
+
+    e_src = np.concatenate([e_xy, i_src])
+    for has_inv in (True, False):
+        out = np.empty(6)
+        assert network_currents(e_src, np.cos(theta), np.sin(theta), solver.rot_idx, solver.y_src, solver.m0_inv,
+                                solver.g_rot, solver.stack_ext, has_inv, out)
+        np.testing.assert_allclose(out, i_ref, rtol=1e-10, atol=1e-12)
 
 
 def test_fixed_frame_solver_uses_the_precomputed_inverse():
