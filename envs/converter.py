@@ -47,7 +47,7 @@ from functools import cached_property
 
 import numpy as np
 
-from envs.dfig import _check_positive, _finite_scalar, _finite_vec, _flt, _one, _out
+from envs.dfig import _check_positive, _finite_scalar, _finite_vec, _flt, _one, _out, stator_power
 from envs.scalar import njit, python_form
 from envs.errors import CaseError
 
@@ -123,24 +123,26 @@ def gsc_current(z):
 
 
 def gsc_power(z, v_t):
-    """``[Pc, Qc]`` delivered to the grid at the terminal (machine pu)."""
-    z = np.asarray(z)
-    v_t = np.asarray(v_t)
-    vq, vd = v_t[..., 0], v_t[..., 1]
-    iq, id_ = z[..., 2], z[..., 3]
-    return np.stack([vq * iq + vd * id_, vq * id_ - vd * iq], axis=-1)
+    """``[Pc, Qc]`` delivered to the grid at the terminal (machine pu; ``envs.dfig.stator_power``
+    of the terminal voltage and the GSC current)."""
+    return stator_power(v_t, np.asarray(z, dtype=float)[..., 2:4])
 
 
 def gsc_dc_power(z, v_t, p: ConverterParams):
     """Power drawn from the DC link: grid power plus the choke loss ``R_g |i_g|^2``."""
-    z = np.asarray(z)
-    v_t = np.asarray(v_t)
-    iq, id_ = z[..., 2], z[..., 3]
-    return v_t[..., 0] * iq + v_t[..., 1] * id_ + p.r_choke * (iq * iq + id_ * id_)
+    z = np.asarray(z, dtype=float)
+    v_t = np.asarray(v_t, dtype=float)
+    return python_form(gsc_dc_power_s)(z[..., 2], z[..., 3], v_t[..., 0], v_t[..., 1], p.packed)
 
 
 C_VDC_REF, C_KP, C_KI, C_FF, C_IQ, C_RCH, C_HDC2, C_TCUR, C_VDC_NOM, C_VDC_TRIP = range(10)
 """Positions in :attr:`ConverterParams.packed`."""
+
+
+@njit
+def gsc_dc_power_s(iq, id_, vq, vd, c):
+    """:func:`gsc_dc_power` on scalars: ``Vq igq + Vd igd + R_g (igq^2 + igd^2)``."""
+    return vq * iq + vd * id_ + c[C_RCH] * (iq * iq + id_ * id_)
 
 
 @njit
@@ -154,7 +156,7 @@ def converter_derivatives_s(vdc, xi, iq, id_, vq, vd, pr, c):
     ir = c[C_IQ]
     iq_ref = (ip * vq - ir * vd) / vm
     id_ref = (ip * vd + ir * vq) / vm
-    pc = vq * iq + vd * id_ + c[C_RCH] * (iq * iq + id_ * id_)
+    pc = gsc_dc_power_s(iq, id_, vq, vd, c)
     return ((pr - pc) / (c[C_HDC2] * vdc), e, (iq_ref - iq) / c[C_TCUR], (id_ref - id_) / c[C_TCUR])
 
 
