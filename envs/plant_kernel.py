@@ -38,7 +38,7 @@ from envs.sg_controls import exciter_derivatives_s, exciter_efd_s, governor_deri
 from envs.stator_network import network_currents
 from envs.turbine import aero_torque_s, mppt_power_s, pitch_derivatives_s
 
-__all__ = ["Units", "Networks", "pack_plant", "unpack_plant", "plant_rhs", "plant_advance", "plant_termination",
+__all__ = ["Units", "Networks", "pack_plant", "unpack_plant", "plant_rhs", "plant_units_rhs", "plant_advance", "plant_termination",
            "OK", "TERMINATED", "NON_FINITE", "SINGULAR",
            "NONE", "SYNCHRONISM", "TRIP", "COLLAPSE"]
 
@@ -159,12 +159,13 @@ def plant_rhs(x, a, wind, fp, ip, k, dx, meas, rec, want):
     frame, machine base) into ``rec`` (n_gen, 4). Returns :data:`OK` or :data:`SINGULAR`.
     """
     u, net = unpack_plant(fp, ip)
-    return _rhs(x, a, wind, u, net, k, dx, meas, rec, want)
+    return plant_units_rhs(x, a, wind, u, net, k, dx, meas, rec, want)
 
 
 @njit
-def _rhs(x, a, wind, u, net, k, dx, meas, rec, want):
-    """:func:`plant_rhs` on the unpacked tables."""
+def plant_units_rhs(x, a, wind, u, net, k, dx, meas, rec, want):
+    """:func:`plant_rhs` on the unpacked tables ``u`` (:class:`Units`) and ``net``
+    (:class:`Networks`): the composition of the component functions."""
     n = u.to_mach.shape[0]
     cs = np.ones(n)
     sn = np.zeros(n)
@@ -319,16 +320,16 @@ def plant_advance(x, a, wind, fp, ip, segs, delta_idx, collapse, protection, syn
         h = (tb - ta) / ns
         hh = 0.5 * h
         for step in range(ns):
-            if _rhs(out, a, wind, u, net, k, k1, meas, rec, False) != 0:
+            if plant_units_rhs(out, a, wind, u, net, k, k1, meas, rec, False) != 0:
                 return 3, t_new
             rk4_stage(out, hh, k1, xs)
-            if _rhs(xs, a, wind, u, net, k, k2, meas, rec, False) != 0:
+            if plant_units_rhs(xs, a, wind, u, net, k, k2, meas, rec, False) != 0:
                 return 3, t_new
             rk4_stage(out, hh, k2, xs)
-            if _rhs(xs, a, wind, u, net, k, k3, meas, rec, False) != 0:
+            if plant_units_rhs(xs, a, wind, u, net, k, k3, meas, rec, False) != 0:
                 return 3, t_new
             rk4_stage(out, h, k3, xs)
-            if _rhs(xs, a, wind, u, net, k, k4, meas, rec, False) != 0:
+            if plant_units_rhs(xs, a, wind, u, net, k, k4, meas, rec, False) != 0:
                 return 3, t_new
             rk4_combine(out, h, k1, k2, k3, k4, xs)
             out[:] = xs

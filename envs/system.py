@@ -27,7 +27,8 @@ from __future__ import annotations
 import numpy as np
 
 from envs.errors import SimulationError, SingularNetworkError
-from envs.plant_kernel import COLLAPSE, SINGULAR, SYNCHRONISM, TRIP, pack_plant, plant_advance, plant_rhs, plant_termination
+from envs.plant_kernel import (COLLAPSE, SINGULAR, SYNCHRONISM, TRIP, pack_plant, plant_advance, plant_rhs,
+                               plant_termination, plant_units_rhs, unpack_plant)
 from envs.plant_units import DfigUnit, SgUnit, StateLayout, networks, unit_tables
 from envs.scalar import python_form
 from envs.stator_network import StatorNetworkSolver, rotation_t
@@ -79,8 +80,11 @@ class Plant:
         Times (s) at which the network changes under the current events.
     fast : bool
         Whether :meth:`rhs`, :meth:`measure_flat` and :meth:`advance` run the compiled plant
-        kernel (``envs.plant_kernel``, default) or the same kernel functions as plain Python
-        (calling the components' compiled equations): a readable, steppable reference.
+        kernel (``envs.plant_kernel``, default) or, for reading and stepping through in a
+        debugger, its Python form: :meth:`rhs` and :meth:`measure_flat` run the composition of
+        the component functions (``plant_units_rhs``) in Python, :meth:`advance` runs the RK4
+        loop in Python around the compiled evaluations. ``NUMBA_DISABLE_JIT=1`` runs everything
+        in Python.
     """
 
     CHOKE_LOSS_TOL = 1e-14
@@ -380,8 +384,13 @@ class Plant:
         dx = np.zeros_like(x)
         meas = np.empty(self._n_meas if want else 0)
         rec = np.zeros((self.n_gen if want else 0, 4))
-        fn = plant_rhs if self.fast else python_form(plant_rhs)
-        if fn(x, self._actions(actions), self.wind_speed, *packed, k, dx, meas, rec, want) == SINGULAR:
+        a = self._actions(actions)
+        if self.fast:
+            status = plant_rhs(x, a, self.wind_speed, *packed, k, dx, meas, rec, want)
+        else:   # the composition of the component functions, run by Python
+            u, net = unpack_plant(*packed)
+            status = python_form(plant_units_rhs)(x, a, self.wind_speed, u, net, k, dx, meas, rec, want)
+        if status == SINGULAR:
             raise SingularNetworkError("the stator-network matrix (1 + Y_red Z) is singular at this state")
         return dx, meas, rec
 
