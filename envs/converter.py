@@ -38,6 +38,9 @@ Public API
 ``ConverterParams``, ``converter_derivatives(z, v_t, pr, p)``, ``gsc_current(z)``,
 ``gsc_power(z, v_t)``, ``gsc_dc_power(z, v_t, p)``, ``converter_initialise(v_t, pr, p)``,
 ``dc_overvoltage(z, p)``.
+Compiled scalar equations (``envs.scalar``; the plant kernel ``envs.plant_kernel`` calls them):
+``converter_derivatives_s``, ``gsc_dc_power_s``, ``dc_overvoltage_s``, on
+``ConverterParams.packed`` (``C_*`` positions).
 """
 from __future__ import annotations
 
@@ -52,7 +55,8 @@ from envs.scalar import njit, python_form
 from envs.errors import CaseError
 
 __all__ = ["ConverterParams", "converter_derivatives", "gsc_current", "gsc_power", "gsc_dc_power",
-           "converter_initialise", "dc_overvoltage"]
+           "converter_initialise", "dc_overvoltage",
+           "converter_derivatives_s", "gsc_dc_power_s", "dc_overvoltage_s"]
 
 
 @dataclass(frozen=True)

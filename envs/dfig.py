@@ -63,6 +63,9 @@ Public API
 ``dfig_small_signal(x0, i0, u0, p)``, ``dfig_torque_column(p)``. Every array argument may carry leading batch dimensions
 (``x (..., 3)``, ``i_t (..., 2)``, ``u (..., 2)``), except the initialisation and small-signal
 functions, which are per machine.
+Compiled scalar equations (``envs.scalar``; the plant kernel ``envs.plant_kernel`` calls them):
+``dfig_terminal_voltage_s``, ``stator_power_s``, ``dfig_outputs_s``, ``dfig_derivatives_s``,
+``dfig_rotor_current_s``, ``dfig_rotor_power_s``, on ``DFIGParams.packed`` (``D_*`` positions).
 """
 from __future__ import annotations
 
@@ -83,7 +86,7 @@ __all__ = [
     "stator_power", "dfig_rotor_current", "dfig_rotor_power", "dfig_electrical_torque",
     "dfig_initialise", "dfig_initialise_total", "dfig_losses", "dfig_small_signal",
     "dfig_torque_column",
-]
+           "dfig_terminal_voltage_s", "stator_power_s", "dfig_outputs_s", "dfig_derivatives_s", "dfig_rotor_current_s", "dfig_rotor_power_s"]
 
 
 def _check_positive(obj, names, allow_zero=False):

@@ -41,6 +41,8 @@ Public API
 ``RSCPIParams``, ``rsc_pi_gains(dp, p)``, ``rsc_pi_evaluate(w, x, i_t, v_t, p_ref, v_ref, dp, p)
 -> (u, dw)``, ``rsc_pi_output(...) -> u``, ``rsc_pi_derivatives(...) -> dw``,
 ``rsc_pi_initialise(op, dp, p) -> RSCPIInit``.
+Compiled scalar equations (``envs.scalar``; the plant kernel ``envs.plant_kernel`` calls them):
+``rsc_pi_s``, ``rsc_pi_q_reference_s``, on ``rsc_pi_pack(dp, p)`` (``R_*`` positions).
 """
 from __future__ import annotations
 

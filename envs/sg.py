@@ -37,6 +37,9 @@ Public API
 ``SGParams``, ``sg_emf(x, p)``, ``sg_z_dq(p)``, ``sg_derivatives(x, i_t, u, pm, p)``,
 ``sg_terminal_voltage(x, i_t, p)``, ``sg_outputs(x, i_t, p)``, ``sg_initialise(v_xy, pe, qe, p)``,
 ``sg_small_signal(x0, i0, u0, p)``, ``sg_pm_column(p)``.
+Compiled scalar equations (``envs.scalar``; the plant kernel ``envs.plant_kernel`` calls them):
+``sg_terminal_voltage_s``, ``sg_outputs_s``, ``sg_derivatives_s``, on ``SGParams.packed`` (``S_*``
+positions).
 """
 from __future__ import annotations
 
@@ -53,7 +56,8 @@ from envs.scalar import njit, python_form
 from envs.errors import CaseError
 
 __all__ = ["SGParams", "SGOperatingPoint", "sg_emf", "sg_z_dq", "sg_derivatives",
-           "sg_terminal_voltage", "sg_outputs", "sg_initialise", "sg_small_signal", "sg_pm_column"]
+           "sg_terminal_voltage", "sg_outputs", "sg_initialise", "sg_small_signal", "sg_pm_column",
+           "sg_terminal_voltage_s", "sg_outputs_s", "sg_derivatives_s"]
 
 
 @dataclass(frozen=True)

@@ -38,6 +38,10 @@ Public API
 ``pss_initialise(p)``, ``pss_transfer_function(p) -> (num, den)``;
 ``GovernorParams``, ``governor_derivatives(z, omega, p_ref, p)``,
 ``governor_initialise(pm, p) -> (z, p_ref)``.
+Compiled scalar equations (``envs.scalar``; the plant kernel ``envs.plant_kernel`` calls them):
+``exciter_efd_s``, ``exciter_derivatives_s``, ``pss_s``, ``governor_derivatives_s``, on
+``ExciterParams.packed`` (``E_*``), ``PSSParams.packed`` (``X_*``), ``GovernorParams.packed``
+(``G_*``).
 """
 from __future__ import annotations
 
@@ -53,7 +57,8 @@ from envs.scalar import elementwise, njit, python_form
 
 __all__ = ["ExciterParams", "exciter_efd", "exciter_derivatives", "exciter_initialise",
            "PSSParams", "pss_output", "pss_derivatives", "pss_initialise", "pss_transfer_function",
-           "GovernorParams", "governor_derivatives", "governor_initialise"]
+           "GovernorParams", "governor_derivatives", "governor_initialise",
+           "exciter_efd_s", "exciter_derivatives_s", "pss_s", "governor_derivatives_s"]
 
 
 @dataclass(frozen=True)

@@ -52,6 +52,10 @@ Public API
 ``pitch_gains(tp, v_design, omega_n, zeta, h)``; optional two-mass drive train:
 ``TwoMassParams``, ``shaft_torque(z, omega_r, p)``, ``two_mass_derivatives(z, omega_r, t_aero, p)``,
 ``two_mass_initialise(omega_r, tm, p)``.
+Compiled scalar equations (``envs.scalar``; the plant kernel ``envs.plant_kernel`` calls them):
+``cp_s``, ``tip_speed_ratio_s``, ``aero_power_s``, ``aero_torque_s``, ``mppt_power_s``,
+``pitch_command_s``, ``pitch_derivatives_s``, on ``TurbineParams.packed`` (``T_*``) and
+``PitchParams.packed`` (``P_*``).
 """
 from __future__ import annotations
 
@@ -72,7 +76,8 @@ __all__ = ["TurbineParams", "cp", "cp_partials", "cp_max", "tip_speed_ratio", "a
            "mppt_speed", "wind_for_power", "wind_for_slip", "pitch_for_power",
            "TurbineOperatingPoint", "turbine_operating_point", "PitchParams",
            "pitch_derivatives", "pitch_initialise", "pitch_command", "pitch_gains",
-           "TwoMassParams", "shaft_torque", "two_mass_derivatives", "two_mass_initialise"]
+           "TwoMassParams", "shaft_torque", "two_mass_derivatives", "two_mass_initialise",
+           "cp_s", "tip_speed_ratio_s", "aero_power_s", "aero_torque_s", "mppt_power_s", "pitch_command_s", "pitch_derivatives_s"]
 
 HEIER_C = (0.5176, 116.0, 0.4, 5.0, 21.0, 0.0068)
 
