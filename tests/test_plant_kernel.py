@@ -23,6 +23,7 @@ PLANTS = [("rps", None), ("cps", None), ("rps", ["WF"]), ("rps", ["SG2"])]
 SCRIPT = r"""
 import json, sys
 import numpy as np
+import envs.plant_kernel as kernel
 from envs.faults import LineFault
 from envs.system import Plant
 
@@ -56,6 +57,7 @@ def run(perturb=1.0):
             if plant.terminates(x):
                 break
         out[f"advance-{tag}"] = np.array(traj)
+    out["compiled"] = np.array(hasattr(kernel.plant_advance, "py_func"))   # a numba dispatcher, not Python
     return out
 
 np.savez(sys.argv[2], **run(float(sys.argv[3])))
@@ -77,6 +79,9 @@ def python_run(tmp_path_factory):
 
 
 def _compare(a, b):
+    """Every figure of the two runs equal within 1e-12 (the ``compiled`` flags aside)."""
+    a = {k: v for k, v in a.items() if k != "compiled"}
+    b = {k: v for k, v in b.items() if k != "compiled"}
     assert a.keys() == b.keys()
     for k in a:
         assert a[k].shape == b[k].shape, k
@@ -87,6 +92,7 @@ def test_compiled_kernel_equals_its_python_form(tmp_path, python_run):
     """rhs, measurements and ``advance`` (faulted interval with a topology switch, varying
     action, termination inside an interval): compiled equal to plain Python within 1e-12."""
     compiled = _run(tmp_path, jit=True)
+    assert compiled["compiled"] and not python_run["compiled"]   # the two runs differ in kind
     _compare(compiled, python_run)
     stop = python_run["advance-stop"]
     assert stop.shape[0] < 80 and abs(stop[-1, 0] / 1e-3 - round(stop[-1, 0] / 1e-3)) > 1e-6  # stopped mid-interval
@@ -95,8 +101,9 @@ def test_compiled_kernel_equals_its_python_form(tmp_path, python_run):
 
 def test_the_kernel_comparison_sees_a_one_part_in_1e10_change(tmp_path, python_run):
     """The comparison above fails when one side's input moves by 1e-10 (the wind speed)."""
+    perturbed = _run(tmp_path, jit=True, perturb=1.0 + 1e-10)
     with pytest.raises(AssertionError):
-        _compare(_run(tmp_path, jit=True, perturb=1.0 + 1e-10), python_run)
+        _compare(perturbed, python_run)
 
 
 def test_advance_takes_the_steps_of_the_generic_integrator():
