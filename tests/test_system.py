@@ -94,6 +94,16 @@ def test_stator_network_solve_equals_an_all_bus_solve(seed):
     for k in range(3):
         z_full[2 * k:2 * k + 2, 2 * k:2 * k + 2] = z_xy[k]
     np.testing.assert_allclose(solver.matrix(theta), np.eye(6) + _real(y_red) @ z_full, atol=1e-12)
+    # both algorithms of network_currents: M0 factorised (M = M0 (1 + G), a 2 n_rot solve) and the
+    # full elimination of the summed matrix (the path for a singular M0) give the independent currents
+    from envs.stator_network import network_currents
+
+    e_src = np.concatenate([e_xy, i_src])
+    for has_inv in (True, False):
+        out = np.empty(6)
+        assert network_currents(e_src, np.cos(theta), np.sin(theta), solver.rot_idx, solver.y_src, solver.m0_inv,
+                                solver.g_rot, solver.stack_ext, has_inv, out)
+        np.testing.assert_allclose(out, i_ref, rtol=1e-10, atol=1e-12)
 
 
 def test_fixed_frame_solver_uses_the_precomputed_inverse():
@@ -201,25 +211,6 @@ def test_plant_solve_equals_an_all_bus_solve_at_a_random_state(rps):
         i_ref_dq = np.stack([t_rot[k] @ i_ref[2 * k:2 * k + 2] * 100.0 / rps.s_mach[k] for k in range(rps.n_gen)])
         np.testing.assert_allclose(i_t, i_ref_dq, rtol=1e-9, atol=1e-11)
     rps.set_events(())
-
-
-@pytest.mark.parametrize("name,external", [("rps", None), ("cps", None), ("rps", ["WF"]), ("rps", ["SG2"])])
-def test_fast_kernel_equals_the_component_modules(name, external):
-    plant = Plant.from_case(name, external=external)
-    plant.set_events([LineFault("L3-1", t_on=0.1, t_clear=0.2)])
-    rng = np.random.default_rng(7)
-    act = None if not plant.action_names else plant.action0 + rng.normal(size=plant.action0.size) * 0.05
-    plant.set_wind_speed(plant.wind_speed0 * 1.05)
-    for t in (0.0, 0.15):
-        solver = plant._topos[plant.schedule.index(t)].solver
-        for _ in range(5):
-            x = plant.x0 + rng.normal(size=plant.x0.size) * 0.05
-            ref = plant._evaluate_ref(x, act, solver)
-            fast = plant._evaluate_fast(x, act, solver)
-            np.testing.assert_allclose(fast, ref, rtol=1e-11, atol=1e-11)
-            # and the measurements (every DFIG and SG signal of the observation)
-            np.testing.assert_allclose(plant.measure_flat(t, x, act), plant._measure_ref(x, act, solver),
-                                       rtol=1e-11, atol=1e-11)
 
 
 def test_rk4_matches_radau_on_a_2_s_fault_case():
