@@ -65,7 +65,8 @@ def test_nan_gradient_is_skipped_counted_and_parameters_kept(monkeypatch):
     import torchmpc.controller as C
 
     env = _env(T=0.2, slip=0.1)
-    ad = make_controller("adm", env, ControllerSettings(eta=1.0))
+    # the torch backend: its gradient goes through path_cotangents, which the test poisons
+    ad = make_controller("adm", env, ControllerSettings(eta=1.0, backend="torch"))
     obs = _run(ad, env, 5)
     theta0 = ad.ctrl.network.theta.detach().clone()
     assert ad.learn_info["updates"] == 4

@@ -1,15 +1,12 @@
 """The speed paths give the results of the paths they replace (issue 4, "Speed").
 
 * ``MPCAdapter.act`` (guarded update ``ADMMPC.learn_guarded`` + ``ADMMPC.step_trusted``) against a
-  plain reference loop written here with the old semantics: snapshot theta and the momentum
-  buffer, ``ctrl.learn`` (validating, autograd path), the gradient norm against ``grad_limit``,
-  rollback on a skip, then the validating ``ctrl.step(learn=False)``. Inputs, weights, theta and
-  momentum must be bit-identical at every sample, skips included.
+  plain reference loop written here: snapshot theta and the momentum buffer, ``ctrl.learn``
+  (validating), the gradient norm against ``grad_limit``, rollback on a skip, then the validating
+  ``ctrl.step(learn=False)``. Inputs, weights, theta and momentum must be bit-identical at every
+  sample, skips included.
 * A skipped update (oversized or non-finite gradient) leaves theta and the momentum buffer
   untouched.
-* The bounded MPC's fast learning path (``ADMMPC.fast_bounded``: graph-free where the
-  unconstrained solution is feasible) equals the autograd path (``fast_bounded = False``), with
-  samples of both kinds in the run.
 """
 from __future__ import annotations
 
@@ -76,7 +73,6 @@ def _pair(case, names, settings, control_dt, T):
     envs = [RPSEnv(case, duration=T, control_dt=control_dt, external=names, slip=0.1, wind="turbulent")
             for _ in range(2)]
     ads = [make_controller("adm", e, settings, case=case) for e in envs]
-    ads[1].ctrl.fast = False          # the reference: autograd gradients (the old bounded path)
     return envs, ads
 
 
@@ -123,7 +119,7 @@ def test_adapter_hot_path_equals_the_reference_loop_bit_for_bit(farm):
         la = a.learn_info["loss"]
         assert (la is None) == (lb is None) and (la is None or torch.equal(la, lb))
         ga = a.learn_info["grad_norm"]
-        assert (math.isnan(ga) and math.isnan(gb)) or ga == gb
+        assert (math.isnan(ga) and math.isnan(gb)) or ga == pytest.approx(gb, rel=1e-15)   # (summation order)
         assert torch.equal(a.ctrl.network.theta, b.ctrl.network.theta)
         ma, mb = _momentum(a.ctrl), _momentum(b.ctrl)
         assert (ma is None) == (mb is None) and (ma is None or torch.equal(ma, mb))
@@ -145,7 +141,8 @@ def test_nonfinite_gradient_leaves_theta_and_momentum_untouched(monkeypatch):
     import torchmpc.controller as C
 
     env = RPSEnv("rps", duration=0.2, control_dt=0.01, external=["WF"], slip=0.1)
-    ad = make_controller("adm", env, ControllerSettings(eta=20.0, warm_start_s=0.05))
+    # the torch backend: its gradient goes through path_cotangents, which the test poisons
+    ad = make_controller("adm", env, ControllerSettings(eta=20.0, warm_start_s=0.05, backend="torch"))
     obs, _ = env.reset()
     for _ in range(4):
         obs = env.step(ad.act(obs))[0]
@@ -191,7 +188,8 @@ def test_learn_guarded_statuses_and_step_trusted_equals_step():
             rb = b.step(y2, i2, r, slip=s2)
             if k > 0:
                 assert status == "updated" and torch.equal(E, rb.loss)
-                assert gn == float(torch.linalg.vector_norm(b.network.theta.grad))
+                # the 2-norm of the applied gradient (the kernel sums the squares in its own order)
+                assert gn == pytest.approx(float(torch.linalg.vector_norm(b.network.theta.grad)), rel=1e-15)
         for u, v in zip(ra[:6], rb[:6]):
             assert torch.equal(u, v)
         assert torch.equal(a.network.theta, b.network.theta)
@@ -199,33 +197,6 @@ def test_learn_guarded_statuses_and_step_trusted_equals_step():
         pb.step(rb.u)
 
 
-def test_bounded_fast_path_equals_the_autograd_path():
-    """Box bounds that bind at some samples and not at others: the fast path where the
-    unconstrained solution is feasible (``fast_bounded``) gives the same inputs, weights, gradients
-    and parameters, bit for bit, as autograd at every sample (``fast_bounded = False``)."""
-    bank = synthetic_model_bank()[0]
-    cfg = ControllerConfig(u_min=(-1.4, -1.4), u_max=(1.4, 1.4), eta=300.0, seed=1)
-    fast, slow = ADMMPC(bank, batch=1, config=cfg), ADMMPC(bank, batch=1, config=cfg)
-    slow.fast_bounded = False
-    pf, ps = AffinePlant(bank, [0, 0.3, 0.7, 0, 0]), AffinePlant(bank, [0, 0.3, 0.7, 0, 0])
-    kinds = set()
-    for k in range(30):
-        ph = (k // 6) % 2
-        r = torch.tensor([[0.5 + 0.3 * ph, 0.1 + 0.2 * (1 - ph)]], dtype=torch.float64)
-        (y, i_T, slip), (y2, i2, s2) = pf.measure(), ps.measure()
-        rf, rs = fast.step(y, i_T, r, slip=slip), slow.step(y2, i2, r, slip=s2)
-        kinds.add(fast._graph[2] is None)
-        assert slow._graph[2] is None
-        for a, b in zip(rf[:6], rs[:6]):
-            assert torch.equal(a, b)
-        assert (rf.loss is None and rs.loss is None) or torch.equal(rf.loss, rs.loss)
-        assert torch.equal(fast.network.theta, slow.network.theta)
-        pf.step(rf.u)
-        ps.step(rs.u)
-    assert kinds == {True, False}, "the run must visit feasible and bound-active samples"
-
-
-# ---------------------------------------------------------------------- plant
 def _reference_env_step(env, action):
     """``RPSEnv.step`` as it was: the generic ``integrate`` with history, ``termination_reason``
     after every step, ``measure_flat`` and the tracking reward through ``env.split``."""

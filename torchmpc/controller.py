@@ -28,12 +28,15 @@ from __future__ import annotations
 
 import copy
 import math
+import operator
 from dataclasses import dataclass
 from typing import NamedTuple, Optional
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
+from . import kernel
 from .bank import ModelBank
 from .errors import NonFiniteError, ShapeError, UnknownOptionError
 from .estimation import KalmanBank, NoiseModel
@@ -42,7 +45,10 @@ from .mpc import MultipleModelMPC
 from .weighting import (BayesianWeighting, BPWeightingNetwork, SlipPriorTempering, _bp_vjp, check_output_bound,
                         default_prior_width, n_weighting_features, slip_prior)
 
-__all__ = ["ControllerConfig", "StepResult", "ADMMPC", "BDMMPC"]
+__all__ = ["ControllerConfig", "StepResult", "ADMMPC", "BDMMPC", "BACKENDS"]
+
+#: the choices of ``ControllerConfig.backend``
+BACKENDS = ("auto", "compiled", "torch")
 
 
 @dataclass(frozen=True)
@@ -108,6 +114,13 @@ class ControllerConfig:
         ADM-MPC only, beyond the paper: bound the network's own pre-softmax outputs to
         ``(-c, c)`` (``torchmpc.weighting.BPWeightingNetwork(output_bound=c)``), so the weights
         cannot saturate on one model. None (default): the paper's unbounded outputs.
+    backend : str
+        ADM-MPC's online step: ``"compiled"`` (the numba kernel of :mod:`torchmpc.kernel`, in place
+        on the module's parameters and buffers), ``"torch"`` (the reference: ``KalmanBank``, the
+        network and ``MultipleModelMPC.forward`` with autograd) or ``"auto"`` (default: compiled
+        where the configuration is supported, :meth:`ADMMPC.kernel_unsupported`; else torch). An
+        explicit ``"compiled"`` on an unsupported configuration raises
+        :class:`~torchmpc.errors.UnknownOptionError` naming the option. BDM-MPC always runs torch.
     """
 
     W_y: tuple = (1.0, 1.0)
@@ -134,8 +147,11 @@ class ControllerConfig:
     seed: int = 0
     prior_width: Optional[object] = None
     output_bound: Optional[float] = None
+    backend: str = "auto"
 
     def __post_init__(self):
+        if self.backend not in BACKENDS:
+            raise UnknownOptionError(f"backend: expected one of {BACKENDS}, got {self.backend!r}")
         if self.path not in GRADIENT_PATHS:
             raise UnknownOptionError(f"path: expected one of {GRADIENT_PATHS}, got {self.path!r}")
         pw = self.prior_width
@@ -498,6 +514,172 @@ class ADMMPC(_BankController):
         #: learn by the hand-written vector-Jacobian products without the autograd engine where
         #: exact (unconstrained MPC); False: record the autograd graph and call torch.autograd.grad
         self.fast = True
+        self._kbind = None
+        self.backend = config.backend
+
+    # ------------------------------------------------------------------ compiled backend
+    @property
+    def backend(self) -> str:
+        """The backend of the online step: ``"compiled"`` or ``"torch"`` (``ControllerConfig.backend``).
+        Assigning ``"auto"``, ``"compiled"`` or ``"torch"`` switches it (also in the middle of a run:
+        both read and write the same parameters and buffers)."""
+        return "compiled" if self.__dict__["_compiled"] else "torch"
+
+    @backend.setter
+    def backend(self, name: str) -> None:
+        if name not in BACKENDS:
+            raise UnknownOptionError(f"backend: expected one of {BACKENDS}, got {name!r}")
+        bad = self.kernel_unsupported() if name != "torch" else []
+        if name == "compiled" and bad:
+            raise UnknownOptionError(f"backend 'compiled' does not support {', '.join(bad)}; expected "
+                                     "backend 'torch' or 'auto' for this configuration")
+        self.__dict__["_compiled"] = name != "torch" and not bad
+        self.__dict__["_kbind"] = None
+
+    def kernel_unsupported(self) -> list:
+        """The options of this controller that the compiled kernel does not cover (empty: supported):
+        a network ``output`` other than softmax, a bank dtype other than float64, a zero move weight
+        (its singularity test is the torch layer's)."""
+        bad = []
+        if self.network.output != "softmax":
+            bad.append(f"output={self.network.output!r}")
+        if self.bank.dtype != torch.float64:
+            bad.append(f"dtype={self.bank.dtype}")
+        if self.mpc.learn_cost:
+            bad.append("learn_cost=True")
+        elif self.mpc._rank_check:
+            bad.append("a zero entry of W_u")
+        return bad
+
+    _STATE = (("kalman", "x_post"), ("kalman", "x_prior"), ("kalman", "e"), ("kalman", "steps"), ("", "u_prev"),
+              ("", "h_x_prev"), ("", "k"), ("", "p_feat"), ("", "p_x"), ("", "p_up"), ("", "p_hx"), ("", "p_hy"),
+              ("", "p_R"), ("", "p_valid"))
+
+    def _state_tensors(self) -> tuple:
+        bf, kbb = self._buffers, self._modules["kalman"]._buffers
+        return (kbb["x_post"], kbb["x_prior"], kbb["e"], kbb["steps"], bf["u_prev"], bf["h_x_prev"], bf["k"],
+                bf["p_feat"], bf["p_x"], bf["p_up"], bf["p_hx"], bf["p_hy"], bf["p_R"], bf["p_valid"],
+                self._mpc.reference_rows)
+
+    def _binding(self):
+        """The kernel's numpy views of this module's state (re-derived when a buffer was rebound:
+        after a torch step, ``reset`` or ``restore``), its constants and options."""
+        kb = self.__dict__["_kbind"]
+        cur = self._state_tensors()
+        if kb is not None and all(map(operator.is_, cur, kb[0])):
+            return kb
+        bf, kbb = self._buffers, self._modules["kalman"]._buffers
+        # own, contiguous storage for every state tensor (a torch step may leave aliases and views)
+        for (mod, name), t in zip(self._STATE, cur):
+            d = kbb if mod else bf
+            d[name] = torch.empty(t.shape, dtype=t.dtype).copy_(t)
+        cur = self._state_tensors()
+        st = [t.numpy() for t in cur[:-1]]
+        for i in (3, 6, 13):                                   # 0-dim counters and flag as (1,) views
+            st[i] = st[i].reshape(1)
+        st[12] = st[12].reshape(self.B, -1)                    # p_R as (B, Np*ny)
+        xr = cur[-1].numpy()
+        net, mpc = self.network, self._mpc
+        ops = mpc.kernel_operators()
+        prior = net.prior
+        c = net.output_bound
+        iopt = np.zeros(11, dtype=np.int64)
+        iopt[0] = 0 if net.hidden == "tanh" else 1
+        iopt[1] = kernel.PATH_CODES[self._path]
+        iopt[2] = prior is not None
+        iopt[3] = 0 if prior is None else prior.feature_index
+        iopt[4] = mpc.bounded
+        iopt[10] = net.Q
+        fopt = np.array([0.0 if c is None else c, net.w_min, 1.0 if prior is None else prior.width,
+                         1.0 if prior is None else prior.feature_scale])
+        prior_S = np.zeros(self.n) if prior is None else np.array(prior.bank_slips, dtype=np.float64)
+        kal = self._modules["kalman"]
+        a = lambda t: t.detach().contiguous().numpy()  # noqa: E731
+        T = lambda x: np.ascontiguousarray(x.transpose(0, 2, 1))  # noqa: E731  (inner loops over outputs)
+        const = (T(a(bf["_Mall"])), a(bf["_Hc"]), a(kal.H), a(kal.g), a(kal.L), a(self._fscale))
+        mpc_ops = (T(ops["Z"]), ops["c"], ops["Theta"], ops["wy"], ops["wu"], ops["lb"], ops["ub"], xr)
+        sizes = (self.B * self.nu, self.B * self.n, self.B * self.n * self.ny, self.B * mpc.m, self.B * mpc.P)
+        kb = (cur, st, const, mpc_ops, iopt, fopt, prior_S, sizes, np.cumsum((0,) + sizes))
+        self.__dict__["_kbind"] = kb
+        return kb
+
+    def _kernel_step(self, y: Tensor, i_T: Tensor, R: Tensor, slip: Optional[Tensor], features: Optional[Tensor],
+                     loss) -> StepResult:
+        """:meth:`_step_core` by the compiled kernel (``torchmpc.kernel.adm_step``)."""
+        kb = self._binding()
+        _, st, const, ops, iopt, fopt, prior_S, sizes, offs = kb
+        mpc = self._mpc
+        iopt[5], iopt[9] = mpc.qp_max_iter, mpc.on_qp_failure == "raise"
+        iopt[8] = features is not None
+        if features is not None:
+            np.copyto(st[7], features.numpy())
+        if slip is None:
+            slip = self._buffers["p_up"].new_zeros(self.B)
+        np.copyto(st[12], R.numpy().reshape(self.B, -1))
+        out = np.empty(offs[-1])
+        theta = self._net._parameters["theta"].detach().numpy()
+        nfail = kernel.adm_step(np.ascontiguousarray(y.numpy()), np.ascontiguousarray(i_T.numpy()),
+                                np.ascontiguousarray(slip.numpy()), st[6], *const, *ops, theta, prior_S, iopt, fopt,
+                                st[0], st[1], st[2], st[4], st[5], st[3], st[7], st[8], st[9], st[10], st[11],
+                                st[12], st[13], out)
+        if nfail < 0:     # the reference path raises the error (nothing was written)
+            return _BankController._step_core(self, y, i_T, R, slip, features, loss)
+        if nfail:
+            mpc.qp_fallbacks += nfail
+        self.__dict__["_graph"] = None
+        B = self.B
+        t = torch.from_numpy(out)
+        u, w, e, dU, yb = t.split(sizes)
+        yb = yb.view(B, self.Np, self.ny)
+        return StepResult(u=u.view(B, self.nu), y_pred=yb[:, 0], weights=w.view(B, self.n),
+                          innovations=e.view(B, self.n, self.ny), dU=dU.view(B, mpc.Nu, self.nu), y_bar=yb,
+                          loss=loss)
+
+    def _kernel_learn(self, y: Tensor, grad_limit: float):
+        """:meth:`learn_guarded` by the compiled kernel (``torchmpc.kernel.adm_learn``)."""
+        kb = self._binding()
+        _, st, const, ops, iopt, fopt, prior_S, sizes, offs = kb
+        theta_p = self._net._parameters["theta"]
+        opt = self.optimizer
+        state = opt.state[theta_p]
+        buf_t = state.get("momentum_buffer")
+        first = buf_t is None
+        buf = np.zeros(theta_p.shape) if first else buf_t.numpy()
+        g_t = theta_p.grad
+        grad = np.empty(theta_p.shape) if g_t is None else g_t.numpy()
+        group = opt.param_groups[0]
+        E = np.empty(self.B)
+        yn = np.ascontiguousarray(y.numpy())
+        args = (self._buffers["J_sign"].numpy(), theta_p.detach().numpy(), prior_S)
+        pending = (st[7], st[8], st[9], st[10], st[11], st[12], st[13])
+        if self._record and st[13][0]:        # diagnostics: each recorded path's gradient, not applied
+            rec = {}
+            for path in self._record:
+                io = iopt.copy()
+                io[1] = kernel.PATH_CODES[path]
+                g = np.empty(theta_p.shape)
+                kernel.adm_learn(yn, 0.0, 0.0, 0.0, True, False, *ops, *args, io, fopt, *pending, buf, g, E)
+                rec[path] = torch.from_numpy(g)
+            self.last_path_gradients = rec
+        status, gn = kernel.adm_learn(yn, float(grad_limit), float(group["lr"]), float(group["momentum"]), first,
+                                      True, *ops, *args, iopt, fopt, *pending, buf, grad, E)
+        if status == 0:
+            return None, math.nan, "none"
+        if status == 2:
+            return None, math.nan, "nonfinite"
+        if status == 1:
+            if first:
+                state["momentum_buffer"] = torch.from_numpy(buf)
+            if g_t is None:
+                theta_p.grad = torch.from_numpy(grad)
+        return torch.from_numpy(E), gn, kernel.STATUS[status]
+
+    def _step_core(self, y, i_T, R, slip, features, loss) -> StepResult:
+        if self.__dict__["_compiled"]:
+            if slip is None and features is None:
+                raise ShapeError("slip: ADM-MPC needs the rotor slip (B,) for its network features")
+            return self._kernel_step(y, i_T, R, slip, features, loss)
+        return super()._step_core(y, i_T, R, slip, features, loss)
 
     def _optimizers(self):
         return {"network": self.optimizer}
@@ -634,6 +816,8 @@ class ADMMPC(_BankController):
         The decisions are those of :meth:`learn` followed by the norm test: non-finite means a
         non-finite gradient sum (as :meth:`_learn` tests); then ``grad_norm <= grad_limit``.
         """
+        if self.__dict__["_compiled"]:
+            return self._kernel_learn(y, grad_limit)
         g = self._gradient(y)
         if g is None:
             return None, math.nan, "none"
@@ -657,6 +841,11 @@ class ADMMPC(_BankController):
         self._buffers["p_valid"] = self._false
 
     def _learn(self, y: Tensor) -> Optional[Tensor]:
+        if self.__dict__["_compiled"]:
+            E, _, status = self._kernel_learn(y, math.inf)
+            if status == "nonfinite":
+                raise NonFiniteError("online learning produced a non-finite gradient; update skipped")
+            return E
         g = self._gradient(y)
         if g is None:
             return None
@@ -744,6 +933,9 @@ class BDMMPC(_BankController):
 
     def __init__(self, bank: ModelBank, batch: int = 1, config: ControllerConfig = ControllerConfig(), *,
                  noise: NoiseModel = NoiseModel(), u0: Optional[Tensor] = None):
+        if config.backend == "compiled":
+            raise UnknownOptionError("backend 'compiled' covers ADM-MPC only; BDM-MPC runs backend 'torch' "
+                                     "(expected backend 'auto' or 'torch')")
         super().__init__(bank, batch, config, noise=noise, u0=u0)
         K = torch.linalg.inv(self.kalman.S) if config.bayes_K is None else config.bayes_K
         self.weighting = BayesianWeighting(self.n, K=K, delta=config.bayes_delta, batch=batch, dtype=bank.dtype)

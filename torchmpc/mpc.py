@@ -814,6 +814,32 @@ class MultipleModelMPC(nn.Module):
         self._xr = xr.repeat(1, self.Np).contiguous()         # (1 or B, Np*ns), state index inner
 
     @property
+    def reference_rows(self) -> Tensor:
+        """The regulated states' reference tiled over the horizon, (1 or B, Np*ns) ((1, 0) without
+        the state term): the rows below the outputs of the stacked reference."""
+        return self._buffers["_xr"]
+
+    def kernel_operators(self) -> dict:
+        """The layer's operators as the compiled controller kernel takes them (``torchmpc.kernel``),
+        float64 numpy arrays over the stacked rows (outputs, then regulated states): ``Z`` (n, Pi,
+        nxa+nu+nx+ny) and ``c`` (n, Pi) of the free response, ``Theta`` (n, Pi, m), the tiled cost
+        diagonals ``wy`` (Pi,) and ``wu`` (m,), the bounds ``lb, ub`` (m,) (infinite without bounds).
+
+        Raises
+        ------
+        UnknownOptionError
+            Learned cost weights (``learn_cost``): the kernel takes them as constants.
+        """
+        if self.learn_cost:
+            raise UnknownOptionError("kernel_operators: learn_cost=True has no compiled kernel (backend='torch')")
+        bf = self._buffers
+        a = lambda t: t.detach().to(torch.float64).contiguous().numpy()  # noqa: E731
+        inf = torch.full((self.m,), torch.inf, dtype=torch.float64)
+        return {"Z": a(bf["Z"]), "c": a(bf["c"]), "Theta": a(bf["Theta"]),
+                "wy": a(bf["_wy_full"].reshape(-1)), "wu": a(torch.diagonal(bf["_Wu_diag"])),
+                "lb": a(bf["lb"]) if self.bounded else a(-inf), "ub": a(bf["ub"]) if self.bounded else a(inf)}
+
+    @property
     def x_ref(self) -> Optional[Tensor]:
         """The regulated states' reference, (1 or B, ns), or None without the state term."""
         return self._xr[:, :self.ns] if self.ns else None

@@ -222,6 +222,10 @@ class ControllerSettings:
         (``torchmpc.weighting.BPWeightingNetwork(output_bound=c)``), against the lock-out of the
         weights onto one model under turbulent wind (``trainers/studies/lockout.md``). None: the
         paper's unbounded network.
+    backend : str
+        ADM-MPC's online step (``torchmpc.controller.ControllerConfig.backend``): ``"auto"``
+        (default: the compiled kernel where the configuration is supported, else torch),
+        ``"compiled"`` or ``"torch"`` (the readable reference, computed by autograd).
     """
 
     kind: str = "adm"
@@ -255,8 +259,13 @@ class ControllerSettings:
     prior_width: Optional[object] = "auto"
     pll_hz: Optional[object] = "auto"
     output_bound: Optional[float] = 2.0
+    backend: str = "auto"
 
     def __post_init__(self):
+        from torchmpc.controller import BACKENDS
+
+        if self.backend not in BACKENDS:
+            raise ControllerError(f"backend: expected one of {', '.join(BACKENDS)}, got {self.backend!r}")
         if self.kind not in CONTROLLER_KINDS:
             raise ControllerError(f"controller kind: expected one of {CONTROLLER_KINDS}, got {self.kind!r}")
         if self.pll_hz is not None and self.pll_hz != "auto" and not (
@@ -516,7 +525,8 @@ class MPCAdapter(Adapter):
                                n_hidden=settings.n_hidden, gain_kind="one_step",
                                bayes_K=settings.bayes_K, bayes_delta=settings.bayes_delta, seed=settings.seed,
                                prior_width=settings.prior_width if kind == "adm" else None,
-                               output_bound=settings.output_bound if kind == "adm" else None, **bounds)
+                               output_bound=settings.output_bound if kind == "adm" else None,
+                               backend=settings.backend if kind == "adm" else "torch", **bounds)
         self.config = cfg
         noise = NoiseModel(q_machine=settings.q_machine, q_disturbance=settings.q_disturbance, r=settings.r_noise)
         # preallocated buffers shared with torch (torch.from_numpy: no copies per step)
