@@ -30,22 +30,6 @@ def run(ctrl, plant, T, ref=square_reference, learn=True, record=None):
     return out
 
 
-def test_fused_estimation_equals_kalman_and_bank_methods(bank):
-    a = ADMMPC(bank, batch=2)
-    b = ADMMPC(bank, batch=2)
-    b.fused = False
-    pa, pb = AffinePlant(bank, [0, 0.3, 0.7, 0, 0], batch=2), AffinePlant(bank, [0, 0.3, 0.7, 0, 0], batch=2)
-    for k in range(15):
-        ya, ia, sa = pa.measure()
-        yb, ib, sb = pb.measure()
-        ra, rb = a.step(ya, ia, square_reference(k, 2), slip=sa), b.step(yb, ib, square_reference(k, 2), slip=sb)
-        torch.testing.assert_close(ra.innovations, rb.innovations, rtol=0, atol=1e-13)
-        torch.testing.assert_close(a.kalman.x_post, b.kalman.x_post, rtol=0, atol=1e-13)
-        torch.testing.assert_close(ra.u, rb.u, rtol=0, atol=1e-11)
-        pa.step(ra.u)
-        pb.step(rb.u)
-
-
 @pytest.mark.parametrize("cls", [ADMMPC, BDMMPC])
 @pytest.mark.parametrize("v", [[1, 0, 0, 0, 0], [0, 0, 0.5, 0.5, 0]])
 def test_closed_loop_tracking_converges(bank, cls, v):
@@ -85,8 +69,9 @@ def test_online_learning_moves_weights_to_the_data_generating_model(bank, path):
     assert Es[True] < 0.5 * Es[False], Es
 
 
-def test_checkpoint_resume_is_bit_identical(bank):
-    cfg = ControllerConfig(path="full", eta=50.0, alpha=0.7)
+@pytest.mark.parametrize("backend", ["compiled", "torch"])
+def test_checkpoint_resume_is_bit_identical(bank, backend):
+    cfg = ControllerConfig(path="full", eta=50.0, alpha=0.7, backend=backend)
     B = 3
     ref = ADMMPC(bank, batch=B, config=cfg)
     plant = AffinePlant(bank, [0, 0.2, 0.8, 0, 0], batch=B)
@@ -95,7 +80,7 @@ def test_checkpoint_resume_is_bit_identical(bank):
     plant_x, plant_t = plant.x.clone(), plant.t
     cont = run(ref, plant, 20)
     # fresh controller (different seed: its initial parameters differ), restored from the checkpoint
-    new = ADMMPC(bank, batch=B, config=ControllerConfig(path="full", eta=50.0, alpha=0.7, seed=99))
+    new = ADMMPC(bank, batch=B, config=ControllerConfig(path="full", eta=50.0, alpha=0.7, seed=99, backend=backend))
     new.restore(ckpt)
     plant.x, plant.t = plant_x, plant_t
     resumed = run(new, plant, 20)
@@ -106,6 +91,53 @@ def test_checkpoint_resume_is_bit_identical(bank):
     assert torch.equal(ref.network.theta, new.network.theta)
     assert torch.equal(ref.optimizer.state[ref.network.theta]["momentum_buffer"],
                        new.optimizer.state[new.network.theta]["momentum_buffer"])
+
+
+def test_restore_of_an_unstepped_checkpoint_into_a_stepped_controller_keeps_learning(bank):
+    """``p_valid`` must not alias shared flag tensors that ``load_state_dict`` writes into."""
+    for backend in ("compiled", "torch"):
+        ctrl = ADMMPC(bank, batch=1, config=ControllerConfig(backend=backend))
+        ck0 = ctrl.checkpoint()                 # p_valid False
+        plant = AffinePlant(bank, [0, 0, 1.0, 0, 0])
+        for k in range(3):
+            y, i_T, slip = plant.measure()
+            plant.step(ctrl.step(y, i_T, square_reference(k, 1), slip=slip).u)
+        ctrl.restore(ck0)
+        y, i_T, slip = plant.measure()
+        assert ctrl.step(y, i_T, square_reference(0, 1), slip=slip).loss is None      # nothing pending
+        y, i_T, slip = plant.measure()
+        assert ctrl.step(y, i_T, square_reference(1, 1), slip=slip).loss is not None  # learning resumes
+
+
+def test_backends_switch_in_the_middle_of_a_run(bank):
+    """Both backends read and write the same state: a run that alternates them every few samples
+    stays with the run on one backend (to rounding) and keeps learning."""
+    cfg = ControllerConfig(eta=300.0, u_min=(-0.3, -0.3), u_max=(0.3, 0.3), prior_width="auto", output_bound=2.0)
+    a, b = ADMMPC(bank, batch=2, config=cfg), ADMMPC(bank, batch=2, config=cfg)
+    pa, pb = (AffinePlant(bank, [0, 0, 0.5, 0.5, 0], batch=2) for _ in range(2))
+    theta0 = a.network.theta.detach().clone()
+    for k in range(24):
+        b.backend = "torch" if (k // 3) % 2 else "compiled"
+        ra = a.step(*pa.measure()[:2], square_reference(k, 2, period=8), slip=pa.measure()[2])
+        rb = b.step(*pb.measure()[:2], square_reference(k, 2, period=8), slip=pb.measure()[2])
+        torch.testing.assert_close(rb.u, ra.u, rtol=1e-12, atol=1e-14)
+        pa.step(ra.u)
+        pb.step(rb.u)
+    torch.testing.assert_close(b.network.theta, a.network.theta, rtol=1e-12, atol=1e-14)
+    torch.testing.assert_close(b.kalman.x_post, a.kalman.x_post, rtol=1e-12, atol=1e-14)
+    assert not torch.equal(a.network.theta.detach(), theta0)
+
+
+def test_bdm_step_unchanged_by_inference_mode(bank):
+    a, b = BDMMPC(bank, batch=2), BDMMPC(bank, batch=2)
+    plant = AffinePlant(bank, [0, 1.0, 0, 0, 0], batch=2)
+    for k in range(5):
+        y, i_T, _ = plant.measure()
+        ra = a.step(y, i_T, square_reference(k, 2))
+        with torch.no_grad():
+            rb = b.step(y, i_T, square_reference(k, 2))
+        assert torch.equal(ra.u, rb.u) and torch.equal(ra.weights, rb.weights)
+        plant.step(ra.u)
 
 
 def test_bdm_checkpoint_includes_probabilities(bank):

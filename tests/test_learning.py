@@ -5,7 +5,7 @@ import torch
 
 from torchmpc.benchmarks import synthetic_bank
 from torchmpc.errors import ModelBankError, UnknownOptionError
-from torchmpc.learning import (GRADIENT_PATHS, SignPatternWarning, jacobian_sign, momentum_sgd, momentum_step,
+from torchmpc.learning import (GRADIENT_PATHS, SignPatternWarning, jacobian_sign, momentum_sgd,
                                one_step_gains, prediction_loss)
 
 DT = torch.float64
@@ -35,23 +35,6 @@ def test_momentum_update_is_eq35_by_hand():
         np.testing.assert_allclose(W.detach().numpy(), Wh, rtol=0, atol=1e-14)
     with pytest.raises(ValueError):
         momentum_sgd([W], 0.1, 1.0)
-
-
-def test_fast_momentum_step_is_bit_identical_to_sgd_step():
-    rng = np.random.default_rng(1)
-    W0 = torch.tensor(rng.standard_normal((2, 7)))
-    A = torch.nn.Parameter(W0.clone())
-    Bp = torch.nn.Parameter(W0.clone())
-    oa, ob = momentum_sgd([A], 0.03, 0.9), momentum_sgd([Bp], 0.03, 0.9)
-    for k in range(8):
-        g = torch.tensor(rng.standard_normal((2, 7)))
-        A.grad, Bp.grad = g.clone(), g.clone()
-        oa.step()
-        momentum_step(ob)
-        assert torch.equal(A, Bp)
-        assert torch.equal(oa.state[A]["momentum_buffer"], ob.state[Bp]["momentum_buffer"])
-    # and the state dicts are interchangeable
-    assert torch.equal(oa.state_dict()["state"][0]["momentum_buffer"], ob.state_dict()["state"][0]["momentum_buffer"])
 
 
 def test_every_path_has_the_value_of_eq34():

@@ -12,11 +12,10 @@ import math
 import pytest
 import torch
 
-from fused_check import assert_fused_backward_equals_autograd
 from torchmpc.benchmarks import AffinePlant, synthetic_model_bank
 from torchmpc.controller import ADMMPC, ControllerConfig
 from torchmpc.errors import UnknownOptionError
-from torchmpc.weighting import BPWeightingNetwork, SlipPriorTempering, _bp_vjp
+from torchmpc.weighting import BPWeightingNetwork, SlipPriorTempering
 
 DT = torch.float64
 SLIPS = (0.2, 0.1, 0.01, -0.1, -0.2)
@@ -44,15 +43,9 @@ def test_bounded_outputs_by_hand():
 
 
 @pytest.mark.parametrize("N,w_min,prior", [(1, 0.0, True), (3, 0.01, True), (3, 0.0, False)])
-def test_bounded_fused_backward_equals_autograd(N, w_min, prior):
+def test_bounded_network_gradient_equals_finite_differences(N, w_min, prior):
     net = _net(0.8, N=N, w_min=w_min, prior=prior)
-    x, gw = assert_fused_backward_equals_autograd(net)
-    _, o_h, s = net.forward_saved(x.detach())
-    gf = _bp_vjp(net, net.theta, x[:1].detach(), o_h[:1], s[:1], gw[:1])[0] if N == 1 else None
-    if gf is not None:     # the batch-1 branch of the controller's fast path
-        net1 = torch.autograd.grad(net.layers(x[:1].detach())[3], net.theta, grad_outputs=gw[:1])[0]
-        torch.testing.assert_close(gf, net1, rtol=1e-12, atol=1e-14)
-        assert not gf.requires_grad
+    x = torch.randn(3, 6, generator=torch.Generator().manual_seed(5), dtype=DT, requires_grad=True)
     assert torch.autograd.gradcheck(lambda th, xx: net.layers(xx, th)[3],
                                     (net.theta.detach().clone().requires_grad_(), x))
 

@@ -261,29 +261,6 @@ def test_bounded_gradient_is_active_set_problem_gradient(bank):
     np.testing.assert_allclose(jac.numpy(), fd, atol=1e-7, rtol=0)
 
 
-def test_fused_node_equals_plain_autograd_composition(bank):
-    """The single-node solve with the hand-written backward equals the plain autograd ops."""
-    fused = MultipleModelMPC.from_bank(bank, W_y=W_Y, W_u=W_U)
-    plain = MultipleModelMPC.from_bank(bank, W_y=W_Y, W_u=W_U)
-    plain.fused = False
-    w, x, up, hx, hy, r = random_inputs(bank, 3, seed=9)
-    outs = []
-    for mpc in (fused, plain):
-        ins = [t.clone().requires_grad_(True) for t in (w, x, up, hx, hy, r)]
-        wy = torch.tensor(np.stack([W_Y] * 3), dtype=DT, requires_grad=True)   # per-batch weights
-        wu = torch.tensor(W_U, dtype=DT, requires_grad=True)
-        res = mpc(*ins, W_y=wy, W_u=wu)
-        g = torch.Generator().manual_seed(0)
-        L = sum((torch.randn(t.shape, generator=g, dtype=DT) * t).sum() for t in (res.dU, res.u, res.y_bar, res.y_free))
-        grads = torch.autograd.grad(L, ins + [wy, wu])
-        outs.append((res, grads))
-    (a, ga), (b, gb) = outs
-    for k in ("dU", "u", "y_bar", "y_free"):
-        torch.testing.assert_close(getattr(a, k), getattr(b, k), rtol=0, atol=1e-12)
-    for x1, x2 in zip(ga, gb):
-        torch.testing.assert_close(x1, x2, rtol=1e-10, atol=1e-10)
-
-
 def test_from_model_bank_predictions_equal_bank_predict_stack():
     """Contract with torchmpc.bank: the layer's per-model predictions are ModelBank.predict_stack."""
     from torchmpc.benchmarks import synthetic_model_bank

@@ -12,7 +12,6 @@ import torch
 from torchmpc.controller import ADMMPC, ControllerConfig
 from torchmpc.benchmarks import synthetic_model_bank
 from torchmpc.errors import ShapeError, UnknownOptionError
-from fused_check import assert_fused_backward_equals_autograd
 from torchmpc.weighting import BPWeightingNetwork, SlipPriorTempering, default_prior_width
 
 DT = torch.float64
@@ -56,8 +55,11 @@ def test_far_members_are_suppressed_unless_the_network_overrides():
 
 
 @pytest.mark.parametrize("N", [1, 3])
-def test_fused_backward_equals_autograd_with_input_gradient(N):
-    assert_fused_backward_equals_autograd(_net(N=N, w_min=0.01))
+def test_network_gradient_with_the_prior_equals_finite_differences(N):
+    net = _net(N=N, w_min=0.01)
+    x = torch.randn(3, 6, generator=torch.Generator().manual_seed(5), dtype=DT, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda th, xx: net.layers(xx, th)[3],
+                                    (net.theta.detach().clone().requires_grad_(), x))
 
 
 def test_gradcheck_through_the_prior():

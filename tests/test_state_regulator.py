@@ -6,6 +6,7 @@ Independent references: each member's states simulated step by step with numpy
 finite differences (``torch.autograd.gradcheck``).
 """
 import warnings
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -108,11 +109,9 @@ def test_state_prediction_matrices_equal_a_rollout(bank):
         np.testing.assert_allclose(X[0, j].numpy(), ref.reshape(-1), rtol=0, atol=1e-12)
 
 
-@pytest.mark.parametrize("fused", [True, False])
 @pytest.mark.parametrize("B", [1, 3])
-def test_solution_equals_independent_least_squares(bank, fused, B):
+def test_solution_equals_independent_least_squares(bank, B):
     mpc = MultipleModelMPC.from_bank(bank, W_y=W_Y, W_u=W_U, x_states=STATES, W_x=W_X)
-    mpc.fused = fused
     w, x, up, hx, hy, r, xr = inputs(bank, B, seed=B)
     mpc.set_state_reference(xr)
     res = mpc(w, x, up, hx, hy, r, models=True)
@@ -180,29 +179,6 @@ def test_gradcheck_through_the_weights_and_the_reference(bank):
         assert torch.autograd.gradcheck(f, (lg,), atol=1e-8, rtol=1e-6)
         xrr = xr.clone().requires_grad_(True)
         assert torch.autograd.gradcheck(lambda a: mpc(w, x, up, hx, hy, r, x_ref=a).dU, (xrr,), atol=1e-8, rtol=1e-6)
-    # the plain-autograd composition agrees
-    mpc.fused = False
-    assert torch.autograd.gradcheck(f, (lg,), atol=1e-8, rtol=1e-6)
-
-
-@pytest.mark.parametrize("B", [1, 3])
-def test_hand_written_vjp_equals_autograd(bank, B):
-    # the controller's fast learning path (solve_saved + vjp_weights) with the state rows
-    mpc = MultipleModelMPC.from_bank(bank, W_y=W_Y, W_u=W_U, x_states=STATES, W_x=W_X)
-    w, x, up, hx, hy, r, xr = inputs(bank, B, seed=30 + B)
-    mpc.set_state_reference(xr)
-    res, saved = mpc.solve_saved(w, x, up, hx, hy, r, models=True)
-    ref = mpc(w, x, up, hx, hy, r, models=True)
-    for k in ("dU", "u", "y_bar", "x_bar", "y_models", "x_models"):
-        torch.testing.assert_close(getattr(res, k), getattr(ref, k), rtol=0, atol=1e-12)
-    g = torch.Generator().manual_seed(B)
-    gu = torch.randn(B, bank.nu, generator=g, dtype=DT)
-    gy = torch.randn(B, bank.Np * bank.ny, generator=g, dtype=DT)
-    gw = mpc.vjp_weights(saved, gu, gy)
-    ww = w.clone().requires_grad_(True)
-    out = mpc(ww, x, up, hx, hy, r)
-    (auto,) = torch.autograd.grad([out.u, out.y_bar.reshape(B, -1)], ww, grad_outputs=[gu, gy])
-    torch.testing.assert_close(gw, auto, rtol=1e-10, atol=1e-12)
 
 
 def test_bounded_qp_with_state_term_equals_scipy(bank):
@@ -238,9 +214,8 @@ def test_controllers_with_the_state_term_learn_as_the_autograd_path(bank):
     nxo = bank.x_op.mean(0)
     cfg = ControllerConfig(W_y=(0.0, 0.0), W_u=(0.05, 0.05), W_x=(1.0, 2.0), x_states=(0, 1),
                            x_ref=tuple(float(v) for v in nxo[:2]), eta=50.0)
-    a, b = ADMMPC(bank, 2, cfg), ADMMPC(bank, 2, cfg)
-    b.fast = False
-    assert a._fast_ok()
+    a, b = ADMMPC(bank, 2, cfg), ADMMPC(bank, 2, replace(cfg, backend="torch"))
+    assert a.backend == "compiled"
     g = torch.Generator().manual_seed(3)
     y0, i0, s = bank.y_op.mean(0), bank.i_op.mean(0), torch.full((2,), 0.05, dtype=DT)
     for k in range(6):

@@ -146,25 +146,14 @@ def test_fixed_and_options():
 @pytest.mark.parametrize("output", ["softmax", "normalized_g", "raw_g"])
 @pytest.mark.parametrize("hidden", ["tanh", "sigmoid"])
 @pytest.mark.parametrize("N", [1, 3])
-def test_fused_network_backward_equals_plain_autograd(output, hidden, N):
+def test_network_gradient_equals_finite_differences(output, hidden, N):
     w_min = 0.0 if output == "raw_g" else 0.03
     net = BPWeightingNetwork(4, 5, 6, hidden=hidden, output=output, w_min=w_min, n_networks=N, seed=1,
                              init_scale=3.0)
     x = torch.randn(3, 4, dtype=DT, generator=torch.Generator().manual_seed(4), requires_grad=True)
-    gw = torch.randn(3, 6, dtype=DT, generator=torch.Generator().manual_seed(5))
-    w_f = net(x)
-    gf = torch.autograd.grad((w_f * gw).sum(), (net.theta, x))
-    w_p = net.layers(x)[3]
-    gp = torch.autograd.grad((w_p * gw).sum(), (net.theta, x))
-    torch.testing.assert_close(w_f, w_p, rtol=0, atol=0)
-    for a, b in zip(gf, gp):
-        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-14)
-    assert torch.autograd.gradcheck(lambda th, xx: _fn(net, th, xx), (net.theta.detach().clone().requires_grad_(True), x))
-
-
-def _fn(net, theta, x):
-    from torchmpc.weighting import _BPNetFunction
-    return _BPNetFunction.apply(theta, x, net)
+    torch.testing.assert_close(net(x), net.layers(x)[3], rtol=0, atol=0)
+    assert torch.autograd.gradcheck(lambda th, xx: net.layers(xx, th)[3],
+                                    (net.theta.detach().clone().requires_grad_(True), x))
 
 
 def test_bayesian_per_model_K():

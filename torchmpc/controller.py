@@ -40,9 +40,9 @@ from . import kernel
 from .bank import ModelBank
 from .errors import NonFiniteError, ShapeError, UnknownOptionError
 from .estimation import KalmanBank, NoiseModel
-from .learning import GRADIENT_PATHS, jacobian_sign, momentum_sgd, momentum_step, one_step_gains, path_cotangents
+from .learning import GRADIENT_PATHS, jacobian_sign, momentum_sgd, one_step_gains, path_cotangents
 from .mpc import MultipleModelMPC
-from .weighting import (BayesianWeighting, BPWeightingNetwork, SlipPriorTempering, _bp_vjp, check_output_bound,
+from .weighting import (BayesianWeighting, BPWeightingNetwork, SlipPriorTempering, check_output_bound,
                         default_prior_width, n_weighting_features, slip_prior)
 
 __all__ = ["ControllerConfig", "StepResult", "ADMMPC", "BDMMPC", "BACKENDS"]
@@ -210,29 +210,16 @@ class _BankController(nn.Module):
         self.register_buffer("h_x_prev", torch.zeros(batch, self.n, bank.nx, dtype=dt))
         self.register_buffer("k", torch.zeros((), dtype=torch.int64))
         self._graph = None
-        # Fused operators for the estimation step (same arithmetic as KalmanBank.predict,
-        # ModelBank.coupling and KalmanBank.correct, in 3 batched products; tested equal).
+        # The compiled kernel's estimation operators (torchmpc.kernel; derived, not checkpointed):
+        # the coupling operator and the composition of a whole filter step (_estimation_operator)
         kb = self.kalman
         nx, nxa, ni, ny = bank.nx, bank.nxa, self.ni, self.ny
-        self.register_buffer("_Kp", torch.cat((kb.F, kb.G, kb.E, kb.f.unsqueeze(2)), 2).contiguous())
         A2C2 = torch.cat((bank.A2, bank.C2), 1)                                   # (n, nx+ny, ni)
         c0 = -(bank.i_op - (bank.M_ii @ bank.x_op.unsqueeze(2)).squeeze(2))      # (n, ni)
         Hc = A2C2 @ torch.cat((torch.eye(ni, dtype=dt).expand(self.n, ni, ni), -bank.M_ii, c0.unsqueeze(2)), 2)
-        self.register_buffer("_Hc", Hc.contiguous())                              # (n, nx+ny, ni+nx+1)
-        self.register_buffer("_Hc_y", Hc[:, nx:].contiguous())
-        self._nx = nx
-        self.register_buffer("_one", torch.ones(1, 1, 1, dtype=dt))
-        self.register_buffer("_Mall", self._estimation_operator(kb, Hc, nx, nxa, ni, ny).contiguous())
-        # its batch-1 split (derived, not checkpointed): columns of z = [x, u, h_x, 1, I_T, y]
-        Ma = self._Mall
-        nR = Ma.shape[1]
-        c1 = nxa + self.nu + nx
-        shared = torch.cat((Ma[:, :, nxa:nxa + self.nu], Ma[:, :, c1 + 1:]), 2)          # u, I_T, y
-        self.register_buffer("_MsT", shared.permute(2, 0, 1).reshape(-1, self.n * nR).contiguous(), persistent=False)
-        self.register_buffer("_Ms_c", Ma[:, :, c1].reshape(1, self.n * nR).contiguous(), persistent=False)
-        permodel = torch.cat((Ma[:, :, :nxa], Ma[:, :, nxa + self.nu:c1]), 2)              # x, h_x
-        self.register_buffer("_MmT", permodel.transpose(1, 2).contiguous(), persistent=False)
-        self.fused = True
+        self.register_buffer("_Hc", Hc.contiguous(), persistent=False)            # (n, nx+ny, ni+nx+1)
+        self.register_buffer("_Mall", self._estimation_operator(kb, Hc, nx, nxa, ni, ny).contiguous(),
+                             persistent=False)
 
     # ------------------------------------------------------------------ checks
     def _shape(self, name: str, t, tail: tuple) -> Tensor:
@@ -263,63 +250,32 @@ class _BankController(nn.Module):
         return y, i_T, R, slip
 
     # ------------------------------------------------------------------ estimation
-    def _estimate(self, y: Tensor, i_T: Tensor):
+    def estimate(self, y: Tensor, i_T: Tensor):
         """Kalman predict and correct (Eq. 28) with coupling terms from local signals (Eq. 23).
 
         The sequence of ``KalmanBank.step_measured`` (whose default gain is designed for it):
         predict ``x_{k|k-1}`` with ``u(k-1)`` and ``h_x,k-1`` (from ``I_T(k-1)`` and
-        ``x_{k-1|k-1}``); correct with ``y(k)`` and ``h_y,k`` from ``I_T(k)`` and ``x_{k|k-1}``;
-        then the MPC's (and the next prediction's) ``h_x,k, h_y,k`` from ``I_T(k)`` and
-        ``x_{k|k}``.
-
-        With ``self.fused`` (default) the same arithmetic runs as ONE batched product with an
-        operator composed from the Kalman bank's own matrices (:meth:`_estimation_operator`), and the Kalman bank's state buffers (``x_prior``, ``x_post``,
-        ``e``, ``steps``) are updated; its ``loglik`` is then not updated (no weighting here uses
-        it). ``self.fused = False`` calls ``KalmanBank.predict / coupling / correct`` instead
-        (tested equal).
+        ``x_{k-1|k-1}``; no prediction at the first step); correct with ``y(k)`` and ``h_y,k`` from
+        ``I_T(k)`` and ``x_{k|k-1}``; then the MPC's (and the next prediction's) ``h_x,k, h_y,k``
+        from ``I_T(k)`` and ``x_{k|k}``. Returns ``(h_x, h_y, x_{k|k}, e_k)``; the step counter and
+        ``h_x_prev`` are the caller's (:meth:`filter_step`, :meth:`step`).
         """
         kb = self._modules["kalman"]
-        if not self.fused:
-            if int(self.k) > 0:
-                kb.predict(self.u_prev, self.h_x_prev)
-            _, h_y_prior = kb.coupling(i_T, posterior=False)
-            kb.correct(y, h_y_prior)
-            h_x, h_y = kb.coupling(i_T, posterior=True)
-            return h_x, h_y, kb.x_post, kb.e
-        # direct buffer dicts: nn.Module attribute access costs ~0.6 us (get) / 2.6 us (set)
-        bf, kbb = self._buffers, kb._buffers
-        B, n, nx, nxa, ny = self.B, self.n, self._nx, self.bank.nxa, self.ny
-        if bf["k"].item() > 0:
-            if "_est_split" not in self.__dict__:   # (derived once; not a buffer)
-                object.__setattr__(self, "_est_split", (nxa, ny, nxa, nx, ny))
-            if B == 1:
-                # the same operator split in its shared columns [u(k-1), I_T(k), y(k)] (one product
-                # for all models, plus the constant column) and its per-model columns
-                # [x_{k-1|k-1}, h_x,k-1] (one row-form product per model): fewer, cheaper ops
-                sh = torch.addmm(bf["_Ms_c"], torch.cat((bf["u_prev"], i_T, y), 1), bf["_MsT"])
-                zm = torch.cat((kbb["x_post"], bf["h_x_prev"]), 2)
-                out = torch.baddbmm(sh.view(n, 1, -1), zm.view(n, 1, -1), bf["_MmT"]).view(1, n, -1)
-            else:
-                one = bf["_one"].expand(B, n, 1)
-                z = torch.cat((kbb["x_post"], bf["u_prev"].unsqueeze(1).expand(B, n, self.nu), bf["h_x_prev"], one,
-                               i_T.unsqueeze(1).expand(B, n, self.ni), y.unsqueeze(1).expand(B, n, ny)), 2)
-                out = torch.matmul(bf["_Mall"], z.unsqueeze(3)).squeeze(3)
-            # the stacked [x_{k|k-1}; e_k; x_{k|k}; h_x,k; h_y,k] as views, in one call
-            x_prior, e, x_post, h_x, h_y = out.split(self._est_split, 2)
-            kbb["x_prior"], kbb["e"], kbb["x_post"] = x_prior, e, x_post
-            kbb["steps"].add_(1)
-            return h_x, h_y, x_post, e
-        else:  # first step: no prediction
-            one = bf["_one"].expand(B, n, 1)
-            iT = i_T.unsqueeze(1).expand(B, n, self.ni)
-            x_prior = kbb["x_prior"]
-            h_y_prior = torch.matmul(bf["_Hc_y"], torch.cat((iT, x_prior[:, :, :nx], one), 2).unsqueeze(3)).squeeze(3)
-            e = y.unsqueeze(1) - torch.matmul(kbb["H"], x_prior.unsqueeze(3)).squeeze(3) - kbb["g"] - h_y_prior
-            x_post = x_prior + torch.matmul(kbb["L"], e.unsqueeze(3)).squeeze(3)
-            h = torch.matmul(bf["_Hc"], torch.cat((iT, x_post[:, :, :nx], one), 2).unsqueeze(3)).squeeze(3)
-        kbb["e"], kbb["x_post"] = e, x_post
-        kbb["steps"].add_(1)
-        return h[:, :, :nx], h[:, :, nx:], x_post, e
+        if int(self._buffers["k"]) > 0:
+            kb.predict(self._buffers["u_prev"], self._buffers["h_x_prev"])
+        _, h_y_prior = kb.coupling(i_T, posterior=False)
+        kb.correct(y, h_y_prior)
+        h_x, h_y = kb.coupling(i_T, posterior=True)
+        return h_x, h_y, kb.x_post, kb.e
+
+    def filter_step(self, y: Tensor, i_T: Tensor) -> None:
+        """The filter bank alone for one sample (:meth:`estimate`) with the input held: the coupling
+        memory and the step counter advance as in :meth:`step`, no decision is made (a warm start
+        of the filters on a plant at rest)."""
+        h_x, _, _, _ = self.estimate(y, i_T)
+        bf = self._buffers
+        bf["h_x_prev"] = _nograd(h_x)
+        bf["k"].add_(1)
 
     @staticmethod
     def _estimation_operator(kb, Hc, nx, nxa, ni, ny):
@@ -328,7 +284,8 @@ class _BankController(nn.Module):
         On ``z = [x_{k-1|k-1}, u(k-1), h_x,k-1, 1, I_T(k), y(k)]`` it returns the stacked
         ``[x_{k|k-1}; e_k; x_{k|k}; h_x,k; h_y,k]``: every quantity of the step is affine in ``z``
         (predict, coupling from the prior, innovation, correction, coupling from the posterior), so
-        the composition is precomputed and the step is one batched product.
+        the compiled kernel (``torchmpc.kernel``) takes the composition, computed once here from
+        the Kalman bank's matrices, instead of restating them.
         """
         F, G, E, f, H, g, L = kb.F, kb.G, kb.E, kb.f, kb.H, kb.g, kb.L
         n = F.shape[0]
@@ -397,7 +354,7 @@ class _BankController(nn.Module):
         return self._step_core(y, i_T, R, slip, None, None)
 
     def _step_core(self, y, i_T, R, slip, features, loss) -> StepResult:
-        h_x, h_y, x, e = self._estimate(y, i_T)
+        h_x, h_y, x, e = self.estimate(y, i_T)
         w, feat, res = self._decide(y, R, slip, e, x, h_x, h_y, features)
         bf = self._buffers
         u = bf["u_prev"] = _nograd(res.u)
@@ -469,10 +426,6 @@ class ADMMPC(_BankController):
     """
 
     learns = True
-    #: with box bounds, take the fast learning path at the samples where the unconstrained solution
-    #: is feasible (the layer's own answer and gradient there, :meth:`_predict`); False: always
-    #: autograd when bounded (the behaviour before; tested equal)
-    fast_bounded = True
 
     def __init__(self, bank: ModelBank, batch: int = 1, config: ControllerConfig = ControllerConfig(), *,
                  noise: NoiseModel = NoiseModel(), u0: Optional[Tensor] = None):
@@ -511,9 +464,6 @@ class ADMMPC(_BankController):
         self.register_buffer("p_valid", torch.zeros((), dtype=torch.bool))
         self._true, self._false = torch.ones((), dtype=torch.bool), torch.zeros((), dtype=torch.bool)
         self._graph = None
-        #: learn by the hand-written vector-Jacobian products without the autograd engine where
-        #: exact (unconstrained MPC); False: record the autograd graph and call torch.autograd.grad
-        self.fast = True
         self._kbind = None
         self.backend = config.backend
 
@@ -559,7 +509,7 @@ class ADMMPC(_BankController):
         bf, kbb = self._buffers, self._modules["kalman"]._buffers
         return (kbb["x_post"], kbb["x_prior"], kbb["e"], kbb["steps"], bf["u_prev"], bf["h_x_prev"], bf["k"],
                 bf["p_feat"], bf["p_x"], bf["p_up"], bf["p_hx"], bf["p_hy"], bf["p_R"], bf["p_valid"],
-                self._mpc.reference_rows)
+                self._mpc.reference_rows, self._net._parameters["theta"])
 
     def _binding(self):
         """The kernel's numpy views of this module's state (re-derived when a buffer was rebound:
@@ -574,11 +524,11 @@ class ADMMPC(_BankController):
             d = kbb if mod else bf
             d[name] = torch.empty(t.shape, dtype=t.dtype).copy_(t)
         cur = self._state_tensors()
-        st = [t.numpy() for t in cur[:-1]]
+        st = [t.numpy() for t in cur[:-2]]
         for i in (3, 6, 13):                                   # 0-dim counters and flag as (1,) views
             st[i] = st[i].reshape(1)
         st[12] = st[12].reshape(self.B, -1)                    # p_R as (B, Np*ny)
-        xr = cur[-1].numpy()
+        xr = cur[-2].numpy()
         net, mpc = self.network, self._mpc
         ops = mpc.kernel_operators()
         prior = net.prior
@@ -589,6 +539,7 @@ class ADMMPC(_BankController):
         iopt[2] = prior is not None
         iopt[3] = 0 if prior is None else prior.feature_index
         iopt[4] = mpc.bounded
+        iopt[5] = mpc.qp_max_iter
         iopt[10] = net.Q
         fopt = np.array([0.0 if c is None else c, net.w_min, 1.0 if prior is None else prior.width,
                          1.0 if prior is None else prior.feature_scale])
@@ -599,7 +550,11 @@ class ADMMPC(_BankController):
         const = (T(a(bf["_Mall"])), a(bf["_Hc"]), a(kal.H), a(kal.g), a(kal.L), a(self._fscale))
         mpc_ops = (T(ops["Z"]), ops["c"], ops["Theta"], ops["wy"], ops["wu"], ops["lb"], ops["ub"], xr)
         sizes = (self.B * self.nu, self.B * self.n, self.B * self.n * self.ny, self.B * mpc.m, self.B * mpc.P)
-        kb = (cur, st, const, mpc_ops, iopt, fopt, prior_S, sizes, np.cumsum((0,) + sizes))
+        theta = self._net._parameters["theta"].detach().numpy()
+        pre = const + mpc_ops + (theta, prior_S, iopt, fopt)
+        post = (st[0], st[1], st[2], st[4], st[5], st[3], st[7], st[8], st[9], st[10], st[11], st[12], st[13])
+        kb = (cur, st, const, mpc_ops, iopt, fopt, prior_S, sizes, np.cumsum((0,) + sizes), pre, post,
+              cur[12].numpy(), self._buffers["J_sign"].numpy())
         self.__dict__["_kbind"] = kb
         return kb
 
@@ -607,7 +562,7 @@ class ADMMPC(_BankController):
                      loss) -> StepResult:
         """:meth:`_step_core` by the compiled kernel (``torchmpc.kernel.adm_step``)."""
         kb = self._binding()
-        _, st, const, ops, iopt, fopt, prior_S, sizes, offs = kb
+        st, pre, post, iopt = kb[1], kb[9], kb[10], kb[4]
         mpc = self._mpc
         iopt[5], iopt[9] = mpc.qp_max_iter, mpc.on_qp_failure == "raise"
         iopt[8] = features is not None
@@ -615,21 +570,16 @@ class ADMMPC(_BankController):
             np.copyto(st[7], features.numpy())
         if slip is None:
             slip = self._buffers["p_up"].new_zeros(self.B)
-        np.copyto(st[12], R.numpy().reshape(self.B, -1))
-        out = np.empty(offs[-1])
-        theta = self._net._parameters["theta"].detach().numpy()
-        nfail = kernel.adm_step(np.ascontiguousarray(y.numpy()), np.ascontiguousarray(i_T.numpy()),
-                                np.ascontiguousarray(slip.numpy()), st[6], *const, *ops, theta, prior_S, iopt, fopt,
-                                st[0], st[1], st[2], st[4], st[5], st[3], st[7], st[8], st[9], st[10], st[11],
-                                st[12], st[13], out)
+        np.copyto(kb[11], R.numpy())                          # p_R (B, Np, ny): the reference of this step
+        out = np.empty(kb[8][-1])
+        nfail = kernel.adm_step(y.numpy(), i_T.numpy(), slip.numpy(), st[6], *pre, *post, out)
         if nfail < 0:     # the reference path raises the error (nothing was written)
             return _BankController._step_core(self, y, i_T, R, slip, features, loss)
         if nfail:
             mpc.qp_fallbacks += nfail
         self.__dict__["_graph"] = None
+        u, w, e, dU, yb = torch.from_numpy(out).split(kb[7])
         B = self.B
-        t = torch.from_numpy(out)
-        u, w, e, dU, yb = t.split(sizes)
         yb = yb.view(B, self.Np, self.ny)
         return StepResult(u=u.view(B, self.nu), y_pred=yb[:, 0], weights=w.view(B, self.n),
                           innovations=e.view(B, self.n, self.ny), dU=dU.view(B, mpc.Nu, self.nu), y_bar=yb,
@@ -638,7 +588,10 @@ class ADMMPC(_BankController):
     def _kernel_learn(self, y: Tensor, grad_limit: float):
         """:meth:`learn_guarded` by the compiled kernel (``torchmpc.kernel.adm_learn``)."""
         kb = self._binding()
-        _, st, const, ops, iopt, fopt, prior_S, sizes, offs = kb
+        st, ops, iopt, fopt, prior_S = kb[1], kb[3], kb[4], kb[5], kb[6]
+        if not st[13][0]:                     # no pending prediction
+            return None, math.nan, "none"
+        iopt[5] = self._mpc.qp_max_iter
         theta_p = self._net._parameters["theta"]
         opt = self.optimizer
         state = opt.state[theta_p]
@@ -649,10 +602,10 @@ class ADMMPC(_BankController):
         grad = np.empty(theta_p.shape) if g_t is None else g_t.numpy()
         group = opt.param_groups[0]
         E = np.empty(self.B)
-        yn = np.ascontiguousarray(y.numpy())
-        args = (self._buffers["J_sign"].numpy(), theta_p.detach().numpy(), prior_S)
-        pending = (st[7], st[8], st[9], st[10], st[11], st[12], st[13])
-        if self._record and st[13][0]:        # diagnostics: each recorded path's gradient, not applied
+        yn = y.numpy()
+        args = (kb[12], kb[9][-4], prior_S)
+        pending = kb[10][6:]
+        if self._record:        # diagnostics: each recorded path's gradient, not applied
             rec = {}
             for path in self._record:
                 io = iopt.copy()
@@ -714,72 +667,19 @@ class ADMMPC(_BankController):
             x0, prior = x0[:1], prior[:1]
         self.network.init_from_prior(x0, prior)
 
-    def _fast_ok(self) -> bool:
-        """The fast learning path applies: fused network, unconstrained fused MPC (see :meth:`_learn`)."""
-        return self.fast and self._net.fused and self._mpc.vjp_ready
-
     def _predict(self, feat, x, up, hx, hy, R):
-        """Weights and MPC solve; returns ``(w, res, saved)``.
-
-        Fast path (:meth:`_fast_ok`): no autograd graph; ``saved`` holds the intermediates of the
-        hand-written vector-Jacobian products (``weighting._bp_vjp``, ``mpc._mpc_vjp``). With box
-        bounds (:attr:`fast_bounded`) the same fast path is taken at every sample where the
-        unconstrained solution is feasible (the bounded layer returns exactly that solution and its
-        gradient there; the layer's own feasibility test decides). Otherwise (``saved = None``) the
-        graph from the network parameters is recorded for autograd.
-        """
-        mpc = self._mpc
-        if self._fast_ok():
-            w, o_h, s = self._net.forward_saved(feat)
-            res, saved = mpc.solve_saved(w, x, up, hx, hy, R, models=self._models)
-            return w, res, (feat, o_h, s, saved)
-        if self.fast and self.fast_bounded and self._net.fused and mpc.fused and mpc.bounded and not mpc.learn_cost:
-            # Box bounds: the layer returns the unconstrained solution (value and gradient) when it
-            # is feasible (torchmpc.mpc, "Gradient, exactly"), so the graph-free solve and the
-            # hand-written products apply there too; the same feasibility test as the layer's
-            # forward decides, and an infeasible point falls through to the general path.
-            w, o_h, s = self._net.forward_saved(feat)
-            res, saved = mpc.solve_saved(w, x, up, hx, hy, R, models=self._models)
-            if self._feasible(mpc, res.dU, up):
-                return w, res, (feat, o_h, s, saved)
+        """Weights and MPC solve with the autograd graph from the network parameters; ``(w, res)``."""
         with torch.enable_grad():
             w = self._net(feat)
             res = self._mpc(w, x, up, hx, hy, R, models=self._models)
-        return w, res, None
-
-    def _feasible(self, mpc, dU: Tensor, up: Tensor) -> bool:
-        """The bounded layer's feasibility test of the unconstrained moves: every cumulative input
-        ``u_prev + cumsum(dU)`` within ``[lb, ub]`` (``MultipleModelMPC.forward``). Batch 1 in
-        Python floats on the same sequential sums (bit-identical decisions; the bounds are read
-        again whenever their tensors change)."""
-        bf = mpc._buffers
-        lb, ub = bf["lb"], bf["ub"]
-        if up.shape[0] != 1:
-            v = (up.unsqueeze(1) + torch.cumsum(dU, 1)).view(up.shape[0], mpc.m)
-            return not bool(((v > ub) | (v < lb)).any())
-        key = (id(lb), lb._version, id(ub), ub._version)
-        cache = self.__dict__.get("_bounds_cache")
-        if cache is None or cache[0] != key:
-            cache = (key, lb.tolist(), ub.tolist())
-            object.__setattr__(self, "_bounds_cache", cache)
-        _, lo, hi = cache
-        acc = up.view(-1).tolist()            # u_prev + du(k) + ... + du(k+i), per input
-        nu = len(acc)
-        c = [0.0] * nu
-        for i, d in enumerate(dU.view(-1).tolist()):
-            j = i % nu
-            c[j] = d if i < nu else c[j] + d  # torch.cumsum: the same sequential sums
-            v = acc[j] + c[j]
-            if v > hi[i] or v < lo[i]:
-                return False
-        return True
+        return w, res
 
     def _decide(self, y, R, slip, e, x, h_x, h_y, features=None):
         feat = self.features(y, R, slip, e) if features is None else features
         bf = self._buffers
         up = bf["u_prev"]
-        w, res, saved = self._predict(feat, x, up, h_x, h_y, R)
-        object.__setattr__(self, "_graph", (w, res, saved))   # (nn.Module.__setattr__ costs ~3 us)
+        w, res = self._predict(feat, x, up, h_x, h_y, R)
+        object.__setattr__(self, "_graph", (w, res))   # (nn.Module.__setattr__ costs ~3 us)
         # stored by reference: none of these tensors is modified in place afterwards
         bf["p_feat"], bf["p_x"], bf["p_up"], bf["p_hx"], bf["p_hy"] = feat, x, up, h_x, h_y
         bf["p_R"] = R.clone()             # the caller's reference tensor may be changed in place
@@ -837,7 +737,7 @@ class ADMMPC(_BankController):
     def _apply_gradient(self, grad: Tensor) -> None:
         """Eq. 35: one momentum step with ``grad`` on theta; the prediction is consumed."""
         self._net._parameters["theta"].grad = grad
-        momentum_step(self.optimizer)     # == self.optimizer.step(), bit for bit (tested)
+        self.optimizer.step()
         self._buffers["p_valid"] = self._false
 
     def _learn(self, y: Tensor) -> Optional[Tensor]:
@@ -885,42 +785,32 @@ class ADMMPC(_BankController):
             return None
         if self._graph is None:  # after restore: rebuild the graph from the stored inputs
             self._graph = self._predict(self.p_feat, self.p_x, self.p_up, self.p_hx, self.p_hy, self.p_R)
-        w, res, saved = self._graph
+        w, res = self._graph
         object.__setattr__(self, "_graph", None)
         if self._record:
-            self.last_path_gradients = {p: self._path_gradient(y, w, res, saved, p, retain=True)[1]
+            self.last_path_gradients = {p: self._path_gradient(y, w, res, p, retain=True)[1]
                                         for p in self._record}
-        return self._path_gradient(y, w, res, saved, self._path)
+        return self._path_gradient(y, w, res, self._path)
 
-    def _path_gradient(self, y: Tensor, w, res, saved, path: str, retain: bool = False):
-        """``(E, dE/dtheta)`` of the prediction ``(w, res, saved)`` through ``path``."""
+    def _path_gradient(self, y: Tensor, w, res, path: str, retain: bool = False):
+        """``(E, dE/dtheta)`` of the prediction ``(w, res)`` through ``path`` (one autograd call)."""
         bf = self._buffers
         ym1 = None if res.y_models is None else res.y_models[:, :, 0]
         yb1 = torch.bmm(w.detach().unsqueeze(1), ym1.detach()).squeeze(1) if path == "model" else res.y_bar[:, 0]
         E, cu, cy, cw = path_cotangents(y, yb1, bf["J_sign"], path, y_models1=ym1)
         theta = self._net._parameters["theta"]
-        if saved is not None:
-            # the same vector-Jacobian product by the hand-written backward formulas, no engine
-            feat, o_h, s, ms = saved
-            gw = cw
-            if cu is not None or cy is not None:
-                gyb = None if cy is None else torch.nn.functional.pad(cy, (0, res.y_bar[0].numel() - cy.shape[1]))
-                gm = self._mpc.vjp_weights(ms, cu, gyb)
-                gw = gm if gw is None else gw + gm
-            grad = _bp_vjp(self._net, theta, feat, o_h, s, gw)[0]
-        else:
-            outs, cots = [], []
-            if cu is not None:
-                outs.append(res.u)
-                cots.append(cu)
-            if cy is not None:
-                outs.append(res.y_bar)
-                cots.append(torch.cat((cy.unsqueeze(1), torch.zeros_like(res.y_bar[:, 1:])), 1))
-            if cw is not None:
-                outs.append(w)
-                cots.append(cw)
-            with torch.enable_grad():   # one autograd call: the path's vector-Jacobian product
-                (grad,) = torch.autograd.grad(outs, theta, grad_outputs=cots, retain_graph=retain)
+        outs, cots = [], []
+        if cu is not None:
+            outs.append(res.u)
+            cots.append(cu)
+        if cy is not None:
+            outs.append(res.y_bar)
+            cots.append(torch.cat((cy.unsqueeze(1), torch.zeros_like(res.y_bar[:, 1:])), 1))
+        if cw is not None:
+            outs.append(w)
+            cots.append(cw)
+        with torch.enable_grad():   # one autograd call: the path's vector-Jacobian product
+            (grad,) = torch.autograd.grad(outs, theta, grad_outputs=cots, retain_graph=retain)
         return E, grad
 
 

@@ -79,7 +79,7 @@ from torch import Tensor
 
 from .errors import ModelBankError, ShapeError, UnknownOptionError
 
-__all__ = ["GRADIENT_PATHS", "prediction_loss", "path_cotangents", "jacobian_sign", "one_step_gains", "momentum_sgd", "momentum_step",
+__all__ = ["GRADIENT_PATHS", "prediction_loss", "path_cotangents", "jacobian_sign", "one_step_gains", "momentum_sgd",
            "SignPatternWarning"]
 
 GRADIENT_PATHS = ("paper", "paper-literal", "model", "full")
@@ -98,33 +98,6 @@ def momentum_sgd(params, eta: float, alpha: float) -> torch.optim.SGD:
     if eta <= 0 or not 0 <= alpha < 1:
         raise ValueError(f"learning rate eta > 0 and momentum 0 <= alpha < 1 expected; got {eta}, {alpha}")
     return torch.optim.SGD(params, lr=eta, momentum=alpha, dampening=0.0, nesterov=False, weight_decay=0.0)
-
-
-def momentum_step(opt: torch.optim.SGD) -> None:
-    """``opt.step()`` for a plain momentum SGD (:func:`momentum_sgd`) without its Python overhead.
-
-    Performs exactly torch's SGD arithmetic on the optimiser's own state (so ``opt.state_dict()``
-    checkpoints it): first step ``buf = g`` (a copy), then ``buf = alpha buf + g``, and
-    ``p += -eta buf``; tested bit-identical to ``opt.step()``. About 70 us faster per call at
-    these sizes (``Optimizer.step`` wrapper overhead). The in-place update of ``p`` goes through
-    ``p.detach()`` (same storage and version counter, no autograd recording) instead of a
-    ``no_grad`` context (~2 us per entry); the momentum buffer and the gradient carry no graph.
-    """
-    for group in opt.param_groups:
-        lr, mom = group["lr"], group["momentum"]
-        for p in group["params"]:
-            g = p.grad
-            if g is None:
-                continue
-            if g.requires_grad:      # a gradient with a graph (create_graph=True): as opt.step, no recording
-                g = g.detach()
-            st = opt.state[p]
-            buf = st.get("momentum_buffer")
-            if buf is None:
-                st["momentum_buffer"] = buf = torch.clone(g).detach()
-            else:
-                buf.mul_(mom).add_(g)
-            p.detach().add_(buf, alpha=-lr)
 
 
 def one_step_gains(bank, kind: str = "one_step") -> Tensor:

@@ -73,8 +73,8 @@ stationarity condition as Eq. 31 gives::
 
 Implementation: the state rows are appended below the ``P = Np*ny`` output rows of every
 operator (``Z, c, Zc, Theta``; ``Pi = P + Np*ns`` rows in all), so the analytic solve, the
-bounded QP (it only sees ``K`` and ``b``), the fused single-node backward and the batch-1 paths
-are the unchanged code on the stacked rows. ``y_bar``/``y_free``/``y_models`` are the output rows;
+bounded QP (it only sees ``K`` and ``b``) and the compiled kernel (``torchmpc.kernel``) are the
+unchanged code on the stacked rows. ``y_bar``/``y_free``/``y_models`` are the output rows;
 ``x_bar``/``x_models`` the state rows. The ADM gradient chain (Eq. 36: cotangents on ``u`` and
 ``ybar``) goes through the weights as before, with a zero cotangent on the state rows; the state
 term still shapes that gradient through ``K`` and ``dU``. ``W_y = 0`` is the pure regulator of
@@ -116,8 +116,8 @@ bounds the fallback point is at, the same rule as for a converged entry (zero fo
 one); ``MPCResult.converged`` is False for it, and :attr:`MultipleModelMPC.qp_fallbacks`
 counts it. ``on_qp_failure="raise"`` raises :class:`QPNotConvergedError` instead.
 
-Gradient, exactly: where no bound is active (in the whole batch) the unconstrained solution (the
-fused single-node solve) is returned, so its gradient is the unconstrained one. Where bounds are active the gradient is that
+Gradient, exactly: where no bound is active (in the whole batch) the unconstrained solution is
+returned, so its gradient is the unconstrained one. Where bounds are active the gradient is that
 of the equality-constrained problem on the active set, i.e. the derivative of the solution map
 with the active set held fixed (the bounds are constants: their derivative is zero). This is the
 true derivative wherever the active set is locally constant (strict complementarity); at a
@@ -361,194 +361,6 @@ def box_qp(Q: Tensor, q: Tensor, lb: Tensor, ub: Tensor, v: Tensor, max_iter: in
     return BoxQPResult(v, at_l, at_u, done, it)
 
 
-def _core(weights, z, R, wy, Wu, Zc, Theta_flat, m: int):
-    """Forward arithmetic of the unconstrained solve (no autograd). Shapes in :class:`_MPCSolve`."""
-    B, n, nz = z.shape
-    P = R.shape[1]
-    yf = torch.bmm((weights.unsqueeze(2) * z).view(1, B, n * nz), Zc).view(B, P)
-    Th = torch.bmm(weights.unsqueeze(0), Theta_flat).view(B, P, m)             # Theta_bar
-    WTh = wy * Th                                                               # Wy Theta_bar
-    K = torch.baddbmm(Wu, Th.transpose(1, 2), WTh)                              # (B, m, m)
-    b = torch.bmm(WTh.transpose(1, 2), (R - yf).unsqueeze(2))                   # (B, m, 1)
-    L, info = torch.linalg.cholesky_ex(K)
-    if (info.item() if B == 1 else info.any()):
-        _raise_not_pd(info, K)
-    dU = torch.cholesky_solve(b, L)                                             # (B, m, 1)
-    ybar = torch.baddbmm(yf.unsqueeze(2), Th, dU).squeeze(2)                    # (B, P)
-    return dU, ybar, yf, Th, L, K
-
-
-def _free1(x, u_prev, h_x, h_y, bf):
-    """Batch-1 free responses of the models, ``Yf (n, P)``, row ``j`` = ``Phi_j x_j + Lam_j u_prev
-    + Psi_j E_j h_x,j + (1_Np kron h_y,j) + c_j`` (the shared ``u_prev`` term as one product for
-    all models, the per-model terms as one small row-form product per model)."""
-    n, k, P = bf["_ZmT"].shape
-    shared = torch.addmm(bf["_c2"], u_prev, bf["_LamT2"]).view(n, 1, P)         # Lam_j u_prev + c_j
-    return torch.baddbmm(shared, torch.cat((x, h_x, h_y), 2).view(n, 1, k), bf["_ZmT"]).view(n, P)
-
-
-def _core1(w, Yf, R, wy, Wu, Th2):
-    """Batch-1 forward arithmetic in 2-D products: ``w (1, n)``, ``Yf (n, P)`` (:func:`_free1`),
-    ``R (1, P)``, ``wy (P, 1)``, ``Wu (m, m)``, ``Th2 (n, P*m)``.
-    Returns ``dU (m, 1), ybar (1, P), yf (1, P), Yf (n, P)``,
-    ``Th (P, m), Wy Th, L``. Equal to :func:`_core` to rounding (tested)."""
-    P = Yf.shape[1]
-    yf = torch.mm(w, Yf)                                                # (1, P)
-    Th = torch.mm(w, Th2).view(P, -1)                                   # Theta_bar
-    WTh = wy * Th
-    ThT = Th.T
-    K = torch.addmm(Wu, ThT, WTh)
-    L, info = torch.linalg.cholesky_ex(K)
-    if info.item():
-        _raise_not_pd(info, K)
-    dU = torch.cholesky_solve(torch.mm(R - yf, WTh).T, L)               # (m, 1)
-    yb = torch.addmm(yf, dU.T, ThT)                                     # (1, P)
-    return dU, yb, yf, Yf, Th, WTh, L
-
-
-class _MPCSolve(torch.autograd.Function):
-    """The unconstrained multiple-model MPC solve as ONE autograd node with a hand-written backward.
-
-    Inputs: ``weights (B, n)``, ``z (B, n, nz)`` (each model's ``[x_j, u_prev, h_x,j, h_y,j, 1]``),
-    ``R (B, P)``, ``wy (P, 1)`` or ``(B, P, 1)``, ``Wu (m, m)`` or ``(B, m, m)``, constants ``Zc``,
-    ``Theta_flat``. Outputs ``dU (B, m)``, ``ybar (B, P)``, ``yf (B, P)``.
-
-    Backward, with upstream ``gdU, gybar, gyf`` and ``e = R - ybar``, derived from
-    ``K dU = Th' W (R - yf)``, ``ybar = yf + Th dU``, ``K = Th' W Th + Wu``::
-
-        gdU  += [gu, 0],   gu_prev = gu
-        lam   = K^-1 (gdU + Th' gybar)
-        gR    = W Th lam,               gyf_total = gybar + gyf - W Th lam
-        gTh   = (gybar - W Th lam) dU' + W e lam'
-        gw_j  = <Theta_j, gTh> + <Zc_j z_j, gyf_total>,    gz_j = w_j Zc_j' gyf_total
-        gwy   = (Th lam) * e,           gWu = -lam dU'
-
-    (tested against the plain autograd composition and by ``gradcheck``).
-    """
-
-    @staticmethod
-    def forward(ctx, weights, z, R, wy, Wu, Zc, Theta_flat, u_prev):  # noqa: D401
-        m = Wu.shape[-1]
-        dU, ybar, yf, Th, L, _ = _core(weights, z, R, wy, Wu, Zc, Theta_flat, m)
-        ctx.save_for_backward(weights, z, R, wy, Zc, Theta_flat, dU, ybar, Th, L)
-        ctx.wy_batched = wy.dim() == 3
-        ctx.Wu_batched = Wu.dim() == 3
-        dU = dU.squeeze(2)
-        nu = u_prev.shape[1]
-        return dU, ybar, yf, u_prev + dU[:, :nu]
-
-    @staticmethod
-    @once_differentiable
-    def backward(ctx, gdU, gybar, gyf, gu):
-        return _mpc_vjp(ctx.saved_tensors, ctx.wy_batched, ctx.Wu_batched, ctx.needs_input_grad,
-                        gdU, gybar, gyf, gu)
-
-
-class _MPCSolve1(torch.autograd.Function):
-    """Batch-1 :class:`_MPCSolve` for gradients in the weights only (``x, u_prev, h_x, h_y, R,
-    wy, Wu`` constant; ``Yf`` from :func:`_free1`): forward :func:`_core1`, backward :func:`_vjp1` (fewer, cheaper ops; tested equal to
-    the batched node to 1e-12). Outputs ``dU (1, m), ybar (1, P), yf (1, P), u (1, nu)``."""
-
-    @staticmethod
-    def forward(ctx, weights, Yf, R, wy, Wu, Th2, u_prev, sel):  # noqa: D401
-        dU, yb, yf, Yf, Th, WTh, L = _core1(weights, Yf, R, wy, Wu, Th2)
-        ctx.set_materialize_grads(False)
-        ctx.save_for_backward(Th, WTh, L, dU, Yf, wy * (R - yb).T, Th2, sel)
-        dUr = dU.T
-        return dUr, yb, yf, u_prev + dUr[:, :u_prev.shape[1]]
-
-    @staticmethod
-    @once_differentiable
-    def backward(ctx, gdU, gybar, gyf, gu):
-        Th, WTh, L, dU, Yf, We, Th2, sel = ctx.saved_tensors
-        if gdU is None and gybar is None and gyf is None and gu is None:
-            return (None,) * 8
-        gw = _vjp1((None, Th, WTh, L, dU, Yf, We), {"_sel": sel, "_Th2": Th2}, gu, gybar, gdU, gyf)
-        return (gw,) + (None,) * 7
-
-
-def _mpc_vjp(saved, wy_batched: bool, Wu_batched: bool, need, gdU, gybar, gyf, gu):
-    """The vector-Jacobian product of :class:`_MPCSolve` (its backward, formulas in its docstring).
-
-    ``saved = (weights, z, R, wy, Zc, Theta_flat, dU (B, m, 1), ybar, Th, L)`` as saved by the
-    forward; ``need`` the 8 flags of the inputs whose gradient is wanted; ``gdU, gybar, gyf, gu``
-    the upstream gradients (each may be None = zero). Returns the 8 input gradients (None where not
-    needed). Called by the autograd node and, without the autograd engine, by the controller's
-    fast learning path (``torchmpc.controller``), so both give the same numbers.
-    """
-    weights, z, R, wy, Zc, Theta_flat, dU, ybar, Th, L = saved
-    B, n, nz = z.shape
-    P = R.shape[1]
-    m = dU.shape[1]
-    if gu is not None:                       # u = u_prev + dU[:, :nu]
-        gu_m = torch.nn.functional.pad(gu, (0, m - gu.shape[1]))
-        gdU = gu_m if gdU is None else gdU + gu_m
-    elif gdU is None:
-        gdU = dU.new_zeros(B, m)
-    g1 = gdU.unsqueeze(2)
-    if gybar is not None:
-        g1 = torch.baddbmm(g1, Th.transpose(1, 2), gybar.unsqueeze(2))
-    lam = torch.cholesky_solve(g1, L)                                       # (B, m, 1)
-    Thl = torch.bmm(Th, lam)                                                # (B, P, 1)
-    WThl = wy * Thl
-    gR = WThl.squeeze(2)
-    gyf_t = -gR if gybar is None else gybar - gR
-    if gyf is not None:
-        gyf_t = gyf_t + gyf
-    gw = gz = gwy = gWu = None
-    e = None
-    if need[0] or need[3]:
-        e = (R - ybar).unsqueeze(2)                                         # (B, P, 1)
-    if need[0] or need[1]:
-        G = torch.bmm(gyf_t.view(1, B, P), Zc.transpose(1, 2)).view(B, n, nz)   # Zc_j' gyf
-        if need[1]:
-            gz = weights.unsqueeze(2) * G
-    if need[0]:
-        A = -WThl if gybar is None else gybar.unsqueeze(2) - WThl
-        gTh = torch.baddbmm(torch.bmm(A, dU.transpose(1, 2)), wy * e, lam.transpose(1, 2))   # (B, P, m)
-        gw = torch.bmm(gTh.view(1, B, -1), Theta_flat.transpose(1, 2)).view(B, n) + (G * z).sum(2)
-    if need[3]:
-        gwy = Thl * e
-        if not wy_batched:
-            gwy = gwy.sum(0)
-    if need[4]:
-        gWu = -lam @ dU.transpose(1, 2)
-        if not Wu_batched:
-            gWu = gWu.sum(0)
-    return gw, gz, (gR if need[2] else None), gwy, gWu, None, None, (gu if need[7] else None)
-
-
-_NEED_W = (True,) + (False,) * 7     # _mpc_vjp: only the gradient in the weights
-
-
-def _vjp1(saved, bf, gu, gybar, gdU=None, gyf_in=None):
-    """Batch-1 gradient in the weights of ``<gu, u> + <gybar, ybar>`` (the formulas of
-    :class:`_MPCSolve` with ``gdU = gyf = 0``, rearranged for 2-D products).
-
-    With ``lam = K^-1 (Sel' gu + Th' gybar)`` and ``gyf_t = gybar - Wy Th lam`` (the total
-    gradient of the free response), ``gTh = gyf_t dU' + Wy e lam'`` and
-    ``gw_j = <Theta_j, gTh> + <Z_j z_j + c_j, gyf_t>``. Equal to :func:`_mpc_vjp` to rounding
-    (tested to 1e-12).
-    """
-    _, Th, WTh, L, dU, Yf, We = saved
-    g1 = gdU                                                                   # (1, m) or None
-    if gu is not None:
-        g1 = torch.mm(gu, bf["_sel"]) if g1 is None else torch.addmm(g1, gu, bf["_sel"])
-    if gybar is not None:
-        g1 = torch.mm(gybar, Th) if g1 is None else torch.addmm(g1, gybar, Th)
-    if g1 is None:
-        g1 = Th.new_zeros(1, Th.shape[1])
-    lam = torch.cholesky_solve(g1.T, L)                                        # (m, 1)
-    WThl = torch.mm(WTh, lam)                                                  # (P, 1)
-    if gybar is None and gyf_in is None:      # A = gyf = -WThl: the sign folded into addmm (exact)
-        gTh = torch.addmm(torch.mm(We, lam.T), WThl, dU.T, alpha=-1)          # (P, m)
-        return torch.addmm(torch.mm(Yf, WThl), bf["_Th2"], gTh.view(-1, 1), beta=-1).view(1, -1)
-    A = -WThl if gybar is None else gybar.T - WThl                             # dJ/d(Th dU) part
-    gyf = A if gyf_in is None else A + gyf_in.T                                # total on the free response
-    gTh = torch.addmm(torch.mm(A, dU.T), We, lam.T)                            # (P, m)
-    return torch.addmm(torch.mm(Yf, gyf), bf["_Th2"], gTh.view(-1, 1)).view(1, -1)
-
-
 class MPCResult(NamedTuple):
     """Result of one multiple-model MPC solve (batch first).
 
@@ -708,17 +520,6 @@ class MultipleModelMPC(nn.Module):
         self.register_buffer("_one", torch.ones(1, 1, 1, dtype=dtype))
         self.register_buffer("Theta", Theta.contiguous())
         self.register_buffer("Theta_flat", Theta.reshape(1, n, P * m).contiguous())
-        # batch-1 operators of _free1 / _core1 / _vjp1 (derived, not checkpointed): Theta as
-        # (n, P*m) and (n*P, m), the selector of du(k) in dU (nu, m), and
-        # per-model columns [x, h_x, h_y] of Z, transposed (n, nxa+nx+ny, P); the shared u_prev
-        # columns Lam as (nu, n*P) and c as (1, n*P)
-        Zm = torch.cat((Phi, Psi @ E, Ty), dim=2)
-        self.register_buffer("_ZmT", Zm.transpose(1, 2).contiguous(), persistent=False)
-        self.register_buffer("_LamT2", Lam.permute(2, 0, 1).reshape(nu, n * P).contiguous(), persistent=False)
-        self.register_buffer("_c2", c.reshape(1, n * P).contiguous(), persistent=False)
-        self.register_buffer("_Th2", Theta.reshape(n, P * m).contiguous(), persistent=False)
-        self.register_buffer("_Th3", Theta.reshape(n * P, m).contiguous(), persistent=False)
-        self.register_buffer("_sel", torch.eye(nu, m, dtype=dtype), persistent=False)
         W_y, W_u = t(W_y), t(W_u)
         _shape("W_y", W_y, (ny,))
         _shape("W_u", W_u, (nu,))
@@ -740,8 +541,6 @@ class MultipleModelMPC(nn.Module):
             self.register_buffer("_wy_full", torch.cat((W_y.repeat(Np), W_x.repeat(Np))).unsqueeze(1))
             self.register_buffer("_Wu_diag", torch.diag(W_u.repeat(Nu)))
         self.learn_cost = bool(learn_cost)
-        #: use the single-node solve with the hand-written backward (False: plain autograd ops)
-        self.fused = True
         self._rank_check = bool((W_u == 0).any())
         # Bounds.
         self.bounded = u_min is not None or u_max is not None
@@ -959,71 +758,18 @@ class MultipleModelMPC(nn.Module):
             with torch.no_grad():
                 Th0 = torch.bmm(weights.detach().unsqueeze(0), self.Theta_flat).view(B, P, m)
                 self._check_rank(torch.baddbmm(Wu.detach(), Th0.transpose(1, 2), wy.detach() * Th0))
-        active = None
-        z = None
-        if self.fused:
-            data_grad = x.requires_grad or u_prev.requires_grad or h_x.requires_grad or h_y.requires_grad
-            const_grad = data_grad or R.requires_grad or wy.requires_grad or Wu.requires_grad
-            grad = torch.is_grad_enabled() and (weights.requires_grad or const_grad)
-            one = B == 1 and wy.dim() == 2 and Wu.dim() == 2    # batch-1 2-D products (fewer ops; tested equal)
-            if one and not (grad and const_grad):
-                Yf = _free1(x, u_prev, h_x, h_y, bf)
-            if grad and one and not const_grad:
-                dU, yb, yf, u = _MPCSolve1.apply(weights, Yf, R, wy, Wu, bf["_Th2"], u_prev, bf["_sel"])
-            elif grad:
-                z = torch.cat((x, u_prev.unsqueeze(1).expand(B, n, nu), h_x, h_y, bf["_one"].expand(B, n, 1)), 2)
-                dU, yb, yf, u = _MPCSolve.apply(weights, z, R, wy, Wu, bf["Zc"], bf["Theta_flat"], u_prev)
-            elif one:
-                dU, yb, yf = _core1(weights, Yf, R, wy, Wu, bf["_Th2"])[:3]
-                dU = dU.view(1, self.Nu, nu)                         # (m, 1) column -> (1, Nu, nu)
-                u = u_prev + dU[:, 0]
-            else:
-                z = torch.cat((x, u_prev.unsqueeze(1).expand(B, n, nu), h_x, h_y, bf["_one"].expand(B, n, 1)), 2)
-                dU, yb, yf = _core(weights, z, R, wy, Wu, bf["Zc"], bf["Theta_flat"], m)[:3]
-                dU = dU.squeeze(2)
-                u = u_prev + dU[:, :nu]
-            if dU.dim() == 2:
-                dU = dU.view(B, self.Nu, nu)
-            active = None
-            if self.bounded:
-                # the unconstrained solution is the answer (value and gradient) if it is feasible
-                with torch.no_grad():
-                    v = (u_prev.unsqueeze(1) + torch.cumsum(dU, 1)).view(B, m)
-                    feasible = not bool(((v > bf["ub"]) | (v < bf["lb"])).any())
-                if feasible:
-                    active = torch.zeros(B, self.Nu, nu, dtype=torch.int8, device=dU.device)
-            if not self.bounded or active is not None:
-                if not ns:
-                    y_bar = yb.view(B, self.Np, self.ny)
-                    y_models = None
-                    if models:
-                        Yf = self.free_response(x, u_prev, h_x, h_y)
-                        y_models = (Yf + torch.einsum("npm,bm->bnp", self.Theta, dU.reshape(B, m))).view(
-                            B, n, self.Np, self.ny)
-                    return MPCResult(dU=dU, u=u, y_bar=y_bar, y_free=yf.view(B, self.Np, self.ny),
-                                     y_models=y_models, active=active)
-                y_bar, x_bar = self._split(yb, B)
-                y_models = x_models = None
-                if models:
-                    y_models, x_models = self._models(x, u_prev, h_x, h_y, dU.reshape(B, m), B)
-                return MPCResult(dU=dU, u=u, y_bar=y_bar, y_free=self._split(yf, B)[0], y_models=y_models,
-                                 active=active, x_bar=x_bar, x_models=x_models)
-        # Plain autograd composition (bounds active somewhere in the batch, or fused=False). Weighted free response in
-        # one product: yf = sum_j w_j (Z_j z_j + c_j) with z_j = [x_j, u_prev, h_x,j, h_y,j, 1].
-        if z is None:
-            z = torch.cat((x, u_prev.unsqueeze(1).expand(B, n, nu), h_x, h_y, bf["_one"].expand(B, n, 1)), 2)
+        # Weighted free response in one product: yf = sum_j w_j (Z_j z_j + c_j) with
+        # z_j = [x_j, u_prev, h_x,j, h_y,j, 1]; then Eq. 31 (or the box QP), differentiated by autograd.
+        z = torch.cat((x, u_prev.unsqueeze(1).expand(B, n, nu), h_x, h_y, bf["_one"].expand(B, n, 1)), 2)
         yf = torch.bmm((weights.unsqueeze(2) * z).view(1, B, n * self.nz), self.Zc).view(B, P)
         Th = torch.bmm(weights.unsqueeze(0), self.Theta_flat).view(B, P, m)     # Theta_bar
         WTh = wy * Th                                                           # Wy Theta_bar
         K = torch.baddbmm(Wu, Th.transpose(1, 2), WTh)                          # (B, m, m)
         b = torch.bmm(WTh.transpose(1, 2), (R - yf).unsqueeze(2))               # (B, m, 1)
-        converged = None
-        if self.bounded and self.fused:   # the unconstrained solution is known (detached start point)
-            dU, active, converged = self._bounded(K, b, dU.detach().reshape(B, m, 1), u_prev)
-        else:
-            dU = _SPDSolve.apply(K, b)                                          # (B, m, 1)
-            if self.bounded:
-                dU, active, converged = self._bounded(K, b, dU, u_prev)
+        active = converged = None
+        dU = _SPDSolve.apply(K, b)                                              # (B, m, 1)
+        if self.bounded:
+            dU, active, converged = self._bounded(K, b, dU, u_prev)
         y_bar, x_bar = self._split(torch.baddbmm(yf.unsqueeze(2), Th, dU).squeeze(2), B)
         dU = dU.view(B, self.Nu, nu)
         u = u_prev + dU[:, 0]
@@ -1033,83 +779,6 @@ class MultipleModelMPC(nn.Module):
         return MPCResult(dU=dU, u=u, y_bar=y_bar, y_free=self._split(yf, B)[0],
                          y_models=y_models, active=active, x_bar=x_bar, x_models=x_models,
                          converged=converged)
-
-    @property
-    def vjp_ready(self) -> bool:
-        """True if :meth:`solve_saved` / :func:`_mpc_vjp` give this layer's exact gradient in the
-        weights (unconstrained, fixed cost weights, fused solve)."""
-        return self.fused and not self.bounded and not self.learn_cost
-
-    @torch.no_grad()
-    def solve_saved(self, weights: Tensor, x: Tensor, u_prev: Tensor, h_x: Tensor, h_y: Tensor,
-                    R: Tensor, models: bool = False):
-        """:meth:`forward` without autograd for trusted inputs, plus what its gradient needs.
-
-        For internal callers whose shapes are right by construction (the controller): no shape
-        checks, ``R`` (B, Np, ny), the module's cost weights, no bounds (:attr:`vjp_ready`). The
-        arithmetic is that of the fused forward (:func:`_core`), so the result equals
-        :meth:`forward`'s. Returns ``(MPCResult, saved)``; ``saved`` is the tuple
-        :func:`_mpc_vjp` takes (the tensors the autograd node would save).
-        """
-        B, n, nu = weights.shape[0], self.n, self.nu
-        bf = self._buffers
-        wy, Wu = bf["_wy_full"], bf["_Wu_diag"]
-        R = R.reshape(B, self.P)
-        if self.ns:
-            R = torch.cat((R, self._state_rows(B, None)), 1)
-        if self._rank_check:
-            Th0 = torch.bmm(weights.unsqueeze(0), bf["Theta_flat"]).view(B, self.Pi, self.m)
-            self._check_rank(torch.baddbmm(Wu, Th0.transpose(1, 2), wy * Th0))
-        if B == 1:
-            return self._solve_saved1(weights, _free1(x, u_prev, h_x, h_y, bf), R, u_prev, models)
-        z = torch.cat((x, u_prev.unsqueeze(1).expand(B, n, nu), h_x, h_y, bf["_one"].expand(B, n, 1)), 2)
-        Zc, Tf = bf["Zc"], bf["Theta_flat"]
-        dU3, yb, yf, Th, L, _ = _core(weights, z, R, wy, Wu, Zc, Tf, self.m)
-        dU = dU3.view(B, self.Nu, nu)
-        u = u_prev + dU[:, 0]
-        y_models = x_models = None
-        if models:
-            y_models, x_models = self._models(x, u_prev, h_x, h_y, dU3.view(B, self.m), B)
-        y_bar, x_bar = self._split(yb, B)
-        res = MPCResult(dU=dU, u=u, y_bar=y_bar, y_free=self._split(yf, B)[0],
-                        y_models=y_models, active=None, x_bar=x_bar, x_models=x_models)
-        return res, (weights, z, R, wy, Zc, Tf, dU3, yb, Th, L)
-
-    def _solve_saved1(self, w: Tensor, Yf: Tensor, R: Tensor, u_prev: Tensor, models: bool):
-        """Batch-1 :meth:`solve_saved` in 2-D products (fewer, cheaper ops; equal to the batched
-        solve to rounding, tested to 1e-12). Also keeps each model's free response ``Yf`` (n, P),
-        which :func:`_vjp1` uses. ``saved = (None, Th, WTh, L, dU (m, 1), Yf, We)``; the leading
-        None marks the batch-1 layout."""
-        bf = self._buffers
-        n, P = self.n, self.Pi
-        dU, yb, yf, Yf, Th, WTh, L = _core1(w, Yf, R, bf["_wy_full"], bf["_Wu_diag"], bf["_Th2"])
-        dUv = dU.view(1, self.Nu, self.nu)                                  # (m, 1) column -> (1, Nu, nu)
-        We = bf["_wy_full"] * (R - yb).T                                    # Wy e, (P, 1)
-        u = u_prev + dUv[:, 0]
-        y_models = x_models = None
-        if models:
-            A = torch.addmm(Yf.view(n * P, 1), bf["_Th3"], dU).view(1, n, P)
-            if self.ns:
-                y_models = A[..., :self.P].reshape(1, n, self.Np, self.ny)
-                x_models = A[..., self.P:].reshape(1, n, self.Np, self.ns)
-            else:
-                y_models = A.view(1, n, self.Np, self.ny)
-        y_bar, x_bar = self._split(yb, 1)
-        res = MPCResult(dU=dUv, u=u, y_bar=y_bar, y_free=self._split(yf, 1)[0], y_models=y_models,
-                        active=None, x_bar=x_bar, x_models=x_models)
-        return res, (None, Th, WTh, L, dU, Yf, We)
-
-    def vjp_weights(self, saved, gu: Optional[Tensor], gybar: Optional[Tensor]) -> Tensor:
-        """Gradient in the weights (B, n) of ``<gu, u> + <gybar, ybar>`` at a :meth:`solve_saved`
-        point (``gu`` (B, nu), ``gybar`` (B, Np*ny), each may be None = zero); no autograd engine.
-
-        Batched layout: :func:`_mpc_vjp` (the autograd node's backward). Batch 1: :func:`_vjp1`.
-        """
-        if self.ns and gybar is not None:        # no cotangent on the regulated-state rows
-            gybar = torch.nn.functional.pad(gybar, (0, self.Pi - self.P))
-        if saved[0] is None:
-            return _vjp1(saved, self._buffers, gu, gybar)
-        return _mpc_vjp(saved, False, False, _NEED_W, None, gybar, None, gu)[0]
 
     @staticmethod
     def _check_rank(K: Tensor) -> None:

@@ -17,7 +17,6 @@ from typing import NamedTuple, Optional, Sequence
 
 import torch
 from torch import Tensor, nn
-from torch.autograd.function import once_differentiable
 
 from .errors import NonFiniteError, ShapeError, UnknownOptionError
 
@@ -193,14 +192,14 @@ class BPWeightingNetwork(nn.Module):
         ``exp(-(S - S_l)^2 / (2 width^2))`` unless the error gradient pushes hard and long.
         ``log pi`` depends on the input only, so the back-propagation formulas of Eq. 32 are
         unchanged (``s`` = the tempered softmax); the input gradient gains the prior's slip
-        derivative (:func:`_bp_vjp`). None (default): the paper's network.
+        derivative. None (default): the paper's network.
     output_bound : float, optional
         A bound ``c > 0`` on the network's own pre-softmax outputs (beyond the paper;
         ``output="softmax"`` only): ``net^O = c tanh((W^O O^H + b^O) / c)`` (+ ``log pi(S)`` with a
         prior), so ``|net^O_l| < c`` and no weight can fall below ``e^{-2c}`` times its share
         under the prior alone: the softmax cannot saturate on one model, and the learning cannot
         lock the others out (``trainers/studies/lockout.md`` for the lock-out this prevents).
-        The back-propagation gains the factor ``1 - (net^O / c)^2`` (:func:`_bp_vjp`). None
+        The back-propagation gains the factor ``1 - (net^O / c)^2``. None
         (default): the paper's unbounded outputs.
     """
 
@@ -247,41 +246,12 @@ class BPWeightingNetwork(nn.Module):
         # check, one momentum buffer (per-op overhead dominates at these sizes). W_H, b_H, W_O,
         # b_O are views into it.
         self.theta = nn.Parameter(torch.cat([t.reshape(N, -1) for t in parts], 1))
-        self.fused = True
         shapes = [("W_H", (Q, M)), ("W_O", (n, Q))] + ([("b_H", (Q,)), ("b_O", (n,))] if bias else [])
         self._layout, off = [], 0
         for name, shp in shapes:
             size = math.prod(shp)
             self._layout.append((name, off, size, shp))
             off += size
-
-    def _views(self) -> dict:
-        """Views of ``theta`` (cached; valid while ``theta``'s storage is unchanged)."""
-        th = self._parameters["theta"]       # (Module attribute lookup costs ~0.6 us)
-        key = (th.data_ptr(), th.shape)
-        if getattr(self, "_view_key", None) != key:
-            with torch.no_grad():
-                P = self.unflatten(th.detach())
-                if self.N == 1:   # the single network's matrices and their transposes (views)
-                    P["W_H0"], P["W_O0"] = P["W_H"][0], P["W_O"][0]
-                    P["W_H0T"], P["W_O0T"] = P["W_H0"].T, P["W_O0"].T
-                object.__setattr__(self, "_view_cache", P)
-            object.__setattr__(self, "_view_key", key)
-        return self._view_cache
-
-    def _outer_index(self, dtype):
-        """``(index, one)``: positions in ``outer([g_neth, g_neto], [x, O^H, 1]).flatten()`` of
-        ``theta``'s entries (the batch-1 back-propagation of :func:`_bp_vjp`; layout W_H, W_O,
-        b_H, b_O) and a (1, 1) one of ``dtype`` (cached)."""
-        c = getattr(self, "_outer_cache", None)
-        if c is None or c[1].dtype != dtype:
-            M, Q, n = self.M, self.Q, self.n
-            cols = M + Q + 1
-            grid = torch.arange((Q + n) * cols).view(Q + n, cols)
-            idx = torch.cat((grid[:Q, :M].reshape(-1), grid[Q:, M:M + Q].reshape(-1), grid[:Q, -1], grid[Q:, -1]))
-            c = (idx, torch.ones(1, 1, dtype=dtype))
-            object.__setattr__(self, "_outer_cache", c)
-        return c
 
     def unflatten(self, flat: Tensor) -> dict:
         """Split a (N, P) tensor laid out like ``theta`` (e.g. its gradient) into named views."""
@@ -345,17 +315,9 @@ class BPWeightingNetwork(nn.Module):
             raise ShapeError(f"network input: expected (B, M={self.M})"
                              + (f" with B = n_networks = {self.N}" if self.N != 1 else "")
                              + f", got {tuple(x.shape)}")
-        own = self._parameters["theta"]
-        theta = own if theta is None else theta
-        if theta is own and not (torch.is_grad_enabled() and theta.requires_grad):
-            P = self._views()          # cached views: no autograd through them is needed here
-        else:
-            P = self.unflatten(theta)
+        P = self.unflatten(self._parameters["theta"] if theta is None else theta)
         if self.N == 1:      # one network for the whole batch: plain (B, .) matrix products
-            if "W_H0T" in P:
-                WHT, WOT = P["W_H0T"], P["W_O0T"]
-            else:
-                WHT, WOT = P["W_H"][0].T, P["W_O"][0].T
+            WHT, WOT = P["W_H"][0].T, P["W_O"][0].T
             if self.bias:
                 net_h = torch.addmm(P["b_H"], x, WHT)
                 o_h = self._f(net_h)
@@ -390,29 +352,10 @@ class BPWeightingNetwork(nn.Module):
     def forward(self, x: Tensor) -> Tensor:
         """Model weights (B, n) for features ``x`` (B, M).
 
-        With ``self.fused`` (default) and autograd recording, the whole network is ONE autograd
-        node with the hand-written back-propagation of Eq. 32 (:class:`_BPNetFunction`; tested
-        equal to the plain autograd graph of :meth:`layers`).
+        Computed by :meth:`layers` (autograd differentiates it); the back-propagation of Eq. 32 is
+        that of torch's autograd (``torchmpc.kernel`` restates it for the compiled step).
         """
-        if self.fused and torch.is_grad_enabled() and (self.theta.requires_grad or x.requires_grad):
-            if x.dim() != 2 or x.shape[1] != self.M or (self.N != 1 and x.shape[0] != self.N):
-                self.layers(x)  # raises the ShapeError
-            return _BPNetFunction.apply(self.theta, x, self)
         return self.layers(x)[3]
-
-    @torch.no_grad()
-    def forward_saved(self, x: Tensor):
-        """Weights without autograd plus what :func:`_bp_vjp` needs: ``(w, O^H, s)``.
-
-        Same arithmetic as the fused forward (``s`` = softmax or sigmoid of ``net^O``, as the
-        autograd node saves it); ``x`` (B, M) is trusted (shape right by construction).
-        """
-        _, o_h, net_o, w = self.layers(x)
-        if self.output == "softmax":
-            s = w if not self.w_min else torch.softmax(net_o, 1)
-        else:
-            s = torch.sigmoid(net_o) if self.output == "normalized_g" or self.w_min else w
-        return w, o_h, s
 
     def weigh(self, features=None, innovations=None, slip=None) -> Tensor:
         """Uniform weighting interface: uses ``features``."""
@@ -461,104 +404,6 @@ class BPWeightingNetwork(nn.Module):
                              f"expected below output_bound = {c} (a prior closer to the tempering prior, or a larger "
                              f"output_bound)")
         b_O.copy_((c * torch.atanh(v / c) - self.output_layer(o_h)).expand_as(b_O))
-
-
-class _BPNetFunction(torch.autograd.Function):
-    """The BP network as one autograd node; backward = the back-propagation formulas of Eq. 32.
-
-    With ``g_w`` the upstream gradient of the weights::
-
-        g_w'   = (1 - n w_min) g_w
-        g_neto = O (g_w' - <g_w', O>)                     softmax, O = softmax(net^O)
-               = s (1 - s) (g_w' - <g_w', w'>) / sum(s)   normalized_g, s = sigmoid(net^O)
-               = s (1 - s) g_w'                           raw_g
-        g_neto <- g_neto (1 - tanh^2(raw / c))            with output_bound c (raw = W^O O^H + b^O)
-        g_W^O  = g_neto O^H',   g_b^O = g_neto,   g_O^H = W^O' g_neto
-        g_neth = g_O^H f'(net^H)   (tanh: 1 - O^H^2; sigmoid: O^H (1 - O^H))
-        g_W^H  = g_neth x',     g_b^H = g_neth,   g_x = W^H' g_neth
-
-    summed over the batch when one network serves the whole batch.
-    """
-
-    @staticmethod
-    def forward(ctx, theta, x, net):  # noqa: D401
-        _, o_h, net_o, w = net.layers(x, theta)
-        ctx.net = net
-        s = torch.softmax(net_o, 1) if net.output == "softmax" else torch.sigmoid(net_o)
-        ctx.save_for_backward(theta, x, o_h, s)
-        return w
-
-    @staticmethod
-    @once_differentiable
-    def backward(ctx, gw):
-        theta, x, o_h, s = ctx.saved_tensors
-        return _bp_vjp(ctx.net, theta, x, o_h, s, gw, ctx.needs_input_grad[1])
-
-
-def _bp_vjp(net, theta, x, o_h, s, gw, need_x: bool = False):
-    """Back-propagation of Eq. 32 (the formulas of :class:`_BPNetFunction`): returns
-    ``(g_theta, g_x or None, None)`` for the upstream gradient ``gw`` of the weights.
-
-    ``o_h`` and ``s`` (softmax or sigmoid of ``net^O``) from the forward at ``theta`` and ``x``.
-    Shared by the autograd node and the controller's fast learning path (same numbers).
-    """
-    P = net._views() if theta is net._parameters["theta"] else net.unflatten(theta)
-    g = gw * (1.0 - net.n * net.w_min) if net.w_min else gw
-    if net.output == "softmax":
-        g_neto = s * (g - (g * s).sum(1, keepdim=True))
-    elif net.output == "normalized_g":
-        S = s.sum(1, keepdim=True)
-        wp = s / S
-        g_neto = s * (1 - s) * (g - (g * wp).sum(1, keepdim=True)) / S
-    else:
-        g_neto = s * (1 - s) * g
-    g_full = g_neto          # the gradient of the softmax argument (what the prior's term receives)
-    c = net.output_bound
-    if c is not None:        # through net^O = c tanh(raw / c): the factor 1 - tanh^2
-        t = torch.tanh(net.output_layer(o_h, theta.detach()) / c)
-        g_neto = g_neto * (1 - t * t)
-    dfdn = 1 - o_h * o_h if net.hidden == "tanh" else o_h * (1 - o_h)
-    if net.N == 1 and x.shape[0] == 1 and net.bias and "W_O0" in P:
-        # one sample: every entry of g_theta is one product of [g_neth, g_neto] and [x, O^H, 1]
-        # (the batch sums have one term), so take them from one outer product by a fixed index
-        g_neth = torch.mm(g_neto, P["W_O0"]) * dfdn
-        gx = torch.mm(g_neth, P["W_H0"]) if need_x else None
-        idx, one = net._outer_index(x.dtype)
-        outer = torch.mm(torch.cat((g_neth, g_neto), 1).T, torch.cat((x, o_h, one), 1))
-        if need_x and net.prior is not None:
-            gx = gx + _prior_x_grad(net, x, g_full)
-        return outer.view(1, -1).index_select(1, idx), gx, None
-    if net.N == 1:
-        g_oh = g_neto @ P["W_O"][0]
-        g_neth = g_oh * dfdn
-        parts = [g_neth.T @ x, g_neto.T @ o_h]
-        if net.bias:
-            parts += [g_neth.sum(0), g_neto.sum(0)]
-        gtheta = torch.cat([p.reshape(1, -1) for p in parts], 1)
-        gx = g_neth @ P["W_H"][0] if need_x else None
-    else:
-        g_oh = torch.bmm(g_neto.unsqueeze(1), P["W_O"]).squeeze(1)
-        g_neth = g_oh * dfdn
-        B = x.shape[0]
-        parts = [g_neth.unsqueeze(2) * x.unsqueeze(1), g_neto.unsqueeze(2) * o_h.unsqueeze(1)]
-        if net.bias:
-            parts += [g_neth, g_neto]
-        gtheta = torch.cat([p.reshape(B, -1) for p in parts], 1)
-        gx = torch.bmm(g_neth.unsqueeze(1), P["W_H"]).squeeze(1) if need_x else None
-    if need_x and net.prior is not None:
-        gx = gx + _prior_x_grad(net, x, g_full)
-    return gtheta, gx, None
-
-
-def _prior_x_grad(net, x: Tensor, g_neto: Tensor) -> Tensor:
-    """The input gradient of the tempering term ``log pi(S)`` of ``net^O`` (B, M): only the slip
-    column, ``d log pi_l / d x_i = -(S - S_l) / width^2 * feature_scale``."""
-    p = net.prior
-    slip = x[:, p.feature_index] * p.feature_scale
-    d = -(slip.unsqueeze(1) - net._prior_S) / p.width ** 2 * p.feature_scale
-    gx = torch.zeros_like(x)
-    gx[:, p.feature_index] = (g_neto * d).sum(1)
-    return gx
 
 
 # ---------------------------------------------------------------------- Bayesian

@@ -679,12 +679,9 @@ class MPCAdapter(Adapter):
             return
         self._gather(obs)
         ctrl = self.ctrl
-        bf = ctrl._buffers
         with self._torch.no_grad():
             for _ in range(steps):
-                h_x, _, _, _ = ctrl._estimate(self._ty, self._ti)
-                bf["h_x_prev"] = h_x
-                bf["k"].add_(1)
+                ctrl.filter_step(self._ty, self._ti)
         self._warm = True
 
     def _learn(self) -> None:
