@@ -554,7 +554,7 @@ class ADMMPC(_BankController):
         pre = const + mpc_ops + (theta, prior_S, iopt, fopt)
         post = (st[0], st[1], st[2], st[4], st[5], st[3], st[7], st[8], st[9], st[10], st[11], st[12], st[13])
         kb = (cur, st, const, mpc_ops, iopt, fopt, prior_S, sizes, np.cumsum((0,) + sizes), pre, post,
-              cur[12].numpy(), self._buffers["J_sign"].numpy())
+              cur[12].numpy(), self._buffers["J_sign"].numpy(), [None] * 8)
         self.__dict__["_kbind"] = kb
         return kb
 
@@ -570,9 +570,12 @@ class ADMMPC(_BankController):
             np.copyto(st[7], features.numpy())
         if slip is None:
             slip = self._buffers["p_up"].new_zeros(self.B)
-        np.copyto(kb[11], R.numpy())                          # p_R (B, Np, ny): the reference of this step
+        c = kb[13]            # numpy views of the caller's input tensors, kept while the same tensors come
+        if c[0] is not y or c[2] is not i_T or c[4] is not slip or c[6] is not R:
+            c[:] = [y, y.numpy(), i_T, i_T.numpy(), slip, slip.numpy(), R, R.numpy()]
+        np.copyto(kb[11], c[7])                               # p_R (B, Np, ny): the reference of this step
         out = np.empty(kb[8][-1])
-        nfail = kernel.adm_step(y.numpy(), i_T.numpy(), slip.numpy(), st[6], *pre, *post, out)
+        nfail = kernel.adm_step(c[1], c[3], c[5], st[6], *pre, *post, out)
         if nfail < 0:     # the reference path raises the error (nothing was written)
             return _BankController._step_core(self, y, i_T, R, slip, features, loss)
         if nfail:
@@ -602,7 +605,8 @@ class ADMMPC(_BankController):
         grad = np.empty(theta_p.shape) if g_t is None else g_t.numpy()
         group = opt.param_groups[0]
         E = np.empty(self.B)
-        yn = y.numpy()
+        c = kb[13]
+        yn = c[1] if c[0] is y else y.numpy()
         args = (kb[12], kb[9][-4], prior_S)
         pending = kb[10][6:]
         if self._record:        # diagnostics: each recorded path's gradient, not applied

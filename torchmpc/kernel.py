@@ -22,7 +22,7 @@ Two entry points, called by ``ADMMPC``:
     by the controller; the first step uses the bank's ``H, g, L`` and the coupling operator), the
     features, the network forward (slip prior, ``output_bound``, ``w_min``), the weighted
     prediction and the MPC solve: unconstrained where its inputs are within the box, else the box
-    QP of :func:`torchmpc.mpc.box_qp` (projected Newton, two candidate faces, Armijo arc search,
+    QP of :func:`torchmpc.qp.box_qp` (projected Newton, two candidate faces, Armijo arc search,
     the same tolerances and the same safe fallback) and one solve on its active set.
 
 Gradient of the solve. With ``K = Th' W Th + Wu``, ``b = Th' W (R - yf)``, ``ybar = yf + Th dU``
@@ -50,6 +50,8 @@ import math
 import numba
 import numpy as np
 
+from .qp import ARMIJO_SIGMA, EPS_BIND, KKT_RTOL, N_ALPHA
+
 __all__ = ["adm_step", "adm_learn", "PATH_CODES", "STATUS"]
 
 #: gradient path -> code of the kernel
@@ -61,10 +63,7 @@ STATUS = {0: "none", 1: "updated", 2: "nonfinite", 3: "limit"}
 # index, 4 bounded (0/1), 5 qp_max_iter, 8 features given (in p_feat), 9 raise on a QP fallback (0/1), 10 Q (hidden units)
 # float options (fopt): 0 output bound c (0 = none), 1 w_min, 2 prior width, 3 prior feature scale
 
-_N_ALPHA = 40              # torchmpc.mpc._N_ALPHA
-_ARMIJO_SIGMA = 1e-4       # torchmpc.mpc._ARMIJO_SIGMA
-_EPS_BIND = 1e-3           # torchmpc.mpc._EPS_BIND
-_KKT_RTOL = 1e-12          # max(torchmpc.mpc._KKT_RTOL, 64 eps) in float64
+_RTOL = max(KKT_RTOL, 64 * float(np.finfo(np.float64).eps))     # box_qp's tolerance in float64
 
 
 @numba.njit(cache=True)
@@ -178,10 +177,10 @@ def _network_vjp(th, x, o_h, raw, s, gw, iopt, fopt, n, M, Q, gth):
 
 @numba.njit(cache=True)
 def _box_qp(Q, q, lb, ub, v, max_iter, at_l, at_u):
-    """:func:`torchmpc.mpc.box_qp` for one problem (same steps, sets and tolerances); ``v`` is the
+    """:func:`torchmpc.qp.box_qp` for one problem (same steps, sets and tolerances); ``v`` is the
     start point on entry and the result on exit. Returns True where a KKT point was found."""
     m = q.shape[0]
-    rtol = _KKT_RTOL
+    rtol = _RTOL
     for i in range(m):
         v[i] = min(max(v[i], lb[i]), ub[i])
     dQ = np.empty(m)
@@ -211,7 +210,7 @@ def _box_qp(Q, q, lb, ub, v, max_iter, at_l, at_u):
             p = abs(v[i] - min(max(v[i] - g[i], lb[i]), ub[i]))
             if p > eps or p != p:
                 eps = p
-        eps = min(eps, _EPS_BIND) if eps == eps else eps
+        eps = min(eps, EPS_BIND) if eps == eps else eps
         for i in range(m):
             nl, nu_ = v[i] <= lb[i] + eps, v[i] >= ub[i] - eps
             Al[i], Au[i] = nl and g[i] > 0, nu_ and g[i] < 0
@@ -268,7 +267,7 @@ def _box_qp(Q, q, lb, ub, v, max_iter, at_l, at_u):
             f0 += (g[i] - q[i]) * v[i]
             gIdI += gI[i] * dI[i]
         f0 *= 0.5
-        for k in range(_N_ALPHA):
+        for k in range(N_ALPHA):
             al = 0.5 ** k
             for i in range(m):
                 V[i] = min(max(v[i] + al * d[i], lb[i]), ub[i])
@@ -284,7 +283,7 @@ def _box_qp(Q, q, lb, ub, v, max_iter, at_l, at_u):
             for i in range(m):
                 pa += (g[i] - gI[i]) * (v[i] - V[i])
             pred += pa
-            if (f0 - fV) >= _ARMIJO_SIGMA * pred:
+            if (f0 - fV) >= ARMIJO_SIGMA * pred:
                 for i in range(m):
                     v[i] = V[i]
                 break
