@@ -581,12 +581,12 @@ class ADMMPC(_BankController):
         if nfail:
             mpc.qp_fallbacks += nfail
         self.__dict__["_graph"] = None
-        u, w, e, dU, yb = torch.from_numpy(out).split(kb[7])
-        B = self.B
-        yb = yb.view(B, self.Np, self.ny)
-        return StepResult(u=u.view(B, self.nu), y_pred=yb[:, 0], weights=w.view(B, self.n),
-                          innovations=e.view(B, self.n, self.ny), dU=dU.view(B, mpc.Nu, self.nu), y_bar=yb,
-                          loss=loss)
+        o, B, f = kb[8], self.B, torch.from_numpy       # (numpy views: cheaper than torch view ops)
+        yb = out[o[4]:o[5]].reshape(B, self.Np, self.ny)
+        return StepResult(u=f(out[:o[1]].reshape(B, self.nu)), y_pred=f(yb[:, 0]),
+                          weights=f(out[o[1]:o[2]].reshape(B, self.n)),
+                          innovations=f(out[o[2]:o[3]].reshape(B, self.n, self.ny)),
+                          dU=f(out[o[3]:o[4]].reshape(B, mpc.Nu, self.nu)), y_bar=f(yb), loss=loss)
 
     def _kernel_learn(self, y: Tensor, grad_limit: float):
         """:meth:`learn_guarded` by the compiled kernel (``torchmpc.kernel.adm_learn``)."""
