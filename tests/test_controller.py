@@ -112,12 +112,14 @@ def test_restore_of_an_unstepped_checkpoint_into_a_stepped_controller_keeps_lear
 def test_backends_switch_in_the_middle_of_a_run(bank):
     """Both backends read and write the same state: a run that alternates them every few samples
     stays with the run on one backend (to rounding) and keeps learning."""
-    cfg = ControllerConfig(eta=300.0, u_min=(-0.3, -0.3), u_max=(0.3, 0.3), prior_width="auto", output_bound=2.0)
-    a, b = ADMMPC(bank, batch=2, config=cfg), ADMMPC(bank, batch=2, config=cfg)
+    cfg = ControllerConfig(eta=300.0, u_min=(-0.3, -0.3), u_max=(0.3, 0.3), prior_width="auto", output_bound=2.0,
+                           backend="compiled")
+    a, b = ADMMPC(bank, batch=2, config=cfg), ADMMPC(bank, batch=2, config=cfg)     # a: compiled throughout
     pa, pb = (AffinePlant(bank, [0, 0, 0.5, 0.5, 0], batch=2) for _ in range(2))
     theta0 = a.network.theta.detach().clone()
     for k in range(24):
         b.backend = "torch" if (k // 3) % 2 else "compiled"
+        assert b.kernel_unsupported() == [] and (b.backend == "torch") == bool((k // 3) % 2)
         ra = a.step(*pa.measure()[:2], square_reference(k, 2, period=8), slip=pa.measure()[2])
         rb = b.step(*pb.measure()[:2], square_reference(k, 2, period=8), slip=pb.measure()[2])
         torch.testing.assert_close(rb.u, ra.u, rtol=1e-12, atol=1e-14)

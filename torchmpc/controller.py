@@ -497,7 +497,7 @@ class ADMMPC(_BankController):
             bad.append(f"dtype={self.bank.dtype}")
         if self.mpc.learn_cost:
             bad.append("learn_cost=True")
-        elif self.mpc._rank_check:
+        elif bool((self.mpc.W_u == 0).any()):
             bad.append("a zero entry of W_u")
         return bad
 
