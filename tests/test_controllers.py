@@ -169,3 +169,18 @@ def test_sg_adapter_settings_speed_model_and_exciter_limits():
     for bad in (dict(sg_model="rotor"), dict(efd_limits="avr")):
         with pytest.raises(ControllerError):
             ControllerSettings(**bad)
+
+
+def test_controller_backend_setting_reaches_the_controller():
+    """``controller.backend`` (ControllerSettings, config key and --set override) selects ADM-MPC's
+    backend; an unknown name is a ControllerError naming the key."""
+    from trainers.config import ConfigError, apply_overrides
+
+    env = _env(T=0.05)
+    assert make_controller("adm", env, ControllerSettings()).ctrl.backend == "compiled"
+    assert make_controller("adm", env, ControllerSettings(backend="torch")).ctrl.backend == "torch"
+    assert apply_overrides(ControllerSettings(), ["backend=torch"]).backend == "torch"
+    with pytest.raises(ControllerError, match="backend"):
+        ControllerSettings(backend="numba")
+    with pytest.raises(ConfigError, match="backend"):
+        apply_overrides(ControllerSettings(), ["backend=numba"])
