@@ -73,8 +73,8 @@ stationarity condition as Eq. 31 gives::
 
 Implementation: the state rows are appended below the ``P = Np*ny`` output rows of every
 operator (``Z, c, Zc, Theta``; ``Pi = P + Np*ns`` rows in all), so the analytic solve, the
-bounded QP (it only sees ``K`` and ``b``), the fused single-node backward and the batch-1 paths
-are the unchanged code on the stacked rows. ``y_bar``/``y_free``/``y_models`` are the output rows;
+bounded QP (it only sees ``K`` and ``b``) and the compiled kernel (``torchmpc.kernel``) are the
+unchanged code on the stacked rows. ``y_bar``/``y_free``/``y_models`` are the output rows;
 ``x_bar``/``x_models`` the state rows. The ADM gradient chain (Eq. 36: cotangents on ``u`` and
 ``ybar``) goes through the weights as before, with a zero cotangent on the state rows; the state
 term still shapes that gradient through ``K`` and ``dU``. ``W_y = 0`` is the pure regulator of
@@ -93,7 +93,7 @@ Optional box bounds ``u_min <= u(k+i) <= u_max`` on the cumulative inputs of all
 (rotor-voltage limits). In the variables ``v = Cs dU + 1_Nu kron u_prev`` (the cumulative
 inputs, ``Cs`` the lower block-triangular ones matrix) the constraint is a box, and the QP
 ``min 1/2 v'Qv - q'v, lb <= v <= ub`` with ``Q = D'KD``, ``q = D'b + Q v0``, ``D = Cs^-1`` is
-solved by :func:`box_qp`, a batched projected Newton method (Bertsekas 1982) started at the
+solved by :func:`torchmpc.qp.box_qp`, a batched projected Newton method (Bertsekas 1982) started at the
 projection of the unconstrained solution: at each iterate two candidate faces (the
 epsilon-binding set, i.e. variables at a bound whose gradient pushes outward, and the near set,
 every variable within epsilon of a bound) are solved exactly as equality-constrained problems and
@@ -116,8 +116,8 @@ bounds the fallback point is at, the same rule as for a converged entry (zero fo
 one); ``MPCResult.converged`` is False for it, and :attr:`MultipleModelMPC.qp_fallbacks`
 counts it. ``on_qp_failure="raise"`` raises :class:`QPNotConvergedError` instead.
 
-Gradient, exactly: where no bound is active (in the whole batch) the unconstrained solution (the
-fused single-node solve) is returned, so its gradient is the unconstrained one. Where bounds are active the gradient is that
+Gradient, exactly: where no bound is active (in the whole batch) the unconstrained solution is
+returned, so its gradient is the unconstrained one. Where bounds are active the gradient is that
 of the equality-constrained problem on the active set, i.e. the derivative of the solution map
 with the active set held fixed (the bounds are constants: their derivative is zero). This is the
 true derivative wherever the active set is locally constant (strict complementarity); at a
@@ -136,12 +136,9 @@ from torch import Tensor, nn
 from torch.autograd.function import once_differentiable
 
 from .errors import NonFiniteError, ShapeError, SingularProblemError, UnknownOptionError
+from .qp import BoxQPResult, QPNotConvergedError, box_qp
 
 __all__ = ["MultipleModelMPC", "MPCResult", "QPNotConvergedError", "BoxQPResult", "box_qp", "spd_solve"]
-
-
-class QPNotConvergedError(RuntimeError):
-    """The box-constrained QP's active-set iteration did not settle within ``qp_max_iter``."""
 
 
 def _raise_not_pd(info: Tensor, K: Optional[Tensor] = None) -> None:
@@ -193,360 +190,6 @@ def spd_solve(K: Tensor, b: Tensor) -> Tensor:
         If the Cholesky factorisation fails for any batch entry.
     """
     return _SPDSolve.apply(K, b)
-
-
-#: Step lengths of the projection-arc search, ``1, 1/2, ..., 2^-39`` (all evaluated at once).
-_N_ALPHA = 40
-#: Armijo constant of the arc search (Bertsekas 1982, Eq. 29: ``0 < sigma < 1/2``).
-_ARMIJO_SIGMA = 1e-4
-#: Largest epsilon of the epsilon-binding set (units of ``v``).
-_EPS_BIND = 1e-3
-#: Relative rounding tolerance of the KKT test (feasibility of ``v_I``, sign of the multipliers);
-#: at least 64 units in the last place of the dtype (7.6e-6 in float32).
-_KKT_RTOL = 1e-12
-
-
-class BoxQPResult(NamedTuple):
-    """Result of :func:`box_qp` (batch first).
-
-    Attributes
-    ----------
-    v : Tensor (B, m)
-        The KKT point where ``converged``; elsewhere the last projected iterate (feasible, the
-        lowest objective of all iterates, at most that of the start point).
-    at_lower, at_upper : Tensor (B, m) of bool
-        The active set of the KKT point (bounds whose multiplier has the binding sign); where not
-        converged, the variables of ``v`` at their bound.
-    converged : Tensor (B,) of bool
-        A KKT point was found within ``max_iter`` iterations.
-    iterations : int
-        Iterations run (the batch's maximum).
-    """
-
-    v: Tensor
-    at_lower: Tensor
-    at_upper: Tensor
-    converged: Tensor
-    iterations: int
-
-
-def box_qp(Q: Tensor, q: Tensor, lb: Tensor, ub: Tensor, v: Tensor, max_iter: int) -> BoxQPResult:
-    """``min 1/2 v'Qv - q'v`` s.t. ``lb <= v <= ub``, batched, for symmetric positive definite ``Q``.
-
-    Projected Newton method of Bertsekas (1982) with the Armijo rule along the projection arc,
-    plus an exact termination test; no autograd (the caller differentiates the equality-constrained
-    problem on the returned active set).
-
-    Parameters
-    ----------
-    Q : (B, m, m) symmetric positive definite
-    q : (B, m)
-    lb, ub : (m,) bounds (``-inf`` / ``inf`` allowed), ``lb <= ub``
-    v : (B, m) start point (projected onto the box first)
-    max_iter : int
-        Iteration cap (each iteration: one batched factorisation of the two candidate systems and
-        one 40-point arc search).
-
-    Algorithm. At the iterate ``v`` (feasible) with gradient ``g = Q v - q``:
-
-    1. epsilon-binding set ``A``: ``v_i <= lb_i + eps, g_i > 0`` or ``v_i >= ub_i - eps,
-       g_i < 0``, with ``eps = min(eps0, ||v - P(v - g)||_inf)``, ``eps0 = 1e-3``; ``I`` the rest.
-       Near set ``N``: every variable within ``eps`` of a bound (at the nearer bound).
-    2. Candidates, one per set ``S`` in ``(A, N)``: ``v_S`` at its bounds, ``v_F = Q_FF^-1 (q_F -
-       Q_FS v_S)`` on the rest (the minimiser on that face). The first that satisfies the KKT
-       conditions to rounding is returned: ``lb - t <= v_F <= ub + t`` and the multipliers
-       ``mu = q - Q v`` have the binding sign on ``S`` (``mu >= -t`` at an upper, ``mu <= t`` at a
-       lower bound), ``t`` = 1e-12 times the size of the terms (``1 + |v|``; ``|q| + |Q||v|``),
-       or 64 units in the last place where that is larger (float32: 7.6e-6).
-    3. Otherwise the projected Newton step: ``d_I = -Q_II^-1 g_I`` (the reduced Newton direction),
-       ``d_A = -g_A / diag(Q)_A`` (a diagonal scaling on the binding set), and the first
-       ``alpha`` in ``1, 1/2, ..., 2^-39`` with the Armijo decrease along the projection arc
-       ``v(alpha) = P(v + alpha d)``::
-
-           f(v) - f(v(alpha)) >= sigma (-alpha g_I'd_I + g_A'(v_A - v_A(alpha))),  sigma = 1e-4.
-
-       If no grid step satisfies it ``v`` is kept (seen only within rounding of the minimiser). A
-       failed factorisation (possible only by rounding: ``Q_FF`` is a principal submatrix of a
-       positive definite matrix) gives a non-finite candidate and step, which fail every test.
-
-    Convergence (exact arithmetic). The scaling ``diag(Q_II^-1, diag(Q)_A^-1)`` is positive
-    definite, diagonal on the binding set, with eigenvalues in ``[1/lambda_max(Q), 1/lambda_min(Q)]``
-    (Cauchy interlacing), so Bertsekas 1982, Prop. 2, applies: ``f`` decreases monotonically and
-    every limit point of the iterates is stationary. ``f`` is strictly convex with bounded level
-    sets, so the iterates converge to the unique minimiser ``v*``. Let ``S*`` be its strictly
-    active bounds (multiplier nonzero) and ``Z`` all its variables at a bound. (a) For any set
-    ``S`` with ``S* <= S <= Z``, ``v*`` is the minimiser on the face of ``S`` (it lies on the face,
-    its gradient is zero on the other variables, and the face problem is strictly convex).
-    (b) Near ``v*`` both candidate sets lie between ``S*`` and ``Z``: a strictly active ``i`` (at
-    ``lb``, ``g_i -> g*_i > 0``) has ``v_i - lb_i <= min(v_i - lb_i, g_i) <= ||v - P(v - g)||_inf``
-    once ``v_i - lb_i < g_i``, so it is within ``eps`` and in both sets; a variable strictly inside
-    the box at ``v*`` keeps a positive distance to its bounds while ``eps <= ||v - P(v - g)||_inf
-    -> 0``, so it is in neither. Hence after finitely many iterations a candidate is ``v*`` and
-    passes the test: the method stops at the exact solution, for any positive definite ``Q`` (no
-    M-matrix property is needed, unlike primal-dual active-set iterations) and in degenerate cases
-    (ties, zero multipliers, ``u_prev`` at a bound). The near set is what makes this fast there:
-    a variable at its bound with a (nearly) zero multiplier has a gradient of either sign, so it
-    may stay out of the binding set while the Newton step pushes it against the bound and the arc
-    search makes only short steps (measured: up to 165 iterations on ill-conditioned degenerate
-    problems with the binding-set candidate alone, at most 14 with both). In floating point the
-    tolerances of step 2 absorb the rounding of the candidate; the cap ``max_iter`` bounds the
-    work, and :attr:`BoxQPResult.converged` reports what happened. Non-finite ``q`` never
-    converges (the caller decides what to do).
-    """
-    B, m = q.shape
-    dt, dev = q.dtype, q.device
-    rtol = max(_KKT_RTOL, 64 * torch.finfo(dt).eps)
-    v = torch.minimum(torch.maximum(v, lb), ub)
-    alphas = 0.5 ** torch.arange(_N_ALPHA, dtype=dt, device=dev)                  # (na,)
-    eye = torch.eye(m, dtype=dt, device=dev)
-    dQ = torch.diagonal(Q, dim1=1, dim2=2)                                          # (B, m) > 0
-    Q2, q2 = Q.repeat(2, 1, 1), q.repeat(2, 1)            # the two candidate systems, stacked
-    Qa2, qa2 = Q2.abs(), q2.abs()
-    q2x = (2.0 * q).unsqueeze(1)
-    zero = torch.zeros_like(q2)
-    done = torch.zeros(B, dtype=torch.bool, device=dev)
-    at_l = torch.zeros(B, m, dtype=torch.bool, device=dev)
-    at_u = torch.zeros_like(at_l)
-    arange_b = torch.arange(B, device=dev)
-    it = 0
-    for it in range(1, max_iter + 1):
-        g = torch.baddbmm(q.unsqueeze(2), Q, v.unsqueeze(2), beta=-1).squeeze(2)    # Q v - q
-        eps = torch.clamp((v - torch.minimum(torch.maximum(v - g, lb), ub)).abs().amax(1, keepdim=True),
-                          max=_EPS_BIND)
-        nl, nu_ = v <= lb + eps, v >= ub - eps
-        Al, Au = nl & (g > 0), nu_ & (g < 0)            # 1. the binding set
-        Nl = nl & (v - lb <= ub - v)                     # the near set, at the nearer bound
-        Nu = nu_ & ~Nl
-        # 2. both candidate faces in one batched factorisation of 2B matrices (Q_FF and I: SPD)
-        Cl, Cu = torch.cat((Al, Nl)), torch.cat((Au, Nu))
-        CA = Cl | Cu
-        CI = ~CA
-        L = torch.linalg.cholesky_ex(Q2 * (CI.unsqueeze(2) & CI.unsqueeze(1)) + eye * CA.unsqueeze(2))[0]
-        vb = torch.where(Cu, ub, torch.where(Cl, lb, zero))
-        rhs = torch.where(CI, torch.baddbmm(q2.unsqueeze(2), Q2, vb.unsqueeze(2), beta=1, alpha=-1).squeeze(2), vb)
-        vs = torch.cholesky_solve(rhs.unsqueeze(2), L)                               # (2B, m, 1)
-        mu = torch.baddbmm(q2.unsqueeze(2), Q2, vs, alpha=-1).squeeze(2)            # q - Q v
-        t_mu = torch.baddbmm(qa2.unsqueeze(2), Qa2, vs.abs()).squeeze(2).mul_(rtol)
-        vs = vs.squeeze(2)
-        t_v = (vs.abs() + 1.0).mul_(rtol)
-        # NaN-safe form (a NaN candidate fails every test)
-        ok2 = (((vs >= lb - t_v) & (vs <= ub + t_v)) | CA).all(1) & \
-              ((mu >= -t_mu) | ~Cu).all(1) & ((mu <= t_mu) | ~Cl).all(1)
-        k1 = ok2[:B] & ~done
-        kkt = k1 | (ok2[B:] & ~done)
-        if kkt.any():
-            c1, c2 = k1.unsqueeze(1), kkt.unsqueeze(1)
-            v = torch.where(c1, vs[:B], torch.where(c2, vs[B:], v))
-            at_l = torch.where(c1, Al, torch.where(c2, Nl, at_l))
-            at_u = torch.where(c1, Au, torch.where(c2, Nu, at_u))
-            done = done | kkt
-            if done.all():
-                break
-        # 3. projected Newton step, Armijo rule on the projection arc (first grid step that passes)
-        In = ~(Al | Au)
-        gI = torch.where(In, g, zero[:B])
-        dI = torch.cholesky_solve(gI.unsqueeze(2), L[:B]).squeeze(2)                 # Q_II^-1 g_I
-        d = torch.where(In, dI, g / dQ).neg_()
-        V = torch.minimum(torch.maximum(torch.addcmul(v.unsqueeze(1), alphas[:, None], d.unsqueeze(1)), lb), ub)
-        fV = 0.5 * ((V @ Q - q2x) * V).sum(2)                                         # (B, na)
-        f0 = 0.5 * ((g - q) * v).sum(1, keepdim=True)                                 # f(v)
-        pred = (gI * dI).sum(1, keepdim=True) * alphas + ((g - gI).unsqueeze(1) * (v.unsqueeze(1) - V)).sum(2)
-        ok = (f0 - fV) >= _ARMIJO_SIGMA * pred                                        # (B, na)
-        step = ok.any(1) & ~done
-        v = torch.where(step.unsqueeze(1), V[arange_b, ok.to(torch.int8).argmax(1)], v)
-    if not bool(done.all()):
-        keep = ~done.unsqueeze(1)
-        at_l = torch.where(keep, v <= lb, at_l)
-        at_u = torch.where(keep, v >= ub, at_u)
-    return BoxQPResult(v, at_l, at_u, done, it)
-
-
-def _core(weights, z, R, wy, Wu, Zc, Theta_flat, m: int):
-    """Forward arithmetic of the unconstrained solve (no autograd). Shapes in :class:`_MPCSolve`."""
-    B, n, nz = z.shape
-    P = R.shape[1]
-    yf = torch.bmm((weights.unsqueeze(2) * z).view(1, B, n * nz), Zc).view(B, P)
-    Th = torch.bmm(weights.unsqueeze(0), Theta_flat).view(B, P, m)             # Theta_bar
-    WTh = wy * Th                                                               # Wy Theta_bar
-    K = torch.baddbmm(Wu, Th.transpose(1, 2), WTh)                              # (B, m, m)
-    b = torch.bmm(WTh.transpose(1, 2), (R - yf).unsqueeze(2))                   # (B, m, 1)
-    L, info = torch.linalg.cholesky_ex(K)
-    if (info.item() if B == 1 else info.any()):
-        _raise_not_pd(info, K)
-    dU = torch.cholesky_solve(b, L)                                             # (B, m, 1)
-    ybar = torch.baddbmm(yf.unsqueeze(2), Th, dU).squeeze(2)                    # (B, P)
-    return dU, ybar, yf, Th, L, K
-
-
-def _free1(x, u_prev, h_x, h_y, bf):
-    """Batch-1 free responses of the models, ``Yf (n, P)``, row ``j`` = ``Phi_j x_j + Lam_j u_prev
-    + Psi_j E_j h_x,j + (1_Np kron h_y,j) + c_j`` (the shared ``u_prev`` term as one product for
-    all models, the per-model terms as one small row-form product per model)."""
-    n, k, P = bf["_ZmT"].shape
-    shared = torch.addmm(bf["_c2"], u_prev, bf["_LamT2"]).view(n, 1, P)         # Lam_j u_prev + c_j
-    return torch.baddbmm(shared, torch.cat((x, h_x, h_y), 2).view(n, 1, k), bf["_ZmT"]).view(n, P)
-
-
-def _core1(w, Yf, R, wy, Wu, Th2):
-    """Batch-1 forward arithmetic in 2-D products: ``w (1, n)``, ``Yf (n, P)`` (:func:`_free1`),
-    ``R (1, P)``, ``wy (P, 1)``, ``Wu (m, m)``, ``Th2 (n, P*m)``.
-    Returns ``dU (m, 1), ybar (1, P), yf (1, P), Yf (n, P)``,
-    ``Th (P, m), Wy Th, L``. Equal to :func:`_core` to rounding (tested)."""
-    P = Yf.shape[1]
-    yf = torch.mm(w, Yf)                                                # (1, P)
-    Th = torch.mm(w, Th2).view(P, -1)                                   # Theta_bar
-    WTh = wy * Th
-    ThT = Th.T
-    K = torch.addmm(Wu, ThT, WTh)
-    L, info = torch.linalg.cholesky_ex(K)
-    if info.item():
-        _raise_not_pd(info, K)
-    dU = torch.cholesky_solve(torch.mm(R - yf, WTh).T, L)               # (m, 1)
-    yb = torch.addmm(yf, dU.T, ThT)                                     # (1, P)
-    return dU, yb, yf, Yf, Th, WTh, L
-
-
-class _MPCSolve(torch.autograd.Function):
-    """The unconstrained multiple-model MPC solve as ONE autograd node with a hand-written backward.
-
-    Inputs: ``weights (B, n)``, ``z (B, n, nz)`` (each model's ``[x_j, u_prev, h_x,j, h_y,j, 1]``),
-    ``R (B, P)``, ``wy (P, 1)`` or ``(B, P, 1)``, ``Wu (m, m)`` or ``(B, m, m)``, constants ``Zc``,
-    ``Theta_flat``. Outputs ``dU (B, m)``, ``ybar (B, P)``, ``yf (B, P)``.
-
-    Backward, with upstream ``gdU, gybar, gyf`` and ``e = R - ybar``, derived from
-    ``K dU = Th' W (R - yf)``, ``ybar = yf + Th dU``, ``K = Th' W Th + Wu``::
-
-        gdU  += [gu, 0],   gu_prev = gu
-        lam   = K^-1 (gdU + Th' gybar)
-        gR    = W Th lam,               gyf_total = gybar + gyf - W Th lam
-        gTh   = (gybar - W Th lam) dU' + W e lam'
-        gw_j  = <Theta_j, gTh> + <Zc_j z_j, gyf_total>,    gz_j = w_j Zc_j' gyf_total
-        gwy   = (Th lam) * e,           gWu = -lam dU'
-
-    (tested against the plain autograd composition and by ``gradcheck``).
-    """
-
-    @staticmethod
-    def forward(ctx, weights, z, R, wy, Wu, Zc, Theta_flat, u_prev):  # noqa: D401
-        m = Wu.shape[-1]
-        dU, ybar, yf, Th, L, _ = _core(weights, z, R, wy, Wu, Zc, Theta_flat, m)
-        ctx.save_for_backward(weights, z, R, wy, Zc, Theta_flat, dU, ybar, Th, L)
-        ctx.wy_batched = wy.dim() == 3
-        ctx.Wu_batched = Wu.dim() == 3
-        dU = dU.squeeze(2)
-        nu = u_prev.shape[1]
-        return dU, ybar, yf, u_prev + dU[:, :nu]
-
-    @staticmethod
-    @once_differentiable
-    def backward(ctx, gdU, gybar, gyf, gu):
-        return _mpc_vjp(ctx.saved_tensors, ctx.wy_batched, ctx.Wu_batched, ctx.needs_input_grad,
-                        gdU, gybar, gyf, gu)
-
-
-class _MPCSolve1(torch.autograd.Function):
-    """Batch-1 :class:`_MPCSolve` for gradients in the weights only (``x, u_prev, h_x, h_y, R,
-    wy, Wu`` constant; ``Yf`` from :func:`_free1`): forward :func:`_core1`, backward :func:`_vjp1` (fewer, cheaper ops; tested equal to
-    the batched node to 1e-12). Outputs ``dU (1, m), ybar (1, P), yf (1, P), u (1, nu)``."""
-
-    @staticmethod
-    def forward(ctx, weights, Yf, R, wy, Wu, Th2, u_prev, sel):  # noqa: D401
-        dU, yb, yf, Yf, Th, WTh, L = _core1(weights, Yf, R, wy, Wu, Th2)
-        ctx.set_materialize_grads(False)
-        ctx.save_for_backward(Th, WTh, L, dU, Yf, wy * (R - yb).T, Th2, sel)
-        dUr = dU.T
-        return dUr, yb, yf, u_prev + dUr[:, :u_prev.shape[1]]
-
-    @staticmethod
-    @once_differentiable
-    def backward(ctx, gdU, gybar, gyf, gu):
-        Th, WTh, L, dU, Yf, We, Th2, sel = ctx.saved_tensors
-        if gdU is None and gybar is None and gyf is None and gu is None:
-            return (None,) * 8
-        gw = _vjp1((None, Th, WTh, L, dU, Yf, We), {"_sel": sel, "_Th2": Th2}, gu, gybar, gdU, gyf)
-        return (gw,) + (None,) * 7
-
-
-def _mpc_vjp(saved, wy_batched: bool, Wu_batched: bool, need, gdU, gybar, gyf, gu):
-    """The vector-Jacobian product of :class:`_MPCSolve` (its backward, formulas in its docstring).
-
-    ``saved = (weights, z, R, wy, Zc, Theta_flat, dU (B, m, 1), ybar, Th, L)`` as saved by the
-    forward; ``need`` the 8 flags of the inputs whose gradient is wanted; ``gdU, gybar, gyf, gu``
-    the upstream gradients (each may be None = zero). Returns the 8 input gradients (None where not
-    needed). Called by the autograd node and, without the autograd engine, by the controller's
-    fast learning path (``torchmpc.controller``), so both give the same numbers.
-    """
-    weights, z, R, wy, Zc, Theta_flat, dU, ybar, Th, L = saved
-    B, n, nz = z.shape
-    P = R.shape[1]
-    m = dU.shape[1]
-    if gu is not None:                       # u = u_prev + dU[:, :nu]
-        gu_m = torch.nn.functional.pad(gu, (0, m - gu.shape[1]))
-        gdU = gu_m if gdU is None else gdU + gu_m
-    elif gdU is None:
-        gdU = dU.new_zeros(B, m)
-    g1 = gdU.unsqueeze(2)
-    if gybar is not None:
-        g1 = torch.baddbmm(g1, Th.transpose(1, 2), gybar.unsqueeze(2))
-    lam = torch.cholesky_solve(g1, L)                                       # (B, m, 1)
-    Thl = torch.bmm(Th, lam)                                                # (B, P, 1)
-    WThl = wy * Thl
-    gR = WThl.squeeze(2)
-    gyf_t = -gR if gybar is None else gybar - gR
-    if gyf is not None:
-        gyf_t = gyf_t + gyf
-    gw = gz = gwy = gWu = None
-    e = None
-    if need[0] or need[3]:
-        e = (R - ybar).unsqueeze(2)                                         # (B, P, 1)
-    if need[0] or need[1]:
-        G = torch.bmm(gyf_t.view(1, B, P), Zc.transpose(1, 2)).view(B, n, nz)   # Zc_j' gyf
-        if need[1]:
-            gz = weights.unsqueeze(2) * G
-    if need[0]:
-        A = -WThl if gybar is None else gybar.unsqueeze(2) - WThl
-        gTh = torch.baddbmm(torch.bmm(A, dU.transpose(1, 2)), wy * e, lam.transpose(1, 2))   # (B, P, m)
-        gw = torch.bmm(gTh.view(1, B, -1), Theta_flat.transpose(1, 2)).view(B, n) + (G * z).sum(2)
-    if need[3]:
-        gwy = Thl * e
-        if not wy_batched:
-            gwy = gwy.sum(0)
-    if need[4]:
-        gWu = -lam @ dU.transpose(1, 2)
-        if not Wu_batched:
-            gWu = gWu.sum(0)
-    return gw, gz, (gR if need[2] else None), gwy, gWu, None, None, (gu if need[7] else None)
-
-
-_NEED_W = (True,) + (False,) * 7     # _mpc_vjp: only the gradient in the weights
-
-
-def _vjp1(saved, bf, gu, gybar, gdU=None, gyf_in=None):
-    """Batch-1 gradient in the weights of ``<gu, u> + <gybar, ybar>`` (the formulas of
-    :class:`_MPCSolve` with ``gdU = gyf = 0``, rearranged for 2-D products).
-
-    With ``lam = K^-1 (Sel' gu + Th' gybar)`` and ``gyf_t = gybar - Wy Th lam`` (the total
-    gradient of the free response), ``gTh = gyf_t dU' + Wy e lam'`` and
-    ``gw_j = <Theta_j, gTh> + <Z_j z_j + c_j, gyf_t>``. Equal to :func:`_mpc_vjp` to rounding
-    (tested to 1e-12).
-    """
-    _, Th, WTh, L, dU, Yf, We = saved
-    g1 = gdU                                                                   # (1, m) or None
-    if gu is not None:
-        g1 = torch.mm(gu, bf["_sel"]) if g1 is None else torch.addmm(g1, gu, bf["_sel"])
-    if gybar is not None:
-        g1 = torch.mm(gybar, Th) if g1 is None else torch.addmm(g1, gybar, Th)
-    if g1 is None:
-        g1 = Th.new_zeros(1, Th.shape[1])
-    lam = torch.cholesky_solve(g1.T, L)                                        # (m, 1)
-    WThl = torch.mm(WTh, lam)                                                  # (P, 1)
-    if gybar is None and gyf_in is None:      # A = gyf = -WThl: the sign folded into addmm (exact)
-        gTh = torch.addmm(torch.mm(We, lam.T), WThl, dU.T, alpha=-1)          # (P, m)
-        return torch.addmm(torch.mm(Yf, WThl), bf["_Th2"], gTh.view(-1, 1), beta=-1).view(1, -1)
-    A = -WThl if gybar is None else gybar.T - WThl                             # dJ/d(Th dU) part
-    gyf = A if gyf_in is None else A + gyf_in.T                                # total on the free response
-    gTh = torch.addmm(torch.mm(A, dU.T), We, lam.T)                            # (P, m)
-    return torch.addmm(torch.mm(Yf, gyf), bf["_Th2"], gTh.view(-1, 1)).view(1, -1)
 
 
 class MPCResult(NamedTuple):
@@ -708,17 +351,6 @@ class MultipleModelMPC(nn.Module):
         self.register_buffer("_one", torch.ones(1, 1, 1, dtype=dtype))
         self.register_buffer("Theta", Theta.contiguous())
         self.register_buffer("Theta_flat", Theta.reshape(1, n, P * m).contiguous())
-        # batch-1 operators of _free1 / _core1 / _vjp1 (derived, not checkpointed): Theta as
-        # (n, P*m) and (n*P, m), the selector of du(k) in dU (nu, m), and
-        # per-model columns [x, h_x, h_y] of Z, transposed (n, nxa+nx+ny, P); the shared u_prev
-        # columns Lam as (nu, n*P) and c as (1, n*P)
-        Zm = torch.cat((Phi, Psi @ E, Ty), dim=2)
-        self.register_buffer("_ZmT", Zm.transpose(1, 2).contiguous(), persistent=False)
-        self.register_buffer("_LamT2", Lam.permute(2, 0, 1).reshape(nu, n * P).contiguous(), persistent=False)
-        self.register_buffer("_c2", c.reshape(1, n * P).contiguous(), persistent=False)
-        self.register_buffer("_Th2", Theta.reshape(n, P * m).contiguous(), persistent=False)
-        self.register_buffer("_Th3", Theta.reshape(n * P, m).contiguous(), persistent=False)
-        self.register_buffer("_sel", torch.eye(nu, m, dtype=dtype), persistent=False)
         W_y, W_u = t(W_y), t(W_u)
         _shape("W_y", W_y, (ny,))
         _shape("W_u", W_u, (nu,))
@@ -740,8 +372,6 @@ class MultipleModelMPC(nn.Module):
             self.register_buffer("_wy_full", torch.cat((W_y.repeat(Np), W_x.repeat(Np))).unsqueeze(1))
             self.register_buffer("_Wu_diag", torch.diag(W_u.repeat(Nu)))
         self.learn_cost = bool(learn_cost)
-        #: use the single-node solve with the hand-written backward (False: plain autograd ops)
-        self.fused = True
         self._rank_check = bool((W_u == 0).any())
         # Bounds.
         self.bounded = u_min is not None or u_max is not None
@@ -812,6 +442,32 @@ class MultipleModelMPC(nn.Module):
         if not torch.isfinite(xr).all():
             raise NonFiniteError("x_ref contains NaN or infinity")
         self._xr = xr.repeat(1, self.Np).contiguous()         # (1 or B, Np*ns), state index inner
+
+    @property
+    def reference_rows(self) -> Tensor:
+        """The regulated states' reference tiled over the horizon, (1 or B, Np*ns) ((1, 0) without
+        the state term): the rows below the outputs of the stacked reference."""
+        return self._buffers["_xr"]
+
+    def kernel_operators(self) -> dict:
+        """The layer's operators as the compiled controller kernel takes them (``torchmpc.kernel``),
+        float64 numpy arrays over the stacked rows (outputs, then regulated states): ``Z`` (n, Pi,
+        nxa+nu+nx+ny) and ``c`` (n, Pi) of the free response, ``Theta`` (n, Pi, m), the tiled cost
+        diagonals ``wy`` (Pi,) and ``wu`` (m,), the bounds ``lb, ub`` (m,) (infinite without bounds).
+
+        Raises
+        ------
+        UnknownOptionError
+            Learned cost weights (``learn_cost``): the kernel takes them as constants.
+        """
+        if self.learn_cost:
+            raise UnknownOptionError("kernel_operators: learn_cost=True has no compiled kernel (backend='torch')")
+        bf = self._buffers
+        a = lambda t: t.detach().to(torch.float64).contiguous().numpy()  # noqa: E731
+        inf = torch.full((self.m,), torch.inf, dtype=torch.float64)
+        return {"Z": a(bf["Z"]), "c": a(bf["c"]), "Theta": a(bf["Theta"]),
+                "wy": a(bf["_wy_full"].reshape(-1)), "wu": a(torch.diagonal(bf["_Wu_diag"])),
+                "lb": a(bf["lb"]) if self.bounded else a(-inf), "ub": a(bf["ub"]) if self.bounded else a(inf)}
 
     @property
     def x_ref(self) -> Optional[Tensor]:
@@ -933,71 +589,18 @@ class MultipleModelMPC(nn.Module):
             with torch.no_grad():
                 Th0 = torch.bmm(weights.detach().unsqueeze(0), self.Theta_flat).view(B, P, m)
                 self._check_rank(torch.baddbmm(Wu.detach(), Th0.transpose(1, 2), wy.detach() * Th0))
-        active = None
-        z = None
-        if self.fused:
-            data_grad = x.requires_grad or u_prev.requires_grad or h_x.requires_grad or h_y.requires_grad
-            const_grad = data_grad or R.requires_grad or wy.requires_grad or Wu.requires_grad
-            grad = torch.is_grad_enabled() and (weights.requires_grad or const_grad)
-            one = B == 1 and wy.dim() == 2 and Wu.dim() == 2    # batch-1 2-D products (fewer ops; tested equal)
-            if one and not (grad and const_grad):
-                Yf = _free1(x, u_prev, h_x, h_y, bf)
-            if grad and one and not const_grad:
-                dU, yb, yf, u = _MPCSolve1.apply(weights, Yf, R, wy, Wu, bf["_Th2"], u_prev, bf["_sel"])
-            elif grad:
-                z = torch.cat((x, u_prev.unsqueeze(1).expand(B, n, nu), h_x, h_y, bf["_one"].expand(B, n, 1)), 2)
-                dU, yb, yf, u = _MPCSolve.apply(weights, z, R, wy, Wu, bf["Zc"], bf["Theta_flat"], u_prev)
-            elif one:
-                dU, yb, yf = _core1(weights, Yf, R, wy, Wu, bf["_Th2"])[:3]
-                dU = dU.view(1, self.Nu, nu)                         # (m, 1) column -> (1, Nu, nu)
-                u = u_prev + dU[:, 0]
-            else:
-                z = torch.cat((x, u_prev.unsqueeze(1).expand(B, n, nu), h_x, h_y, bf["_one"].expand(B, n, 1)), 2)
-                dU, yb, yf = _core(weights, z, R, wy, Wu, bf["Zc"], bf["Theta_flat"], m)[:3]
-                dU = dU.squeeze(2)
-                u = u_prev + dU[:, :nu]
-            if dU.dim() == 2:
-                dU = dU.view(B, self.Nu, nu)
-            active = None
-            if self.bounded:
-                # the unconstrained solution is the answer (value and gradient) if it is feasible
-                with torch.no_grad():
-                    v = (u_prev.unsqueeze(1) + torch.cumsum(dU, 1)).view(B, m)
-                    feasible = not bool(((v > bf["ub"]) | (v < bf["lb"])).any())
-                if feasible:
-                    active = torch.zeros(B, self.Nu, nu, dtype=torch.int8, device=dU.device)
-            if not self.bounded or active is not None:
-                if not ns:
-                    y_bar = yb.view(B, self.Np, self.ny)
-                    y_models = None
-                    if models:
-                        Yf = self.free_response(x, u_prev, h_x, h_y)
-                        y_models = (Yf + torch.einsum("npm,bm->bnp", self.Theta, dU.reshape(B, m))).view(
-                            B, n, self.Np, self.ny)
-                    return MPCResult(dU=dU, u=u, y_bar=y_bar, y_free=yf.view(B, self.Np, self.ny),
-                                     y_models=y_models, active=active)
-                y_bar, x_bar = self._split(yb, B)
-                y_models = x_models = None
-                if models:
-                    y_models, x_models = self._models(x, u_prev, h_x, h_y, dU.reshape(B, m), B)
-                return MPCResult(dU=dU, u=u, y_bar=y_bar, y_free=self._split(yf, B)[0], y_models=y_models,
-                                 active=active, x_bar=x_bar, x_models=x_models)
-        # Plain autograd composition (bounds active somewhere in the batch, or fused=False). Weighted free response in
-        # one product: yf = sum_j w_j (Z_j z_j + c_j) with z_j = [x_j, u_prev, h_x,j, h_y,j, 1].
-        if z is None:
-            z = torch.cat((x, u_prev.unsqueeze(1).expand(B, n, nu), h_x, h_y, bf["_one"].expand(B, n, 1)), 2)
+        # Weighted free response in one product: yf = sum_j w_j (Z_j z_j + c_j) with
+        # z_j = [x_j, u_prev, h_x,j, h_y,j, 1]; then Eq. 31 (or the box QP), differentiated by autograd.
+        z = torch.cat((x, u_prev.unsqueeze(1).expand(B, n, nu), h_x, h_y, bf["_one"].expand(B, n, 1)), 2)
         yf = torch.bmm((weights.unsqueeze(2) * z).view(1, B, n * self.nz), self.Zc).view(B, P)
         Th = torch.bmm(weights.unsqueeze(0), self.Theta_flat).view(B, P, m)     # Theta_bar
         WTh = wy * Th                                                           # Wy Theta_bar
         K = torch.baddbmm(Wu, Th.transpose(1, 2), WTh)                          # (B, m, m)
         b = torch.bmm(WTh.transpose(1, 2), (R - yf).unsqueeze(2))               # (B, m, 1)
-        converged = None
-        if self.bounded and self.fused:   # the unconstrained solution is known (detached start point)
-            dU, active, converged = self._bounded(K, b, dU.detach().reshape(B, m, 1), u_prev)
-        else:
-            dU = _SPDSolve.apply(K, b)                                          # (B, m, 1)
-            if self.bounded:
-                dU, active, converged = self._bounded(K, b, dU, u_prev)
+        active = converged = None
+        dU = _SPDSolve.apply(K, b)                                              # (B, m, 1)
+        if self.bounded:
+            dU, active, converged = self._bounded(K, b, dU, u_prev)
         y_bar, x_bar = self._split(torch.baddbmm(yf.unsqueeze(2), Th, dU).squeeze(2), B)
         dU = dU.view(B, self.Nu, nu)
         u = u_prev + dU[:, 0]
@@ -1007,83 +610,6 @@ class MultipleModelMPC(nn.Module):
         return MPCResult(dU=dU, u=u, y_bar=y_bar, y_free=self._split(yf, B)[0],
                          y_models=y_models, active=active, x_bar=x_bar, x_models=x_models,
                          converged=converged)
-
-    @property
-    def vjp_ready(self) -> bool:
-        """True if :meth:`solve_saved` / :func:`_mpc_vjp` give this layer's exact gradient in the
-        weights (unconstrained, fixed cost weights, fused solve)."""
-        return self.fused and not self.bounded and not self.learn_cost
-
-    @torch.no_grad()
-    def solve_saved(self, weights: Tensor, x: Tensor, u_prev: Tensor, h_x: Tensor, h_y: Tensor,
-                    R: Tensor, models: bool = False):
-        """:meth:`forward` without autograd for trusted inputs, plus what its gradient needs.
-
-        For internal callers whose shapes are right by construction (the controller): no shape
-        checks, ``R`` (B, Np, ny), the module's cost weights, no bounds (:attr:`vjp_ready`). The
-        arithmetic is that of the fused forward (:func:`_core`), so the result equals
-        :meth:`forward`'s. Returns ``(MPCResult, saved)``; ``saved`` is the tuple
-        :func:`_mpc_vjp` takes (the tensors the autograd node would save).
-        """
-        B, n, nu = weights.shape[0], self.n, self.nu
-        bf = self._buffers
-        wy, Wu = bf["_wy_full"], bf["_Wu_diag"]
-        R = R.reshape(B, self.P)
-        if self.ns:
-            R = torch.cat((R, self._state_rows(B, None)), 1)
-        if self._rank_check:
-            Th0 = torch.bmm(weights.unsqueeze(0), bf["Theta_flat"]).view(B, self.Pi, self.m)
-            self._check_rank(torch.baddbmm(Wu, Th0.transpose(1, 2), wy * Th0))
-        if B == 1:
-            return self._solve_saved1(weights, _free1(x, u_prev, h_x, h_y, bf), R, u_prev, models)
-        z = torch.cat((x, u_prev.unsqueeze(1).expand(B, n, nu), h_x, h_y, bf["_one"].expand(B, n, 1)), 2)
-        Zc, Tf = bf["Zc"], bf["Theta_flat"]
-        dU3, yb, yf, Th, L, _ = _core(weights, z, R, wy, Wu, Zc, Tf, self.m)
-        dU = dU3.view(B, self.Nu, nu)
-        u = u_prev + dU[:, 0]
-        y_models = x_models = None
-        if models:
-            y_models, x_models = self._models(x, u_prev, h_x, h_y, dU3.view(B, self.m), B)
-        y_bar, x_bar = self._split(yb, B)
-        res = MPCResult(dU=dU, u=u, y_bar=y_bar, y_free=self._split(yf, B)[0],
-                        y_models=y_models, active=None, x_bar=x_bar, x_models=x_models)
-        return res, (weights, z, R, wy, Zc, Tf, dU3, yb, Th, L)
-
-    def _solve_saved1(self, w: Tensor, Yf: Tensor, R: Tensor, u_prev: Tensor, models: bool):
-        """Batch-1 :meth:`solve_saved` in 2-D products (fewer, cheaper ops; equal to the batched
-        solve to rounding, tested to 1e-12). Also keeps each model's free response ``Yf`` (n, P),
-        which :func:`_vjp1` uses. ``saved = (None, Th, WTh, L, dU (m, 1), Yf, We)``; the leading
-        None marks the batch-1 layout."""
-        bf = self._buffers
-        n, P = self.n, self.Pi
-        dU, yb, yf, Yf, Th, WTh, L = _core1(w, Yf, R, bf["_wy_full"], bf["_Wu_diag"], bf["_Th2"])
-        dUv = dU.view(1, self.Nu, self.nu)                                  # (m, 1) column -> (1, Nu, nu)
-        We = bf["_wy_full"] * (R - yb).T                                    # Wy e, (P, 1)
-        u = u_prev + dUv[:, 0]
-        y_models = x_models = None
-        if models:
-            A = torch.addmm(Yf.view(n * P, 1), bf["_Th3"], dU).view(1, n, P)
-            if self.ns:
-                y_models = A[..., :self.P].reshape(1, n, self.Np, self.ny)
-                x_models = A[..., self.P:].reshape(1, n, self.Np, self.ns)
-            else:
-                y_models = A.view(1, n, self.Np, self.ny)
-        y_bar, x_bar = self._split(yb, 1)
-        res = MPCResult(dU=dUv, u=u, y_bar=y_bar, y_free=self._split(yf, 1)[0], y_models=y_models,
-                        active=None, x_bar=x_bar, x_models=x_models)
-        return res, (None, Th, WTh, L, dU, Yf, We)
-
-    def vjp_weights(self, saved, gu: Optional[Tensor], gybar: Optional[Tensor]) -> Tensor:
-        """Gradient in the weights (B, n) of ``<gu, u> + <gybar, ybar>`` at a :meth:`solve_saved`
-        point (``gu`` (B, nu), ``gybar`` (B, Np*ny), each may be None = zero); no autograd engine.
-
-        Batched layout: :func:`_mpc_vjp` (the autograd node's backward). Batch 1: :func:`_vjp1`.
-        """
-        if self.ns and gybar is not None:        # no cotangent on the regulated-state rows
-            gybar = torch.nn.functional.pad(gybar, (0, self.Pi - self.P))
-        if saved[0] is None:
-            return _vjp1(saved, self._buffers, gu, gybar)
-        return _mpc_vjp(saved, False, False, _NEED_W, None, gybar, None, gu)[0]
 
     @staticmethod
     def _check_rank(K: Tensor) -> None:
