@@ -1,24 +1,36 @@
-"""Speed benchmarks of the MPC layer and the online controller (``python -m torchmpc.benchmarks``).
+"""The controller library's benchmark parts: synthetic problems, one timer, the layer and step timings.
 
-Also provides :func:`synthetic_bank`, a small, self-contained random bank of disturbance-augmented
-affine models with its prediction matrices built by explicit loops (used by the benchmarks and as
-an independent construction in the tests). Problem size by default as reference-data.md section 8:
-5 augmented states, 2 inputs, 2 outputs, Np = 10, Nu = 3, n = 5 models.
+The command that prints them is ``torchmpc bench`` (``trainers.benchmarks``); this module holds
+the parts that need only torchmpc, so that the peer comparison (:mod:`torchmpc.benchmarks_peers`,
+run in a separate environment) uses the same problem and the same timer:
 
-All timings are medians of repeated calls on one thread (``torch.set_num_threads(1)``), float64.
+* :func:`synthetic_bank`, a small, self-contained random bank of disturbance-augmented affine
+  models with its prediction matrices built by explicit loops (also an independent construction
+  in the tests); problem size by default as reference-data.md section 8: 5 augmented states,
+  2 inputs, 2 outputs, Np = 10, Nu = 3, n = 5 models; :func:`layer_problem`, a batch of random
+  data for it;
+* :func:`synthetic_model_bank`, :class:`AffinePlant`, :func:`synthetic_controller_inputs`: a
+  DFIG-sized bank, a plant made of its members, and one controller step's inputs;
+* :func:`time_call`, the one timer (median and minimum of repeats);
+* :func:`bench_mpc`, :func:`cholesky_floor`, :func:`bench_controller`: the timings;
+* :func:`learning_experiment`: frozen against learned weights on the synthetic plant.
+
+Timings assume one torch thread (the caller sets ``torch.set_num_threads(1)``), float64.
 """
 from __future__ import annotations
 
-import argparse
+import os
 import statistics
 import time
 from types import SimpleNamespace
+from typing import Callable, NamedTuple
 
 import numpy as np
 import torch
 
 __all__ = ["synthetic_bank", "prediction_matrices", "synthetic_model_bank", "AffinePlant",
-           "synthetic_controller_inputs", "learning_experiment", "main"]
+           "synthetic_controller_inputs", "learning_experiment", "layer_problem", "Timing", "time_call",
+           "bench_mpc", "cholesky_floor", "bench_controller", "loadavg", "W_Y", "W_U"]
 
 
 def prediction_matrices(F, G, E, f, H, g, Np: int, Nu: int):
@@ -171,12 +183,13 @@ class AffinePlant:
         self.t += 1
 
 
-def synthetic_controller_inputs(N: int, config=None):
-    """An :class:`~torchmpc.controller.ADMMPC` for ``N`` turbines on :func:`synthetic_model_bank`,
-    a member plant, and one step's inputs (for benchmarks)."""
+def synthetic_controller_inputs(N: int, config=None, bank=None):
+    """An :class:`~torchmpc.controller.ADMMPC` for ``N`` turbines on :func:`synthetic_model_bank`
+    (or on ``bank``), a member plant, and one step's inputs (for benchmarks)."""
     from .controller import ADMMPC, ControllerConfig
 
-    bank, _ = synthetic_model_bank()
+    if bank is None:
+        bank, _ = synthetic_model_bank()
     ctrl = ADMMPC(bank, batch=N, config=config or ControllerConfig())
     plant = AffinePlant(bank, [0, 0, 1.0, 0, 0], batch=N)
     y, i_T, slip = plant.measure()
@@ -215,158 +228,162 @@ def learning_experiment(path: str, eta: float, steps: int = 600, true: int = 0, 
     return out[0][0], out[1][0], out[1][1], out[1][2]
 
 
-def _median_us(fn, reps: int, warmup: int = 20) -> float:
+# --------------------------------------------------------------------------- timing
+class Timing(NamedTuple):
+    """Wall time of one call, microseconds: the median and the minimum of ``reps`` repeats."""
+
+    median_us: float
+    min_us: float
+    reps: int
+
+
+def time_call(fn: Callable[[], object], reps: int = 200, *, warmup: int = 20,
+              budget_s: float | None = None) -> Timing:
+    """Time ``fn()``: ``warmup`` untimed calls, then ``reps`` timed ones (with ``budget_s``: at
+    least ``reps``, and more while the budget lasts, at most 100 times ``reps``)."""
+    if reps < 1:
+        raise ValueError(f"reps must be a positive number of repeats, got {reps!r}")
     for _ in range(warmup):
         fn()
-    ts = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
+    clock = time.perf_counter
+    ts: list[float] = []
+    start = clock()
+    while len(ts) < reps or (budget_s is not None and clock() - start < budget_s and len(ts) < 100 * reps):
+        t0 = clock()
         fn()
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts) * 1e6
+        ts.append(clock() - t0)
+    return Timing(statistics.median(ts) * 1e6, min(ts) * 1e6, len(ts))
 
 
-def bench_mpc(batches=(1, 64, 1024), reps: int = 200, bounded: bool = False):
-    """Median microseconds of the MPC layer forward and forward+backward per batch size.
-
-    ``bounded=True``: input bounds +-1.5 on every cumulative input (active in a large part of
-    these random problems).
-    """
-    from .mpc import MultipleModelMPC
-
-    bank = synthetic_bank()
-    kw = dict(u_min=[-1.5, -1.5], u_max=[1.5, 1.5]) if bounded else {}
-    mpc = MultipleModelMPC.from_bank(bank, W_y=[1.0, 1.0], W_u=[0.1, 0.1], **kw)
-    rows = []
-    for B in batches:
-        g = torch.Generator().manual_seed(B)
-        w = torch.softmax(torch.randn(B, bank.n, generator=g, dtype=torch.float64), 1)
-        x = torch.randn(B, bank.n, bank.nxa, generator=g, dtype=torch.float64)
-        up = torch.randn(B, bank.nu, generator=g, dtype=torch.float64)
-        hx = 0.1 * torch.randn(B, bank.n, bank.nx, generator=g, dtype=torch.float64)
-        hy = 0.1 * torch.randn(B, bank.n, bank.ny, generator=g, dtype=torch.float64)
-        r = torch.randn(B, bank.Np, bank.ny, generator=g, dtype=torch.float64)
-        r_ = max(20, reps // max(1, B // 64))
-
-        def fwd():
-            with torch.no_grad():
-                mpc(w, x, up, hx, hy, r)
-
-        wg = w.clone().requires_grad_(True)
-
-        def fwdbwd():
-            res = mpc(wg, x, up, hx, hy, r)
-            (res.u.sum() + res.y_bar.sum()).backward()
-
-        tf = _median_us(fwd, r_)
-        tb = _median_us(fwdbwd, r_)
-        frac = None
-        if bounded:
-            with torch.no_grad():
-                frac = float((mpc(w, x, up, hx, hy, r).active != 0).flatten(1).any(1).double().mean())
-        rows.append((B, tf, tb, frac))
-    return rows
-
-
-def bench_controller(turbines=(1, 100), reps: int = 200):
-    """Median microseconds of one full controller step: ADM-MPC (Kalman bank, network, MPC, online
-    update) and BDM-MPC (Kalman bank, Bayesian weights, MPC)."""
-    from .controller import BDMMPC
-
-    rows = []
-    for N in turbines:
-        ctrl, plant_step, inputs = synthetic_controller_inputs(N)
-        bdm = BDMMPC(ctrl.bank, batch=N)
-        y = inputs["y"]
-
-        def step():
-            ctrl.step(y, inputs["i_T"], inputs["r"], slip=inputs["slip"])
-
-        def step_bdm():
-            bdm.step(y, inputs["i_T"], inputs["r"])
-
-        n_rep = max(50, reps // max(1, N // 20))
-        rows.append((N, _median_us(step, n_rep), _median_us(step_bdm, n_rep)))
-    return rows
-
-
-def bench_controller_bounded(N: int = 1, reps: int = 200, bound: float = 10.0):
-    """Median microseconds of ``ADMMPC.step`` with box bounds that do not bind (+-``bound``, the
-    common case of the trainer's runs): the fast learning path where the unconstrained solution is
-    feasible (``fast_bounded = True``, default) and the autograd path (``False``, the behaviour
-    before), and the trainer's hot path (``learn_guarded`` + ``step_trusted``, no input checks)."""
-    from .controller import ControllerConfig
-
-    cfg = ControllerConfig(u_min=(-bound, -bound), u_max=(bound, bound))
-    out = {}
-    for name, fb in (("fast", True), ("autograd", False)):
-        ctrl, _, inp = synthetic_controller_inputs(N, cfg)
-        ctrl.fast_bounded = fb
-        out[name] = _median_us(lambda: ctrl.step(inp["y"], inp["i_T"], inp["r"], slip=inp["slip"]), reps)
-    ctrl, _, inp = synthetic_controller_inputs(N, cfg)
-    R = inp["r"].unsqueeze(1).expand(N, ctrl.Np, ctrl.ny)
-
-    def trusted():
-        ctrl.learn_guarded(inp["y"], 1e3)
-        ctrl.step_trusted(inp["y"], inp["i_T"], R, inp["slip"])
-
-    out["trusted"] = _median_us(trusted, reps)
-    return out
-
-
-def main(argv=None) -> None:
-    """Print the benchmark table (one thread, float64)."""
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--reps", type=int, default=300)
-    ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--learning", action="store_true",
-                    help="instead of timings, print the online-learning experiment for every gradient path")
-    a = ap.parse_args(argv)
-    if a.learning:
-        print("| path | eta | mean E frozen | mean E learned | weight of the true member start -> end |")
-        print("|---|---|---|---|---|")
-        for path in ("paper", "paper-literal", "model", "full"):
-            for eta in (10.0, 100.0, 1000.0):
-                e0, e1, w0, w1 = learning_experiment(path, eta)
-                print(f"| {path} | {eta:g} | {e0:.3g} | {e1:.3g} | {float(w0[0]):.2f} -> {float(w1[0]):.2f} |")
-        return
-    torch.set_num_threads(a.threads)
-    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, float64; "
-          "5 augmented states, 2 inputs, 2 outputs, Np=10, Nu=3, n=5 models; median of repeats")
-    print(f"load average at start (1/5/15 min): {_loadavg()}; batch-1 timings are per-op overhead and "
-          "move by tens of percent with the machine's load")
-    print("| MPC layer | batch | forward total (us) | per problem (us) | fwd+bwd total (us) | per problem (us) |")
-    print("|---|---|---|---|---|---|")
-    for B, tf, tb, _ in bench_mpc(reps=a.reps):
-        print(f"| unconstrained | {B} | {tf:.1f} | {tf / B:.2f} | {tb:.1f} | {tb / B:.2f} |")
-    for B, tf, tb, frac in bench_mpc(batches=(1, 1024), reps=a.reps, bounded=True):
-        print(f"| bounded (active in {100 * frac:.0f} % of problems) | {B} | {tf:.1f} | {tf / B:.2f} | {tb:.1f} | {tb / B:.2f} |")
+def loadavg() -> str:
+    """The 1, 5 and 15 minute load averages as text ("n/a" where the platform has none)."""
     try:
-        rows = bench_controller(reps=a.reps)
-    except ImportError as exc:  # controller pieces not available
-        print(f"controller benchmark skipped: {exc}")
-        return
-    print()
-    print("| controller step | turbines | total (us) | per turbine (us) |")
-    print("|---|---|---|---|")
-    for N, t, tb in rows:
-        print(f"| ADMMPC.step (Kalman bank, network, MPC, online update) | {N} | {t:.1f} | {t / N:.2f} |")
-    for N, t, tb in rows:
-        print(f"| BDMMPC.step (Kalman bank, Bayesian weights, MPC) | {N} | {tb:.1f} | {tb / N:.2f} |")
-    bb = bench_controller_bounded(reps=a.reps)
-    print(f"| ADMMPC.step, box bounds not binding, autograd learning (fast_bounded=False) | 1 | {bb['autograd']:.1f} | |")
-    print(f"| ADMMPC.step, box bounds not binding, fast learning (fast_bounded=True) | 1 | {bb['fast']:.1f} | |")
-    print(f"| learn_guarded + step_trusted (the trainer adapter's path), bounds not binding | 1 | {bb['trusted']:.1f} | |")
-    print(f"load average at end: {_loadavg()}")
-
-
-def _loadavg() -> str:
-    try:
-        import os
         return " ".join(f"{v:.2f}" for v in os.getloadavg())
     except (OSError, AttributeError):   # not available on this platform
         return "n/a"
 
 
-if __name__ == "__main__":
-    main()
+# --------------------------------------------------------------------------- the MPC layer
+W_Y = (1.0, 1.0)
+W_U = (0.1, 0.1)
+BOUND = 1.5
+
+
+def layer_problem(B: int, seed: int = 0):
+    """``(bank, data)``: :func:`synthetic_bank` and a batch of ``B`` random problems on it.
+
+    ``data``: weights ``w`` (B, n) (softmax of normal draws), state estimates ``x`` (B, n, nxa),
+    previous input ``u_prev`` (B, nu), coupling terms ``h_x`` (B, n, nx), ``h_y`` (B, n, ny),
+    references ``r`` (B, Np, ny), and ``probe`` (B, Nu, nu), a fixed linear function of dU for
+    gradients.
+    """
+    bank = synthetic_bank()
+    g = torch.Generator().manual_seed(seed + B)
+    f64 = torch.float64
+    data = dict(
+        w=torch.softmax(torch.randn(B, bank.n, generator=g, dtype=f64), 1),
+        x=torch.randn(B, bank.n, bank.nxa, generator=g, dtype=f64),
+        u_prev=torch.randn(B, bank.nu, generator=g, dtype=f64),
+        h_x=0.1 * torch.randn(B, bank.n, bank.nx, generator=g, dtype=f64),
+        h_y=0.1 * torch.randn(B, bank.n, bank.ny, generator=g, dtype=f64),
+        r=torch.randn(B, bank.Np, bank.ny, generator=g, dtype=f64),
+        probe=torch.randn(B, bank.Nu, bank.nu, generator=g, dtype=f64),
+    )
+    return bank, data
+
+
+def layer_mpc(bank, bounded: bool = False):
+    """The :class:`~torchmpc.mpc.MultipleModelMPC` of the benchmarks on ``bank`` (weights
+    :data:`W_Y`, :data:`W_U`; ``bounded``: every cumulative input within +-:data:`BOUND`)."""
+    from .mpc import MultipleModelMPC
+
+    kw = dict(u_min=[-BOUND] * bank.nu, u_max=[BOUND] * bank.nu) if bounded else {}
+    return MultipleModelMPC.from_bank(bank, W_y=list(W_Y), W_u=list(W_U), **kw)
+
+
+def bench_mpc(batches=(1, 64, 1024), reps: int = 200, bounded: bool = False):
+    """Forward and forward+backward of the MPC layer per batch size.
+
+    Returns rows ``(B, forward Timing, fwd+bwd Timing, fraction of problems with an active bound
+    or None)``; the backward is the gradient of ``sum(u) + sum(y_bar)`` with respect to the weights.
+    """
+    rows = []
+    for B in batches:
+        bank, d = layer_problem(B)
+        mpc = layer_mpc(bank, bounded)
+        args = (d["x"], d["u_prev"], d["h_x"], d["h_y"], d["r"])
+        n_rep = max(20, reps // max(1, B // 64))
+
+        def fwd():
+            with torch.no_grad():
+                mpc(d["w"], *args)
+
+        wg = d["w"].clone().requires_grad_(True)
+
+        def fwdbwd():
+            res = mpc(wg, *args)
+            (res.u.sum() + res.y_bar.sum()).backward()
+
+        tf = time_call(fwd, n_rep)
+        tb = time_call(fwdbwd, n_rep)
+        frac = None
+        if bounded:
+            with torch.no_grad():
+                frac = float((mpc(d["w"], *args).active != 0).flatten(1).any(1).double().mean())
+        rows.append((B, tf, tb, frac))
+    return rows
+
+
+def cholesky_floor(reps: int = 2000):
+    """The bare kernel floor of one unconstrained layer solve at batch 1, in numpy.
+
+    The problem of :func:`layer_problem` (B = 1) condensed to its normal equations,
+    ``K dU = b`` with ``K = Theta_bar' Wy Theta_bar + Wu`` (m x m, m = Nu*nu = 6) and
+    ``b = Theta_bar' Wy (R - Yfree_bar)``, ``Theta_bar = sum_j w_j Theta_j``, on numpy arrays:
+    the time of LAPACK's Cholesky factorisation and solve alone (``dpotrf`` + ``dpotrs`` through
+    ``scipy.linalg.lapack``, the least Python around the kernel; ``np.linalg.cholesky`` and
+    ``np.linalg.solve`` cost several times more in wrapper checks); forming ``K`` and ``b`` is not
+    timed.
+
+    Returns ``(Timing, max |dU_floor - dU_layer|)``: the second number shows it is the layer's
+    problem (the layer's unconstrained dU from :func:`layer_mpc`).
+    """
+    bank, d = layer_problem(1)
+    mpc = layer_mpc(bank)
+    with torch.no_grad():
+        res = mpc(d["w"], d["x"], d["u_prev"], d["h_x"], d["h_y"], d["r"])
+        yf = torch.einsum("bn,bnp->bp", d["w"], mpc.free_response(d["x"], d["u_prev"], d["h_x"], d["h_y"]))
+    w = d["w"][0].numpy()
+    Th = np.einsum("n,npm->pm", w, bank.Theta.numpy())
+    wy = np.tile(W_Y, bank.Np)
+    K = Th.T @ (wy[:, None] * Th) + np.diag(np.tile(W_U, bank.Nu))
+    b = Th.T @ (wy * (d["r"][0].reshape(-1).numpy() - yf[0].numpy()))
+
+    from scipy.linalg import lapack
+
+    def solve():
+        c, _ = lapack.dpotrf(K, lower=1)
+        return lapack.dpotrs(c, b, lower=1)[0]
+
+    err = float(np.abs(solve() - res.dU[0].reshape(-1).numpy()).max())
+    return time_call(solve, reps), err
+
+
+# --------------------------------------------------------------------------- the controller step
+def bench_controller(turbines=(1, 10, 100), reps: int = 200, config=None):
+    """``ADMMPC.step`` (Kalman bank, network, bounded MPC, online update) on
+    :func:`synthetic_model_bank` per number of turbines ``N`` (one batched controller).
+
+    ``config``: the :class:`~torchmpc.controller.ControllerConfig` (default: its defaults).
+    Returns rows ``(N, Timing)``.
+    """
+    bank, _ = synthetic_model_bank()
+    rows = []
+    for N in turbines:
+        ctrl, _, inp = synthetic_controller_inputs(N, config, bank=bank)
+
+        def step():
+            ctrl.step(inp["y"], inp["i_T"], inp["r"], slip=inp["slip"])
+
+        rows.append((N, time_call(step, max(20, reps // max(1, N // 20)))))
+    return rows

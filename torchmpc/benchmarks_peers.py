@@ -1,16 +1,21 @@
-"""torchmpc's MPC layer against mpc.pytorch and cvxpylayers on the identical problem.
+"""torchmpc's MPC layer against mpc.pytorch (and cvxpylayers where installed) on the identical problem.
 
-Run in a separate environment (mpc.pytorch needs numpy < 2, so it stays out of the package's own
-dependencies)::
+The peer part of ``torchmpc bench`` (section ``layer``): mpc.pytorch needs numpy < 2, so it stays
+out of the package's own dependencies and runs in a separate environment, given to the command
+by ``--peer-python``::
 
-    python3 -m venv .venv-peers && . .venv-peers/bin/activate
-    pip install torch==2.13.0 && pip install -e ".[peers]"
-    python -m torchmpc.benchmarks_peers
+    python3 -m venv .venv-peers
+    .venv-peers/bin/pip install torch==2.13.0 'numpy<2' mpc==0.0.6     # or: -e ".[peers]"
+    torchmpc bench --only layer --peer-python .venv-peers/bin/python
 
-The problem is :func:`torchmpc.benchmarks.synthetic_bank` (n = 5 models, 5 augmented states,
-2 inputs, 2 outputs, Np = 10, Nu = 3), with random weights, state estimates, previous input,
-coupling terms and references. It is given to each tool in that tool's own form, so that all
-three solve the *same* optimisation problem:
+The command runs this module there (``python -m torchmpc.benchmarks_peers``, which prints JSON, with the
+source folder on ``PYTHONPATH``) and prints its rows; :func:`run` returns them.
+
+The problem is :func:`torchmpc.benchmarks.layer_problem` on
+:func:`torchmpc.benchmarks.synthetic_bank` (n = 5 models, 5 augmented states, 2 inputs,
+2 outputs, Np = 10, Nu = 3), with random weights, state estimates, previous input, coupling
+terms and references. It is given to each tool in that tool's own form, so that all solve the
+*same* optimisation problem:
 
 * **torchmpc**: :class:`torchmpc.mpc.MultipleModelMPC` (weighted average of the models'
   predictions, Eq. 29-31, one Cholesky solve).
@@ -21,64 +26,32 @@ three solve the *same* optimisation problem:
   ``Hbar = [w_1 H_1, ..., w_n H_n, 0]``. The control horizon Nu < Np is imposed by a
   time-varying input matrix that is zero for t >= Nu (those moves then cost W_u and are zero).
   The horizon is T = Np + 1 (state z(0) is fixed and not costed).
-* **cvxpylayers** (Clarabel through diffcp): the condensed least-squares problem
-  ``min ||sqrt(Wy)(Theta_bar dU - (R - Yfree_bar))||^2 + ||sqrt(Wu) dU||^2`` with
-  ``Theta_bar`` and the residual as parameters (DPP); Theta_bar and Yfree_bar are formed in torch
-  from the weights so gradients reach the weights.
+* **cvxpylayers** (Clarabel through diffcp), only where it is installed: the condensed
+  least-squares problem ``min ||sqrt(Wy)(Theta_bar dU - (R - Yfree_bar))||^2 + ||sqrt(Wu) dU||^2``
+  with ``Theta_bar`` and the residual as parameters (DPP); Theta_bar and Yfree_bar are formed in
+  torch from the weights so gradients reach the weights.
 
-It prints median wall times (one thread, float64) for forward and forward+backward (gradient
-of a fixed linear function of dU with respect to the weights), at batch 1, 64 and 1024, and the
-largest differences of each peer's dU and weight gradient from torchmpc's.
+Each row has the median wall times (one thread, float64, :func:`torchmpc.benchmarks.time_call`)
+of forward and forward+backward (gradient of a fixed linear function of dU with respect to the
+weights) and the largest differences of the peer's dU and weight gradient from torchmpc's.
 """
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
+import json
 
 import numpy as np
 import torch
 
-from .benchmarks import synthetic_bank
-from .mpc import MultipleModelMPC
+from .benchmarks import W_U, W_Y, layer_mpc, layer_problem, time_call
 
-
-def _median_s(fn, min_reps: int = 5, budget_s: float = 2.0, warmup: int = 2) -> float:
-    for _ in range(warmup):
-        fn()
-    ts: list[float] = []
-    start = time.perf_counter()
-    while len(ts) < min_reps or (time.perf_counter() - start < budget_s and len(ts) < 500):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts)
-
-
-def problem(B: int, seed: int = 0):
-    """Random data of a batch of B problems on the synthetic bank (h terms included)."""
-    bank = synthetic_bank()
-    g = torch.Generator().manual_seed(seed + B)
-    f64 = torch.float64
-    data = dict(
-        w=torch.softmax(torch.randn(B, bank.n, generator=g, dtype=f64), 1),
-        x=torch.randn(B, bank.n, bank.nxa, generator=g, dtype=f64),
-        u_prev=torch.randn(B, bank.nu, generator=g, dtype=f64),
-        h_x=0.1 * torch.randn(B, bank.n, bank.nx, generator=g, dtype=f64),
-        h_y=0.1 * torch.randn(B, bank.n, bank.ny, generator=g, dtype=f64),
-        r=torch.randn(B, bank.Np, bank.ny, generator=g, dtype=f64),
-        probe=torch.randn(B, bank.Nu, bank.nu, generator=g, dtype=f64),
-    )
-    return bank, data
-
-
-W_Y = (1.0, 1.0)
-W_U = (0.1, 0.1)
+__all__ = ["torchmpc_solver", "mpcpytorch_solver", "cvxpylayers_solver", "run", "main"]
 
 
 # --------------------------------------------------------------------------- torchmpc
 def torchmpc_solver(bank):
-    mpc = MultipleModelMPC.from_bank(bank, W_y=list(W_Y), W_u=list(W_U))
+    """``solve(data, w) -> dU`` by :class:`torchmpc.mpc.MultipleModelMPC`."""
+    mpc = layer_mpc(bank)
 
     def solve(d, w):
         return mpc(w, d["x"], d["u_prev"], d["h_x"], d["h_y"], d["r"]).dU
@@ -88,6 +61,7 @@ def torchmpc_solver(bank):
 
 # --------------------------------------------------------------------------- mpc.pytorch
 def mpcpytorch_solver(bank):
+    """``solve(data, w) -> dU`` by mpc.pytorch's ``mpc.MPC`` on the stacked system (module docstring)."""
     from mpc import mpc as mpc_mod
     from mpc.mpc import LinDx, QuadCost
 
@@ -136,6 +110,7 @@ def mpcpytorch_solver(bank):
 
 # --------------------------------------------------------------------------- cvxpylayers
 def cvxpylayers_solver(bank):
+    """``solve(data, w) -> dU`` by a cvxpylayers ``CvxpyLayer`` of the condensed problem (module docstring)."""
     import cvxpy as cp
     from cvxpylayers.torch import CvxpyLayer
 
@@ -146,7 +121,7 @@ def cvxpylayers_solver(bank):
     sWu = np.sqrt(np.tile(W_U, bank.Nu))
     prob = cp.Problem(cp.Minimize(cp.sum_squares(A @ dU - b) + cp.sum_squares(cp.multiply(sWu, dU))))
     layer = CvxpyLayer(prob, parameters=[A, b], variables=[dU])
-    mpc = MultipleModelMPC.from_bank(bank, W_y=list(W_Y), W_u=list(W_U))
+    mpc = layer_mpc(bank)
     sWy = torch.tensor(np.sqrt(np.tile(W_Y, bank.Np)), dtype=torch.float64)
 
     def solve(d, w):
@@ -161,16 +136,33 @@ def cvxpylayers_solver(bank):
     return solve
 
 
-def run(batches=(1, 64, 1024), budget_s: float = 2.0, skip_cvx_above: int = 1024):
+def _available(module: str) -> str | None:
+    """None if ``module`` imports, else the reason it does not."""
+    try:
+        __import__(module)
+    except ImportError as exc:
+        return f"{type(exc).__name__}: {exc}"
+    return None
+
+
+def run(batches=(1, 64, 1024), reps: int = 20, budget_s: float = 2.0):
+    """The rows of the comparison: dicts with ``tool, batch, fwd_us, fwd_min_us, fwdbwd_us,
+    fwdbwd_min_us, du_diff, grad_diff`` (microseconds per call of the whole batch; differences
+    against torchmpc's, 0 for torchmpc), and ``skipped``: ``{tool: reason}`` for peers that are
+    not installed."""
     torch.set_num_threads(1)
+    makers = {"torchmpc": torchmpc_solver, "mpc.pytorch": mpcpytorch_solver, "cvxpylayers": cvxpylayers_solver}
+    skipped = {name: why for name, why in (("mpc.pytorch", _available("mpc")),
+                                           ("cvxpylayers", _available("cvxpylayers"))) if why}
     rows = []
     for B in batches:
-        bank, d = problem(B)
-        solvers = {"torchmpc": torchmpc_solver(bank), "mpc.pytorch": mpcpytorch_solver(bank)}
-        if B <= skip_cvx_above:
-            solvers["cvxpylayers"] = cvxpylayers_solver(bank)
+        bank, d = layer_problem(B)
         ref_dU = ref_grad = None
-        for name, solve in solvers.items():
+        for name, make in makers.items():
+            if name in skipped:
+                continue
+            solve = make(bank)
+
             def fwd():
                 with torch.no_grad():
                     return solve(d, d["w"])
@@ -178,45 +170,33 @@ def run(batches=(1, 64, 1024), budget_s: float = 2.0, skip_cvx_above: int = 1024
             wg = d["w"].clone().requires_grad_(True)
 
             def fwdbwd():
+                wg.grad = None
                 dU = solve(d, wg)
                 (dU * d["probe"]).sum().backward()
                 return dU
 
-            wg.grad = None
             dU = fwdbwd().detach()
             grad = wg.grad.clone()
             if name == "torchmpc":
                 ref_dU, ref_grad = dU, grad
-                err_u = err_g = 0.0
-            else:
-                err_u = (dU - ref_dU).abs().max().item()
-                err_g = (grad - ref_grad).abs().max().item()
-            tf = _median_s(fwd, budget_s=budget_s)
-            tb = _median_s(lambda: (setattr(wg, "grad", None), fwdbwd()), budget_s=budget_s)
-            rows.append((name, B, tf, tb, err_u, err_g))
-    return rows
+            tf = time_call(fwd, reps, warmup=2, budget_s=budget_s)
+            tb = time_call(fwdbwd, reps, warmup=2, budget_s=budget_s)
+            rows.append(dict(tool=name, batch=B, fwd_us=tf.median_us, fwd_min_us=tf.min_us,
+                             fwdbwd_us=tb.median_us, fwdbwd_min_us=tb.min_us,
+                             du_diff=float((dU - ref_dU).abs().max()), grad_diff=float((grad - ref_grad).abs().max())))
+    return {"rows": rows, "skipped": skipped, "torch": torch.__version__, "numpy": np.__version__}
 
 
-def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--budget", type=float, default=2.0, help="seconds of repeats per timing (default 2)")
+def main(argv=None) -> int:
+    """Worker entry of ``torchmpc bench``: print :func:`run`'s result as one JSON document."""
+    ap = argparse.ArgumentParser(prog="python -m torchmpc.benchmarks_peers", description=__doc__.splitlines()[0])
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 64, 1024])
+    ap.add_argument("--reps", type=int, default=20, help="least number of repeats per timing (default 20)")
+    ap.add_argument("--budget", type=float, default=2.0, help="seconds of repeats per timing (default 2)")
     a = ap.parse_args(argv)
-    import mpc as mpc_pkg  # noqa: F401  (fail early with a clear message if missing)
-
-    print(f"torch {torch.__version__}, numpy {np.__version__}, one thread, float64; "
-          "n=5 models, 5 augmented states, 2 inputs, 2 outputs, Np=10, Nu=3; median wall time")
-    print("| tool | batch | fwd total | fwd per problem | fwd+bwd total | fwd+bwd per problem | "
-          "max abs dU diff vs torchmpc | max abs grad diff |")
-    print("|---|---|---|---|---|---|---|---|")
-    base = {}
-    for name, B, tf, tb, eu, eg in run(tuple(a.batches), a.budget):
-        if name == "torchmpc":
-            base[B] = (tf, tb)
-        ratio = "" if name == "torchmpc" else f" ({tf / base[B][0]:.0f}x / {tb / base[B][1]:.0f}x)"
-        print(f"| {name}{ratio} | {B} | {tf * 1e3:.3f} ms | {tf / B * 1e6:.2f} us | {tb * 1e3:.3f} ms | "
-              f"{tb / B * 1e6:.2f} us | {eu:.1e} | {eg:.1e} |")
+    print(json.dumps(run(tuple(a.batches), a.reps, a.budget)))
+    return 0
 
 
-if __name__ == "__main__":
-    main()
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

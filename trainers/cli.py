@@ -86,13 +86,27 @@ def add_run(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(runner="trainers.experiments:cli_run")
 
 
+def add_bench(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bench", help="the speed benchmark: every figure of issue 9 beside its target")
+    p.add_argument("--quick", action="store_true", help="seconds instead of minutes (a smoke test, not the measurement)")
+    p.add_argument("--only", metavar="LIST", help="comma-separated sections: layer, controller, plant, loop, faults, "
+                   "startup (default: all of them), learning (only when named)")
+    p.add_argument("--peer-python", metavar="PATH", help="python of an environment with mpc.pytorch (numpy < 2) for "
+                   "the layer's peer comparison; without it that row is skipped")
+    p.add_argument("--backend", choices=("compiled", "torch"), help="controller backend, passed to the controller "
+                   "configuration (default: the configuration's)")
+    p.add_argument("--seconds", type=float, default=2.0, help="simulated seconds per closed-loop run (default 2)")
+    p.add_argument("--repeat", type=int, default=3, help="closed-loop runs per row, the best is shown (default 3)")
+    p.set_defaults(runner="trainers.benchmarks:cli_bench")
+
+
 def add_list(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("list", help="list the experiments")
     p.set_defaults(runner="trainers.experiments:cli_list")
 
 
 COMMANDS = [add_pflow, add_simulate, add_eig, add_reproduce]
-COMMANDS += [add_run, add_list]
+COMMANDS += [add_run, add_list, add_bench]
 
 
 def build_parser() -> argparse.ArgumentParser:
