@@ -45,7 +45,7 @@ signal, derivative = ``S``):
     = the gradient of ``1/2 || y - ybar_st ||^2`` with ``ybar_st = ybar.detach() + S (u - u.detach())``.
     Kept for reproduction: in closed loop on a synthetic bank it *raises* the prediction error at
     every learning rate tried and moves the weights away from the generating model
-    (``python -m torchmpc.benchmarks --learning``), which is why it is not the default.
+    (``torchmpc bench --only learning``), which is why it is not the default.
 
 ``"model"`` -- model matching: only path (a), the outputs ``yhat_j`` held fixed::
 
