@@ -16,7 +16,9 @@ def single_member_loop(E, settings, slip: float, kick: float, T: float, TS: floa
     from envs.linearize import linearize
     from envs.modal import modal_analysis
 
-    with E._one_torch_thread():
+    from trainers.studies.eig_linear import _state_put
+
+    with E.one_torch_thread():
         ext = linearize("rps", slip=slip, external=["WF"])
         idx = E.measurement_index(ext.measurement_names, "WF")
         st = E.settle("bdm", "rps", slip, "WF", TS, 0.05, settings)
@@ -38,7 +40,7 @@ def single_member_loop(E, settings, slip: float, kick: float, T: float, TS: floa
         z = np.concatenate([x_init - x0, np.zeros(amap.Phi.shape[0] + a0.size)])
         X, L = [], []
         with E.FrozenAdapter(ad, idx, weights=w) as fa:
-            E._state_put(ad.ctrl, amap.xi_lin[:fa.n_ctrl])
+            _state_put(ad.ctrl, amap.xi_lin[:fa.n_ctrl])
             if fa.pll:
                 ad._theta[:] = amap.xi_lin[fa.n_ctrl]
                 ad._w_pll[:] = amap.xi_lin[fa.n_ctrl + 1]

@@ -31,6 +31,7 @@ torch = pytest.importorskip("torch")
 
 from envs.modal import matrix_pencil, modal_analysis  # noqa: E402
 from trainers.studies import eig as E  # noqa: E402
+from trainers.studies import eig_linear as EL  # noqa: E402
 
 SLIP = 0.1
 TS = 0.01
@@ -48,7 +49,7 @@ def setup():
     settings: theta_ref = the operating angle), and BDM-MPC with theta_ref = 0 (V_T on the q axis)."""
     from envs.linearize import linearize
 
-    with E._one_torch_thread():
+    with E.one_torch_thread():
         ext = linearize("rps", slip=SLIP, external=["WF"])
         idx = E.measurement_index(ext.measurement_names, "WF")
         s = dataclasses.replace(E.EigConfig(control_dt=TS).settings, pll_hz=None)   # the raw-angle frame
@@ -91,7 +92,7 @@ def test_frozen_adapter_equals_the_rotation_written_out(setup, kind):
     if kind == "bdm-ref0":
         assert th_ref == 0.0 and abs(_theta(np.asarray(ext.y_full0), idx)) > 0.2   # the frames differ here
     rng = np.random.default_rng(5)
-    with E._one_torch_thread():
+    with E.one_torch_thread():
         with E.FrozenAdapter(ad, idx, **_kw(st, kind)) as fa:
             sel = fa.S_u
             for _ in range(3):
@@ -120,13 +121,13 @@ def test_frozen_adapter_equals_the_adapters_own_act(setup, kind):
     ext, idx, st = setup
     ad = st[kind].adapter
     rng = np.random.default_rng(9)
-    with E._one_torch_thread(), E.FrozenAdapter(ad, idx, **_kw(st, kind)) as fa:
+    with E.one_torch_thread(), E.FrozenAdapter(ad, idx, **_kw(st, kind)) as fa:
         for _ in range(3):
             xi = fa.xi0 + 0.02 * rng.standard_normal(fa.xi0.size)
             m = np.array(ext.y_full0, dtype=float)
             m[idx["y"] + idx["i"] + idx["r"]] += 0.02 * rng.standard_normal(6)
             xi_new, a = fa(xi, m)
-            E._state_put(ad.ctrl, xi)
+            EL._state_put(ad.ctrl, xi)
             a_act = ad.act(m).copy()
             np.testing.assert_array_equal(a_act, a)
             np.testing.assert_array_equal(E.controller_state(ad.ctrl), xi_new)
@@ -143,7 +144,7 @@ def test_linear_map_equals_the_closed_form_frame_terms(setup, kind):
     ad = st[kind].adapter
     m0 = np.asarray(ext.y_full0, dtype=float)
     a0 = np.asarray(ext.action0, dtype=float)
-    with E._one_torch_thread():
+    with E.one_torch_thread():
         amap, eq_res = E.adapter_linear_map(ad, m0, a0, idx, **_kw(st, kind))
         cmap = E.controller_affine_map(ad.ctrl, m0, idx, **_kw(st, kind))
     phi0 = _theta(m0, idx) - ad.theta_ref
@@ -207,7 +208,7 @@ def test_one_step_of_the_nonlinear_loop_with_the_adapter(setup, kind):
     from ringdown import one_step_remainders
 
     ext, idx, st = setup
-    with E._one_torch_thread():
+    with E.one_torch_thread():
         amap, Acls = _loop_variants(ext, idx, st, kind)
         with E.FrozenAdapter(st[kind].adapter, idx, **_kw(st, kind)) as fa:
             errs = one_step_remainders(fa, amap, Acls, SLIP, TS)
@@ -236,7 +237,7 @@ def test_ringdown_with_the_real_adapter_follows_the_frame_feedback_model(setup, 
 
     ext, idx, st = setup
     ad = st[kind].adapter
-    with E._one_torch_thread():
+    with E.one_torch_thread():
         amap, Acls = _loop_variants(ext, idx, st, kind)
         nxi = amap.Phi.shape[0]
         names_full = E.closed_loop_names(ext.state_names_full, amap, ext.action_names)
@@ -259,7 +260,7 @@ def test_ringdown_with_the_real_adapter_follows_the_frame_feedback_model(setup, 
             obs, _ = env.reset(seed=0, options={"x0": x_init})
             with E.FrozenAdapter(ad, idx, **_kw(st, kind)) as fa:
                 xi = amap.xi_lin.copy()
-                E._state_put(ad.ctrl, xi)
+                EL._state_put(ad.ctrl, xi)
                 zs = {k: np.concatenate([x_init - x0, np.zeros(nxi + 2)]) for k in Acls}
                 X, L = [], {k: [] for k in Acls}
                 for _ in range(int(round(T / TS))):
@@ -325,7 +326,7 @@ def test_frame_feedback_destabilises_the_member_at_its_own_slip_and_the_nonlinea
 
     r = single_member_loop(E, dataclasses.replace(E.EigConfig().settings, pll_hz=None), 0.2, 1e-7, 1.0, TS)
     ext, idx, ad, w, ev, X, L = r["ext"], r["idx"], r["ad"], r["w"], r["ev"], r["X"], r["L"]
-    with E._one_torch_thread():
+    with E.one_torch_thread():
         m0 = np.asarray(ext.y_full0, dtype=float)
         cmap = E.controller_affine_map(ad.ctrl, m0, idx, weights=w)
         Ad, Bd = E.discretise_plant(ext.A_full, ext.B_full, TS)

@@ -25,7 +25,7 @@ TS = 0.01
 def setup():
     from envs.linearize import linearize
 
-    with E._one_torch_thread():
+    with E.one_torch_thread():
         ext = linearize("rps", slip=SLIP, external=["WF"])
         idx = E.measurement_index(ext.measurement_names, "WF")
         s = dataclasses.replace(E.EigConfig(control_dt=TS).settings, pll_hz=None)
@@ -43,7 +43,7 @@ def _maps(ext, idx, st, key):
 
 def test_pll_removes_the_feedthrough_and_adds_two_states(setup):
     ext, idx, st = setup
-    with E._one_torch_thread():
+    with E.one_torch_thread():
         (mp, res_p), (mr, _) = _maps(ext, idx, st, "pll"), _maps(ext, idx, st, "raw")
     assert res_p < 1e-8
     assert mp.Phi.shape[0] == mr.Phi.shape[0] + 2 and mp.names[-2:] == ("pll.theta", "pll.omega")
@@ -55,7 +55,7 @@ def test_one_step_of_the_nonlinear_loop_with_the_pll(setup):
     from ringdown import one_step_remainders
 
     ext, idx, st = setup
-    with E._one_torch_thread():
+    with E.one_torch_thread():
         amap, _ = _maps(ext, idx, st, "pll")
         Ad, Bd = E.discretise_plant(ext.A_full, ext.B_full, TS)
         Acl = E.closed_loop_matrix(Ad, Bd, ext.C_full, ext.D_full, amap)

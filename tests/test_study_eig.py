@@ -34,7 +34,7 @@ def setup():
     """Plant at S = 0.1 with the DFIG external; BDM-MPC and ADM-MPC settled for 0.2 s."""
     from envs.linearize import linearize
 
-    with E._one_torch_thread():
+    with E.one_torch_thread():
         ext = linearize("rps", slip=SLIP, external=["WF"])
         idx = E.measurement_index(ext.measurement_names, "WF")
         cfg = E.EigConfig(control_dt=TS)
@@ -65,7 +65,7 @@ def test_affine_map_reproduces_the_real_controller_step(setup, kind):
     ext, idx, st = setup
     ctrl = st[kind].adapter.ctrl
     before = {k: v.clone() for k, v in ctrl.state_dict().items()}
-    with E._one_torch_thread():
+    with E.one_torch_thread():
         amap = E.controller_affine_map(ctrl, ext.y_full0, idx, weights=st[kind].weights if kind == "bdm" else None,
                                        features=st[kind].features)
         rng = np.random.default_rng(7)
@@ -125,7 +125,7 @@ def test_affine_map_equals_the_paper_equations_written_out(setup, kind):
     29, 31 with the same frozen weights (at random controller states and measurements)."""
     ext, idx, st = setup
     ctrl = st[kind].adapter.ctrl
-    with E._one_torch_thread():
+    with E.one_torch_thread():
         amap = E.controller_affine_map(ctrl, ext.y_full0, idx, weights=st[kind].weights if kind == "bdm" else None,
                                        features=st[kind].features)
         xi0 = E.controller_state(ctrl)
@@ -151,7 +151,7 @@ def test_closed_loop_one_step_equals_nonlinear_step_to_first_order(setup, kind):
     t_pre = plant.switching_times[0] - 1.0 if plant.switching_times else 0.0
     x0, a0 = plant.x0.copy(), np.asarray(plant.action0, dtype=float)
     np.testing.assert_allclose(x0, ext.x_full0, atol=1e-12)
-    with E._one_torch_thread():
+    with E.one_torch_thread():
         amap = E.controller_affine_map(st[kind].adapter.ctrl, ext.y_full0, idx,
                                        weights=st[kind].weights if kind == "bdm" else None, features=st[kind].features)
         Ad, Bd = E.discretise_plant(ext.A_full, ext.B_full, TS)
@@ -206,7 +206,7 @@ def test_ringdown_of_nonlinear_loop_matches_closed_loop_eigenvalues(setup, kind,
     from envs.env import RPSEnv
 
     ext, idx, st = setup
-    with E._one_torch_thread():
+    with E.one_torch_thread():
         amap = E.controller_affine_map(st[kind].adapter.ctrl, ext.y_full0, idx,
                                        weights=st[kind].weights if kind == "bdm" else None, features=st[kind].features)
         Ad, Bd = E.discretise_plant(ext.A_full, ext.B_full, TS)
@@ -296,10 +296,10 @@ def test_config_rejects_bad_values():
 
 
 def test_paper_rows_follow_from_re_and_zeta():
-    row = E._paper_row("adm", 0.2)
+    row = E.paper_row("adm", 0.2)
     lam = complex(row["re"], row["im"])
     assert -lam.real / abs(lam) == pytest.approx(0.1783, rel=1e-12)
-    assert E._paper_row("bdm", -0.02)["zeta"] == 0.2154
+    assert E.paper_row("bdm", -0.02)["zeta"] == 0.2154
 
 
 def test_run_eig_writes_metrics_table_and_plot(tmp_path):

@@ -36,7 +36,6 @@ the 100-unit farm left out) for a smoke test; its figures are not the measuremen
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import math
@@ -154,7 +153,7 @@ class Bench:
               f"{b1.median_us / floor.median_us:.0f}x the floor")
         t.row(f"layer forward, box bounds +-1.5 (active in {100 * frac:.0f} % of problems), batch 1", _us(fb1),
               "-", f"{fb1.median_us / floor.median_us:.0f}x the floor")
-        t.row(f"layer forward+backward, box bounds +-1.5, batch 1", _us(bb1), "-",
+        t.row("layer forward+backward, box bounds +-1.5, batch 1", _us(bb1), "-",
               f"{bb1.median_us / floor.median_us:.0f}x the floor")
         t.row(f"layer forward, unconstrained, batch {big}, per problem",
               f"{fB.median_us / big:.2f} us", "-", f"{fB.median_us / big / floor.median_us:.2f}x the floor")
