@@ -7,6 +7,7 @@ import pytest
 from envs.faults import LineFault
 from envs.simulate import Trajectory, simulate
 from trainers.studies import fault as F
+from trainers.studies import fault_run as FR
 
 
 def _synthetic_traj(eq, ed, vt, vdc):
@@ -76,7 +77,7 @@ def test_protection_switch_ignores_only_the_trip():
     x = plant.x0.copy()
     x[plant.layout.index("WF.vdc")] = 2000.0 / 1150.0  # 2000 V > 1900 V
     assert "protection" in plant.termination_reason(x)
-    F._without_protection(plant, stop_on_instability=True)
+    FR._without_protection(plant, stop_on_instability=True)
     assert plant.termination_reason(x) is None
     x[plant.layout.index("WF.vdc")] = 0.05  # below 10 % of nominal: still outside the model
     assert "DC-link" in plant.termination_reason(x)
@@ -155,7 +156,7 @@ def test_sg_state_regulator_measures_the_speed_and_respects_the_exciter_limits()
     clean = RPSEnv("cps", events=[], **kw)       # built and referenced before the fault (as run_controlled)
     obs_clean, _ = clean.reset(seed=0)
     st = F.state_regulator_settings("sg", (0.003, 0.07), x_indices=(1, 0), Np=F.sg_horizon_steps("cps", "SG3", 0.01))
-    ad = F._make_adapter("bdm-eq38", clean, st)
+    ad = FR._make_adapter("bdm-eq38", clean, st)
     assert ad.bank_info.y_names == ("Pe", "Qe", "omega") and ad.ctrl.mpc.ns == 2 and ad.ctrl.mpc.bounded
     x_ref = F.capture_state_reference(ad, obs_clean)
     # the filter at rest estimates the plant's pre-fault omega and E'q (one member, the operating point)
@@ -182,7 +183,7 @@ def test_dfig_state_regulator_reference_is_the_controllers_rest_point():
     env = RPSEnv("rps", duration=0.05, control_dt=0.001, slip=0.1, external=["WF"], wind="constant")
     obs, _ = env.reset(seed=0)
     st = F.state_regulator_settings("dfig", (0.01, 0.2, 0.2), x_indices=(0, 1, 2))
-    ad = F._make_adapter("adm-eq38", env, st)
+    ad = FR._make_adapter("adm-eq38", env, st)
     x_ref = F.capture_state_reference(ad, obs)
     kb = ad.ctrl.kalman
     w = 0.95 * slip_prior(ad._ts.clone(), ad.bank.slips, "linear") + 0.05 / ad.bank.n

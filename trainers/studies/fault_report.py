@@ -1,0 +1,151 @@
+"""The fault study's per-run metrics (:func:`fault_metrics`), figures and table.
+
+The metrics are documented in :mod:`trainers.studies.fault`; every name is importable from there.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+#: controller names as printed in tables and figures
+LABELS = {"pi": "PI", "avr-pss": "AVR+PSS", "bdm": "BDM-MPC", "adm": "ADM-MPC",
+          "bdm-eq38": "BDM-MPC (Eq. 38)", "adm-eq38": "ADM-MPC (Eq. 38)",
+          "bdm-trk38": "BDM-MPC (tracking, Eq. 38 structure)", "adm-trk38": "ADM-MPC (tracking, Eq. 38 structure)"}
+
+
+# --------------------------------------------------------------------------------------------
+# metrics
+# --------------------------------------------------------------------------------------------
+def _dfig_name(traj) -> str:
+    for g, k in zip(traj.gen_names, traj.gen_kinds):
+        if k == "dfig":
+            return g
+    raise ValueError("the fault study needs a case with a DFIG")
+
+
+def fault_metrics(traj, generator: str | None = None) -> dict[str, Any]:
+    """The documented per-run metrics of one fault run (see the module docstring).
+
+    Parameters
+    ----------
+    traj : envs.simulate.Trajectory
+    generator : str, optional
+        The DFIG whose E', terminal voltage and Vdc are measured (default: the first DFIG).
+    """
+    g = generator or _dfig_name(traj)
+    eq = traj.state(f"{g}.Eq")
+    ed = traj.state(f"{g}.Ed")
+    mag = np.hypot(eq, ed)
+    s = traj.summary()
+    vt = traj.measurements[g]["Vt"]
+    vdc = traj.measurements[g]["Vdc"]
+    return {
+        "min_terminal_voltage_pu": float(np.min(vt)),
+        "eprime_excursion_pu": float(np.max(np.hypot(eq - eq[0], ed - ed[0]))),
+        "eprime_magnitude_excursion_pu": float(np.max(np.abs(mag - mag[0]))),
+        "peak_vdc_v": float(np.max(vdc)),
+        "protection_trip_time_s": s["protection_trip_time_s"],
+        "min_any_terminal_voltage_pu": s["min_terminal_voltage_pu"],
+        "max_angle_spread_deg": s["max_angle_spread_deg"],
+        "completed": s["completed"],
+        "stop_reason": s["stop_reason"],
+        "t_end_s": s["t_end_s"],
+        "eprime0_pu": [float(eq[0]), float(ed[0])],
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# figures
+# --------------------------------------------------------------------------------------------
+_STYLE = {"adm-eq38": dict(ls="-", lw=1.4, color="C3"), "bdm-eq38": dict(ls=":", lw=1.6, color="C4"),
+          "adm": dict(ls="-", lw=1.4, color="C0"), "bdm": dict(ls=":", lw=1.6, color="C1"),
+          "pi": dict(ls="-.", lw=1.2, color="C2"), "avr-pss": dict(ls="-.", lw=1.2, color="C2")}
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_responses(trajs: dict[str, Any], title: str, path: Path, generator: str | None = None, dpi: int = 70):
+    """Fig. 6-7 analogue: P, Vdc, Vt, E'q, E'd, |E'| of the DFIG, one line per controller."""
+    plt = _plt()
+    fig, axes = plt.subplots(3, 2, figsize=(9, 7.2), sharex=True)
+    panels = [("Ps", "(a) stator active power Ps (pu)"), ("Vdc", "(b) DC-link voltage (V)"),
+              ("Vt", "(c) terminal voltage (pu)"), ("Eq", "(d) E'q (pu)"), ("Ed", "(d) E'd (pu)"),
+              ("Emag", "(d) |E'| (pu)")]
+    for kind, traj in trajs.items():
+        g = generator or _dfig_name(traj)
+        eq = traj.state(f"{g}.Eq")
+        ed = traj.state(f"{g}.Ed")
+        series = {"Ps": traj.measurements[g]["Ps"], "Vdc": traj.measurements[g]["Vdc"],
+                  "Vt": traj.measurements[g]["Vt"], "Eq": eq, "Ed": ed, "Emag": np.hypot(eq, ed)}
+        for ax, (key, lab) in zip(axes.flat, panels):
+            ax.plot(traj.t, series[key], label=LABELS.get(kind, kind), **_STYLE.get(kind, {}))
+            ax.set_title(lab, fontsize=9)
+    for ax in axes.flat:
+        ax.grid(alpha=0.3)
+        ax.tick_params(labelsize=8)
+    for ax in axes[-1]:
+        ax.set_xlabel("t (s)", fontsize=8)
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
+
+
+def plot_metrics_vs_resistance(table: dict, scenario: str, path: Path, dpi: int = 70):
+    """Minimum terminal voltage, E' excursion and peak Vdc against the fault resistance."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, 3, figsize=(10, 3.2))
+    keys = [("min_terminal_voltage_pu", "min DFIG terminal voltage (pu)"),
+            ("eprime_excursion_pu", "max |E'(t) - E'(0)| (pu)"), ("peak_vdc_v", "peak Vdc (V)")]
+    for kind, by_r in table.items():
+        rs = sorted(float(r) for r in by_r)
+        for ax, (k, lab) in zip(axes, keys):
+            ax.plot(rs, [by_r[_rkey(r)][k] for r in rs], marker="o", label=LABELS.get(kind, kind),
+                    **{kk: v for kk, v in _STYLE.get(kind, {}).items() if kk != "lw"})
+            ax.set_title(lab, fontsize=9)
+            ax.set_xlabel("fault resistance (pu on 100 MVA)", fontsize=8)
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.tick_params(labelsize=8)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f"{scenario}: metrics against the fault resistance", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
+
+
+def _rkey(r: float) -> str:
+    return f"{float(r):g}"
+
+
+def _end(m: dict) -> str:
+    if m.get("completed", True):
+        return "completed"
+    reason = (m.get("stop_reason") or "stopped").split(":")[0]
+    return f"stopped at {m.get('t_end_s', float('nan')):.3f} s ({reason})"
+
+
+def markdown_table(metrics: dict) -> str:
+    """The fault metrics as one markdown table (scenario, resistance, controller columns)."""
+    lines = ["| scenario | R (pu) | controller | min Vt (pu) | max abs(E'-E'0) (pu) | max abs(abs(E')-abs(E'0)) (pu) "
+             "| peak Vdc (V) | Vdc > 1900 V at (s) | end of run |", "|---|---|---|---|---|---|---|---|---|"]
+    for m in metrics["runs"]:
+        trip = m["protection_trip_time_s"]
+        lines.append(f"| {m['scenario']} | {m['resistance_pu']:g} | {LABELS.get(m['controller'], m['controller'])} "
+                     f"| {m['min_terminal_voltage_pu']:.3f} | {m['eprime_excursion_pu']:.3f} "
+                     f"| {m['eprime_magnitude_excursion_pu']:.3f} | {m['peak_vdc_v']:.0f} "
+                     f"| {'-' if trip is None else f'{trip:.3f}'} | {_end(m)} |")
+    return "\n".join(lines)

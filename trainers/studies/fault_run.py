@@ -1,0 +1,348 @@
+"""One closed-loop fault simulation with a named controller (:func:`run_controlled`), and the
+controller kinds, controlled generators and Eq. 38 settings it uses.
+
+Used by the ``fault`` study (:mod:`trainers.studies.fault`, whose docstring and ``fault.md`` give
+the modelling choices) and by the ``cct`` study; every name is importable from
+:mod:`trainers.studies.fault`.
+"""
+from __future__ import annotations
+
+import math
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+
+#: the plant's built-in control of each built-in case's controlled generator
+BUILTIN_CONTROL = {"rps": "pi", "rps-farm": "pi", "cps": "avr-pss"}
+#: the generator that the MPC controllers drive in each built-in case (the farm, or SG3 that replaced it)
+CONTROLLED_GENERATOR = {"rps": "WF", "cps": "SG3"}
+
+
+#: the MPC controllers of the studies: the trainer's adapter as configured (output tracking, Eq. 30),
+#: the transient state regulator of Eq. 38 (:func:`state_regulator_settings`), and ``-trk38``: the
+#: tracking objective on the Eq. 38 controller structure (for an SG: the speed-measuring bank, the
+#: exciter's bounds, the 10 ms sample and long horizon; for a DFIG the same as the plain kind), so
+#: the objective's own effect can be told apart from the structure's (cct.md)
+MPC_KINDS = ("bdm", "adm", "bdm-eq38", "adm-eq38", "bdm-trk38", "adm-trk38")
+#: the states Eq. 38 regulates, per machine kind (the paper's X_i = [d omega, d E'q, d E'd] of a DFIG;
+#: an SG has no E'd in the one-axis model)
+REGULATED_STATES = {"dfig": ("omega_r", "Eq", "Ed"), "sg": ("omega", "Eq")}
+#: control sample of the SG state regulator (s) and the fraction of its electromechanical period
+#: the prediction horizon covers (fault.md, "Eq. 38 objective")
+SG_EQ38_CONTROL_DT = 0.01
+SG_EQ38_HORIZON_PERIODS = 0.25
+#: the documented rules for the scales of the Eq. 38 weights (fault.md)
+EQ38_SCALES = ("baseline", "unit")
+
+
+class ControllerUnavailable(RuntimeError):
+    """A controller kind cannot be built here (e.g. the trainer's MPC adapters are not installed)."""
+
+
+# --------------------------------------------------------------------------------------------
+# one closed-loop simulation with a named controller
+# --------------------------------------------------------------------------------------------
+def _case_name(case: Any) -> str:
+    return case if isinstance(case, str) else getattr(case, "name", str(case))
+
+
+def split_kind(controller: str) -> tuple[str, str]:
+    """``"adm-eq38"`` -> ``("adm", "eq38")``; ``"bdm-trk38"`` -> ``("bdm", "trk38")``;
+    ``"adm"`` -> ``("adm", "tracking")``."""
+    for suffix in ("eq38", "trk38"):
+        if controller.endswith("-" + suffix):
+            return controller[:-len(suffix) - 1], suffix
+    return controller, "tracking"
+
+
+def state_scales(traj, generator: str, states: Sequence[str]) -> tuple:
+    """``max_t |x_i(t) - x_i(0)|`` of ``generator``'s ``states`` in ``traj`` (pu): the per-state scale
+    of the Eq. 38 weights (:func:`state_regulator_settings`)."""
+    out = []
+    for n in states:
+        x = traj.state(f"{generator}.{n}")
+        d = float(np.max(np.abs(x - x[0])))
+        if not (math.isfinite(d) and d > 0):
+            raise ValueError(f"state scale of {generator}.{n}: expected a positive finite excursion in the "
+                             f"baseline run, got {d!r}")
+        out.append(d)
+    return tuple(out)
+
+
+def sg_horizon_steps(case, generator: str, dt: float, periods: float = SG_EQ38_HORIZON_PERIODS) -> int:
+    """Prediction horizon (samples) covering ``periods`` of the SG's electromechanical mode.
+
+    The mode is the oscillatory eigenvalue of the machine's full local model ``A1 + A2 M_ii``
+    (``x = [delta, E'q, omega]``, the network seen through ``M_ii``: the swing against the rest
+    of the system); ``Np = round(periods * 2 pi / |Im lambda| / dt)``.
+    """
+    from trainers.banks import local_model
+
+    b = local_model(case, None, generator).blocks
+    lam = np.linalg.eigvals(b["A1"] + b["A2"] @ b["M_ii"])
+    wd = float(np.max(np.abs(lam.imag)))
+    if not wd > 0:
+        raise ValueError(f"{generator}: its local model has no oscillatory mode; eigenvalues {lam}")
+    return max(1, int(round(periods * 2.0 * math.pi / wd / dt)))
+
+
+def state_regulator_settings(machine: str, scales: Sequence[float], base=None, *, x_indices: Sequence[int],
+                             Np: int | None = None):
+    """``ControllerSettings`` of the Eq. 38 state regulator (fault.md, "Eq. 38 objective").
+
+    ``W_y = 0`` (the pure regulator), ``W_x,i = 1 / scale_i^2`` (Bryson's rule with each state's
+    excursion under the baseline controller as its scale), ``W_u`` and everything else from
+    ``base`` (default ``ControllerSettings()``: the move weights of the tracking MPC).
+    ``x_indices`` are the regulated states' indices in the controller's bank.
+    """
+    from dataclasses import replace
+
+    from trainers.controllers import ControllerSettings
+
+    base = base if base is not None else ControllerSettings()
+    ny = 3 if machine == "sg" else 2
+    kw = dict(W_y=(0.0,) * ny, W_x=tuple(1.0 / float(d) ** 2 for d in scales), x_ref_states=tuple(int(i) for i in x_indices))
+    if Np is not None:
+        kw["Np"] = int(Np)
+    return replace(base, **kw)
+
+
+def capture_state_reference(adapter, obs) -> list:
+    """Set the Eq. 38 reference to the controller's own pre-fault steady state; returns it.
+
+    Unless already done, the adapter's warm start is run now on the steady-state observation
+    ``obs`` (so ``act`` skips it; ``warm_start_s`` of filter-only steps), then ``x_ref = sum_j w_j
+    S x_j(k|k)`` with ``w`` the weights the controller starts from (the slip prior mixed with 5 %
+    uniform, what ADM's network is initialised to and BDM's probabilities are reset to with
+    ``init_from_slip``; uniform otherwise). Why not the plant's ``x0``: each member estimates the
+    state in its own model, so the weighted estimate at rest differs from the plant state (and
+    from other members' ``x_op``); a reference other than the controller's own rest point would
+    make it act before any fault (observed: a slow drift of Ps and E'd with ``x0`` as reference).
+    """
+    import torch
+
+    from torchmpc.weighting import slip_prior
+
+    ctrl, mpc = adapter.ctrl, adapter.ctrl.mpc
+    if not adapter._warm:
+        adapter.warm_start(obs, int(round(adapter.settings.warm_start_s / adapter.dt)))
+        adapter._warm = True
+    adapter._gather(obs)
+    n = ctrl.n
+    if adapter.settings.init_from_slip and n > 1:
+        w = 0.95 * slip_prior(adapter._ts.clone(), ctrl.bank.slips, "linear") + 0.05 / n
+    else:
+        w = torch.full((adapter.B, n), 1.0 / n, dtype=ctrl.bank.dtype)
+    idx = [int(i) for i in adapter.settings.x_ref_states]
+    x = ctrl.kalman.x_post[:, :, idx]                         # (B, n, ns)
+    xr = torch.einsum("bn,bns->bs", w.to(x.dtype), x)
+    mpc.set_state_reference(xr)
+    return xr[0].tolist()
+
+
+def _make_adapter(kind: str, env, controller_config=None):
+    """The trainer's controller adapter for ``kind`` on ``env`` (``trainers.controllers``)."""
+    try:
+        from trainers.controllers import make_controller
+    except ImportError as exc:  # the trainer's adapters are a separate part of the project
+        raise ControllerUnavailable(f"controller {kind!r} needs trainers.controllers.make_controller, "
+                                    f"which cannot be imported: {exc}") from exc
+    from trainers.controllers import ControllerError
+
+    base, objective = split_kind(kind)
+    try:
+        if objective in ("eq38", "trk38") and env.plant.gen_kinds[list(env.plant.gen_names).index(
+                env.action_names[0].split(".")[0])] == "sg":
+            from dataclasses import replace
+
+            from trainers.controllers import ControllerSettings
+
+            st = replace(controller_config or ControllerSettings(), kind=base, sg_model="speed", efd_limits="exciter")
+            return make_controller(base, env, st)
+        return make_controller(base, env, controller_config)
+    except ControllerError as exc:  # e.g. no common plant-Jacobian sign pattern at this sample time
+        raise ControllerUnavailable(f"controller {kind!r} cannot be built on this env: {exc}") from exc
+
+
+def _without_protection(plant, stop_on_instability: bool) -> None:
+    """Replace this plant *instance's* termination test by one that ignores the protection trip.
+
+    ``RPSEnv`` ends an episode on ``plant.termination_reason(x)``; the paper's fault runs do not
+    model the protection. The replacement keeps the model-validity check (a collapsed DC link:
+    Eq. 37 divides by Vdc) and, if asked, loss of synchronism. Only this instance is changed.
+    """
+
+    def termination_reason(x, _plant=plant):
+        if stop_on_instability:
+            spread = _plant.angle_spread_deg(x)
+            if spread > 180.0:
+                return f"loss of synchronism: SG rotor-angle spread {spread:.1f} deg > 180 deg"
+        return _plant.validity_reason(x)
+
+    plant.termination_reason = termination_reason
+
+
+def run_controlled(case: Any, controller: str, events: Sequence[Any], duration: float, *,
+                   slip: float | None = None, generator: str | None = None, control_dt: float = 0.001,
+                   dt: float | None = None, stop_on_instability: bool = False, controller_config=None,
+                   save_every: int = 1, episode_runner: Callable | None = None,
+                   state_scales_pu: Sequence[float] | None = None):
+    """Simulate ``case`` under ``events`` with ``controller`` on its controlled generator.
+
+    Parameters
+    ----------
+    case : str or Case
+        ``rps`` (controlled generator ``WF``) or ``cps`` (``SG3``), or a case with ``generator``.
+    controller : str
+        ``pi`` / ``avr-pss``: the plant's built-in control (every generator keeps its own), run with
+        :func:`envs.simulate.simulate` at the plant step. ``bdm`` / ``adm``: ``generator`` becomes
+        external and the trainer's adapter drives it every ``control_dt`` in a closed loop over
+        :class:`envs.env.RPSEnv` (the other generators keep their built-in control).
+        ``bdm-eq38`` / ``adm-eq38``: the same controllers with the Eq. 38 state-regulator
+        objective (:func:`state_regulator_settings`; fault.md): on a DFIG the trainer's adapter
+        with ``W_y = 0`` and ``W_x`` on ``[omega_r, E'q, E'd]``; on an SG the speed-measuring,
+        field-voltage-bounded adapter (``ControllerSettings(sg_model="speed", efd_limits="exciter")``) with ``W_x`` on
+        ``[omega, E'q]``, a control sample of :data:`SG_EQ38_CONTROL_DT` (overriding
+        ``control_dt``) and a horizon of :func:`sg_horizon_steps`. The regulated states'
+        reference is the plant's pre-fault state.
+    events : sequence
+        Fault events (``envs.faults``).
+    duration : float
+        Simulated time, s.
+    slip : float, optional
+        DFIG operating slip (wind speed solved for, then held).
+    generator : str, optional
+        Generator the MPC drives (default from :data:`CONTROLLED_GENERATOR`).
+    control_dt, dt : float
+        Control interval and plant step, s.
+    stop_on_instability : bool
+        Stop at loss of synchronism (SG rotor-angle spread > 180 deg).
+    controller_config : optional
+        Passed to ``make_controller``.
+    save_every : int
+        Recording decimation of the built-in path (plant steps).
+    episode_runner : callable, optional
+        ``episode_runner(env, adapter) -> iterable of (obs, info)`` after each step; default the
+        trainer's closed loop ``trainers.loop.run_episode`` (recording through its ``on_step``).
+    state_scales_pu : sequence of float, optional
+        Eq. 38 variants: the per-state scales of the weights (``W_x,i = 1/scale_i^2``, in the
+        order of :data:`REGULATED_STATES`); default: :func:`state_scales` of the built-in
+        controller's run of the same ``events`` (the baseline's excursion of each state).
+
+    Returns
+    -------
+    envs.simulate.Trajectory
+        Its ``summary()`` gives stability, minimum voltage, peak Vdc and the (not acted on)
+        protection-trip time. ``meta["controller"]`` names the controller.
+
+    Raises
+    ------
+    ControllerUnavailable
+        ``bdm`` / ``adm`` without the trainer's adapters.
+    ValueError
+        Unknown controller.
+    """
+    from envs.simulate import Trajectory, simulate
+
+    name = _case_name(case)
+    if controller in ("pi", "avr-pss"):
+        expected = BUILTIN_CONTROL.get(name)
+        if expected is not None and expected != controller:
+            raise ValueError(f"controller {controller!r} is not the built-in control of case {name!r} "
+                             f"(that is {expected!r})")
+        traj = simulate(case, events=events, duration=duration, dt=dt, slip=slip,
+                        stop_on_instability=stop_on_instability, save_every=save_every)
+        traj.meta["controller"] = controller
+        return traj
+    if controller not in MPC_KINDS:
+        raise ValueError(f"unknown controller {controller!r}; expected one of 'pi', 'avr-pss', "
+                         + ", ".join(repr(k) for k in MPC_KINDS))
+    from envs.env import RPSEnv
+
+    gen = generator or CONTROLLED_GENERATOR.get(name)
+    if gen is None:
+        raise ValueError(f"case {name!r}: name the generator the MPC drives (generator=...)")
+    base_kind, objective = split_kind(controller)
+    eq38 = {}
+    if objective == "trk38":
+        from dataclasses import replace
+
+        from envs.system import Plant
+
+        from trainers.controllers import ControllerSettings
+
+        probe = Plant.from_case(case, slip=slip)
+        if dict(zip(probe.gen_names, probe.gen_kinds))[gen] == "sg":
+            control_dt = SG_EQ38_CONTROL_DT
+            base = controller_config or ControllerSettings()
+            controller_config = replace(base, W_y=tuple(base.W_y)[:2] + (0.0,),
+                                        Np=sg_horizon_steps(case, gen, control_dt))
+    if objective == "eq38":
+        from envs.system import Plant
+
+        from trainers.banks import SG_MODELS
+
+        probe = Plant.from_case(case, slip=slip)
+        machine = dict(zip(probe.gen_names, probe.gen_kinds))[gen]
+        states = REGULATED_STATES[machine]
+        if state_scales_pu is None:
+            builtin = {"dfig": "pi", "sg": "avr-pss"}[machine]
+            ref = simulate(case, events=events, duration=duration, dt=dt, slip=slip, save_every=1)
+            ref.meta["controller"] = builtin
+            state_scales_pu = state_scales(ref, gen, states)
+        order = ("omega_r", "Eq", "Ed") if machine == "dfig" else SG_MODELS["speed"][0]
+        Np = None
+        if machine == "sg":
+            control_dt = SG_EQ38_CONTROL_DT
+            Np = sg_horizon_steps(case, gen, control_dt)
+        controller_config = state_regulator_settings(machine, state_scales_pu, controller_config,
+                                                     x_indices=[order.index(n) for n in states], Np=Np)
+        eq38 = {"objective": "eq38", "regulated_states": list(states), "state_scales_pu": list(state_scales_pu),
+                "W_x": list(controller_config.W_x), "W_y": list(controller_config.W_y),
+                "W_u": list(controller_config.W_u), "Np": controller_config.Np, "Nu": controller_config.Nu}
+    env = RPSEnv(case, events=events, duration=duration, control_dt=control_dt, dt=dt, slip=slip,
+                 external=[gen], wind="constant")
+    _without_protection(env.plant, stop_on_instability)
+    plant = env.plant
+    obs, info = env.reset(seed=0)  # the start (run_episode resets again: same state, constant wind)
+    # The adapter is built and warm-started on the same plant WITHOUT the events: with a fault at
+    # t = 0 (the cct study) the env's first observation is already the faulted one, and the
+    # adapter would take its voltage-angle reference and run its filter warm start (documented
+    # "on the first (steady-state) measurement") on it. With a later fault (the fault study) the
+    # two first observations are identical, and so is everything that follows.
+    clean = RPSEnv(case, events=[], duration=duration, control_dt=control_dt, dt=dt, slip=slip,
+                   external=[gen], wind="constant")
+    obs_clean, _ = clean.reset(seed=0)
+    adapter = _make_adapter(controller, clean, controller_config)
+    adapter.warm_start(obs_clean, int(round(adapter.settings.warm_start_s / adapter.dt)))
+    adapter._warm = True
+    if eq38:
+        eq38["x_ref"] = capture_state_reference(adapter, obs_clean)
+    ts, xs, obs_list = [info["t"]], [info["x"]], [obs]
+
+    def on_step(k, t, o, action, inf):
+        ts.append(inf["t"]); xs.append(inf["x"]); obs_list.append(np.array(o, dtype=float))
+
+    if episode_runner is not None:
+        for o, inf in episode_runner(env, adapter):
+            on_step(None, inf["t"], o, None, inf)
+    else:
+        from trainers.loop import run_episode
+
+        run_episode(env, adapter, None, seed=0, checkpoint_every_s=0.0, on_step=on_step)
+    t = np.asarray(ts, dtype=float)
+    x = np.asarray(xs, dtype=float)
+    o = np.asarray(obs_list, dtype=float)
+    meas = {g: {n: o[:, sl][:, k] for k, n in enumerate(plant.measurement_names[g])}
+            for g, sl in env.observation_slices.items()}
+    reason = plant.termination_reason(x[-1])
+    return Trajectory(t=t, x=x, state_names=plant.layout.names, gen_names=plant.gen_names,
+                      gen_kinds=plant.gen_kinds, measurements=meas,
+                      wind_speed=np.repeat(np.asarray(plant.wind_speed, dtype=float)[None, :], t.size, axis=0),
+                      switching_times=tuple(plant.switching_times),
+                      completed=bool(abs(t[-1] - duration) <= 1e-9 * max(1.0, duration)),
+                      meta={"dt_s": env.dt, "control_dt_s": control_dt, "vdc_trip_v": plant.vdc_trip_v,
+                            "slip": [float(s) for s in plant.slip0], "controller": controller,
+                            "wind_speed_ms": [float(v) for v in plant.wind_speed],
+                            "stop_reason": reason, **({"eq38": eq38} if eq38 else {})})
