@@ -134,6 +134,12 @@ class Bench:
             self._envs[key] = (case, RPSEnv(case, duration=3600.0, control_dt=control_dt, external=names, slip=0.1))
         return self._envs[key]
 
+    def settings(self, **values):
+        """The trainer's ``ControllerSettings`` with ``values`` and the ``--backend`` option."""
+        from .controllers import ControllerSettings
+
+        return ControllerSettings(**values, **backend_kwargs(ControllerSettings, self.a.backend))
+
     # ------------------------------------------------------------------ layer
     def layer(self) -> None:
         from torchmpc.benchmarks import bench_mpc, cholesky_floor
@@ -233,11 +239,11 @@ class Bench:
     # ------------------------------------------------------------------ loop
     def run_loop(self, case_name: str, n_dfig: int | None, control_dt: float, kind: str) -> dict:
         """The best (shortest wall time) of ``--repeat`` closed-loop runs of ``--seconds`` simulated."""
-        from .controllers import ControllerSettings, make_controller
+        from .controllers import make_controller
         from .loop import run_episode
 
         case, env = self.env(case_name, n_dfig, control_dt, external=kind != "pi")
-        settings = ControllerSettings(eta=1.0, warm_start_s=0.0, **backend_kwargs(ControllerSettings, self.a.backend))
+        settings = self.settings(eta=1.0, warm_start_s=0.0)
         seconds = 0.1 if self.quick else self.a.seconds if n_dfig != 100 else min(self.a.seconds, 0.5)
         steps = max(1, int(round(seconds / control_dt)))
         best = None
@@ -289,12 +295,14 @@ class Bench:
         t = Table(f"fault scenarios (run_controlled: rps, ADM-MPC at 1 ms, a mid-line fault on L3-1 at 0.1 s, "
                   f"{duration:g} s each, resistance and clearing time varied)", out=self.out)
         scen = [(0.1 * (k % 8) / 7, 0.05 + 0.05 * (k // 8)) for k in range(n)]    # (R pu, fault duration s)
+        cfg = self.settings() if self.a.backend else None          # None: the study's default
         t0 = time.perf_counter()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             for R, fd in scen:
                 run_controlled("rps", "adm", [LineFault(line="L3-1", location=0.5, resistance=R, t_on=0.1,
-                                                        t_clear=0.1 + fd)], duration, slip=0.1)
+                                                        t_clear=0.1 + fd)], duration, slip=0.1,
+                               controller_config=cfg)
         wall = time.perf_counter() - t0
         t.row(f"{n} scenarios one after another", f"{n / wall * 60:.1f} scenarios per minute "
               f"({wall / n:.2f} s each, {n * duration / wall:.2f}x real time)", "-", "the baseline of the batch")
@@ -381,6 +389,15 @@ def run(args, out=None) -> int:
     if args.peer_python and not Path(args.peer_python).is_file():
         raise BenchError(f"--peer-python: expected the path of a python executable, got {args.peer_python!r} "
                          "(no such file)")
+    if args.backend:       # the configurations the chosen sections use must have the option
+        from torchmpc.controller import ControllerConfig
+
+        from .controllers import ControllerSettings
+
+        if "controller" in sections:
+            backend_kwargs(ControllerConfig, args.backend)
+        if {"loop", "faults", "startup"} & set(sections):
+            backend_kwargs(ControllerSettings, args.backend)
     out = out or sys.stdout
     torch.set_num_threads(1)
     b = Bench(args, out)
