@@ -41,7 +41,7 @@ def test_quick_layer_and_controller_print_each_figure_beside_its_target(capsys):
     assert peer[1] == "skipped" and "--peer-python" in peer[3]
     assert [r[0] for r in ctrl] == ["1 turbine, per turbine", "10 turbines, per turbine", "100 turbines, per turbine"]
     for r in ctrl:
-        assert re.match(r"\d+\.\d us ", r[1])
+        assert re.fullmatch(r"\d+\.\d us; a step \d+\.\d us \(min \d+\.\d\)", r[1])
         assert r[2] == f"<= {TARGETS['controller_us_per_turbine']:g} us per turbine (compiled step)"
         assert r[3] in ("met", "not met")
 

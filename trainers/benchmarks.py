@@ -212,7 +212,7 @@ class Bench:
         target = TARGETS["controller_us_per_turbine"]
         for N, tm in bench_controller((1, 10, 100), self.reps(300, 20), cfg):
             per = tm.median_us / N
-            t.row(f"{N} turbine{'s' if N > 1 else ''}, per turbine", f"{per:.1f} us ({_us(tm)} per step)",
+            t.row(f"{N} turbine{'s' if N > 1 else ''}, per turbine", f"{per:.1f} us; a step {_us(tm)}",
                   f"<= {target:g} us per turbine (compiled step)", verdict(per, target, at_most=True))
 
     # ------------------------------------------------------------------ plant
