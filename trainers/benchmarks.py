@@ -326,7 +326,7 @@ class Bench:
                 return
             s = float(p.stdout.strip().splitlines()[-1]) - t0
             if k == 0:
-                t.row(label, f"{s:.2f} s", "-", "compiles what is not yet cached")
+                t.row(label, f"{s:.2f} s", "-", "fills the on-disk cache of compiled code, where there is any")
             else:
                 t.row(label, f"{s:.2f} s", f"< {target:g} s", verdict(s, target, at_most=True))
 
