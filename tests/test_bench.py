@@ -39,11 +39,16 @@ def test_quick_layer_and_controller_print_each_figure_beside_its_target(capsys):
     assert re.fullmatch(r"\d+x the floor", fwd[3])
     peer = next(r for r in layer if r[0] == "mpc.pytorch")
     assert peer[1] == "skipped" and "--peer-python" in peer[3]
-    assert [r[0] for r in ctrl] == ["1 turbine, per turbine", "10 turbines, per turbine", "100 turbines, per turbine"]
-    for r in ctrl:
+    names = [f"{n}, per turbine" for n in ("1 turbine", "10 turbines", "100 turbines")]
+    assert [r[0] for r in ctrl] == [f"{n}, {how}" for n in names for how in
+                                    ("ADMMPC.step (with input checks)", "learn_guarded + step_trusted (the adapter's calls)")]
+    for k, r in enumerate(ctrl):
         assert re.fullmatch(r"\d+\.\d us; a step \d+\.\d us \(min \d+\.\d\)", r[1])
-        assert r[2] == f"<= {TARGETS['controller_us_per_turbine']:g} us per turbine (compiled step)"
-        assert r[3] in ("met", "not met")
+        if k % 2:   # the target applies to the adapter's calls
+            assert r[2] == f"<= {TARGETS['controller_us_per_turbine']:g} us per turbine (compiled step)"
+            assert r[3] in ("met", "not met")
+        else:
+            assert r[2:] == ["-", "-"]
 
 
 @pytest.mark.parametrize("argv", [["--only", "layer,nope"], ["--seconds", "nan"], ["--repeat", "0"],

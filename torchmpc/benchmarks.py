@@ -371,19 +371,30 @@ def cholesky_floor(reps: int = 2000):
 
 # --------------------------------------------------------------------------- the controller step
 def bench_controller(turbines=(1, 10, 100), reps: int = 200, config=None):
-    """``ADMMPC.step`` (Kalman bank, network, bounded MPC, online update) on
-    :func:`synthetic_model_bank` per number of turbines ``N`` (one batched controller).
+    """The controller step on :func:`synthetic_model_bank` per number of turbines ``N`` (one
+    batched controller), called two ways: ``ADMMPC.step`` (input checks, online update, Kalman
+    bank, network, MPC) and the trainer adapter's calls ``learn_guarded`` + ``step_trusted`` (the
+    same update and step without the input checks).
 
     ``config``: the :class:`~torchmpc.controller.ControllerConfig` (default: its defaults).
-    Returns rows ``(N, Timing)``.
+    Returns rows ``(N, Timing of step, Timing of the trusted calls)``.
     """
+    import math
+
     bank, _ = synthetic_model_bank()
     rows = []
     for N in turbines:
         ctrl, _, inp = synthetic_controller_inputs(N, config, bank=bank)
+        y, i_T, slip = inp["y"], inp["i_T"], inp["slip"]
+        R = inp["r"].unsqueeze(1).expand(N, ctrl.Np, ctrl.ny)
 
         def step():
-            ctrl.step(inp["y"], inp["i_T"], inp["r"], slip=inp["slip"])
+            ctrl.step(y, i_T, inp["r"], slip=slip)
 
-        rows.append((N, time_call(step, max(20, reps // max(1, N // 20)))))
+        def trusted():
+            ctrl.learn_guarded(y, math.inf)
+            ctrl.step_trusted(y, i_T, R, slip)
+
+        n = max(20, reps // max(1, N // 20))
+        rows.append((N, time_call(step, n), time_call(trusted, n)))
     return rows

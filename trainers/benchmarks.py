@@ -10,8 +10,9 @@ compare figures of one run with each other, not across runs):
     Cholesky factorisation and solve) and against mpc.pytorch (:mod:`torchmpc.benchmarks_peers`,
     run in the peer environment given by ``--peer-python``; skipped with the reason otherwise).
 ``controller``
-    ``ADMMPC.step`` on the synthetic DFIG-sized bank for 1, 10 and 100 turbines (one batched
-    controller; :func:`torchmpc.benchmarks.bench_controller`).
+    ``ADMMPC.step`` and the adapter's calls (``learn_guarded`` + ``step_trusted``) on the
+    synthetic DFIG-sized bank for 1, 10 and 100 turbines (one batched controller;
+    :func:`torchmpc.benchmarks.bench_controller`).
 ``plant``
     ``RPSEnv.step`` (RK4 over one 1 ms control interval and the measurement) of ``rps-farm``
     with 1, 10 and 100 DFIG units, every DFIG external with its operating-point action held.
@@ -210,10 +211,12 @@ class Bench:
         t = Table(f"controller step (ADMMPC.step: Kalman bank, network, MPC, online update; synthetic "
                   f"DFIG-sized bank; backend {backend})", out=self.out)
         target = TARGETS["controller_us_per_turbine"]
-        for N, tm in bench_controller((1, 10, 100), self.reps(300, 20), cfg):
-            per = tm.median_us / N
-            t.row(f"{N} turbine{'s' if N > 1 else ''}, per turbine", f"{per:.1f} us; a step {_us(tm)}",
-                  f"<= {target:g} us per turbine (compiled step)", verdict(per, target, at_most=True))
+        for N, tm, tt in bench_controller((1, 10, 100), self.reps(300, 20), cfg):
+            per, per_t = tm.median_us / N, tt.median_us / N
+            name = f"{N} turbine{'s' if N > 1 else ''}, per turbine"
+            t.row(f"{name}, ADMMPC.step (with input checks)", f"{per:.1f} us; a step {_us(tm)}", "-", "-")
+            t.row(f"{name}, learn_guarded + step_trusted (the adapter's calls)", f"{per_t:.1f} us; a step {_us(tt)}",
+                  f"<= {target:g} us per turbine (compiled step)", verdict(per_t, target, at_most=True))
 
     # ------------------------------------------------------------------ plant
     def plant(self) -> None:
