@@ -200,7 +200,7 @@ def test_per_generator_networks_learn_from_their_own_error(setup):
 @pytest.mark.parametrize("path", GRADIENT_PATHS)
 def test_cotangent_form_equals_loss_form(setup, path):
     """The controller's vector-Jacobian form of each path equals the gradient of prediction_loss."""
-    from torchmpc.learning import path_cotangents
+    from torchmpc.learning import cotangent_pairs, path_cotangents
 
     bank, mpc, net, feat, x, up, hx, hy, r, y, S = setup
     w = net(feat)
@@ -210,16 +210,7 @@ def test_cotangent_form_equals_loss_form(setup, path):
     g_loss = torch.autograd.grad(E.sum(), net.theta, retain_graph=True)[0]
     yb1 = torch.bmm(w.detach().unsqueeze(1), ym1.detach()).squeeze(1) if path == "model" else res.y_bar[:, 0]
     E0, cu, cy, cw = path_cotangents(y, yb1, S, path, y_models1=ym1)
-    outs, cots = [], []
-    if cu is not None:
-        outs.append(res.u)
-        cots.append(cu)
-    if cy is not None:
-        outs.append(res.y_bar)
-        cots.append(torch.cat((cy.unsqueeze(1), torch.zeros_like(res.y_bar[:, 1:])), 1))
-    if cw is not None:
-        outs.append(w)
-        cots.append(cw)
+    outs, cots = cotangent_pairs(res.u, res.y_bar, w, cu, cy, cw)
     g_cot = torch.autograd.grad(outs, net.theta, grad_outputs=cots)[0]
     torch.testing.assert_close(g_cot, g_loss, rtol=1e-12, atol=1e-15)
     torch.testing.assert_close(E0, E.detach(), rtol=1e-12, atol=0)

@@ -40,7 +40,7 @@ from . import kernel
 from .bank import ModelBank
 from .errors import NonFiniteError, ShapeError, UnknownOptionError
 from .estimation import KalmanBank, NoiseModel
-from .learning import GRADIENT_PATHS, jacobian_sign, momentum_sgd, one_step_gains, path_cotangents
+from .learning import GRADIENT_PATHS, cotangent_pairs, jacobian_sign, momentum_sgd, one_step_gains, path_cotangents
 from .mpc import MultipleModelMPC
 from .weighting import (BayesianWeighting, BPWeightingNetwork, SlipPriorTempering, check_output_bound,
                         default_prior_width, n_weighting_features, slip_prior)
@@ -803,16 +803,7 @@ class ADMMPC(_BankController):
         yb1 = torch.bmm(w.detach().unsqueeze(1), ym1.detach()).squeeze(1) if path == "model" else res.y_bar[:, 0]
         E, cu, cy, cw = path_cotangents(y, yb1, bf["J_sign"], path, y_models1=ym1)
         theta = self._net._parameters["theta"]
-        outs, cots = [], []
-        if cu is not None:
-            outs.append(res.u)
-            cots.append(cu)
-        if cy is not None:
-            outs.append(res.y_bar)
-            cots.append(torch.cat((cy.unsqueeze(1), torch.zeros_like(res.y_bar[:, 1:])), 1))
-        if cw is not None:
-            outs.append(w)
-            cots.append(cw)
+        outs, cots = cotangent_pairs(res.u, res.y_bar, w, cu, cy, cw)
         with torch.enable_grad():   # one autograd call: the path's vector-Jacobian product
             (grad,) = torch.autograd.grad(outs, theta, grad_outputs=cots, retain_graph=retain)
         return E, grad

@@ -79,7 +79,7 @@ from torch import Tensor
 
 from .errors import ModelBankError, ShapeError, UnknownOptionError
 
-__all__ = ["GRADIENT_PATHS", "prediction_loss", "path_cotangents", "jacobian_sign", "one_step_gains", "momentum_sgd",
+__all__ = ["GRADIENT_PATHS", "prediction_loss", "path_cotangents", "cotangent_pairs", "jacobian_sign", "one_step_gains", "momentum_sgd",
            "SignPatternWarning"]
 
 GRADIENT_PATHS = ("paper", "paper-literal", "model", "full")
@@ -247,3 +247,22 @@ def path_cotangents(y_meas: Tensor, y_bar1: Tensor, J_sign: Tensor, path: str, *
     if path == "paper-literal":
         return E0, -Se, None, None
     return E0, Se, -e, None
+
+
+def cotangent_pairs(u: Tensor, y_bar: Tensor, w: Tensor, cu: Optional[Tensor], cy: Optional[Tensor],
+                    cw: Optional[Tensor]):
+    """The graph outputs and their cotangents for one ``torch.autograd.grad`` call from the
+    cotangents of :func:`path_cotangents`: ``u`` (B, nu) with ``cu``, the predicted outputs
+    ``y_bar`` (B, Np, ny) with ``cy`` on its first step (zeros after), the weights ``w`` with
+    ``cw``; the ``None`` ones are left out. Returns ``(outputs, grad_outputs)`` lists."""
+    outs, cots = [], []
+    if cu is not None:
+        outs.append(u)
+        cots.append(cu)
+    if cy is not None:
+        outs.append(y_bar)
+        cots.append(torch.cat((cy.unsqueeze(1), torch.zeros_like(y_bar[:, 1:])), 1))
+    if cw is not None:
+        outs.append(w)
+        cots.append(cw)
+    return outs, cots
