@@ -186,7 +186,7 @@ def _tuned_etas(cfg: SoakConfig, work: Path) -> dict:
     etas = {}
     for kind in cfg.controllers:
         if _base_kind(kind) == "adm":
-            settings, report = tune_rate("adm", _mppt_config(cfg, kind, cfg.seeds[0], work, None))
+            settings, _ = tune_rate("adm", _mppt_config(cfg, kind, cfg.seeds[0], work, None))
             etas[kind] = float(settings.eta)
     return etas
 
