@@ -13,7 +13,9 @@ def _stub(name):
     def run(out, quick):
         assert quick
         (out / f"{name}.png").write_bytes(b"\x89PNG\r\n\x1a\n")
-        return {"study": name, "figures": [f"{name}.png"]}
+        metrics = {"study": name, "figures": [f"{name}.png"]}
+        (out / "metrics.json").write_text(json.dumps(metrics))     # as every real runner does
+        return metrics
 
     return run
 
@@ -100,3 +102,31 @@ def test_report_commit_line_does_not_count_its_own_outputs(monkeypatch, tmp_path
     monkeypatch.setattr(subprocess, "run", fake_run)
     assert reproduce._git_commit(out) == "`abc1234` + uncommitted changes in 1 tracked files"
     assert reproduce._git_commit() == "`abc1234` + uncommitted changes in 3 tracked files"
+
+
+def test_only_keeps_earlier_results_with_their_provenance(tmp_path):
+    # a first invocation runs eig (and a failing mppt); a second one runs only cct: eig's section is
+    # carried over with the first invocation's commit and time, the failed mppt is not
+    def boom(out, quick):
+        raise RuntimeError("mppt runner exploded")
+
+    def cct(out, quick):
+        (out / "metrics.json").write_text("{}")
+        return {}
+
+    R.run_reproduce(tmp_path, quick=True, studies=("eig", "mppt"), runners={"eig": _stub("eig"), "mppt": boom})
+    prov = json.loads((tmp_path / "eig" / R.PROVENANCE).read_text())
+    assert prov["quick"] is True and prov["error"] is None and prov["commit"]
+    prov["commit"] = "`c0ffee1`"          # mark the first invocation's commit, to find it in the report
+    (tmp_path / "eig" / R.PROVENANCE).write_text(json.dumps(prov))
+    assert json.loads((tmp_path / "mppt" / R.PROVENANCE).read_text())["error"].startswith("RuntimeError")
+    res = R.run_reproduce(tmp_path, quick=True, studies=("cct",), runners={"cct": cct})
+    assert res["eig"]["carried"]["commit"] == "`c0ffee1`" and res["eig"]["metrics"]["study"] == "eig"
+    assert res["mppt"]["error"] == "not run in this invocation" and "carried" not in res["mppt"]
+    text = (tmp_path / "REPORT.md").read_text()
+    assert f"carried over from the invocation at {prov['generated']} (commit `c0ffee1`)" in text
+    assert "| eig | ok (carried over" in text and "Carried over from earlier invocations" in text
+    assert "![eig](eig/eig.png)" in text
+    # a quick result is never carried into a full report
+    res = R.run_reproduce(tmp_path, quick=False, studies=("cct",), runners={"cct": cct})
+    assert res["eig"]["metrics"] is None and "carried" not in res["eig"]

@@ -25,6 +25,11 @@ and its numbers are not the reference results.
 
 A study that fails or cannot run (a missing runner, an error) does not stop the others: its
 section says what happened (the exception's type and message) and the command returns 1.
+
+Each study's folder gets a ``provenance.json`` (time, commit, wall time, quick or not, error).
+With ``--only``, the studies not asked for keep the results of an earlier successful invocation
+into the same folder (of the same kind, quick or not): the report carries them over and names
+their own commit and time, so one study can be re-run without losing the others' sections.
 """
 from __future__ import annotations
 
@@ -37,7 +42,7 @@ import traceback
 from pathlib import Path
 from typing import Any, Callable
 
-__all__ = ["PAPER", "STUDIES", "run_reproduce", "render_report", "cli_reproduce"]
+__all__ = ["PAPER", "STUDIES", "PROVENANCE", "run_reproduce", "carried_result", "render_report", "cli_reproduce"]
 
 STUDIES = ("eig", "mppt", "fault", "cct", "soak")
 
@@ -125,6 +130,8 @@ def _run_soak(out: Path, quick: bool) -> dict:
     return soak.run_soak(cfg, out, work_dir=_work_dir(out) / "soak")
 
 
+#: ``{study: fn(out, quick) -> metrics}``; each runner also writes its metrics as ``out/metrics.json``
+#: (what :func:`carried_result` reads back in a later invocation).
 RUNNERS: dict[str, Callable[[Path, bool], dict]] = {"eig": _run_eig, "mppt": _run_mppt, "fault": _run_fault,
                                                     "cct": _run_cct, "soak": _run_soak}
 
@@ -174,10 +181,11 @@ def run_reproduce(out_dir: str | Path = "runs/reference", *, quick: bool = False
     out = validate(out_dir, studies)
     out.mkdir(parents=True, exist_ok=True)
     table = dict(RUNNERS, **(runners or {}))
+    commit = _git_commit(out)
     results: dict[str, Any] = {}
     for name in STUDIES:
         if name not in studies:
-            results[name] = {"metrics": None, "error": "not run in this invocation", "wall_s": 0.0}
+            results[name] = carried_result(out, name, quick)
             continue
         sub = out / name
         sub.mkdir(parents=True, exist_ok=True)
@@ -193,11 +201,42 @@ def run_reproduce(out_dir: str | Path = "runs/reference", *, quick: bool = False
             (sub / "error.txt").write_text(traceback.format_exc())
         wall = time.perf_counter() - t0
         results[name] = {"metrics": metrics, "error": err, "wall_s": wall}
+        prov = {"generated": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "commit": commit,
+                "wall_s": wall, "quick": bool(quick), "error": err}
+        (sub / PROVENANCE).write_text(json.dumps(prov, indent=2, sort_keys=True) + "\n")
         if progress:
             progress(f"reproduce: {name} {'failed: ' + err if err else 'done'} ({wall:.1f} s)")
     report = render_report(results, quick=quick, out_dir=out)
     (out / "REPORT.md").write_text(report)
     return results
+
+
+PROVENANCE = "provenance.json"
+"""Written into each study's folder by :func:`run_reproduce`: when, from which commit, how long,
+quick or not, and the error if it failed."""
+
+
+def carried_result(out: Path, name: str, quick: bool) -> dict:
+    """The result of study ``name`` from an earlier invocation into the same ``out`` folder: its
+    ``metrics.json`` with the ``provenance.json`` written beside it, if both exist, that run
+    succeeded and it was of the same kind (``quick`` or not). Otherwise a result that says the
+    study was not run in this invocation. A carried result keeps its own commit and time
+    (``"carried"``), which the report prints in its section and in the status table."""
+    sub = out / name
+    try:
+        prov = json.loads((sub / PROVENANCE).read_text())
+        metrics = json.loads((sub / "metrics.json").read_text())
+    except (OSError, ValueError):
+        prov = metrics = None
+    if not isinstance(prov, dict) or prov.get("error") or bool(prov.get("quick")) != bool(quick) \
+            or not isinstance(metrics, dict):
+        return {"metrics": None, "error": "not run in this invocation", "wall_s": 0.0}
+    return {"metrics": metrics, "error": None, "wall_s": float(prov.get("wall_s") or 0.0), "carried": prov}
+
+
+def _carried_note(res: dict) -> str:
+    c = res.get("carried")
+    return f"carried over from the invocation at {c.get('generated')} (commit {c.get('commit')})" if c else ""
 
 
 # --------------------------------------------------------------------------------------------
@@ -260,7 +299,9 @@ def _section_header(name: str, title: str, res: dict, quick: bool) -> list[str]:
     if res["error"]:
         lines += [f"Not available: {res['error']}", ""]
     else:
-        lines += [f"Wall time {res['wall_s']:.1f} s; metrics in `{name}/metrics.json`.", ""]
+        note = _carried_note(res)
+        lines += [f"Wall time {res['wall_s']:.1f} s; metrics in `{name}/metrics.json`"
+                  + (f"; {note}." if note else "."), ""]
     return lines
 
 
@@ -561,11 +602,14 @@ def _summary(results: dict) -> list[str]:
 def render_report(results: dict, *, quick: bool, out_dir: Path, notes: str | None = None) -> str:
     """The markdown of ``REPORT.md`` from the per-study results of :func:`run_reproduce`."""
     title = "# Reproduction report" + (" -- QUICK RUN (reduced studies, NOT the reference results)" if quick else "")
-    total = sum(r["wall_s"] for r in results.values())
+    total = sum(r["wall_s"] for r in results.values() if not r.get("carried"))
+    carried = [n for n in STUDIES if results.get(n, {}).get("carried")]
     lines = [title, "",
              f"Generated by `torchmpc reproduce{' --quick' if quick else ''}` at "
              f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} from commit {_git_commit(out_dir)}; "
-             f"total wall time {total:.0f} s on this machine.", "",
+             f"wall time of this invocation {total:.0f} s on this machine."
+             + (f" Carried over from earlier invocations into the same folder, each with its own commit "
+                f"and time (table below): {', '.join(carried)}." if carried else ""), "",
              "Paper: X.-M. Li et al., \"Adaptive Multiple MPC for a Wind Farm with DFIG: a Decentralized-"
              "Coordinated Approach\", J. Electr. Eng. Technol., 2016; its numbers are quoted from the text "
              "(its figures are missing from our copy). Our plant is a reconstruction (`envs/cases/README.md`): "
@@ -573,8 +617,10 @@ def render_report(results: dict, *, quick: bool, out_dir: Path, notes: str | Non
              "| study | status | wall (s) |", "|---|---|---|"]
     for name in STUDIES:
         r = results.get(name, {"error": "not run", "wall_s": 0.0})
-        lines.append(f"| {name} | {'ok' if not r.get('error') else r['error'].splitlines()[0][:120]} | "
-                     f"{r.get('wall_s', 0.0):.1f} |")
+        status = r["error"].splitlines()[0][:120] if r.get("error") else "ok"
+        if r.get("carried"):
+            status += f" ({_carried_note(r)})"
+        lines.append(f"| {name} | {status} | {r.get('wall_s', 0.0):.1f} |")
     lines.append("")
     lines += _summary(results)
     if notes:
