@@ -32,3 +32,22 @@ def test_unknown_command_is_a_usage_error():
 def test_console_script_runs():
     out = subprocess.run([sys.executable, "-m", "trainers.cli", "--version"], capture_output=True, text=True)
     assert out.returncode == 0 and "torchmpc" in out.stdout
+
+
+def test_python_dash_m_torchmpc_is_the_command_line():
+    out = subprocess.run([sys.executable, "-m", "torchmpc", "--version"], capture_output=True, text=True)
+    assert out.returncode == 0 and "torchmpc" in out.stdout, out.stderr
+
+
+def test_package_ships_its_license_and_type_marker():
+    import configparser
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    assert "MIT License" in (root / "LICENSE").read_text()
+    assert (Path(torchmpc.__file__).parent / "py.typed").is_file()
+    cfg = configparser.ConfigParser()
+    cfg.read(root / "setup.cfg")
+    assert "py.typed" in cfg["options.package_data"]["torchmpc"]
+    # filterpy is a test oracle only: not a runtime dependency
+    assert "filterpy" not in cfg["options"]["install_requires"] and "filterpy" in cfg["options.extras_require"]["test"]
