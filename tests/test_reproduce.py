@@ -1,6 +1,7 @@
 """``torchmpc reproduce`` (trainers/reproduce.py): the report's sections, labels and figures."""
 import json
 import re
+from pathlib import Path
 
 import pytest
 
@@ -130,3 +131,17 @@ def test_only_keeps_earlier_results_with_their_provenance(tmp_path):
     # a quick result is never carried into a full report
     res = R.run_reproduce(tmp_path, quick=False, studies=("cct",), runners={"cct": cct})
     assert res["eig"]["metrics"] is None and "carried" not in res["eig"]
+
+
+def test_default_output_is_a_new_folder_not_the_reference(tmp_path, monkeypatch, capsys):
+    from trainers.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    calls = []
+    monkeypatch.setattr(R, "run_reproduce", lambda out, **kw: calls.append(Path(out)) or
+                        {s: {"error": None} for s in R.STUDIES})
+    assert main(["reproduce", "--quick"]) == 0
+    assert calls[0].parent == Path("runs") / "reproduce" and calls[0].name[:2] == "20"
+    assert "writing into runs/reproduce/" in capsys.readouterr().out
+    assert main(["reproduce", "--quick", "--out", "runs/reference"]) == 0
+    assert calls[1] == Path("runs/reference")

@@ -60,10 +60,14 @@ def add_eig(sub: argparse._SubParsersAction) -> None:
 
 
 def add_reproduce(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("reproduce", help="run the paper's four studies (eig, mppt, fault, cct) and write REPORT.md")
+    p = sub.add_parser("reproduce", help="run the paper's four studies (eig, mppt, fault, cct) and the soak study, "
+                                         "and write REPORT.md")
     p.add_argument("--quick", action="store_true", help="reduced studies for testing (labelled QUICK in the report)")
-    p.add_argument("--out", default="runs/reference", help="output folder (default runs/reference)")
-    p.add_argument("--only", metavar="LIST", help="comma-separated subset of eig,mppt,fault,cct")
+    p.add_argument("--out", default=None,
+                   help="output folder (default: a new folder runs/reproduce/<UTC time>; "
+                        "--out runs/reference refreshes the committed reference results)")
+    p.add_argument("--only", metavar="LIST", help="comma-separated subset of eig,mppt,fault,cct,soak (the others "
+                                                  "keep an earlier invocation's results in the same --out folder)")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
     p.set_defaults(runner="trainers.reproduce:cli_reproduce")
 

@@ -17,7 +17,8 @@ soak     ``trainers.studies.soak.run_soak``           not in the paper: every DF
 each into ``DIR/<study>/`` (its ``metrics.json`` and small PNG figures), and writes
 ``DIR/REPORT.md``: for every study the paper's numbers (``/work/shared/notes/reference-data.md``
 section 1, repeated in :data:`PAPER`) beside ours, the figures, and where they differ by how much
-and why we think so. The default ``DIR`` is ``runs/reference`` (committed).
+and why we think so. The default ``DIR`` is a new folder ``runs/reproduce/<UTC time>``;
+``--out runs/reference`` refreshes the committed reference results.
 
 ``--quick`` runs a reduced version of every study (short durations, few resistances, a small
 bisection budget, few slips) for tests; its report says so in its title and in every section,
@@ -42,7 +43,7 @@ import traceback
 from pathlib import Path
 from typing import Any, Callable
 
-__all__ = ["PAPER", "STUDIES", "PROVENANCE", "run_reproduce", "carried_result", "render_report", "cli_reproduce"]
+__all__ = ["PAPER", "STUDIES", "PROVENANCE", "default_out_dir", "run_reproduce", "carried_result", "render_report", "cli_reproduce"]
 
 STUDIES = ("eig", "mppt", "fault", "cct", "soak")
 
@@ -160,14 +161,15 @@ def validate(out_dir: str | Path, studies=STUDIES) -> Path:
     return out
 
 
-def run_reproduce(out_dir: str | Path = "runs/reference", *, quick: bool = False, studies=STUDIES,
+def run_reproduce(out_dir: str | Path | None = None, *, quick: bool = False, studies=STUDIES,
                   progress: Callable[[str], None] | None = None, runners: dict | None = None) -> dict[str, Any]:
     """Run the studies and write ``REPORT.md``; return ``{study: {"metrics", "error", "wall_s"}}``.
 
     Parameters
     ----------
-    out_dir : path
-        Output folder (``<out_dir>/<study>/`` per study, ``<out_dir>/REPORT.md``).
+    out_dir : path, optional
+        Output folder (``<out_dir>/<study>/`` per study, ``<out_dir>/REPORT.md``); default
+        :func:`default_out_dir`.
     quick : bool
         The reduced version (labelled as such in the report).
     studies : sequence of str
@@ -178,7 +180,7 @@ def run_reproduce(out_dir: str | Path = "runs/reference", *, quick: bool = False
     runners : dict, optional
         Replacement runners ``{study: fn(out: Path, quick: bool) -> metrics}`` (tests).
     """
-    out = validate(out_dir, studies)
+    out = validate(default_out_dir() if out_dir is None else out_dir, studies)
     out.mkdir(parents=True, exist_ok=True)
     table = dict(RUNNERS, **(runners or {}))
     commit = _git_commit(out)
@@ -634,14 +636,21 @@ def render_report(results: dict, *, quick: bool, out_dir: Path, notes: str | Non
     return "\n".join(lines) + "\n"
 
 
+def default_out_dir() -> Path:
+    """``runs/reproduce/<UTC time>``: the default ``--out`` of ``torchmpc reproduce``, a new folder,
+    so that the committed ``runs/reference`` changes only when asked (``--out runs/reference``)."""
+    return Path("runs") / "reproduce" / time.strftime("%Y%m%d-%H%M%S", time.gmtime())
+
+
 def cli_reproduce(args) -> int:
     """``torchmpc reproduce``: 0 if every requested study ran, 1 otherwise (the report is written
     anyway), 2 on bad input before any work (:func:`validate`, ``--threads`` below 1)."""
     only = getattr(args, "only", None)
     studies = tuple(s.strip() for s in only.split(",")) if only else STUDIES
     threads = getattr(args, "threads", 1)
+    out = getattr(args, "out", None) or default_out_dir()
     try:
-        validate(getattr(args, "out", "runs/reference"), studies)
+        validate(out, studies)
         if threads is None or threads < 1:
             from trainers.config import ConfigError
 
@@ -657,9 +666,10 @@ def cli_reproduce(args) -> int:
         torch.set_num_threads(max(1, threads))
     except ImportError:  # pragma: no cover - torch is a dependency
         pass
-    results = run_reproduce(getattr(args, "out", "runs/reference"), quick=bool(getattr(args, "quick", False)),
+    print(f"torchmpc reproduce: writing into {out}", flush=True)
+    results = run_reproduce(out, quick=bool(getattr(args, "quick", False)),
                             studies=studies, progress=lambda s: print(s, flush=True))
-    out = Path(getattr(args, "out", "runs/reference"))
+    out = Path(out)
     print(f"wrote {out / 'REPORT.md'}{' (QUICK: reduced studies)' if getattr(args, 'quick', False) else ''}")
     failed = [k for k in studies if results[k]["error"]]
     if failed:
