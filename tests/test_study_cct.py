@@ -87,7 +87,7 @@ def test_run_cct_writes_metrics(tmp_path):
     assert "| CPS | AVR+PSS | 0.6103 |" in C.markdown_table(m)
 
 
-def test_registered_and_runs_from_the_command_line(tmp_path):
+def test_registered_and_runs_from_the_command_line(tmp_path, capsys):
     import json
 
     from trainers import experiments
@@ -100,6 +100,8 @@ def test_registered_and_runs_from_the_command_line(tmp_path):
     (folder,) = (tmp_path / "cct").iterdir()
     m = json.loads((folder / "metrics.json").read_text())
     assert [(r["case"], r["controller"]) for r in m["results"]] == [("cps", "avr-pss")]
+    printed = capsys.readouterr().out
+    assert C.markdown_table(m) in printed and "| p_rmse |" not in printed
 
 
 def test_eq38_rows_are_compared_with_the_papers_mpc_numbers():

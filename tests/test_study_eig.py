@@ -317,7 +317,7 @@ def test_run_eig_writes_metrics_table_and_plot(tmp_path):
     assert m["study"] == "eig"
 
 
-def test_cli_run_eig_writes_a_run_folder_with_tensorboard_text(tmp_path):
+def test_cli_run_eig_writes_a_run_folder_with_tensorboard_text(tmp_path, capsys):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     from trainers.cli import main
@@ -326,6 +326,9 @@ def test_cli_run_eig_writes_a_run_folder_with_tensorboard_text(tmp_path):
                "--set", "slips=[0.1]", "--set", "extra_slips=[]", "--set", "settle_time=0.05"])
     assert rc == 0
     (folder,) = (tmp_path / "eig").iterdir()
+    # the study prints its own table (eig_table.md), not the closed-loop run table
+    printed = capsys.readouterr().out
+    assert (folder / "eig_table.md").read_text() in printed and "| p_rmse |" not in printed
     assert folder.name.endswith("_pi-bdm_s0")
     for name in ("config.json", "metrics.json", "eig_table.md", "eig.png"):
         assert (folder / name).is_file(), name

@@ -116,7 +116,10 @@ def test_registered_and_runs_from_the_command_line(tmp_path, capsys):
     m = json.loads((folder / "metrics.json").read_text())
     assert [r["controller"] for r in m["runs"]] == ["pi"]
     assert list(folder.glob("events.out.tfevents.*"))
-    assert str(folder) in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert str(folder) in printed
+    # the study's own table, not the closed-loop run table
+    assert F.markdown_table(m) in printed and "| p_rmse |" not in printed
 
 
 def test_figure_resistance_is_the_most_severe_fault_all_controllers_survive():

@@ -103,14 +103,16 @@ class RunOptions:
 
 @dataclass
 class RunRecord:
-    """One finished run for the summary table: controller, folder, headline metrics, and the
+    """One finished run for the summary table: controller, folder, headline metrics, the
     decimated history of the run (``trainers.loop.EpisodeResult.history``; empty when the
-    experiment does not keep it)."""
+    experiment does not keep it), and a study's own summary (its markdown table; ``torchmpc run``
+    prints it instead of the closed-loop table when given)."""
 
     controller: str
     run_dir: Optional[Path]
     metrics: dict = field(default_factory=dict)
     history: dict = field(default_factory=dict)
+    summary: str = ""
 
 
 _REGISTRY: dict[str, Experiment] = {}
@@ -765,7 +767,13 @@ def cli_run(args) -> int:
     records = list(records or [])
     logdir = getattr(getattr(cfg, "run", cfg), "logdir", "runs")
     if records and all(isinstance(r, RunRecord) for r in records):
-        print(summary_table(records, exp.name, logdir))
+        own = [r for r in records if r.summary]
+        for r in own:
+            print(f"{r.summary}\n\nrun folder: {r.run_dir}")
+        if len(own) < len(records):
+            print(summary_table([r for r in records if not r.summary], exp.name, logdir))
+        elif own:
+            print(f"\ntensorboard --logdir {Path(logdir) / exp.name}")
     interrupted = any(r.metrics.get("reason") == "interrupted" for r in records if isinstance(r, RunRecord))
     return 130 if interrupted else 0
 

@@ -523,9 +523,10 @@ def run_experiment(cfg: CCTConfig, opts=None) -> list:
         save_json(cfg, folder / "config.json")
         lg.text("config", cfg_table(cfg))
         metrics = run_cct(cfg, folder, logger=lg)
-        lg.text("cct/table", markdown_table(metrics))
+        table = markdown_table(metrics)
+        lg.text("cct/table", table)
     return [RunRecord(label, folder, {"reason": None, "cct": {f"{r['case']}/{r['controller']}": r["cct_s"]
-                                                              for r in metrics["results"]}})]
+                                                              for r in metrics["results"]}}, summary=table)]
 
 
 def cli_cct(args) -> int:

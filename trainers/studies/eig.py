@@ -445,7 +445,7 @@ def run_experiment(cfg: EigConfig, opts=None) -> list:
         r = m["results"][k].get("-0.020") or next(iter(m["results"][k].values()))
         if r is not None:
             head[f"{k}_zeta"] = r["damping"]
-    return [RunRecord(controller=label, run_dir=folder, metrics=head)]
+    return [RunRecord(controller=label, run_dir=folder, metrics=head, summary=(folder / "eig_table.md").read_text())]
 
 
 # Registration in TRAIN's registry (trainers/experiments.py imports this module from

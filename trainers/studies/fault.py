@@ -364,10 +364,12 @@ def run_experiment(cfg: FaultConfig, opts=None) -> list:
         save_json(cfg, folder / "config.json")
         lg.text("config", cfg_table(cfg))
         metrics = run_fault(cfg, folder, logger=lg)
-        lg.text("fault/table", markdown_table(metrics))
+        table = markdown_table(metrics)
+        lg.text("fault/table", table)
     worst = min((r["min_terminal_voltage_pu"] for r in metrics["runs"]), default=None)
     return [RunRecord("-".join(kinds), folder, {"vt_min": worst, "runs": len(metrics["runs"]),
-                                                "reason": None, "vdc_max_v": max((r["peak_vdc_v"] for r in metrics["runs"]), default=None)})]
+                                                "reason": None, "vdc_max_v": max((r["peak_vdc_v"] for r in metrics["runs"]), default=None)},
+                      summary=table)]
 
 
 def cli_fault(args) -> int:

@@ -362,7 +362,8 @@ def run_experiment(cfg: SoakConfig, opts=None) -> list:
         lg.text("config", cfg_table(cfg))
         metrics = run_soak(cfg, folder, logger=lg, progress=print)
     return [RunRecord(label, folder, {"reason": None, **{f"{k}_completed": f"{s['completed']}/{s['runs']}"
-                                                         for k, s in metrics["summary"].items()}})]
+                                                         for k, s in metrics["summary"].items()}},
+                      summary=markdown_table(metrics))]
 
 
 try:
