@@ -102,3 +102,33 @@ def test_logdir_that_is_a_file_is_a_clean_error(tmp_path, capsys):
     assert main(["run", "mppt", "--duration", "0.1", "--logdir", str(f), "--no-progress"] + FAST) == 2
     err = capsys.readouterr().err
     assert "LogDirError" in err and "not-a-dir" in err and "Traceback" not in err
+
+
+def test_ctrl_c_names_the_resume_command(tmp_path):
+    """SIGINT during a run: exit 130, and standard error names the command that resumes it."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    cmd = [sys.executable, "-m", "trainers.cli", "run", "mppt", "--controller", "pi", "--duration", "600",
+           "--logdir", str(tmp_path), "--set", "tuning.enabled=false", "--set", "run.figures=false", "--no-progress"]
+    env = dict(os.environ, PYTHONPATH=str(root))
+    proc = subprocess.Popen(cmd, cwd=root, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    status = None
+    while time.monotonic() < deadline and proc.poll() is None:
+        found = list((tmp_path / "mppt").glob("*/status.json")) if (tmp_path / "mppt").exists() else []
+        if found and json.loads(found[0].read_text() or "{}").get("status") == "running":
+            status = found[0]
+            break
+        time.sleep(0.2)
+    assert status is not None, "the run did not start"
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert f"resume with: torchmpc run mppt --resume {status.parent}" in err

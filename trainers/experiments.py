@@ -774,7 +774,10 @@ def cli_run(args) -> int:
             print(summary_table([r for r in records if not r.summary], exp.name, logdir))
         elif own:
             print(f"\ntensorboard --logdir {Path(logdir) / exp.name}")
-    interrupted = any(r.metrics.get("reason") == "interrupted" for r in records if isinstance(r, RunRecord))
+    interrupted = [r for r in records if isinstance(r, RunRecord) and r.metrics.get("reason") == "interrupted"]
+    for r in interrupted:
+        print(f"interrupted at t = {r.metrics.get('duration_s', 0.0):.3f} s; resume with: "
+              f"torchmpc run {exp.name} --resume {r.run_dir}", file=sys.stderr)
     return 130 if interrupted else 0
 
 
