@@ -1,4 +1,5 @@
 """The ``soak`` study (trainers/studies/soak.py): weight statistics, checks, and a short real run."""
+import dataclasses
 import json
 import math
 
@@ -78,3 +79,28 @@ def test_short_soak_runs_every_controller_and_reports_them(tmp_path):
     assert 0.0 <= adm["adm"]["entropy_mean"] <= 1.0 and 0.0 <= adm["adm"]["nearest_argmax_share"] <= 1.0
     table = (tmp_path / "out" / "soak.md").read_text()
     assert "| PI | 1 / 1 |" in table and "| ADM-MPC, paper rule (no output bound) | 1 / 1 |" in table
+
+
+def test_a_second_invocation_reuses_finished_runs_and_only_those(tmp_path):
+    cfg = soak.SoakConfig(duration=0.2, seeds=(100, 101), controllers=("pi",), tensorboard=False)
+    said = []
+    first = soak.run_soak(cfg, tmp_path / "out", work_dir=tmp_path / "work", progress=said.append)
+    runs = sorted((tmp_path / "work").glob("soak-pi/*"))
+    assert len(runs) == 2 and not any("reused" in s for s in said)
+    # an interrupted study: one row lost; the next invocation runs only that seed
+    (row,) = (tmp_path / "work" / "rows").glob("pi_s101_*.json")
+    row.unlink()
+    said.clear()
+    again = soak.run_soak(cfg, tmp_path / "out", work_dir=tmp_path / "work", progress=said.append)
+    assert said[0].startswith("soak: 1 of 2 runs reused")
+    assert len(sorted((tmp_path / "work").glob("soak-pi/*"))) == 3
+    assert again["runs"] == first["runs"][:1] + again["runs"][1:]
+    assert again["runs"][1]["p_rmse"] == first["runs"][1]["p_rmse"]       # deterministic given the seed
+    # another configuration (or other code) is another key: nothing is reused
+    said.clear()
+    soak.run_soak(dataclasses.replace(cfg, duration=0.1, seeds=(100,)), tmp_path / "out2",
+                  work_dir=tmp_path / "work", progress=said.append)
+    assert not any("reused" in s for s in said)
+    keys = [json.loads(p.read_text())["key"] for p in (tmp_path / "work" / "rows").glob("pi_s100_*.json")]
+    assert sorted(k["duration"] for k in keys) == [0.1, 0.2]            # both configurations kept
+    assert {k["code"] for k in keys} == {soak.source_hash()}

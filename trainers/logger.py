@@ -159,7 +159,7 @@ class RunLogger:
         """Write ``data`` as JSON into the run folder atomically (temp file then rename)."""
         target = self.path / name
         tmp = target.with_suffix(target.suffix + ".tmp")
-        tmp.write_text(json.dumps(_jsonable(data), indent=2, sort_keys=True) + "\n")
+        tmp.write_text(json.dumps(jsonable(data), indent=2, sort_keys=True) + "\n")
         tmp.replace(target)
         return target
 
@@ -206,7 +206,7 @@ def write_status(folder: str | Path, status: str, **fields: Any) -> Path:
     from envs.paths import write_atomic
 
     target = Path(folder) / "status.json"
-    text = json.dumps(_jsonable(data), indent=2, sort_keys=True) + "\n"
+    text = json.dumps(jsonable(data), indent=2, sort_keys=True) + "\n"
     write_atomic(target, lambda tmp: Path(tmp).write_text(text))
     return target
 
@@ -252,14 +252,14 @@ def truncate_events(folder: str | Path, last_step: int) -> int:
     return removed
 
 
-def _jsonable(obj: Any) -> Any:
+def jsonable(obj: Any) -> Any:
     """Convert numpy/torch scalars and arrays, tuples and non-finite floats for JSON."""
     if isinstance(obj, Mapping):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
+        return {str(k): jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
+        return [jsonable(v) for v in obj]
     if hasattr(obj, "tolist"):
-        return _jsonable(obj.tolist())
+        return jsonable(obj.tolist())
     if isinstance(obj, float) and not math.isfinite(obj):
         return None
     return obj

@@ -106,9 +106,9 @@ def _run_mppt(out: Path, quick: bool) -> dict:
             figures.append(dst.name)
     metrics = {"study": "mppt", "quick": quick, "duration_s": cfg.plant.duration,
                "control_dt_s": cfg.plant.control_dt, "runs": runs, "figures": figures}
-    from trainers.logger import _jsonable
+    from trainers.logger import jsonable
 
-    (out / "metrics.json").write_text(json.dumps(_jsonable(metrics), indent=2, sort_keys=True) + "\n")
+    (out / "metrics.json").write_text(json.dumps(jsonable(metrics), indent=2, sort_keys=True) + "\n")
     return metrics
 
 

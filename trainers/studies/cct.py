@@ -353,7 +353,7 @@ def run_cct(config: CCTConfig | None = None, out_dir: str | Path = "runs/cct", *
     import json
 
     from trainers.config import to_dict
-    from trainers.logger import _jsonable
+    from trainers.logger import jsonable
     from trainers.studies.fault import ControllerUnavailable
 
     cfg = validate(config or CCTConfig(), out_dir=out_dir)
@@ -398,7 +398,7 @@ def run_cct(config: CCTConfig | None = None, out_dir: str | Path = "runs/cct", *
     if logger is not None:
         logger.write_json("metrics.json", metrics)
     else:
-        (out / "metrics.json").write_text(json.dumps(_jsonable(metrics), indent=2, sort_keys=True) + "\n")
+        (out / "metrics.json").write_text(json.dumps(jsonable(metrics), indent=2, sort_keys=True) + "\n")
     return metrics
 
 

@@ -369,9 +369,9 @@ def run_eig(config: Optional[EigConfig] = None, run_dir="runs/eig", *, logger=No
             logger.text(f"eig/table_{mode}", tab)
         for name, fig in figs.items():
             logger.figure(f"eig/{name}", fig)
-    from trainers.logger import _jsonable
+    from trainers.logger import jsonable
 
-    (out / "metrics.json").write_text(json.dumps(_jsonable(metrics), indent=1, sort_keys=True) + "\n")
+    (out / "metrics.json").write_text(json.dumps(jsonable(metrics), indent=1, sort_keys=True) + "\n")
     for fig in figs.values():
         plt.close(fig)
     return metrics

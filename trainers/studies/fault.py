@@ -303,10 +303,10 @@ def run_fault(config: FaultConfig | None = None, out_dir: str | Path = "runs/fau
             ax.axis("off")
             logger.figure(f"fault/{name[:-4]}", fig)
     else:
-        from trainers.logger import _jsonable
+        from trainers.logger import jsonable
         import json
 
-        (out / "metrics.json").write_text(json.dumps(_jsonable(metrics), indent=2, sort_keys=True) + "\n")
+        (out / "metrics.json").write_text(json.dumps(jsonable(metrics), indent=2, sort_keys=True) + "\n")
     return metrics
 
 

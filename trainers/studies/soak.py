@@ -29,11 +29,20 @@ Seeds: the bound was chosen on seeds 0-9 (``trainers/studies/lockout.md``); the 
 Each run is an ordinary ``mppt``-style run folder (config, checkpoints, events, metrics) under
 the study's work folder; ``workers`` > 1 runs them in parallel processes (each run is
 deterministic given its seed, so the result does not depend on ``workers``).
+
+Resuming: each finished run's row (and each tuned rate) is also written to ``<work>/rows/`` with
+the job's key in its name and content (the configuration fields that shape the run, the seed, the rate, and a hash of
+the package's source and case files). Invoked again on the same work folder (after Ctrl-C, a
+crash, or with more seeds), the study reuses every row whose key matches and runs the rest; a
+change of code or configuration changes the key, so no stale row is reused.
 """
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Optional
@@ -179,16 +188,69 @@ def _one_run(job: tuple) -> dict:
     return row
 
 
-def _tuned_etas(cfg: SoakConfig, work: Path) -> dict:
-    """``{kind: eta}`` for the ADM variants, by the ``mppt`` tuning procedure (module docstring)."""
+def _tuned_etas(cfg: SoakConfig, work: Path, code: str) -> dict:
+    """``{kind: eta}`` for the ADM variants, by the ``mppt`` tuning procedure (module docstring);
+    a rate saved under ``work/rows`` with the same key is reused."""
     from trainers.experiments import tune_rate
 
     etas = {}
     for kind in cfg.controllers:
         if _base_kind(kind) == "adm":
-            settings, _ = tune_rate("adm", _mppt_config(cfg, kind, cfg.seeds[0], work, None))
-            etas[kind] = float(settings.eta)
+            key = _key(cfg, kind, None, None, code)
+            path = _row_path(work, f"eta_{kind}", key)
+            eta = _load_row(path, key)
+            if eta is None:
+                settings, _ = tune_rate("adm", _mppt_config(cfg, kind, cfg.seeds[0], work, None))
+                eta = float(settings.eta)
+                _save_row(path, key, eta)
+            etas[kind] = float(eta)
     return etas
+
+
+_SOURCES = ("envs", "torchmpc", "trainers")
+
+
+def source_hash() -> str:
+    """A hash of the package's Python sources and case files (``envs``, ``torchmpc``, ``trainers``):
+    part of every job key, so that a row computed by other code is never reused."""
+    root = Path(__file__).resolve().parents[2]
+    h = hashlib.sha256()
+    for pkg in _SOURCES:
+        for f in sorted((root / pkg).rglob("*")):
+            if f.suffix in (".py", ".json") and "__pycache__" not in f.parts:
+                h.update(f.relative_to(root).as_posix().encode())
+                h.update(hashlib.sha256(f.read_bytes()).digest())
+    return h.hexdigest()[:16]
+
+
+def _key(cfg: SoakConfig, kind: str, seed, eta, code: str) -> dict:
+    return {"case": cfg.case, "duration": cfg.duration, "control_dt": cfg.control_dt, "log_every": cfg.log_every,
+            "tensorboard": cfg.tensorboard, "controller": kind, "seed": seed, "eta": eta, "code": code}
+
+
+def _row_path(work: Path, name: str, key: dict) -> Path:
+    """``work/rows/<name>_<hash of key>.json``: rows of other configurations or code sit beside it."""
+    h = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:12]
+    return work / "rows" / f"{name}_{h}.json"
+
+
+def _load_row(path: Path, key: dict):
+    """The saved row at ``path`` if its key is ``key`` (else None)."""
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return doc.get("row") if isinstance(doc, dict) and doc.get("key") == key else None
+
+
+def _save_row(path: Path, key: dict, row) -> None:
+    """Write atomically (a crash leaves the old file or the new one, never half of one)."""
+    from trainers.logger import jsonable
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(jsonable({"key": key, "row": row}), indent=1, sort_keys=True) + "\n")
+    os.replace(tmp, path)
 
 
 def _median(v):
@@ -305,36 +367,46 @@ def run_soak(cfg: SoakConfig, out_dir, *, work_dir=None, logger=None,
     ``work_dir``: where the run folders go (default ``out_dir/runs``). ``logger``: a
     ``trainers.logger.RunLogger`` for the summary scalars and the table. Returns the metrics.
     """
-    import json
-
-    from trainers.logger import _jsonable
+    from trainers.logger import jsonable
 
     cfg = validate(cfg, out_dir=out_dir)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     work = Path(work_dir) if work_dir is not None else out / "runs"
     work.mkdir(parents=True, exist_ok=True)
-    etas = _tuned_etas(cfg, work)
+    code = source_hash()
+    etas = _tuned_etas(cfg, work, code)
     jobs = [(cfg, kind, seed, str(work), etas.get(kind)) for kind in cfg.controllers for seed in cfg.seeds]
-    rows = []
+    keys = [_key(cfg, kind, seed, eta, code) for cfg, kind, seed, _, eta in jobs]
+    paths = [_row_path(work, f"{j[1]}_s{j[2]}", k) for j, k in zip(jobs, keys)]
+    rows = [_load_row(p, k) for p, k in zip(paths, keys)]
+    todo = [i for i, r in enumerate(rows) if r is None]
+    if progress and len(todo) < len(jobs):
+        progress(f"soak: {len(jobs) - len(todo)} of {len(jobs)} runs reused from {work / 'rows'}")
+
+    def done(i, row):
+        rows[i] = row
+        _save_row(paths[i], keys[i], row)
+        if progress:
+            progress(f"soak: {row['controller']} seed {row['seed']}: {'completed' if row['completed'] else row['reason']}")
+
     if cfg.workers == 1:
-        for job in jobs:
-            rows.append(_one_run(job))
-            if progress:
-                r = rows[-1]
-                progress(f"soak: {r['controller']} seed {r['seed']}: {'completed' if r['completed'] else r['reason']}")
+        for i in todo:
+            done(i, _one_run(jobs[i]))
     else:
         import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
+        from concurrent.futures import ProcessPoolExecutor, as_completed
 
         with ProcessPoolExecutor(cfg.workers, mp_context=multiprocessing.get_context("spawn")) as ex:
-            rows = list(ex.map(_one_run, jobs))
+            futures = {ex.submit(_one_run, jobs[i]): i for i in todo}
+            for f in as_completed(futures):
+                done(futures[f], f.result())
     summary = summarise(rows, cfg.controllers)
     metrics = {"study": "soak", "case": cfg.case, "duration_s": cfg.duration, "control_dt_s": cfg.control_dt,
                "seeds": list(cfg.seeds), "eta": etas, "summary": summary, "runs": rows}
     fig = _figure(rows, cfg.controllers, out / "soak.png")
     metrics["figures"] = [fig] if fig else []
-    (out / "metrics.json").write_text(json.dumps(_jsonable(metrics), indent=2, sort_keys=True) + "\n")
+    (out / "metrics.json").write_text(json.dumps(jsonable(metrics), indent=2, sort_keys=True) + "\n")
     (out / "soak.md").write_text(markdown_table(metrics) + "\n")
     if logger is not None:
         for seed in cfg.seeds:
