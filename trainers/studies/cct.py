@@ -538,11 +538,8 @@ def cli_cct(args) -> int:
 
 
 # registered with the trainer's experiment registry (``torchmpc run cct`` / ``torchmpc list``)
-try:
-    from trainers.experiments import register as _register
-except ImportError:  # pragma: no cover - the registry is part of the package
-    _register = None
-if _register is not None:
-    _register("cct", "critical clearing time by bisection, bolted fault at B3-1: CPS (AVR+PSS, BDM-MPC, ADM-MPC "
-              "on SG3) and RPS (PI, BDM-MPC, ADM-MPC on the DFIG) (paper Tables 2-3)", CCTConfig, run_experiment,
-              validate)
+from trainers.experiments import register  # noqa: E402  (the registry imports this module)
+
+register("cct", "critical clearing time by bisection, bolted fault at B3-1: CPS (AVR+PSS, BDM-MPC, ADM-MPC "
+         "on SG3) and RPS (PI, BDM-MPC, ADM-MPC on the DFIG) (paper Tables 2-3)", CCTConfig, run_experiment,
+         validate)

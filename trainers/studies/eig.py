@@ -450,10 +450,7 @@ def run_experiment(cfg: EigConfig, opts=None) -> list:
 
 # Registration in TRAIN's registry (trainers/experiments.py imports this module from
 # ``load_studies``; importing it directly registers it too).
-try:
-    from trainers.experiments import register as _register
-except ImportError:  # pragma: no cover - the registry is part of the package
-    _register = None
-if _register is not None:
-    _register("eig", "closed-loop dominant eigenvalues and damping over slip for PI, BDM-MPC, ADM-MPC "
-              "(paper Sec. 4.1, Fig. 4)", EigConfig, run_experiment, validate)
+from trainers.experiments import register  # noqa: E402  (the registry imports this module)
+
+register("eig", "closed-loop dominant eigenvalues and damping over slip for PI, BDM-MPC, ADM-MPC "
+         "(paper Sec. 4.1, Fig. 4)", EigConfig, run_experiment, validate)

@@ -389,11 +389,8 @@ def quick_config() -> FaultConfig:
 
 
 # registered with the trainer's experiment registry (``torchmpc run fault`` / ``torchmpc list``)
-try:
-    from trainers.experiments import register as _register
-except ImportError:  # pragma: no cover - the registry is part of the package
-    _register = None
-if _register is not None:
-    _register("fault", "mid-line three-phase faults on L3-1 (S = 0.1) and L1-1 (S = -0.02) with stepped "
-              "resistance, PI / BDM-MPC / ADM-MPC overlaid (paper Sec. 4.3, Figs. 6-7)", FaultConfig, run_experiment,
-              validate)
+from trainers.experiments import register  # noqa: E402  (the registry imports this module)
+
+register("fault", "mid-line three-phase faults on L3-1 (S = 0.1) and L1-1 (S = -0.02) with stepped "
+         "resistance, PI / BDM-MPC / ADM-MPC overlaid (paper Sec. 4.3, Figs. 6-7)", FaultConfig, run_experiment,
+         validate)

@@ -438,11 +438,8 @@ def run_experiment(cfg: SoakConfig, opts=None) -> list:
                       summary=markdown_table(metrics))]
 
 
-try:
-    from trainers.experiments import register as _register
-except ImportError:  # pragma: no cover - the registry is part of the package
-    _register = None
-if _register is not None:
-    _register("soak", "every DFIG controller (PI, BDM-MPC, ADM-MPC, ADM-MPC with the paper's rule) over 20 seeds "
-              "of 600 s turbulent wind on rps: completion, P error, Vdc, weight statistics", SoakConfig,
-              run_experiment, validate)
+from trainers.experiments import register  # noqa: E402  (the registry imports this module)
+
+register("soak", "every DFIG controller (PI, BDM-MPC, ADM-MPC, ADM-MPC with the paper's rule) over 20 seeds "
+         "of 600 s turbulent wind on rps: completion, P error, Vdc, weight statistics", SoakConfig,
+         run_experiment, validate)
