@@ -10,12 +10,16 @@ from trainers.studies import fault as F
 from trainers.studies import fault_run as FR
 
 
-def _synthetic_traj(eq, ed, vt, vdc):
+def _synthetic_traj(eq, ed, vt, vdc, v=None, i=None):
+    # v, i: complex terminal voltage and current (Vq + j Vd, Iq + j Id); P, Q from them by Eq. 3
     n = eq.size
     x = np.stack([np.ones(n), eq, ed], axis=1)
+    v = np.ones(n, complex) if v is None else v
+    i = np.ones(n, complex) if i is None else i
+    p, q = v.real * i.real + v.imag * i.imag, v.real * i.imag - v.imag * i.real
     return Trajectory(t=np.linspace(0, 1, n), x=x, state_names=("WF.omega_r", "WF.Eq", "WF.Ed"),
                       gen_names=("WF",), gen_kinds=("dfig",),
-                      measurements={"WF": {"Vt": vt, "Vdc": vdc, "Ps": np.zeros(n)}},
+                      measurements={"WF": {"Vt": vt, "Vdc": vdc, "Ps": p, "Qs": q, "Iq": i.real, "Id": i.imag}},
                       wind_speed=np.zeros((n, 1)), switching_times=(), completed=True,
                       meta={"vdc_trip_v": 1900.0, "stop_reason": None})
 
@@ -38,6 +42,28 @@ def test_metrics_against_closed_form():
     assert m["protection_trip_time_s"] == pytest.approx(2 * np.arcsin(750 / 800) / (2 * np.pi), abs=1e-3)
 
 
+def test_voltage_frame_excursion_ignores_a_common_rotation():
+    # the whole system drifts: E', V_T and I rotate together by up to 2 rad; the fixed-frame excursion
+    # sees a chord of the circle, the V_T-frame one sees nothing. Then E' alone turns by 0.3 rad
+    # relative to V_T: the V_T-frame excursion is the chord 2 |E'| sin(0.15).
+    n = 501
+    phi = np.linspace(0.0, 2.0, n)
+    e0, v, i = 1.1 * np.exp(0.2j), 1.0 * np.exp(1j * phi), 0.8 * np.exp(1j * (phi - 0.4))
+    e = e0 * np.exp(1j * phi)
+    m = F.fault_metrics(_synthetic_traj(e.real, e.imag, np.abs(v), np.full(n, 1150.0), v=v, i=i))
+    assert m["eprime_excursion_pu"] == pytest.approx(2 * 1.1 * np.sin(1.0), rel=1e-9)
+    assert m["eprime_vt_frame_excursion_pu"] == pytest.approx(0.0, abs=1e-12)
+    assert m["eprime_magnitude_excursion_pu"] == pytest.approx(0.0, abs=1e-12)
+    e = e0 * np.exp(1j * (phi + np.linspace(0.0, 0.3, n)))
+    m = F.fault_metrics(_synthetic_traj(e.real, e.imag, np.abs(v), np.full(n, 1150.0), v=v, i=i))
+    assert m["eprime_vt_frame_excursion_pu"] == pytest.approx(2 * 1.1 * np.sin(0.15), rel=1e-9)
+    # Eq. 3 inverted gives back the terminal voltage
+    from trainers.studies.fault_report import terminal_voltage_from_power
+
+    p, q = v.real * i.real + v.imag * i.imag, v.real * i.imag - v.imag * i.real
+    np.testing.assert_allclose(terminal_voltage_from_power(p, q, i.real, i.imag), v, rtol=1e-12)
+
+
 def test_quick_fault_run_writes_documented_metrics_and_figures(tmp_path):
     cfg = F.FaultConfig(scenarios=(("L3-1", 0.1),), resistances=(0.1, 0.02), duration=0.5, controllers=("pi",))
     m = F.run_fault(cfg, tmp_path)
@@ -54,10 +80,17 @@ def test_quick_fault_run_writes_documented_metrics_and_figures(tmp_path):
     hi, lo = (disk["table"]["L3-1_S+0.10"]["pi"][k] for k in ("0.1", "0.02"))
     assert lo["min_terminal_voltage_pu"] < hi["min_terminal_voltage_pu"] < 1.0
     assert lo["eprime_excursion_pu"] > hi["eprime_excursion_pu"] > 0
+    assert lo["eprime_vt_frame_excursion_pu"] > hi["eprime_vt_frame_excursion_pu"] > 0
     # independent: the same fault simulated directly gives the same minimum farm voltage
     tr = simulate("rps", slip=0.1, duration=0.5,
                   events=[LineFault("L3-1", 0.5, 0.02, t_on=cfg.t_on, t_clear=cfg.t_on + cfg.fault_duration)])
     assert lo["min_terminal_voltage_pu"] == pytest.approx(float(tr.measurements["WF"]["Vt"].min()), rel=1e-12)
+    # the terminal voltage recovered from the measured stator P, Q, I (Eq. 3) has the measured magnitude
+    from trainers.studies.fault_report import terminal_voltage_from_power
+
+    w = tr.measurements["WF"]
+    np.testing.assert_allclose(np.abs(terminal_voltage_from_power(w["Ps"], w["Qs"], w["Iq"], w["Id"])), w["Vt"],
+                               rtol=1e-9)
     assert m["not_run"] == {}
 
 

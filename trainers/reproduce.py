@@ -468,11 +468,13 @@ def _fault_ranking(m: dict) -> list[str]:
             continue
         rs = sorted({r for d in by_ctrl.values() for r in d}, key=float, reverse=True)
         for key, better, lab in (("min_terminal_voltage_pu", max, "highest minimum Vt"),
-                                 ("eprime_excursion_pu", min, "smallest E' excursion"),
+                                 ("eprime_magnitude_excursion_pu", min, "smallest |E'| excursion"),
+                                 ("eprime_vt_frame_excursion_pu", min, "smallest excursion of E' in the V_T frame"),
                                  ("peak_vdc_v", min, "lowest peak Vdc")):
             wins = []
             for r in rs:
-                cand = {k: d[r][key] for k, d in by_ctrl.items() if r in d and d[r].get("completed", True)}
+                cand = {k: d[r][key] for k, d in by_ctrl.items()
+                        if r in d and d[r].get("completed", True) and d[r].get(key) is not None}
                 if cand:
                     best = better(cand, key=cand.get)
                     wins.append(f"R={r}: {LABELS.get(best, '?')}")

@@ -36,7 +36,13 @@ Metrics (``metrics.json``, one entry per run in ``runs`` and the same numbers ne
     Euclidean norm of the vector difference: the paper's "sudden change of the transient
     electromotive force vector from its steady value");
 ``eprime_magnitude_excursion_pu``
-    ``max_t | |E'(t)| - |E'(0)| |`` (pu), the excursion of the magnitude only;
+    ``max_t | |E'(t)| - |E'(0)| |`` (pu), the excursion of the magnitude only (frame-invariant);
+``eprime_vt_frame_excursion_pu``
+    ``max_t |E'v(t) - E'v(0)|`` with ``E'v = E' e^{-j angle(V_T)}`` the EMF in the frame of the
+    DFIG's terminal voltage (frame-invariant: magnitude and angle relative to the terminal);
+    ``V_T`` from the measured stator power and current by Eq. 3. ``eprime_excursion_pu`` is
+    measured in the network's fixed frame and so also counts the whole system's angle drift
+    after the fault: the comparison of controllers uses the two frame-invariant measures;
 ``peak_vdc_v``
     the largest DC-link voltage (V);
 ``protection_trip_time_s``
@@ -274,7 +280,7 @@ def run_fault(config: FaultConfig | None = None, out_dir: str | Path = "runs/fau
                 trajs_by_r.setdefault(float(r), {})[kind] = traj
                 if progress:
                     progress(f"fault {sc.key} {kind} R={r:g}: min Vt {m['min_terminal_voltage_pu']:.3f} pu, "
-                             f"E' exc {m['eprime_excursion_pu']:.3f} pu, peak Vdc {m['peak_vdc_v']:.0f} V "
+                             f"E' exc (V_T frame) {m['eprime_vt_frame_excursion_pu'] or float('nan'):.3f} pu, peak Vdc {m['peak_vdc_v']:.0f} V "
                              f"({wall:.1f} s)")
         fig_r = _figure_resistance(cfg, trajs_by_r)
         if fig_r is not None:

@@ -26,6 +26,25 @@ def _dfig_name(traj) -> str:
     raise ValueError("the fault study needs a case with a DFIG")
 
 
+def terminal_voltage_from_power(p, q, iq, id_):
+    """The terminal-voltage vector ``Vq + j Vd`` from the terminal's power and current: Eq. 3
+    (``P = Vq Iq + Vd Id``, ``Q = Vq Id - Vd Iq``) solved for ``(Vq, Vd)``; NaN where the current
+    is below 1e-6 pu (no angle to take)."""
+    p, q, iq, id_ = (np.asarray(a, dtype=float) for a in (p, q, iq, id_))
+    i2 = iq * iq + id_ * id_
+    ok = i2 > 1e-12
+    den = np.where(ok, i2, 1.0)
+    return np.where(ok, (p * iq + q * id_) / den, np.nan) + 1j * np.where(ok, (p * id_ - q * iq) / den, np.nan)
+
+
+def eprime_in_voltage_frame(eq, ed, p, q, iq, id_):
+    """``E' = E'q + j E'd`` expressed in the frame of the terminal voltage (``E' e^{-j angle(V_T)}``):
+    invariant to the reference frame's rotation, so the whole system's angle drift after a fault
+    does not count as a change of the machine's EMF."""
+    v = terminal_voltage_from_power(p, q, iq, id_)
+    return (np.asarray(eq, dtype=float) + 1j * np.asarray(ed, dtype=float)) * np.exp(-1j * np.angle(v))
+
+
 def fault_metrics(traj, generator: str | None = None) -> dict[str, Any]:
     """The documented per-run metrics of one fault run (see the module docstring).
 
@@ -40,12 +59,16 @@ def fault_metrics(traj, generator: str | None = None) -> dict[str, Any]:
     ed = traj.state(f"{g}.Ed")
     mag = np.hypot(eq, ed)
     s = traj.summary()
-    vt = traj.measurements[g]["Vt"]
-    vdc = traj.measurements[g]["Vdc"]
+    meas = traj.measurements[g]
+    vt = meas["Vt"]
+    vdc = meas["Vdc"]
+    ev = eprime_in_voltage_frame(eq, ed, meas["Ps"], meas["Qs"], meas["Iq"], meas["Id"])
+    dev = np.abs(ev - ev[0])
     return {
         "min_terminal_voltage_pu": float(np.min(vt)),
         "eprime_excursion_pu": float(np.max(np.hypot(eq - eq[0], ed - ed[0]))),
         "eprime_magnitude_excursion_pu": float(np.max(np.abs(mag - mag[0]))),
+        "eprime_vt_frame_excursion_pu": float(np.nanmax(dev)) if np.isfinite(dev).any() else None,
         "peak_vdc_v": float(np.max(vdc)),
         "protection_trip_time_s": s["protection_trip_time_s"],
         "min_any_terminal_voltage_pu": s["min_terminal_voltage_pu"],
@@ -104,15 +127,19 @@ def plot_responses(trajs: dict[str, Any], title: str, path: Path, generator: str
 
 
 def plot_metrics_vs_resistance(table: dict, scenario: str, path: Path, dpi: int = 70):
-    """Minimum terminal voltage, E' excursion and peak Vdc against the fault resistance."""
+    """Minimum terminal voltage, the frame-invariant E' excursions (|E'|, and E' in the terminal
+    voltage's frame) and peak Vdc against the fault resistance."""
     plt = _plt()
-    fig, axes = plt.subplots(1, 3, figsize=(10, 3.2))
+    fig, axes = plt.subplots(1, 4, figsize=(13, 3.4))
     keys = [("min_terminal_voltage_pu", "min DFIG terminal voltage (pu)"),
-            ("eprime_excursion_pu", "max |E'(t) - E'(0)| (pu)"), ("peak_vdc_v", "peak Vdc (V)")]
+            ("eprime_magnitude_excursion_pu", "max ||E'(t)| - |E'(0)|| (pu)"),
+            ("eprime_vt_frame_excursion_pu", "max |E'v(t) - E'v(0)| (pu),\nE' in the V_T frame"),
+            ("peak_vdc_v", "peak Vdc (V)")]
     for kind, by_r in table.items():
         rs = sorted(float(r) for r in by_r)
         for ax, (k, lab) in zip(axes, keys):
-            ax.plot(rs, [by_r[_rkey(r)][k] for r in rs], marker="o", label=LABELS.get(kind, kind),
+            ys = [by_r[_rkey(r)].get(k) for r in rs]
+            ax.plot(rs, [np.nan if y is None else y for y in ys], marker="o", label=LABELS.get(kind, kind),
                     **{kk: v for kk, v in _STYLE.get(kind, {}).items() if kk != "lw"})
             ax.set_title(lab, fontsize=9)
             ax.set_xlabel("fault resistance (pu on 100 MVA)", fontsize=8)
@@ -140,12 +167,14 @@ def _end(m: dict) -> str:
 
 def markdown_table(metrics: dict) -> str:
     """The fault metrics as one markdown table (scenario, resistance, controller columns)."""
-    lines = ["| scenario | R (pu) | controller | min Vt (pu) | max abs(E'-E'0) (pu) | max abs(abs(E')-abs(E'0)) (pu) "
-             "| peak Vdc (V) | Vdc > 1900 V at (s) | end of run |", "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| scenario | R (pu) | controller | min Vt (pu) | max abs(abs(E')-abs(E'0)) (pu) "
+             "| max abs(E'v-E'v0), V_T frame (pu) | max abs(E'-E'0), fixed frame (pu) "
+             "| peak Vdc (V) | Vdc > 1900 V at (s) | end of run |", "|---|---|---|---|---|---|---|---|---|---|"]
     for m in metrics["runs"]:
         trip = m["protection_trip_time_s"]
+        ev = m.get("eprime_vt_frame_excursion_pu")
         lines.append(f"| {m['scenario']} | {m['resistance_pu']:g} | {LABELS.get(m['controller'], m['controller'])} "
-                     f"| {m['min_terminal_voltage_pu']:.3f} | {m['eprime_excursion_pu']:.3f} "
-                     f"| {m['eprime_magnitude_excursion_pu']:.3f} | {m['peak_vdc_v']:.0f} "
+                     f"| {m['min_terminal_voltage_pu']:.3f} | {m['eprime_magnitude_excursion_pu']:.3f} "
+                     f"| {'-' if ev is None else f'{ev:.3f}'} | {m['eprime_excursion_pu']:.3f} | {m['peak_vdc_v']:.0f} "
                      f"| {'-' if trip is None else f'{trip:.3f}'} | {_end(m)} |")
     return "\n".join(lines)
