@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import copy
 import math
-import operator
 from dataclasses import dataclass
 from typing import NamedTuple, Optional
 
@@ -36,12 +35,13 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from . import kernel
+from . import compiled
 from .bank import ModelBank
 from .errors import NonFiniteError, ShapeError, UnknownOptionError
 from .estimation import KalmanBank, NoiseModel
 from .learning import GRADIENT_PATHS, cotangent_pairs, jacobian_sign, momentum_sgd, one_step_gains, path_cotangents
 from .mpc import MultipleModelMPC
+from .storage import RebindCounted
 from .weighting import (BayesianWeighting, BPWeightingNetwork, SlipPriorTempering, check_output_bound,
                         default_prior_width, n_weighting_features, slip_prior)
 
@@ -186,7 +186,7 @@ def _nograd(t: Tensor) -> Tensor:
     return t.detach() if t.requires_grad else t
 
 
-class _BankController(nn.Module):
+class _BankController(RebindCounted):
     """Shared structure of ADM-MPC and BDM-MPC (module docstring)."""
 
     learns = False
@@ -276,6 +276,7 @@ class _BankController(nn.Module):
         bf = self._buffers
         bf["h_x_prev"] = _nograd(h_x)
         bf["k"].add_(1)
+        self.note_rebind()
 
     @staticmethod
     def _estimation_operator(kb, Hc, nx, nxa, ni, ny):
@@ -339,7 +340,11 @@ class _BankController(nn.Module):
             if not bool(torch.isfinite(features).all()):
                 raise NonFiniteError("features contain NaN or infinity")
         loss = self._learn(y) if (learn and self.learns) else None
-        return self._step_core(y, i_T, R, slip, features, loss)
+        res = self._step_core(y, i_T, R, slip, features, loss)
+        kb = self.__dict__.get("_kbind")
+        if kb is not None and res.u is kb.views[0]:     # the compiled step's persistent views: copies
+            res = StepResult(*kb.output_copies(), loss)
+        return res
 
     def step_trusted(self, y: Tensor, i_T: Tensor, R: Tensor, slip: Optional[Tensor] = None) -> StepResult:
         """:meth:`step` with ``learn=False`` for inputs that are right by construction (hot path).
@@ -349,7 +354,9 @@ class _BankController(nn.Module):
         all finite, of the bank's dtype and without autograd history. For a caller that validated
         its buffers once and checks finiteness itself (``trainers.controllers.MPCAdapter``); the
         arithmetic is that of :meth:`step` (the same code after the checks), so the results are
-        identical.
+        identical. On the compiled backend the returned tensors are views of the controller's
+        output storage, overwritten by the next step (:mod:`torchmpc.compiled`; copy what you keep);
+        :meth:`step` returns copies.
         """
         return self._step_core(y, i_T, R, slip, None, None)
 
@@ -360,6 +367,7 @@ class _BankController(nn.Module):
         u = bf["u_prev"] = _nograd(res.u)
         bf["h_x_prev"] = _nograd(h_x)
         bf["k"].add_(1)
+        self.note_rebind()
         y_bar = _nograd(res.y_bar)
         return StepResult(u=u, y_pred=y_bar[:, 0], weights=_nograd(w),
                           innovations=e.clone(), dU=_nograd(res.dU), y_bar=y_bar, loss=loss)
@@ -382,6 +390,7 @@ class _BankController(nn.Module):
         self.kalman.reset()
         if "p_valid" in bf:
             bf["p_valid"] = torch.zeros((), dtype=torch.bool)
+        self.note_rebind()
         self._graph = None
         if isinstance(getattr(self, "weighting", None), BayesianWeighting):
             self.weighting.reset()
@@ -400,6 +409,7 @@ class _BankController(nn.Module):
         bf = self._buffers
         if "p_valid" in bf:   # the step aliases it to shared flag tensors: never load into those
             bf["p_valid"] = bf["p_valid"].clone()
+            self.note_rebind()
         self.load_state_dict(ckpt["module"])
         for k, o in self._optimizers().items():
             o.load_state_dict(copy.deepcopy(ckpt["optimizers"][k]))
@@ -501,135 +511,25 @@ class ADMMPC(_BankController):
             bad.append("a zero entry of W_u")
         return bad
 
-    _STATE = (("kalman", "x_post"), ("kalman", "x_prior"), ("kalman", "e"), ("kalman", "steps"), ("", "u_prev"),
-              ("", "h_x_prev"), ("", "k"), ("", "p_feat"), ("", "p_x"), ("", "p_up"), ("", "p_hx"), ("", "p_hy"),
-              ("", "p_R"), ("", "p_valid"))
-
-    def _state_tensors(self) -> tuple:
-        bf, kbb = self._buffers, self._modules["kalman"]._buffers
-        return (kbb["x_post"], kbb["x_prior"], kbb["e"], kbb["steps"], bf["u_prev"], bf["h_x_prev"], bf["k"],
-                bf["p_feat"], bf["p_x"], bf["p_up"], bf["p_hx"], bf["p_hy"], bf["p_R"], bf["p_valid"],
-                self._mpc.reference_rows, self._net._parameters["theta"])
-
-    def _binding(self):
-        """The kernel's numpy views of this module's state (re-derived when a buffer was rebound:
-        after a torch step, ``reset`` or ``restore``), its constants and options."""
-        kb = self.__dict__["_kbind"]
-        cur = self._state_tensors()
-        if kb is not None and all(map(operator.is_, cur, kb[0])):
-            return kb
-        bf, kbb = self._buffers, self._modules["kalman"]._buffers
-        # own, contiguous storage for every state tensor (a torch step may leave aliases and views)
-        for (mod, name), t in zip(self._STATE, cur):
-            d = kbb if mod else bf
-            d[name] = torch.empty(t.shape, dtype=t.dtype).copy_(t)
-        cur = self._state_tensors()
-        st = [t.numpy() for t in cur[:-2]]
-        for i in (3, 6, 13):                                   # 0-dim counters and flag as (1,) views
-            st[i] = st[i].reshape(1)
-        st[12] = st[12].reshape(self.B, -1)                    # p_R as (B, Np*ny)
-        xr = cur[-2].numpy()
-        net, mpc = self.network, self._mpc
-        ops = mpc.kernel_operators()
-        prior = net.prior
-        c = net.output_bound
-        iopt = np.zeros(11, dtype=np.int64)
-        iopt[0] = 0 if net.hidden == "tanh" else 1
-        iopt[1] = kernel.PATH_CODES[self._path]
-        iopt[2] = prior is not None
-        iopt[3] = 0 if prior is None else prior.feature_index
-        iopt[4] = mpc.bounded
-        iopt[5] = mpc.qp_max_iter
-        iopt[10] = net.Q
-        fopt = np.array([0.0 if c is None else c, net.w_min, 1.0 if prior is None else prior.width,
-                         1.0 if prior is None else prior.feature_scale])
-        prior_S = np.zeros(self.n) if prior is None else np.array(prior.bank_slips, dtype=np.float64)
-        kal = self._modules["kalman"]
-        a = lambda t: t.detach().contiguous().numpy()  # noqa: E731
-        T = lambda x: np.ascontiguousarray(x.transpose(0, 2, 1))  # noqa: E731  (inner loops over outputs)
-        const = (T(a(bf["_Mall"])), a(bf["_Hc"]), a(kal.H), a(kal.g), a(kal.L), a(self._fscale))
-        mpc_ops = (T(ops["Z"]), ops["c"], ops["Theta"], ops["wy"], ops["wu"], ops["lb"], ops["ub"], xr)
-        sizes = (self.B * self.nu, self.B * self.n, self.B * self.n * self.ny, self.B * mpc.m, self.B * mpc.P)
-        theta = self._net._parameters["theta"].detach().numpy()
-        pre = const + mpc_ops + (theta, prior_S, iopt, fopt)
-        post = (st[0], st[1], st[2], st[4], st[5], st[3], st[7], st[8], st[9], st[10], st[11], st[12], st[13])
-        kb = (cur, st, const, mpc_ops, iopt, fopt, prior_S, sizes, np.cumsum((0,) + sizes), pre, post,
-              cur[12].numpy(), self._buffers["J_sign"].numpy(), [None] * 8)
-        self.__dict__["_kbind"] = kb
-        return kb
-
     def _kernel_step(self, y: Tensor, i_T: Tensor, R: Tensor, slip: Optional[Tensor], features: Optional[Tensor],
                      loss) -> StepResult:
-        """:meth:`_step_core` by the compiled kernel (``torchmpc.kernel.adm_step``)."""
-        kb = self._binding()
-        st, pre, post, iopt = kb[1], kb[9], kb[10], kb[4]
-        mpc = self._mpc
-        iopt[5], iopt[9] = mpc.qp_max_iter, mpc.on_qp_failure == "raise"
-        iopt[8] = features is not None
-        if features is not None:
-            np.copyto(st[7], features.numpy())
-        if slip is None:
-            slip = self._buffers["p_up"].new_zeros(self.B)
-        c = kb[13]            # numpy views of the caller's input tensors, kept while the same tensors come
-        if c[0] is not y or c[2] is not i_T or c[4] is not slip or c[6] is not R:
-            c[:] = [y, y.numpy(), i_T, i_T.numpy(), slip, slip.numpy(), R, R.numpy()]
-        np.copyto(kb[11], c[7])                               # p_R (B, Np, ny): the reference of this step
-        out = np.empty(kb[8][-1])
-        nfail = kernel.adm_step(c[1], c[3], c[5], st[6], *pre, *post, out)
+        """:meth:`_step_core` by the compiled kernel (``torchmpc.kernel.adm_step``); the outputs are
+        the binding's persistent views (:mod:`torchmpc.compiled`)."""
+        kb = compiled.binding(self)
+        nfail = kb.step(y, i_T, R, slip, features)
         if nfail < 0:     # the reference path raises the error (nothing was written)
             return _BankController._step_core(self, y, i_T, R, slip, features, loss)
         if nfail:
-            mpc.qp_fallbacks += nfail
+            kb.mpc.qp_fallbacks += nfail
         self.__dict__["_graph"] = None
-        o, B, f = kb[8], self.B, torch.from_numpy       # (numpy views: cheaper than torch view ops)
-        yb = out[o[4]:o[5]].reshape(B, self.Np, self.ny)
-        return StepResult(u=f(out[:o[1]].reshape(B, self.nu)), y_pred=f(yb[:, 0]),
-                          weights=f(out[o[1]:o[2]].reshape(B, self.n)),
-                          innovations=f(out[o[2]:o[3]].reshape(B, self.n, self.ny)),
-                          dU=f(out[o[3]:o[4]].reshape(B, mpc.Nu, self.nu)), y_bar=f(yb), loss=loss)
+        return StepResult(*kb.views, loss)
 
     def _kernel_learn(self, y: Tensor, grad_limit: float):
         """:meth:`learn_guarded` by the compiled kernel (``torchmpc.kernel.adm_learn``)."""
-        kb = self._binding()
-        st, ops, iopt, fopt, prior_S = kb[1], kb[3], kb[4], kb[5], kb[6]
-        if not st[13][0]:                     # no pending prediction
-            return None, math.nan, "none"
-        iopt[5] = self._mpc.qp_max_iter
-        theta_p = self._net._parameters["theta"]
-        opt = self.optimizer
-        state = opt.state[theta_p]
-        buf_t = state.get("momentum_buffer")
-        first = buf_t is None
-        buf = np.zeros(theta_p.shape) if first else buf_t.numpy()
-        g_t = theta_p.grad
-        grad = np.empty(theta_p.shape) if g_t is None else g_t.numpy()
-        group = opt.param_groups[0]
-        E = np.empty(self.B)
-        c = kb[13]
-        yn = c[1] if c[0] is y else y.numpy()
-        args = (kb[12], kb[9][-4], prior_S)
-        pending = kb[10][6:]
-        if self._record:        # diagnostics: each recorded path's gradient, not applied
-            rec = {}
-            for path in self._record:
-                io = iopt.copy()
-                io[1] = kernel.PATH_CODES[path]
-                g = np.empty(theta_p.shape)
-                kernel.adm_learn(yn, 0.0, 0.0, 0.0, True, False, *ops, *args, io, fopt, *pending, buf, g, E)
-                rec[path] = torch.from_numpy(g)
+        E, gn, status, rec = compiled.binding(self).learn(y, grad_limit, self.optimizer, self._record)
+        if rec is not None:
             self.last_path_gradients = rec
-        status, gn = kernel.adm_learn(yn, float(grad_limit), float(group["lr"]), float(group["momentum"]), first,
-                                      True, *ops, *args, iopt, fopt, *pending, buf, grad, E)
-        if status == 0:
-            return None, math.nan, "none"
-        if status == 2:
-            return None, math.nan, "nonfinite"
-        if status == 1:
-            if first:
-                state["momentum_buffer"] = torch.from_numpy(buf)
-            if g_t is None:
-                theta_p.grad = torch.from_numpy(grad)
-        return torch.from_numpy(E), gn, kernel.STATUS[status]
+        return E, gn, status
 
     def _step_core(self, y, i_T, R, slip, features, loss) -> StepResult:
         if self.__dict__["_compiled"]:
@@ -688,6 +588,7 @@ class ADMMPC(_BankController):
         bf["p_feat"], bf["p_x"], bf["p_up"], bf["p_hx"], bf["p_hy"] = feat, x, up, h_x, h_y
         bf["p_R"] = R.clone()             # the caller's reference tensor may be changed in place
         bf["p_valid"] = self._true
+        self.note_rebind()
         return w, feat, res
 
     def learn(self, y: Tensor) -> Optional[Tensor]:
@@ -715,7 +616,8 @@ class ADMMPC(_BankController):
             ``E`` (B,) or None; ``grad_norm`` (float, NaN when no gradient was formed or it is not
             finite); ``status``: ``"none"`` (no pending prediction), ``"updated"``, ``"nonfinite"``
             (the update :meth:`learn` would refuse with :class:`NonFiniteError`; ``E`` None) or
-            ``"limit"`` (finite, norm above ``grad_limit``; ``E`` given).
+            ``"limit"`` (finite, norm above ``grad_limit``; ``E`` given). On the compiled backend
+            ``E`` is a view overwritten by the next update (:meth:`learn` returns a copy).
 
         The decisions are those of :meth:`learn` followed by the norm test: non-finite means a
         non-finite gradient sum (as :meth:`_learn` tests); then ``grad_norm <= grad_limit``.
@@ -734,6 +636,7 @@ class ADMMPC(_BankController):
                 return None, math.nan, "nonfinite"
             if not gn <= grad_limit:
                 self._buffers["p_valid"] = self._false
+                self.note_rebind()
                 return _nograd(E), gn, "limit"
         self._apply_gradient(grad)
         return _nograd(E), gn, "updated"
@@ -743,13 +646,14 @@ class ADMMPC(_BankController):
         self._net._parameters["theta"].grad = grad
         self.optimizer.step()
         self._buffers["p_valid"] = self._false
+        self.note_rebind()
 
     def _learn(self, y: Tensor) -> Optional[Tensor]:
         if self.__dict__["_compiled"]:
             E, _, status = self._kernel_learn(y, math.inf)
             if status == "nonfinite":
                 raise NonFiniteError("online learning produced a non-finite gradient; update skipped")
-            return E
+            return None if E is None else E.clone()
         g = self._gradient(y)
         if g is None:
             return None

@@ -63,6 +63,7 @@ from .bank import ModelBank
 from .errors import ModelBankError, NonFiniteError, ShapeError, UnknownOptionError
 from .interaction import coupling_terms
 from .stability import DEFAULT_STABILITY_MARGIN, check_margin, require_schur_stable, undetectable_modes
+from .storage import RebindCounted
 
 __all__ = ["GAIN_MODELS", "NoiseModel", "KalmanBank", "estimator_pair", "steady_state_gains"]
 
@@ -195,7 +196,7 @@ def estimator_pair(bank: ModelBank, gain_model: str = "measured_current") -> tup
     return F_est, H_est
 
 
-class KalmanBank(torch.nn.Module):
+class KalmanBank(RebindCounted):
     """Bank of steady-state Kalman filters, one per bank model, batched over ``(batch, n)`` (Eq. 28).
 
     Parameters

@@ -137,6 +137,7 @@ from torch.autograd.function import once_differentiable
 
 from .errors import NonFiniteError, ShapeError, SingularProblemError, UnknownOptionError
 from .qp import BoxQPResult, QPNotConvergedError, box_qp
+from .storage import RebindCounted
 
 __all__ = ["MultipleModelMPC", "MPCResult", "QPNotConvergedError", "BoxQPResult", "box_qp", "spd_solve"]
 
@@ -238,7 +239,7 @@ def _shape(name: str, t: Tensor, shape: tuple) -> None:
         raise ShapeError(f"{name}: expected shape {shape}, got {tuple(t.shape)}")
 
 
-class MultipleModelMPC(nn.Module):
+class MultipleModelMPC(RebindCounted):
     """Weighted multiple-model MPC with the analytic solution of Eq. 31 (see module docstring).
 
     Parameters

@@ -19,6 +19,7 @@ import torch
 from torch import Tensor, nn
 
 from .errors import NonFiniteError, ShapeError, UnknownOptionError
+from .storage import RebindCounted
 
 __all__ = ["BPWeightingNetwork", "SlipPriorTempering", "default_prior_width", "check_output_bound", "BayesianWeighting",
            "FixedWeighting", "SlipScheduledWeighting",
@@ -148,7 +149,7 @@ _HIDDEN = {"tanh": torch.tanh, "sigmoid": torch.sigmoid}
 _OUTPUTS = ("softmax", "normalized_g", "raw_g")
 
 
-class BPWeightingNetwork(nn.Module):
+class BPWeightingNetwork(RebindCounted):
     """The paper's BP network (Eq. 32): ``x -> O^H = f(W^H x + b^H) -> O^O = g(W^O O^H + b^O)``.
 
     Its outputs are the model weights ``w_l = O^O_l`` (Eq. 33), optionally with a floor:
@@ -407,7 +408,7 @@ class BPWeightingNetwork(nn.Module):
 
 
 # ---------------------------------------------------------------------- Bayesian
-class BayesianWeighting(nn.Module):
+class BayesianWeighting(RebindCounted):
     """Bayesian model probabilities of BDM-MPC (reference-data.md section 6), in log space.
 
     Recursion per step, for residuals ``e_j`` (the model innovations ``y(k) - yhat_j(k|k-1)``)::

@@ -1,0 +1,173 @@
+"""The compiled backend of the controllers: :mod:`torchmpc.kernel` bound to a controller's storage.
+
+:class:`KernelBinding` holds numpy views of the controller's own parameter and buffer tensors
+(``Tensor.numpy()`` shares memory), the kernel's constants and options, the caller's input views
+and preallocated outputs, so that one call costs the kernel and the argument passing only. It is
+derived again when a bound tensor was assigned anew (:class:`torchmpc.storage.RebindCounted`:
+the modules' rebinding counts are compared at each call, :func:`binding`).
+
+The outputs of a compiled step (:class:`KernelBinding.step`) and of a compiled update
+(``E``) are persistent views of the binding's storage: the next call overwrites them.
+``ADMMPC.step`` / ``ADMMPC.learn`` return copies; ``step_trusted``, ``learn_guarded`` and
+``filter_step`` (the hot path) return the views.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from . import kernel
+
+__all__ = ["KernelBinding", "binding"]
+
+#: the bound state tensors: (submodule, buffer name), "" = the controller itself
+_STATE = (("kalman", "x_post"), ("kalman", "x_prior"), ("kalman", "e"), ("kalman", "steps"), ("", "u_prev"),
+          ("", "h_x_prev"), ("", "k"), ("", "p_feat"), ("", "p_x"), ("", "p_up"), ("", "p_hx"), ("", "p_hy"),
+          ("", "p_R"), ("", "p_valid"))
+
+
+def _rebind_key(ctrl) -> tuple:
+    return (ctrl.__dict__.get("_rebinds", 0), ctrl._modules["kalman"].__dict__.get("_rebinds", 0),
+            ctrl._mpc.__dict__.get("_rebinds", 0), ctrl._net.__dict__.get("_rebinds", 0))
+
+
+def binding(ctrl) -> "KernelBinding":
+    """The controller's binding, derived again if one of its modules rebound a tensor."""
+    kb = ctrl.__dict__["_kbind"]
+    if kb is None or kb.key != _rebind_key(ctrl):
+        kb = ctrl.__dict__["_kbind"] = KernelBinding(ctrl)
+    return kb
+
+
+class KernelBinding:
+    """The kernel's views of one ADM-MPC controller's state, its constants, options and outputs."""
+
+    def __init__(self, ctrl):
+        bf, kbb = ctrl._buffers, ctrl._modules["kalman"]._buffers
+        # own, contiguous storage for every state tensor (a torch step may leave aliases and views)
+        for mod, name in _STATE:
+            d = kbb if mod else bf
+            t = d[name]
+            d[name] = torch.empty(t.shape, dtype=t.dtype).copy_(t)
+        self.key = _rebind_key(ctrl)
+        st = [(kbb if mod else bf)[name].numpy() for mod, name in _STATE]
+        for i in (3, 6, 13):                                   # 0-dim counters and flag as (1,) views
+            st[i] = st[i].reshape(1)
+        self.p_R = st[12]                                      # (B, Np, ny)
+        st[12] = st[12].reshape(ctrl.B, -1)                    # p_R as (B, Np*ny)
+        self.k, self.p_feat, self.p_valid = st[6], st[7], st[13]
+        net, mpc = ctrl._net, ctrl._mpc
+        self.mpc = mpc
+        xr = mpc.reference_rows.numpy()
+        ops = mpc.kernel_operators()
+        prior = net.prior
+        c = net.output_bound
+        iopt = np.zeros(11, dtype=np.int64)
+        iopt[0] = 0 if net.hidden == "tanh" else 1
+        iopt[1] = kernel.PATH_CODES[ctrl._path]
+        iopt[2] = prior is not None
+        iopt[3] = 0 if prior is None else prior.feature_index
+        iopt[4] = mpc.bounded
+        iopt[5] = mpc.qp_max_iter
+        iopt[10] = net.Q
+        self.iopt = iopt
+        self.fopt = fopt = np.array([0.0 if c is None else c, net.w_min, 1.0 if prior is None else prior.width,
+                                     1.0 if prior is None else prior.feature_scale])
+        prior_S = np.zeros(ctrl.n) if prior is None else np.array(prior.bank_slips, dtype=np.float64)
+        kal = ctrl._modules["kalman"]
+        a = lambda t: t.detach().contiguous().numpy()  # noqa: E731
+        T = lambda x: np.ascontiguousarray(x.transpose(0, 2, 1))  # noqa: E731  (inner loops over outputs)
+        const = (T(a(bf["_Mall"])), a(bf["_Hc"]), a(kal.H), a(kal.g), a(kal.L), a(ctrl._fscale))
+        self.mpc_ops = mpc_ops = (T(ops["Z"]), ops["c"], ops["Theta"], ops["wy"], ops["wu"], ops["lb"], ops["ub"], xr)
+        self.theta_p = theta_p = net._parameters["theta"]
+        self.theta_shape = tuple(theta_p.shape)
+        self.pre = const + mpc_ops + (theta_p.detach().numpy(), prior_S, iopt, fopt)
+        self.post = (st[0], st[1], st[2], st[4], st[5], st[3], st[7], st[8], st[9], st[10], st[11], st[12], st[13])
+        self.learn_args = (bf["J_sign"].numpy(), theta_p.detach().numpy(), prior_S)
+        self.pending = self.post[6:]
+        # preallocated outputs: u, w, e, dU, ybar concatenated over the batch, and their tensor views
+        B, nu, n, ny, Np = ctrl.B, ctrl.nu, ctrl.n, ctrl.ny, ctrl.Np
+        sizes = (B * nu, B * n, B * n * ny, B * mpc.m, B * mpc.P)
+        o = np.cumsum((0,) + sizes)
+        self.out = np.empty(o[-1])
+        self.views = self._views(self.out, o, (B, nu, n, ny, Np, mpc.Nu))
+        self._o, self._dims = o, (B, nu, n, ny, Np, mpc.Nu)
+        self.E = np.empty(B)
+        self.E_t = torch.from_numpy(self.E)
+        self.zero_slip = torch.zeros(B, dtype=torch.float64)
+        self._opt_views = [None] * 4
+        self.inputs = [None] * 8     # the caller's y, i_T, slip, R and their numpy views (kept while the same)
+
+    @staticmethod
+    def _views(out, o, dims):
+        B, nu, n, ny, Np, Nu = dims
+        f = torch.from_numpy
+        yb = out[o[4]:o[5]].reshape(B, Np, ny)
+        return (f(out[:o[1]].reshape(B, nu)), f(yb[:, 0]), f(out[o[1]:o[2]].reshape(B, n)),
+                f(out[o[2]:o[3]].reshape(B, n, ny)), f(out[o[3]:o[4]].reshape(B, Nu, nu)), f(yb))
+
+    def output_copies(self) -> tuple:
+        """Copies of the last step's outputs ``(u, y_pred, weights, innovations, dU, y_bar)``."""
+        return self._views(self.out.copy(), self._o, self._dims)
+
+    def _input_views(self, y, i_T, slip, R):
+        c = self.inputs
+        if c[0] is not y or c[2] is not i_T or c[4] is not slip or c[6] is not R:
+            c[:] = [y, y.numpy(), i_T, i_T.numpy(), slip, slip.numpy(), R, R.numpy()]
+        return c
+
+    def step(self, y, i_T, R, slip, features) -> int:
+        """``kernel.adm_step`` on the bound state (outputs in :attr:`views`); its return code."""
+        iopt, mpc = self.iopt, self.mpc
+        iopt[5], iopt[9] = mpc.qp_max_iter, mpc.on_qp_failure == "raise"
+        iopt[8] = features is not None
+        if features is not None:
+            np.copyto(self.p_feat, features.numpy())
+        c = self._input_views(y, i_T, self.zero_slip if slip is None else slip, R)
+        np.copyto(self.p_R, c[7])                           # the reference of this step
+        return kernel.adm_step(c[1], c[3], c[5], self.k, *self.pre, *self.post, self.out)
+
+    def learn(self, y, grad_limit: float, opt, record: tuple):
+        """``kernel.adm_learn`` on the bound state with the optimiser's hyper-parameters and
+        momentum buffer: ``(E view or None, grad_norm, status, recorded gradients or None)``."""
+        if not self.p_valid[0]:                  # no pending prediction
+            return None, math.nan, "none", None
+        iopt, fopt = self.iopt, self.fopt
+        iopt[5] = self.mpc.qp_max_iter
+        theta_p = self.theta_p
+        state = opt.state[theta_p]
+        buf_t = state.get("momentum_buffer")
+        g_t = theta_p.grad
+        first = buf_t is None
+        m = self._opt_views                      # numpy views of the buffer and gradient, kept while the same
+        if m[0] is not buf_t or m[2] is not g_t:
+            m[:] = [buf_t, None if first else buf_t.numpy(), g_t, None if g_t is None else g_t.numpy()]
+        buf = np.zeros(self.theta_shape) if first else m[1]
+        grad = np.empty(self.theta_shape) if g_t is None else m[3]
+        group = opt.param_groups[0]
+        c = self.inputs
+        yn = c[1] if c[0] is y else y.numpy()
+        E, ops, args, pending = self.E, self.mpc_ops, self.learn_args, self.pending
+        rec = None
+        if record:        # diagnostics: each recorded path's gradient, not applied
+            rec = {}
+            for path in record:
+                io = iopt.copy()
+                io[1] = kernel.PATH_CODES[path]
+                g = np.empty(self.theta_shape)
+                kernel.adm_learn(yn, 0.0, 0.0, 0.0, True, False, *ops, *args, io, fopt, *pending, buf, g, E)
+                rec[path] = torch.from_numpy(g)
+        status, gn = kernel.adm_learn(yn, float(grad_limit), float(group["lr"]), float(group["momentum"]), first,
+                                      True, *ops, *args, iopt, fopt, *pending, buf, grad, E)
+        if status == 0:
+            return None, math.nan, "none", rec
+        if status == 2:
+            return None, math.nan, "nonfinite", rec
+        if status == 1:
+            if first:
+                state["momentum_buffer"] = torch.from_numpy(buf)
+            if g_t is None:
+                theta_p.grad = torch.from_numpy(grad)
+        return self.E_t, gn, kernel.STATUS[status], rec
