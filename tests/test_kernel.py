@@ -1,10 +1,12 @@
-"""The compiled ADM-MPC kernel (``torchmpc.kernel``) equals the torch reference (``backend="torch"``).
+"""The compiled controller kernel (``torchmpc.kernel``) equals the torch reference (``backend="torch"``).
 
 One closed loop per configuration on the synthetic bank (``torchmpc.benchmarks``), both backends
 side by side on the same plant inputs: the inputs, weights, innovations, predictions, network
 parameters, momentum buffers and filter states agree to 1e-12 relative (to each quantity's own
 magnitude over the run) at every sample. The run visits active input bounds and samples without,
-updates skipped by ``grad_limit`` and several turbines.
+updates skipped by ``grad_limit`` and several turbines. The same for BDM-MPC (the Bayesian
+weights, ``BayesianWeighting.update``, in the kernel) and for the filter bank alone
+(``filter_step``, the trainer's warm start).
 
 The momentum buffer is compared by the step it makes on the parameters (``eta * buf`` against
 ``theta``): it is a sum of raw gradients, each formed from the prediction error ``y - ybar``
@@ -17,7 +19,7 @@ import pytest
 import torch
 
 from torchmpc.benchmarks import AffinePlant, synthetic_model_bank
-from torchmpc.controller import ADMMPC, ControllerConfig
+from torchmpc.controller import ADMMPC, BDMMPC, ControllerConfig
 from torchmpc.errors import UnknownOptionError
 
 LIM = 0.3
@@ -33,15 +35,37 @@ CONFIGS = {
 }
 
 
+def _reference(k, B):
+    ph = torch.arange(B, dtype=torch.float64)
+    return torch.stack((0.5 + 0.1 * torch.sin(k / 25 + ph), 0.1 + 0.1 * torch.cos(k / 40 + 2 * ph)), 1)
+
+
+def _active(u_prev, dU):
+    """Whether an input bound is active in the solution (u(k) or a later cumulative input)."""
+    cum = u_prev.unsqueeze(1) + dU[:, 1:].cumsum(1)
+    return bool((u_prev.abs() >= LIM - 1e-12).any() or (cum.abs() >= LIM - 1e-12).any())
+
+
+def _assert_equal(rows, names, scales=None):
+    """Each quantity of the reference (``row[0]``) and the kernel (``row[1]``) over the run agree to
+    1e-12 relative to the reference's magnitude over the run (or ``scales[name]``)."""
+    for q, qname in enumerate(names):
+        a = torch.stack([r[0][q] for r in rows])
+        b = torch.stack([r[1][q] for r in rows])
+        scale = (scales or {}).get(qname) or float(a.abs().max())
+        assert scale > 0, qname
+        err = float((a - b).abs().max())
+        assert err <= 1e-12 * scale, f"{qname}: max difference {err:.3g} at magnitude {scale:.3g}"
+
+
 def _run(B, steps, grad_limit, cfg):
     bank, _ = synthetic_model_bank()
     ctrls = [ADMMPC(bank, batch=B, config=ControllerConfig(**cfg, backend=be)) for be in ("torch", "compiled")]
     assert [c.backend for c in ctrls] == ["torch", "compiled"]
     plants = [AffinePlant(bank, [0, 0, 1.0, 0, 0], batch=B) for _ in ctrls]
     rows, statuses, active = [], [], 0
-    ph = torch.arange(B, dtype=torch.float64)
     for k in range(steps):
-        r = torch.stack((0.5 + 0.1 * torch.sin(k / 25 + ph), 0.1 + 0.1 * torch.cos(k / 40 + 2 * ph)), 1)
+        r = _reference(k, B)
         row = []
         for ctrl, plant in zip(ctrls, plants):
             y, i_T, slip = plant.measure()
@@ -56,8 +80,7 @@ def _run(B, steps, grad_limit, cfg):
                         ctrl.h_x_prev, torch.zeros(B) if E is None else E])
             row[-1] = [t.clone() for t in row[-1]]
             statuses.append(status)
-        cum = row[0][9].unsqueeze(1) + row[0][4][:, 1:].cumsum(1)
-        active += bool((row[0][0].abs() >= LIM - 1e-12).any() or (cum.abs() >= LIM - 1e-12).any())
+        active += _active(row[0][9], row[0][4])
         rows.append(row)
     return rows, statuses, active
 
@@ -82,17 +105,9 @@ def test_compiled_kernel_equals_the_torch_reference_in_closed_loop(name, steps, 
     assert 0 < active < steps                                        # bounds active at some samples only
     names = ("u", "weights", "innovations", "y_bar", "dU", "theta", "momentum", "x_post", "x_prior", "u_prev",
              "h_x_prev", "E")
-    for q, qname in enumerate(names):
-        a = torch.stack([r[0][q] for r in rows])
-        b = torch.stack([r[1][q] for r in rows])
-        if qname == "momentum":                 # the step eta * buf on theta (module docstring)
-            a, b = a * cfg["eta"], b * cfg["eta"]
-            scale = float(torch.stack([r[0][5] for r in rows]).abs().max())
-        else:
-            scale = float(a.abs().max())
-        assert scale > 0, qname
-        err = float((a - b).abs().max())
-        assert err <= 1e-12 * scale, f"{qname}: max difference {err:.3g} at magnitude {scale:.3g}"
+    for r in rows:                 # the momentum buffer by the step eta * buf on theta (module docstring)
+        r[0][6], r[1][6] = r[0][6] * cfg["eta"], r[1][6] * cfg["eta"]
+    _assert_equal(rows, names, {"momentum": float(torch.stack([r[0][5] for r in rows]).abs().max())})
     # the learning moved the parameters (the comparison above is not of a frozen network)
     moved = float((rows[-1][0][5] - rows[0][0][5]).abs().max())
     assert moved > 1e-3 * float(rows[0][0][5].abs().max())
@@ -111,3 +126,101 @@ def test_backend_option_is_checked():
     with pytest.raises(UnknownOptionError, match="backend"):
         ctrl.backend = "fast"
     assert math.isfinite(float(ctrl.step(torch.zeros(1, 2), torch.zeros(1, 2), torch.zeros(1, 2), torch.zeros(1)).u.sum()))
+
+
+@pytest.mark.parametrize("bayes_K", [None, 3e4])
+def test_compiled_bdm_equals_the_torch_reference_in_closed_loop(bayes_K, one_thread):
+    """BDM-MPC on both backends side by side (per-model K = S_j^-1, and a scalar K): inputs,
+    weights, innovations, predictions, log-probabilities and filter states to 1e-12 relative, over
+    a run with active bounds at some samples, models at the probability floor and weights that move.
+
+    The log-probabilities are compared at the magnitude of the un-normalised update
+    ``log p - e' K e / 2`` they are formed from (up to ~1e4 here, against ~7 after normalisation):
+    its rounding is what two summation orders of ``e' K e`` leave in them."""
+    B, steps = 3, 150
+    bank, _ = synthetic_model_bank()
+    cfg = dict(u_min=(-LIM, -LIM), u_max=(LIM, LIM), bayes_K=bayes_K)
+    ctrls = [BDMMPC(bank, batch=B, config=ControllerConfig(**cfg, backend=be)) for be in ("torch", "compiled")]
+    assert [c.backend for c in ctrls] == ["torch", "compiled"]
+    plants = [AffinePlant(bank, [0, 0.5, 0.5, 0, 0], batch=B) for _ in ctrls]
+    rows, active, lp_scale = [], 0, 0.0
+    for k in range(steps):
+        row = []
+        lp0 = ctrls[0].weighting.log_p.clone()
+        for ctrl, plant in zip(ctrls, plants):
+            y, i_T, _ = plant.measure()
+            res = ctrl.step(y, i_T, _reference(k, B))
+            plant.step(res.u)
+            kb = ctrl.kalman
+            row.append([t.clone() for t in (res.u, res.weights, res.innovations, res.y_bar, res.dU,
+                                            ctrl.weighting.log_p, kb.x_post, kb.x_prior, ctrl.u_prev, ctrl.h_x_prev)])
+        active += _active(row[0][8], row[0][4])
+        rows.append(row)
+        e, K = row[0][2], ctrls[0].weighting.K
+        quad = torch.einsum("bni,nij,bnj->bn", e, K, e) if K.dim() == 3 else K * (e * e).sum(2)
+        lp_scale = max(lp_scale, float((lp0 - 0.5 * quad).abs().max()))
+    assert 0 < active < steps
+    w = torch.stack([r[0][1] for r in rows])
+    assert bool((w == 0).any()) and float((w[-1] - w[0]).abs().max()) > 0.1     # the floor, and moving weights
+    _assert_equal(rows, ("u", "weights", "innovations", "y_bar", "dU", "log_p", "x_post", "x_prior", "u_prev",
+                         "h_x_prev"), {"log_p": lp_scale})
+
+
+@pytest.mark.parametrize("cls", [ADMMPC, BDMMPC])
+def test_compiled_filter_step_equals_the_torch_reference(cls):
+    """``filter_step`` (the trainer's warm start) on both backends: the filter states, the coupling
+    memory and the counters agree, and so does the first decision after it; the compiled filter
+    writes the bank's own storage in place."""
+    B = 2
+    bank, _ = synthetic_model_bank()
+    ctrls = [cls(bank, batch=B, config=ControllerConfig(backend=be)) for be in ("torch", "compiled")]
+    plant = AffinePlant(bank, [0, 0, 1.0, 0, 0], batch=B)
+    y, i_T, slip = plant.measure()
+    x_post = None
+    for k in range(30):
+        for c in ctrls:
+            c.filter_step(y + 1e-3 * math.sin(k / 3), i_T)
+        x_post = ctrls[1].kalman.x_post if x_post is None else x_post
+    assert ctrls[1].kalman.x_post is x_post              # in place: the same tensor after 29 more steps
+    rows = [[[t.clone() for t in (c.kalman.x_post, c.kalman.x_prior, c.kalman.e, c.h_x_prev)] for c in ctrls]]
+    _assert_equal(rows, ("x_post", "x_prior", "e", "h_x_prev"))
+    assert [int(c.k) for c in ctrls] == [30, 30] and [int(c.kalman.steps) for c in ctrls] == [30, 30]
+    res = [c.step(y, i_T, _reference(0, B), slip, learn=False) for c in ctrls]
+    _assert_equal([[[r.u, r.weights] for r in res]], ("u", "weights"))
+
+
+def test_compiled_step_sees_state_assigned_from_outside():
+    """A state tensor assigned anew from outside (``ctrl.u_prev = t``, ``ctrl.kalman.x_post = t``,
+    as a study does to start from a given state) is what the next compiled step uses."""
+    B = 2
+    bank, _ = synthetic_model_bank()
+    ctrls = [ADMMPC(bank, batch=B, config=ControllerConfig(backend=be)) for be in ("torch", "compiled")]
+    plant = AffinePlant(bank, [0, 0, 1.0, 0, 0], batch=B)
+    y, i_T, slip = plant.measure()
+    for c in ctrls:
+        for k in range(3):
+            c.step(y, i_T, _reference(k, B), slip)
+    x = ctrls[0].kalman.x_post + 0.01
+    u = ctrls[0].u_prev - 0.05
+    for c in ctrls:
+        c.kalman.x_post = x.clone()
+        c.u_prev = u.clone()
+    res = [c.step(y, i_T, _reference(3, B), slip) for c in ctrls]
+    _assert_equal([[[r.u, r.weights, r.innovations] for r in res]], ("u", "weights", "innovations"))
+
+
+def test_compiled_outputs_step_copies_step_trusted_views():
+    """``step`` returns tensors of its own; ``step_trusted`` the controller's output storage, which
+    the next step overwrites (``torchmpc.compiled``)."""
+    bank, _ = synthetic_model_bank()
+    c = ADMMPC(bank, batch=1)
+    plant = AffinePlant(bank, [0, 0, 1.0, 0, 0], batch=1)
+    y, i_T, slip = plant.measure()
+    R = _reference(0, 1).unsqueeze(1).expand(1, c.Np, c.ny)
+    r1 = c.step(y, i_T, _reference(0, 1), slip)
+    u1 = r1.u.clone()
+    t1 = c.step_trusted(y + 0.01, i_T, R, slip)
+    tu = t1.u.clone()
+    t2 = c.step_trusted(y - 0.01, i_T, R, slip)
+    assert torch.equal(r1.u, u1)                                  # step's result: not overwritten
+    assert t2.u is t1.u and not torch.equal(t1.u, tu)             # step_trusted's: the same storage, overwritten

@@ -19,76 +19,103 @@ import numpy as np
 import torch
 
 from . import kernel
+from .errors import NonFiniteError, ShapeError
 
 __all__ = ["KernelBinding", "binding"]
 
-#: the bound state tensors: (submodule, buffer name), "" = the controller itself
+#: the bound state tensors: (submodule, buffer name), "" = the controller itself; ADM-MPC's stored
+#: prediction inputs (``p_*``) and BDM-MPC's log-probabilities where the controller has them
 _STATE = (("kalman", "x_post"), ("kalman", "x_prior"), ("kalman", "e"), ("kalman", "steps"), ("", "u_prev"),
           ("", "h_x_prev"), ("", "k"), ("", "p_feat"), ("", "p_x"), ("", "p_up"), ("", "p_hx"), ("", "p_hy"),
-          ("", "p_R"), ("", "p_valid"))
+          ("", "p_R"), ("", "p_valid"), ("weighting", "log_p"), ("weighting", "K"))
 
 
-def _rebind_key(ctrl) -> tuple:
-    return (ctrl.__dict__.get("_rebinds", 0), ctrl._modules["kalman"].__dict__.get("_rebinds", 0),
-            ctrl._mpc.__dict__.get("_rebinds", 0), ctrl._net.__dict__.get("_rebinds", 0))
+def _key(mods) -> tuple:
+    a, b, c, d = mods
+    return (a.__dict__.get("_rebinds", 0), b.__dict__.get("_rebinds", 0), c.__dict__.get("_rebinds", 0),
+            d.__dict__.get("_rebinds", 0))
 
 
 def binding(ctrl) -> "KernelBinding":
     """The controller's binding, derived again if one of its modules rebound a tensor."""
     kb = ctrl.__dict__["_kbind"]
-    if kb is None or kb.key != _rebind_key(ctrl):
+    if kb is None or kb.key != _key(kb.mods):
         kb = ctrl.__dict__["_kbind"] = KernelBinding(ctrl)
     return kb
 
 
 class KernelBinding:
-    """The kernel's views of one ADM-MPC controller's state, its constants, options and outputs."""
+    """The kernel's views of one controller's state (ADM-MPC or BDM-MPC), its constants, options
+    and outputs."""
 
     def __init__(self, ctrl):
-        bf, kbb = ctrl._buffers, ctrl._modules["kalman"]._buffers
-        # own, contiguous storage for every state tensor (a torch step may leave aliases and views)
+        m = ctrl._modules
+        adm = ctrl.learns
+        wmod = m["network"] if adm else m["weighting"]
+        self.mods = (ctrl, m["kalman"], m["mpc"], wmod)
+        dicts = {"": ctrl._buffers, "kalman": m["kalman"]._buffers, "weighting": wmod._buffers}
+        B, nu, n, ny, Np, nxa, nx = ctrl.B, ctrl.nu, ctrl.n, ctrl.ny, ctrl.Np, ctrl.bank.nxa, ctrl.bank.nx
+        f64 = torch.float64
+        scratch = {"p_feat": (B, 0), "p_x": (B, n, nxa), "p_up": (B, nu), "p_hx": (B, n, nx), "p_hy": (B, n, ny),
+                   "p_R": (B, Np, ny), "p_valid": (), "log_p": (B, n), "K": ()}
+        st = []
         for mod, name in _STATE:
-            d = kbb if mod else bf
-            t = d[name]
-            d[name] = torch.empty(t.shape, dtype=t.dtype).copy_(t)
-        self.key = _rebind_key(ctrl)
-        st = [(kbb if mod else bf)[name].numpy() for mod, name in _STATE]
+            d = dicts[mod]
+            if name in d:       # own, contiguous storage (a torch step may leave aliases and views)
+                t = d[name]
+                d[name] = t = torch.empty(t.shape, dtype=t.dtype).copy_(t)
+            else:               # what this controller does not have: scratch storage for the kernel
+                t = torch.zeros(scratch[name], dtype=torch.bool if name == "p_valid" else f64)
+            st.append(t.numpy())
+        self.key = _key(self.mods)
         for i in (3, 6, 13):                                   # 0-dim counters and flag as (1,) views
             st[i] = st[i].reshape(1)
         self.p_R = st[12]                                      # (B, Np, ny)
-        st[12] = st[12].reshape(ctrl.B, -1)                    # p_R as (B, Np*ny)
+        st[12] = st[12].reshape(B, -1)                         # p_R as (B, Np*ny)
         self.k, self.p_feat, self.p_valid = st[6], st[7], st[13]
-        net, mpc = ctrl._net, ctrl._mpc
-        self.mpc = mpc
+        Kb = st[15].reshape(-1)                                # the Bayesian factor, flattened (a view)
+        self.mpc = mpc = m["mpc"]
         xr = mpc.reference_rows.numpy()
         ops = mpc.kernel_operators()
-        prior = net.prior
-        c = net.output_bound
-        iopt = np.zeros(11, dtype=np.int64)
-        iopt[0] = 0 if net.hidden == "tanh" else 1
-        iopt[1] = kernel.PATH_CODES[ctrl._path]
-        iopt[2] = prior is not None
-        iopt[3] = 0 if prior is None else prior.feature_index
+        iopt = np.zeros(13, dtype=np.int64)
+        fopt = np.zeros(6)
         iopt[4] = mpc.bounded
         iopt[5] = mpc.qp_max_iter
-        iopt[10] = net.Q
-        self.iopt = iopt
-        self.fopt = fopt = np.array([0.0 if c is None else c, net.w_min, 1.0 if prior is None else prior.width,
-                                     1.0 if prior is None else prior.feature_scale])
-        prior_S = np.zeros(ctrl.n) if prior is None else np.array(prior.bank_slips, dtype=np.float64)
-        kal = ctrl._modules["kalman"]
+        if adm:
+            net = wmod
+            prior = net.prior
+            c = net.output_bound
+            iopt[0] = 0 if net.hidden == "tanh" else 1
+            iopt[1] = kernel.PATH_CODES[ctrl._path]
+            iopt[2] = prior is not None
+            iopt[3] = 0 if prior is None else prior.feature_index
+            iopt[10] = net.Q
+            fopt[:4] = (0.0 if c is None else c, net.w_min, 1.0 if prior is None else prior.width,
+                        1.0 if prior is None else prior.feature_scale)
+            prior_S = np.zeros(n) if prior is None else np.array(prior.bank_slips, dtype=np.float64)
+            self.theta_p = theta_p = net._parameters["theta"]
+            theta = theta_p.detach().numpy()
+            fscale = ctrl._fscale.numpy()
+        else:
+            iopt[8] = 1                                        # no features
+            iopt[11] = 1
+            iopt[12] = wmod.K.dim()
+            fopt[4:] = (wmod.delta, wmod.floor_tol)
+            prior_S, theta, fscale, self.theta_p = np.zeros(n), np.zeros((1, 0)), np.zeros(0), None
+        self.iopt, self.fopt = iopt, fopt
+        kal = m["kalman"]
         a = lambda t: t.detach().contiguous().numpy()  # noqa: E731
         T = lambda x: np.ascontiguousarray(x.transpose(0, 2, 1))  # noqa: E731  (inner loops over outputs)
-        const = (T(a(bf["_Mall"])), a(bf["_Hc"]), a(kal.H), a(kal.g), a(kal.L), a(ctrl._fscale))
+        bf = ctrl._buffers
+        const = (T(a(bf["_Mall"])), a(bf["_Hc"]), a(kal.H), a(kal.g), a(kal.L), fscale)
         self.mpc_ops = mpc_ops = (T(ops["Z"]), ops["c"], ops["Theta"], ops["wy"], ops["wu"], ops["lb"], ops["ub"], xr)
-        self.theta_p = theta_p = net._parameters["theta"]
-        self.theta_shape = tuple(theta_p.shape)
-        self.pre = const + mpc_ops + (theta_p.detach().numpy(), prior_S, iopt, fopt)
-        self.post = (st[0], st[1], st[2], st[4], st[5], st[3], st[7], st[8], st[9], st[10], st[11], st[12], st[13])
-        self.learn_args = (bf["J_sign"].numpy(), theta_p.detach().numpy(), prior_S)
-        self.pending = self.post[6:]
+        self.theta_shape = theta.shape
+        self.pre = const + mpc_ops + (theta, prior_S, Kb, iopt, fopt)
+        self.post = (st[0], st[1], st[2], st[4], st[5], st[3], st[7], st[8], st[9], st[10], st[11], st[12], st[13],
+                     st[14])
+        self.learn_args = (bf["J_sign"].numpy(), theta, prior_S) if adm else None
+        self.pending = self.post[6:13]
         # preallocated outputs: u, w, e, dU, ybar concatenated over the batch, and their tensor views
-        B, nu, n, ny, Np = ctrl.B, ctrl.nu, ctrl.n, ctrl.ny, ctrl.Np
         sizes = (B * nu, B * n, B * n * ny, B * mpc.m, B * mpc.P)
         o = np.cumsum((0,) + sizes)
         self.out = np.empty(o[-1])
@@ -96,8 +123,9 @@ class KernelBinding:
         self._o, self._dims = o, (B, nu, n, ny, Np, mpc.Nu)
         self.E = np.empty(B)
         self.E_t = torch.from_numpy(self.E)
-        self.zero_slip = torch.zeros(B, dtype=torch.float64)
+        self.zero_slip = torch.zeros(B, dtype=f64)
         self._opt_views = [None] * 4
+        self._y_shape, self._i_shape, self._none = (B, ny), (B, ctrl.ni), np.empty(0)
         self.inputs = [None] * 8     # the caller's y, i_T, slip, R and their numpy views (kept while the same)
 
     @staticmethod
@@ -118,11 +146,36 @@ class KernelBinding:
             c[:] = [y, y.numpy(), i_T, i_T.numpy(), slip, slip.numpy(), R, R.numpy()]
         return c
 
+    def inputs_finite(self, y, i_T, R, slip) -> bool:
+        """Whether the step's inputs are all finite (one compiled test on their numpy views)."""
+        c = self._input_views(y, i_T, self.zero_slip if slip is None else slip, R)
+        return kernel.all_finite(c[1], c[3], c[5], c[7])
+
+    def filter_step(self, y, i_T) -> None:
+        """``kernel.filter_step`` on the bound state; ``y (B, ny)``, ``i_T (B, ni)`` float64 tensors.
+
+        Raises
+        ------
+        ShapeError, NonFiniteError
+            Another shape or dtype; NaN or infinite entries (nothing is written).
+        """
+        c = self.inputs
+        if c[0] is not y or c[2] is not i_T:
+            for name, t, shape in (("y", y, self._y_shape), ("i_T", i_T, self._i_shape)):
+                if not isinstance(t, torch.Tensor) or tuple(t.shape) != shape or t.dtype != torch.float64:
+                    raise ShapeError(f"{name}: expected a float64 tensor of shape {shape}, got "
+                                     f"{getattr(t, 'dtype', type(t).__name__)} {tuple(getattr(t, 'shape', ()))}")
+            c[:4] = [y, y.detach().numpy(), i_T, i_T.detach().numpy()]
+        if not kernel.all_finite(c[1], c[3], self._none, self._none):
+            raise NonFiniteError("y or i_T contains NaN or infinity (measurements must be finite)")
+        kernel.filter_step(c[1], c[3], self.k, *self.pre[:5], *self.post[:6])
+
     def step(self, y, i_T, R, slip, features) -> int:
         """``kernel.adm_step`` on the bound state (outputs in :attr:`views`); its return code."""
         iopt, mpc = self.iopt, self.mpc
         iopt[5], iopt[9] = mpc.qp_max_iter, mpc.on_qp_failure == "raise"
-        iopt[8] = features is not None
+        if iopt[11] == 0:
+            iopt[8] = features is not None
         if features is not None:
             np.copyto(self.p_feat, features.numpy())
         c = self._input_views(y, i_T, self.zero_slip if slip is None else slip, R)

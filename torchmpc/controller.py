@@ -115,12 +115,13 @@ class ControllerConfig:
         ``(-c, c)`` (``torchmpc.weighting.BPWeightingNetwork(output_bound=c)``), so the weights
         cannot saturate on one model. None (default): the paper's unbounded outputs.
     backend : str
-        ADM-MPC's online step: ``"compiled"`` (the numba kernel of :mod:`torchmpc.kernel`, in place
-        on the module's parameters and buffers), ``"torch"`` (the reference: ``KalmanBank``, the
-        network and ``MultipleModelMPC.forward`` with autograd) or ``"auto"`` (default: compiled
-        where the configuration is supported, :meth:`ADMMPC.kernel_unsupported`; else torch). An
+        The online step of ADM-MPC and BDM-MPC: ``"compiled"`` (the numba kernel of
+        :mod:`torchmpc.kernel`, in place on the module's parameters and buffers), ``"torch"`` (the
+        reference: ``KalmanBank``, the weighting and ``MultipleModelMPC.forward``, ADM-MPC's
+        gradient by autograd) or ``"auto"`` (default: compiled where the configuration is
+        supported, :meth:`ADMMPC.kernel_unsupported`; else torch). An
         explicit ``"compiled"`` on an unsupported configuration raises
-        :class:`~torchmpc.errors.UnknownOptionError` naming the option. BDM-MPC always runs torch.
+        :class:`~torchmpc.errors.UnknownOptionError` naming the option.
     """
 
     W_y: tuple = (1.0, 1.0)
@@ -210,6 +211,7 @@ class _BankController(RebindCounted):
         self.register_buffer("h_x_prev", torch.zeros(batch, self.n, bank.nx, dtype=dt))
         self.register_buffer("k", torch.zeros((), dtype=torch.int64))
         self._graph = None
+        self.__dict__["_compiled"], self.__dict__["_kbind"] = False, None    # the backend: set by the subclass
         # The compiled kernel's estimation operators (torchmpc.kernel; derived, not checkpointed):
         # the coupling operator and the composition of a whole filter step (_estimation_operator)
         kb = self.kalman
@@ -237,16 +239,25 @@ class _BankController(RebindCounted):
         i_T = self._shape("i_T", i_T, (self.ni,))
         r2 = isinstance(r, Tensor) and r.dim() == 2
         r = self._shape("r", r, (self.ny,) if r2 else (self.Np, self.ny))
-        parts = [y, i_T, r if r2 else r.reshape(self.B, -1)]
         if slip is not None:
             slip = self._shape("slip", slip, ())
-            parts.append(slip.unsqueeze(1))
-        if not bool(torch.isfinite(torch.cat(parts, 1)).all()):      # one check for all inputs
-            for name, t in zip(("y", "i_T", "r", "slip"), parts):
-                if not bool(torch.isfinite(t).all()):
+        if r2:     # the held reference over the horizon (a view), kept while the caller passes the same tensor
+            rc = self.__dict__.get("_held")
+            if rc is None or rc[0] is not r:
+                rc = self.__dict__["_held"] = (r, r.unsqueeze(1).expand(self.B, self.Np, self.ny))
+            R = rc[1]
+        else:
+            R = r
+        if self.__dict__.get("_compiled", False):        # one check for all inputs
+            ok = compiled.binding(self).inputs_finite(y, i_T, R, slip)
+        else:
+            parts = (y, i_T, R.reshape(self.B, -1)) + (() if slip is None else (slip.unsqueeze(1),))
+            ok = bool(torch.isfinite(torch.cat(parts, 1)).all())
+        if not ok:
+            for name, t in zip(("y", "i_T", "r", "slip"), (y, i_T, R, slip)):
+                if t is not None and not bool(torch.isfinite(t).all()):
                     raise NonFiniteError(f"{name} contains NaN or infinity (measurements and references "
                                          "must be finite)")
-        R = r.unsqueeze(1).expand(self.B, self.Np, self.ny) if r2 else r
         return y, i_T, R, slip
 
     # ------------------------------------------------------------------ estimation
@@ -271,7 +282,11 @@ class _BankController(RebindCounted):
     def filter_step(self, y: Tensor, i_T: Tensor) -> None:
         """The filter bank alone for one sample (:meth:`estimate`) with the input held: the coupling
         memory and the step counter advance as in :meth:`step`, no decision is made (a warm start
-        of the filters on a plant at rest)."""
+        of the filters on a plant at rest). ``y (B, ny)`` and ``i_T (B, ni)`` are trusted (finite,
+        the bank's dtype), as for :meth:`step_trusted`."""
+        if self.__dict__.get("_compiled", False):
+            compiled.binding(self).filter_step(y, i_T)
+            return
         h_x, _, _, _ = self.estimate(y, i_T)
         bf = self._buffers
         bf["h_x_prev"] = _nograd(h_x)
@@ -360,7 +375,58 @@ class _BankController(RebindCounted):
         """
         return self._step_core(y, i_T, R, slip, None, None)
 
+    # ------------------------------------------------------------------ compiled backend
+    @property
+    def backend(self) -> str:
+        """The backend of the online step: ``"compiled"`` or ``"torch"`` (``ControllerConfig.backend``).
+        Assigning ``"auto"``, ``"compiled"`` or ``"torch"`` switches it (also in the middle of a run:
+        both read and write the same parameters and buffers)."""
+        return "compiled" if self.__dict__["_compiled"] else "torch"
+
+    @backend.setter
+    def backend(self, name: str) -> None:
+        if name not in BACKENDS:
+            raise UnknownOptionError(f"backend: expected one of {BACKENDS}, got {name!r}")
+        bad = self.kernel_unsupported() if name != "torch" else []
+        if name == "compiled" and bad:
+            raise UnknownOptionError(f"backend 'compiled' does not support {', '.join(bad)}; expected "
+                                     "backend 'torch' or 'auto' for this configuration")
+        self.__dict__["_compiled"] = name != "torch" and not bad
+        self.__dict__["_kbind"] = None
+
+    def kernel_unsupported(self) -> list:
+        """The options of this controller that the compiled kernel does not cover (empty: supported):
+        a bank dtype other than float64, a zero move weight (its singularity test is the torch
+        layer's)."""
+        bad = []
+        if self.bank.dtype != torch.float64:
+            bad.append(f"dtype={self.bank.dtype}")
+        if self.mpc.learn_cost:
+            bad.append("learn_cost=True")
+        elif bool((self.mpc.W_u == 0).any()):
+            bad.append("a zero entry of W_u")
+        return bad
+
+    def _kernel_step(self, y: Tensor, i_T: Tensor, R: Tensor, slip: Optional[Tensor], features: Optional[Tensor],
+                     loss) -> StepResult:
+        """:meth:`_torch_step` by the compiled kernel (``torchmpc.kernel.adm_step``); the outputs are
+        the binding's persistent views (:mod:`torchmpc.compiled`)."""
+        kb = compiled.binding(self)
+        nfail = kb.step(y, i_T, R, slip, features)
+        if nfail < 0:     # the reference path raises the error (nothing was written)
+            return self._torch_step(y, i_T, R, slip, features, loss)
+        if nfail:
+            kb.mpc.qp_fallbacks += nfail
+        self.__dict__["_graph"] = None
+        return StepResult(*kb.views, loss)
+
     def _step_core(self, y, i_T, R, slip, features, loss) -> StepResult:
+        if self.__dict__["_compiled"]:
+            return self._kernel_step(y, i_T, R, slip, features, loss)
+        return self._torch_step(y, i_T, R, slip, features, loss)
+
+    def _torch_step(self, y, i_T, R, slip, features, loss) -> StepResult:
+        """The reference step: ``KalmanBank``, the weighting and ``MultipleModelMPC.forward``."""
         h_x, h_y, x, e = self.estimate(y, i_T)
         w, feat, res = self._decide(y, R, slip, e, x, h_x, h_y, features)
         bf = self._buffers
@@ -474,55 +540,17 @@ class ADMMPC(_BankController):
         self.register_buffer("p_valid", torch.zeros((), dtype=torch.bool))
         self._true, self._false = torch.ones((), dtype=torch.bool), torch.zeros((), dtype=torch.bool)
         self._graph = None
-        self._kbind = None
         self.backend = config.backend
 
     # ------------------------------------------------------------------ compiled backend
-    @property
-    def backend(self) -> str:
-        """The backend of the online step: ``"compiled"`` or ``"torch"`` (``ControllerConfig.backend``).
-        Assigning ``"auto"``, ``"compiled"`` or ``"torch"`` switches it (also in the middle of a run:
-        both read and write the same parameters and buffers)."""
-        return "compiled" if self.__dict__["_compiled"] else "torch"
-
-    @backend.setter
-    def backend(self, name: str) -> None:
-        if name not in BACKENDS:
-            raise UnknownOptionError(f"backend: expected one of {BACKENDS}, got {name!r}")
-        bad = self.kernel_unsupported() if name != "torch" else []
-        if name == "compiled" and bad:
-            raise UnknownOptionError(f"backend 'compiled' does not support {', '.join(bad)}; expected "
-                                     "backend 'torch' or 'auto' for this configuration")
-        self.__dict__["_compiled"] = name != "torch" and not bad
-        self.__dict__["_kbind"] = None
-
     def kernel_unsupported(self) -> list:
         """The options of this controller that the compiled kernel does not cover (empty: supported):
-        a network ``output`` other than softmax, a bank dtype other than float64, a zero move weight
-        (its singularity test is the torch layer's)."""
-        bad = []
+        those of the bank controllers (a bank dtype other than float64, a zero move weight) and a
+        network ``output`` other than softmax."""
+        bad = super().kernel_unsupported()
         if self.network.output != "softmax":
-            bad.append(f"output={self.network.output!r}")
-        if self.bank.dtype != torch.float64:
-            bad.append(f"dtype={self.bank.dtype}")
-        if self.mpc.learn_cost:
-            bad.append("learn_cost=True")
-        elif bool((self.mpc.W_u == 0).any()):
-            bad.append("a zero entry of W_u")
+            bad.insert(0, f"output={self.network.output!r}")
         return bad
-
-    def _kernel_step(self, y: Tensor, i_T: Tensor, R: Tensor, slip: Optional[Tensor], features: Optional[Tensor],
-                     loss) -> StepResult:
-        """:meth:`_step_core` by the compiled kernel (``torchmpc.kernel.adm_step``); the outputs are
-        the binding's persistent views (:mod:`torchmpc.compiled`)."""
-        kb = compiled.binding(self)
-        nfail = kb.step(y, i_T, R, slip, features)
-        if nfail < 0:     # the reference path raises the error (nothing was written)
-            return _BankController._step_core(self, y, i_T, R, slip, features, loss)
-        if nfail:
-            kb.mpc.qp_fallbacks += nfail
-        self.__dict__["_graph"] = None
-        return StepResult(*kb.views, loss)
 
     def _kernel_learn(self, y: Tensor, grad_limit: float):
         """:meth:`learn_guarded` by the compiled kernel (``torchmpc.kernel.adm_learn``)."""
@@ -536,7 +564,7 @@ class ADMMPC(_BankController):
             if slip is None and features is None:
                 raise ShapeError("slip: ADM-MPC needs the rotor slip (B,) for its network features")
             return self._kernel_step(y, i_T, R, slip, features, loss)
-        return super()._step_core(y, i_T, R, slip, features, loss)
+        return self._torch_step(y, i_T, R, slip, features, loss)
 
     def _optimizers(self):
         return {"network": self.optimizer}
@@ -722,12 +750,10 @@ class BDMMPC(_BankController):
 
     def __init__(self, bank: ModelBank, batch: int = 1, config: ControllerConfig = ControllerConfig(), *,
                  noise: NoiseModel = NoiseModel(), u0: Optional[Tensor] = None):
-        if config.backend == "compiled":
-            raise UnknownOptionError("backend 'compiled' covers ADM-MPC only; BDM-MPC runs backend 'torch' "
-                                     "(expected backend 'auto' or 'torch')")
         super().__init__(bank, batch, config, noise=noise, u0=u0)
         K = torch.linalg.inv(self.kalman.S) if config.bayes_K is None else config.bayes_K
         self.weighting = BayesianWeighting(self.n, K=K, delta=config.bayes_delta, batch=batch, dtype=bank.dtype)
+        self.backend = config.backend
 
     def _decide(self, y, R, slip, e, x, h_x, h_y, features=None):
         w = self.weighting.update(e)

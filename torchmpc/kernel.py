@@ -7,7 +7,7 @@ configuration is supported, :func:`unsupported_options`) the same step runs here
 on numpy views of the module's own parameter and buffer tensors (``Tensor.numpy()`` shares
 memory), so ``state_dict``, checkpoints and TensorBoard read the same state.
 
-Two entry points, called by ``ADMMPC``:
+Three entry points, called by ``ADMMPC`` through :mod:`torchmpc.compiled`:
 
 :func:`adm_learn`
     Eq. 34-36 with ``y(k)`` against the pending prediction ``ybar(k|k-1)``: the prediction is
@@ -16,6 +16,8 @@ Two entry points, called by ``ADMMPC``:
     vector-Jacobian product of the network and the MPC solve (below), tested (finite, 2-norm at
     most ``grad_limit``) and only then applied as one momentum step of ``torch.optim.SGD``
     semantics (``buf = alpha buf + g`` (``buf = g`` at the first step), ``theta -= eta buf``).
+:func:`filter_step`
+    The filter bank alone (the first part of :func:`adm_step`): the trainer's warm start.
 :func:`adm_step`
     Kalman correct/predict with the coupling terms as one affine operator
     (``ADMMPC._estimation_operator``, the composition of ``KalmanBank``'s matrices, computed once
@@ -52,7 +54,7 @@ import numpy as np
 
 from .qp import ARMIJO_SIGMA, EPS_BIND, KKT_RTOL, N_ALPHA
 
-__all__ = ["adm_step", "adm_learn", "PATH_CODES", "STATUS"]
+__all__ = ["adm_step", "adm_learn", "filter_step", "all_finite", "PATH_CODES", "STATUS"]
 
 #: gradient path -> code of the kernel
 PATH_CODES = {"paper": 0, "paper-literal": 1, "full": 2, "model": 3}
@@ -60,10 +62,26 @@ PATH_CODES = {"paper": 0, "paper-literal": 1, "full": 2, "model": 3}
 STATUS = {0: "none", 1: "updated", 2: "nonfinite", 3: "limit"}
 
 # int options (iopt): 0 hidden (0 tanh, 1 sigmoid), 1 path code, 2 prior (0/1), 3 prior feature
-# index, 4 bounded (0/1), 5 qp_max_iter, 8 features given (in p_feat), 9 raise on a QP fallback (0/1), 10 Q (hidden units)
-# float options (fopt): 0 output bound c (0 = none), 1 w_min, 2 prior width, 3 prior feature scale
+# index, 4 bounded (0/1), 5 qp_max_iter, 8 features given (in p_feat), 9 raise on a QP fallback (0/1), 10 Q (hidden units),
+# 11 weighting (0 the network, 1 Bayesian: BDM-MPC), 12 kind of the Bayesian factor K (:func:`_bayes`)
+# float options (fopt): 0 output bound c (0 = none), 1 w_min, 2 prior width, 3 prior feature scale, 4 Bayesian
+# floor delta, 5 its floor tolerance
 
 _RTOL = max(KKT_RTOL, 64 * float(np.finfo(np.float64).eps))     # box_qp's tolerance in float64
+
+
+@numba.njit(cache=True)
+def _finite(a):
+    for v in a.flat:
+        if not math.isfinite(v):
+            return False
+    return True
+
+
+@numba.njit(cache=True)
+def all_finite(a, b, c, d):
+    """Whether every entry of the four arrays is finite (the controller's input test)."""
+    return _finite(a) and _finite(b) and _finite(c) and _finite(d)
 
 
 @numba.njit(cache=True)
@@ -519,6 +537,55 @@ def _solve_vjp(code, gdU, gyb, R, xr, wy, Yf, yf, Th, WTh, Lk, dU, dUs, act, Dm,
 
 
 @numba.njit(cache=True)
+def _bayes(lp0, est, nxa, ny, K, kind, delta, floor_tol, lp, w):
+    """``BayesianWeighting.update`` for one batch entry: the log-probabilities ``lp0`` (n,) and the
+    innovations ``est[j, nxa:nxa+ny]`` give the new log-probabilities ``lp`` and the weights ``w``.
+    ``K`` is the flattened convergence factor of ``kind`` 0 (scalar), 1 (ny,), 2 (ny, ny) or
+    3 (n, ny, ny). False where an innovation is not finite (the reference raises)."""
+    n = lp0.shape[0]
+    for j in range(n):
+        q = 0.0
+        for i in range(ny):
+            ei = est[j, nxa + i]
+            if not math.isfinite(ei):
+                return False
+            if kind == 0:
+                q += ei * ei
+            elif kind == 1:
+                q += ei * ei * K[i]
+            else:
+                o = 0 if kind == 2 else j * ny * ny
+                a = 0.0
+                for l in range(ny):
+                    a += K[o + i * ny + l] * est[j, nxa + l]
+                q += ei * a
+        if kind == 0:
+            q = K[0] * q
+        lp[j] = lp0[j] - 0.5 * q
+    mx = -np.inf
+    for j in range(n):
+        if lp[j] > mx:
+            mx = lp[j]
+    tot = 0.0
+    for j in range(n):
+        tot += math.exp(lp[j] - mx)
+    lse = mx + math.log(tot)
+    a0, ld = math.log1p(-n * delta), math.log(delta)
+    tot = 0.0
+    for j in range(n):
+        a = lp[j] - lse + a0                 # exact floor: logaddexp(log(1 - n d) + log p, log d)
+        m = max(a, ld)
+        v = m + math.log1p(math.exp(-abs(a - ld)))
+        lp[j] = v
+        p = math.exp(v)
+        w[j] = p if p > delta * (1.0 + floor_tol) else 0.0
+        tot += w[j]
+    for j in range(n):
+        w[j] = w[j] / tot
+    return True
+
+
+@numba.njit(cache=True)
 def _predict(b, theta, feat, x, up, hx, hy, R, xr, ZT, c, Theta, wy, wu, lb, ub, prior_S, iopt, fopt, ws):
     """Network forward and MPC solve of batch entry ``b`` (the ADM-MPC decision); ``ws`` is the
     workspace tuple of :func:`_workspace`. Returns the solve's status (:func:`_solve`)."""
@@ -539,27 +606,15 @@ def _workspace(n, Q, Pi, m):
 
 
 @numba.njit(cache=True)
-def adm_step(y, iT, slip, k, MallT, Hc, H, g, L, fscale, ZT, c, Theta, wy, wu, lb, ub, xr, theta, prior_S,
-             iopt, fopt, x_post, x_prior, e, u_prev, h_x_prev, steps, p_feat, p_x, p_up, p_hx, p_hy, p_R,
-             p_valid, out):
-    """One ADM-MPC step (without learning) for the batch, in place (module docstring).
-
-    ``p_R`` (B, Np*ny) holds the reference of this step on entry (and ``p_feat`` the features if
-    ``iopt[8]``). ``out`` receives, per entry
-    concatenated over the batch: ``u (B, nu)``, ``w (B, n)``, ``e (B, n, ny)``, ``dU (B, m)``,
-    ``ybar (B, Np*ny)``. Nothing is written before every entry has succeeded. Returns the number
-    of safe fallbacks of the box QP, or -1 (a system not positive definite: the caller's
-    reference path raises the error), or -2 (a fallback with ``iopt[9]`` = raise on fallback).
-    """
+def _estimate(y, iT, first, MallT, Hc, H, g, L, x_post, x_prior, u_prev, h_x_prev):
+    """The filter step of every batch entry and model: ``est (B, n, R)`` with the stacked
+    ``[x_{k|k-1}; e_k; x_{k|k}; h_x,k; h_y,k]`` (the operator of ``_BankController._estimation_operator``;
+    at the first step, without a prediction, from ``x_prior`` and the coupling operator ``Hc``)."""
     B, n, nxa = x_post.shape
     ny, nu, ni, nx = y.shape[1], u_prev.shape[1], iT.shape[1], h_x_prev.shape[2]
-    Pi, m = Theta.shape[1], Theta.shape[2]
-    P = p_R.shape[1]
-    M, Q = fscale.shape[0], iopt[10]
     Rr = MallT.shape[2]
     est = np.empty((B, n, Rr))
     z = np.empty(MallT.shape[1])
-    first = k[0] == 0
     for b in range(B):
         for j in range(n):
             if not first:
@@ -619,6 +674,58 @@ def adm_step(y, iT, slip, k, MallT, Hc, H, g, L, fscale, ZT, c, Theta, wy, wu, l
                         a += Hc[j, i, ni + q] * est[b, j, nxa + ny + q]
                     a += Hc[j, i, nc - 1]
                     est[b, j, o + i] = a
+    return est
+
+
+@numba.njit(cache=True)
+def _commit_filter(est, first, x_post, x_prior, e, h_x_prev):
+    """Write the filter state of :func:`_estimate`'s result: ``x_{k|k-1}`` (from the second step),
+    ``x_{k|k}``, the innovations and ``h_x,k``."""
+    B, n, nxa = x_post.shape
+    ny, nx = e.shape[2], h_x_prev.shape[2]
+    for b in range(B):
+        for j in range(n):
+            for i in range(nxa):
+                if not first:
+                    x_prior[b, j, i] = est[b, j, i]
+                x_post[b, j, i] = est[b, j, nxa + ny + i]
+            for i in range(ny):
+                e[b, j, i] = est[b, j, nxa + i]
+            for i in range(nx):
+                h_x_prev[b, j, i] = est[b, j, 2 * nxa + ny + i]
+
+
+@numba.njit(cache=True)
+def filter_step(y, iT, k, MallT, Hc, H, g, L, x_post, x_prior, e, u_prev, h_x_prev, steps):
+    """The filter bank alone for one sample with the input held (``_BankController.filter_step``):
+    :func:`_estimate`, its state written, the step counters advanced."""
+    first = k[0] == 0
+    est = _estimate(y, iT, first, MallT, Hc, H, g, L, x_post, x_prior, u_prev, h_x_prev)
+    _commit_filter(est, first, x_post, x_prior, e, h_x_prev)
+    k[0] += 1
+    steps[0] += 1
+
+
+@numba.njit(cache=True)
+def adm_step(y, iT, slip, k, MallT, Hc, H, g, L, fscale, ZT, c, Theta, wy, wu, lb, ub, xr, theta, prior_S,
+             K, iopt, fopt, x_post, x_prior, e, u_prev, h_x_prev, steps, p_feat, p_x, p_up, p_hx, p_hy, p_R,
+             p_valid, log_p, out):
+    """One ADM-MPC step (without learning) for the batch, in place (module docstring).
+
+    ``p_R`` (B, Np*ny) holds the reference of this step on entry (and ``p_feat`` the features if
+    ``iopt[8]``). ``out`` receives, per entry
+    concatenated over the batch: ``u (B, nu)``, ``w (B, n)``, ``e (B, n, ny)``, ``dU (B, m)``,
+    ``ybar (B, Np*ny)``. Nothing is written before every entry has succeeded. Returns the number
+    of safe fallbacks of the box QP, or -1 (a system not positive definite: the caller's
+    reference path raises the error), or -2 (a fallback with ``iopt[9]`` = raise on fallback).
+    """
+    B, n, nxa = x_post.shape
+    ny, nu, nx = y.shape[1], u_prev.shape[1], h_x_prev.shape[2]
+    Pi, m = Theta.shape[1], Theta.shape[2]
+    P = p_R.shape[1]
+    M, Q = fscale.shape[0], iopt[10]
+    first = k[0] == 0
+    est = _estimate(y, iT, first, MallT, Hc, H, g, L, x_post, x_prior, u_prev, h_x_prev)
     # features, network, MPC
     ws = _workspace(n, Q, Pi, m)
     w_all = np.empty((B, n))
@@ -634,7 +741,9 @@ def adm_step(y, iT, slip, k, MallT, Hc, H, g, L, fscale, ZT, c, Theta, wy, wu, l
         if iopt[8]:                  # the caller's features, in p_feat on entry
             for i in range(M):
                 f[i] = p_feat[b, i]
-    for b in range(B if not iopt[8] else 0):
+    bayes = iopt[11] == 1
+    lp_all = np.empty((B, n))
+    for b in range(B if not (iopt[8] or bayes) else 0):
         f = feat_all[b]
         f[0] = slip[b] * fscale[0]
         for i in range(ny):
@@ -654,8 +763,14 @@ def adm_step(y, iT, slip, k, MallT, Hc, H, g, L, fscale, ZT, c, Theta, wy, wu, l
                 hxb[j, i] = est[b, j, 2 * nxa + ny + i]
             for i in range(ny):
                 hyb[j, i] = est[b, j, 2 * nxa + ny + nx + i]
-        code = _predict(b, theta, f, xb, u_prev[b], hxb, hyb, p_R[b], xr, ZT, c, Theta, wy, wu, lb, ub, prior_S,
-                        iopt, fopt, ws)
+        if bayes:
+            if not _bayes(log_p[b], est[b], nxa, ny, K, iopt[12], fopt[4], fopt[5], lp_all[b], ws[3]):
+                return -1
+            code = _solve(ws[3], xb, u_prev[b], hxb, hyb, p_R[b], xr[0] if xr.shape[0] == 1 else xr[b], ZT, c, Theta,
+                          wy, wu, lb, ub, iopt, ws[4], ws[5], ws[6], ws[7], ws[8], ws[9], ws[10], ws[11], ws[12], ws[13])
+        else:
+            code = _predict(b, theta, f, xb, u_prev[b], hxb, hyb, p_R[b], xr, ZT, c, Theta, wy, wu, lb, ub, prior_S,
+                            iopt, fopt, ws)
         if code < 0:
             return -1
         if code == 3:
@@ -670,19 +785,19 @@ def adm_step(y, iT, slip, k, MallT, Hc, H, g, L, fscale, ZT, c, Theta, wy, wu, l
     oe = ow + B * n
     od = oe + B * n * ny
     oy = od + B * m
+    _commit_filter(est, first, x_post, x_prior, e, h_x_prev)
+    if bayes:
+        for b in range(B):
+            for j in range(n):
+                log_p[b, j] = lp_all[b, j]
     for b in range(B):
         for j in range(n):
             for i in range(nxa):
-                if not first:
-                    x_prior[b, j, i] = est[b, j, i]
-                x_post[b, j, i] = est[b, j, nxa + ny + i]
                 p_x[b, j, i] = est[b, j, nxa + ny + i]
             for i in range(ny):
-                e[b, j, i] = est[b, j, nxa + i]
                 out[oe + (b * n + j) * ny + i] = est[b, j, nxa + i]
                 p_hy[b, j, i] = est[b, j, 2 * nxa + ny + nx + i]
             for i in range(nx):
-                h_x_prev[b, j, i] = est[b, j, 2 * nxa + ny + i]
                 p_hx[b, j, i] = est[b, j, 2 * nxa + ny + i]
             out[ow + b * n + j] = w_all[b, j]
         for i in range(M):
