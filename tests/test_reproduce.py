@@ -145,3 +145,10 @@ def test_default_output_is_a_new_folder_not_the_reference(tmp_path, monkeypatch,
     assert "writing into runs/reproduce/" in capsys.readouterr().out
     assert main(["reproduce", "--quick", "--out", "runs/reference"]) == 0
     assert calls[1] == Path("runs/reference")
+
+
+def test_workers_option_is_checked(tmp_path, capsys):
+    from trainers.cli import main
+
+    assert main(["reproduce", "--quick", "--out", str(tmp_path), "--only", "soak", "--workers", "0"]) == 2
+    assert "--workers" in capsys.readouterr().err and not (tmp_path / "REPORT.md").exists()

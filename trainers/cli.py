@@ -69,6 +69,9 @@ def add_reproduce(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--only", metavar="LIST", help="comma-separated subset of eig,mppt,fault,cct,soak (the others "
                                                   "keep an earlier invocation's results in the same --out folder)")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="parallel processes for the studies made of independent runs (soak; default 1); "
+                        "the results do not depend on it")
     p.set_defaults(runner="trainers.reproduce:cli_reproduce")
 
 

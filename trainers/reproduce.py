@@ -124,17 +124,21 @@ def _run_cct(out: Path, quick: bool) -> dict:
     return cct.run_cct(cct.quick_config() if quick else cct.CCTConfig(), out)
 
 
-def _run_soak(out: Path, quick: bool) -> dict:
+def _run_soak(out: Path, quick: bool, workers: int = 1) -> dict:
     from trainers.studies import soak
 
     cfg = soak.quick_config() if quick else soak.SoakConfig()
-    return soak.run_soak(cfg, out, work_dir=_work_dir(out) / "soak")
+    return soak.run_soak(dataclasses.replace(cfg, workers=workers), out, work_dir=_work_dir(out) / "soak")
 
 
 #: ``{study: fn(out, quick) -> metrics}``; each runner also writes its metrics as ``out/metrics.json``
-#: (what :func:`carried_result` reads back in a later invocation).
+#: (what :func:`carried_result` reads back in a later invocation). Runners in :data:`PARALLEL` also
+#: take ``workers`` (parallel processes; their results do not depend on it).
 RUNNERS: dict[str, Callable[[Path, bool], dict]] = {"eig": _run_eig, "mppt": _run_mppt, "fault": _run_fault,
                                                     "cct": _run_cct, "soak": _run_soak}
+
+
+PARALLEL = ("soak",)
 
 
 def validate(out_dir: str | Path, studies=STUDIES) -> Path:
@@ -162,7 +166,8 @@ def validate(out_dir: str | Path, studies=STUDIES) -> Path:
 
 
 def run_reproduce(out_dir: str | Path | None = None, *, quick: bool = False, studies=STUDIES,
-                  progress: Callable[[str], None] | None = None, runners: dict | None = None) -> dict[str, Any]:
+                  progress: Callable[[str], None] | None = None, runners: dict | None = None,
+                  workers: int = 1) -> dict[str, Any]:
     """Run the studies and write ``REPORT.md``; return ``{study: {"metrics", "error", "wall_s"}}``.
 
     Parameters
@@ -179,6 +184,8 @@ def run_reproduce(out_dir: str | Path | None = None, *, quick: bool = False, stu
         Called with one-line messages.
     runners : dict, optional
         Replacement runners ``{study: fn(out: Path, quick: bool) -> metrics}`` (tests).
+    workers : int
+        Parallel processes for the studies in :data:`PARALLEL`.
     """
     out = validate(default_out_dir() if out_dir is None else out_dir, studies)
     out.mkdir(parents=True, exist_ok=True)
@@ -195,7 +202,8 @@ def run_reproduce(out_dir: str | Path | None = None, *, quick: bool = False, stu
         if progress:
             progress(f"reproduce: {name}{' (quick)' if quick else ''} ...")
         try:
-            metrics = table[name](sub, quick)
+            fn = table[name]
+            metrics = fn(sub, quick, workers) if name in PARALLEL and fn is RUNNERS[name] else fn(sub, quick)
             err = None
         except Exception as exc:  # one failing study must not hide the others' results
             metrics = None
@@ -646,17 +654,20 @@ def default_out_dir() -> Path:
 
 def cli_reproduce(args) -> int:
     """``torchmpc reproduce``: 0 if every requested study ran, 1 otherwise (the report is written
-    anyway), 2 on bad input before any work (:func:`validate`, ``--threads`` below 1)."""
+    anyway), 2 on bad input before any work (:func:`validate`, ``--threads`` or ``--workers`` below 1)."""
     only = getattr(args, "only", None)
     studies = tuple(s.strip() for s in only.split(",")) if only else STUDIES
     threads = getattr(args, "threads", 1)
+    workers = getattr(args, "workers", 1)
     out = getattr(args, "out", None) or default_out_dir()
     try:
         validate(out, studies)
-        if threads is None or threads < 1:
-            from trainers.config import ConfigError
+        from trainers.config import ConfigError
 
+        if threads is None or threads < 1:
             raise ConfigError(f"--threads: expected a positive number of threads, got {threads!r}")
+        if workers is None or workers < 1:
+            raise ConfigError(f"--workers: expected a positive number of processes, got {workers!r}")
     except (ValueError, OSError) as exc:
         print(f"torchmpc reproduce: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 2
@@ -669,8 +680,8 @@ def cli_reproduce(args) -> int:
     except ImportError:  # pragma: no cover - torch is a dependency
         pass
     print(f"torchmpc reproduce: writing into {out}", flush=True)
-    results = run_reproduce(out, quick=bool(getattr(args, "quick", False)),
-                            studies=studies, progress=lambda s: print(s, flush=True))
+    results = run_reproduce(out, quick=bool(getattr(args, "quick", False)), studies=studies,
+                            progress=lambda s: print(s, flush=True), workers=workers)
     out = Path(out)
     print(f"wrote {out / 'REPORT.md'}{' (QUICK: reduced studies)' if getattr(args, 'quick', False) else ''}")
     failed = [k for k in studies if results[k]["error"]]
