@@ -211,10 +211,11 @@ class Generator:
     control : str
         Name of the built-in controller (``"pi"``, ``"avr-pss"``, ``"avr"``, ``"external"``):
         checked and interpreted by the dynamic plant (``envs.system.Plant.BUILTIN_CONTROLS``).
-    params : Mapping[str, float]
+    params : Mapping[str, float or str]
         Machine-model overrides on the machine's own base, as written in the case (read-only;
         names are fields of ``envs.sg.SGParams`` / ``envs.dfig.DFIGParams``, case-insensitive,
-        e.g. ``H``, ``Xd``). :meth:`overrides` gives them under the model's field names.
+        e.g. ``H``, ``Xd``; an SG's ``model`` is a string, ``"subtransient"`` or ``"one-axis"``).
+        :meth:`overrides` gives them under the model's field names.
     blocks : Mapping[str, Mapping[str, float] or None]
         Every parameter block of the generator (:data:`GENERATOR_BLOCKS`: ``params`` and, for a
         synchronous machine, ``exciter``, ``pss``, ``governor``; for a DFIG ``rsc``,

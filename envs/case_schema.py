@@ -140,15 +140,32 @@ def _read_block(raw: Any, kind: str, block: str, path: str, control: str) -> Fro
             if not isinstance(v, bool):
                 raise CaseError(f"{path}.{k}: expected true or false, got {v!r}")
             out[name] = v
+        elif isinstance(fields[name].default, str):
+            if not isinstance(v, str):
+                raise CaseError(f"{path}.{k}: expected a string, got {v!r}")
+            out[name] = v
         else:
             if not _is_number(v):
                 raise CaseError(f"{path}.{k}: expected a number, got {v!r}")
             out[name] = float(v)
     try:
-        cls(**out)  # the component's own range checks
+        made = cls(**out)  # the component's own range checks
     except (ValueError, TypeError) as exc:
         raise CaseError(f"{path}: {exc}") from None
+    if kind == "sg" and block == "params":
+        _check_sg_model_fields(made, out, path)
     return FrozenMap(out)
+
+
+def _check_sg_model_fields(p, given: Mapping, path: str) -> None:
+    """A machine parameter the chosen SG model does not read is an error (it would be ignored)."""
+    from envs.sg import SUBTRANSIENT_FIELDS
+
+    if p.model != "subtransient":
+        unused = [k for k in SUBTRANSIENT_FIELDS if k in given]
+        if unused:
+            raise CaseError(f"{path}.{unused[0]}: a parameter of the 'subtransient' SG model, which "
+                            f"model {p.model!r} does not read (its parameters: xd, xq, xdp, td0p, h, d)")
 
 
 def _obj(v: Any, path: str) -> Mapping:
@@ -280,7 +297,8 @@ def case_from_dict(d: Mapping[str, Any], *, name: str | None = None) -> Case:
             raise CaseError(f"{p}.bus: generator {gname!r} has q_mode 'pf' but bus {gbus!r} is {btype} (expected PQ)")
         control = _str(raw, "control", p, default="external")
         blocks = {b: _read_block(raw.get(b, {}), kind, b, f"{p}.{b}", control) for b in GENERATOR_BLOCKS[kind]}
-        params = {k: float(v) for k, v in _obj(raw.get("params", {}), f"{p}.params").items() if k != "notes"}
+        params = {k: v if isinstance(v, str) else float(v)
+                  for k, v in _obj(raw.get("params", {}), f"{p}.params").items() if k != "notes"}
         wind = _num(disp, "wind_ms", pd, kind="positive", default=None)
         if wind is not None and kind != "dfig":
             raise CaseError(f"{pd}.wind_ms: only a dfig has a wind speed")

@@ -331,6 +331,9 @@ class MachineBlocks:
         Names of the nx machine states, e.g. ``("DFIG1.omega_r", "DFIG1.Eq", "DFIG1.Ed")``.
     eq_index, ed_index, angle_index : int or None
         Local indices of ``E'q``, ``E'd`` and the rotor angle in ``x`` (None where absent).
+    emf_rows : numpy.ndarray (2, nx) or None
+        ``dE'/dx`` where the source EMF behind ``Z_dq`` is a linear combination of states (an
+        SG: ``envs.sg.sg_emf_rows``); None: the EMF is the states at ``eq_index``/``ed_index``.
     """
 
     name: str
@@ -352,6 +355,7 @@ class MachineBlocks:
     eq_index: int | None
     ed_index: int | None
     angle_index: int | None
+    emf_rows: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -565,6 +569,14 @@ def assemble(machines: Sequence[MachineBlocks], Y_red: np.ndarray, *, case: str 
     n_states = [f(m.A1).shape[0] for m in machines]
     M3, M4 = selection_matrices(n_states, [m.eq_index for m in machines], [m.ed_index for m in machines],
                                 [m.angle_index for m in machines])
+    offs = np.concatenate([[0], np.cumsum(n_states)]).astype(int)
+    for i, m in enumerate(machines):
+        if m.emf_rows is not None:
+            rows = f(m.emf_rows)
+            if rows.shape != (2, n_states[i]) or m.eq_index is not None or m.ed_index is not None:
+                raise ValueError(f"machine {m.name}: emf_rows must be (2, {n_states[i]}) and replace "
+                                 f"eq_index/ed_index (both None), got shape {rows.shape}")
+            M3[2 * i:2 * i + 2, offs[i]:offs[i + 1]] = rows
     M = nb.M1 @ M3 + nb.M2 @ M4
     A1 = block_diag_2([m.A1 for m in machines])
     A2 = block_diag_2([m.A2 for m in machines])
@@ -723,8 +735,8 @@ def sg_machine(p, x0, i0, u0, pm0: float, name: str = "SG"):
         A1=blk.A1, A2=blk.A2, B=blk.B, C1=blk.C1, C2=blk.C2, Z_dq=z,
         x0=x0, u0=u0, y0=np.asarray(sg.sg_outputs(x0, i0, p), dtype=float),
         I_T0=i0, V_T0=v0, delta0=float(x0[0]),
-        state_names=(f"{name}.delta", f"{name}.Eq", f"{name}.omega"),
-        eq_index=1, ed_index=None, angle_index=0,
+        state_names=tuple(f"{name}.{s}" for s in p.state_names),
+        eq_index=None, ed_index=None, angle_index=0, emf_rows=sg.sg_emf_rows(p),
     )
     mf = MachineFunctions(
         derivatives=lambda x, i: sg.sg_derivatives(x, i, u0, pm0, p),
@@ -780,6 +792,7 @@ def plant_machines(plant, x=None):
     plant's own solver; the tests compare the two).
     """
     from envs.constants import S_BASE
+    from envs.sg import sg_emf, sg_z_dq
 
     x = plant.x0 if x is None else np.asarray(x, dtype=float)
     L = plant.layout
@@ -799,9 +812,10 @@ def plant_machines(plant, x=None):
             i_src[2 * k] = x[L.index(f"{name}.igq")] * s[k]
             i_src[2 * k + 1] = -x[L.index(f"{name}.igd")] * s[k]
         else:
-            E[k] = [x[L.index(f"{name}.Eq")], 0.0]
-            th[k] = x[L.index(f"{name}.delta")]
-            z[k] = [[0.0, p.xdp], [-p.xq, 0.0]]
+            xs = x[L.block(f"{name}/sg")]
+            E[k] = sg_emf(xs, p)
+            th[k] = xs[0]
+            z[k] = sg_z_dq(p)
     I_T, _ = stator_network_solve(net.Y_red, E, th, z, s, i_src)
     out = [None] * n
     for kind, name, k, p, op in units:

@@ -16,8 +16,8 @@ converter and pitch blocks, and the two action indices (-1: built-in control);
 ``d_par``: the packed parameters of the machine (``DFIGParams.packed``), RSC
 (``rsc_pi_pack``), converter (``ConverterParams.packed``), turbine (``TurbineParams.packed``)
 and pitch (``PitchParams.packed``), each (nd, k); ``d_aux`` (nd, 2): ``S_mach/S_BASE`` and the
-RSC's voltage reference. ``s_idx`` (ns, 6): position, machine, AVR (-1: external), PSS (-1:
-none), governor (-1: none), action index (-1); ``s_par``: ``SGParams``, ``ExciterParams``,
+RSC's voltage reference. ``s_idx`` (ns, 7): position, machine, AVR (-1: external), PSS (-1:
+none), governor (-1: none), action index (-1), number of machine states (6 subtransient, 3 one-axis); ``s_par``: ``SGParams``, ``ExciterParams``,
 ``PSSParams``, ``GovernorParams`` packed (zeros where absent); ``s_aux`` (ns, 2): voltage
 reference and mechanical-power reference. ``to_mach`` (n_gen,): ``S_BASE/S_mach``. ``m_off``
 (n_gen,): each generator's first entry in the measurement vector.
@@ -33,7 +33,7 @@ from envs.integrate import rk4_combine, rk4_stage
 from envs.dfig import dfig_derivatives_s, dfig_rotor_power_s, dfig_terminal_voltage_s, stator_power_s
 from envs.rsc_pi import rsc_pi_q_reference_s, rsc_pi_s
 from envs.scalar import njit
-from envs.sg import sg_derivatives_s, sg_outputs_s, sg_terminal_voltage_s
+from envs.sg import sg_derivatives_s, sg_emf_s, sg_outputs_s, sg_terminal_voltage_s
 from envs.sg_controls import exciter_derivatives_s, exciter_efd_s, governor_derivatives_s, pss_s
 from envs.stator_network import network_currents
 from envs.turbine import aero_torque_s, mppt_power_s, pitch_derivatives_s
@@ -185,8 +185,11 @@ def plant_units_rhs(x, a, wind, u, net, k, dx, meas, rec, want):
         s = np.sin(x[m])
         cs[pos] = c
         sn[pos] = s
-        e_src[2 * pos] = c * x[m + 1]    # T(delta) [E'q, 0]
-        e_src[2 * pos + 1] = s * x[m + 1]
+        sub = s_idx[i, 6] == 6
+        e1, e2 = sg_emf_s(x[m + 1], x[m + 3] if sub else 0.0, x[m + 4] if sub else 0.0,
+                          x[m + 5] if sub else 0.0, u.s_sg[i])
+        e_src[2 * pos] = c * e1 + s * e2     # T(delta) [E''q, E''d]
+        e_src[2 * pos + 1] = s * e1 - c * e2
     ixy = np.empty(2 * n)
     if not network_currents(e_src, cs, sn, net.rot, net.y_src[k], net.m0_inv[k], net.g_rot[k], net.stack[k],
                             net.has_inv[k], ixy):
@@ -237,7 +240,9 @@ def plant_units_rhs(x, a, wind, u, net, k, dx, meas, rec, want):
         iq = (c * ix + s * iy) * tm[pos]            # [q, d] = T(delta) [X, Y]
         id_ = (s * ix - c * iy) * tm[pos]
         eq, w = x[m + 1], x[m + 2]
-        vq, vd = sg_terminal_voltage_s(eq, iq, id_, sc_)
+        sub = s_idx[i, 6] == 6
+        ed, p1, p2 = (x[m + 3], x[m + 4], x[m + 5]) if sub else (0.0, 0.0, 0.0)
+        vq, vd = sg_terminal_voltage_s(eq, ed, p1, p2, iq, id_, sc_)
         if av < 0:
             efd = a[act]
         else:
@@ -251,9 +256,12 @@ def plant_units_rhs(x, a, wind, u, net, k, dx, meas, rec, want):
         else:
             pm = x[gv + 1]
             dx[gv], dx[gv + 1] = governor_derivatives_s(x[gv], pm, w, u.s_aux[i, 1], u.s_gov[i])
-        dx[m], dx[m + 1], dx[m + 2] = sg_derivatives_s(eq, w, iq, id_, efd, pm, sc_)
+        dd, deq, dw, ded, dp1, dp2 = sg_derivatives_s(eq, w, ed, p1, p2, iq, id_, efd, pm, sc_)
+        dx[m], dx[m + 1], dx[m + 2] = dd, deq, dw
+        if sub:
+            dx[m + 3], dx[m + 4], dx[m + 5] = ded, dp1, dp2
         if want:    # Plant.SG_MEASUREMENTS
-            pe, qe = sg_outputs_s(eq, iq, id_, sc_)
+            pe, qe = sg_outputs_s(eq, ed, p1, p2, iq, id_, sc_)
             o = u.m_off[pos]
             meas[o], meas[o + 1], meas[o + 2] = pe, qe, np.sqrt(vq * vq + vd * vd)
             meas[o + 3], meas[o + 4], meas[o + 5] = iq, id_, w

@@ -85,7 +85,6 @@ class StateLayout:
 
 
 
-_SG_NAMES = ("delta", "Eq", "omega")
 _DFIG_NAMES = ("omega_r", "Eq", "Ed")
 _RSC_NAMES = ("rsc_xi_p", "rsc_xi_q", "rsc_xi_v", "rsc_xi_ip", "rsc_xi_in", "rsc_pr_f")
 _CONV_NAMES = ("vdc", "dc_xi", "igq", "igd")
@@ -240,7 +239,7 @@ class SgUnit:
         return u
 
     def blocks(self):
-        b = [(f"{self.name}/sg", _SG_NAMES)]
+        b = [(f"{self.name}/sg", self.p.state_names)]
         if not self.external:
             b.append((f"{self.name}/avr", ("avr_vm",)))
             if self.sp is not None:
@@ -274,7 +273,7 @@ def unit_tables(plant) -> Units:
     d_idx = [(u.pos, u.i_m.start, -1 if u.external else u.i_r.start, u.i_c.start, u.i_p.start,
               *(u.act if u.external else (-1, -1))) for u in dfig]
     s_idx = [(u.pos, u.i_m.start, -1 if u.i_a is None else u.i_a.start, -1 if u.i_s is None else u.i_s.start,
-              -1 if u.i_g is None else u.i_g.start, u.act if u.external else -1) for u in sg]
+              -1 if u.i_g is None else u.i_g.start, u.act if u.external else -1, u.p.n_states) for u in sg]
     pss0, gov0 = PSSParams().packed, GovernorParams().packed
     m_off = np.zeros(plant.n_gen, dtype=np.int64)
     for g, sl in plant.measurement_slices.items():
@@ -287,7 +286,7 @@ def unit_tables(plant) -> Units:
         d_turb=table([u.tp.packed for u in dfig], TurbineParams().packed),
         d_pitch=table([u.pp.packed for u in dfig], PitchParams().packed),
         d_aux=table([(plant.s_mach[u.pos] / S_BASE, u.v_ref) for u in dfig], (0.0, 0.0)),
-        s_idx=np.array(s_idx, dtype=np.int64).reshape(len(sg), 6),
+        s_idx=np.array(s_idx, dtype=np.int64).reshape(len(sg), 7),
         s_sg=table([u.p.packed for u in sg], SGParams().packed),
         s_exc=table([u.ep.packed for u in sg], ExciterParams().packed),
         s_pss=table([u.sp.packed if u.sp is not None else np.zeros_like(pss0) for u in sg], pss0),

@@ -221,25 +221,26 @@ def test_machine_only_A_sys_equals_the_jacobian_of_dfigs_on_a_synthetic_network(
 
 
 def test_machine_only_A_sys_equals_the_jacobian_with_dfig_and_sgs():
-    """Mixed system (one DFIG farm, two salient SGs): A1 + A2 M, C1 + C2 M and M against the
-    numerical Jacobians of envs/dfig.py + envs/sg.py closed through the exact network solve."""
+    """Mixed system (one DFIG farm, a subtransient and a salient one-axis SG): A1 + A2 M,
+    C1 + C2 M and M against the numerical Jacobians of envs/dfig.py + envs/sg.py closed through
+    the exact network solve."""
     from envs.dfig import DFIGParams
     from envs.linearize import assemble, dfig_machine, machine_only_model, sg_machine
-    from envs.sg import SGParams
+    from envs.sg import SGParams, sg_emf, sg_z_dq
 
     Y, _, _, _, _, _ = synthetic_system(0)
     pd = DFIGParams(n_turbines=100)
-    ps = [SGParams(), SGParams(h=6.175, d=1.0)]
-    X0 = np.array([1.1, 0.9, 0.25, 0.35, 1.1, 1.0, 0.2, 1.05, 1.001])
-    z = np.stack([np.array([[pd.rs, pd.xp], [-pd.xp, pd.rs]])] + [np.array([[0, p.xdp], [-p.xq, 0]]) for p in ps])
+    ps = [SGParams(), SGParams(model="one-axis", h=6.175, d=1.0)]
+    X0 = np.array([1.1, 0.9, 0.25, 0.35, 1.1, 1.0, 0.3, 0.9, -0.5, 0.2, 1.05, 1.001])
+    z = np.stack([np.array([[pd.rs, pd.xp], [-pd.xp, pd.rs]])] + [sg_z_dq(p) for p in ps])
     s = np.array([pd.s_mva, ps[0].s_mva, ps[1].s_mva]) / 100.0
-    E = np.array([[0.9, 0.25], [1.1, 0.0], [1.05, 0.0]])
+    E = np.array([[0.9, 0.25], sg_emf(X0[3:9], ps[0]), sg_emf(X0[9:12], ps[1])])
     th = np.array([0.0, 0.35, 0.2])
     i_src = np.array([0.05, -0.02, 0.0, 0.0, 0.0, 0.0])  # a GSC-like injection at the DFIG terminal
     I0, _ = stator_network_solve(Y, E, th, z, s, i_src)
     pairs = [dfig_machine(pd, X0[0:3], I0[0], np.array([0.01, -0.04]), 0.6, name="WF"),
-             sg_machine(ps[0], X0[3:6], I0[1], np.array([2.0]), 7.0, name="G1"),
-             sg_machine(ps[1], X0[6:9], I0[2], np.array([1.8]), 6.5, name="G2")]
+             sg_machine(ps[0], X0[3:9], I0[1], np.array([2.0]), 7.0, name="G1"),
+             sg_machine(ps[1], X0[9:12], I0[2], np.array([1.8]), 6.5, name="G2")]
     model = assemble([mb for mb, _ in pairs], Y, case="synthetic")
     f = machine_only_model([mf for _, mf in pairs], Y, model.x_offsets, i_src_xy=i_src)
     np.testing.assert_allclose(f(X0)[2], I0, atol=1e-12)
@@ -250,8 +251,8 @@ def test_machine_only_A_sys_equals_the_jacobian_with_dfig_and_sgs():
     assert rel_err(model.A_sys, J_x) < 1e-6
     assert rel_err(model.C_sys, J_y) < 1e-6
     # the SG rows of M4 pick delta, the DFIG row is zero (Eq. 14: no DFIG angle deviation)
-    np.testing.assert_array_equal(model.M4[0], np.zeros(9))
-    assert model.M4[1, 3] == 1.0 and model.M4[2, 6] == 1.0
+    np.testing.assert_array_equal(model.M4[0], np.zeros(12))
+    assert model.M4[1, 3] == 1.0 and model.M4[2, 9] == 1.0
 
 
 # ----------------------------------------------------------------------------- the real cases

@@ -73,10 +73,11 @@ def test_governor_droop_and_time_constants():
     assert d[0] == 0.0
 
 
-def _smib(with_pss, xe=0.5, pe=0.7, qe=0.2):
+def _smib(with_pss, model, xe=0.5, pe=0.7, qe=0.2):
     """SG + exciter (+ PSS) on an infinite bus behind xe (machine pu); states
-    [delta, E'q, omega, v_m, (x_w, x_1, x_2)]."""
-    sp, ep, pp = SGParams(d=0.0), ExciterParams(), PSSParams()
+    [machine states, v_m, (x_w, x_1, x_2)]."""
+    sp, ep, pp = SGParams(model=model, d=0.0), ExciterParams(), PSSParams()
+    n = sp.n_states
     op = sg_initialise(np.array([1.0, 0.0]), pe, qe, sp)
     c, s = math.cos(op.x[0]), math.sin(op.x[0])
     vt = complex(*(np.array([[c, s], [s, -c]]) @ op.v_t))
@@ -86,16 +87,16 @@ def _smib(with_pss, xe=0.5, pe=0.7, qe=0.2):
     Zxy = np.array([[0.0, -xe], [xe, 0.0]])
 
     def f(z):
-        x = z[:3]
+        x = z[:n]
         c, s = math.cos(x[0]), math.sin(x[0])
         T = np.array([[c, s], [s, -c]])
-        i = np.linalg.solve(sg_z_dq(sp) + T @ Zxy @ T, sg_emf(x) - T @ np.array([vinf.real, vinf.imag]))
-        v = sg_emf(x) - sg_z_dq(sp) @ i
-        vs = pss_output(z[4:7], x[2], pp) if with_pss else 0.0
-        efd = exciter_efd(z[3:4], vs, vref, ep)
-        out = [sg_derivatives(x, i, np.array([efd]), op.pm, sp), exciter_derivatives(z[3:4], np.hypot(*v), ep)]
+        i = np.linalg.solve(sg_z_dq(sp) + T @ Zxy @ T, sg_emf(x, sp) - T @ np.array([vinf.real, vinf.imag]))
+        v = sg_emf(x, sp) - sg_z_dq(sp) @ i
+        vs = pss_output(z[n + 1:n + 4], x[2], pp) if with_pss else 0.0
+        efd = exciter_efd(z[n:n + 1], vs, vref, ep)
+        out = [sg_derivatives(x, i, np.array([efd]), op.pm, sp), exciter_derivatives(z[n:n + 1], np.hypot(*v), ep)]
         if with_pss:
-            out.append(pss_derivatives(z[4:7], x[2], pp))
+            out.append(pss_derivatives(z[n + 1:n + 4], x[2], pp))
         return np.concatenate(out)
 
     z0 = np.r_[op.x, zx, np.zeros(3) if with_pss else []]
@@ -105,14 +106,15 @@ def _smib(with_pss, xe=0.5, pe=0.7, qe=0.2):
 def _em_mode_damping(f, z0):
     ev = np.linalg.eigvals(num_jac(f, z0))
     osc = ev[(np.abs(ev.imag) > 2.0) & (np.abs(ev.imag) < 20.0)]
-    lam = osc[np.argmax(osc.imag)]
+    lam = osc[np.argmax(osc.real)]   # the least-damped oscillation: the electromechanical mode
     return -lam.real / abs(lam), ev
 
 
-def test_avr_steady_state_and_pss_adds_damping():
-    f, z0 = _smib(False)
+@pytest.mark.parametrize("model", ["subtransient", "one-axis"])
+def test_avr_steady_state_and_pss_adds_damping(model):
+    f, z0 = _smib(False, model)
     assert np.max(np.abs(f(z0))) < 1e-10
-    f2, z2 = _smib(True)
+    f2, z2 = _smib(True, model)
     assert np.max(np.abs(f2(z2))) < 1e-10
     zeta_avr, _ = _em_mode_damping(f, z0)
     zeta_pss, ev = _em_mode_damping(f2, z2)

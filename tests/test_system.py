@@ -127,6 +127,7 @@ from envs.errors import SimulationError, UnknownNameError  # noqa: E402
 from envs.faults import LineFault  # noqa: E402
 from envs.integrate import integrate, reference_solve  # noqa: E402
 from envs.system import Plant  # noqa: E402
+from envs.sg import sg_emf  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -199,7 +200,7 @@ def test_plant_solve_equals_an_all_bus_solve_at_a_random_state(rps):
             xm = x[u.i_m]
             if u.kind == "sg":
                 theta[u.pos] = xm[0]
-                e[u.pos] = [xm[1], 0.0]
+                e[u.pos] = sg_emf(xm, u.p)
             else:
                 e[u.pos] = xm[1:3]
                 zc = x[u.i_c]
