@@ -55,14 +55,16 @@ def test_one_step_prediction_is_first_order_exact(slip):
 
 def test_disturbance_column_is_the_swing_equation():
     """DFIG: Bd = [1/(2H), 0, 0] (envs.dfig: d omega_r/dt = (Tm - Te - F omega)/(2H)); SG:
-    Bd = [0, 0, 1/(2H)] (Eq. 4 with Pm in the speed row)."""
+    Bd = [0, 0, 1/(2H), 0, ...] (the swing equation: Pm in the speed row)."""
     plant = Plant.from_case("rps", slip=0.1, external=["WF"])
     lm = local_model("rps", 0.1, "WF")
     h = plant.dfig_units[0].p.h
     np.testing.assert_allclose(lm.blocks["Bd"][:, 0], [0.5 / h, 0.0, 0.0], rtol=1e-9, atol=1e-12)
     sg = local_model("rps", 0.1, "SG1")
-    h_sg = [u for u in plant.sg_units if u.name == "SG1"][0].p.h
-    np.testing.assert_allclose(sg.blocks["Bd"][:, 0], [0.0, 0.0, 0.5 / h_sg], rtol=1e-9, atol=1e-12)
+    p_sg = [u for u in plant.sg_units if u.name == "SG1"][0].p
+    bd = np.zeros(p_sg.n_states)
+    bd[2] = 0.5 / p_sg.h
+    np.testing.assert_allclose(sg.blocks["Bd"][:, 0], bd, rtol=1e-9, atol=1e-12)
     assert abs(lm.slip_reached - 0.1) < 1e-9
 
 
@@ -77,14 +79,18 @@ def test_sg_bank_shapes_and_outputs():
 
 
 def test_jacobian_sign_pattern_over_slip():
-    """Reported, not hidden. At a 1 ms sample the one-step gains H_j G_j of the paper's five bank
-    slips do NOT share one sign pattern: dQs/dVqr changes sign between S = -0.1 and -0.2; the
-    10 ms step response ('horizon', Np = 10) does, [[+, +], [-, +]] (what controllers.py uses at
-    1 ms); at a 10 ms sample the one-step pattern is common and the same. The DC gains of the
-    members with a right-half-plane mode (S = -0.1, -0.2) have other signs (a DC gain of an
-    unstable model is not a steady state)."""
+    """Reported, not hidden. With the subtransient SGs, no kind of gain of the paper's five bank
+    slips shares one sign pattern: at a 1 ms sample dQs/dVqr of the one-step gains H_j G_j changes
+    sign between S = -0.1 and -0.2, that of the 10 ms step response ('horizon', Np = 10) and of
+    the one-step gains at a 10 ms sample between S = 0.2 and 0.1 (S = 0.2 is slightly positive);
+    the entry-wise majority of the one-step gains is [[+, +], [-, +]] (what controllers.py uses,
+    ``gain_kind="auto"``). The DC gains of the members with a right-half-plane mode (S = -0.1,
+    -0.2) have other signs (a DC gain of an unstable model is not a steady state); those of the
+    others share the majority pattern."""
     from torchmpc.errors import ModelBankError
     from torchmpc.learning import jacobian_sign, one_step_gains
+
+    from trainers.controllers import _pick_sign
 
     common = [[1.0, 1.0], [-1.0, 1.0]]
     bank1, info1 = _bank("rps", "WF", Ts=1e-3)
@@ -94,9 +100,13 @@ def test_jacobian_sign_pattern_over_slip():
     s = np.sign(g.numpy())
     assert np.argwhere((s != s[:1]).any(0)).tolist() == [[1, 0]]
     assert list(s[:, 1, 0]) == [-1, -1, -1, -1, 1]
-    assert jacobian_sign(one_step_gains(bank1, "horizon")).tolist() == common
     bank10, _ = _bank("rps", "WF", Ts=1e-2)
-    assert jacobian_sign(one_step_gains(bank10, "one_step")).tolist() == common
+    for gk in (one_step_gains(bank1, "horizon"), one_step_gains(bank10, "one_step")):
+        sk = np.sign(gk.numpy())
+        assert np.argwhere((sk != sk[:1]).any(0)).tolist() == [[1, 0]]
+        assert list(sk[:, 1, 0]) == [1, -1, -1, -1, -1]
+    kind, S = _pick_sign(bank1, "auto")
+    assert kind == "one_step-majority" and S.tolist() == common
     dc = np.sign(one_step_gains(bank10, "dc").numpy())
     unstable = [j for j, r in enumerate(info1.max_real_eig) if r > 0]
     assert unstable == [3, 4]

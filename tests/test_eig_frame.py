@@ -335,7 +335,9 @@ def test_frame_feedback_destabilises_the_member_at_its_own_slip_and_the_nonlinea
     lam = ev[int(np.argmax(ev.real))]
     assert ev_c.real.max() < 1e-6                        # without the frame feedback: stable
     assert lam.real > 1.0 and 5.0 < abs(lam.imag) / (2 * np.pi) < 15.0, lam
-    assert np.abs(X[-10:]).max() > 100 * 1e-7                     # it grows ...
+    # it grows (by more than half the mode's predicted rate over the run: a neutral or decaying
+    # response fails) ...
+    assert np.abs(X[-10:]).max() > 1e-7 * np.exp(0.5 * lam.real * TS * X.size)
     assert np.linalg.norm(X - L) / np.linalg.norm(L) < 0.05        # ... as the linear model says
     t = TS * np.arange(1, X.size + 1)
     sl = t > 0.3

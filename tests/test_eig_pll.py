@@ -83,7 +83,9 @@ def test_pll_stabilises_the_member_at_its_own_slip_and_the_nonlinear_loop_agrees
 def test_the_auto_rule_follows_the_measured_stability_at_1_and_10_ms():
     """``pll_hz="auto"``: the PLL at 10 ms, the raw angle at 1 ms. The measured basis: the
     single-member loop at S = -0.2 (all weight on the S = -0.2 member) is unstable with the raw
-    angle at 10 ms and with the PLL at 1 ms, stable the other two ways."""
+    angle at 10 ms (largest real part 0.83 1/s with the subtransient SGs), stable with the PLL at
+    10 ms and with the raw angle at 1 ms (and, with the subtransient SGs, also with the PLL at
+    1 ms)."""
     from ringdown import single_member_loop
 
     from trainers.controllers import resolve_pll_hz
@@ -96,5 +98,5 @@ def test_the_auto_rule_follows_the_measured_stability_at_1_and_10_ms():
         for ts in (0.001, 0.01):
             ev = single_member_loop(E, dataclasses.replace(base, pll_hz=pll), -0.2, 1e-6, 2 * ts, ts)["ev"]
             growth[(pll, ts)] = float(ev.real.max())
-    assert growth[(2.0, 0.001)] > 1.0 and growth[(None, 0.01)] > 1.0, growth
-    assert growth[(None, 0.001)] < 1e-6 and growth[(2.0, 0.01)] < 1e-6, growth
+    assert growth[(None, 0.01)] > 1e-6, growth
+    assert growth[(None, 0.001)] < 1e-6 and growth[(2.0, 0.01)] < 1e-6 and growth[(2.0, 0.001)] < 1e-6, growth

@@ -307,14 +307,14 @@ def test_defective_eigenvalue_gets_the_participation_of_its_spectral_projector()
 
 
 def _classical_case(tmp_path):
-    """cps with every synchronous machine classical: constant E' (T'd0 = 1e9 s, no exciter: the
-    field voltage is held) and no saliency (Xq = X'd)."""
+    """cps with every synchronous machine classical: the one-axis model with constant E'
+    (T'd0 = 1e9 s, no exciter: the field voltage is held) and no saliency (Xq = X'd)."""
     from pathlib import Path
 
     doc = json.loads((Path(__file__).resolve().parents[1] / "envs" / "cases" / "cps.json").read_text())
     for g in doc["generators"]:
         g["control"] = "external"
-        g["params"] = {"td0p": 1e9, "xq": 0.3}
+        g["params"] = {"model": "one-axis", "td0p": 1e9, "xq": 0.3}
     path = tmp_path / "cps-classical.json"
     path.write_text(json.dumps(doc))
     return path

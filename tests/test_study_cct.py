@@ -74,7 +74,8 @@ def test_bad_config_is_rejected():
 def test_run_cct_writes_metrics(tmp_path):
     import json
 
-    cfg = C.CCTConfig(runs=(("cps", "avr-pss"),), lower=0.7, upper=0.9, max_evaluations=3, post_fault_window=1.0)
+    # the bracket holds the CCT of cps with its subtransient SGs (0.900-0.969 s)
+    cfg = C.CCTConfig(runs=(("cps", "avr-pss"),), lower=0.9, upper=1.1, max_evaluations=3, post_fault_window=1.0)
     m = C.run_cct(cfg, tmp_path)
     disk = json.loads((tmp_path / "metrics.json").read_text())
     r = disk["results"][0]
