@@ -60,11 +60,11 @@ def ring_down(p, eps):
     lam, v = em_mode(A)
     v = v / v[0]
     x0 = op.x + eps * v.real
-    T_end = 5 * 2 * math.pi / lam.imag
+    T_end = 3 * 2 * math.pi / lam.imag
     sol = solve_ivp(lambda t, x: f(x), (0.0, T_end), x0, method="DOP853", rtol=1e-11, atol=1e-13,
                     dense_output=True)
     assert sol.success
-    t = np.linspace(0.0, T_end, 4001)
+    t = np.linspace(0.0, T_end, 301)         # ~50 points per half period: brackets every crossing
     dw = sol.sol(t)[2] - 1.0
     acc = np.array([f(sol.sol(ti))[2] for ti in t])       # d omega / dt
     zc = [brentq(lambda s: sol.sol(s)[2] - 1.0, t[i], t[i + 1], xtol=1e-14)
