@@ -165,26 +165,11 @@ class RPSEnv:
 
     def _check_action(self, action) -> np.ndarray:
         n = self.action_shape[0]
-        if type(action) is np.ndarray and action.dtype == np.float64 and action.shape == (n,) and n:
-            # hot path (a float64 vector of the right shape, finite); anything else takes the
-            # full checks below, which raise the errors
-            if np.isfinite(action).all():
-                return action
         if action is None:
             if n == 0:
                 return np.zeros(0)
             raise ActionError(f"expected an action of shape ({n},) for {list(self.action_names)}, got None")
-        try:
-            a = np.asarray(action, dtype=float)
-        except (TypeError, ValueError) as exc:
-            raise ActionError(f"expected a float array of shape ({n},) for {list(self.action_names)}, "
-                              f"got {type(action).__name__}") from exc
-        if a.shape != (n,):
-            raise ActionError(f"expected an action of shape ({n},) for {list(self.action_names)}, got shape {a.shape}")
-        if not np.all(np.isfinite(a)):
-            bad = [self.action_names[i] for i in np.flatnonzero(~np.isfinite(a))]
-            raise ActionError(f"the action has non-finite entries for {bad} (expected shape ({n},), all finite)")
-        return a
+        return self.plant.check_action(action)
 
     def _info(self, reason: str | None = None) -> dict[str, Any]:
         t = self.t
@@ -207,14 +192,15 @@ class RPSEnv:
         if self.reward_fn is not None:
             return float(self.reward_fn(self.split(obs), info))
         # -(Ps - Psref)^2 - (Qs - Qsref)^2 per DFIG, -(100 (omega - 1))^2 per SG (indices precomputed)
+        o = obs.tolist()
         r = 0.0
         for i_p, i_pr, i_q, i_qr, i_w in self._reward_idx:
             if i_w is None:
-                r -= (obs[i_p] - obs[i_pr]) ** 2
-                r -= (obs[i_q] - obs[i_qr]) ** 2
+                r -= (o[i_p] - o[i_pr]) ** 2
+                r -= (o[i_q] - o[i_qr]) ** 2
             else:
-                r -= (100.0 * (obs[i_w] - 1.0)) ** 2
-        return float(r)
+                r -= (100.0 * (o[i_w] - 1.0)) ** 2
+        return r
 
     # ------------------------------------------------------------------ API
     def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
@@ -262,13 +248,12 @@ class RPSEnv:
         plant = self.plant
         plant.set_wind_speed(self._wind_fn(t0))
         u = a if a.size else None
-        # the termination conditions are checked after every plant step (Plant.advance), so an
+        # the termination conditions are checked after every plant step (Plant.advance_reason), so an
         # episode ends at the first step that loses synchronism or trips, not only at the end of
         # the interval
-        t, self._x = plant.advance(self._x, t0, t1, self.dt, u)
-        self._time = float(t)
+        t, self._x, reason = plant.advance_reason(self._x, t0, t1, self.dt, u)
+        self._time = t
         self._k += 1
-        reason = plant.termination_reason(self._x)
         terminated = reason is not None
         truncated = (not terminated) and self._k >= self._n_steps
         self._done = terminated or truncated

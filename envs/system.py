@@ -16,7 +16,7 @@ Public API
 ``plant.measure(t, x, a)``/``measure_flat``/``measure_history``, ``plant.measurement_names``,
 ``plant.network_solution(x, t) -> (I_T, V_T)``, ``plant.jacobian(x, t, actions)``,
 ``plant.eigenvalues()``, ``plant.checked_step(dt)``/``step_check(dt)``,
-``plant.advance(x, t0, t1, dt, actions)``, ``plant.angle_spread_deg(x)``, ``plant.vdc_volts(x)``,
+``plant.advance(x, t0, t1, dt, actions)``/``advance_reason``, ``plant.angle_spread_deg(x)``, ``plant.vdc_volts(x)``,
 ``plant.terminates(x)``, ``plant.termination_reason(x)``, ``plant.validity_reason(x)``,
 ``plant.set_termination(protection, synchronism)``, ``plant.turbulent_wind(duration, rng)``; per-unit objects
 ``plant.dfig_units``/``plant.sg_units`` (parameters ``.p`` and operating point ``.op``);
@@ -24,9 +24,12 @@ Public API
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from envs.errors import SimulationError, SingularNetworkError
+from envs.integrate import segment_grid
 from envs.plant_kernel import (COLLAPSE, SINGULAR, SYNCHRONISM, TRIP, pack_plant, plant_advance, plant_rhs,
                                plant_termination, plant_units_rhs, unpack_plant)
 from envs.plant_units import DfigUnit, SgUnit, StateLayout, networks, unit_tables
@@ -312,12 +315,13 @@ class Plant:
 
     # ------------------------------------------------------------------ inputs
     def check_action(self, actions) -> np.ndarray | None:
-        """Validate an action vector (shape ``(n_action,)``, finite); raises ``ActionError``."""
+        """Validate an action vector (shape ``(n_action,)``, finite); raises ``ActionError``.
+        ``None`` passes (the operating-point actions); a float64 vector is returned as it is."""
         from envs.errors import ActionError
 
-        n = len(self.action_names)
         if actions is None:
             return None
+        n = len(self.action_names)
         try:
             a = np.asarray(actions, dtype=float)
         except (TypeError, ValueError):
@@ -325,21 +329,21 @@ class Plant:
                               f"got {type(actions).__name__}") from None
         if a.shape != (n,):
             raise ActionError(f"expected an action of shape ({n},) for {list(self.action_names)}, got shape {a.shape}")
-        if not np.all(np.isfinite(a)):
-            raise ActionError(f"the action has non-finite entries (expected shape ({n},), all finite): {a}")
+        vals = a.tolist()
+        if not all(map(math.isfinite, vals)):
+            bad = [name for name, v in zip(self.action_names, vals) if not math.isfinite(v)]
+            raise ActionError(f"the action has non-finite entries for {bad} (expected shape ({n},), all finite)")
         return a
 
     def set_wind_speed(self, v) -> None:
         """Set the wind speed (m/s) of every DFIG (one value for all, or one per DFIG)."""
         ws = self.wind_speed
-        if (type(v) is np.ndarray and v.shape == ws.shape and ws.shape[0] and v.dtype == np.float64
-                and np.isfinite(v).all() and v.min() > 0):
-            ws[:] = v      # hot path (one value per DFIG given, all valid): the same checks, fewer calls
-            return
-        v = np.broadcast_to(np.asarray(v, dtype=float), self.wind_speed.shape)
-        if not np.all(np.isfinite(v)) or np.any(v <= 0):
+        v = np.asarray(v, dtype=float)
+        if v.shape != ws.shape:
+            v = np.broadcast_to(v, ws.shape)
+        if not all(0.0 < s < math.inf for s in v.tolist()):
             raise ValueError(f"wind speeds must be finite and > 0 m/s, got {v}")
-        self.wind_speed[:] = v
+        ws[:] = v
 
     def turbulent_wind(self, duration: float, rng, params=None):
         """A seeded effective-wind signal ``v(t) -> (n_dfig,)`` (m/s) around :attr:`wind_speed0`
@@ -381,7 +385,7 @@ class Plant:
         not :attr:`fast`) at ``x`` with network configuration ``k`` of ``packed``
         (``pack_plant``'s ``(fp, ip)``)."""
         x = np.ascontiguousarray(x, dtype=float)
-        dx = np.zeros_like(x)
+        dx = np.zeros(x.shape)
         meas = np.empty(self._n_meas if want else 0)
         rec = np.zeros((self.n_gen if want else 0, 4))
         a = self._actions(actions)
@@ -438,24 +442,34 @@ class Plant:
 
     # ------------------------------------------------------------------ monitors
     def angle_spread_deg(self, x: np.ndarray) -> float:
-        """Spread (max - min) of the SG rotor angles, degrees (0 with fewer than two SGs)."""
+        """Spread (max - min) of the SG rotor angles, degrees (0 with fewer than two SGs; NaN if
+        an angle is NaN)."""
         if self._delta_idx.size < 2:
             return 0.0
-        d = x[self._delta_idx]
-        return float(np.degrees(d.max() - d.min()))
+        d = x[self._delta_idx].tolist()
+        if not all(v == v for v in d):
+            return math.nan
+        return math.degrees(max(d) - min(d))
 
     def vdc_volts(self, x: np.ndarray) -> np.ndarray:
         """DC-link voltage of every DFIG, V."""
         return x[self._vdc_idx] * self._vdc_nom
 
     def advance(self, x: np.ndarray, t0: float, t1: float, dt: float, actions=None):
+        """Integrate one control interval ``[t0, t1]``: ``(t, x)`` of :meth:`advance_reason`."""
+        t, out, _ = self.advance_reason(x, t0, t1, dt, actions)
+        return t, out
+
+    def advance_reason(self, x: np.ndarray, t0: float, t1: float, dt: float, actions=None):
         """Integrate one control interval ``[t0, t1]``: ``envs.plant_kernel.plant_advance``, one
         call of the compiled kernel (or its Python form when not :attr:`fast`).
 
         The segments and steps of ``envs.integrate.segment_grid(t0, t1, dt,
         self.switching_times)``, classical RK4 with the stage arithmetic of
         ``envs.integrate.rk4_step``, and a stop after the first step at which :meth:`terminates`.
-        Returns ``(t, x)``: the time reached and the new state (``x`` is not modified).
+        Returns ``(t, x, reason)``: the time reached, the new state (``x`` is not modified) and
+        :meth:`termination_reason` of the new state (None when the kernel's test after the last
+        step passed, so it is not repeated).
 
         Raises
         ------
@@ -464,9 +478,8 @@ class Plant:
         SingularNetworkError
             When the stator-network matrix is singular.
         """
-        from envs.integrate import segment_grid
-
-        segs = np.array([(a, b, n, self._topo_k[self.schedule.index(0.5 * (a + b))])
+        topo, index = self._topo_k, self.schedule.index
+        segs = np.array([(a, b, n, topo[index(0.5 * (a + b))])
                          for a, b, n in segment_grid(t0, t1, dt, self.switching_times)], dtype=float)
         x = np.ascontiguousarray(x, dtype=float)
         out = np.empty_like(x)
@@ -477,7 +490,7 @@ class Plant:
             raise SingularNetworkError("the stator-network matrix (1 + Y_red Z) is singular at this state")
         if status == 2:
             raise SimulationError(f"the state became non-finite at t = {t:.6g} s")
-        return float(t), out
+        return float(t), out, (self.termination_reason(out) if status == 1 else None)
 
     def set_termination(self, protection: bool = True, synchronism: bool = True) -> None:
         """Choose what ends an episode (:meth:`termination_reason`): the protection trip (a

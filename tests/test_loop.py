@@ -93,3 +93,48 @@ def test_tags_points_and_metric_keys(tmp_path):
     assert sorted(p.name for p in (tmp_path / "run" / "checkpoints").glob("ckpt_*.pt")) == ["ckpt_000000025.pt"]
     # RMS from the logged errors (every 5th sample) is of the same order as the all-sample RMS
     assert r.metrics["p_rmse"] >= 0 and r.metrics["p_max_abs_err"] >= np.max(np.abs(e)) - 1e-7
+
+
+def _metrics_from_samples(obs_rows, names, gens, losses):
+    """The documented metrics recomputed with numpy from every sample's observation."""
+    o = np.array(obs_rows)
+    col = {n: i for i, n in enumerate(names)}
+
+    def sig(name):
+        return o[:, [col[f"{g}.{name}"] for g in gens]]
+
+    ep, eq = sig("Psref") - sig("Ps"), sig("Qsref") - sig("Qs")
+    return {"p_rmse": np.sqrt(np.mean(ep ** 2)), "q_rmse": np.sqrt(np.mean(eq ** 2)),
+            "p_max_abs_err": np.max(np.abs(ep)), "q_max_abs_err": np.max(np.abs(eq)),
+            "vt_min": np.min(sig("Vt")), "vdc_max_v": np.max(sig("Vdc")), "vdc_min_v": np.min(sig("Vdc")),
+            "mean_mismatch": np.mean([np.mean(v) for v in losses]) if losses else None}
+
+
+@pytest.mark.parametrize("kind,case,n_dfig", [("adm", "rps", None), ("pi", "rps", None), ("bdm", "rps-farm", 3)])
+def test_metrics_equal_the_reductions_of_every_sample(kind, case, n_dfig):
+    """The per-sample accumulators of run_episode give the documented metrics: RMS and largest
+    tracking errors, voltage extremes and the mean E(k), recomputed from every observation
+    (on_step) with numpy, to 1e-12 (one machine; a farm of three)."""
+    from envs.case import load_case
+
+    c = load_case(case, n_dfig=n_dfig) if n_dfig else load_case(case)
+    gens = [c.generators[k].name for k in c.dfig_idx]
+    env = RPSEnv(c, duration=0.3, control_dt=0.01, external=[] if kind == "pi" else gens, slip=0.1,
+                 wind="turbulent")
+    ad = make_controller(kind, env, ControllerSettings(eta=20.0, seed=0))
+    rows, losses = [], []
+
+    def on_step(k, t, obs, a, info):
+        rows.append(obs.copy())
+        if ad.learn_info["loss"] is not None:
+            losses.append(ad.learn_info["loss"].numpy().copy())
+
+    r = run_episode(env, ad, None, seed=3, checkpoint_every_s=0.0, on_step=on_step)
+    assert r.metrics["steps"] == len(rows) == 30
+    want = _metrics_from_samples(rows, env.observation_names, gens, losses)
+    assert (kind == "adm") == (want["mean_mismatch"] is not None)
+    for k, v in want.items():
+        if v is None:
+            assert r.metrics[k] is None, k
+        else:
+            assert r.metrics[k] == pytest.approx(float(v), rel=1e-12, abs=1e-15), k

@@ -352,3 +352,40 @@ def test_avr_without_pss_has_no_pss_states_and_stays_at_rest():
     plant = Plant.from_case(case)
     assert "SG2/pss" not in plant.layout.blocks and "SG1/pss" in plant.layout.blocks
     assert np.max(np.abs(plant.rhs(0.0, plant.x0))) < 1e-8
+
+
+@pytest.mark.parametrize("bad", [np.nan, 0.0, -3.0, np.inf, [9.0, 9.0]])
+def test_set_wind_speed_refuses_a_bad_speed_and_keeps_the_old_one(rps, bad):
+    """Non-finite, non-positive or mis-shaped wind speeds raise ValueError; the speed stays."""
+    v0 = rps.wind_speed.copy()
+    with pytest.raises(ValueError):
+        rps.set_wind_speed(bad)
+    np.testing.assert_array_equal(rps.wind_speed, v0)
+
+
+def test_check_action_names_the_non_finite_entry():
+    from envs.errors import ActionError
+    from envs.system import Plant
+
+    plant = Plant.from_case("rps", external=["WF"])
+    a = plant.action0.copy()
+    assert plant.check_action(a) is a
+    a[1] = np.nan
+    with pytest.raises(ActionError, match=r"\['WF.Vdr'\]"):
+        plant.check_action(a)
+
+
+def test_advance_reason_gives_the_termination_reason_of_the_state_reached():
+    """advance_reason stops at the first step that terminates and returns termination_reason of
+    that state; on a plant at rest the reason is None (and advance returns the same t, x)."""
+    from envs.system import Plant
+
+    plant = Plant.from_case("rps")
+    t, x, why = plant.advance_reason(plant.x0, 0.0, 0.01, 0.002)
+    assert why is None and t == pytest.approx(0.01)
+    t2, x2 = plant.advance(plant.x0, 0.0, 0.01, 0.002)
+    assert t2 == t and np.array_equal(x2, x)
+    x0 = plant.x0.copy()
+    x0[plant.layout.index("WF.vdc")] = 2000.0 / 1150.0       # above the 1900 V trip level
+    t, x, why = plant.advance_reason(x0, 0.0, 0.01, 0.002)
+    assert t == pytest.approx(0.002) and why == plant.termination_reason(x) and "protection trip" in why

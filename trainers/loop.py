@@ -133,6 +133,9 @@ class _Signals:
             self.psref = self.qsref = self.vdc = self.pref = None
             self.wind_pos = None
         self.p0 = self.q0 = None
+        # the same indices as Python ints (the per-sample metrics work on obs.tolist())
+        self.lists = tuple(None if i is None else i.tolist() for i in (self.ps, self.qs, self.psref, self.qsref,
+                                                                      self.vt, self.vdc))
 
     def refs(self, obs):
         if self.dfig:
@@ -145,6 +148,46 @@ class _Signals:
 def _new_acc(B: int) -> dict:
     return {"n": 0, "sp2": 0.0, "sq2": 0.0, "pmax": 0.0, "qmax": 0.0, "vdc_max": -math.inf, "vdc_min": math.inf,
             "vt_min": math.inf, "loss_sum": 0.0, "loss_n": 0, "samples": {}, "wall": 0.0}
+
+
+def _accumulate(acc: dict, sig: _Signals, o: list, loss) -> None:
+    """One sample into the metric accumulators (``o``: the observation as a list of floats;
+    ``loss``: the adapter's E(k) per turbine or None): the sums of squared tracking errors, the
+    largest error (a non-finite one sticks), the voltage extremes and the mismatch sum."""
+    ps, qs, psref, qsref, vt, vdc = sig.lists
+    if sig.dfig:
+        pr, qr = [o[i] for i in psref], [o[i] for i in qsref]
+    else:
+        if sig.p0 is None:
+            sig.refs(np.asarray(o))
+        pr, qr = sig.p0.tolist(), sig.q0.tolist()
+    acc["n"] += sig.B
+    sp2, sq2, pmax, qmax = acc["sp2"], acc["sq2"], acc["pmax"], acc["qmax"]
+    for ip, iq, rp, rq in zip(ps, qs, pr, qr):
+        e_p, e_q = rp - o[ip], rq - o[iq]
+        sp2 += e_p * e_p
+        sq2 += e_q * e_q
+        a = abs(e_p)
+        if a > pmax or not math.isfinite(a):
+            pmax = a
+        a = abs(e_q)
+        if a > qmax or not math.isfinite(a):
+            qmax = a
+    acc["sp2"], acc["sq2"], acc["pmax"], acc["qmax"] = sp2, sq2, pmax, qmax
+    for i in vt:
+        if o[i] < acc["vt_min"]:
+            acc["vt_min"] = o[i]
+    if vdc is not None:
+        for i in vdc:
+            v = o[i]
+            if v > acc["vdc_max"]:
+                acc["vdc_max"] = v
+            if v < acc["vdc_min"]:
+                acc["vdc_min"] = v
+    if loss is not None:
+        ll = loss.tolist()
+        acc["loss_sum"] += sum(ll) / len(ll)
+        acc["loss_n"] += 1
 
 
 def run_episode(env, adapter, logger=None, *, seed: int = 0, log_every: int = 10, checkpoint_every_s: float = 5.0,
@@ -234,13 +277,7 @@ def run_episode(env, adapter, logger=None, *, seed: int = 0, log_every: int = 10
                    "p0": None if sig.p0 is None else (sig.p0.copy(), sig.q0.copy())}
         save_checkpoint(ckdir, k, payload, meta={**(checkpoint_meta or {}), "time": float(env.t)})
 
-    ps_i, qs_i, w_i, vt_i = sig.ps, sig.qs, sig.w, sig.vt
-    vdc_i, pref_i = sig.vdc, sig.pref
-    one, dfig = B == 1, sig.dfig
-    if one:   # scalar indices of the one tracked machine
-        ps0, qs0, vt0 = int(ps_i[0]), int(qs_i[0]), int(vt_i[0])
-        vdc0 = None if vdc_i is None else int(vdc_i[0])
-        psr0, qsr0 = (int(sig.psref[0]), int(sig.qsref[0])) if dfig else (None, None)
+    ps_i, pref_i = sig.ps, sig.pref
     ctx = guard if own_guard else _null()
     with ctx:
         while not env._done:
@@ -255,61 +292,8 @@ def run_episode(env, adapter, logger=None, *, seed: int = 0, log_every: int = 10
             obs, _, term, trunc, info = env.step(action)
             step += 1
             steps_here += 1
-            # ---- metrics (every sample)
-            acc["n"] += B
-            if one:
-                # one tracked machine: the same sums on Python floats (the (1,)-array reductions
-                # below are exactly these values; ~10x cheaper per sample)
-                ol = obs.tolist()
-                if dfig:
-                    e_p, e_q = ol[psr0] - ol[ps0], ol[qsr0] - ol[qs0]
-                else:
-                    pr, qr = sig.refs(obs)
-                    e_p, e_q = float(pr[0]) - ol[ps0], float(qr[0]) - ol[qs0]
-                acc["sp2"] += e_p * e_p
-                acc["sq2"] += e_q * e_q
-                a = abs(e_p)
-                if a > acc["pmax"] or not math.isfinite(a):
-                    acc["pmax"] = a
-                a = abs(e_q)
-                if a > acc["qmax"] or not math.isfinite(a):
-                    acc["qmax"] = a
-                v = ol[vt0]
-                if v < acc["vt_min"]:
-                    acc["vt_min"] = v
-                if vdc0 is not None:
-                    v = ol[vdc0]
-                    if v > acc["vdc_max"]:
-                        acc["vdc_max"] = v
-                    if v < acc["vdc_min"]:
-                        acc["vdc_min"] = v
-            else:
-                pr, qr = sig.refs(obs)
-                ep = pr - obs[ps_i]
-                eq = qr - obs[qs_i]
-                acc["sp2"] += float(ep @ ep)
-                acc["sq2"] += float(eq @ eq)
-                a = float(np.max(np.abs(ep)))
-                if a > acc["pmax"] or not math.isfinite(a):
-                    acc["pmax"] = a
-                a = float(np.max(np.abs(eq)))
-                if a > acc["qmax"] or not math.isfinite(a):
-                    acc["qmax"] = a
-                v = float(np.min(obs[vt_i]))
-                if v < acc["vt_min"]:
-                    acc["vt_min"] = v
-                if vdc_i is not None:
-                    vd = obs[vdc_i]
-                    hi, lo = float(vd.max()), float(vd.min())
-                    if hi > acc["vdc_max"]:
-                        acc["vdc_max"] = hi
-                    if lo < acc["vdc_min"]:
-                        acc["vdc_min"] = lo
             li = adapter.learn_info
-            loss = li["loss"]
-            if loss is not None:
-                acc["loss_sum"] += loss.item() if one and loss.numel() == 1 else float(loss.mean())
-                acc["loss_n"] += 1
+            _accumulate(acc, sig, obs.tolist(), li["loss"])
             t = env._time
             if pending_samples and t >= pending_samples[0] - 1e-9:
                 ts = pending_samples.pop(0)
@@ -322,10 +306,9 @@ def run_episode(env, adapter, logger=None, *, seed: int = 0, log_every: int = 10
                 on_step(step, t, obs, action, info)
             # ---- logging
             if step % log_every == 0 or term or trunc:
-                if one:
-                    pr, qr = sig.refs(obs)
-                    ep = pr - obs[ps_i]
-                    eq = qr - obs[qs_i]
+                pr, qr = sig.refs(obs)
+                ep = pr - obs[ps_i]
+                eq = qr - obs[sig.qs]
                 if logger is not None:
                     _log(logger, sig, obs, pr, qr, ep, eq, li, env, n_models, B, step, t)
                 if step % history_every == 0 or term or trunc:
