@@ -536,6 +536,11 @@ class MPCAdapter(Adapter):
         self._w = np.zeros(B)
         self._s = np.zeros(B)
         self._ty, self._ti, self._tr, self._ts = (torch.from_numpy(a) for a in (self._y, self._i, self._r, self._s))
+        # per machine, the observation indices (y, I_T, r or None, omega) and the action indices
+        self._obs_index = [(iy, ii, None if self._ir is None else ir, iw) for iy, ii, ir, iw in zip(
+            self._iy.tolist(), self._ii.tolist(), [None] * B if self._ir is None else self._ir.tolist(),
+            self._iw.tolist())]
+        self._act_index = self._ia.tolist()
         if self._ir is None:   # SG: regulate around the member nearest the case dispatch
             j = int(np.argmin(np.abs(np.asarray(info.slips))))
             self._r[:] = np.asarray(info.y_op[j])
@@ -554,6 +559,9 @@ class MPCAdapter(Adapter):
         else:
             self.ctrl = BDMMPC(bank, batch=B, config=cfg, noise=noise, u0=u0)
         self._torch = torch
+        # the held reference over the horizon (B, Np, ny): a view of the reference buffer (what
+        # ADMMPC.step makes of a (B, ny) reference), for step_trusted
+        self._tR = self._tr.unsqueeze(1).expand(B, self.ctrl.Np, bank.ny)
         if kind == "adm" and settings.init_from_slip:
             self._gather(obs0)
             self.ctrl.init_weights_from_slip(self._ts.clone(), self._ty.clone(), self._tr.clone())
@@ -576,102 +584,61 @@ class MPCAdapter(Adapter):
 
     # ------------------------------------------------------------------ hot path
     def _gather(self, obs: np.ndarray) -> None:
-        g1 = self.__dict__.get("_g1")
-        if g1 is None or g1[0] is not self._iy or g1[1] is not self._ii or g1[2] is not self._ir:
-            g1 = self._g1 = (self._iy, self._ii, self._ir, self._gather1_setup())   # (re)derived if rebound
-        g1 = g1[3]
-        if g1 and type(obs) is np.ndarray:   # one machine: the same copies and rotation on Python floats
-            iy0, iy1, ii0, ii1, ir0, ir1, iw = g1
-            ol = obs.tolist()
-            ps, qs, iq, id_ = ol[iy0], ol[iy1], ol[ii0], ol[ii1]
-            y, i = self._y, self._i
-            y[0, 0], y[0, 1] = ps, qs
-            if ir0 is not None:
-                self._r[0, 0], self._r[0, 1] = ol[ir0], ol[ir1]
-            w = ol[iw]
-            self._w[0] = w
-            self._s[0] = 1.0 - w
-            if self._rotate:
-                i[0, 0], i[0, 1] = self._rotate1(ps, qs, iq, id_)
+        """This sample's controller inputs from the flat observation into the buffers shared with
+        torch (``y``, ``I_T``, ``r``, ``slip``), on Python floats (a few times cheaper than numpy
+        on arrays of a few elements); in the voltage-oriented frame the held angle (or the PLL)
+        is updated and ``I_T`` rotated by ``-(theta - theta_ref)`` (:meth:`_rotate_current`)."""
+        o = np.asarray(obs, dtype=float).tolist()
+        y, i, r, w, s = self._y, self._i, self._r, self._w, self._s
+        rotate = self._rotate
+        for b, (iy, ii, ir, iw) in enumerate(self._obs_index):
+            for j, k in enumerate(iy):
+                y[b, j] = o[k]
+            if ir is not None:
+                for j, k in enumerate(ir):
+                    r[b, j] = o[k]
+            wb = o[iw]
+            w[b] = wb
+            s[b] = 1.0 - wb
+            if rotate:
+                i[b, 0], i[b, 1] = self._rotate_current(b, o[iy[0]], o[iy[1]], o[ii[0]], o[ii[1]])
             else:
-                i[0, 0], i[0, 1] = iq, id_
-            return
-        np.take(obs, self._iy, out=self._y)
-        np.take(obs, self._ii, out=self._i)
-        if self._ir is not None:
-            np.take(obs, self._ir, out=self._r)
-        np.take(obs, self._iw, out=self._w)
-        np.subtract(1.0, self._w, out=self._s)
-        if self._rotate:
-            self._to_voltage_frame()
+                for j, k in enumerate(ii):
+                    i[b, j] = o[k]
 
-    def _to_voltage_frame(self) -> None:
-        """Update the held voltage angle from ``y, I_T`` and rotate ``I_T`` by ``-(theta - theta_ref)``."""
-        y, i = self._y, self._i
-        if self.B == 1:   # one machine: Python floats (a few times faster than numpy on 1-element arrays)
-            i[0, 0], i[0, 1] = self._rotate1(float(y[0, 0]), float(y[0, 1]), float(i[0, 0]), float(i[0, 1]))
-            return
-        ps, qs, iq, id_ = y[:, 0], y[:, 1], i[:, 0], i[:, 1]
-        ok = np.hypot(ps, qs) >= self.S_MIN
-        th = np.arctan2(id_ * ps - iq * qs, iq * ps + id_ * qs)   # trainers.banks.voltage_angle
+    def _rotate_current(self, b: int, ps: float, qs: float, iq: float, id_: float):
+        """Machine ``b``: update the held voltage angle from ``Ps, Qs, Iq, Id`` (or run the PLL on
+        it; module docstring), store ``cos, sin`` of ``theta - theta_ref`` and return the current
+        rotated into the controller frame."""
+        ok = ps * ps + qs * qs >= self.S_MIN * self.S_MIN
         if self._pll is not None:
             kp, ki, Ts = self._pll
-            pred = self._theta + Ts * self._w_pll
-            e = np.where(ok, np.remainder(th - pred + np.pi, 2 * np.pi) - np.pi, 0.0)
-            self._theta[:] = pred + kp * e
-            self._w_pll += ki * e
-        else:
-            np.copyto(self._theta, th, where=ok)
-        phi = self._theta - self.theta_ref
-        np.cos(phi, out=self._cos)
-        np.sin(phi, out=self._sin)
-        c, sn = self._cos, self._sin
-        iq2 = c * iq + sn * id_
-        id2 = c * id_ - sn * iq
-        i[:, 0] = iq2
-        i[:, 1] = id2
-
-    def _rotate1(self, ps: float, qs: float, iq: float, id_: float):
-        """One machine of :meth:`_to_voltage_frame`: update the held angle (or the PLL), return the
-        rotated current."""
-        ok1 = ps * ps + qs * qs >= self.S_MIN * self.S_MIN
-        if self._pll is not None:
-            kp, ki, Ts = self._pll
-            pred = float(self._theta[0]) + Ts * float(self._w_pll[0])
+            pred = float(self._theta[b]) + Ts * float(self._w_pll[b])
             e = 0.0
-            if ok1:
+            if ok:
                 e = math.remainder(math.atan2(id_ * ps - iq * qs, iq * ps + id_ * qs) - pred, 2 * math.pi)
-            self._theta[0] = pred + kp * e
-            self._w_pll[0] += ki * e
-        elif ok1:
-            self._theta[0] = math.atan2(id_ * ps - iq * qs, iq * ps + id_ * qs)
-        phi = float(self._theta[0]) - self.theta_ref
+            self._theta[b] = pred + kp * e
+            self._w_pll[b] += ki * e
+        elif ok:
+            self._theta[b] = math.atan2(id_ * ps - iq * qs, iq * ps + id_ * qs)    # trainers.banks.voltage_angle
+        phi = float(self._theta[b]) - self.theta_ref
         c, sn = math.cos(phi), math.sin(phi)
-        self._cos[0], self._sin[0] = c, sn
+        self._cos[b], self._sin[b] = c, sn
         return c * iq + sn * id_, c * id_ - sn * iq
-
-    def _gather1_setup(self):
-        """Scalar observation indices ``(Ps|Pe, Qs|Qe, Iq, Id, Psref, Qsref, omega)`` for the float
-        path of :meth:`_gather` (one machine, two outputs and currents), else False."""
-        if not (self.B == 1 and self._y.shape == (1, 2) and self._i.shape == (1, 2) and self._w.shape == (1,)):
-            return False
-        ir = (None, None) if self._ir is None else (int(self._ir[0, 0]), int(self._ir[0, 1]))
-        return (int(self._iy[0, 0]), int(self._iy[0, 1]), int(self._ii[0, 0]), int(self._ii[0, 1])) + ir + (
-            int(self._iw[0]),)
 
     def _write_action(self, u: np.ndarray) -> None:
         """The controller's input ``u`` (B, nu) into the env action, rotated by ``+(theta - theta_ref)``."""
-        if self._rotate:
-            if self.B == 1:
-                c, sn = float(self._cos[0]), float(self._sin[0])
-                uq, ud = float(u[0, 0]), float(u[0, 1])
-                a, ia = self._action, self._ia
-                a[ia[0, 0]] = c * uq - sn * ud
-                a[ia[0, 1]] = sn * uq + c * ud
-                return
-            c, sn = self._cos, self._sin
-            u = np.stack((c * u[:, 0] - sn * u[:, 1], sn * u[:, 0] + c * u[:, 1]), 1)
-        self._action[self._ia] = u
+        a = self._action
+        ul = np.asarray(u, dtype=float).tolist()
+        for b, ia in enumerate(self._act_index):
+            ub = ul[b]
+            if self._rotate:
+                c, sn = float(self._cos[b]), float(self._sin[b])
+                a[ia[0]] = c * ub[0] - sn * ub[1]
+                a[ia[1]] = sn * ub[0] + c * ub[1]
+            else:
+                for j, k in enumerate(ia):
+                    a[k] = ub[j]
 
     def warm_start(self, obs: np.ndarray, steps: int) -> None:
         """Run the Kalman bank ``steps`` times on ``obs`` with the input held (a plant at rest)."""
@@ -689,61 +656,28 @@ class MPCAdapter(Adapter):
 
         ``ADMMPC.learn_guarded`` forms the gradient, tests it (finite, norm <= ``grad_limit``)
         and only then takes the optimiser step, so a skipped update leaves theta and the momentum
-        buffer untouched without a snapshot. The decisions, the counters, ``grad_norm`` and
-        ``last_error`` are those of the snapshot-and-rollback rule of :meth:`_learn_checked`
-        (tested step for step, ``tests/test_speed_paths.py``). Inputs trusted: :meth:`act` calls
-        it only after :meth:`_inputs_finite`.
+        buffer untouched without a snapshot. A non-finite ``y`` (which ``ADMMPC.learn`` refuses)
+        is counted as a non-finite skip without a call.
         """
         ctrl, info = self.ctrl, self._info
-        loss, gn, status = ctrl.learn_guarded(self._ty, self.settings.grad_limit)
+        if not all(map(math.isfinite, self._y.ravel().tolist())):
+            loss, gn, status = None, math.nan, "nonfinite"
+            why = "y contains NaN or infinity (measurements must be finite); update skipped"
+        else:
+            loss, gn, status = ctrl.learn_guarded(self._ty, self.settings.grad_limit)
+            why = "online learning produced a non-finite gradient; update skipped"
         info["loss"], info["grad_norm"] = loss, gn
         if status == "updated":
             info["updates"] += 1
         elif status != "none":
-            ctrl.network.theta.grad = None      # as after a rollback
+            ctrl.network.theta.grad = None
             info["skipped"] += 1
             if status == "nonfinite":
                 info["skipped_nonfinite"] += 1
-                self.last_error = "online learning produced a non-finite gradient; update skipped"
+                self.last_error = why
             else:
                 info["skipped_limit"] += 1
                 self.last_error = f"gradient norm {gn:.3g} above grad_limit {self.settings.grad_limit:.3g}"
-
-    def _learn_checked(self) -> None:
-        """The update through the validating ``ADMMPC.learn`` with snapshot and rollback: the path
-        for inputs that are not all finite (``learn`` refuses a non-finite ``y`` with
-        ``NonFiniteError``, counted as a non-finite skip, exactly as before)."""
-        from torchmpc.errors import NonFiniteError
-
-        ctrl, info = self.ctrl, self._info
-        theta = ctrl.network.theta
-        st = ctrl.optimizer.state.get(theta, {})
-        buf = st.get("momentum_buffer")
-        snap = theta.detach().clone()
-        snap_buf = None if buf is None else buf.clone()
-        try:
-            loss = ctrl.learn(self._ty)
-        except NonFiniteError as exc:
-            self._rollback(theta, snap, snap_buf)
-            info["skipped"] += 1
-            info["skipped_nonfinite"] += 1
-            info["loss"], info["grad_norm"] = None, math.nan
-            self.last_error = str(exc)
-            return
-        info["loss"] = loss
-        if loss is None:
-            info["grad_norm"] = math.nan
-            return
-        g = theta.grad
-        gn = float(self._torch.linalg.vector_norm(g)) if g is not None else math.nan
-        info["grad_norm"] = gn
-        if not (gn <= self.settings.grad_limit):
-            self._rollback(theta, snap, snap_buf)
-            info["skipped"] += 1
-            info["skipped_limit"] += 1
-            self.last_error = f"gradient norm {gn:.3g} above grad_limit {self.settings.grad_limit:.3g}"
-            return
-        info["updates"] += 1
 
     def _rollback(self, theta, snap, snap_buf) -> None:
         with self._torch.no_grad():
@@ -758,26 +692,21 @@ class MPCAdapter(Adapter):
     def act(self, obs: np.ndarray) -> np.ndarray:
         """One controller step on the flat observation ``obs``; returns the env action.
 
-        Hot path: the gathered buffers were shaped at construction (:meth:`_trusted_setup`), so
-        once they are finite (:meth:`_inputs_finite`) the controller is called without its
-        per-call validation (``ADMMPC.learn_guarded``, ``step_trusted``: the same arithmetic).
-        Otherwise the validating calls run (which raise the typed errors).
+        The buffers were shaped at construction, so once the gathered inputs are finite
+        (:meth:`_inputs_finite`) the controller is called without its per-call validation
+        (``ADMMPC.learn_guarded``, ``step_trusted``: the same arithmetic); otherwise the
+        validating ``step`` runs, which raises the typed error.
         """
         if not self._warm:
             self.warm_start(obs, int(round(self.settings.warm_start_s / self.dt)))
             self._warm = True
         self._gather(obs)
         ctrl = self.ctrl
-        tc = self.__dict__.get("_tc")
-        if tc is None or tc[0] is not self._ty or tc[1] is not self._ti or tc[2] is not self._tr or tc[3] is not self._ts:
-            tc = self._tc = (self._ty, self._ti, self._tr, self._ts, self._trusted_setup())   # (re)derived if rebound
-        tR = tc[4]
-        if tR is not False and self._inputs_finite():
-            if self.kind == "adm":
-                self._learn()
-            res = ctrl.step_trusted(self._ty, self._ti, tR, self._ts)
+        if self.kind == "adm":
+            self._learn()
+        if self._inputs_finite():
+            res = ctrl.step_trusted(self._ty, self._ti, self._tR, self._ts)
         elif self.kind == "adm":
-            self._learn_checked()
             res = ctrl.step(self._ty, self._ti, self._tr, self._ts, learn=False)
         else:
             res = ctrl.step(self._ty, self._ti, self._tr, self._ts)
@@ -792,27 +721,12 @@ class MPCAdapter(Adapter):
         self._write_action(res.u.numpy())
         return self._action
 
-    def _trusted_setup(self):
-        """The held reference over the horizon as a view of the reference buffer, ``(B, Np, ny)``
-        (what ``ADMMPC.step`` makes of a ``(B, ny)`` reference), if the buffers fit the controller
-        exactly (shapes, the bank's dtype); else False (the validating path is used)."""
-        ctrl, torch = self.ctrl, self._torch
-        dt = ctrl.u_prev.dtype
-        B, ny, ni = ctrl.B, ctrl.ny, ctrl.ni
-        ok = (self._ty.shape == (B, ny) and self._ti.shape == (B, ni) and self._tr.shape == (B, ny)
-              and self._ts.shape == (B,) and all(t.dtype == dt for t in (self._ty, self._ti, self._tr, self._ts)))
-        if not ok:
-            return False
-        return self._tr.unsqueeze(1).expand(B, ctrl.Np, ny)
-
     def _inputs_finite(self) -> bool:
         """All gathered controller inputs (y, I_T, r, slip) finite (a sum of finite values can only
         overflow, which sends the sample to the validating path: never a wrong acceptance)."""
-        if self.B == 1 and self._y.shape[1] == 2 and self._i.shape[1] == 2:   # Python floats: ~1 us
-            y, i, r = self._y[0], self._i[0], self._r[0]
-            v = float(y[0]) + float(y[1]) + float(i[0]) + float(i[1]) + float(r[0]) + float(r[1]) + float(self._s[0])
-        else:
-            v = float(self._y.sum()) + float(self._i.sum()) + float(self._r.sum()) + float(self._s.sum())
+        v = 0.0
+        for a in (self._y, self._i, self._r, self._s):
+            v += sum(a.ravel().tolist())
         return math.isfinite(v)
 
     # ------------------------------------------------------------------ rate calibration
