@@ -110,18 +110,19 @@ def _metrics_from_samples(obs_rows, names, gens, losses):
             "mean_mismatch": np.mean([np.mean(v) for v in losses]) if losses else None}
 
 
-@pytest.mark.parametrize("kind,case,n_dfig", [("adm", "rps", None), ("pi", "rps", None), ("bdm", "rps-farm", 3)])
+@pytest.mark.parametrize("kind,case,n_dfig", [("pi", "rps", None), ("adm", "rps-farm", 3)])
 def test_metrics_equal_the_reductions_of_every_sample(kind, case, n_dfig):
     """The per-sample accumulators of run_episode give the documented metrics: RMS and largest
     tracking errors, voltage extremes and the mean E(k), recomputed from every observation
-    (on_step) with numpy, to 1e-12 (one machine; a farm of three)."""
+    (on_step) with numpy, to 1e-12: the built-in PI and a farm of three (the mean E(k) over its
+    turbines); one ADM-MPC machine: tests/test_speed_paths.py."""
     from envs.case import load_case
 
     c = load_case(case, n_dfig=n_dfig) if n_dfig else load_case(case)
     gens = [c.generators[k].name for k in c.dfig_idx]
     env = RPSEnv(c, duration=0.3, control_dt=0.01, external=[] if kind == "pi" else gens, slip=0.1,
                  wind="turbulent")
-    ad = make_controller(kind, env, ControllerSettings(eta=20.0, seed=0))
+    ad = make_controller(kind, env, ControllerSettings(eta=20.0, seed=0), case=c)
     rows, losses = [], []
 
     def on_step(k, t, obs, a, info):
