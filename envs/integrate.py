@@ -247,14 +247,13 @@ def segment_grid(t0: float, t_end: float, dt: float, breakpoints: Sequence[float
         raise SimulationError(f"need finite t0 < t_end, got t0 = {t0!r}, t_end = {t_end!r}")
     if not (math.isfinite(dt) and dt > 0):
         raise SimulationError(f"the step must be a positive finite number of seconds, got {dt!r}")
-    span = t_end - t0
-    cuts = sorted({float(b) for b in breakpoints if t0 + 1e-12 * span < b < t_end - 1e-12 * span})
-    edges = [float(t0), *cuts, float(t_end)]
-    out = []
-    for a, b in zip(edges[:-1], edges[1:]):
-        n = max(1, math.ceil((b - a) / dt - 1e-9))
-        out.append((a, b, n))
-    return out
+    slack = 1e-12 * (t_end - t0)
+    lo, hi = t0 + slack, t_end - slack
+    edges = [float(t0)]
+    if breakpoints:
+        edges += sorted({float(b) for b in breakpoints if lo < b < hi})
+    edges.append(float(t_end))
+    return [(a, b, max(1, math.ceil((b - a) / dt - 1e-9))) for a, b in zip(edges, edges[1:])]
 
 
 def integrate(rhs_for_segment: Callable[[float, float], Rhs], x0: np.ndarray, t0: float, t_end: float,

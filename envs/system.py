@@ -482,7 +482,7 @@ class Plant:
         segs = np.array([(a, b, n, topo[index(0.5 * (a + b))])
                          for a, b, n in segment_grid(t0, t1, dt, self.switching_times)], dtype=float)
         x = np.ascontiguousarray(x, dtype=float)
-        out = np.empty_like(x)
+        out = np.empty(x.shape)
         fn = plant_advance if self.fast else python_form(plant_advance)
         status, t = fn(x, self._actions(actions), self.wind_speed, self._fp, self._ip, segs, self._delta_idx,
                        float(self.VDC_COLLAPSE), self._protection, self._synchronism, out)

@@ -184,3 +184,24 @@ def test_controller_backend_setting_reaches_the_controller():
         ControllerSettings(backend="numba")
     with pytest.raises(ConfigError, match="backend"):
         apply_overrides(ControllerSettings(), ["backend=numba"])
+
+
+def test_a_non_finite_measurement_skips_the_update_and_raises_a_typed_error():
+    """A NaN Ps: the online update is counted as a non-finite skip (theta untouched), then the
+    validating controller step refuses the sample with NonFiniteError (a ValueError)."""
+    from torchmpc.errors import NonFiniteError
+
+    env = _env()
+    ad = make_controller("adm", env, ControllerSettings(eta=20.0, warm_start_s=0.0))
+    obs, _ = env.reset(seed=0)
+    for _ in range(3):
+        obs = env.step(ad.act(obs))[0]
+    theta = ad.ctrl.network.theta.detach().clone()
+    bad = obs.copy()
+    bad[env.observation_names.index("WF.Ps")] = np.nan
+    with pytest.raises(NonFiniteError):
+        ad.act(bad)
+    assert issubclass(NonFiniteError, ValueError)
+    assert ad.learn_info["skipped_nonfinite"] == 1 and ad.learn_info["loss"] is None
+    assert "not finite" in ad.last_error or "NaN" in ad.last_error
+    assert torch.equal(ad.ctrl.network.theta.detach(), theta)

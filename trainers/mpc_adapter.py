@@ -369,16 +369,16 @@ class MPCAdapter(Adapter):
                 ctrl.filter_step(self._ty, self._ti)
         self._warm = True
 
-    def _learn(self) -> None:
+    def _learn(self, y_finite: bool) -> None:
         """The online update with ``y(k)`` (ADM-MPC), guarded (module docstring).
 
         ``ADMMPC.learn_guarded`` forms the gradient, tests it (finite, norm <= ``grad_limit``)
         and only then takes the optimiser step, so a skipped update leaves theta and the momentum
-        buffer untouched without a snapshot. A non-finite ``y`` (which ``ADMMPC.learn`` refuses)
-        is counted as a non-finite skip without a call.
+        buffer untouched without a snapshot. A non-finite ``y`` (``y_finite`` False; what
+        ``ADMMPC.learn`` refuses) is counted as a non-finite skip without a call.
         """
         ctrl, info = self.ctrl, self._info
-        if not all(map(math.isfinite, self._y.ravel().tolist())):
+        if not y_finite:
             loss, gn, status = None, math.nan, "nonfinite"
             why = "y contains NaN or infinity (measurements must be finite); update skipped"
         else:
@@ -420,9 +420,10 @@ class MPCAdapter(Adapter):
             self._warm = True
         self._gather(obs)
         ctrl = self.ctrl
+        finite = self._inputs_finite()
         if self.kind == "adm":
-            self._learn()
-        if self._inputs_finite():
+            self._learn(finite or all(map(math.isfinite, self._y.ravel().tolist())))
+        if finite:
             res = ctrl.step_trusted(self._ty, self._ti, self._tR, self._ts)
         elif self.kind == "adm":
             res = ctrl.step(self._ty, self._ti, self._tr, self._ts, learn=False)
