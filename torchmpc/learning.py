@@ -79,7 +79,7 @@ from torch import Tensor
 
 from .errors import ModelBankError, ShapeError, UnknownOptionError
 
-__all__ = ["GRADIENT_PATHS", "prediction_loss", "path_cotangents", "cotangent_pairs", "jacobian_sign", "one_step_gains", "momentum_sgd",
+__all__ = ["GRADIENT_PATHS", "prediction_loss", "path_cotangents", "cotangent_pairs", "jacobian_sign", "one_step_gains", "momentum_sgd", "MomentumSGD",
            "SignPatternWarning"]
 
 GRADIENT_PATHS = ("paper", "paper-literal", "model", "full")
@@ -89,15 +89,28 @@ class SignPatternWarning(UserWarning):
     """The bank models' input-output gains do not share one sign pattern."""
 
 
+class MomentumSGD(torch.optim.SGD):
+    """``torch.optim.SGD`` whose parameter groups are set up without torch's ``torch.compile``
+    guard: the guard imports ``torch._dynamo`` at the first optimiser construction (~3 s at
+    start-up, for a compiler this library does not use). Steps, state and ``state_dict`` are
+    SGD's; the state dict has the same layout."""
+
+    def add_param_group(self, param_group: dict) -> None:
+        # the guarded method's undecorated body (functools.wraps' __wrapped__)
+        add = torch.optim.Optimizer.add_param_group
+        getattr(add, "__wrapped__", add)(self, param_group)
+
+
 def momentum_sgd(params, eta: float, alpha: float) -> torch.optim.SGD:
-    """Eq. 35 as an optimiser: ``SGD(lr=eta, momentum=alpha, dampening=0, nesterov=False)``.
+    """Eq. 35 as an optimiser: ``SGD(lr=eta, momentum=alpha, dampening=0, nesterov=False)``
+    (:class:`MomentumSGD`).
 
     torch's momentum buffer ``b(k) = alpha b(k-1) + g(k)`` and step ``W -= eta b(k)`` give
     ``dW(k) = -eta g(k) + alpha dW(k-1)`` with ``dW(0) = 0``, Eq. 35 exactly.
     """
     if eta <= 0 or not 0 <= alpha < 1:
         raise ValueError(f"learning rate eta > 0 and momentum 0 <= alpha < 1 expected; got {eta}, {alpha}")
-    return torch.optim.SGD(params, lr=eta, momentum=alpha, dampening=0.0, nesterov=False, weight_decay=0.0)
+    return MomentumSGD(params, lr=eta, momentum=alpha, dampening=0.0, nesterov=False, weight_decay=0.0)
 
 
 def one_step_gains(bank, kind: str = "one_step") -> Tensor:
