@@ -85,6 +85,17 @@ def all_finite(a, b, c, d):
 
 
 @numba.njit(cache=True)
+def _matmul(A, B, C):
+    """``C = A B`` (the sum over ``k`` in increasing order)."""
+    for i in range(A.shape[0]):
+        for j in range(B.shape[1]):
+            a = 0.0
+            for k in range(A.shape[1]):
+                a += A[i, k] * B[k, j]
+            C[i, j] = a
+
+
+@numba.njit(cache=True)
 def _chol(A, L):
     """Cholesky ``A = L L'`` (lower); False if ``A`` is not positive definite (then ``L`` is NaN)."""
     m = A.shape[0]
@@ -399,18 +410,8 @@ def _solve(w, x, up, hx, hy, R, xr, ZT, c, Theta, wy, wu, lb, ub, iopt,
                 v0[i] = up[i % nu]
             Qm = np.empty((m, m))
             KD = np.empty((m, m))
-            for i in range(m):
-                for j in range(m):
-                    a = 0.0
-                    for k in range(m):
-                        a += K[i, k] * Dm[k, j]
-                    KD[i, j] = a
-            for i in range(m):
-                for j in range(m):
-                    a = 0.0
-                    for k in range(m):
-                        a += Dm[k, i] * KD[k, j]
-                    Qm[i, j] = a
+            _matmul(K, Dm, KD)
+            _matmul(Dm.T, KD, Qm)                   # Q = D' K D
             qv = np.empty(m)
             for i in range(m):
                 a = 0.0
@@ -608,7 +609,7 @@ def _workspace(n, Q, Pi, m):
 @numba.njit(cache=True)
 def _estimate(y, iT, first, MallT, Hc, H, g, L, x_post, x_prior, u_prev, h_x_prev):
     """The filter step of every batch entry and model: ``est (B, n, R)`` with the stacked
-    ``[x_{k|k-1}; e_k; x_{k|k}; h_x,k; h_y,k]`` (the operator of ``_BankController._estimation_operator``;
+    ``[x_{k|k-1}; e_k; x_{k|k}; h_x,k; h_y,k]`` (the operator of ``BankController._estimation_operator``;
     at the first step, without a prediction, from ``x_prior`` and the coupling operator ``Hc``)."""
     B, n, nxa = x_post.shape
     ny, nu, ni, nx = y.shape[1], u_prev.shape[1], iT.shape[1], h_x_prev.shape[2]
@@ -697,7 +698,7 @@ def _commit_filter(est, first, x_post, x_prior, e, h_x_prev):
 
 @numba.njit(cache=True)
 def filter_step(y, iT, k, MallT, Hc, H, g, L, x_post, x_prior, e, u_prev, h_x_prev, steps):
-    """The filter bank alone for one sample with the input held (``_BankController.filter_step``):
+    """The filter bank alone for one sample with the input held (``BankController.filter_step``):
     :func:`_estimate`, its state written, the step counters advanced."""
     first = k[0] == 0
     est = _estimate(y, iT, first, MallT, Hc, H, g, L, x_post, x_prior, u_prev, h_x_prev)

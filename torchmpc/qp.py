@@ -1,18 +1,60 @@
-"""The box-constrained QP of the bounded multiple-model MPC (``torchmpc.mpc``, "Input bounds").
+"""The solves of the multiple-model MPC layer (``torchmpc.mpc``): the SPD solve, the box QP and
+the bounded solve on its active set.
 
+:func:`spd_solve` solves ``K x = b`` by Cholesky with a hand-written backward. The box QP
 ``min 1/2 v'Qv - q'v`` s.t. ``lb <= v <= ub`` for symmetric positive definite ``Q``, batched:
 :func:`box_qp`, a projected Newton method (Bertsekas 1982) with two candidate faces per iterate
 and an exact termination test (its docstring has the algorithm and the convergence argument).
 The constants below are shared with the compiled controller kernel (``torchmpc.kernel``).
+
+Input bounds (beyond the paper; :func:`bounded_solve`)
+-----------------------------------------------------
+Optional box bounds ``u_min <= u(k+i) <= u_max`` on the cumulative inputs of all ``Nu`` moves
+(rotor-voltage limits). In the variables ``v = Cs dU + 1_Nu kron u_prev`` (the cumulative
+inputs, ``Cs`` the lower block-triangular ones matrix) the constraint is a box, and the QP
+``min 1/2 v'Qv - q'v, lb <= v <= ub`` with ``Q = D'KD``, ``q = D'b + Q v0``, ``D = Cs^-1`` is
+solved by :func:`torchmpc.qp.box_qp`, a batched projected Newton method (Bertsekas 1982) started at the
+projection of the unconstrained solution: at each iterate two candidate faces (the
+epsilon-binding set, i.e. variables at a bound whose gradient pushes outward, and the near set,
+every variable within epsilon of a bound) are solved exactly as equality-constrained problems and
+a candidate that satisfies the KKT conditions to rounding is returned; otherwise a projected
+Newton step is taken with the Armijo rule along the projection arc ``P(v + alpha d)``. For a
+strictly convex box QP this stops after finitely many iterations at the exact solution, for any
+positive definite ``Q`` and in degenerate cases (the argument is in :func:`box_qp`'s docstring;
+tested on 1600 random problems up to condition 1e8 with zero multipliers, at most 14
+iterations; the default cap ``qp_max_iter`` is 50). The iterations run without autograd; one final differentiable solve of the equality-constrained problem on the converged
+active set ``A`` (``v_A`` = its bounds, ``v_I = Q_II^-1 (q_I - Q_IA v_A)``) carries the gradient.
+
+Safe fallback. If an entry has no KKT point after ``qp_max_iter`` iterations (for finite data
+only a cap below the iterations needed can cause this), the layer (``MultipleModelMPC``) by default (``on_qp_failure="fallback"``) returns
+for that entry the last projected iterate: feasible, and the lowest objective of all iterates
+(the arc search descends monotonically from the projection of the unconstrained solution, so it
+is never worse than that projection); where the iterate is not finite (infinite QP data), the
+held input ``u_prev`` projected onto the box (``dU`` = the moves to it). Its derivative (for the online learning,
+which must not fail either) is that of the equality-constrained problem on the face of the
+bounds the fallback point is at, the same rule as for a converged entry (zero for a non-finite
+one); ``MPCResult.converged`` is False for it, and :attr:`MultipleModelMPC.qp_fallbacks`
+counts it. ``on_qp_failure="raise"`` raises :class:`QPNotConvergedError` instead.
+
+Gradient, exactly: where no bound is active (in the whole batch) the unconstrained solution is
+returned, so its gradient is the unconstrained one. Where bounds are active the gradient is that
+of the equality-constrained problem on the active set, i.e. the derivative of the solution map
+with the active set held fixed (the bounds are constants: their derivative is zero). This is the
+true derivative wherever the active set is locally constant (strict complementarity); at a
+point where a multiplier is exactly zero the solution map is not differentiable and this is one
+of its one-sided derivatives.
 """
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import torch
 from torch import Tensor
+from torch.autograd.function import once_differentiable
 
-__all__ = ["QPNotConvergedError", "BoxQPResult", "box_qp", "N_ALPHA", "ARMIJO_SIGMA", "EPS_BIND", "KKT_RTOL"]
+from .errors import NonFiniteError, SingularProblemError
+
+__all__ = ["QPNotConvergedError", "BoxQPResult", "box_qp", "spd_solve", "bounded_solve", "N_ALPHA", "ARMIJO_SIGMA", "EPS_BIND", "KKT_RTOL"]
 
 
 class QPNotConvergedError(RuntimeError):
@@ -184,3 +226,113 @@ def box_qp(Q: Tensor, q: Tensor, lb: Tensor, ub: Tensor, v: Tensor, max_iter: in
         at_l = torch.where(keep, v <= lb, at_l)
         at_u = torch.where(keep, v >= ub, at_u)
     return BoxQPResult(v, at_l, at_u, done, it)
+
+
+def _raise_not_pd(info: Tensor, K: Optional[Tensor] = None) -> None:
+    """Raise the error that explains a failed Cholesky factorisation of ``K`` (error path only)."""
+    bad = torch.nonzero(info).flatten().tolist()
+    if K is not None and not bool(torch.isfinite(K).all()):
+        raise NonFiniteError(
+            f"MPC Hessian has NaN or infinite entries for batch entries {bad[:10]}: the weights, cost "
+            "weights or bank matrices passed in are not finite (expected finite model weights)")
+    raise SingularProblemError(
+        "MPC Hessian Theta_bar' Wy Theta_bar + Wu is not positive definite for batch entries "
+        f"{bad[:10]} (zero move weights with a rank-deficient Theta_bar, or negative weights); "
+        "expected a symmetric positive definite matrix")
+
+
+class _SPDSolve(torch.autograd.Function):
+    """``x = K^-1 b`` for symmetric positive definite ``K`` (batched), by Cholesky.
+
+    Hand-written backward (4 ops instead of the generic Cholesky backward):
+    ``grad_b = K^-1 grad_x``, ``grad_K = -grad_b x'``. The latter is the derivative with all
+    entries of ``K`` treated as independent; for a ``K`` built symmetrically it gives the same
+    total derivative as the symmetrised form.
+    """
+
+    @staticmethod
+    def forward(ctx, K: Tensor, b: Tensor) -> Tensor:  # noqa: D401
+        L, info = torch.linalg.cholesky_ex(K)
+        if info.any():
+            _raise_not_pd(info, K)
+        x = torch.cholesky_solve(b, L)
+        ctx.save_for_backward(L, x)
+        return x
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, gx: Tensor):
+        L, x = ctx.saved_tensors
+        gb = torch.cholesky_solve(gx, L)
+        gK = -gb @ x.transpose(-1, -2) if ctx.needs_input_grad[0] else None
+        return gK, gb
+
+
+def spd_solve(K: Tensor, b: Tensor) -> Tensor:
+    """Solve ``K x = b`` for batched SPD ``K`` (..., m, m), ``b`` (..., m, r); differentiable.
+
+    Raises
+    ------
+    SingularProblemError
+        If the Cholesky factorisation fails for any batch entry.
+    """
+    return _SPDSolve.apply(K, b)
+
+
+def bounded_solve(K: Tensor, b: Tensor, dU: Tensor, u_prev: Tensor, Cs: Tensor, D: Tensor, lb: Tensor, ub: Tensor,
+                  Nu: int, qp_max_iter: int, on_qp_failure: str):
+    """The bounded MPC solve (module docstring, "Input bounds"): for the unconstrained solution
+    ``dU = K^-1 b`` (B, m, 1) of the moves, the box QP in the cumulative inputs ``v = Cs dU + v0``
+    (``D = Cs^-1``, bounds ``lb, ub`` (m,)) by :func:`box_qp`, then one differentiable solve on its
+    active set; entries without a KKT point get the safe fallback (or ``QPNotConvergedError`` with
+    ``on_qp_failure="raise"``).
+    Returns ``(dU (B, m, 1), active (B, Nu, nu) int8, converged (B,) bool or None, fallbacks)``."""
+    B, m = K.shape[0], K.shape[1]
+    nu = m // Nu
+    v0 = u_prev.repeat(1, Nu)                                            # (B, m)
+    with torch.no_grad():
+        v = (Cs @ dU.detach()).squeeze(2) + v0.detach()
+        if not ((v > ub).any() or (v < lb).any()):
+            return dU, torch.zeros(B, Nu, nu, dtype=torch.int8, device=K.device), None, 0
+        Q = D.T @ K.detach() @ D
+        q = (D.T @ b.detach()).squeeze(2) + (Q @ v0.detach().unsqueeze(2)).squeeze(2)
+        sol = box_qp(Q, q, lb, ub, v, qp_max_iter)
+        conv = sol.converged
+        n_fail = 0 if sol.iterations < qp_max_iter else int((~conv).sum())
+        if n_fail:
+            if on_qp_failure == "raise":
+                raise QPNotConvergedError(
+                    f"box-constrained MPC QP: no KKT point after {qp_max_iter} projected-Newton "
+                    f"iterations for {n_fail} of {B} batch entries; expected convergence (increase "
+                    "qp_max_iter, or on_qp_failure='fallback' for the safe action)")
+            # safe action: the last projected iterate (lowest objective so far); where it is
+            # not finite, the held input u_prev projected onto the box
+            vf = sol.v
+            bad = ~torch.isfinite(vf).all(1, keepdim=True)
+            if bad.any():
+                vf = torch.where(bad, torch.minimum(torch.maximum(v0.detach(), lb), ub), vf)
+            keep = conv.unsqueeze(1)
+            act_u = torch.where(keep, sol.at_upper, vf >= ub)
+            act_l = torch.where(keep, sol.at_lower, (vf <= lb) & (vf < ub))
+        else:
+            act_u, act_l = sol.at_upper, sol.at_lower
+    # One differentiable solve on the converged active set (fallback entries: on the face of
+    # the bounds the fallback point is at, for the derivative only).
+    A = act_u | act_l
+    In = ~A
+    vb = torch.where(act_u, ub, torch.where(act_l, lb, torch.zeros_like(v)))
+    Q = D.T @ K @ D
+    q = (D.T @ b).squeeze(2) + (Q @ v0.unsqueeze(2)).squeeze(2)
+    eye = torch.eye(m, dtype=K.dtype, device=K.device)
+    M = Q * (In.unsqueeze(2) & In.unsqueeze(1)) + eye * A.unsqueeze(2)
+    rhs = torch.where(In, q - (Q @ vb.unsqueeze(2)).squeeze(2), vb)
+    if n_fail:
+        rhs = torch.where(bad, torch.zeros_like(rhs), rhs)              # no NaN into the graph
+        vs = spd_solve(M, rhs.unsqueeze(2))
+        # fallback entries: the value of the fallback point, the derivative of that face's solve
+        v = torch.where(conv.view(B, 1, 1), vs, vf.unsqueeze(2) + (vs - vs.detach()))
+    else:
+        v = spd_solve(M, rhs.unsqueeze(2))                               # (B, m, 1)
+    dU = D @ (v - v0.unsqueeze(2))
+    active = (act_u.to(torch.int8) - act_l.to(torch.int8)).view(B, Nu, nu)
+    return dU, active, conv, n_fail
