@@ -218,7 +218,7 @@ class Generator:
     blocks : Mapping[str, Mapping[str, float] or None]
         Every parameter block of the generator (:data:`GENERATOR_BLOCKS`: ``params`` and, for a
         synchronous machine, ``exciter``, ``pss``, ``governor``; for a DFIG ``rsc``,
-        ``converter``) under the component's field names: the overrides the case gives (empty:
+        ``converter``, ``frt``) under the component's field names: the overrides the case gives (empty:
         the component's defaults), or None for a block the case switches off
         (``"governor": null``).
     n_turbines : int or None
@@ -450,12 +450,13 @@ def _unknown(what: str, name: Any, known: "Iterable[str]") -> str:
 
 
 GENERATOR_BLOCKS = {"sg": ("params", "exciter", "pss", "governor"),
-                    "dfig": ("params", "rsc", "converter")}
+                    "dfig": ("params", "rsc", "converter", "frt")}
 """Parameter blocks a generator of each kind may carry in its JSON entry. ``params``: the machine
 model (``envs.sg.SGParams`` / ``envs.dfig.DFIGParams``); ``exciter``, ``pss``, ``governor``:
 ``envs.sg_controls.ExciterParams``, ``PSSParams``, ``GovernorParams``; ``rsc``: the rotor-side PI
 (``envs.rsc_pi.RSCPIParams``); ``converter``: DC link and grid-side converter
-(``envs.converter.ConverterParams``). Only ``governor`` may be ``null`` (no governor: constant
+(``envs.converter.ConverterParams``); ``frt``: fault ride-through (``envs.frt.FRTParams``:
+crowbar, chopper, converter limits; all off unless ``enabled``). Only ``governor`` may be ``null`` (no governor: constant
 mechanical power); the exciter, PSS and rotor-side PI are chosen by ``control``."""
 
 

@@ -79,6 +79,7 @@ def _block_schema() -> dict:
     not set it}). The fields left are exactly what the plant reads from the block."""
     from envs.converter import ConverterParams
     from envs.dfig import DFIGParams
+    from envs.frt import FRTParams
     from envs.rsc_pi import RSCPIParams
     from envs.sg import SGParams
     from envs.sg_controls import ExciterParams, GovernorParams, PSSParams
@@ -94,7 +95,9 @@ def _block_schema() -> dict:
                  "rsc": (RSCPIParams, {"mode": "set by dispatch.q_mode", "power_factor": "set by dispatch.pf",
                                        "pf_sign": "set by dispatch.pf"}),
                  "converter": (ConverterParams, {"s_rated_mva": rated, "x_choke": "not used by the "
-                                                 "current-source GSC model"})},
+                                                 "current-source GSC model"}),
+                 "frt": (FRTParams, {"vdc_nom": "set by the converter block's vdc_nom",
+                                     "v_stator_kv": "the DFIG's rated stator voltage"})},
     }
 
 

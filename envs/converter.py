@@ -15,6 +15,10 @@ Per turbine C = 10 000 uF = 0.01 F (the paper's value, the GE demo's) at 1150 V 
 ``H_dc = 3.97 ms``. An aggregated farm of n turbines has n capacitors in parallel (n C) on an n
 times larger base, so H_dc, hence the per-unit dynamics, are unchanged.
 
+DC chopper (``envs.frt``): its power ``P_ch`` leaves the link beside ``Pc_dc``::
+
+    2 H_dc vdc dvdc/dt = Pr - Pc_dc - P_ch
+
 GSC. A PI on the DC-voltage error gives the active-current reference; an optional feed-forward
 ``Pr/|V|`` (off by default: the GE-demo-style voltage regulator is a pure PI). The current is
 resolved along the measured terminal voltage (voltage orientation)::
@@ -29,6 +33,10 @@ placement on the linearised DC loop with the current loop taken as instantaneous
 ``2 H_dc s^2 + Kp s + Ki = 0`` matched to ``s^2 + 2 zeta omega_n s + omega_n^2`` gives
 ``Kp = 4 zeta omega_n H_dc``, ``Ki = 2 omega_n^2 H_dc``. Defaults: current loop T_g = 5 ms
 (200 rad/s), DC loop omega_n = 40 rad/s (a factor five slower), zeta = 0.7.
+
+With the GSC current limit of ``envs.frt`` in force, ``(i_p*, i_r*)`` is limited to
+``|i_g*| <= i_gsc_max`` (reactive first) and ``xi`` is held while the limit cuts ``i_p*`` and
+``e`` would push it further (conditional integration).
 
 State ``z = [vdc, xi, igq, igd]`` (pu, pu s, pu, pu). Protection: the DFIG trips when
 Vdc > 1900 V (the paper, Sec. 4.3): :func:`dc_overvoltage`.
@@ -51,8 +59,9 @@ from functools import cached_property
 import numpy as np
 
 from envs.dfig import _check_positive, _finite_scalar, _finite_vec, _flt, _one, _out, stator_power
-from envs.scalar import njit, python_form
+from envs.scalar import elementwise, njit, python_form
 from envs.errors import CaseError
+from envs.frt import F_IGLIM, F_IGMAX, FRTParams, current_limit_s
 
 __all__ = ["ConverterParams", "converter_derivatives", "gsc_current", "gsc_power", "gsc_dc_power",
            "converter_initialise", "dc_overvoltage",
@@ -150,18 +159,24 @@ def gsc_dc_power_s(iq, id_, vq, vd, c):
 
 
 @njit
-def converter_derivatives_s(vdc, xi, iq, id_, vq, vd, pr, c):
-    """:func:`converter_derivatives` on scalars; ``c`` = :attr:`ConverterParams.packed`."""
+def converter_derivatives_s(vdc, xi, iq, id_, vq, vd, pr, p_ch, c, f):
+    """:func:`converter_derivatives` on scalars; ``c`` = :attr:`ConverterParams.packed`, ``f`` =
+    ``envs.frt.FRTParams.packed`` (the GSC current limit), ``p_ch`` the chopper's power."""
     vm = np.sqrt(vq * vq + vd * vd)
     e = vdc - c[C_VDC_REF]
     ip = c[C_KP] * e + c[C_KI] * xi
     if c[C_FF] != 0.0:
         ip = ip + pr / vm
     ir = c[C_IQ]
+    de = e
+    if f[F_IGLIM] != 0.0:
+        ip, ir, held, _ = current_limit_s(ip, ir, f[F_IGMAX])
+        if held * e > 0.0:      # conditional integration: no push further into the limit
+            de = 0.0
     iq_ref = (ip * vq - ir * vd) / vm
     id_ref = (ip * vd + ir * vq) / vm
     pc = gsc_dc_power_s(iq, id_, vq, vd, c)
-    return ((pr - pc) / (c[C_HDC2] * vdc), e, (iq_ref - iq) / c[C_TCUR], (id_ref - id_) / c[C_TCUR])
+    return ((pr - pc - p_ch) / (c[C_HDC2] * vdc), de, (iq_ref - iq) / c[C_TCUR], (id_ref - id_) / c[C_TCUR])
 
 
 @njit
@@ -170,7 +185,7 @@ def dc_overvoltage_s(vdc, c):
     return vdc * c[C_VDC_NOM] > c[C_VDC_TRIP]
 
 
-def converter_derivatives(z, v_t, pr, p: ConverterParams):
+def converter_derivatives(z, v_t, pr, p: ConverterParams, frt: FRTParams | None = None, p_ch=0.0):
     """``dz/dt`` for ``z = [vdc, xi, igq, igd]``.
 
     Parameters
@@ -178,16 +193,25 @@ def converter_derivatives(z, v_t, pr, p: ConverterParams):
     z : (..., 4) state.
     v_t : (..., 2) terminal voltage ``[Vq, Vd]`` (DFIG frame).
     pr : float or (...) rotor power into the DC link (machine pu), ``envs.dfig.dfig_rotor_power``.
+    frt : ``envs.frt.FRTParams`` (its GSC current limit); None: no limit.
+    p_ch : float or (...) power taken by the DC chopper (machine pu, ``envs.frt.chopper_power``).
     """
     z = np.asarray(z, dtype=float)
     v_t = np.asarray(v_t, dtype=float)
-    if _one(z) and _one(v_t) and np.size(pr) == 1:
+    f = (frt or _NO_FRT).packed
+    if _one(z) and _one(v_t) and np.size(pr) == 1 and np.size(p_ch) == 1:
         vdc, xi, iq, id_ = z.ravel().tolist()
         vq, vd = v_t.ravel().tolist()
-        return _out(converter_derivatives_s(vdc, xi, iq, id_, vq, vd, _flt(pr), p.packed), z.shape[:-1], True)
-    return _out(python_form(converter_derivatives_s)(z[..., 0], z[..., 1], z[..., 2], z[..., 3], v_t[..., 0],
-                                                     v_t[..., 1], np.asarray(pr, dtype=float), p.packed),
-                None, False)
+        return _out(converter_derivatives_s(vdc, xi, iq, id_, vq, vd, _flt(pr), _flt(p_ch), p.packed, f),
+                    z.shape[:-1], True)
+    cols = (z[..., 0], z[..., 1], z[..., 2], z[..., 3], v_t[..., 0], v_t[..., 1], np.asarray(pr, dtype=float),
+            np.asarray(p_ch, dtype=float))
+    if f[F_IGLIM] != 0.0:    # the limit branches on values: one element at a time
+        return _out(elementwise(python_form(converter_derivatives_s), *cols, const=(p.packed, f)), None, False)
+    return _out(python_form(converter_derivatives_s)(*cols, p.packed, f), None, False)
+
+
+_NO_FRT = FRTParams()
 
 
 def converter_initialise(v_t, pr, p: ConverterParams) -> np.ndarray:

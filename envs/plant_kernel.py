@@ -2,7 +2,7 @@
 the termination test, composed of the components' compiled scalar equations.
 
 Nothing here states a component equation: every machine, control, converter and turbine equation
-is the component module's scalar function (``envs.dfig``, ``envs.rsc_pi``, ``envs.converter``,
+is the component module's scalar function (``envs.dfig``, ``envs.frt``, ``envs.rsc_pi``, ``envs.converter``,
 ``envs.turbine``, ``envs.sg``, ``envs.sg_controls``); the stator-network solve (S1) is
 ``envs.stator_network.network_currents``. This module only wires them: which state feeds which
 function, where each derivative goes. ``envs.system.Plant`` builds the tables (:class:`Units`)
@@ -11,12 +11,13 @@ same functions run as plain Python with ``NUMBA_DISABLE_JIT=1`` (``tests/test_pl
 
 Tables (one row per unit, in the plant's DFIG / SG order)
 --------------------------------------------------------
-``d_idx`` (nd, 7) int64: generator position, first index of the machine, RSC (-1: external),
-converter and pitch blocks, and the two action indices (-1: built-in control);
+``d_idx`` (nd, 8) int64: generator position, first index of the machine, RSC (-1: external),
+converter and pitch blocks, the two action indices (-1: built-in control) and the first index
+of the fault-ride-through states (``envs.frt``; -1: none);
 ``d_par``: the packed parameters of the machine (``DFIGParams.packed``), RSC
 (``rsc_pi_pack``), converter (``ConverterParams.packed``), turbine (``TurbineParams.packed``)
 and pitch (``PitchParams.packed``), each (nd, k); ``d_aux`` (nd, 2): ``S_mach/S_BASE`` and the
-RSC's voltage reference. ``s_idx`` (ns, 6): position, machine, AVR (-1: external), PSS (-1:
+RSC's voltage reference; ``d_frt`` (nd, k): ``FRTParams.packed``. ``s_idx`` (ns, 6): position, machine, AVR (-1: external), PSS (-1:
 none), governor (-1: none), action index (-1); ``s_par``: ``SGParams``, ``ExciterParams``,
 ``PSSParams``, ``GovernorParams`` packed (zeros where absent); ``s_aux`` (ns, 2): voltage
 reference and mechanical-power reference. ``to_mach`` (n_gen,): ``S_BASE/S_mach``. ``m_off``
@@ -30,8 +31,10 @@ import numpy as np
 
 from envs.converter import C_VDC_NOM, converter_derivatives_s, dc_overvoltage_s
 from envs.integrate import rk4_combine, rk4_stage
-from envs.dfig import dfig_derivatives_s, dfig_rotor_power_s, dfig_terminal_voltage_s, stator_power_s
-from envs.rsc_pi import rsc_pi_q_reference_s, rsc_pi_s
+from envs.dfig import (dfig_derivatives_s, dfig_rotor_current_s, dfig_rotor_power_s, dfig_terminal_voltage_s,
+                        stator_power_s)
+from envs.frt import S_CB_ON, S_CB_TIME, S_CH_ON, chopper_power_s, crowbar_voltage_s, frt_switch_s, rotor_voltage_limit_s
+from envs.rsc_pi import rsc_pi_blocked_s, rsc_pi_q_reference_s, rsc_pi_s
 from envs.scalar import njit
 from envs.sg import sg_derivatives_s, sg_outputs_s, sg_terminal_voltage_s
 from envs.sg_controls import exciter_derivatives_s, exciter_efd_s, governor_derivatives_s, pss_s
@@ -39,6 +42,7 @@ from envs.stator_network import network_currents
 from envs.turbine import aero_torque_s, mppt_power_s, pitch_derivatives_s
 
 __all__ = ["Units", "Networks", "pack_plant", "unpack_plant", "plant_rhs", "plant_units_rhs", "plant_advance", "plant_termination",
+           "frt_switch",
            "OK", "TERMINATED", "NON_FINITE", "SINGULAR",
            "NONE", "SYNCHRONISM", "TRIP", "COLLAPSE"]
 
@@ -69,6 +73,7 @@ class Units(NamedTuple):
     s_aux: np.ndarray
     to_mach: np.ndarray
     m_off: np.ndarray
+    d_frt: np.ndarray
 
 
 class Networks(NamedTuple):
@@ -86,7 +91,7 @@ class Networks(NamedTuple):
     rot: np.ndarray
 
 
-_N_FLOAT = 16    # float tables: the 12 of Units (field order), then y_src, m0_inv, g_rot, stack of Networks
+_N_FLOAT = 17    # float tables: the 13 of Units (field order), then y_src, m0_inv, g_rot, stack of Networks
 _N_INT = 5       # int tables: d_idx, s_idx, m_off of Units, then has_inv, rot of Networks
 
 
@@ -141,10 +146,11 @@ def unpack_plant(fp, ip):
     nt, n2, nk = ip[h], ip[h + 1], ip[h + 2]
     u = Units(_itab(ip, 0), _ftab(fp, ip, 0), _ftab(fp, ip, 1), _ftab(fp, ip, 2), _ftab(fp, ip, 3),
               _ftab(fp, ip, 4), _ftab(fp, ip, 5), _itab(ip, 1), _ftab(fp, ip, 6), _ftab(fp, ip, 7),
-              _ftab(fp, ip, 8), _ftab(fp, ip, 9), _ftab(fp, ip, 10), _ftab(fp, ip, 11)[0], _itab(ip, 2)[0])
+              _ftab(fp, ip, 8), _ftab(fp, ip, 9), _ftab(fp, ip, 10), _ftab(fp, ip, 11)[0], _itab(ip, 2)[0],
+              _ftab(fp, ip, 12))
     nr = (nk - 1) // 2
-    net = Networks(_ftab(fp, ip, 12).reshape((nt, n2, 2 * n2)), _ftab(fp, ip, 13).reshape((nt, n2, n2)),
-                   _ftab(fp, ip, 14).reshape((nt, 2 * nr, n2, 2)), _ftab(fp, ip, 15).reshape((nt, nk, n2 * n2)),
+    net = Networks(_ftab(fp, ip, 13).reshape((nt, n2, 2 * n2)), _ftab(fp, ip, 14).reshape((nt, n2, n2)),
+                   _ftab(fp, ip, 15).reshape((nt, 2 * nr, n2, 2)), _ftab(fp, ip, 16).reshape((nt, nk, n2 * n2)),
                    _itab(ip, 3)[0] != 0, _itab(ip, 4)[0])
     return u, net
 
@@ -194,30 +200,46 @@ def plant_units_rhs(x, a, wind, u, net, k, dx, meas, rec, want):
     tm = u.to_mach
 
     for j in range(d_idx.shape[0]):
-        pos, m, r, cb, pt, a0, a1 = (d_idx[j, 0], d_idx[j, 1], d_idx[j, 2], d_idx[j, 3], d_idx[j, 4],
-                                     d_idx[j, 5], d_idx[j, 6])
+        pos, m, r, cb, pt, a0, a1, fb = (d_idx[j, 0], d_idx[j, 1], d_idx[j, 2], d_idx[j, 3], d_idx[j, 4],
+                                         d_idx[j, 5], d_idx[j, 6], d_idx[j, 7])
         dc = u.d_dfig[j]
         rc = u.d_rsc[j]
         cc = u.d_conv[j]
         tc = u.d_turb[j]
+        fc = u.d_frt[j]
         iq = ixy[2 * pos] * tm[pos]
         id_ = -ixy[2 * pos + 1] * tm[pos]
         w, eq, ed = x[m], x[m + 1], x[m + 2]
         vq, vd = dfig_terminal_voltage_s(eq, ed, iq, id_, dc)
         pref = mppt_power_s(w, tc)
-        if r < 0:
-            vqr, vdr = a[a0], a[a1]
+        crowbar = fb >= 0 and x[fb + S_CB_ON] != 0.0
+        if crowbar:     # the RSC blocked, the rotor shorted through R_cb: no rotor power to the DC link
+            iqr, idr = dfig_rotor_current_s(eq, ed, iq, id_, dc)
+            vqr, vdr = crowbar_voltage_s(iqr, idr, fc)
+            if r >= 0:
+                dx[r], dx[r + 1], dx[r + 2], dx[r + 3], dx[r + 4], dx[r + 5] = rsc_pi_blocked_s(x[r + 5], rc)
+            pr = 0.0
         else:
-            vqr, vdr, dx[r], dx[r + 1], dx[r + 2], dx[r + 3], dx[r + 4], dx[r + 5] = rsc_pi_s(
-                x[r], x[r + 1], x[r + 2], x[r + 3], x[r + 4], x[r + 5], w, eq, ed, iq, id_, vq, vd, pref,
-                u.d_aux[j, 1], dc, rc)
-        pr = dfig_rotor_power_s(eq, ed, iq, id_, vqr, vdr, dc)
+            if r < 0:
+                vqr, vdr, _ = rotor_voltage_limit_s(a[a0], a[a1], x[cb], fc)
+            else:
+                vqr, vdr, dx[r], dx[r + 1], dx[r + 2], dx[r + 3], dx[r + 4], dx[r + 5] = rsc_pi_s(
+                    x[r], x[r + 1], x[r + 2], x[r + 3], x[r + 4], x[r + 5], w, eq, ed, iq, id_, vq, vd, pref,
+                    u.d_aux[j, 1], x[cb], dc, rc, fc)
+            pr = dfig_rotor_power_s(eq, ed, iq, id_, vqr, vdr, dc)
+        p_ch = 0.0
+        if fb >= 0:     # the switches are held over the step (plant_advance decides them)
+            if x[fb + S_CH_ON] != 0.0:
+                p_ch = chopper_power_s(x[cb], fc)
+            dx[fb + S_CB_ON] = 0.0
+            dx[fb + S_CB_TIME] = 1.0 if crowbar else 0.0
+            dx[fb + S_CH_ON] = 0.0
         dx[cb], dx[cb + 1], dx[cb + 2], dx[cb + 3] = converter_derivatives_s(
-            x[cb], x[cb + 1], x[cb + 2], x[cb + 3], vq, vd, pr, cc)
+            x[cb], x[cb + 1], x[cb + 2], x[cb + 3], vq, vd, pr, p_ch, cc, fc)
         tmech = aero_torque_s(w, wind[j], x[pt], tc)
         dx[pt], dx[pt + 1] = pitch_derivatives_s(x[pt], x[pt + 1], w, u.d_pitch[j])
         dx[m], dx[m + 1], dx[m + 2] = dfig_derivatives_s(w, eq, ed, iq, id_, vqr, vdr, tmech, dc)
-        if want:    # Plant.DFIG_MEASUREMENTS
+        if want:    # Plant.DFIG_MEASUREMENTS (and DfigUnit.FRT_MEASUREMENTS)
             ps, qs = stator_power_s(vq, vd, iq, id_)
             vm = np.sqrt(vq * vq + vd * vd)
             qref = rsc_pi_q_reference_s(pref, u.d_aux[j, 1], vm, qs, x[r + 2] if r >= 0 else 0.0,
@@ -227,6 +249,8 @@ def plant_units_rhs(x, a, wind, u, net, k, dx, meas, rec, want):
             meas[o + 5], meas[o + 6], meas[o + 7] = w, x[cb] * cc[C_VDC_NOM], pref
             meas[o + 8] = pref - (pr if r < 0 else x[r + 5])
             meas[o + 9] = qref
+            if fb >= 0:
+                meas[o + 10], meas[o + 11] = x[fb + S_CB_ON], x[fb + S_CH_ON]
             rec[pos, 0], rec[pos, 1], rec[pos, 2], rec[pos, 3] = iq, id_, vq, vd
 
     for i in range(s_idx.shape[0]):
@@ -297,6 +321,27 @@ def _termination(x, u, delta_idx, collapse, protection, synchronism):
 
 
 @njit
+def frt_switch(x, u, rec):
+    """Decide the fault-ride-through switches of every DFIG that has them (``envs.frt.frt_switch_s``)
+    from the state ``x`` and the stator currents ``rec[:, :2]`` (:func:`plant_units_rhs`'s record)
+    at the start of an integration step; writes them into ``x``; returns whether any changed."""
+    changed = False
+    d_idx = u.d_idx
+    for j in range(d_idx.shape[0]):
+        fb = d_idx[j, 7]
+        if fb < 0:
+            continue
+        pos, m, cb = d_idx[j, 0], d_idx[j, 1], d_idx[j, 3]
+        iqr, idr = dfig_rotor_current_s(x[m + 1], x[m + 2], rec[pos, 0], rec[pos, 1], u.d_dfig[j])
+        on, t, ch = frt_switch_s(x[fb + S_CB_ON], x[fb + S_CB_TIME], x[fb + S_CH_ON], np.sqrt(iqr * iqr + idr * idr),
+                                 x[cb], u.d_frt[j])
+        if on != x[fb + S_CB_ON] or t != x[fb + S_CB_TIME] or ch != x[fb + S_CH_ON]:
+            changed = True
+            x[fb + S_CB_ON], x[fb + S_CB_TIME], x[fb + S_CH_ON] = on, t, ch
+    return changed
+
+
+@njit
 def plant_advance(x, a, wind, fp, ip, segs, delta_idx, collapse, protection, synchronism, out):
     """Classical RK4 over the segments ``segs[i] = (a, b, n, k)`` (``n`` equal steps from ``a``
     to ``b`` with network configuration ``k``; ``envs.integrate.segment_grid``), from ``x`` into
@@ -313,6 +358,15 @@ def plant_advance(x, a, wind, fp, ip, segs, delta_idx, collapse, protection, syn
     xs = np.empty(nx)
     meas = np.empty(0)
     rec = np.empty((0, 4))
+    switching = False
+    for j in range(u.d_idx.shape[0]):
+        if u.d_idx[j, 7] >= 0:
+            switching = True
+    n_meas = 0
+    for p in range(u.m_off.shape[0]):
+        n_meas = max(n_meas, u.m_off[p] + 12)
+    meas1 = np.empty(n_meas) if switching else meas
+    rec1 = np.empty((u.m_off.shape[0], 4)) if switching else rec
     out[:] = x
     t_new = segs[0, 0]
     for g in range(segs.shape[0]):
@@ -320,8 +374,11 @@ def plant_advance(x, a, wind, fp, ip, segs, delta_idx, collapse, protection, syn
         h = (tb - ta) / ns
         hh = 0.5 * h
         for step in range(ns):
-            if plant_units_rhs(out, a, wind, u, net, k, k1, meas, rec, False) != 0:
+            if plant_units_rhs(out, a, wind, u, net, k, k1, meas1, rec1, switching) != 0:
                 return 3, t_new
+            if switching and frt_switch(out, u, rec1):
+                if plant_units_rhs(out, a, wind, u, net, k, k1, meas, rec, False) != 0:
+                    return 3, t_new
             rk4_stage(out, hh, k1, xs)
             if plant_units_rhs(xs, a, wind, u, net, k, k2, meas, rec, False) != 0:
                 return 3, t_new

@@ -106,15 +106,28 @@ def params_from_case(cls, gen, block, **extra):
 
 
 class DfigUnit:
-    """One DFIG with its turbine, pitch, converter and (built-in) rotor-side PI."""
+    """One DFIG with its turbine, pitch, converter, (built-in) rotor-side PI and fault
+    ride-through (``envs.frt``; ``frt`` its parameters)."""
 
     kind = "dfig"
 
-    def __init__(self, name, pos, params, turbine, pitch, conv, rsc, external):
+    FRT_MEASUREMENTS = ("crowbar", "chopper")
+    """Measurements added after ``Plant.DFIG_MEASUREMENTS`` when the unit has the crowbar or the
+    chopper: their switch states (1.0 on, 0.0 off)."""
+
+    def __init__(self, name, pos, params, turbine, pitch, conv, rsc, external, frt=None):
+        from envs.frt import FRTParams
+
         self.name, self.pos = name, pos
         self.p, self.tp, self.pp, self.cp, self.rp = params, turbine, pitch, conv, rsc
+        self.frt = FRTParams() if frt is None else frt
         self.external = external
         self.act = None  # (i_vqr, i_vdr) into the action vector when external
+
+    @property
+    def extra_measurements(self) -> tuple:
+        """:attr:`FRT_MEASUREMENTS` when the unit has the crowbar or the chopper, else ()."""
+        return self.FRT_MEASUREMENTS if self.frt.has_states else ()
 
     @classmethod
     def initialise(cls, g, k, v, s, external, choke_tol):
@@ -126,6 +139,7 @@ class DfigUnit:
         from envs.constants import S_BASE
         from envs.converter import ConverterParams, converter_initialise
         from envs.dfig import DFIGParams, dfig_initialise_total, dfig_z_dq
+        from envs.frt import N_STATES as N_FRT, FRTParams
         from envs.rsc_pi import RSCPIParams, rsc_pi_initialise
         from envs.turbine import PitchParams, TurbineParams, mppt_speed, pitch_initialise, wind_for_power
 
@@ -144,7 +158,8 @@ class DfigUnit:
         else:
             rp = params_from_case(RSCPIParams, g, "rsc", mode="pf", power_factor=abs(g.pf),
                                    pf_sign=1.0 if g.pf > 0 else -1.0)
-        u = cls(g.name, k, p, tp, pp, cp_, rp, external)
+        fp = params_from_case(FRTParams, g, "frt", vdc_nom=cp_.vdc_nom, v_stator_kv=p.v_rated_kv)
+        u = cls(g.name, k, p, tp, pp, cp_, rp, external, fp)
         v_qd = np.array([v.real, -v.imag])
         p_grid = s.real  # Ps + Pc at the terminal (the power flow's P)
         # The GSC delivers Pc = Pr - R_g |i_g|^2 with Q = 0 (q_current = 0), so Qs = Q_gen
@@ -167,6 +182,8 @@ class DfigUnit:
         x0_parts[f"{g.name}/dfig"] = op.x
         x0_parts[f"{g.name}/conv"] = zc
         x0_parts[f"{g.name}/pitch"] = pitch_initialise(0.0, omega, pp)
+        if fp.has_states:   # crowbar and chopper off at the operating point
+            x0_parts[f"{g.name}/frt"] = np.zeros(N_FRT)
         if not u.external:
             ri = rsc_pi_initialise(op, p, rp)
             x0_parts[f"{g.name}/rsc"] = ri.w
@@ -182,6 +199,10 @@ class DfigUnit:
         if not self.external:
             b.append((f"{self.name}/rsc", _RSC_NAMES))
         b += [(f"{self.name}/conv", _CONV_NAMES), (f"{self.name}/pitch", _PITCH_NAMES)]
+        if self.frt.has_states:
+            from envs.frt import STATE_NAMES
+
+            b.append((f"{self.name}/frt", STATE_NAMES))
         return b
 
     def bind(self, layout):
@@ -189,6 +210,7 @@ class DfigUnit:
         self.i_r = layout.block(f"{self.name}/rsc") if not self.external else None
         self.i_c = layout.block(f"{self.name}/conv")
         self.i_p = layout.block(f"{self.name}/pitch")
+        self.i_f = layout.block(f"{self.name}/frt") if self.frt.has_states else None
 
 
 class SgUnit:
@@ -262,6 +284,7 @@ def unit_tables(plant) -> Units:
     from envs.constants import S_BASE
     from envs.converter import ConverterParams
     from envs.dfig import DFIGParams
+    from envs.frt import FRTParams
     from envs.rsc_pi import RSCPIParams, rsc_pi_pack
     from envs.sg import SGParams
     from envs.sg_controls import ExciterParams, GovernorParams, PSSParams
@@ -272,7 +295,7 @@ def unit_tables(plant) -> Units:
 
     dfig, sg = plant.dfig_units, plant.sg_units
     d_idx = [(u.pos, u.i_m.start, -1 if u.external else u.i_r.start, u.i_c.start, u.i_p.start,
-              *(u.act if u.external else (-1, -1))) for u in dfig]
+              *(u.act if u.external else (-1, -1)), -1 if u.i_f is None else u.i_f.start) for u in dfig]
     s_idx = [(u.pos, u.i_m.start, -1 if u.i_a is None else u.i_a.start, -1 if u.i_s is None else u.i_s.start,
               -1 if u.i_g is None else u.i_g.start, u.act if u.external else -1) for u in sg]
     pss0, gov0 = PSSParams().packed, GovernorParams().packed
@@ -280,7 +303,7 @@ def unit_tables(plant) -> Units:
     for g, sl in plant.measurement_slices.items():
         m_off[plant.gen_names.index(g)] = sl.start
     return Units(
-        d_idx=np.array(d_idx, dtype=np.int64).reshape(len(dfig), 7),
+        d_idx=np.array(d_idx, dtype=np.int64).reshape(len(dfig), 8),
         d_dfig=table([u.p.packed for u in dfig], DFIGParams().packed),
         d_rsc=table([rsc_pi_pack(u.p, u.rp) for u in dfig], rsc_pi_pack(DFIGParams(), RSCPIParams())),
         d_conv=table([u.cp.packed for u in dfig], ConverterParams().packed),
@@ -293,7 +316,8 @@ def unit_tables(plant) -> Units:
         s_pss=table([u.sp.packed if u.sp is not None else np.zeros_like(pss0) for u in sg], pss0),
         s_gov=table([u.gp.packed if u.gp is not None else np.zeros_like(gov0) for u in sg], gov0),
         s_aux=table([(u.v_ref, u.p_ref) for u in sg], (0.0, 0.0)),
-        to_mach=np.ascontiguousarray(plant._to_mach, dtype=float), m_off=m_off)
+        to_mach=np.ascontiguousarray(plant._to_mach, dtype=float), m_off=m_off,
+        d_frt=table([u.frt.packed for u in dfig], FRTParams().packed))
 
 
 def networks(solvers) -> Networks:

@@ -55,11 +55,12 @@ import numpy as np
 from envs.constants import OMEGA0
 from envs.dfig import D_KFF, DFIGOperatingPoint, DFIGParams, _flt, _one, _out, dfig_rotor_current, dfig_rotor_current_s
 from envs.errors import CaseError
-from envs.scalar import njit, python_form
+from envs.frt import F_IRLIM, F_IRMAX, F_VRLIM, FRTParams, current_limit_s, rotor_voltage_limit_s
+from envs.scalar import elementwise, njit, python_form
 
 __all__ = ["RSCPIParams", "RSCPIGains", "RSCPIInit", "rsc_pi_gains", "rsc_pi_evaluate",
            "rsc_pi_output", "rsc_pi_derivatives", "rsc_pi_initialise", "N_STATES", "rsc_pi_pack",
-           "rsc_pi_s", "rsc_pi_q_reference_s"]
+           "rsc_pi_s", "rsc_pi_q_reference_s", "rsc_pi_blocked_s"]
 
 N_STATES = 6
 MODES = ("pf", "voltage")
@@ -179,9 +180,11 @@ def rsc_pi_q_reference_s(p_ref, v_ref, vm, qs, xi_v, voltage_mode, rc):
 
 
 @njit
-def rsc_pi_s(xi_p, xi_q, xi_v, xi_ip, xi_in, pr_f, om, eq, ed, iq, id_, vq, vd, p_ref, v_ref, dc, rc):
+def rsc_pi_s(xi_p, xi_q, xi_v, xi_ip, xi_in, pr_f, om, eq, ed, iq, id_, vq, vd, p_ref, v_ref, vdc, dc, rc, f):
     """The cascade on scalars: ``(Vqr, Vdr, dxi_p, dxi_q, dxi_v, dxi_ip, dxi_in, dpr_f)``;
-    ``dc`` = ``DFIGParams.packed``, ``rc`` = :func:`rsc_pi_pack`."""
+    ``dc`` = ``DFIGParams.packed``, ``rc`` = :func:`rsc_pi_pack`, ``f`` =
+    ``envs.frt.FRTParams.packed`` (its rotor-current and rotor-voltage limits, at the DC
+    voltage ``vdc``, pu)."""
     vm = np.sqrt(vq * vq + vd * vd)
     cq, cd = vq / vm, vd / vm            # e_p = [cq, cd], e_n = [-cd, cq]
     ps = vq * iq + vd * id_
@@ -192,6 +195,13 @@ def rsc_pi_s(xi_p, xi_q, xi_v, xi_ip, xi_in, pr_f, om, eq, ed, iq, id_, vq, vd, 
     e_q = qs_ref - qs
     irp_ref = rc[R_KP_O] * e_p + rc[R_KI_O] * xi_p
     irn_ref = rc[R_KP_O] * e_q + rc[R_KI_O] * xi_q
+    de_p, de_q = e_p, e_q
+    if f[F_IRLIM] != 0.0:     # |i_r*| <= i_rotor_max, magnetising (reactive) part first
+        irp_ref, irn_ref, hp, hn = current_limit_s(irp_ref, irn_ref, f[F_IRMAX])
+        if hp * e_p > 0.0:    # conditional integration
+            de_p = 0.0
+        if hn * e_q > 0.0:
+            de_q = 0.0
     iqr, idr = dfig_rotor_current_s(eq, ed, iq, id_, dc)
     irp = iqr * cq + idr * cd
     irn = -iqr * cd + idr * cq
@@ -202,11 +212,31 @@ def rsc_pi_s(xi_p, xi_q, xi_v, xi_ip, xi_in, pr_f, om, eq, ed, iq, id_, vq, vd, 
     vrn = rc[R_KP_I] * e_in + rc[R_KI_I] * xi_in
     vqr = vrp * cq - vrn * cd + kff * eq
     vdr = vrp * cd + vrn * cq + kff * ed
+    de_ip, de_in = e_ip, e_in
+    if f[F_VRLIM] != 0.0:     # |v_r| <= k_vr vdc; hold the inner integrator pushing outwards
+        vqr_l, vdr_l, lim = rotor_voltage_limit_s(vqr, vdr, vdc, f)
+        if lim != 0.0:
+            if e_ip * (vqr * cq + vdr * cd) > 0.0:
+                de_ip = 0.0
+            if e_in * (-vqr * cd + vdr * cq) > 0.0:
+                de_in = 0.0
+        vqr, vdr = vqr_l, vdr_l
     pr = -(vqr * iqr + vdr * idr)
-    return vqr, vdr, e_p, e_q, e_v, e_ip, e_in, (pr - pr_f) / rc[R_TPR]
+    return vqr, vdr, de_p, de_q, e_v, de_ip, de_in, (pr - pr_f) / rc[R_TPR]
 
 
-def rsc_pi_evaluate(w, x, i_t, v_t, p_ref, v_ref, dp: DFIGParams, p: RSCPIParams):
+@njit
+def rsc_pi_blocked_s(pr_f, rc):
+    """The cascade's derivatives while the RSC is blocked (the crowbar conducts, ``envs.frt``):
+    every integrator held, the rotor-power filter following the converter's rotor power, 0."""
+    return 0.0, 0.0, 0.0, 0.0, 0.0, -pr_f / rc[R_TPR]
+
+
+_NO_FRT = FRTParams()
+
+
+def rsc_pi_evaluate(w, x, i_t, v_t, p_ref, v_ref, dp: DFIGParams, p: RSCPIParams, vdc=1.0,
+                    frt: FRTParams | None = None):
     """Rotor voltage and controller derivatives in one pass (:func:`rsc_pi_s`).
 
     Parameters
@@ -217,6 +247,8 @@ def rsc_pi_evaluate(w, x, i_t, v_t, p_ref, v_ref, dp: DFIGParams, p: RSCPIParams
     p_ref : float or (...) total power set point Pref (machine pu), e.g. ``mppt_power(omega_r)``.
     v_ref : float or (...) terminal-voltage reference (voltage mode); ignored (may be None) in
         ``"pf"`` mode.
+    vdc : float or (...) DC-link voltage (pu), read by the rotor-voltage limit only.
+    frt : ``envs.frt.FRTParams`` (the rotor-current and rotor-voltage limits); None: none.
 
     Returns
     -------
@@ -224,34 +256,39 @@ def rsc_pi_evaluate(w, x, i_t, v_t, p_ref, v_ref, dp: DFIGParams, p: RSCPIParams
     """
     rc = _packed(dp, p)
     dc = dp.packed
+    f = (frt or _NO_FRT).packed
     w = np.asarray(w, dtype=float)
     x = np.asarray(x, dtype=float)
     i_t = np.asarray(i_t, dtype=float)
     v_t = np.asarray(v_t, dtype=float)
-    if _one(w) and _one(x) and _one(i_t) and _one(v_t) and np.size(p_ref) == 1:
+    if _one(w) and _one(x) and _one(i_t) and _one(v_t) and np.size(p_ref) == 1 and np.size(vdc) == 1:
         xi_p, xi_q, xi_v, xi_ip, xi_in, pr_f = w.ravel().tolist()
         om, eq, ed = x.ravel().tolist()
         iq, id_ = i_t.ravel().tolist()
         vq, vd = v_t.ravel().tolist()
         vr = 0.0 if (v_ref is None or p.mode == "pf") else _flt(v_ref)
-        r = rsc_pi_s(xi_p, xi_q, xi_v, xi_ip, xi_in, pr_f, om, eq, ed, iq, id_, vq, vd, _flt(p_ref), vr, dc, rc)
+        r = rsc_pi_s(xi_p, xi_q, xi_v, xi_ip, xi_in, pr_f, om, eq, ed, iq, id_, vq, vd, _flt(p_ref), vr,
+                     _flt(vdc), dc, rc, f)
         lead = x.shape[:-1]
         return _out(r[:2], lead, True), _out(r[2:], lead, True)
-    r = python_form(rsc_pi_s)(w[..., 0], w[..., 1], w[..., 2], w[..., 3], w[..., 4], w[..., 5],
-                              x[..., 0], x[..., 1], x[..., 2], i_t[..., 0], i_t[..., 1], v_t[..., 0],
-                              v_t[..., 1], np.asarray(p_ref, dtype=float),
-                              0.0 if p.mode == "pf" else np.asarray(v_ref, dtype=float), dc, rc)
+    cols = (w[..., 0], w[..., 1], w[..., 2], w[..., 3], w[..., 4], w[..., 5], x[..., 0], x[..., 1], x[..., 2],
+            i_t[..., 0], i_t[..., 1], v_t[..., 0], v_t[..., 1], np.asarray(p_ref, dtype=float),
+            0.0 if p.mode == "pf" else np.asarray(v_ref, dtype=float), np.asarray(vdc, dtype=float))
+    if f[F_IRLIM] != 0.0 or f[F_VRLIM] != 0.0:    # the limits branch on values: one element at a time
+        r = elementwise(python_form(rsc_pi_s), *cols, const=(dc, rc, f))
+    else:
+        r = python_form(rsc_pi_s)(*cols, dc, rc, f)
     return _out(r[:2], None, False), _out(r[2:], None, False)
 
 
-def rsc_pi_output(w, x, i_t, v_t, p_ref, v_ref, dp: DFIGParams, p: RSCPIParams):
+def rsc_pi_output(w, x, i_t, v_t, p_ref, v_ref, dp: DFIGParams, p: RSCPIParams, vdc=1.0, frt=None):
     """Rotor voltage ``u = [Vqr, Vdr]`` (see :func:`rsc_pi_evaluate`)."""
-    return rsc_pi_evaluate(w, x, i_t, v_t, p_ref, v_ref, dp, p)[0]
+    return rsc_pi_evaluate(w, x, i_t, v_t, p_ref, v_ref, dp, p, vdc, frt)[0]
 
 
-def rsc_pi_derivatives(w, x, i_t, v_t, p_ref, v_ref, dp: DFIGParams, p: RSCPIParams):
+def rsc_pi_derivatives(w, x, i_t, v_t, p_ref, v_ref, dp: DFIGParams, p: RSCPIParams, vdc=1.0, frt=None):
     """``dw/dt`` (see :func:`rsc_pi_evaluate`)."""
-    return rsc_pi_evaluate(w, x, i_t, v_t, p_ref, v_ref, dp, p)[1]
+    return rsc_pi_evaluate(w, x, i_t, v_t, p_ref, v_ref, dp, p, vdc, frt)[1]
 
 
 class RSCPIInit(NamedTuple):

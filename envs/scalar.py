@@ -1,6 +1,6 @@
 """The compiler of the plant's equations, and the batch form of a compiled scalar equation.
 
-Every component module (``envs.dfig``, ``envs.rsc_pi``, ``envs.converter``, ``envs.turbine``,
+Every component module (``envs.dfig``, ``envs.frt``, ``envs.rsc_pi``, ``envs.converter``, ``envs.turbine``,
 ``envs.sg``, ``envs.sg_controls``) states its equations once, as scalar functions compiled with
 :data:`njit` on a packed float64 parameter vector that the module builds from its parameter
 dataclass. The compiled plant kernel (``envs.plant_kernel``) calls them; the module's public
@@ -27,7 +27,7 @@ import numpy as np
 
 __all__ = ["njit", "elementwise", "python_form", "cache_dir", "COMPILED_MODULES"]
 
-COMPILED_MODULES = ("scalar", "dfig", "rsc_pi", "converter", "turbine", "sg", "sg_controls", "stator_network",
+COMPILED_MODULES = ("scalar", "dfig", "frt", "rsc_pi", "converter", "turbine", "sg", "sg_controls", "stator_network",
                     "integrate", "plant_kernel")
 """The ``envs`` modules whose compiled functions call each other (the key of :func:`cache_dir`)."""
 

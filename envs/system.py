@@ -398,7 +398,8 @@ class Plant:
     @property
     def measurement_names(self) -> dict[str, tuple[str, ...]]:
         """Per generator, the names of its local measurements (units: ``envs.env`` docstring)."""
-        return {u.name: (self.DFIG_MEASUREMENTS if u.kind == "dfig" else self.SG_MEASUREMENTS) for u in self.units}
+        return {u.name: (self.DFIG_MEASUREMENTS + u.extra_measurements if u.kind == "dfig" else self.SG_MEASUREMENTS)
+                for u in self.units}
 
     @property
     def measurement_slices(self) -> dict[str, slice]:

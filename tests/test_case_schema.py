@@ -126,7 +126,7 @@ def test_the_built_in_cases_state_their_governors():
 
 def test_the_blocks_of_each_kind_are_the_documented_ones():
     assert GENERATOR_BLOCKS == {"sg": ("params", "exciter", "pss", "governor"),
-                                "dfig": ("params", "rsc", "converter")}
+                                "dfig": ("params", "rsc", "converter", "frt")}
 
 
 @pytest.mark.parametrize("key, value, msg", [

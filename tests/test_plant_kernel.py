@@ -18,19 +18,27 @@ import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-PLANTS = [("rps", None), ("cps", None), ("rps", ["WF"]), ("rps", ["SG2"])]
+PLANTS = [("rps", None), ("cps", None), ("rps", ["WF"]), ("rps", ["SG2"]), ("rps-frt", None), ("rps-frt", ["WF"])]
+"""(case, external generators); ``-frt``: the case with the DFIG's fault ride-through on, its
+chopper levels lowered so that it switches in the runs."""
 
 SCRIPT = r"""
 import json, sys
 import numpy as np
 import envs.plant_kernel as kernel
-from envs.faults import LineFault
+from envs.case import load_case
+from envs.faults import BusFault, LineFault
 from envs.system import Plant
+
+FRT = {"enabled": True, "vdc_chopper_on": 0.9995, "vdc_chopper_off": 0.995, "p_chopper": 0.05}
+
+def case(name):
+    return load_case("rps").replace_generator("WF", frt=FRT) if name == "rps-frt" else name
 
 def run(perturb=1.0):
     out = {}
     for name, external in json.loads(sys.argv[1]):
-        plant = Plant.from_case(name, external=external)
+        plant = Plant.from_case(case(name), external=external)
         plant.set_events([LineFault("L3-1", t_on=0.1, t_clear=0.2)])
         rng = np.random.default_rng(7)
         act = None if not plant.action_names else plant.action0 + rng.normal(size=plant.action0.size) * 0.05
@@ -57,6 +65,18 @@ def run(perturb=1.0):
             if plant.terminates(x):
                 break
         out[f"advance-{tag}"] = np.array(traj)
+    # fault ride-through: a bolted fault fires the crowbar, the chopper toggles, the PI and an
+    # external action (at the MPC's box corner, beyond the Vdc limit) alike
+    for external in (None, ["WF"]):
+        plant = Plant.from_case(case("rps-frt"), external=external)
+        plant.set_events([BusFault("B4", t_on=0.004, t_clear=0.03)])
+        plant.set_wind_speed(plant.wind_speed0 * perturb)
+        a = None if external is None else np.array([0.5, -0.5])
+        x, t, traj = plant.x0.copy(), 0.0, []
+        for k in range(40):
+            t, x = plant.advance(x, t, (k + 1) * 2e-3, 1e-3, a)
+            traj.append(np.concatenate([[t], x, plant.measure_flat(t, x, a)]))
+        out[f"advance-frt-{external}"] = np.array(traj)
     out["compiled"] = np.array(hasattr(kernel.plant_advance, "py_func"))   # a numba dispatcher, not Python
     return out
 
@@ -97,6 +117,9 @@ def test_compiled_kernel_equals_its_python_form(tmp_path, python_run):
     stop = python_run["advance-stop"]
     assert stop.shape[0] < 80 and abs(stop[-1, 0] / 1e-3 - round(stop[-1, 0] / 1e-3)) > 1e-6  # stopped mid-interval
     assert np.abs(python_run["advance-fault"][-1, 1:] - python_run["advance-fault"][0, 1:]).max() > 1e-3
+    frt = [python_run[f"advance-frt-{ext}"] for ext in ("None", "['WF']")]
+    assert all(r[:, -2].max() == 1.0 and r[:, -2].min() == 0.0 for r in frt)   # the crowbar switched
+    assert frt[1][:, -1].max() == 1.0 and frt[1][:, -1].min() == 0.0            # the chopper too
 
 
 def test_the_kernel_comparison_sees_a_one_part_in_1e10_change(tmp_path, python_run):
