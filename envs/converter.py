@@ -43,12 +43,12 @@ Vdc > 1900 V (the paper, Sec. 4.3): :func:`dc_overvoltage`.
 
 Public API
 ----------
-``ConverterParams``, ``converter_derivatives(z, v_t, pr, p)``, ``gsc_current(z)``,
+``ConverterParams``, ``converter_derivatives(z, v_t, pr, p, frt=None, p_ch=0.0)``, ``gsc_current(z)``,
 ``gsc_power(z, v_t)``, ``gsc_dc_power(z, v_t, p)``, ``converter_initialise(v_t, pr, p)``,
 ``dc_overvoltage(z, p)``.
 Compiled scalar equations (``envs.scalar``; the plant kernel ``envs.plant_kernel`` calls them):
 ``converter_derivatives_s``, ``gsc_dc_power_s``, ``dc_overvoltage_s``, on
-``ConverterParams.packed`` (``C_*`` positions).
+``ConverterParams.packed`` (``C_*`` positions) and ``envs.frt.FRTParams.packed``.
 """
 from __future__ import annotations
 

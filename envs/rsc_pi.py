@@ -33,16 +33,22 @@ pole, which stays as a mode), ``-alpha_i``, ``-alpha_o``. Defaults: ``alpha_i = 
 (well below OMEGA0, where the third-order model's neglect of stator transients holds),
 ``alpha_o = alpha_i/10``, ``alpha_v = alpha_o/5``, Pr filter ``T_pr = 1/(alpha_i)``.
 
+Fault ride-through (``envs.frt``, when the case puts it in force): the rotor-current reference
+is limited to ``|i_r*| <= i_rotor_max`` (reactive part first) and the rotor voltage to
+``|v_r| <= k_vr vdc``, each with conditional integration of the integrators it saturates;
+while the crowbar conducts the RSC is blocked (:func:`rsc_pi_blocked_s`).
+
 State ``w = [xi_p, xi_q, xi_v, xi_ip, xi_in, pr_f]`` (six entries in every mode; xi_v is frozen in
 ``"pf"`` mode).
 
 Public API
 ----------
-``RSCPIParams``, ``rsc_pi_gains(dp, p)``, ``rsc_pi_evaluate(w, x, i_t, v_t, p_ref, v_ref, dp, p)
+``RSCPIParams``, ``rsc_pi_gains(dp, p)``, ``rsc_pi_evaluate(w, x, i_t, v_t, p_ref, v_ref, dp, p, vdc=1.0, frt=None)
 -> (u, dw)``, ``rsc_pi_output(...) -> u``, ``rsc_pi_derivatives(...) -> dw``,
 ``rsc_pi_initialise(op, dp, p) -> RSCPIInit``.
 Compiled scalar equations (``envs.scalar``; the plant kernel ``envs.plant_kernel`` calls them):
-``rsc_pi_s``, ``rsc_pi_q_reference_s``, on ``rsc_pi_pack(dp, p)`` (``R_*`` positions).
+``rsc_pi_s``, ``rsc_pi_q_reference_s``, ``rsc_pi_blocked_s``, on ``rsc_pi_pack(dp, p)`` (``R_*``
+positions) and ``envs.frt.FRTParams.packed``.
 """
 from __future__ import annotations
 
