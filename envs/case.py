@@ -92,6 +92,21 @@ def _apply_n_turbines(d: dict, n_turbines: Any) -> None:
         raise CaseError("n_turbines: the case has no aggregated DFIG (a dfig generator with n_turbines)")
 
 
+def _apply_frt(d: dict, frt: Any) -> None:
+    if isinstance(frt, bool):
+        frt = {"enabled": frt}
+    if not isinstance(frt, Mapping):
+        raise CaseError(f"frt: expected true, false or an object of envs.frt.FRTParams fields, got {frt!r}")
+    found = False
+    for g in d.get("generators", []):
+        if isinstance(g, dict) and g.get("kind") == "dfig":
+            base = g.get("frt")
+            g["frt"] = {**(base if isinstance(base, Mapping) else {}), **dict(frt)}
+            found = True
+    if not found:
+        raise CaseError("frt: the case has no DFIG")
+
+
 def load_case(name_or_path: "str | Path | Mapping[str, Any] | Case", **overrides: Any) -> Case:
     """Load and validate a case.
 
@@ -103,6 +118,9 @@ def load_case(name_or_path: "str | Path | Mapping[str, Any] | Case", **overrides
         case dictionary, or an already loaded :class:`Case` (returned as is without overrides).
     **overrides
         ``n_turbines`` (all cases with an aggregated DFIG): turbines of every aggregated DFIG.
+        ``frt`` (all cases with a DFIG, not ``rps-farm``): the fault ride-through of every DFIG,
+        ``True`` (``{"enabled": true}``: every part in force, ``envs.frt``), ``False``, or an
+        ``frt`` block (merged over the case's own).
         ``rps-farm`` only: the keyword arguments of :func:`make_farm_case` (``n_dfig``,
         ``n_per_string``, ``turbines_per_dfig``, ``n_turbines``, ...).
 
@@ -156,10 +174,12 @@ def load_case(name_or_path: "str | Path | Mapping[str, Any] | Case", **overrides
             raise CaseError(f"{path}: expected a JSON object at the top level, got {type(d).__name__}")
         if isinstance(d.get("name"), str) and path.parent != CASES_DIR:
             name = d["name"]
-    allowed = {"n_turbines"}
+    allowed = {"n_turbines", "frt"}
     bad = sorted(set(overrides) - allowed)
     if bad:
         raise TypeError(f"load_case: unknown override(s) {', '.join(bad)}; allowed: {', '.join(sorted(allowed))}")
     if "n_turbines" in overrides:
         _apply_n_turbines(d, overrides["n_turbines"])
+    if "frt" in overrides:
+        _apply_frt(d, overrides["frt"])
     return case_from_dict(d, name=name)

@@ -56,6 +56,19 @@ def test_bad_frt_blocks_are_rejected_with_a_case_error(block, msg):
     assert msg in str(exc.value)
 
 
+def test_load_case_switches_the_frt_of_every_dfig():
+    """``load_case(name, frt=...)``: True puts every part in force, a block is merged over the
+    case's own; anything else is a CaseError saying what was expected."""
+    assert Plant.from_case(load_case("rps", frt=True)).dfig_units[0].frt.has_states
+    f = Plant.from_case(load_case("rps", frt={"enabled": True, "chopper": False})).dfig_units[0].frt
+    assert f.on("crowbar") and not f.on("chopper")
+    assert not Plant.from_case(load_case("rps", frt=False)).dfig_units[0].frt.enabled
+    with pytest.raises(CaseError, match="frt: expected true, false or an object"):
+        load_case("rps", frt="yes")
+    with pytest.raises(CaseError, match="unknown FRTParams field 'crowbarr'"):
+        load_case("rps", frt={"crowbarr": True})
+
+
 def test_a_switched_off_frt_is_the_plant_without_it():
     """``enabled: false`` with every other field changed gives the same state, rhs and advance,
     to the bit, as the case without the block, through a fault."""
