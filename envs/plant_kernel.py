@@ -374,11 +374,13 @@ def plant_advance(x, a, wind, fp, ip, segs, delta_idx, collapse, protection, syn
         h = (tb - ta) / ns
         hh = 0.5 * h
         for step in range(ns):
-            if plant_units_rhs(out, a, wind, u, net, k, k1, meas1, rec1, switching) != 0:
-                return 3, t_new
-            if switching and frt_switch(out, u, rec1):
-                if plant_units_rhs(out, a, wind, u, net, k, k1, meas, rec, False) != 0:
+            if switching:
+                if plant_units_rhs(out, a, wind, u, net, k, k1, meas1, rec1, True) != 0:
                     return 3, t_new
+                if frt_switch(out, u, rec1) and plant_units_rhs(out, a, wind, u, net, k, k1, meas, rec, False) != 0:
+                    return 3, t_new
+            elif plant_units_rhs(out, a, wind, u, net, k, k1, meas, rec, False) != 0:
+                return 3, t_new
             rk4_stage(out, hh, k1, xs)
             if plant_units_rhs(xs, a, wind, u, net, k, k2, meas, rec, False) != 0:
                 return 3, t_new
