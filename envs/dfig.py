@@ -169,14 +169,14 @@ class DFIGParams:
     def packed(self) -> np.ndarray:
         """The parameter vector of the compiled equations (read-only float64), entries at the
         module's ``D_*`` indices: ``1/T0'``, ``Xss - X'``, ``OMEGA0 Xm/Xrr``, ``1/(2H)``, ``F``,
-        ``Rs``, ``X'``, ``Xm``, ``Xm/Xrr``, ``Xrr/Xm``."""
+        ``Rs``, ``X'``, ``Xm``, ``Xm/Xrr``, ``Xrr/Xm``, ``Xss/Xm``."""
         v = np.array([1.0 / self.t0p, self.xss - self.xp, OMEGA0 * self.xm / self.xrr, 0.5 / self.h,
-                      self.f, self.rs, self.xp, self.xm, self.xm / self.xrr, self.xrr / self.xm])
+                      self.f, self.rs, self.xp, self.xm, self.xm / self.xrr, self.xrr / self.xm, self.xss / self.xm])
         v.flags.writeable = False
         return v
 
 
-D_A, D_XD, D_K, D_INV2H, D_F, D_RS, D_XP, D_XM, D_G, D_KFF = range(10)
+D_A, D_XD, D_K, D_INV2H, D_F, D_RS, D_XP, D_XM, D_G, D_KFF, D_XSM = range(11)
 """Positions in :attr:`DFIGParams.packed`."""
 
 

@@ -23,6 +23,9 @@ by default, so a case without an ``frt`` block is the plant without fault ride-t
               voltage clip can bound it at once; the crowbar is what protects the RSC then.
     GSC limit the grid-side current reference limited to |i_g*| <= i_gsc_max, reactive current
               first; conditional integration of the DC-voltage PI (``envs.converter``).
+    Q support (beyond the paper; off unless ``reactive_support``) during a dip |V| < v_dip the
+              rotor-side PI adds the reactive stator current K (v_dip - |V|) to its reference
+              (as rotor current, times Xss/Xm) and holds its reactive-power integrator.
     Vr limit  |v_r| <= k_vr vdc (modulation index: the RSC's phase peak is at most
               m_max Vdc/2, i.e. a line-to-line rms of sqrt(3/8) m_max Vdc, referred to the
               stator by Ns/Nr and to the stator voltage base), applied to the PI's output (with
@@ -83,6 +86,9 @@ class FRTParams:
     """Limit of the grid-side current reference, with anti-windup of the DC-voltage PI."""
     rotor_voltage_limit: bool = True
     """Rotor voltage limited by the DC-link voltage (modulation index), PI and external action."""
+    reactive_support: bool = False
+    """Reactive-current support of the rotor-side PI during a voltage dip (beyond the paper; off
+    unless set, also with ``enabled``)."""
     r_crowbar: float = 0.2
     """Crowbar resistance (pu, machine base, stator referred): 12.5 Rr, inside the 10-50 Rr of the
     DFIG literature; R_cb |i_r| at the trigger current (0.4 pu) stays below the rotor voltage the
@@ -113,15 +119,20 @@ class FRTParams:
     """Nominal DC voltage (V) (``ConverterParams.vdc_nom``, GE demo)."""
     v_stator_kv: float = 0.575
     """Rated stator line voltage (kV), the base of the referred rotor voltage (GE demo)."""
+    k_reactive: float = 2.0
+    """Reactive-current support gain K: extra reactive stator current ``K (v_dip - |V|)`` (pu per
+    pu of voltage); grid codes ask K >= 2 (e.g. the German VDE-AR-N 4120 / former E.ON code)."""
+    v_dip: float = 0.9
+    """Voltage below which the support acts (pu): the grid codes' 10 % dead band."""
 
     def __post_init__(self):
         for name in ("enabled", "crowbar", "chopper", "rotor_current_limit", "gsc_current_limit",
-                     "rotor_voltage_limit"):
+                     "rotor_voltage_limit", "reactive_support"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise CaseError(f"FRTParams.{name} must be true or false, got {getattr(self, name)!r}")
         for name in ("r_crowbar", "i_crowbar_on", "vdc_crowbar_on", "i_crowbar_off", "p_chopper",
                      "vdc_chopper_on", "vdc_chopper_off", "i_rotor_max", "i_gsc_max", "modulation_max",
-                     "turns_ratio", "vdc_nom", "v_stator_kv"):
+                     "turns_ratio", "vdc_nom", "v_stator_kv", "k_reactive", "v_dip"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)) \
                     or not math.isfinite(float(v)) or v <= 0:
@@ -138,7 +149,7 @@ class FRTParams:
 
     def on(self, part: str) -> bool:
         """Whether ``part`` (``"crowbar"``, ``"chopper"``, ``"rotor_current_limit"``,
-        ``"gsc_current_limit"``, ``"rotor_voltage_limit"``) is in force."""
+        ``"gsc_current_limit"``, ``"rotor_voltage_limit"``, ``"reactive_support"``) is in force."""
         return bool(self.enabled and getattr(self, part))
 
     @property
@@ -156,18 +167,20 @@ class FRTParams:
     def packed(self) -> np.ndarray:
         """The parameter vector of the compiled equations (read-only float64, at the ``F_*``
         indices): the five switches in force (1.0/0.0), ``R_cb, i_cb_on, vdc_cb_on, t_cb_hold,
-        i_cb_off, g_ch, vdc_ch_on, vdc_ch_off, i_rotor_max, i_gsc_max, k_vr``."""
+        i_cb_off, g_ch, vdc_ch_on, vdc_ch_off, i_rotor_max, i_gsc_max, k_vr``, the reactive
+        support (1.0/0.0), ``K, v_dip``."""
         v = np.array([float(self.on("crowbar")), float(self.on("chopper")), float(self.on("rotor_current_limit")),
                       float(self.on("gsc_current_limit")), float(self.on("rotor_voltage_limit")),
                       self.r_crowbar, self.i_crowbar_on, self.vdc_crowbar_on, self.t_crowbar_hold,
                       self.i_crowbar_off, self.p_chopper, self.vdc_chopper_on, self.vdc_chopper_off,
-                      self.i_rotor_max, self.i_gsc_max, self.k_vr])
+                      self.i_rotor_max, self.i_gsc_max, self.k_vr, float(self.on("reactive_support")),
+                      self.k_reactive, self.v_dip])
         v.flags.writeable = False
         return v
 
 
 (F_CB, F_CH, F_IRLIM, F_IGLIM, F_VRLIM, F_RCB, F_ICB_ON, F_VCB_ON, F_TCB, F_ICB_OFF, F_GCH, F_VCH_ON,
- F_VCH_OFF, F_IRMAX, F_IGMAX, F_KVR) = range(16)
+ F_VCH_OFF, F_IRMAX, F_IGMAX, F_KVR, F_QSUP, F_KQ, F_VDIP) = range(19)
 """Positions in :attr:`FRTParams.packed`."""
 
 S_CB_ON, S_CB_TIME, S_CH_ON = range(3)

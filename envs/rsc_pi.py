@@ -36,6 +36,8 @@ pole, which stays as a mode), ``-alpha_i``, ``-alpha_o``. Defaults: ``alpha_i = 
 Fault ride-through (``envs.frt``, when the case puts it in force): the rotor-current reference
 is limited to ``|i_r*| <= i_rotor_max`` (reactive part first) and the rotor voltage to
 ``|v_r| <= k_vr vdc``, each with conditional integration of the integrators it saturates;
+with ``reactive_support`` a dip below ``v_dip`` adds ``K (v_dip - |V|) Xss/Xm`` to the reactive
+rotor-current reference and holds ``xi_q``;
 while the crowbar conducts the RSC is blocked (:func:`rsc_pi_blocked_s`).
 
 State ``w = [xi_p, xi_q, xi_v, xi_ip, xi_in, pr_f]`` (six entries in every mode; xi_v is frozen in
@@ -59,9 +61,10 @@ from typing import NamedTuple
 import numpy as np
 
 from envs.constants import OMEGA0
-from envs.dfig import D_KFF, DFIGOperatingPoint, DFIGParams, _flt, _one, _out, dfig_rotor_current, dfig_rotor_current_s
+from envs.dfig import D_KFF, D_XSM, DFIGOperatingPoint, DFIGParams, _flt, _one, _out, dfig_rotor_current, dfig_rotor_current_s
 from envs.errors import CaseError
-from envs.frt import F_IRLIM, F_IRMAX, F_VRLIM, FRTParams, current_limit_s, rotor_voltage_limit_s
+from envs.frt import (F_IRLIM, F_IRMAX, F_KQ, F_QSUP, F_VDIP, F_VRLIM, FRTParams, current_limit_s,
+                      rotor_voltage_limit_s)
 from envs.scalar import elementwise, njit, python_form
 
 __all__ = ["RSCPIParams", "RSCPIGains", "RSCPIInit", "rsc_pi_gains", "rsc_pi_evaluate",
@@ -202,6 +205,9 @@ def rsc_pi_s(xi_p, xi_q, xi_v, xi_ip, xi_in, pr_f, om, eq, ed, iq, id_, vq, vd, 
     irp_ref = rc[R_KP_O] * e_p + rc[R_KI_O] * xi_p
     irn_ref = rc[R_KP_O] * e_q + rc[R_KI_O] * xi_q
     de_p, de_q = e_p, e_q
+    if f[F_QSUP] != 0.0 and vm < f[F_VDIP]:    # dip: reactive stator current K (v_dip - |V|)
+        irn_ref = irn_ref + f[F_KQ] * (f[F_VDIP] - vm) * dc[D_XSM]
+        de_q = 0.0
     if f[F_IRLIM] != 0.0:     # |i_r*| <= i_rotor_max, magnetising (reactive) part first
         irp_ref, irn_ref, hp, hn = current_limit_s(irp_ref, irn_ref, f[F_IRMAX])
         if hp * e_p > 0.0:    # conditional integration

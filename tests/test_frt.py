@@ -273,3 +273,31 @@ def test_a_bolted_fault_cleared_at_0_1_s_is_ridden_through_with_the_pi(bus):
     assert 0.8 < vdc.min() and vdc.max() < p.dfig_units[0].frt.vdc_crowbar_on
     ps0 = p.measure(0.0, p.x0)["WF"]["Ps"]
     assert rows[-1][2]["Ps"] == pytest.approx(ps0, rel=0.02)
+
+
+def test_reactive_current_support_during_a_dip():
+    """A 0.05-ohm fault at B3-1 (farm terminal about 0.65 pu): with ``reactive_support`` the PI
+    delivers a reactive stator current of the size ``K (v_dip - |V|)`` asks (within a factor 2:
+    the design assumes a stiff terminal) and holds its reactive-power integrator, and the terminal
+    voltage is higher; without it the reactive current stays near zero (unity power factor)."""
+    out = {}
+    for q in (False, True):
+        p = _plant({"enabled": True, "reactive_support": q})
+        u = p.dfig_units[0]
+        p.set_events([BusFault("B3-1", resistance=0.05, t_on=0.05, t_clear=0.25)])
+        x, t, rows = p.x0.copy(), 0.0, []
+        while t < 0.2 - 1e-9:
+            t, x = p.advance(x, t, t + 0.002, 0.002)
+            m = p.measure(t, x)["WF"]
+            rows.append((t, m["Vt"], m["Qs"] / m["Vt"], x[u.i_r.start + 1], m["crowbar"]))
+        r = np.array(rows)
+        out[q] = r[(r[:, 0] > 0.15)]                  # the last 50 ms of the dip
+        assert r[:, 4].max() == 0.0                   # the limits and the PI, not the crowbar
+    k, v_dip = FRTParams().k_reactive, FRTParams().v_dip
+    on, off = out[True], out[False]
+    asked = k * (v_dip - on[:, 1])
+    assert np.all(asked > 0.1)
+    assert np.all((0.5 * asked < on[:, 2]) & (on[:, 2] < 2.0 * asked))
+    assert np.all(np.abs(off[:, 2]) < 0.1 * k * (v_dip - off[:, 1]))
+    assert np.ptp(on[:, 3]) == 0.0 and np.ptp(off[:, 3]) > 0.0   # xi_q held in the dip only with support
+    assert on[:, 1].min() > off[:, 1].max()
