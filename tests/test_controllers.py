@@ -172,13 +172,14 @@ def test_sg_adapter_settings_speed_model_and_exciter_limits():
 
 
 def test_controller_backend_setting_reaches_the_controller():
-    """``controller.backend`` (ControllerSettings, config key and --set override) selects ADM-MPC's
-    backend; an unknown name is a ControllerError naming the key."""
+    """``controller.backend`` (ControllerSettings, config key and --set override) selects the MPC
+    controllers' backend, ADM-MPC's and BDM-MPC's; an unknown name is a ControllerError naming the key."""
     from trainers.config import ConfigError, apply_overrides
 
     env = _env(T=0.05)
-    assert make_controller("adm", env, ControllerSettings()).ctrl.backend == "compiled"
-    assert make_controller("adm", env, ControllerSettings(backend="torch")).ctrl.backend == "torch"
+    for kind in ("adm", "bdm"):
+        assert make_controller(kind, env, ControllerSettings()).ctrl.backend == "compiled", kind
+        assert make_controller(kind, env, ControllerSettings(backend="torch")).ctrl.backend == "torch", kind
     assert apply_overrides(ControllerSettings(), ["backend=torch"]).backend == "torch"
     with pytest.raises(ControllerError, match="backend"):
         ControllerSettings(backend="numba")

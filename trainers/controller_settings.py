@@ -123,7 +123,7 @@ class ControllerSettings:
         weights onto one model under turbulent wind (``trainers/studies/lockout.md``). None: the
         paper's unbounded network.
     backend : str
-        ADM-MPC's online step (``torchmpc.controller.ControllerConfig.backend``): ``"auto"``
+        The MPC controllers' step, ADM-MPC and BDM-MPC alike (``torchmpc.controller.ControllerConfig.backend``): ``"auto"``
         (default: the compiled kernel where the configuration is supported, else torch),
         ``"compiled"`` or ``"torch"`` (the readable reference, computed by autograd).
     """

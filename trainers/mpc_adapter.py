@@ -244,7 +244,7 @@ class MPCAdapter(Adapter):
                                bayes_K=settings.bayes_K, bayes_delta=settings.bayes_delta, seed=settings.seed,
                                prior_width=settings.prior_width if kind == "adm" else None,
                                output_bound=settings.output_bound if kind == "adm" else None,
-                               backend=settings.backend if kind == "adm" else "torch", **bounds)
+                               backend=settings.backend, **bounds)
         self.config = cfg
         noise = NoiseModel(q_machine=settings.q_machine, q_disturbance=settings.q_disturbance, r=settings.r_noise)
         # preallocated buffers shared with torch (torch.from_numpy: no copies per step)
