@@ -90,7 +90,7 @@ def test_jacobian_sign_pattern_over_slip():
     from torchmpc.errors import ModelBankError
     from torchmpc.learning import jacobian_sign, one_step_gains
 
-    from trainers.controllers import _pick_sign
+    from trainers.mpc_adapter import _pick_sign
 
     common = [[1.0, 1.0], [-1.0, 1.0]]
     bank1, info1 = _bank("rps", "WF", Ts=1e-3)
