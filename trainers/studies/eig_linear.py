@@ -190,8 +190,10 @@ class FrozenController:
             with torch.no_grad():
                 self.weights = c.network(self._feat).numpy().reshape(-1)
         else:
-            self._saved = c.weighting
+            # the stand-in weighting is not the kernel's Bayesian update: the torch backend runs it
+            self._saved = (c.weighting, c.backend)
             c.weighting = _frozen_weights(self._weights)
+            c.backend = "torch"
             self.weights = np.asarray(self._weights, dtype=float).reshape(-1)
         a = c.n * c.bank.nxa
         self.S_u = np.zeros((c.nu, self.xi0.size))
@@ -219,7 +221,7 @@ class FrozenController:
 
     def __exit__(self, *exc) -> None:
         if self._saved is not None:
-            self.ctrl.weighting = self._saved
+            self.ctrl.weighting, self.ctrl.backend = self._saved
             self._saved = None
         self.ctrl.restore(self._ckpt)
 
