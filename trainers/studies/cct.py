@@ -407,7 +407,9 @@ def plot_cct(results: list, path: Path, dpi: int = 70) -> Path:
     from trainers.studies.fault import LABELS, _plt
 
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(7.5, 3.4))
+    import textwrap
+
+    fig, ax = plt.subplots(figsize=(max(7.5, 1.0 * len(results) + 1.5), 4.2))
     xs, labels = [], []
     for i, r in enumerate(results):
         ours = r["cct_s"] if r["cct_s"] is not None else 0.0
@@ -427,8 +429,9 @@ def plot_cct(results: list, path: Path, dpi: int = 70) -> Path:
             ax.bar(i + 0.2, r["paper_cct_s"], 0.4, color="C7", label="paper" if i == 0 else None)
         xs.append(i)
         var = "\nSG3 " + r["variant"].split(" at ")[1].split(" (")[0] if r.get("variant") else ""
-        labels.append(f"{r['case'].upper()}\n{LABELS.get(r['controller'], r['controller'])}{var}")
-    ax.set_xticks(xs, labels, fontsize=8)
+        name = textwrap.fill(LABELS.get(r["controller"], r["controller"]), 12)
+        labels.append(f"{r['case'].upper()}\n{name}{var}")
+    ax.set_xticks(xs, labels, fontsize=7)
     ax.set_ylabel("CCT (s)", fontsize=9)
     ax.set_title("CCT, bolted fault at B3-1 (hatched: not a loss-of-synchronism CCT, not comparable)", fontsize=9)
     ax.grid(axis="y", alpha=0.3)

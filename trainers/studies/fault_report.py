@@ -102,8 +102,8 @@ def plot_responses(trajs: dict[str, Any], title: str, path: Path, generator: str
     plt = _plt()
     fig, axes = plt.subplots(3, 2, figsize=(9, 7.2), sharex=True)
     panels = [("Ps", "(a) stator active power Ps (pu)"), ("Vdc", "(b) DC-link voltage (V)"),
-              ("Vt", "(c) terminal voltage (pu)"), ("Eq", "(d) E'q (pu)"), ("Ed", "(d) E'd (pu)"),
-              ("Emag", "(d) |E'| (pu)")]
+              ("Vt", "(c) terminal voltage (pu)"), ("Eq", "(d) E'q (pu)"), ("Ed", "(e) E'd (pu)"),
+              ("Emag", "(f) |E'| (pu)")]
     for kind, traj in trajs.items():
         g = generator or _dfig_name(traj)
         eq = traj.state(f"{g}.Eq")
@@ -116,6 +116,7 @@ def plot_responses(trajs: dict[str, Any], title: str, path: Path, generator: str
     for ax in axes.flat:
         ax.grid(alpha=0.3)
         ax.tick_params(labelsize=8)
+        ax.ticklabel_format(axis="y", useOffset=False, style="plain")   # Vdc in volts, not "+1.15e3"
     for ax in axes[-1]:
         ax.set_xlabel("t (s)", fontsize=8)
     axes[0, 0].legend(fontsize=8)
