@@ -35,6 +35,7 @@ their own commit and time, so one study can be re-run without losing the others'
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import subprocess
 import sys
@@ -132,13 +133,10 @@ def _run_soak(out: Path, quick: bool, workers: int = 1) -> dict:
 
 
 #: ``{study: fn(out, quick) -> metrics}``; each runner also writes its metrics as ``out/metrics.json``
-#: (what :func:`carried_result` reads back in a later invocation). Runners in :data:`PARALLEL` also
-#: take ``workers`` (parallel processes; their results do not depend on it).
+#: (what :func:`carried_result` reads back in a later invocation). ``_run_soak`` also takes
+#: ``workers`` (parallel processes; its results do not depend on it), bound by :func:`run_reproduce`.
 RUNNERS: dict[str, Callable[[Path, bool], dict]] = {"eig": _run_eig, "mppt": _run_mppt, "fault": _run_fault,
                                                     "cct": _run_cct, "soak": _run_soak}
-
-
-PARALLEL = ("soak",)
 
 
 def validate(out_dir: str | Path, studies=STUDIES) -> Path:
@@ -185,11 +183,11 @@ def run_reproduce(out_dir: str | Path | None = None, *, quick: bool = False, stu
     runners : dict, optional
         Replacement runners ``{study: fn(out: Path, quick: bool) -> metrics}`` (tests).
     workers : int
-        Parallel processes for the studies in :data:`PARALLEL`.
+        Parallel processes for the soak study's independent runs.
     """
     out = validate(default_out_dir() if out_dir is None else out_dir, studies)
     out.mkdir(parents=True, exist_ok=True)
-    table = dict(RUNNERS, **(runners or {}))
+    table = dict(RUNNERS, soak=functools.partial(_run_soak, workers=workers), **(runners or {}))
     commit = _git_commit(out)
     results: dict[str, Any] = {}
     for name in STUDIES:
@@ -202,8 +200,7 @@ def run_reproduce(out_dir: str | Path | None = None, *, quick: bool = False, stu
         if progress:
             progress(f"reproduce: {name}{' (quick)' if quick else ''} ...")
         try:
-            fn = table[name]
-            metrics = fn(sub, quick, workers) if name in PARALLEL and fn is RUNNERS[name] else fn(sub, quick)
+            metrics = table[name](sub, quick)
             err = None
         except Exception as exc:  # one failing study must not hide the others' results
             metrics = None
