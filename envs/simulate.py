@@ -1,8 +1,10 @@
 """Time-domain simulation of the plant with its built-in controls, and ``torchmpc simulate``.
 
 :func:`simulate` builds the :class:`envs.system.Plant` of a case, applies the fault events (their
-networks computed once, ``envs.faults.network_schedule``), integrates with the checked RK4 step
-(``envs.integrate``) and returns a :class:`Trajectory` with the states, every generator's
+networks computed once, ``envs.faults.network_schedule``), steps it with the plant's one stepper
+(``Plant.advance_reason``: the compiled RK4 of ``envs.plant_kernel`` with the step checked by
+``Plant.checked_step`` and the fault ride-through switches of ``envs.frt`` where a case has them) and
+returns a :class:`Trajectory` with the states, every generator's
 measurements and a stability summary.
 
 Stability summary (``Trajectory.summary()``, written to ``summary.json`` by the command):
@@ -28,7 +30,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from envs.integrate import integrate
+from envs.integrate import segment_grid
 
 __all__ = ["Trajectory", "simulate", "cli_simulate"]
 
@@ -171,20 +173,6 @@ def simulate(case: Any = "rps", events: Sequence[Any] = (), duration: float = 5.
     plant.set_events(events)
     h = plant.checked_step(dt)
     u = plant.check_action(actions) if actions is not None else None
-    stop = {}
-
-    def callback(t, x):
-        # always stop when the state leaves the model's validity (a collapsed DC link), and on
-        # loss of synchronism if asked; the protection trip is reported, not acted on
-        reason = plant.validity_reason(x)
-        if reason is None and stop_on_instability and plant.angle_spread_deg(x) > 180.0:
-            reason = f"loss of synchronism: SG rotor-angle spread {plant.angle_spread_deg(x):.1f} deg > 180 deg"
-        if reason is not None:
-            stop["reason"] = reason
-            stop["t"] = float(t)
-            return True
-        return False
-
     if wind is not None and not callable(wind):
         plant.set_wind_speed(wind)
     if callable(wind):
@@ -194,27 +182,43 @@ def simulate(case: Any = "rps", events: Sequence[Any] = (), duration: float = 5.
         edges = [min(k * wind_dt, float(duration)) for k in range(n_chunks)] + [float(duration)]
     else:
         edges = [0.0, float(duration)]
-    t_parts, x_parts, w_parts = [np.zeros(1)], [plant.x0[None, :]], []
+    t_parts, x_parts, w_parts = [0.0], [plant.x0], []
     x = plant.x0
     if callable(wind):
         plant.set_wind_speed(wind(0.0))
-    w_parts.append(plant.wind_speed[None, :].copy())
-    for a_t, b_t in zip(edges[:-1], edges[1:]):
-        if b_t <= a_t:
-            continue
-        if callable(wind):
-            plant.set_wind_speed(wind(a_t))
-        ts_k, xs_k = integrate(lambda a, b: plant.segment_rhs(a, b, u), x, a_t, b_t, h,
-                               breakpoints=plant.switching_times, save_every=save_every, callback=callback)
-        t_parts.append(ts_k[1:])
-        x_parts.append(xs_k[1:])
-        w_parts.append(np.repeat(plant.wind_speed[None, :], ts_k.size - 1, axis=0))
-        x = xs_k[-1]
-        if stop:
-            break
-    ts = np.concatenate(t_parts)
-    xs = np.concatenate(x_parts)
-    winds = np.concatenate(w_parts)
+    w_parts.append(plant.wind_speed.copy())
+    # the plant's one stepper (Plant.advance_reason: the compiled RK4 with the fault ride-through
+    # switches); the protection trip is reported, not acted on; the model-validity limit always
+    # stops, loss of synchronism only when asked
+    saved = plant.termination
+    plant.set_termination(protection=False, synchronism=bool(stop_on_instability))
+    reason = None
+    try:
+        for a_t, b_t in zip(edges[:-1], edges[1:]):
+            if b_t <= a_t:
+                continue
+            if callable(wind):
+                plant.set_wind_speed(wind(a_t))
+            for a, b, n in segment_grid(a_t, b_t, h, plant.switching_times):
+                hs = (b - a) / n
+                k = 0
+                while k < n and reason is None:
+                    m = min(save_every, n - k)
+                    t1 = b if k + m == n else a + (k + m) * hs
+                    t, x, reason = plant.advance_reason(x, a + k * hs, t1, hs, u)
+                    t_parts.append(t)
+                    x_parts.append(x)
+                    w_parts.append(plant.wind_speed.copy())
+                    k += m
+                if reason is not None:
+                    break
+            if reason is not None:
+                break
+    finally:
+        plant.set_termination(*saved)
+    ts = np.array(t_parts)
+    xs = np.array(x_parts)
+    winds = np.array(w_parts)
     meas = plant.measure_history(ts, xs, u)
     return Trajectory(t=ts, x=xs, state_names=plant.layout.names, gen_names=plant.gen_names,
                       gen_kinds=plant.gen_kinds, measurements=meas,
@@ -224,7 +228,7 @@ def simulate(case: Any = "rps", events: Sequence[Any] = (), duration: float = 5.
                       meta={"dt_s": h, "vdc_trip_v": plant.vdc_trip_v,
                             "slip": [float(s) for s in plant.slip0],
                             "wind_speed_ms": [float(v) for v in winds[0]],
-                            "stop_reason": stop.get("reason")})
+                            "stop_reason": reason})
 
 
 def _events_from_args(args) -> list:

@@ -18,7 +18,7 @@ Public API
 ``plant.eigenvalues()``, ``plant.checked_step(dt)``/``step_check(dt)``,
 ``plant.advance(x, t0, t1, dt, actions)``/``advance_reason``, ``plant.angle_spread_deg(x)``, ``plant.vdc_volts(x)``,
 ``plant.terminates(x)``, ``plant.termination_reason(x)``, ``plant.validity_reason(x)``,
-``plant.set_termination(protection, synchronism)``, ``plant.turbulent_wind(duration, rng)``; per-unit objects
+``plant.set_termination(protection, synchronism)``/``termination``, ``plant.turbulent_wind(duration, rng)``; per-unit objects
 ``plant.dfig_units``/``plant.sg_units`` (parameters ``.p`` and operating point ``.op``);
 :class:`StatorNetworkSolver` and :func:`rotation_t` (from ``envs.stator_network``).
 """
@@ -502,6 +502,11 @@ class Plant:
                 raise TypeError(f"set_termination: {name} must be a bool, got {v!r}")
         self._protection = bool(protection)
         self._synchronism = bool(synchronism)
+
+    @property
+    def termination(self) -> tuple[bool, bool]:
+        """``(protection, synchronism)``: what ends an episode, as set by :meth:`set_termination`."""
+        return self._protection, self._synchronism
 
     def _termination(self, x, protection, synchronism):
         x = np.ascontiguousarray(x, dtype=float)

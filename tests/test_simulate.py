@@ -76,3 +76,31 @@ def test_a_wind_profile_is_sampled_and_drives_the_turbine():
     assert np.max(np.abs(w[traj.t <= 1.0] - w[0])) < 1e-9  # at rest before the gust
     assert w[-1] > w[0] + 1e-3  # the rotor accelerates after it
     assert np.all(np.diff(traj.t) > 0)
+
+
+def test_simulate_switches_the_fault_ride_through():
+    """``simulate`` steps the plant's one stepper, so the crowbar of a case with FRT fires in a
+    bolted fault at the farm's grid terminal (B4) and the PI rides through it; the measurement
+    ``crowbar`` records it. The same fault without FRT collapses the DC link."""
+    from envs.case import load_case
+    from envs.faults import BusFault
+
+    fault = [BusFault("B4", t_on=0.05, t_clear=0.15)]
+    traj = simulate(load_case("rps", frt=True), events=fault, duration=0.4, dt=0.002)
+    assert traj.completed, traj.meta["stop_reason"]
+    on = traj.t[traj.measurements["WF"]["crowbar"] == 1.0]
+    assert on.size and on[0] == pytest.approx(0.052, abs=1e-12)
+    assert traj.x[-1, traj.state_names.index("WF.cb_on")] == 0.0
+    off = simulate("rps", events=fault, duration=0.4, dt=0.002)
+    assert not off.completed and "DC-link collapse" in off.meta["stop_reason"]
+
+
+def test_simulate_restores_the_plants_termination_choice():
+    """``simulate`` reports the protection trip instead of acting on it, and leaves a given plant's
+    own termination choice as it found it."""
+    from envs.system import Plant
+
+    plant = Plant.from_case("rps")
+    plant.set_termination(protection=True, synchronism=False)
+    simulate(plant=plant, duration=0.02)
+    assert plant.termination == (True, False)
