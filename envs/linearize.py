@@ -406,9 +406,11 @@ class SmallSignalModel:
     state_names_machine : tuple of str, length nX
     A_full : (n, n) or None
         Whole-system state matrix (every control, converter, turbine): central-difference
-        Jacobian of the plant right-hand side at ``x_full0``.
+        Jacobian of the plant right-hand side at ``x_full0``, without the switched states of the
+        fault ride-through (``Plant.switched_states``: crowbar and chopper, held at their
+        operating values, off).
     x_full0 : (n,) or None
-        The plant's equilibrium state.
+        The plant's equilibrium state (without the switched states).
     state_names_full : tuple of str
     eig_full : (n,) complex or None
     jacobian_rel_step : float
@@ -871,22 +873,24 @@ def linearize(case_or_plant="rps", slip=None, *, external=None, rel_step: float 
     pairs, _ = plant_machines(plant)
     extra = {}
     A_full = None
+    # the switched states (crowbar, chopper: envs.frt) are held at their operating values
+    keep = np.setdiff1d(np.arange(plant.x0.size), plant.switched_states)
     if full:
         # a time at which the pre-fault network is in force
         t_pre = plant.switching_times[0] - 1.0 if plant.switching_times else 0.0
         x0 = plant.x0
         a0 = np.asarray(plant.action0, dtype=float)
         act = a0 if a0.size else None
-        A_full = plant.jacobian(x0, t=t_pre, actions=act, rel_step=rel_step)
-        n = x0.size
+        A_full = plant.jacobian(x0, t=t_pre, actions=act, rel_step=rel_step)[np.ix_(keep, keep)]
+        n = keep.size
         if a0.size:
-            B_full = numerical_jacobian(lambda a: plant.rhs(t_pre, x0, a), a0, rel_step)
+            B_full = numerical_jacobian(lambda a: plant.rhs(t_pre, x0, a), a0, rel_step)[keep]
             D_full = numerical_jacobian(lambda a: plant.measure_flat(t_pre, x0, a), a0, rel_step)
         else:
             y0 = plant.measure_flat(t_pre, x0)
             B_full = np.zeros((n, 0))
             D_full = np.zeros((y0.size, 0))
-        C_full = numerical_jacobian(lambda x: plant.measure_flat(t_pre, x, act), x0, rel_step)
+        C_full = numerical_jacobian(lambda x: plant.measure_flat(t_pre, x, act), x0, rel_step)[:, keep]
         extra = dict(B_full=B_full, C_full=C_full, D_full=D_full, action_names=tuple(plant.action_names),
                      action0=a0.copy(), measurement_names=tuple(plant.measurement_names_flat),
                      y_full0=np.asarray(plant.measure_flat(t_pre, x0, act), dtype=float))
@@ -898,7 +902,8 @@ def linearize(case_or_plant="rps", slip=None, *, external=None, rel_step: float 
         slip_rec = tuple(float(v) for v in slip)
     return assemble([mb for mb, _ in pairs], plant.schedule.pre.Y_red,
                     case=str(getattr(plant.case, "name", case_or_plant)), slip=slip_rec,
-                    A_full=A_full, x_full0=plant.x0.copy(), state_names_full=plant.layout.names,
+                    A_full=A_full, x_full0=plant.x0[keep].copy(),
+                    state_names_full=tuple(plant.layout.names[i] for i in keep),
                     jacobian_rel_step=rel_step, **extra)
 
 

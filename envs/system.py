@@ -18,7 +18,7 @@ Public API
 ``plant.eigenvalues()``, ``plant.checked_step(dt)``/``step_check(dt)``,
 ``plant.advance(x, t0, t1, dt, actions)``/``advance_reason``, ``plant.angle_spread_deg(x)``, ``plant.vdc_volts(x)``,
 ``plant.terminates(x)``, ``plant.termination_reason(x)``, ``plant.validity_reason(x)``,
-``plant.set_termination(protection, synchronism)``/``termination``, ``plant.turbulent_wind(duration, rng)``; per-unit objects
+``plant.set_termination(protection, synchronism)``/``termination``, ``plant.switched_states``, ``plant.turbulent_wind(duration, rng)``; per-unit objects
 ``plant.dfig_units``/``plant.sg_units`` (parameters ``.p`` and operating point ``.op``);
 :class:`StatorNetworkSolver` and :func:`rotation_t` (from ``envs.stator_network``).
 """
@@ -502,6 +502,14 @@ class Plant:
                 raise TypeError(f"set_termination: {name} must be a bool, got {v!r}")
         self._protection = bool(protection)
         self._synchronism = bool(synchronism)
+
+    @property
+    def switched_states(self) -> np.ndarray:
+        """Positions of the discrete states (the crowbar and chopper switches of ``envs.frt`` and
+        the crowbar's conduction time, blocks ``<gen>/frt``): constant between switchings, held
+        at their operating values by the small-signal model (``envs.linearize.linearize``)."""
+        idx = [np.arange(u.i_f.start, u.i_f.stop) for u in self.dfig_units if u.i_f is not None]
+        return np.concatenate(idx) if idx else np.zeros(0, dtype=int)
 
     @property
     def termination(self) -> tuple[bool, bool]:

@@ -493,3 +493,19 @@ def test_model_arrays_are_read_only_and_accessors_return_copies(rps_model):
     loc = rps_model.local(0)
     loc["A1"][0, 0] = 123.0  # a copy: the model is unchanged
     assert rps_model.A1_ii[0][0, 0] != 123.0
+
+
+def test_the_fault_ride_through_holds_its_switches_in_the_small_signal_model():
+    """With FRT in force but inactive at the operating point (crowbar and chopper off, no limit
+    reached), the whole-system model holds the switched states: it has the states and the
+    eigenvalues of the plant without FRT (no zero eigenvalue from the switches)."""
+    from envs.case import load_case
+    from envs.linearize import linearize
+
+    off = linearize("rps", slip=0.1)
+    on = linearize(load_case("rps", frt=True), slip=0.1)
+    assert on.state_names_full == off.state_names_full
+    assert on.x_full0 == pytest.approx(off.x_full0, abs=1e-12)
+    ev_on = np.sort_complex(np.linalg.eigvals(on.A_full))
+    ev_off = np.sort_complex(np.linalg.eigvals(off.A_full))
+    assert np.abs(ev_on - ev_off).max() < 1e-6 * np.abs(ev_off).max()
