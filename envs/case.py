@@ -70,7 +70,7 @@ __all__ = ["load_case", "list_cases", "case_from_dict", "make_farm_case", "neare
 # --------------------------------------------------------------------------------------------
 # Loading
 # --------------------------------------------------------------------------------------------
-_BUILTIN_FILES = {"rps": "rps.json", "cps": "cps.json"}
+_BUILTIN_FILES = {"rps": "rps.json", "cps": "cps.json", "kundur-2area": "kundur-2area.json"}
 _GENERATED = {"rps-farm": make_farm_case}
 
 
