@@ -154,3 +154,44 @@ def test_inter_area_damping_matches_kundur_table(modes):
 def test_local_mode_damping_matches_kundur_table(modes, mode):
     ours, tol = modes
     assert abs(ours[mode].real - PUBLISHED[mode].real) <= tol[mode].real, (ours[mode], PUBLISHED[mode], tol[mode])
+
+
+@pytest.mark.slow
+def test_nonlinear_plant_ring_down_has_the_linear_modes():
+    """The modes compared with the table (the analytic machine-only model of
+    :func:`electromechanical_modes`) against the nonlinear plant: ``Plant.rhs`` (every machine,
+    the network, the constant-admittance loads) started at ``x0 + eps Re(v)`` (v the eigenvector
+    of one electromechanical mode of the plant's Jacobian, scaled to a unit largest rotor-angle
+    entry, eps = 1e-3 rad) rings down in that mode alone; a matrix-pencil fit (the mode pair and
+    a constant) of the largest-moving rotor speed over three periods gives the exponent.
+    Tolerance as in ``test_sg_modes``: second order in the amplitude, ``100 eps^2`` relative to
+    the damped frequency, on the frequency and on the decay rate (measured: 7e-5 at most)."""
+
+    from scipy.integrate import solve_ivp
+
+    from envs.modal import matrix_pencil
+    from envs.system import Plant
+
+    plant = Plant.from_case(load_case("kundur-2area"))
+    a0 = np.asarray(plant.action0, dtype=float)
+    names = list(plant.layout.names)
+    analytic = list(electromechanical_modes(plant.case).values())
+    ev, V = np.linalg.eig(plant.jacobian(plant.x0))
+    band = [i for i in range(ev.size) if 2 * math.pi * 0.3 < ev[i].imag < 2 * math.pi * 3.0]
+    assert len(band) == 3, ev
+    eps = 1e-3
+    for i in band:
+        lam = min(analytic, key=lambda z: abs(z - ev[i]))
+        v = V[:, i]
+        k = max((j for j, n in enumerate(names) if n.endswith(".delta")), key=lambda j: abs(v[j]))
+        v = v / v[k]
+        jw = max((j for j, n in enumerate(names) if n.endswith(".omega")), key=lambda j: abs(v[j]))
+        T = 3 * 2 * math.pi / lam.imag
+        sol = solve_ivp(lambda t, x: plant.rhs(t, x, a0), (0.0, T), plant.x0 + eps * v.real, method="DOP853",
+                        rtol=1e-10, atol=1e-12, dense_output=True)
+        assert sol.success
+        t = np.linspace(0.0, T, 601)
+        fit = matrix_pencil(t, sol.sol(t)[jw] - 1.0, order=3)
+        s = fit.s[fit.strongest()]
+        assert abs(s.imag - lam.imag) < 100 * eps ** 2 * lam.imag, (names[jw], s, lam)
+        assert abs(s.real - lam.real) < 100 * eps ** 2 * lam.imag, (names[jw], s, lam)
