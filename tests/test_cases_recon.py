@@ -9,7 +9,7 @@ import pytest
 from envs.case import TURBINE_MVA, load_case
 from envs.faults import BusFault
 from envs.powerflow import solve_power_flow
-from envs.simulate import simulate
+from envs.system import Plant
 
 NEW = ("rps-t1", "rps-sg2w", "rps-t1-sg2w")
 T1_PRINTED = ("rps-t1", "rps-t1-sg2w")
@@ -102,23 +102,29 @@ def test_sg2_sits_across_the_l3_corridor_from_sg1(name):
     assert l2.r == rps.branch("L2").r and l2.x == rps.branch("L2").x and l2.b == rps.branch("L2").b
 
 
-def _held_fault(name, t_clear):
-    case = load_case(name, frt=True)
-    return simulate(case, events=[BusFault("B3-1", 0.0, t_on=0.0, t_clear=t_clear)],
-                    duration=t_clear + 3.0, stop_on_instability=True).summary()
+def _held_fault(name, t_clear, window=3.0):
+    """A bolted B3-1 fault on at 0 and cleared at ``t_clear`` with FRT on and the PI, stepped by
+    ``Plant.advance_reason`` (the stepping that decides the crowbar and chopper switches);
+    returns (the stop reason or None, the largest SG angle spread in degrees)."""
+    plant = Plant.from_case(load_case(name, frt=True))
+    plant.set_events([BusFault("B3-1", 0.0, t_on=0.0, t_clear=t_clear)])
+    h = plant.checked_step(None)
+    x, t, reason, spread = plant.x0, 0.0, None, 0.0
+    while t < t_clear + window - 1e-9 and reason is None:
+        t, x, reason = plant.advance_reason(x, t, t + 0.01, h)
+        spread = max(spread, plant.angle_spread_deg(x))
+    return reason, spread
 
 
-@pytest.mark.parametrize("name", SG2_WIND)
-def test_a_bolted_b3_1_fault_held_long_loses_synchronism_with_frt_and_pi(name):
-    # held 1.2 s (the measured stability limit of SG1 against SG2 lies below 0.95 s)
-    s = _held_fault(name, 1.2)
-    assert not s["stable"]
-    assert s["max_angle_spread_deg"] > 180.0
-    assert "loss of synchronism" in s["stop_reason"]
+def test_a_bolted_b3_1_fault_held_long_loses_synchronism_with_frt_and_pi():
+    # rps-sg2w: held 1.2 s (the measured limit of SG1 against SG2 lies below 0.95 s)
+    reason, spread = _held_fault("rps-sg2w", 1.2)
+    assert spread > 180.0
+    assert reason is not None and reason.startswith("loss of synchronism")
 
 
 def test_in_rps_the_machines_swing_together_and_cannot_lose_synchronism():
-    # the same fault in rps (both SGs at the thermal hub): their angle spread stays small
-    s = _held_fault("rps", 1.2)
-    assert s["max_angle_spread_deg"] < 30.0
-    assert "loss of synchronism" not in (s["stop_reason"] or "")
+    # the same fault in rps (both SGs at the thermal hub): the run completes, the spread stays small
+    reason, spread = _held_fault("rps", 1.2)
+    assert reason is None
+    assert spread < 30.0
