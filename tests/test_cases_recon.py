@@ -94,12 +94,26 @@ def test_sg2_sits_across_the_l3_corridor_from_sg1(name):
     case, rps = load_case(name), load_case("rps")
     l2 = case.branch("L2")
     assert (l2.from_bus, l2.to_bus) == ("B2", "B3-1")
-    # every other branch, and the lines' data, as in rps (or rps-t1)
-    ref = load_case("rps-t1" if name == "rps-t1-sg2w" else "rps")
+    # every other line as in rps; rps-t1-sg2w is rps-t1 but for L2
     for br in case.branches:
-        if br.name != "L2":
-            assert br == ref.branch(br.name)
+        if br.is_line and br.name != "L2":
+            assert br == rps.branch(br.name)
+    if name == "rps-t1-sg2w":
+        ref = load_case("rps-t1")
+        assert [br for br in case.branches if br.name != "L2"] == [br for br in ref.branches if br.name != "L2"]
     assert l2.r == rps.branch("L2").r and l2.x == rps.branch("L2").x and l2.b == rps.branch("L2").b
+
+
+@pytest.mark.parametrize("name", NEW)
+def test_t2_t3_resistance_is_the_printed_ohms_on_the_20_kv_reading(name):
+    # R1 = 5.878e-5 ohm on the 230 kV winding, R2 = 4.444e-7 ohm on the LV winding taken as 20 kV
+    r_own = 5.878e-5 / (230.0**2 / 900.0) + 4.444e-7 / (20.0**2 / 900.0)
+    case = load_case(name)
+    for t in ("T2", "T3"):
+        br = case.branch(t)
+        assert br.mva == 900.0
+        assert br.r * br.mva / 100.0 == pytest.approx(r_own, rel=1e-3)
+        assert br.x * br.mva / 100.0 == pytest.approx(W * 0.024 / (230.0**2 / 900.0), rel=1e-3)
 
 
 def _held_fault(name, t_clear, window=3.0):
