@@ -71,7 +71,7 @@ __all__ = ["load_case", "list_cases", "case_from_dict", "make_farm_case", "neare
 # Loading
 # --------------------------------------------------------------------------------------------
 _BUILTIN_FILES = {"rps": "rps.json", "cps": "cps.json", "rps-t1": "rps-t1.json", "rps-sg2w": "rps-sg2w.json",
-                  "rps-t1-sg2w": "rps-t1-sg2w.json"}
+                  "rps-t1-sg2w": "rps-t1-sg2w.json", "cps-sg2w": "cps-sg2w.json"}
 _GENERATED = {"rps-farm": make_farm_case}
 
 
@@ -115,7 +115,7 @@ def load_case(name_or_path: "str | Path | Mapping[str, Any] | Case", **overrides
     ----------
     name_or_path : str, Path, dict or Case
         A built-in name (``list_cases()``: ``rps``, ``cps``, ``rps-t1``, ``rps-sg2w``,
-        ``rps-t1-sg2w``, ``rps-farm``), a path to a JSON file
+        ``rps-t1-sg2w``, ``cps-sg2w``, ``rps-farm``), a path to a JSON file
         (anything ending in ``.json`` or containing a path separator is taken as a path), a
         case dictionary, or an already loaded :class:`Case` (returned as is without overrides).
     **overrides

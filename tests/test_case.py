@@ -16,7 +16,7 @@ def rps_dict():
 
 
 def test_builtins_load_and_list():
-    assert set(list_cases()) == {"rps", "cps", "rps-t1", "rps-sg2w", "rps-t1-sg2w", "rps-farm"}
+    assert set(list_cases()) == {"rps", "cps", "rps-t1", "rps-sg2w", "rps-t1-sg2w", "cps-sg2w", "rps-farm"}
     for name in list_cases():
         case = load_case(name)
         assert isinstance(case, Case) and case.name == name

@@ -1,6 +1,7 @@
 """The reconstruction cases of envs/cases/README.md: ``rps-t1`` (the paper's T1 as printed and the
 farm it can carry), ``rps-sg2w`` and ``rps-t1-sg2w`` (SG2 across the L3 corridor from SG1, so the
-RPS can lose synchronism after a bolted B3-1 fault, as the paper's Table 3 implies)."""
+RPS can lose synchronism after a bolted B3-1 fault, as the paper's Table 3 implies) and ``cps-sg2w``
+(the conventional system of that arrangement)."""
 import math
 
 import numpy as np
@@ -13,7 +14,7 @@ from envs.system import Plant
 
 NEW = ("rps-t1", "rps-sg2w", "rps-t1-sg2w")
 T1_PRINTED = ("rps-t1", "rps-t1-sg2w")
-SG2_WIND = ("rps-sg2w", "rps-t1-sg2w")
+SG2_WIND = ("rps-sg2w", "rps-t1-sg2w", "cps-sg2w")
 W = 2 * math.pi * 60
 
 # the paper's Appendix A, T1: 230 kV winding R1, L1; 575 V winding R2, L2
@@ -29,6 +30,18 @@ def test_new_cases_load_with_and_without_frt_and_their_power_flow_converges(name
         pf = solve_power_flow(case)
         assert pf.max_mismatch < 1e-9
         assert np.all((pf.vm > 0.95) & (pf.vm < 1.05))
+
+
+def test_cps_sg2w_is_cps_with_sg2_on_the_wind_side_and_its_power_flow_converges():
+    case, cps = load_case("cps-sg2w"), load_case("cps")
+    assert case.generator_names == ("SG1", "SG2", "SG3")
+    assert case.generators == cps.generators and case.loads == cps.loads and case.shunts == cps.shunts
+    for br in case.branches:
+        if br.is_line and br.name != "L2":
+            assert br == cps.branch(br.name)
+    pf = solve_power_flow(case)
+    assert pf.max_mismatch < 1e-9
+    assert np.all((pf.vm > 0.95) & (pf.vm < 1.05))
 
 
 @pytest.mark.parametrize("name", T1_PRINTED)
@@ -104,7 +117,7 @@ def test_sg2_sits_across_the_l3_corridor_from_sg1(name):
     assert l2.r == rps.branch("L2").r and l2.x == rps.branch("L2").x and l2.b == rps.branch("L2").b
 
 
-@pytest.mark.parametrize("name", NEW)
+@pytest.mark.parametrize("name", NEW + ("cps-sg2w",))
 def test_t2_t3_resistance_is_the_printed_ohms_on_the_20_kv_reading(name):
     # R1 = 5.878e-5 ohm on the 230 kV winding, R2 = 4.444e-7 ohm on the LV winding taken as 20 kV
     r_own = 5.878e-5 / (230.0**2 / 900.0) + 4.444e-7 / (20.0**2 / 900.0)
