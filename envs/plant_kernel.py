@@ -42,7 +42,8 @@ from envs.sg_controls import exciter_derivatives_s, exciter_efd_s, governor_deri
 from envs.stator_network import network_currents
 from envs.turbine import aero_torque_s, mppt_power_s, pitch_derivatives_s
 
-__all__ = ["Units", "Networks", "pack_plant", "unpack_plant", "plant_rhs", "plant_units_rhs", "plant_advance", "plant_termination",
+__all__ = ["Units", "Networks", "pack_plant", "unpack_plant", "plant_rhs", "plant_units_rhs", "plant_advance", "plant_advance_batch",
+           "plant_measure_batch", "plant_termination",
            "frt_switch",
            "OK", "TERMINATED", "NON_FINITE", "SINGULAR",
            "NONE", "SYNCHRONISM", "TRIP", "COLLAPSE"]
@@ -351,6 +352,67 @@ def frt_switch(x, u, rec):
 
 
 @njit
+def _rk4_work(u, nx):
+    """The scratch arrays of :func:`_rk4_step` for tables ``u`` and ``nx`` states: the four
+    stages, the stage point, the (empty) measurement and record arrays of a plain evaluation, the
+    full ones of the switching evaluation, and whether any DFIG has fault-ride-through switches."""
+    switching = False
+    for j in range(u.d_idx.shape[0]):
+        if u.d_idx[j, 7] >= 0:
+            switching = True
+    n_meas = 0
+    for p in range(u.m_off.shape[0]):
+        n_meas = max(n_meas, u.m_off[p] + 12)
+    meas = np.empty(0)
+    rec = np.empty((0, 4))
+    meas1 = np.empty(n_meas) if switching else meas
+    rec1 = np.empty((u.m_off.shape[0], 4)) if switching else rec
+    return (np.empty(nx), np.empty(nx), np.empty(nx), np.empty(nx), np.empty(nx), meas, rec, meas1, rec1,
+            switching)
+
+
+@njit
+def _rk4_step(out, a, wind, u, net, k, h, work):
+    """One classical RK4 step of size ``h`` with network configuration ``k``, in place on ``out``
+    (``envs.integrate.rk4_stage`` / ``rk4_combine``; the fault-ride-through switches decided at
+    its start, :func:`frt_switch`). ``work`` is :func:`_rk4_work`'s. Returns :data:`OK` or
+    :data:`SINGULAR`."""
+    k1, k2, k3, k4, xs, meas, rec, meas1, rec1, switching = work
+    hh = 0.5 * h
+    if switching:
+        if plant_units_rhs(out, a, wind, u, net, k, k1, meas1, rec1, True) != 0:
+            return 3
+        if frt_switch(out, u, rec1) and plant_units_rhs(out, a, wind, u, net, k, k1, meas, rec, False) != 0:
+            return 3
+    elif plant_units_rhs(out, a, wind, u, net, k, k1, meas, rec, False) != 0:
+        return 3
+    rk4_stage(out, hh, k1, xs)
+    if plant_units_rhs(xs, a, wind, u, net, k, k2, meas, rec, False) != 0:
+        return 3
+    rk4_stage(out, hh, k2, xs)
+    if plant_units_rhs(xs, a, wind, u, net, k, k3, meas, rec, False) != 0:
+        return 3
+    rk4_stage(out, h, k3, xs)
+    if plant_units_rhs(xs, a, wind, u, net, k, k4, meas, rec, False) != 0:
+        return 3
+    rk4_combine(out, h, k1, k2, k3, k4, xs)
+    out[:] = xs
+    return 0
+
+
+@njit
+def _step_status(out, u, delta_idx, collapse, protection, synchronism):
+    """After a step: :data:`NON_FINITE` if ``out`` has a non-finite entry, :data:`TERMINATED` if
+    :func:`plant_termination` gives a reason, else :data:`OK`."""
+    for i in range(out.shape[0]):
+        if not np.isfinite(out[i]):
+            return 2
+    if _termination(out, u, delta_idx, collapse, protection, synchronism)[0] != 0:
+        return 1
+    return 0
+
+
+@njit
 def plant_advance(x, a, wind, fp, ip, segs, delta_idx, collapse, protection, synchronism, out):
     """Classical RK4 over the segments ``segs[i] = (a, b, n, k)`` (``n`` equal steps from ``a``
     to ``b`` with network configuration ``k``; ``envs.integrate.segment_grid``), from ``x`` into
@@ -359,55 +421,86 @@ def plant_advance(x, a, wind, fp, ip, segs, delta_idx, collapse, protection, syn
     :data:`TERMINATED`. Returns ``(status, t)``, ``t`` the time reached.
     """
     u, net = unpack_plant(fp, ip)
-    nx = x.shape[0]
-    k1 = np.empty(nx)
-    k2 = np.empty(nx)
-    k3 = np.empty(nx)
-    k4 = np.empty(nx)
-    xs = np.empty(nx)
-    meas = np.empty(0)
-    rec = np.empty((0, 4))
-    switching = False
-    for j in range(u.d_idx.shape[0]):
-        if u.d_idx[j, 7] >= 0:
-            switching = True
-    n_meas = 0
-    for p in range(u.m_off.shape[0]):
-        n_meas = max(n_meas, u.m_off[p] + 12)
-    meas1 = np.empty(n_meas) if switching else meas
-    rec1 = np.empty((u.m_off.shape[0], 4)) if switching else rec
+    work = _rk4_work(u, x.shape[0])
     out[:] = x
     t_new = segs[0, 0]
     for g in range(segs.shape[0]):
         ta, tb, ns, k = segs[g, 0], segs[g, 1], int(segs[g, 2]), int(segs[g, 3])
         h = (tb - ta) / ns
-        hh = 0.5 * h
         for step in range(ns):
-            if switching:
-                if plant_units_rhs(out, a, wind, u, net, k, k1, meas1, rec1, True) != 0:
-                    return 3, t_new
-                if frt_switch(out, u, rec1) and plant_units_rhs(out, a, wind, u, net, k, k1, meas, rec, False) != 0:
-                    return 3, t_new
-            elif plant_units_rhs(out, a, wind, u, net, k, k1, meas, rec, False) != 0:
+            if _rk4_step(out, a, wind, u, net, k, h, work) != 0:
                 return 3, t_new
-            rk4_stage(out, hh, k1, xs)
-            if plant_units_rhs(xs, a, wind, u, net, k, k2, meas, rec, False) != 0:
-                return 3, t_new
-            rk4_stage(out, hh, k2, xs)
-            if plant_units_rhs(xs, a, wind, u, net, k, k3, meas, rec, False) != 0:
-                return 3, t_new
-            rk4_stage(out, h, k3, xs)
-            if plant_units_rhs(xs, a, wind, u, net, k, k4, meas, rec, False) != 0:
-                return 3, t_new
-            rk4_combine(out, h, k1, k2, k3, k4, xs)
-            out[:] = xs
-            finite = True
-            for i in range(nx):
-                if not np.isfinite(out[i]):
-                    finite = False
             t_new = tb if step == ns - 1 else ta + (step + 1) * h
-            if not finite:
-                return 2, t_new
-            if _termination(out, u, delta_idx, collapse, protection, synchronism)[0] != 0:
-                return 1, t_new
+            st = _step_status(out, u, delta_idx, collapse, protection, synchronism)
+            if st != 0:
+                return st, t_new
     return 0, t_new
+
+
+@njit
+def plant_advance_batch(x, a, wind, fp, f_off, ip, i_off, segs, s_off, delta_idx, collapse, protection,
+                        synchronism, active, save_every, rec_x, rec_t, n_rec, status, t_end):
+    """:func:`plant_advance` of ``B`` independent scenarios in one call, in place on ``x`` (B, nx).
+
+    Scenario ``b`` has its own state ``x[b]``, actions ``a[b]``, wind speeds ``wind[b]``, tables
+    ``fp[f_off[b]:f_off[b + 1]]``, ``ip[i_off[b]:i_off[b + 1]]`` (:func:`pack_plant`) and
+    segments ``segs[s_off[b]:s_off[b + 1]]``; ``delta_idx``, ``collapse``, ``protection`` and
+    ``synchronism`` are common (one case). Only scenarios with ``active[b]`` are stepped; one
+    that stops (status :data:`TERMINATED`, :data:`NON_FINITE`, :data:`SINGULAR`) is marked
+    inactive and the others go on. ``status[b]`` and ``t_end[b]`` get each stepped scenario's
+    ``(status, t)`` of :func:`plant_advance`.
+
+    Recording (``rec_x`` (B, m, nx), ``rec_t`` (B, m), ``m`` may be 0 for none): the state after
+    every ``save_every``-th step of a segment, after a segment's last step and at a stop is
+    appended at row ``n_rec[b]`` (``envs.integrate.integrate``'s rule), ``n_rec[b]`` counting on.
+    """
+    m = rec_x.shape[1]
+    for b in range(x.shape[0]):
+        if not active[b]:
+            continue
+        u, net = unpack_plant(fp[f_off[b]:f_off[b + 1]], ip[i_off[b]:i_off[b + 1]])
+        out = x[b]
+        ab = a[b]
+        wb = wind[b]
+        work = _rk4_work(u, out.shape[0])
+        st = 0
+        t_new = segs[s_off[b], 0]
+        for g in range(s_off[b], s_off[b + 1]):
+            ta, tb, ns, k = segs[g, 0], segs[g, 1], int(segs[g, 2]), int(segs[g, 3])
+            h = (tb - ta) / ns
+            for step in range(ns):
+                if _rk4_step(out, ab, wb, u, net, k, h, work) != 0:
+                    st = 3
+                    break
+                t_new = tb if step == ns - 1 else ta + (step + 1) * h
+                st = _step_status(out, u, delta_idx, collapse, protection, synchronism)
+                if m > 0 and (st != 0 or step == ns - 1 or (step + 1) % save_every == 0):
+                    r = n_rec[b]
+                    rec_x[b, r] = out
+                    rec_t[b, r] = t_new
+                    n_rec[b] = r + 1
+                if st != 0:
+                    break
+            if st != 0:
+                break
+        status[b] = st
+        t_end[b] = t_new
+        if st != 0:
+            active[b] = False
+
+
+@njit
+def plant_measure_batch(x, k, a, wind, fp, f_off, ip, i_off, p_off, meas):
+    """The measurements (:func:`plant_rhs` with ``want``) of many states of ``B`` scenarios:
+    rows ``p_off[b]:p_off[b + 1]`` of ``x`` (m, nx) and ``k`` (m,) (each state's network
+    configuration) belong to scenario ``b`` (its tables, actions ``a[b]``, wind ``wind[b]``, as
+    in :func:`plant_advance_batch`); the measurement vectors go to the same rows of ``meas``.
+    Returns :data:`OK` or :data:`SINGULAR`."""
+    dx = np.empty(x.shape[1])
+    for b in range(f_off.shape[0] - 1):
+        u, net = unpack_plant(fp[f_off[b]:f_off[b + 1]], ip[i_off[b]:i_off[b + 1]])
+        rec = np.empty((u.to_mach.shape[0], 4))
+        for i in range(p_off[b], p_off[b + 1]):
+            if plant_units_rhs(x[i], a[b], wind[b], u, net, k[i], dx, meas[i], rec, True) != 0:
+                return 3
+    return 0

@@ -13,12 +13,14 @@ Public API
 ``plant.segment_rhs(a, b, actions=None)``, ``plant.set_events(events)``,
 ``plant.switching_times``, ``plant.set_wind_speed(v)``, ``plant.wind_speed``/``wind_speed0``,
 ``plant.slip0``, ``plant.action_names``/``action0``, ``plant.check_action(a)``,
-``plant.measure(t, x, a)``/``measure_flat``/``measure_history``, ``plant.measurement_names``,
+``plant.measure(t, x, a)``/``measure_flat``/``measure_history``/``measurement_dict``, ``plant.measurement_names``,
 ``plant.network_solution(x, t) -> (I_T, V_T)``, ``plant.jacobian(x, t, actions)``,
 ``plant.eigenvalues()``, ``plant.checked_step(dt)``/``step_check(dt)``,
 ``plant.advance(x, t0, t1, dt, actions)``/``advance_reason``, ``plant.angle_spread_deg(x)``, ``plant.vdc_volts(x)``,
 ``plant.terminates(x)``, ``plant.termination_reason(x)``, ``plant.validity_reason(x)``,
-``plant.set_termination(protection, synchronism)``, ``plant.turbulent_wind(duration, rng)``; per-unit objects
+``plant.set_termination(protection, synchronism)``, ``plant.turbulent_wind(duration, rng)``;
+``plant.with_events(events)``, ``plant.network_index(t)``, ``plant.segments(t0, t1, dt)``, ``plant.kernel_tables()`` (what
+``envs.plant_batch`` hands the compiled kernel); per-unit objects
 ``plant.dfig_units``/``plant.sg_units`` (parameters ``.p`` and operating point ``.op``);
 :class:`StatorNetworkSolver` and :func:`rotation_t` (from ``envs.stator_network``).
 """
@@ -305,6 +307,38 @@ class Plant:
         self._fp, self._ip = pack_plant(self._units, self._nets)
         self.switching_times = tuple(sched.times)
 
+    def with_events(self, events=()) -> "Plant":
+        """A plant of the same case and operating point (sharing this one's units, layout, tables
+        and :attr:`x0`, which are not changed after construction, and the :meth:`eigenvalues` of the
+        operating point, computed here once) with its own ``events`` (:meth:`set_events`), wind
+        speed and termination settings: a scenario of a batch (``envs.plant_batch``) without
+        building the plant again."""
+        import copy
+
+        self.eigenvalues()
+        new = copy.copy(self)
+        new.wind_speed = self.wind_speed.copy()
+        new.set_events(events)
+        return new
+
+    def network_index(self, t: float) -> int:
+        """Index of the network configuration in force at ``t`` (right-continuous) among the
+        compiled kernel's configurations (the ``k`` of ``envs.plant_kernel``)."""
+        return self._topo_k[self.schedule.index(t)]
+
+    def segments(self, t0: float, t1: float, dt: float) -> np.ndarray:
+        """The RK4 grid of ``[t0, t1]``: rows ``(a, b, n_steps, k)`` of ``envs.integrate.segment_grid(t0,
+        t1, dt, self.switching_times)`` with the network configuration :meth:`network_index` of each
+        segment (the ``segs`` of ``envs.plant_kernel.plant_advance``)."""
+        return np.array([(a, b, n, self.network_index(0.5 * (a + b)))
+                         for a, b, n in segment_grid(t0, t1, dt, self.switching_times)], dtype=float)
+
+    def kernel_tables(self) -> tuple:
+        """``(fp, ip, delta_idx)``: the packed tables of the current events (``envs.plant_kernel.pack_plant``;
+        new arrays at every :meth:`set_events`) and the SG rotor-angle indices, as the compiled
+        kernel takes them."""
+        return self._fp, self._ip, self._delta_idx
+
     def topology_index(self, t: float) -> int:
         """Index of the network configuration in force at ``t`` (right-continuous)."""
         return self.schedule.index(t)
@@ -437,7 +471,10 @@ class Plant:
 
     def measure_history(self, ts, xs, actions=None) -> dict[str, dict[str, np.ndarray]]:
         """Measurements along a trajectory: ``{gen: {name: (m,) array}}``."""
-        m = np.array([self.measure_flat(t, x, actions) for t, x in zip(ts, xs)])
+        return self.measurement_dict(np.array([self.measure_flat(t, x, actions) for t, x in zip(ts, xs)]))
+
+    def measurement_dict(self, m: np.ndarray) -> dict[str, dict[str, np.ndarray]]:
+        """Rows of flat measurement vectors ``m`` (m, n_meas) as ``{gen: {name: (m,) array}}``."""
         return {g: {name: m[:, sl.start + i] for i, name in enumerate(self.measurement_names[g])}
                 for g, sl in self.measurement_slices.items()}
 
@@ -479,9 +516,7 @@ class Plant:
         SingularNetworkError
             When the stator-network matrix is singular.
         """
-        topo, index = self._topo_k, self.schedule.index
-        segs = np.array([(a, b, n, topo[index(0.5 * (a + b))])
-                         for a, b, n in segment_grid(t0, t1, dt, self.switching_times)], dtype=float)
+        segs = self.segments(t0, t1, dt)
         x = np.ascontiguousarray(x, dtype=float)
         out = np.empty(x.shape)
         fn = plant_advance if self.fast else python_form(plant_advance)
