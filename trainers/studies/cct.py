@@ -196,6 +196,12 @@ class CCTConfig:
         labelled row (a sensitivity, not a result). None: skip.
     logdir : str
         Root of the run folder (``torchmpc run cct``).
+    batch : bool
+        Run the built-in control's bisection (AVR+PSS / PI) through the batched compiled plant
+        (``trainers.studies.fault_run.run_builtin_batch``, one plant built per case and shared by
+        the evaluations; the same trajectories as ``batch=False``, ``tests/test_batch.py``;
+        default on: measured faster, ``torchmpc bench --only batch``). The MPC runs are not
+        batched.
     """
 
     runs: tuple[tuple[str, str], ...] = (("cps", "avr-pss"), ("cps", "bdm"), ("cps", "adm"), ("cps", "bdm-eq38"), ("cps", "adm-eq38"),
@@ -214,8 +220,11 @@ class CCTConfig:
     eq38_reference_clearing_s: float = 0.1
     sensitivity_sg3_mw: float | None = 700.0
     logdir: str = "runs"
+    batch: bool = True
 
     def __post_init__(self):
+        if not isinstance(self.batch, bool):
+            raise TypeError(f"CCTConfig.batch: expected a bool, got {self.batch!r}")
         try:
             runs = tuple((str(c), str(k)) for c, k in self.runs)
         except (TypeError, ValueError) as exc:
@@ -276,7 +285,8 @@ def critical_clearing_time(case: str, controller: str, config: CCTConfig | None 
         ``protection_trip_time_at_cct_s``, ``max_angle_spread_at_cct_deg``, ``wall_s``, ``paper_cct_s``.
     """
     from envs.faults import BusFault
-    from trainers.studies.fault import REGULATED_STATES, CONTROLLED_GENERATOR, run_controlled, split_kind, state_scales
+    from trainers.studies.fault import (REGULATED_STATES, CONTROLLED_GENERATOR, run_builtin_batch, run_controlled,
+                                        split_kind, state_scales)
 
     cfg = config or CCTConfig()
     details: dict[float, dict] = {}
@@ -297,11 +307,19 @@ def critical_clearing_time(case: str, controller: str, config: CCTConfig | None 
                            duration=tr + cfg.post_fault_window)
             scales = state_scales(ref, gen, states)
     meta: dict = {}
+    batched = cfg.batch and controller in ("pi", "avr-pss")
+    plants: dict = {}
 
     def sim(tc):
         if simulator is not None:
             return simulator(tc)
         ev = BusFault(cfg.bus, cfg.resistance, t_on=0.0, t_clear=tc)
+        if batched:
+            traj = run_builtin_batch(case, controller, [([ev], None)], tc + cfg.post_fault_window, dt=cfg.dt,
+                                     stop_on_instability=True, plants=plants)[0]
+            if isinstance(traj, Exception):
+                raise traj
+            return traj
         traj = run_controlled(case, controller, [ev], tc + cfg.post_fault_window, control_dt=cfg.control_dt,
                               dt=cfg.dt, stop_on_instability=True, controller_config=controller_config,
                               state_scales_pu=scales)

@@ -65,7 +65,7 @@ from typing import Any, Callable
 from .fault_report import LABELS, _plt, _rkey, fault_metrics, markdown_table, plot_metrics_vs_resistance, plot_responses
 from .fault_run import (BUILTIN_CONTROL, CONTROLLED_GENERATOR, EQ38_SCALES, MPC_KINDS, REGULATED_STATES,
                         SG_EQ38_CONTROL_DT, SG_EQ38_HORIZON_PERIODS, ControllerUnavailable, capture_state_reference,
-                        run_controlled, sg_horizon_steps, split_kind, state_regulator_settings, state_scales)
+                        run_builtin_batch, run_controlled, sg_horizon_steps, split_kind, state_regulator_settings, state_scales)
 
 __all__ = [
     "FaultConfig",
@@ -74,6 +74,7 @@ __all__ = [
     "BUILTIN_CONTROL",
     "CONTROLLED_GENERATOR",
     "run_controlled",
+    "run_builtin_batch",
     "fault_metrics",
     "run_fault",
     "cli_fault",
@@ -153,6 +154,11 @@ class FaultConfig:
         resistance at which every controller's run completed, else the largest; fault.md).
     logdir : str
         Root of the run folder (``torchmpc run fault``: ``<logdir>/fault/<stamp>_<controllers>_s0``).
+    batch : bool
+        Run the built-in PI's runs of every scenario and resistance as one batch
+        (:func:`trainers.studies.fault_run.run_builtin_batch`; the same trajectories as one run
+        after another, ``tests/test_batch.py``; default on: measured faster, ``torchmpc bench
+        --only batch``). Each batched run's ``wall_s`` is its share of the batch's time.
     """
 
     case: str = "rps"
@@ -168,8 +174,11 @@ class FaultConfig:
     dt: float | None = None
     figure_resistance: float | None = None
     logdir: str = "runs"
+    batch: bool = True
 
     def __post_init__(self):
+        if not isinstance(self.batch, bool):
+            raise TypeError(f"FaultConfig.batch: expected a bool, got {self.batch!r}")
         try:
             scen = tuple((str(line), float(slip)) for line, slip in self.scenarios)
         except (TypeError, ValueError) as exc:
@@ -248,18 +257,36 @@ def run_fault(config: FaultConfig | None = None, out_dir: str | Path = "runs/fau
     out.mkdir(parents=True, exist_ok=True)
     runs, table, not_run, figures, failed = [], {}, {}, [], []
     fig_rs = {}
+
+    def fault_event(sc, r):
+        return LineFault(sc.line, cfg.location, float(r), t_on=cfg.t_on, t_clear=cfg.t_on + cfg.fault_duration)
+
+    batched, batch_wall = {}, 0.0
+    if cfg.batch and "pi" in cfg.controllers and BUILTIN_CONTROL.get(cfg.case) == "pi":
+        keys = [(sc, float(r)) for sc in cfg.scenario_list for r in cfg.resistances]
+        t0 = time.perf_counter()
+        trajs = run_builtin_batch(cfg.case, "pi", [([fault_event(sc, r)], sc.slip) for sc, r in keys], cfg.duration,
+                                  dt=cfg.dt)
+        batch_wall = (time.perf_counter() - t0) / len(keys)
+        batched = {(sc.key, r): traj for (sc, r), traj in zip(keys, trajs)}
     for sc in cfg.scenario_list:
         table[sc.key] = {}
         trajs_by_r: dict = {}
         for kind in cfg.controllers:
             for r in cfg.resistances:
-                ev = LineFault(sc.line, cfg.location, float(r), t_on=cfg.t_on, t_clear=cfg.t_on + cfg.fault_duration)
+                ev = fault_event(sc, r)
                 t0 = time.perf_counter()
                 scales = (1.0,) * 3 if (cfg.eq38_scales == "unit" and kind.endswith("-eq38")) else None
                 try:
-                    traj = run_controlled(cfg.case, kind, [ev], cfg.duration, slip=sc.slip,
-                                          control_dt=cfg.control_dt, dt=cfg.dt, controller_config=controller_config,
-                                          state_scales_pu=scales)
+                    traj = batched.get((sc.key, float(r))) if kind == "pi" else None
+                    if isinstance(traj, Exception):
+                        raise traj
+                    if traj is None:
+                        traj = run_controlled(cfg.case, kind, [ev], cfg.duration, slip=sc.slip,
+                                              control_dt=cfg.control_dt, dt=cfg.dt,
+                                              controller_config=controller_config, state_scales_pu=scales)
+                    else:
+                        t0 -= batch_wall
                 except ControllerUnavailable as exc:
                     not_run[kind] = str(exc)
                     break

@@ -1,5 +1,6 @@
-"""One closed-loop fault simulation with a named controller (:func:`run_controlled`), and the
-controller kinds, controlled generators and Eq. 38 settings it uses.
+"""One closed-loop fault simulation with a named controller (:func:`run_controlled`), the built-in
+control's runs of many scenarios at once (:func:`run_builtin_batch`), and the controller kinds,
+controlled generators and Eq. 38 settings they use.
 
 Used by the ``fault`` study (:mod:`trainers.studies.fault`, whose docstring and ``fault.md`` give
 the modelling choices) and by the ``cct`` study; every name is importable from
@@ -173,6 +174,39 @@ def _without_protection(plant, stop_on_instability: bool) -> None:
     stays and, if asked, loss of synchronism. Only this instance is changed.
     """
     plant.set_termination(protection=False, synchronism=stop_on_instability)
+
+
+def run_builtin_batch(case: Any, controller: str, runs: Sequence[tuple], duration: float, *,
+                      dt: float | None = None, stop_on_instability: bool = False, save_every: int = 1,
+                      plants: dict | None = None) -> list:
+    """:func:`run_controlled` of the built-in control ``controller`` (``pi`` / ``avr-pss``) for
+    every ``(events, slip)`` of ``runs`` at once (``envs.plant_batch.simulate_batch``: one
+    compiled call for all, each run's trajectory equal to its sequential one).
+
+    One plant is built per distinct slip and shared (``Plant.with_events``); ``plants`` (a dict
+    slip -> Plant) keeps them across calls (e.g. the evaluations of a bisection). Returns, per
+    run, the trajectory (``meta["controller"]`` set) or the exception its sequential run raises.
+    """
+    from envs.plant_batch import simulate_batch
+    from envs.system import Plant
+
+    name = _case_name(case)
+    expected = BUILTIN_CONTROL.get(name)
+    if controller not in ("pi", "avr-pss") or (expected is not None and expected != controller):
+        raise ValueError(f"run_builtin_batch: expected the built-in control of case {name!r} "
+                         f"({expected or 'pi or avr-pss'!r}), got {controller!r}")
+    plants = {} if plants is None else plants
+    scen = []
+    for events, slip in runs:
+        key = None if slip is None else float(slip)
+        if key not in plants:
+            plants[key] = Plant.from_case(case, slip=slip)
+        scen.append(plants[key].with_events(events))
+    out = simulate_batch(scen, duration, dt=dt, save_every=save_every, stop_on_instability=stop_on_instability)
+    for traj in out:
+        if not isinstance(traj, Exception):
+            traj.meta["controller"] = controller
+    return out
 
 
 def run_controlled(case: Any, controller: str, events: Sequence[Any], duration: float, *,
