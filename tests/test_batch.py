@@ -148,3 +148,20 @@ def test_cct_batch_equals_sequential():
     for a, b in zip(seq["evaluations"], bat["evaluations"]):
         assert (a["t_clear_s"], a["stable"], a["reason"]) == (b["t_clear_s"], b["stable"], b["reason"])
         assert b["max_angle_spread_deg"] == pytest.approx(a["max_angle_spread_deg"], rel=1e-9, abs=1e-12)
+
+
+def test_bench_batch_section_prints_the_ratio_beside_the_target(capsys):
+    import re
+
+    from trainers.benchmarks import TARGETS
+    from trainers.cli import main
+
+    assert main(["bench", "--quick", "--only", "batch"]) == 0
+    rows = [[c.strip() for c in line.strip().strip("|").split("|")] for line in capsys.readouterr().out.splitlines()
+            if line.startswith("| ") and not line.startswith("| figure ")]
+    seq, bat, split = rows
+    assert seq[0] == "4 scenarios one after another (run_controlled)"
+    ratio = float(re.search(r": (\d+\.\d)x$", bat[1]).group(1))
+    assert ratio > 0 and bat[2] == f">= {TARGETS['batch32_speedup']:g}x the sequential throughput"
+    assert bat[3].startswith("met" if ratio >= TARGETS["batch32_speedup"] else "not met")
+    assert re.search(r"compiled stepping \d+%", split[1])

@@ -60,7 +60,7 @@ def test_bad_options_exit_2_with_the_expected_value(argv, capsys):
 
 
 def test_sections_and_backend_pass_through():
-    assert parse_sections(None) == ("layer", "controller", "plant", "loop", "faults", "startup")
+    assert parse_sections(None) == ("layer", "controller", "plant", "loop", "faults", "batch", "startup")
     assert parse_sections("learning, plant") == ("learning", "plant")
     with pytest.raises(BenchError, match="expected a comma-separated list"):
         parse_sections(",")

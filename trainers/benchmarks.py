@@ -25,6 +25,13 @@ compare figures of one run with each other, not across runs):
     The throughput of fault scenarios (``trainers.studies.fault.run_controlled``, ADM-MPC,
     ``rps``, a mid-line fault on L3-1 with the resistance and clearing time varied per scenario)
     run one after another, and the batched figure where a batched scenario API exists.
+``batch``
+    The per-scenario throughput of a batch of 32 fault scenarios (the fault study's built-in PI
+    runs, ``rps``, a mid-line fault on L3-1, resistance and clearing time varied) in one batch
+    (``trainers.studies.fault_run.run_builtin_batch``: ``envs.plant_batch``, one compiled call)
+    against the same 32 run one after another (``run_controlled``), side by side, with the
+    split of the batch's time (scenario set-up, compiled stepping, compiled measurements, the
+    rest).
 ``startup``
     Seconds from the start of a fresh process to the first closed-loop step of the main job
     (``rps``, ADM-MPC, 1 ms), twice: the second start is the one with compiled code cached.
@@ -47,7 +54,7 @@ import time
 import warnings
 from pathlib import Path
 
-SECTIONS = ("layer", "controller", "plant", "loop", "faults", "startup")
+SECTIONS = ("layer", "controller", "plant", "loop", "faults", "batch", "startup")
 EXTRA_SECTIONS = ("learning",)
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -309,8 +316,67 @@ class Bench:
         wall = time.perf_counter() - t0
         t.row(f"{n} scenarios one after another", f"{n / wall * 60:.1f} scenarios per minute "
               f"({wall / n:.2f} s each, {n * duration / wall:.2f}x real time)", "-", "the baseline of the batch")
-        t.row("a batch of 32 scenarios in one process", "not available", f">= {TARGETS['batch32_speedup']:g}x "
-              "the sequential throughput", "not met: no batched scenario API in this build")
+        t.row("a batch of 32 ADM-MPC scenarios in one process", "not available", f">= {TARGETS['batch32_speedup']:g}x "
+              "the sequential throughput", "not met: the MPC closed loop is not batched in this build (the "
+              "built-in PI's batch: section batch)")
+
+    # ------------------------------------------------------------------ batch
+    def batch(self) -> None:
+        import numpy as np
+
+        from envs.faults import LineFault
+        from envs.plant_batch import PlantBatch
+        from envs.system import Plant
+
+        from .studies.fault_run import run_builtin_batch, run_controlled
+
+        n = 4 if self.quick else 32
+        duration = 0.3 if self.quick else 3.0
+        target = TARGETS["batch32_speedup"]
+        t = Table(f"a batch of {n} fault scenarios (the fault study's PI runs: rps at S = 0.1, a mid-line fault on "
+                  f"L3-1 at 0.1 s, {duration:g} s each, 2 ms RK4 step, resistance and clearing time varied; best "
+                  f"of {1 if self.quick else max(1, self.a.repeat)} side-by-side pairs)", out=self.out)
+        runs = [([LineFault(line="L3-1", location=0.5, resistance=0.1 * (k % 8) / 7, t_on=0.1,
+                            t_clear=0.15 + 0.05 * (k // 8))], 0.1) for k in range(n)]
+        run_builtin_batch("rps", "pi", runs[:1], 0.01)        # loads the compiled code once (not timed)
+        seq = bat = math.inf
+        for _ in range(1 if self.quick else max(1, self.a.repeat)):
+            t0 = time.perf_counter()
+            for ev, slip in runs:
+                run_controlled("rps", "pi", ev, duration, slip=slip)
+            seq = min(seq, time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            run_builtin_batch("rps", "pi", runs, duration)
+            bat = min(bat, time.perf_counter() - t0)
+        t.row(f"{n} scenarios one after another (run_controlled)", f"{n / seq:.1f} scenarios/s ({seq / n * 1e3:.0f} ms "
+              f"each)", "-", "the baseline")
+        ratio = seq / bat
+        t.row(f"a batch of {n} (run_builtin_batch, one process, one compiled call)",
+              f"{n / bat:.1f} scenarios/s ({bat / n * 1e3:.0f} ms each): {ratio:.1f}x",
+              f">= {target:g}x the sequential throughput",
+              verdict(ratio, target) + ("" if n == 32 else f" (--quick: {n} scenarios, not the measurement)"))
+        # where the batch's time goes: the same scenarios' set-up, stepping and measurements, timed apart
+        t0 = time.perf_counter()
+        base = Plant.from_case("rps", slip=0.1)
+        plants = [base.with_events(ev) for ev, _ in runs]
+        h = base.checked_step(None)
+        t_set = time.perf_counter() - t0
+        pb = PlantBatch(plants, protection=False, synchronism=False)
+        x = np.ascontiguousarray(np.array([p.x0 for p in plants]))
+        steps = int(sum(g[:, 2].sum() for g in (p.segments(0.0, duration, h) for p in plants)))
+        t0 = time.perf_counter()
+        rec_t, rec_x, n_rec = pb.advance(x, 0.0, duration, h, record=steps // n + 8)
+        t_step = time.perf_counter() - t0
+        xs = [rec_x[b, :n_rec[b]] for b in range(n)]
+        t0 = time.perf_counter()
+        pb.measure(xs, [rec_t[b, :n_rec[b]] for b in range(n)])
+        t_meas = time.perf_counter() - t0
+        tot = t_set + t_step + t_meas
+        t.row("the batch's time, split (one more pass, timed in parts)",
+              f"set-up (plant, events: network reductions) {t_set / tot:.0%}, compiled stepping {t_step / tot:.0%} "
+              f"({t_step / steps * 1e6:.1f} us per RK4 step), compiled measurements {t_meas / tot:.0%}", "-",
+              "the stepping is one scenario after another (no parallel, IEEE-exact): the gain is the Python "
+              "per-step work of the sequential runs that it removes")
 
     # ------------------------------------------------------------------ startup
     def startup(self) -> None:
