@@ -38,6 +38,18 @@ class PlantBatch:
     ``set_events`` of a plant is not seen: build a new batch). :meth:`advance` steps the
     scenarios that are still active; :attr:`active`, :attr:`status` and :attr:`t` tell which
     stopped, why (``envs.plant_kernel`` status codes) and when.
+
+    Attributes
+    ----------
+    actions : (B, n_action) array
+        Each scenario's held inputs of the external generators (initially ``Plant.action0``);
+        a closed loop writes its row before each :meth:`advance`.
+    wind : (B, n_dfig) array
+        Each scenario's wind speeds, m/s (initially the plants' ``wind_speed``).
+    active : (B,) bool array
+        Which scenarios :meth:`advance` steps (cleared when one stops; may be set by the caller).
+    status, t : (B,) arrays
+        The last :meth:`advance`'s ``(status, time reached)`` of each stepped scenario.
     """
 
     def __init__(self, plants: Sequence[Any], *, protection: bool = True, synchronism: bool = True):

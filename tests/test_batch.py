@@ -165,3 +165,20 @@ def test_bench_batch_section_prints_the_ratio_beside_the_target(capsys):
     assert ratio > 0 and bat[2] == f">= {TARGETS['batch32_speedup']:g}x the sequential throughput"
     assert bat[3].startswith("met" if ratio >= TARGETS["batch32_speedup"] else "not met")
     assert re.search(r"compiled stepping \d+%", split[1])
+
+
+def test_plant_batch_per_scenario_actions_and_wind():
+    """Each scenario is stepped with its own row of ``actions`` and ``wind`` (an external DFIG
+    driven differently in each): equal to ``Plant.advance_reason`` with that action and wind."""
+    base = Plant.from_case("rps", external=["WF"])
+    plants = [base.with_events(EVENTS[0]) for _ in range(3)]
+    batch = PlantBatch(plants)
+    acts = base.action0 * np.array([[1.0], [1.02], [0.97]])
+    batch.actions[:] = acts
+    batch.wind[2] *= 1.05
+    plants[2].set_wind_speed(batch.wind[2])
+    x = np.array([p.x0 for p in plants])
+    batch.advance(x, 0.0, 0.1, 0.002)
+    for b, p in enumerate(plants):
+        np.testing.assert_allclose(x[b], p.advance_reason(p.x0, 0.0, 0.1, 0.002, acts[b])[1], rtol=1e-12, atol=1e-12)
+    assert not np.allclose(x[0], x[1]) and not np.allclose(x[0], x[2])
