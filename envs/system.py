@@ -397,18 +397,18 @@ class Plant:
         wind speed is :attr:`wind_speed`. This is the function to differentiate for a
         linearisation (LIN: ``envs.linearize``).
         """
-        return self._evaluate(x, actions, (self._fp, self._ip), self._topo_k[self.schedule.index(t)])[0]
+        return self._evaluate(x, actions, (self._fp, self._ip), self.network_index(t))[0]
 
     def segment_rhs(self, a: float, b: float, actions: np.ndarray | None = None):
         """``f(t, x)`` with the network of the open interval ``(a, b)`` fixed (for ``integrate``)."""
-        k = self._topo_k[self.schedule.index(0.5 * (a + b))]
+        k = self.network_index(0.5 * (a + b))
         packed = (self._fp, self._ip)
         return lambda t, x: self._evaluate(x, actions, packed, k)[0]
 
     def network_solution(self, x: np.ndarray, t: float = 0.0):
         """The stator-network solve at ``(t, x)``: ``(I_T, V_T)`` per generator, each ``(n_gen, 2)``
         in the machine's own [q, d] frame (currents on the machine base)."""
-        rec = self._evaluate(x, None, (self._fp, self._ip), self._topo_k[self.schedule.index(t)], want=True)[2]
+        rec = self._evaluate(x, None, (self._fp, self._ip), self.network_index(t), want=True)[2]
         return rec[:, :2].copy(), rec[:, 2:].copy()
 
     def _actions(self, actions) -> np.ndarray:
@@ -467,7 +467,7 @@ class Plant:
         reactive reference: ``tan(phi) Pref`` in pf mode). SG: ``Pe, Qe`` (Eq. 6), ``Vt``,
         ``Iq, Id``, ``omega`` (``envs.plant_kernel.plant_rhs``).
         """
-        return self._evaluate(x, actions, (self._fp, self._ip), self._topo_k[self.schedule.index(t)], want=True)[1]
+        return self._evaluate(x, actions, (self._fp, self._ip), self.network_index(t), want=True)[1]
 
     def measure_history(self, ts, xs, actions=None) -> dict[str, dict[str, np.ndarray]]:
         """Measurements along a trajectory: ``{gen: {name: (m,) array}}``."""
