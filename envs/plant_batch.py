@@ -23,7 +23,7 @@ import numpy as np
 from envs.errors import SimulationError, SingularNetworkError
 from envs.plant_kernel import NON_FINITE, SINGULAR, TERMINATED, plant_advance_batch, plant_measure_batch
 
-__all__ = ["PlantBatch", "simulate_batch"]
+__all__ = ["PlantBatch", "simulate_batch", "wind_edges"]
 
 
 def _offsets(sizes) -> np.ndarray:
@@ -120,27 +120,46 @@ class PlantBatch:
         return [meas[p_off[b]:p_off[b + 1]] for b in range(self.B)]
 
 
+def wind_edges(duration: float, wind: Any, wind_dt: float) -> list[float]:
+    """The instants at which a wind callable is sampled (every ``wind_dt`` seconds from 0, and the
+    end): ``[0, duration]`` when ``wind`` is not callable."""
+    if not callable(wind):
+        return [0.0, float(duration)]
+    if not (isinstance(wind_dt, (int, float)) and math.isfinite(wind_dt) and wind_dt > 0):
+        raise ValueError(f"wind_dt must be a positive number of seconds, got {wind_dt!r}")
+    n_chunks = max(1, math.ceil(float(duration) / wind_dt - 1e-9))
+    return [min(k * wind_dt, float(duration)) for k in range(n_chunks)] + [float(duration)]
+
+
 def simulate_batch(plants: Sequence[Any], duration: float, *, dt: float | None = None, save_every: int = 1,
-                   stop_on_instability: bool = False) -> list:
-    """:func:`envs.simulate.simulate` of every plant (a scenario: its events, operating point and
-    held wind speed; built-in controls, external generators at their operating-point actions)
-    at once.
+                   stop_on_instability: bool = False, actions: Any = None, wind: Any = None,
+                   wind_dt: float = 0.05) -> list:
+    """Simulate every plant (a scenario: its events, operating point and wind speed; built-in
+    controls, external generators holding ``actions``) at once; :func:`envs.simulate.simulate` is
+    this function for one plant.
 
     Parameters
     ----------
     plants : sequence of envs.system.Plant
         One per scenario, of one case (``Plant.with_events`` gives one per event set from a
-        built plant). Their termination is set to ``simulate``'s rule (``Plant.set_termination``:
-        the protection trip not acted on, loss of synchronism with ``stop_on_instability``).
+        built plant). While the run lasts their termination is ``simulate``'s rule
+        (``Plant.set_termination``: the protection trip reported, not acted on; loss of
+        synchronism only with ``stop_on_instability``; the model-validity limit always), restored
+        afterwards.
     duration, dt, save_every, stop_on_instability
         As in :func:`envs.simulate.simulate` (``dt`` checked against each plant's fastest mode).
+    actions : (B, n_action) array, optional
+        Held inputs of each scenario's external generators (default: their operating-point values).
+    wind : callable, optional
+        ``wind(t) -> float or (n_dfig,)`` for every scenario, sampled every ``wind_dt`` seconds and
+        held in between (:func:`wind_edges`); None holds each plant's :attr:`~envs.system.Plant.wind_speed`.
 
     Returns
     -------
     list
-        Per scenario, the :class:`envs.simulate.Trajectory` that ``simulate`` returns for it, or
-        the exception it raises (``SimulationError`` for a non-finite state,
-        ``SingularNetworkError``); the other scenarios are not affected by one that fails.
+        Per scenario, its :class:`envs.simulate.Trajectory`, or the exception the run raised
+        (``SimulationError`` for a non-finite state, ``SingularNetworkError``); the other
+        scenarios are not affected by one that fails.
     """
     from envs.simulate import Trajectory
 
@@ -148,42 +167,77 @@ def simulate_batch(plants: Sequence[Any], duration: float, *, dt: float | None =
         raise ValueError(f"duration must be a positive number of seconds, got {duration!r}")
     if not (isinstance(save_every, int) and save_every >= 1):
         raise ValueError(f"save_every must be a positive integer, got {save_every!r}")
-    stop = bool(stop_on_instability)
-    for p in plants:
-        p.set_termination(protection=False, synchronism=stop)
-    batch = PlantBatch(plants, protection=False, synchronism=stop)
-    hs = [p.checked_step(dt) for p in batch.plants]
-    if len(set(hs)) != 1:
-        raise ValueError(f"simulate_batch: the plants' steps differ ({sorted(set(hs))}); expected one dt")
-    h = hs[0]
+    if wind is not None and not callable(wind):
+        raise TypeError(f"simulate_batch: wind must be None or a callable wind(t), got {type(wind).__name__} "
+                        f"(set a held wind speed with Plant.set_wind_speed)")
     duration = float(duration)
-    grids = [p.segments(0.0, duration, h) for p in batch.plants]
-    cap = max(int(sum(math.ceil(n / save_every) + 1 for n in g[:, 2])) for g in grids)
-    x = np.ascontiguousarray(np.array([p.x0 for p in batch.plants], dtype=float))
-    rec_t, rec_x, n_rec = batch.advance(x, 0.0, duration, h, save_every=save_every, record=cap)
-    out: list = [None] * batch.B
-    ok = []
-    for b, p in enumerate(batch.plants):
-        st, t_b = int(batch.status[b]), float(batch.t[b])
-        if st == NON_FINITE:
-            out[b] = SimulationError(f"the state became non-finite at t = {t_b:.6g} s")
-        elif st == SINGULAR:
-            out[b] = SingularNetworkError("the stator-network matrix (1 + Y_red Z) is singular at this state")
-        else:
-            ok.append(b)
-    ts = {b: np.concatenate([[0.0], rec_t[b, :n_rec[b]]]) for b in ok}
-    xs = {b: np.concatenate([batch.plants[b].x0[None, :], rec_x[b, :n_rec[b]]]) for b in ok}
-    meas = batch.measure([xs[b] for b in ok], [ts[b] for b in ok]) if ok else []
-    for b, m in zip(ok, meas):
-        p = batch.plants[b]
-        reason = None
-        if batch.status[b] == TERMINATED:   # simulate's rule: model validity first, then synchronism
-            reason = p.validity_reason(xs[b][-1]) or p.termination_reason(xs[b][-1])
-        wind = np.repeat(batch.wind[b][None, :], ts[b].size, axis=0)
-        out[b] = Trajectory(t=ts[b], x=xs[b], state_names=p.layout.names, gen_names=p.gen_names,
-                            gen_kinds=p.gen_kinds, measurements=p.measurement_dict(m), wind_speed=wind,
-                            switching_times=tuple(p.switching_times),
-                            completed=bool(abs(ts[b][-1] - duration) <= 1e-9 * max(1.0, duration)),
-                            meta={"dt_s": h, "vdc_trip_v": p.vdc_trip_v, "slip": [float(s) for s in p.slip0],
-                                  "wind_speed_ms": [float(v) for v in wind[0]], "stop_reason": reason})
-    return out
+    edges = wind_edges(duration, wind, wind_dt)
+    stop = bool(stop_on_instability)
+    saved = [p.termination for p in plants]
+    try:
+        for p in plants:
+            p.set_termination(protection=False, synchronism=stop)
+        batch = PlantBatch(plants, protection=False, synchronism=stop)
+        B = batch.B
+        if actions is not None:
+            rows = np.asarray(actions, dtype=float).reshape(B, -1)
+            batch.actions[:] = [p.check_action(r) for p, r in zip(batch.plants, rows)]
+        hs = [p.checked_step(dt) for p in batch.plants]
+        if len(set(hs)) != 1:
+            raise ValueError(f"simulate_batch: the plants' steps differ ({sorted(set(hs))}); expected one dt")
+        h = hs[0]
+        x = np.ascontiguousarray(np.array([p.x0 for p in batch.plants], dtype=float))
+        if callable(wind):
+            for b, p in enumerate(batch.plants):
+                p.set_wind_speed(wind(0.0))
+                batch.wind[b] = p.wind_speed
+        ts = [[np.zeros(1)] for _ in range(B)]
+        xs = [[x[b][None, :].copy()] for b in range(B)]
+        ms = [[m] for m in batch.measure([x[b][None, :] for b in range(B)], [np.zeros(1)] * B)]
+        ws = [[batch.wind[b][None, :].copy()] for b in range(B)]
+        failed = np.zeros(B, dtype=bool)
+        for a_t, b_t in zip(edges[:-1], edges[1:]):
+            if b_t <= a_t:
+                continue
+            if not batch.active.any():
+                break
+            if callable(wind):
+                for b, p in enumerate(batch.plants):
+                    p.set_wind_speed(wind(a_t))
+                    batch.wind[b] = p.wind_speed
+            stepped = batch.active.copy()
+            cap = max(int(sum(math.ceil(n / save_every) + 1 for n in p.segments(a_t, b_t, h)[:, 2]))
+                      for p in batch.plants)
+            rec_t, rec_x, n_rec = batch.advance(x, a_t, b_t, h, save_every=save_every, record=cap)
+            failed |= stepped & np.isin(batch.status, (NON_FINITE, SINGULAR))
+            keep = [n_rec[b] if stepped[b] and not failed[b] else 0 for b in range(B)]
+            meas = batch.measure([rec_x[b, :keep[b]] for b in range(B)], [rec_t[b, :keep[b]] for b in range(B)])
+            for b in range(B):
+                if keep[b]:
+                    ts[b].append(rec_t[b, :keep[b]])
+                    xs[b].append(rec_x[b, :keep[b]])
+                    ms[b].append(meas[b])
+                    ws[b].append(np.repeat(batch.wind[b][None, :], keep[b], axis=0))
+        out: list = [None] * B
+        for b, p in enumerate(batch.plants):
+            st, t_b = int(batch.status[b]), float(batch.t[b])
+            if failed[b] and st == NON_FINITE:
+                out[b] = SimulationError(f"the state became non-finite at t = {t_b:.6g} s")
+                continue
+            if failed[b]:
+                out[b] = SingularNetworkError("the stator-network matrix (1 + Y_red Z) is singular at this state")
+                continue
+            t, xb, w = np.concatenate(ts[b]), np.concatenate(xs[b]), np.concatenate(ws[b])
+            reason = None
+            if st == TERMINATED:   # simulate's rule: model validity first, then synchronism
+                reason = p.validity_reason(xb[-1]) or p.termination_reason(xb[-1])
+            out[b] = Trajectory(t=t, x=xb, state_names=p.layout.names, gen_names=p.gen_names,
+                                gen_kinds=p.gen_kinds, measurements=p.measurement_dict(np.concatenate(ms[b])),
+                                wind_speed=w, switching_times=tuple(p.switching_times),
+                                completed=bool(abs(t[-1] - duration) <= 1e-9 * max(1.0, duration)),
+                                meta={"dt_s": h, "vdc_trip_v": p.vdc_trip_v, "slip": [float(s) for s in p.slip0],
+                                      "wind_speed_ms": [float(v) for v in w[0]], "stop_reason": reason})
+        return out
+    finally:
+        for p, (prot, sync) in zip(plants, saved):
+            p.set_termination(protection=prot, synchronism=sync)

@@ -2,9 +2,9 @@
 
 :func:`simulate` builds the :class:`envs.system.Plant` of a case, applies the fault events (their
 networks computed once, ``envs.faults.network_schedule``), steps it with the plant's one stepper
-(``Plant.advance_reason``: the compiled RK4 of ``envs.plant_kernel`` with the step checked by
-``Plant.checked_step`` and the fault ride-through switches of ``envs.frt`` where a case has them) and
-returns a :class:`Trajectory` with the states, every generator's
+(``envs.plant_batch.simulate_batch`` of one scenario: the compiled RK4 of ``envs.plant_kernel``,
+the step checked by ``Plant.checked_step``, the fault ride-through switches of ``envs.frt`` where
+a case has them, the recording and measurements in compiled calls) and returns a :class:`Trajectory` with the states, every generator's
 measurements and a stability summary.
 
 Stability summary (``Trajectory.summary()``, written to ``summary.json`` by the command):
@@ -30,7 +30,6 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from envs.integrate import segment_grid
 
 __all__ = ["Trajectory", "simulate", "cli_simulate"]
 
@@ -164,6 +163,7 @@ def simulate(case: Any = "rps", events: Sequence[Any] = (), duration: float = 5.
     wind_dt : float
         Sampling interval of a wind callable, s.
     """
+    from envs.plant_batch import simulate_batch
     from envs.system import Plant
 
     if not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
@@ -171,64 +171,14 @@ def simulate(case: Any = "rps", events: Sequence[Any] = (), duration: float = 5.
     if plant is None:
         plant = Plant.from_case(case, slip=slip, external=external)
     plant.set_events(events)
-    h = plant.checked_step(dt)
-    u = plant.check_action(actions) if actions is not None else None
     if wind is not None and not callable(wind):
         plant.set_wind_speed(wind)
-    if callable(wind):
-        if not (isinstance(wind_dt, (int, float)) and math.isfinite(wind_dt) and wind_dt > 0):
-            raise ValueError(f"wind_dt must be a positive number of seconds, got {wind_dt!r}")
-        n_chunks = max(1, math.ceil(float(duration) / wind_dt - 1e-9))
-        edges = [min(k * wind_dt, float(duration)) for k in range(n_chunks)] + [float(duration)]
-    else:
-        edges = [0.0, float(duration)]
-    t_parts, x_parts, w_parts = [0.0], [plant.x0], []
-    x = plant.x0
-    if callable(wind):
-        plant.set_wind_speed(wind(0.0))
-    w_parts.append(plant.wind_speed.copy())
-    # the plant's one stepper (Plant.advance_reason: the compiled RK4 with the fault ride-through
-    # switches); the protection trip is reported, not acted on; the model-validity limit always
-    # stops, loss of synchronism only when asked
-    saved = plant.termination
-    plant.set_termination(protection=False, synchronism=bool(stop_on_instability))
-    reason = None
-    try:
-        for a_t, b_t in zip(edges[:-1], edges[1:]):
-            if b_t <= a_t:
-                continue
-            if callable(wind):
-                plant.set_wind_speed(wind(a_t))
-            for a, b, n in segment_grid(a_t, b_t, h, plant.switching_times):
-                hs = (b - a) / n
-                k = 0
-                while k < n and reason is None:
-                    m = min(save_every, n - k)
-                    t1 = b if k + m == n else a + (k + m) * hs
-                    t, x, reason = plant.advance_reason(x, a + k * hs, t1, hs, u)
-                    t_parts.append(t)
-                    x_parts.append(x)
-                    w_parts.append(plant.wind_speed.copy())
-                    k += m
-                if reason is not None:
-                    break
-            if reason is not None:
-                break
-    finally:
-        plant.set_termination(*saved)
-    ts = np.array(t_parts)
-    xs = np.array(x_parts)
-    winds = np.array(w_parts)
-    meas = plant.measure_history(ts, xs, u)
-    return Trajectory(t=ts, x=xs, state_names=plant.layout.names, gen_names=plant.gen_names,
-                      gen_kinds=plant.gen_kinds, measurements=meas,
-                      wind_speed=winds,
-                      switching_times=tuple(plant.switching_times),
-                      completed=bool(abs(ts[-1] - duration) <= 1e-9 * max(1.0, duration)),
-                      meta={"dt_s": h, "vdc_trip_v": plant.vdc_trip_v,
-                            "slip": [float(s) for s in plant.slip0],
-                            "wind_speed_ms": [float(v) for v in winds[0]],
-                            "stop_reason": reason})
+    acts = None if actions is None else plant.check_action(actions)[None, :]
+    out = simulate_batch([plant], duration, dt=dt, save_every=save_every, stop_on_instability=stop_on_instability,
+                         actions=acts, wind=wind if callable(wind) else None, wind_dt=wind_dt)[0]
+    if isinstance(out, Exception):
+        raise out
+    return out
 
 
 def _events_from_args(args) -> list:
