@@ -1,7 +1,11 @@
 """``RPSEnv``: the plant as a Gymnasium-shaped environment (no gymnasium dependency).
 
 ``reset(seed=None, options=None) -> (obs, info)`` and
-``step(action) -> (obs, reward, terminated, truncated, info)``, as in ``gymnasium.Env``.
+``step(action) -> (obs, reward, terminated, truncated, info)``, as in ``gymnasium.Env``;
+``envs.gym_env.RPSGymEnv`` is the same environment as a ``gymnasium.Env`` with its spaces,
+registered as ``torchmpc/RPS-v0``. ``get_state()`` / ``set_state(state)`` save and restore the
+dynamic state of an episode (checkpoints), ``unwrapped`` is the environment itself (as in
+Gymnasium, so code given a wrapped or a bare environment reads its attributes the same way).
 
 One environment step is one control interval ``control_dt``: the action is held (zero-order
 hold) while the plant is integrated with RK4 at the plant step ``dt`` (``envs.integrate``),
@@ -64,8 +68,9 @@ Reward: ``-sum over DFIGs of ((Ps - Psref)^2 + (Qs - Qsref)^2) - sum over SGs of
 (100 (omega - 1))^2`` per step, a plain tracking cost so the environment is usable as is; pass
 ``reward_fn(obs_dict, info) -> float`` for another one.
 
-Randomness: all of it (the turbulent wind) comes from ``numpy.random.default_rng(seed)`` created
-in :meth:`RPSEnv.reset`.
+Randomness: all of it (the turbulent wind) comes from the episode generator :attr:`RPSEnv.np_random`,
+``numpy.random.default_rng(seed)`` created in :meth:`RPSEnv.reset` when a seed is given (the
+stream of ``gymnasium.utils.seeding.np_random(seed)``).
 """
 from __future__ import annotations
 
@@ -146,7 +151,8 @@ class RPSEnv:
             else:
                 idx.append((None, None, None, None, o + names.index("omega")))
         self._reward_idx = tuple(idx)
-        self._rng = np.random.default_rng()
+        self._np_random = np.random.default_rng()
+        self._np_random_seed: int | None = None
         self._x = None
         self._k = 0
         self._time = 0.0
@@ -162,6 +168,51 @@ class RPSEnv:
     def t(self) -> float:
         """The current time, s (where the last step stopped)."""
         return self._time
+
+    @property
+    def np_random(self) -> np.random.Generator:
+        """The episode generator (the turbulent wind and a wind callable draw from it)."""
+        return self._np_random
+
+    @np_random.setter
+    def np_random(self, value: np.random.Generator) -> None:
+        if not isinstance(value, np.random.Generator):
+            raise TypeError(f"np_random: expected a numpy.random.Generator, got {type(value).__name__}")
+        self._np_random = value
+        self._np_random_seed = None
+
+    @property
+    def unwrapped(self) -> "RPSEnv":
+        """The environment itself (``gymnasium.Env.unwrapped``)."""
+        return self
+
+    def get_state(self) -> dict[str, Any]:
+        """The dynamic state of the episode: the plant state ``x``, the step count ``k``, the time,
+        whether the episode is over (``done``), the generator's state (``rng``) and the wind speed
+        now. :meth:`set_state` restores it (checkpoints, ``trainers.loop``)."""
+        if self._x is None:
+            raise RuntimeError("call reset() before get_state()")
+        return {"x": self._x.copy(), "k": int(self._k), "time": float(self._time), "done": bool(self._done),
+                "rng": self._np_random.bit_generator.state,
+                "wind_speed": np.array(self.plant.wind_speed, dtype=float)}
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Continue from a :meth:`get_state` of this environment's scenario; call it after
+        ``reset(seed=...)`` of the same seed (the wind series is rebuilt there)."""
+        missing = [k for k in ("x", "k", "time", "done", "rng", "wind_speed") if k not in state]
+        if missing:
+            raise ValueError(f"set_state: expected the keys of get_state(), missing {missing}")
+        x = np.array(state["x"], dtype=float)
+        if x.shape != self.plant.x0.shape:
+            raise ValueError(f"set_state: expected a state x of shape {self.plant.x0.shape}, got {x.shape}")
+        if self._x is None:
+            raise RuntimeError("call reset(seed=...) before set_state()")
+        self._x = x
+        self._k = int(state["k"])
+        self._time = float(state["time"])
+        self._done = bool(state["done"])
+        self._np_random.bit_generator.state = state["rng"]
+        self.plant.set_wind_speed(np.array(state["wind_speed"], dtype=float))
 
     def _check_action(self, action) -> np.ndarray:
         n = self.action_shape[0]
@@ -213,8 +264,9 @@ class RPSEnv:
         options : dict, optional
             ``{"x0": state vector}`` starts from another state (same layout).
         """
-        if seed is not None or self._x is None:
-            self._rng = np.random.default_rng(seed)
+        if seed is not None:
+            self._np_random = np.random.default_rng(seed)
+            self._np_random_seed = seed
         x0 = self.plant.x0
         if options and "x0" in options:
             x0 = np.asarray(options["x0"], dtype=float)
@@ -228,10 +280,10 @@ class RPSEnv:
         if self.wind_mode == "constant":
             self._wind_fn = lambda t: v0
         elif self.wind_mode == "turbulent":
-            self._wind_fn = self.plant.turbulent_wind(self.duration + self.control_dt, self._rng)
+            self._wind_fn = self.plant.turbulent_wind(self.duration + self.control_dt, self._np_random)
         else:
             user = self.wind_mode
-            rng = self._rng
+            rng = self._np_random
             self._wind_fn = lambda t: np.asarray(user(t, rng), dtype=float)
         self.plant.set_wind_speed(self._wind_fn(0.0))
         return self._obs(None), self._info()

@@ -174,3 +174,35 @@ def test_set_termination_without_protection_runs_past_the_trip():
     assert "collapse" in env.plant.termination_reason(x) and env.plant.terminates(x)
     with pytest.raises(TypeError, match="bool"):
         env.plant.set_termination(protection="no")
+
+
+def test_get_state_set_state_continues_the_episode_exactly(env_ext):
+    """``get_state`` after 3 steps, 2 more steps; then ``reset(seed)`` + ``set_state`` and the same
+    2 steps: bit-identical observations, wind and rewards."""
+    env_ext.reset(seed=4)
+    u = env_ext.plant.action0.copy()
+    for _ in range(3):
+        env_ext.step(u)
+    st = env_ext.get_state()
+    want = [env_ext.step(u) for _ in range(2)]
+    env_ext.reset(seed=4)
+    env_ext.set_state(st)
+    assert env_ext.t == st["time"]
+    got = [env_ext.step(u) for _ in range(2)]
+    for (oa, ra, *_, ia), (ob, rb, *_, ib) in zip(want, got):
+        np.testing.assert_array_equal(oa, ob)
+        np.testing.assert_array_equal(ia["wind_speed"], ib["wind_speed"])
+        assert ra == rb
+
+
+def test_set_state_rejects_a_state_of_another_layout(env_ext):
+    env_ext.reset(seed=0)
+    st = env_ext.get_state()
+    with pytest.raises(ValueError, match="shape"):
+        env_ext.set_state({**st, "x": st["x"][:-1]})
+    with pytest.raises(ValueError, match="missing"):
+        env_ext.set_state({"x": st["x"]})
+
+
+def test_unwrapped_is_the_env_itself(env_ext):
+    assert env_ext.unwrapped is env_ext

@@ -61,6 +61,7 @@ def make_controller(kind: str, env, settings: Optional[ControllerSettings] = Non
     if kind not in CONTROLLER_KINDS:
         raise ControllerError(f"unknown controller {kind!r}; expected one of {', '.join(CONTROLLER_KINDS)}")
     settings = replace(settings, kind=kind) if settings is not None else ControllerSettings(kind=kind)
+    env = env.unwrapped     # the layout of a wrapped env (gymnasium wrappers) is its own
     if kind in ("pi", "avr-pss"):
         return BuiltinAdapter(kind, env)
     return MPCAdapter(kind, env, settings, case=case)

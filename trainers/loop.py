@@ -48,7 +48,7 @@ stored inputs of the last prediction), the metric accumulators and the figure hi
 tensors and plain containers (``torch.load(weights_only=True)``), with ``checkpoint_meta`` and the
 simulated time as the checkpoint's ``meta``. Resuming
 (``resume_from``) rebuilds the env with ``env.reset(seed)`` (the same wind series) and overwrites
-that state: the rest of the run is bit-identical to the uninterrupted one (tested).
+that state (``env.unwrapped.set_state``, the counterpart of the checkpoint's ``get_state``): the rest of the run is bit-identical to the uninterrupted one (tested).
 
 Ctrl-C: the loop runs inside ``trainers.checkpoint.InterruptGuard``; the first SIGINT ends the run
 at the next sample with a checkpoint, ``reason="interrupted"`` and the logs closed by the caller.
@@ -65,7 +65,7 @@ import numpy as np
 
 from .checkpoint import CHECKPOINT_SUBDIR, InterruptGuard, load_checkpoint, save_checkpoint
 
-__all__ = ["EpisodeResult", "run_episode", "METRIC_KEYS", "env_state", "restore_env_state"]
+__all__ = ["EpisodeResult", "run_episode", "METRIC_KEYS"]
 
 METRIC_KEYS = ("p_rmse", "q_rmse", "p_max_abs_err", "q_max_abs_err", "vdc_max_v", "vdc_min_v", "vt_min",
                "skipped_updates", "skipped_nonfinite", "skipped_limit", "updates", "qp_fallbacks", "mean_mismatch",
@@ -83,22 +83,6 @@ class EpisodeResult:
     history: dict
     checkpoint_dir: Optional[Path] = None
     final_obs: Optional[np.ndarray] = None
-
-
-def env_state(env) -> dict:
-    """The env's full dynamic state (for checkpoints)."""
-    return {"x": env._x.copy(), "k": int(env._k), "time": float(env._time), "done": bool(env._done),
-            "rng": env._rng.bit_generator.state, "wind_speed": np.array(env.plant.wind_speed, dtype=float)}
-
-
-def restore_env_state(env, st: dict) -> None:
-    """Overwrite the env's dynamic state with :func:`env_state` output (after ``env.reset(seed)``)."""
-    env._x = np.array(st["x"], dtype=float)
-    env._k = int(st["k"])
-    env._time = float(st["time"])
-    env._done = bool(st["done"])
-    env._rng.bit_generator.state = st["rng"]
-    env.plant.set_wind_speed(np.array(st["wind_speed"], dtype=float))
 
 
 class _Signals:
@@ -200,6 +184,10 @@ def run_episode(env, adapter, logger=None, *, seed: int = 0, log_every: int = 10
     Parameters
     ----------
     env : envs.env.RPSEnv
+        Or a Gymnasium wrapper of one (``envs.gym_env.RPSGymEnv``, e.g.
+        ``gymnasium.wrappers.RecordEpisodeStatistics``): the loop steps it through ``reset`` and
+        ``step`` and reads the rest from ``env.unwrapped`` (its layout, ``t``, ``get_state``,
+        ``set_state``).
     adapter : trainers.controllers.Adapter
     logger : trainers.logger.RunLogger, optional
         Receives the tags every ``log_every`` samples (None: no logging).
@@ -238,9 +226,13 @@ def run_episode(env, adapter, logger=None, *, seed: int = 0, log_every: int = 10
     history_every = history_every or log_every
     ckdir = Path(checkpoint_dir) if checkpoint_dir is not None else (
         Path(logger.path) / CHECKPOINT_SUBDIR if logger is not None else None)
-    sig = _Signals(env, adapter)
+    # the env's static description from the environment itself (``unwrapped``); its dynamics only
+    # through reset/step (so wrappers see every step) and get_state/set_state (checkpoints)
+    base = env.unwrapped
+    sig = _Signals(base, adapter)
     B = sig.B
     obs, info = env.reset(seed=seed)
+    done = False
     acc = _new_acc(B)
     hist: dict = {k: [] for k in ("t", "p_ref", "p_out", "q_ref", "q_out", "p_total", "pref", "vdc", "vt", "slip",
                                   "wind", "weights", "mismatch")}
@@ -249,16 +241,16 @@ def run_episode(env, adapter, logger=None, *, seed: int = 0, log_every: int = 10
     terminated = False
     if resume_from is not None:
         step, payload = load_checkpoint(resume_from)
-        restore_env_state(env, payload["env"])
+        base.set_state(payload["env"])
         obs = np.array(payload["obs"], dtype=float)
         adapter.restore(payload["adapter"])
         acc = payload["acc"]
         hist = payload["hist"]
         if "p0" in payload and payload["p0"] is not None:
             sig.p0, sig.q0 = (np.array(v) for v in payload["p0"])
-        if env._done:
-            terminated = True
-    dt = env.control_dt
+        if payload["env"]["done"]:
+            terminated = done = True
+    dt = base.control_dt
     ck_steps = int(round(checkpoint_every_s / dt)) if (checkpoint_every_s and math.isfinite(checkpoint_every_s)) else 0
     pending_samples = sorted(float(t) for t in sample_times if str(float(t)) not in acc["samples"])
     n_models = getattr(adapter, "n_models", 0)
@@ -272,15 +264,15 @@ def run_episode(env, adapter, logger=None, *, seed: int = 0, log_every: int = 10
     def checkpoint(k):
         if ckdir is None:
             return
-        payload = {"env": env_state(env), "obs": obs.copy(), "adapter": adapter.checkpoint(),
+        payload = {"env": base.get_state(), "obs": obs.copy(), "adapter": adapter.checkpoint(),
                    "acc": {**acc, "wall": wall_before + time.perf_counter() - t_wall0}, "hist": hist,
                    "p0": None if sig.p0 is None else (sig.p0.copy(), sig.q0.copy())}
-        save_checkpoint(ckdir, k, payload, meta={**(checkpoint_meta or {}), "time": float(env.t)})
+        save_checkpoint(ckdir, k, payload, meta={**(checkpoint_meta or {}), "time": float(base.t)})
 
     ps_i, pref_i = sig.ps, sig.pref
     ctx = guard if own_guard else _null()
     with ctx:
-        while not env._done:
+        while not done:
             if guard.stop:
                 reason = "interrupted"
                 checkpoint(step)
@@ -290,11 +282,12 @@ def run_episode(env, adapter, logger=None, *, seed: int = 0, log_every: int = 10
                 break
             action = adapter.act(obs)
             obs, _, term, trunc, info = env.step(action)
+            done = term or trunc
             step += 1
             steps_here += 1
             li = adapter.learn_info
             _accumulate(acc, sig, obs.tolist(), li["loss"])
-            t = env._time
+            t = info["t"]
             if pending_samples and t >= pending_samples[0] - 1e-9:
                 ts = pending_samples.pop(0)
                 rec = {"t": t, "ps": obs[ps_i].tolist()}
@@ -310,9 +303,9 @@ def run_episode(env, adapter, logger=None, *, seed: int = 0, log_every: int = 10
                 ep = pr - obs[ps_i]
                 eq = qr - obs[sig.qs]
                 if logger is not None:
-                    _log(logger, sig, obs, pr, qr, ep, eq, li, env, n_models, B, step, t)
+                    _log(logger, sig, obs, pr, qr, ep, eq, li, base, n_models, B, step, t)
                 if step % history_every == 0 or term or trunc:
-                    _hist(hist, sig, obs, pr, qr, li, env, t)
+                    _hist(hist, sig, obs, pr, qr, li, base, t)
             if progress is not None and step % 100 == 0:
                 progress.update(t)
             if ck_steps and step % ck_steps == 0 and not (term or trunc):
@@ -323,7 +316,7 @@ def run_episode(env, adapter, logger=None, *, seed: int = 0, log_every: int = 10
     wall = wall_before + time.perf_counter() - t_wall0
     acc["wall"] = wall
     if progress is not None:
-        progress.update(env._time)
+        progress.update(base.t)
     li = adapter.learn_info
     n = max(acc["n"], 1)
     w = li.get("weights")
@@ -338,8 +331,8 @@ def run_episode(env, adapter, logger=None, *, seed: int = 0, log_every: int = 10
         "qp_fallbacks": int(li.get("qp_fallbacks", 0)),
         "mean_mismatch": acc["loss_sum"] / acc["loss_n"] if acc["loss_n"] else None,
         "final_weights": None if w is None else w.numpy().tolist(),
-        "duration_s": float(env._time), "steps": int(step), "wall_s": wall,
-        "real_time_factor": float(env._time) / wall if wall > 0 else None,
+        "duration_s": float(base.t), "steps": int(step), "wall_s": wall,
+        "real_time_factor": float(base.t) / wall if wall > 0 else None,
         "terminated": bool(terminated), "reason": reason, "samples": acc["samples"],
     }
     history = {k: np.asarray(v) for k, v in hist.items() if len(v)}
