@@ -177,3 +177,54 @@ def test_slip_prior_of_a_one_member_bank_is_one(kind):
     # a synchronous machine's bank has a single member; the prior must not divide by a zero spacing
     P = slip_prior(torch.tensor([0.0, 0.3], dtype=torch.float64), [0.1], kind)
     assert torch.equal(P, torch.ones(2, 1, dtype=torch.float64))
+
+
+def test_frozen_bayesian_weighting_holds_its_weights_and_probabilities():
+    """``freeze(w)``: ``update`` returns ``w`` and leaves the probabilities; ``unfreeze`` resumes
+    the Bayesian update from them; malformed held weights raise typed errors."""
+    bw = BayesianWeighting(3, K=1.0, batch=2)
+    e = torch.tensor([[[0.1, 0.0], [0.5, 0.2], [1.0, 1.0]]] * 2, dtype=torch.float64)
+    bw.update(e)
+    lp = bw.log_p.clone()
+    w = torch.tensor([0.2, 0.3, 0.5], dtype=torch.float64)
+    bw.freeze(w)
+    assert bw.frozen
+    for _ in range(3):
+        assert torch.equal(bw.update(e), w.expand(2, 3))
+    assert torch.equal(bw.log_p, lp) and torch.equal(bw.weights(), w.expand(2, 3))
+    bw.unfreeze()
+    assert not bw.frozen
+    ref = BayesianWeighting(3, K=1.0, batch=2)
+    ref.log_p.copy_(lp)
+    assert torch.equal(bw.update(e), ref.update(e))
+    with pytest.raises(ShapeError, match="n=3"):
+        bw.freeze([0.5, 0.5])
+    with pytest.raises(ValueError, match="summing to one"):
+        bw.freeze([0.5, 0.6, -0.1])
+
+
+def test_bdm_freeze_weights_steps_with_the_held_weights_on_torch():
+    """``BDMMPC.freeze_weights``: every step returns the held weights (the compiled kernel, which
+    computes the Bayesian update, is not used meanwhile: ``backend`` torch, and assigning
+    "compiled" is refused); ``unfreeze_weights`` returns to the configured backend and update."""
+    from torchmpc.benchmarks import AffinePlant, synthetic_model_bank
+    from torchmpc.controller import BDMMPC
+
+    bank, _ = synthetic_model_bank()
+    c = BDMMPC(bank, batch=1)
+    assert c.backend == "compiled"
+    plant = AffinePlant(bank, [0, 0, 1.0, 0, 0])
+    w = torch.tensor([[0.0, 0.0, 0.0, 1.0, 0.0]], dtype=torch.float64)
+    c.freeze_weights(w)
+    assert c.backend == "torch"
+    with pytest.raises(UnknownOptionError, match="frozen weights"):
+        c.backend = "compiled"
+    for _ in range(5):
+        y, i_T, slip = plant.measure()
+        res = c.step(y, i_T, y + 0.01, slip)
+        assert torch.equal(res.weights, w)
+        plant.step(res.u)
+    c.unfreeze_weights()
+    assert c.backend == "compiled" and not c.weighting.frozen
+    y, i_T, slip = plant.measure()
+    assert not torch.equal(c.step(y, i_T, y + 0.01, slip).weights, w)

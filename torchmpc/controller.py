@@ -317,6 +317,26 @@ class BDMMPC(BankController):
         self.weighting = BayesianWeighting(self.n, K=K, delta=config.bayes_delta, batch=batch, dtype=bank.dtype)
         self.backend = config.backend
 
+    def kernel_unsupported(self) -> list:
+        """Those of the bank controllers, and frozen weights (:meth:`freeze_weights`; the kernel
+        computes the Bayesian update itself)."""
+        bad = super().kernel_unsupported()
+        if self.weighting.frozen:
+            bad.append("frozen weights")
+        return bad
+
+    def freeze_weights(self, weights) -> None:
+        """Step with the model weights held at ``weights`` ((n,) or (B, n);
+        ``BayesianWeighting.freeze``), on the torch backend, until :meth:`unfreeze_weights`
+        (the eig study's frozen controller, the move-weight procedure's one-model controller)."""
+        self.weighting.freeze(weights)
+        self.backend = "torch"
+
+    def unfreeze_weights(self) -> None:
+        """End :meth:`freeze_weights`: the Bayesian update again, on the configured backend."""
+        self.weighting.unfreeze()
+        self.backend = self.config.backend
+
     def _decide(self, y, R, slip, e, x, h_x, h_y, features=None):
         w = self.weighting.update(e)
         with torch.no_grad():

@@ -445,6 +445,31 @@ class BayesianWeighting(RebindCounted):
         self.n, self.delta, self.floor_tol = int(n_models), float(delta), float(floor_tol)
         self.register_buffer("K", torch.as_tensor(K, dtype=dtype))
         self.register_buffer("log_p", torch.full((batch, n_models), -math.log(n_models), dtype=dtype))
+        self._held: Optional[Tensor] = None
+
+    # ------------------------------------------------------------------ frozen mode
+    @property
+    def frozen(self) -> bool:
+        """Whether :meth:`update` returns held weights (:meth:`freeze`) instead of updating."""
+        return self._held is not None
+
+    def freeze(self, weights) -> None:
+        """Hold the weights: :meth:`update` (and :meth:`weights`) return ``weights`` ((n,) or
+        (B, n), each row >= 0 summing to one) and the probabilities stay as they are, until
+        :meth:`unfreeze`. The held weights are not part of the module's state (checkpoints)."""
+        B, n = self.log_p.shape
+        w = torch.as_tensor(weights, dtype=self.log_p.dtype)
+        if w.dim() == 1:
+            w = w.reshape(1, -1)
+        if w.dim() != 2 or w.shape[1] != n or w.shape[0] not in (1, B):
+            raise ShapeError(f"frozen weights: expected (n={n},) or (B={B}, n={n}), got {tuple(w.shape)}")
+        if not torch.isfinite(w).all() or (w < 0).any() or not torch.allclose(w.sum(1), torch.ones_like(w[:, 0])):
+            raise ValueError(f"frozen weights: expected finite rows >= 0 summing to one, got {w.tolist()}")
+        self._held = w.expand(B, n).clone()
+
+    def unfreeze(self) -> None:
+        """End :meth:`freeze`: :meth:`update` updates the probabilities again."""
+        self._held = None
 
     def reset(self, prior: Optional[Tensor] = None) -> None:
         """Reset the probabilities to ``prior`` (B, n) or uniform."""
@@ -459,7 +484,10 @@ class BayesianWeighting(RebindCounted):
         return self.log_p.exp()
 
     def weights(self) -> Tensor:
-        """Weights (B, n): probabilities renormalised over the models above the floor."""
+        """Weights (B, n): probabilities renormalised over the models above the floor (the held
+        weights while :attr:`frozen`)."""
+        if self._held is not None:
+            return self._held.clone()
         p = self.p
         above = p > self.delta * (1.0 + self.floor_tol)
         w = torch.where(above, p, torch.zeros_like(p))
@@ -467,12 +495,15 @@ class BayesianWeighting(RebindCounted):
 
     @torch.no_grad()
     def update(self, innovations: Tensor) -> Tensor:
-        """One Bayesian step with innovations (B, n, ny); returns the new weights (B, n)."""
+        """One Bayesian step with innovations (B, n, ny); returns the new weights (B, n) (while
+        :attr:`frozen`: the held weights, the probabilities unchanged)."""
         B, n = self.log_p.shape
         if innovations.dim() != 3 or innovations.shape[:2] != (B, n):
             raise ShapeError(f"innovations: expected (B={B}, n={n}, ny), got {tuple(innovations.shape)}")
         if not torch.isfinite(innovations).all():
             raise NonFiniteError("innovations contain NaN or infinity")
+        if self._held is not None:
+            return self._held.clone()
         e = innovations
         K = self.K
         if K.dim() == 0:

@@ -62,24 +62,6 @@ def measurement_index(names: Sequence[str], generator: str) -> dict:
 
 
 # ----------------------------------------------------------------------------- controller side
-def _frozen_weights(w):
-    """A module standing in for BDM-MPC's Bayesian weighting: ``update(e)`` returns constant weights."""
-    import torch
-
-    class FrozenWeights(torch.nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.register_buffer("w", torch.as_tensor(np.asarray(w, dtype=float)).reshape(1, -1))
-
-        def update(self, e):
-            return self.w.expand(e.shape[0], -1)
-
-        def weights(self):
-            return self.w
-
-    return FrozenWeights()
-
-
 @dataclass(frozen=True)
 class AffineMap:
     """The controller's one-step map for frozen weights: ``xi+ = Phi xi + Gam m + c``, ``u = S_u xi``.
@@ -190,10 +172,9 @@ class FrozenController:
             with torch.no_grad():
                 self.weights = c.network(self._feat).numpy().reshape(-1)
         else:
-            # the stand-in weighting is not the kernel's Bayesian update: the torch backend runs it
-            self._saved = (c.weighting, c.backend)
-            c.weighting = _frozen_weights(self._weights)
-            c.backend = "torch"
+            # BDMMPC.freeze_weights: the weights held, the step on the torch backend until __exit__
+            self._saved = c.backend
+            c.freeze_weights(np.asarray(self._weights, dtype=float).reshape(1, -1))
             self.weights = np.asarray(self._weights, dtype=float).reshape(-1)
         a = c.n * c.bank.nxa
         self.S_u = np.zeros((c.nu, self.xi0.size))
@@ -221,7 +202,8 @@ class FrozenController:
 
     def __exit__(self, *exc) -> None:
         if self._saved is not None:
-            self.ctrl.weighting, self.ctrl.backend = self._saved
+            self.ctrl.unfreeze_weights()
+            self.ctrl.backend = self._saved
             self._saved = None
         self.ctrl.restore(self._ckpt)
 
