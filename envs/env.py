@@ -260,7 +260,8 @@ class RPSEnv:
         Parameters
         ----------
         seed : int, optional
-            Seeds the episode's generator (the turbulent wind). None draws fresh entropy.
+            Seeds the episode's generator :attr:`np_random` (the turbulent wind). None keeps the
+            generator the env holds (seeded from fresh entropy at construction).
         options : dict, optional
             ``{"x0": state vector}`` starts from another state (same layout).
         """

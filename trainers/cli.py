@@ -78,8 +78,11 @@ def add_reproduce(sub: argparse._SubParsersAction) -> None:
 def add_run(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("run", help="run an experiment (torchmpc list shows them), logging to TensorBoard")
     p.add_argument("experiment", help="experiment name, e.g. mppt")
+    from .registry import controller_names
+
     p.add_argument("--controller", action="append", metavar="KIND",
-                   help="adm, bdm, pi or all (repeatable; default: the experiment's)")
+                   help=f"{', '.join(controller_names())} (the registered controllers, trainers.registry) or all "
+                        "(every one for the experiment's machines; repeatable; default: the experiment's)")
     p.add_argument("--case", help="built-in case (rps, cps, rps-farm) or a JSON file")
     p.add_argument("--duration", type=float, help="simulated time in s")
     p.add_argument("--seed", type=int, help="random seed")

@@ -8,10 +8,8 @@ from typing import Optional
 
 from .config import FloatOrInf
 
-__all__ = ["ControllerSettings", "ControllerError", "CONTROLLER_KINDS", "DEFAULT_ETA", "PLL_AUTO_MIN_DT",
-           "resolve_pll_hz", "external_generators"]
-
-CONTROLLER_KINDS = ("adm", "bdm", "pi", "avr-pss")
+__all__ = ["ControllerSettings", "ControllerError", "DEFAULT_ETA", "PLL_AUTO_MIN_DT", "resolve_pll_hz",
+           "external_generators"]
 #: the learning rate of ``ControllerSettings(eta=None)`` where no tuning sets it (pu^-2)
 DEFAULT_ETA = 100.0
 
@@ -27,7 +25,8 @@ class ControllerSettings:
     Attributes
     ----------
     kind : str
-        ``adm``, ``bdm``, ``pi`` or ``avr-pss``.
+        A registered controller (``trainers.registry``: ``adm``, ``bdm``, ``pi``, ``avr-pss`` and
+        any registered by the user).
     generators : tuple of str
         Generators the MPC drives (external in the env). Empty: every DFIG of the case.
     bank_slips : tuple of float
@@ -166,8 +165,10 @@ class ControllerSettings:
 
         if self.backend not in BACKENDS:
             raise ControllerError(f"backend: expected one of {', '.join(BACKENDS)}, got {self.backend!r}")
-        if self.kind not in CONTROLLER_KINDS:
-            raise ControllerError(f"controller kind: expected one of {CONTROLLER_KINDS}, got {self.kind!r}")
+        from .registry import controller_names
+
+        if self.kind not in controller_names():
+            raise ControllerError(f"controller kind: expected one of {controller_names()}, got {self.kind!r}")
         if self.pll_hz is not None and self.pll_hz != "auto" and not (
                 isinstance(self.pll_hz, (int, float)) and math.isfinite(self.pll_hz) and self.pll_hz > 0):
             raise ControllerError(f"pll_hz: expected None, 'auto' or a positive frequency in Hz, got {self.pll_hz!r}")
@@ -198,7 +199,9 @@ def resolve_pll_hz(pll_hz, control_dt: float):
 
 def external_generators(case, settings: ControllerSettings) -> list:
     """The generators the env must expose as actions for this controller (``external=``)."""
-    if settings.kind in ("pi", "avr-pss"):
+    from .registry import controller
+
+    if controller(settings.kind).builtin:
         return []
     if settings.generators:
         return list(settings.generators)

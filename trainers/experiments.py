@@ -2,10 +2,10 @@
 
 Registry
 --------
-``register(name, description, config_cls, run_fn, validate)`` adds an experiment; ``get(name)``,
-``names()`` and ``describe()`` read the registry (``torchmpc list``). Studies in other modules
-register themselves when imported: :data:`STUDY_MODULES` are imported by :func:`load_studies`
-(a missing module is skipped; any other import error is raised).
+``@register_study(name, description, config_cls, validate)`` on the run function (or
+``register(name, description, config_cls, run_fn, validate)``) adds an experiment; ``get(name)``,
+``names()`` and ``describe()`` read the registry (``torchmpc list``); all of them are
+``trainers.registry``'s, which finds the studies (every module of ``trainers.studies``).
 
 ``config_cls`` is a frozen dataclass with defaults (``trainers.config`` loads it from JSON and
 applies ``--set`` overrides). ``run_fn(cfg, opts) -> list[RunRecord]`` runs it, where ``opts`` is
@@ -23,7 +23,8 @@ The ``mppt`` experiment
 600 s on ``rps`` under the paper wind profile (``envs.wind.paper_wind_profile``: six plateaus
 whose MPPT set points are Table 1's, half-cosine ramps; the plateau winds include the DFIG's
 steady losses, :func:`paper_profile_with_losses`), ADM-MPC by default, ``--controller all``
-for ADM-MPC, BDM-MPC and PI. Each controller gets its own run folder
+for every registered DFIG controller (ADM-MPC, BDM-MPC, the fixed-weight MMPC, PI:
+``trainers.registry``). Each controller gets its own run folder
 ``<logdir>/mppt/<stamp>_<controller>_s<seed>/`` with ``config.json``, ``metrics.json``, the
 TensorBoard events, checkpoints and a figure. The DFIG starts at the steady state of the first
 plateau (slip ``1 - mppt_speed(v(0))``).
@@ -44,7 +45,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import importlib
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -54,31 +54,12 @@ import numpy as np
 
 from .config import FloatOrInf
 from .controllers import ControllerSettings
+from .registry import (Experiment, UnknownExperimentError, describe, get, load_studies, names, register,
+                       register_study)
 
-__all__ = ["Experiment", "RunOptions", "RunRecord", "register", "get", "names", "describe", "load_studies",
-           "PlantConfig", "RunConfig", "TuningConfig", "MPPTConfig", "run_mppt", "UnknownExperimentError",
-           "build_env", "run_controller", "check_resume", "STUDY_MODULES"]
-
-STUDY_MODULES = ("trainers.studies.eig", "trainers.studies.fault", "trainers.studies.cct", "trainers.studies.soak")
-
-
-class UnknownExperimentError(KeyError):
-    """No experiment of that name is registered."""
-
-    def __str__(self) -> str:
-        return str(self.args[0]) if self.args else "unknown experiment"
-
-
-@dataclass(frozen=True)
-class Experiment:
-    """A registered experiment: ``name``, one-line ``description``, ``config_cls``, ``run_fn``,
-    ``validate`` (module docstring)."""
-
-    name: str
-    description: str
-    config_cls: type
-    run_fn: Callable
-    validate: Callable
+__all__ = ["Experiment", "RunOptions", "RunRecord", "register", "register_study", "get", "names", "describe",
+           "load_studies", "PlantConfig", "RunConfig", "TuningConfig", "MPPTConfig", "run_mppt", "UnknownExperimentError",
+           "build_env", "run_controller", "check_resume"]
 
 
 @dataclass(frozen=True)
@@ -113,45 +94,6 @@ class RunRecord:
     metrics: dict = field(default_factory=dict)
     history: dict = field(default_factory=dict)
     summary: str = ""
-
-
-_REGISTRY: dict[str, Experiment] = {}
-
-
-def register(name: str, description: str, config_cls: type, run_fn: Callable, validate: Callable) -> Experiment:
-    """Register (or replace) an experiment; returns it."""
-    if not dataclasses.is_dataclass(config_cls):
-        raise TypeError(f"config_cls of {name!r} must be a dataclass, got {config_cls!r}")
-    exp = Experiment(name, description, config_cls, run_fn, validate)
-    _REGISTRY[name] = exp
-    return exp
-
-
-def load_studies() -> None:
-    """Import the study modules so that they register themselves."""
-    for mod in STUDY_MODULES:
-        try:
-            importlib.import_module(mod)
-        except ModuleNotFoundError as exc:
-            if exc.name != mod:
-                raise
-
-
-def get(name: str) -> Experiment:
-    load_studies()
-    if name not in _REGISTRY:
-        raise UnknownExperimentError(f"unknown experiment {name!r}; known: {', '.join(sorted(_REGISTRY))}")
-    return _REGISTRY[name]
-
-
-def names() -> list:
-    load_studies()
-    return sorted(_REGISTRY)
-
-
-def describe() -> list:
-    """``[(name, description), ...]`` sorted by name."""
-    return [(n, _REGISTRY[n].description) for n in names()]
 
 
 # ============================================================================ configuration
@@ -570,9 +512,6 @@ def _figure(logger, hist: dict, kind: str, metrics: dict) -> None:
     logger.figure("figures/run", fig)
 
 
-#: the controllers of ``mppt`` (``all``: every one) and its default
-MPPT_CONTROLLERS = ("adm", "bdm", "pi")
-
 
 def validate_mppt(cfg: MPPTConfig, opts: RunOptions = RunOptions()) -> MPPTConfig:
     """The checks of an ``mppt`` run before any work (``trainers.validation``); writes nothing.
@@ -591,12 +530,14 @@ def _validated(cfg: MPPTConfig, opts: RunOptions) -> tuple:
     from .checkpoint import read_run_manifest
     from .config import check
     from .controllers import ControllerError
+    from .registry import controller_names
     from .validation import (check_case, check_number, check_output_dir, check_resume_folder, check_settings,
                              check_slip, expand_controllers)
 
     cfg = check(cfg)
     manifest = None
-    kinds = expand_controllers(opts.controllers, default=("adm",), every=MPPT_CONTROLLERS)
+    every = controller_names("dfig")       # the registered DFIG controllers (``all``)
+    kinds = expand_controllers(opts.controllers, default=("adm",), every=every)
     if opts.resume is not None:
         if len(kinds) != 1:
             raise ControllerError(f"--resume continues one run: give the controller of that run, got "
@@ -604,7 +545,7 @@ def _validated(cfg: MPPTConfig, opts: RunOptions) -> tuple:
         check_resume_folder(opts.resume)
         manifest = read_run_manifest(opts.resume)
         if not opts.controllers:    # a resumed run continues with the controller its checkpoint names
-            kinds = expand_controllers((manifest.get("controller"),), default=("adm",), every=MPPT_CONTROLLERS)
+            kinds = expand_controllers((manifest.get("controller"),), default=("adm",), every=every)
         check_resume(manifest, kinds[0], cfg)
     case = check_case(cfg.plant.case, "plant.case")
     p = cfg.plant
@@ -632,8 +573,8 @@ def run_mppt(cfg: MPPTConfig, opts: RunOptions = RunOptions()) -> list:
                            sample_times=times) for k in kinds]
 
 
-register("mppt", "600 s of the paper wind profile on rps: ADM-MPC (or --controller all: ADM, BDM, PI), "
-         "Table 1 analogue, tracking errors, Vdc, weights", MPPTConfig, run_mppt, validate_mppt)
+register("mppt", "600 s of the paper wind profile on rps: ADM-MPC (or --controller all: every registered DFIG "
+         "controller), Table 1 analogue, tracking errors, Vdc, weights", MPPTConfig, run_mppt, validate_mppt)
 
 
 # ============================================================================ command line
@@ -782,9 +723,16 @@ def cli_run(args) -> int:
 
 
 def cli_list(args) -> int:
-    """``torchmpc list``: the registered experiments with one-line descriptions."""
+    """``torchmpc list``: the registered experiments, then the registered controllers, with
+    one-line descriptions (``trainers.registry``)."""
+    from .registry import controller, controller_names
+
     rows = describe()
-    width = max((len(n) for n, _ in rows), default=0)
+    ctrl = [(n, f"{controller(n).label}: {controller(n).description}") for n in controller_names()]
+    width = max((len(n) for n, _ in rows + ctrl), default=0)
     for n, d in rows:
+        print(f"{n:<{width}}  {d}")
+    print("\ncontrollers (--controller):")
+    for n, d in ctrl:
         print(f"{n:<{width}}  {d}")
     return 0

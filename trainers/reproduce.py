@@ -377,14 +377,16 @@ def _eig_rows(m: dict) -> list[str]:
 
 
 def _mppt_section(res: dict, quick: bool, out_dir: Path) -> list[str]:
+    from trainers.registry import controller
+
     lines = _section_header("mppt", "2. mppt: MPPT tracking under the paper's wind profile (paper Table 1)", res, quick)
     p = PAPER["mppt"]
     lines += ["Paper Table 1 (active power, pu):", "",
               "| t (s) | " + " | ".join(str(t) for t in p["times"]) + " |",
               "|---|" + "---|" * len(p["times"]),
               "| set point | " + " | ".join(f"{v:.4f}" for v in p["setpoint"]) + " |",
-              "| ADM-MPC | " + " | ".join(f"{v:.4f}" for v in p["adm"]) + " |",
-              "| BDM-MPC | " + " | ".join(f"{v:.4f}" for v in p["bdm"]) + " |", ""]
+              *(f"| {controller(k).label} | " + " | ".join(f"{v:.4f}" for v in p[k]) + " |" for k in ("adm", "bdm")),
+              ""]
     m = res["metrics"]
     if m:
         runs = m.get("runs", {})
@@ -392,7 +394,7 @@ def _mppt_section(res: dict, quick: bool, out_dir: Path) -> list[str]:
         if kinds:
             rows = {k: {int(r["t"]): r for r in runs[k].get("table1", [])} for k in kinds}
             ts = [t for t in p["times"] if any(t in rows[k] for k in kinds)]
-            reached = ", ".join(f"{'ADM-MPC' if k == 'adm' else 'BDM-MPC'} {_fmt(runs[k].get('duration_s'), 1)} s"
+            reached = ", ".join(f"{controller(k).label} {_fmt(runs[k].get('duration_s'), 1)} s"
                                 + (f" ({runs[k]['reason'].split(':')[0]})" if runs[k].get("reason") else "")
                                 for k in kinds)
             lines += [f"Ours ({m.get('duration_s')} s requested; simulated: {reached}; control sample "
@@ -403,11 +405,11 @@ def _mppt_section(res: dict, quick: bool, out_dir: Path) -> list[str]:
             lines.append("| Pref (plant MPPT) | " + " | ".join(f"{first[t]['pref']:.4f}" if t in first else "-"
                                                           for t in ts) + " |")
             for k in kinds:
-                lab = "ADM-MPC" if k == "adm" else "BDM-MPC"
+                lab = controller(k).label
                 lines.append(f"| {lab} | " + " | ".join(f"{rows[k][t]['p_total']:.4f}" if t in rows[k] else "-"
                                                         for t in ts) + " |")
             for k in kinds:
-                lab = "ADM-MPC" if k == "adm" else "BDM-MPC"
+                lab = controller(k).label
                 errs = [abs(rows[k][t]["p_err"]) for t in ts if t in rows[k]]
                 pe = [abs(a - b) for a, b in zip(p["adm" if k == "adm" else "bdm"], p["setpoint"])]
                 lines.append("")
@@ -421,7 +423,7 @@ def _mppt_section(res: dict, quick: bool, out_dir: Path) -> list[str]:
             lines.append("")
         lines += _figs(m, "mppt", out_dir) + [""]
     if m:
-        short = [f"{'ADM-MPC' if k == 'adm' else 'BDM-MPC'} stopped at {r.get('duration_s', 0):.1f} s "
+        short = [f"{controller(k).label} stopped at {r.get('duration_s', 0):.1f} s "
                  f"({(r.get('reason') or '').split(':')[0]})"
                  for k, r in (m.get("runs") or {}).items()
                  if r.get("duration_s") is not None and m.get("duration_s") and r["duration_s"] < m["duration_s"] - 1e-6]
