@@ -132,7 +132,7 @@ def test_cli_resume_with_two_controllers_is_bad_input(work, capsys):
     before = _tree(work)
     assert main(["run", "mppt", "--resume", str(run), "--controller", "all", "--no-progress"]) == 2
     err = capsys.readouterr().err
-    assert "ControllerError: --resume continues one run" in err and "adm, bdm, pi" in err
+    assert "ControllerError: --resume continues one run" in err and "adm, bdm, fixed, pi" in err
     assert _tree(work) == before
 
 
