@@ -48,7 +48,8 @@ stored inputs of the last prediction), the metric accumulators and the figure hi
 tensors and plain containers (``torch.load(weights_only=True)``), with ``checkpoint_meta`` and the
 simulated time as the checkpoint's ``meta``. Resuming
 (``resume_from``) rebuilds the env with ``env.reset(seed)`` (the same wind series) and overwrites
-that state (``env.unwrapped.set_state``, the counterpart of the checkpoint's ``get_state``): the rest of the run is bit-identical to the uninterrupted one (tested).
+that state (``env.unwrapped.set_state``, the counterpart of the checkpoint's ``get_state``): the
+rest of the run is bit-identical to the uninterrupted one (tested).
 
 Ctrl-C: the loop runs inside ``trainers.checkpoint.InterruptGuard``; the first SIGINT ends the run
 at the next sample with a checkpoint, ``reason="interrupted"`` and the logs closed by the caller.
