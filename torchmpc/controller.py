@@ -100,6 +100,8 @@ class ADMMPC(BankController):
         self.register_buffer("p_hy", torch.zeros(B, n, self.ny, dtype=dt))
         self.register_buffer("p_R", torch.zeros(B, self.Np, self.ny, dtype=dt))
         self.register_buffer("p_valid", torch.zeros((), dtype=torch.bool))
+        if config.output_constraint is not None:       # the measured current of the last prediction
+            self.register_buffer("p_i", torch.zeros(B, self.ni, dtype=dt))
         self._true, self._false = torch.ones((), dtype=torch.bool), torch.zeros((), dtype=torch.bool)
         self._graph = None
         self.backend = config.backend
@@ -161,22 +163,29 @@ class ADMMPC(BankController):
             x0, prior = x0[:1], prior[:1]
         self.network.init_from_prior(x0, prior)
 
-    def _predict(self, feat, x, up, hx, hy, R):
-        """Weights and MPC solve with the autograd graph from the network parameters; ``(w, res)``."""
+    def _predict(self, feat, x, up, hx, hy, R, i_T=None):
+        """Weights and MPC solve with the autograd graph from the network parameters; ``(w, res)``
+        (``i_T``: the measured current, for an output constraint only)."""
         with torch.enable_grad():
             w = self._net(feat)
-            res = self._mpc(w, x, up, hx, hy, R, models=self._models)
+            if i_T is None:
+                res = self._mpc(w, x, up, hx, hy, R, models=self._models)
+            else:
+                res = self._mpc(w, x, up, hx, hy, R, models=self._models, i_meas=i_T)
         return w, res
 
-    def _decide(self, y, R, slip, e, x, h_x, h_y, features=None):
+    def _decide(self, y, R, slip, e, x, h_x, h_y, features=None, i_T=None):
         feat = self.features(y, R, slip, e) if features is None else features
         bf = self._buffers
         up = bf["u_prev"]
-        w, res = self._predict(feat, x, up, h_x, h_y, R)
+        oc = self._mpc.output_constraint is not None
+        w, res = self._predict(feat, x, up, h_x, h_y, R, i_T if oc else None)
         object.__setattr__(self, "_graph", (w, res))   # (nn.Module.__setattr__ costs ~3 us)
         # stored by reference: none of these tensors is modified in place afterwards
         bf["p_feat"], bf["p_x"], bf["p_up"], bf["p_hx"], bf["p_hy"] = feat, x, up, h_x, h_y
         bf["p_R"] = R.clone()             # the caller's reference tensor may be changed in place
+        if oc:
+            bf["p_i"] = i_T.clone()
         bf["p_valid"] = self._true
         self.note_rebind()
         return w, feat, res
@@ -282,7 +291,8 @@ class ADMMPC(BankController):
         if pv is self._false or (pv is not self._true and not pv.item()):
             return None
         if self._graph is None:  # after restore: rebuild the graph from the stored inputs
-            self._graph = self._predict(self.p_feat, self.p_x, self.p_up, self.p_hx, self.p_hy, self.p_R)
+            self._graph = self._predict(self.p_feat, self.p_x, self.p_up, self.p_hx, self.p_hy, self.p_R,
+                                        self.p_i if "p_i" in self._buffers else None)
         w, res = self._graph
         object.__setattr__(self, "_graph", None)
         if self._record:
@@ -317,8 +327,12 @@ class BDMMPC(BankController):
         self.weighting = BayesianWeighting(self.n, K=K, delta=config.bayes_delta, batch=batch, dtype=bank.dtype)
         self.backend = config.backend
 
-    def _decide(self, y, R, slip, e, x, h_x, h_y, features=None):
+    def _decide(self, y, R, slip, e, x, h_x, h_y, features=None, i_T=None):
         w = self.weighting.update(e)
+        mpc = self._modules["mpc"]
         with torch.no_grad():
-            res = self._modules["mpc"](w, x, self._buffers["u_prev"], h_x, h_y, R)
+            if mpc.output_constraint is None:
+                res = mpc(w, x, self._buffers["u_prev"], h_x, h_y, R)
+            else:
+                res = mpc(w, x, self._buffers["u_prev"], h_x, h_y, R, i_meas=i_T)
         return w, None, res

@@ -21,7 +21,7 @@ from .bank import ModelBank
 from .errors import NonFiniteError, ShapeError, UnknownOptionError
 from .estimation import KalmanBank, NoiseModel
 from .learning import GRADIENT_PATHS
-from .mpc import MultipleModelMPC
+from .mpc import MultipleModelMPC, OutputConstraint
 from .storage import RebindCounted
 from .weighting import BayesianWeighting, check_output_bound
 
@@ -94,6 +94,11 @@ class ControllerConfig:
         ADM-MPC only, beyond the paper: bound the network's own pre-softmax outputs to
         ``(-c, c)`` (``torchmpc.weighting.BPWeightingNetwork(output_bound=c)``), so the weights
         cannot saturate on one model. None (default): the paper's unbounded outputs.
+    output_constraint : torchmpc.mpc.OutputConstraint or None
+        Beyond the paper: soft bounds on combinations of each member's predicted state and stator
+        current (e.g. the DFIG's rotor current; ``torchmpc.mpc`` module docstring, "Output
+        constraints"). None (default): none. The compiled kernel does not cover it (``"auto"``
+        runs torch).
     backend : str
         The online step of ADM-MPC and BDM-MPC: ``"compiled"`` (the numba kernel of
         :mod:`torchmpc.kernel`, in place on the module's parameters and buffers), ``"torch"`` (the
@@ -128,9 +133,13 @@ class ControllerConfig:
     seed: int = 0
     prior_width: Optional[object] = None
     output_bound: Optional[float] = None
+    output_constraint: Optional[OutputConstraint] = None
     backend: str = "auto"
 
     def __post_init__(self):
+        if self.output_constraint is not None and not isinstance(self.output_constraint, OutputConstraint):
+            raise ShapeError(f"output_constraint: expected None or a torchmpc.mpc.OutputConstraint, got "
+                             f"{type(self.output_constraint).__name__}")
         if self.backend not in BACKENDS:
             raise UnknownOptionError(f"backend: expected one of {BACKENDS}, got {self.backend!r}")
         if self.path not in GRADIENT_PATHS:
@@ -183,7 +192,7 @@ class BankController(RebindCounted):
         self.mpc = MultipleModelMPC.from_bank(bank, W_y=config.W_y, W_u=config.W_u,
                                               u_min=config.u_min, u_max=config.u_max,
                                               x_states=tuple(config.x_states), W_x=tuple(config.W_x),
-                                              x_ref=config.x_ref)
+                                              x_ref=config.x_ref, output_constraint=config.output_constraint)
         self.kalman = KalmanBank(bank, batch=batch, noise=noise)
         dt = bank.dtype
         u0 = bank.u_op.mean(0).expand(batch, -1) if u0 is None else torch.as_tensor(u0, dtype=dt).expand(batch, self.nu)
@@ -377,8 +386,10 @@ class BankController(RebindCounted):
     def kernel_unsupported(self) -> list:
         """The options of this controller that the compiled kernel does not cover (empty: supported):
         a bank dtype other than float64, a zero move weight (its singularity test is the torch
-        layer's)."""
+        layer's), an output constraint."""
         bad = []
+        if self.mpc.output_constraint is not None:
+            bad.append("output_constraint")
         if self.bank.dtype != torch.float64:
             bad.append(f"dtype={self.bank.dtype}")
         if self.mpc.learn_cost:
@@ -408,7 +419,7 @@ class BankController(RebindCounted):
     def _torch_step(self, y, i_T, R, slip, features, loss) -> StepResult:
         """The reference step: ``KalmanBank``, the weighting and ``MultipleModelMPC.forward``."""
         h_x, h_y, x, e = self.estimate(y, i_T)
-        w, feat, res = self._decide(y, R, slip, e, x, h_x, h_y, features)
+        w, feat, res = self._decide(y, R, slip, e, x, h_x, h_y, features, i_T)
         bf = self._buffers
         u = bf["u_prev"] = _nograd(res.u)
         bf["h_x_prev"] = _nograd(h_x)

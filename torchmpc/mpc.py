@@ -93,21 +93,127 @@ Optional box bounds ``u_min <= u(k+i) <= u_max`` on the cumulative inputs of all
 (rotor-voltage limits): the box QP in the cumulative inputs, its safe fallback and its gradient
 are :func:`torchmpc.qp.bounded_solve` (the "Input bounds" section of :mod:`torchmpc.qp`).
 
+Output constraints (beyond the paper; :class:`OutputConstraint`)
+---------------------------------------------------------------
+Optional soft bounds ``z_min <= zbar(k+p) <= z_max`` on ``nz`` linear combinations of each
+member's predicted machine state and stator current, at the prediction steps ``p`` in ``steps``
+(default: every step ``1..Np``), on the weighted prediction (Eq. 29) like the outputs::
+
+    z_j(k+p) = T_x x_j(k+p|k) + T_i i_j(k+p|k),    zbar(k+p) = sum_j w_j z_j(k+p),
+    i_j(k+p|k) = i_meas + M_ii,j (x_j(k+p|k) - x_j(k|k))
+
+``rows = [T_x, T_i]`` (nz, nx + ni); the stator current of member ``j`` is predicted by its own
+interaction model (Eq. 20: the measured current plus the response of its own state, the other
+machines' part held over the horizon as ``h_x``, ``h_y`` are), so ``z_j(k|k)`` is
+``T_x x_j(k|k) + T_i i_meas`` exactly. For the DFIG the rotor current ``i_r = [-E'd/Xm + (Xm/Xrr)
+Iq, E'q/Xm + (Xm/Xrr) Id]`` is such a combination (``trainers.banks.rotor_current_constraint``:
+a polygon inscribed in ``|i_r| <= I_max``). ``zbar = Zfree_bar + Gz dU`` is affine in ``dU`` with
+the members' state prediction (``ModelBank.state_prediction``) mapped by the rows.
+
+Soft, as MATLAB's MPC toolbox makes output constraints by default: the violation ``s = z - w``,
+``w`` the nearest point of ``[z_min, z_max]``, is weighted by ``rho`` in the objective, ``J +
+sum s' diag(rho) s`` (the same convention as ``Wy``), per row and step. The QP stays feasible in
+any fault (the input box alone is always feasible); a row's violation at the optimum is its
+multiplier divided by ``rho`` (zero when the bound is not reached). Default ``rho = 1e5`` times
+the largest cost weight (MATLAB's default ECR weight rule; MATLAB uses one scalar slack for all
+rows, here each row and step has its own). In the variables ``(v, w)`` (``v`` the cumulative
+inputs of "Input bounds", ``z = A v + h``) the problem is the box QP::
+
+    min 1/2 v'Qv - q'v + 1/2 (A v + h - w)' diag(rho) (A v + h - w),   lb <= v <= ub,  z_min <= w <= z_max
+
+with the positive definite Hessian ``[[Q + A'RA, -A'R], [-RA, R]]`` (its Schur complement is
+``Q``), solved by the same :func:`torchmpc.qp.box_qp` with its exact termination, safe fallback
+and active-set gradient (:func:`torchmpc.qp.output_constrained_solve`); where the unconstrained
+solution meets every bound the answer is that solution. ``MPCResult.z_bar`` is ``zbar`` at the
+steps, ``z_active`` marks the rows at a bound (-1 lower, +1 upper: the rows whose violation is
+weighted). Without an ``OutputConstraint`` none of this code runs.
+
 Conventions: float64 by default; batch first; cost weights are the diagonals of ``Wy`` (per
 output) and ``Wu`` (per input move), each tiled over its horizon.
 """
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
 from typing import NamedTuple, Optional
 
 import torch
 from torch import Tensor, nn
 
 from .errors import NonFiniteError, ShapeError, SingularProblemError, UnknownOptionError
-from .qp import BoxQPResult, QPNotConvergedError, bounded_solve, box_qp, spd_solve
+from .qp import BoxQPResult, QPNotConvergedError, bounded_solve, box_qp, output_constrained_solve, spd_solve
 from .storage import RebindCounted
 
-__all__ = ["MultipleModelMPC", "MPCResult", "QPNotConvergedError", "BoxQPResult", "box_qp", "spd_solve"]
+__all__ = ["MultipleModelMPC", "MPCResult", "OutputConstraint", "QPNotConvergedError", "BoxQPResult", "box_qp",
+           "spd_solve"]
+
+#: the default soft-constraint weight, relative to the largest cost weight (module docstring)
+DEFAULT_ECR_FACTOR = 1e5
+
+
+@dataclass(frozen=True)
+class OutputConstraint:
+    """Soft bounds on linear combinations of the predicted state and stator current (module
+    docstring, "Output constraints").
+
+    Attributes
+    ----------
+    rows : tuple of tuple of float (nz, nx + ni)
+        ``[T_x, T_i]``: row ``r`` gives ``z_r = T_x[r] x + T_i[r] i`` of a member's machine state
+        ``x`` (bank order) and stator current ``i``.
+    z_min, z_max : tuple of float (nz,)
+        The bounds (``-inf`` / ``inf`` allowed, ``z_min <= z_max``).
+    steps : tuple of int
+        Prediction steps ``p`` (1..Np) where the bounds hold; empty (default): every step.
+    weight : float, tuple of float (nz,) or None
+        Weight ``rho`` > 0 of the squared violation (units of ``Wy``: per unit^-2 of ``z``); None
+        (default): ``1e5`` times the largest entry of ``W_y``, ``W_u`` and ``W_x``.
+
+    Raises
+    ------
+    ShapeError
+        Rows not a non-empty finite matrix, bounds or weights not one per row, ``z_min > z_max``,
+        NaN bounds, non-positive or non-finite weights, steps not distinct integers >= 1.
+    """
+
+    rows: tuple
+    z_min: tuple
+    z_max: tuple
+    steps: tuple = ()
+    weight: Optional[object] = None
+
+    def __post_init__(self):
+        try:
+            rows = torch.as_tensor(self.rows, dtype=torch.float64)
+            lo = torch.as_tensor(self.z_min, dtype=torch.float64)
+            hi = torch.as_tensor(self.z_max, dtype=torch.float64)
+        except (TypeError, ValueError, RuntimeError):
+            raise ShapeError(f"OutputConstraint: expected numeric rows (nz, nx + ni) and bounds (nz,), got "
+                             f"rows={self.rows!r}, z_min={self.z_min!r}, z_max={self.z_max!r}") from None
+        if rows.dim() != 2 or rows.numel() == 0 or not bool(torch.isfinite(rows).all()):
+            raise ShapeError(f"OutputConstraint.rows: expected a non-empty finite matrix (nz, nx + ni), got {self.rows!r}")
+        nz = rows.shape[0]
+        if lo.shape != (nz,) or hi.shape != (nz,):
+            raise ShapeError(f"OutputConstraint.z_min / z_max: expected {nz} bounds each (one per row), got shapes "
+                             f"{tuple(lo.shape)} and {tuple(hi.shape)}")
+        if bool(torch.isnan(lo).any() | torch.isnan(hi).any() | (lo > hi).any()):
+            raise ShapeError(f"OutputConstraint: expected z_min <= z_max without NaN, got {lo.tolist()}, {hi.tolist()}")
+        st = tuple(self.steps)
+        if any(isinstance(p, bool) or not isinstance(p, int) or p < 1 for p in st) or len(set(st)) != len(st):
+            raise ShapeError(f"OutputConstraint.steps: expected distinct prediction steps >= 1, got {self.steps!r}")
+        if self.weight is not None:
+            try:
+                w = torch.as_tensor(self.weight, dtype=torch.float64).reshape(-1)
+            except (TypeError, ValueError, RuntimeError):
+                raise ShapeError(f"OutputConstraint.weight: expected None, a float or {nz} floats, got {self.weight!r}") from None
+            if w.numel() not in (1, nz) or not bool(torch.isfinite(w).all()) or bool((w <= 0).any()):
+                raise ShapeError(f"OutputConstraint.weight: expected None, a positive float or {nz} positive floats, "
+                                 f"got {self.weight!r}")
+
+    @property
+    def nz(self) -> int:
+        """Number of constrained combinations (rows)."""
+        return len(self.rows)
 
 
 class MPCResult(NamedTuple):
@@ -138,6 +244,12 @@ class MPCResult(NamedTuple):
         where the safe fallback was returned (``on_qp_failure="fallback"``, module docstring).
         None: no QP was iterated (no bounds, or the unconstrained solution feasible in the whole
         batch; the answer is then exact).
+    z_bar : Tensor (B, len(steps), nz) or None
+        With an :class:`OutputConstraint`: the weighted prediction of the constrained rows at its
+        steps under ``dU``; else None.
+    z_active : Tensor (B, len(steps), nz) of int8 or None
+        With an :class:`OutputConstraint`: -1 / +1 where the row is at its lower / upper bound in
+        the QP's solution (its violation weighted), 0 elsewhere.
     """
 
     dU: Tensor
@@ -149,6 +261,8 @@ class MPCResult(NamedTuple):
     x_bar: Optional[Tensor] = None
     x_models: Optional[Tensor] = None
     converged: Optional[Tensor] = None
+    z_bar: Optional[Tensor] = None
+    z_active: Optional[Tensor] = None
 
 
 def _shape(name: str, t: Tensor, shape: tuple) -> None:
@@ -192,6 +306,14 @@ class MultipleModelMPC(RebindCounted):
         iterations: ``"fallback"`` (default) returns the documented safe action (module docstring,
         "Input bounds"), flags it in :attr:`MPCResult.converged` and counts it in
         :attr:`qp_fallbacks`; ``"raise"`` raises :class:`QPNotConvergedError`.
+    output_constraint : OutputConstraint, optional
+        Soft bounds on combinations of the members' predicted state and stator current (module
+        docstring, "Output constraints"); needs ``constraint_prediction`` and ``M_ii``.
+    constraint_prediction : torchmpc.bank.StatePrediction, optional
+        The members' prediction of their machine states ``0..nx-1``
+        (``ModelBank.state_prediction(range(nx))``).
+    M_ii : array-like (n, ni, nx), optional
+        Each member's own-state-to-current block (Eq. 20; ``ModelBank.M_ii``).
     dtype : torch.dtype
         float64 by default.
     """
@@ -199,6 +321,7 @@ class MultipleModelMPC(RebindCounted):
     def __init__(self, Phi, Theta, Lam, Psi, c, E, *, Np: int, Nu: int, W_y, W_u,
                  u_min=None, u_max=None, learn_cost: bool = False, qp_max_iter: int = 50,
                  on_qp_failure: str = "fallback", state_prediction=None, W_x=None, x_ref=None,
+                 output_constraint: Optional[OutputConstraint] = None, constraint_prediction=None, M_ii=None,
                  dtype: torch.dtype = torch.float64):
         super().__init__()
         t = lambda a: torch.as_tensor(a, dtype=dtype).detach().clone()  # noqa: E731
@@ -305,10 +428,77 @@ class MultipleModelMPC(RebindCounted):
             Cs = torch.kron(torch.tril(torch.ones(Nu, Nu, dtype=dtype)), torch.eye(nu, dtype=dtype))
             self.register_buffer("Cs", Cs)
             self.register_buffer("D", torch.linalg.inv(Cs).round())  # exact difference matrix
+        self.output_constraint = output_constraint
+        if output_constraint is not None:
+            self._init_output_constraint(output_constraint, constraint_prediction, M_ii, E, W_y, W_u, W_x, t)
+
+    def _init_output_constraint(self, oc, sp, M_ii, E, W_y, W_u, W_x, t) -> None:
+        """The operators of the constrained rows (module docstring, "Output constraints")."""
+        if not isinstance(oc, OutputConstraint):
+            raise ShapeError(f"output_constraint: expected an OutputConstraint, got {type(oc).__name__}")
+        if sp is None or M_ii is None:
+            raise ShapeError("output_constraint given without constraint_prediction and M_ii: pass the members' "
+                             "machine-state prediction (ModelBank.state_prediction(range(nx))) and ModelBank.M_ii, "
+                             "or use MultipleModelMPC.from_bank")
+        n, nx, nxa, nu, m, Np = self.n, self.nx, self.nxa, self.nu, self.m, self.Np
+        M_ii = t(M_ii)
+        if M_ii.dim() != 3 or M_ii.shape[0] != n or M_ii.shape[2] != nx:
+            raise ShapeError(f"M_ii: expected (n={n}, ni, nx={nx}), got {tuple(M_ii.shape)}")
+        ni = M_ii.shape[1]
+        rows = t(oc.rows)
+        nz = rows.shape[0]
+        if rows.shape[1] != nx + ni:
+            raise ShapeError(f"OutputConstraint.rows: expected {nz} rows of nx + ni = {nx + ni} entries ([x; i]), "
+                             f"got {tuple(rows.shape)}")
+        steps = tuple(oc.steps) or tuple(range(1, Np + 1))
+        if max(steps) > Np:
+            raise ShapeError(f"OutputConstraint.steps: expected prediction steps in 1..Np={Np}, got {oc.steps!r}")
+        Phs, Ths, Lms, Pss, cs = (t(getattr(sp, k)) for k in ("Phi", "Theta", "Lam", "Psi", "c"))
+        for name, a, cols in (("Phi", Phs, nxa), ("Theta", Ths, m), ("Lam", Lms, nu), ("Psi", Pss, nxa)):
+            _shape(f"constraint_prediction.{name}", a, (n, Np * nx, cols))
+        _shape("constraint_prediction.c", cs, (n, Np * nx))
+        Tx, Ti = rows[:, :nx], rows[:, nx:]
+        Cz = Tx + Ti @ M_ii                                         # (n, nz, nx): z = Cz x + Ti (i - M_ii x(k|k))
+        sel = torch.tensor([p - 1 for p in steps])
+        ns = len(steps)
+
+        def rows_of(a):                                             # (n, Np*nx, k) -> (n, ns*nz, k)
+            a = a.reshape(n, Np, nx, -1)[:, sel]
+            return torch.einsum("nzx,nsxk->nszk", Cz, a).reshape(n, ns * nz, -1)
+
+        Phz = rows_of(Phs)
+        Phz[:, :, :nx] -= (Ti @ M_ii).repeat(1, ns, 1)               # the held current term's state part
+        Zz = torch.cat((Phz, rows_of(Lms), rows_of(Pss) @ E, Ti.expand(n, nz, ni).repeat(1, ns, 1)), 2)
+        cz = rows_of(cs.unsqueeze(2)).squeeze(2)
+        #: constrained rows per step, the current size and the constrained prediction steps
+        self.nzc, self.ni_z, self.z_steps = nz, ni, steps
+        self.register_buffer("Zz_c", torch.cat((Zz, cz.unsqueeze(2)), 2).transpose(1, 2)
+                             .reshape(1, n * (Zz.shape[2] + 1), ns * nz).contiguous(), persistent=False)
+        self.register_buffer("Theta_z_flat", rows_of(Ths).reshape(1, n, ns * nz * m).contiguous(), persistent=False)
+        lo, hi = t(oc.z_min), t(oc.z_max)
+        if oc.weight is None:
+            wmax = max(float(W_y.max()), float(W_u.max()), float(W_x.max()) if W_x is not None and W_x.numel() else 0.0)
+            if not wmax > 0:
+                raise ShapeError("OutputConstraint.weight: the default (1e5 x the largest cost weight) needs a "
+                                 "positive cost weight; give the weight")
+            rho = torch.full((nz,), DEFAULT_ECR_FACTOR * wmax, dtype=lo.dtype)
+        else:
+            rho = t(oc.weight).reshape(-1).expand(nz).clone()
+        self.register_buffer("z_lo", lo.repeat(ns), persistent=False)
+        self.register_buffer("z_hi", hi.repeat(ns), persistent=False)
+        self.register_buffer("z_rho", rho.repeat(ns), persistent=False)
+        if not self.bounded:
+            inf = torch.full((m,), math.inf, dtype=lo.dtype)
+            self.register_buffer("lb", -inf, persistent=False)
+            self.register_buffer("ub", inf.clone(), persistent=False)
+            Cs = torch.kron(torch.tril(torch.ones(self.Nu, self.Nu, dtype=lo.dtype)), torch.eye(nu, dtype=lo.dtype))
+            self.register_buffer("Cs", Cs, persistent=False)
+            self.register_buffer("D", torch.linalg.inv(Cs).round(), persistent=False)
 
     # ------------------------------------------------------------------ construction
     @classmethod
-    def from_bank(cls, bank, W_y, W_u, *, x_states=(), W_x=(), x_ref=None, **kwargs) -> "MultipleModelMPC":
+    def from_bank(cls, bank, W_y, W_u, *, x_states=(), W_x=(), x_ref=None,
+                  output_constraint: Optional[OutputConstraint] = None, **kwargs) -> "MultipleModelMPC":
         """Build from a model bank exposing ``Phi, Theta, Lam, Psi, c, E, Np, Nu`` (``torchmpc.bank.ModelBank``).
 
         The dtype defaults to the bank's.
@@ -320,6 +510,9 @@ class MultipleModelMPC(RebindCounted):
         mean over the members of their operating points ``x_op`` at those states (0 for a
         disturbance state): exact for a one-member bank; for a multi-member bank set the actual
         pre-fault state with :meth:`set_state_reference`. Empty ``W_x`` (default): no state term.
+
+        ``output_constraint`` (module docstring, "Output constraints") takes its prediction from
+        ``bank.state_prediction(range(bank.nx))`` and ``bank.M_ii``.
         """
         kwargs.setdefault("dtype", getattr(bank, "dtype", bank.Phi.dtype))
         W_x = tuple(float(v) for v in torch.as_tensor(W_x, dtype=torch.float64).reshape(-1).tolist())
@@ -336,6 +529,9 @@ class MultipleModelMPC(RebindCounted):
                                      for i in sp.states])
         elif x_states:
             raise ShapeError(f"x_states {x_states} given without W_x: give one weight per state")
+        if output_constraint is not None:
+            kwargs.update(output_constraint=output_constraint, M_ii=bank.M_ii,
+                          constraint_prediction=bank.state_prediction(range(int(bank.nx))))
         return cls(bank.Phi, bank.Theta, bank.Lam, bank.Psi, bank.c, bank.E,
                    Np=int(bank.Np), Nu=int(bank.Nu), W_y=W_y, W_u=W_u,
                    state_prediction=sp, W_x=W_x if W_x else None, x_ref=x_ref, **kwargs)
@@ -446,7 +642,8 @@ class MultipleModelMPC(RebindCounted):
     # ------------------------------------------------------------------ forward
     def forward(self, weights: Tensor, x: Tensor, u_prev: Tensor, h_x: Tensor, h_y: Tensor,
                 r: Tensor, *, W_y: Optional[Tensor] = None, W_u: Optional[Tensor] = None,
-                models: bool = False, x_ref: Optional[Tensor] = None) -> MPCResult:
+                models: bool = False, x_ref: Optional[Tensor] = None,
+                i_meas: Optional[Tensor] = None) -> MPCResult:
         """Solve Eq. 30 for a batch.
 
         Parameters
@@ -465,6 +662,9 @@ class MultipleModelMPC(RebindCounted):
         x_ref : optional (ns,) or (B, ns)
             The regulated states' reference for this call (default: the module's,
             :meth:`set_state_reference`); only with the state-regulator term.
+        i_meas : optional (B, ni)
+            The measured stator current ``i(k)`` (absolute, the bank's frame); required with an
+            :class:`OutputConstraint` (module docstring), else not accepted.
 
         Returns
         -------
@@ -515,9 +715,13 @@ class MultipleModelMPC(RebindCounted):
         WTh = wy * Th                                                           # Wy Theta_bar
         K = torch.baddbmm(Wu, Th.transpose(1, 2), WTh)                          # (B, m, m)
         b = torch.bmm(WTh.transpose(1, 2), (R - yf).unsqueeze(2))               # (B, m, 1)
-        active = converged = None
+        active = converged = z_bar = z_active = None
         dU = spd_solve(K, b)                                                    # (B, m, 1)
-        if self.bounded:
+        if self.output_constraint is not None:
+            dU, active, converged, z_bar, z_active = self._constrained(weights, x, u_prev, h_x, i_meas, K, b, dU, B)
+        elif i_meas is not None:
+            raise ShapeError("i_meas given, but this MPC has no output constraint")
+        elif self.bounded:
             dU, active, converged, n_fail = bounded_solve(K, b, dU, u_prev, self.Cs, self.D, self.lb, self.ub,
                                                           self.Nu, self.qp_max_iter, self.on_qp_failure)
             self.qp_fallbacks += n_fail
@@ -529,7 +733,29 @@ class MultipleModelMPC(RebindCounted):
             y_models, x_models = self._models(x, u_prev, h_x, h_y, dU.reshape(B, m), B)
         return MPCResult(dU=dU, u=u, y_bar=y_bar, y_free=self._split(yf, B)[0],
                          y_models=y_models, active=active, x_bar=x_bar, x_models=x_models,
-                         converged=converged)
+                         converged=converged,
+                         z_bar=z_bar, z_active=z_active)
+
+    def _constrained(self, weights, x, u_prev, h_x, i_meas, K, b, dU, B):
+        """The solve with the output constraint (module docstring, "Output constraints"):
+        ``(dU, active or None, converged or None, z_bar (B, steps, nz), z_active)``."""
+        n, nu, m = self.n, self.nu, self.m
+        ni, ns, nz = self.ni_z, len(self.z_steps), self.nzc
+        if i_meas is None:
+            raise ShapeError(f"i_meas: the output constraint needs the measured stator current, shape ({B}, {ni}); "
+                             "got None")
+        _shape("i_meas", i_meas, (B, ni))
+        bf = self._buffers
+        zz = torch.cat((x, u_prev.unsqueeze(1).expand(B, n, nu), h_x, i_meas.unsqueeze(1).expand(B, n, ni),
+                        bf["_one"].expand(B, n, 1)), 2)
+        zf = torch.bmm((weights.unsqueeze(2) * zz).view(1, B, n * zz.shape[2]), bf["Zz_c"]).view(B, ns * nz)
+        Gz = torch.bmm(weights.unsqueeze(0), bf["Theta_z_flat"]).view(B, ns * nz, m)
+        dU, active, z_act, conv, n_fail = output_constrained_solve(
+            K, b, dU, u_prev, bf["Cs"], bf["D"], bf["lb"], bf["ub"], self.Nu, Gz, zf, bf["z_lo"], bf["z_hi"],
+            bf["z_rho"], self.qp_max_iter, self.on_qp_failure)
+        self.qp_fallbacks += n_fail
+        z_bar = torch.baddbmm(zf.unsqueeze(2), Gz, dU).view(B, ns, nz)
+        return dU, active if self.bounded else None, conv, z_bar, z_act.view(B, ns, nz)
 
     @staticmethod
     def _check_rank(K: Tensor) -> None:

@@ -279,6 +279,54 @@ def spd_solve(K: Tensor, b: Tensor) -> Tensor:
     return _SPDSolve.apply(K, b)
 
 
+def _active_set_solve(Q: Tensor, q: Tensor, lb: Tensor, ub: Tensor, v: Tensor, qp_max_iter: int,
+                      on_qp_failure: str, safe, what: str):
+    """The box QP ``min 1/2 x'Qx - q'x, lb <= x <= ub`` of a bounded solve: :func:`box_qp` on the
+    detached data from the start ``v`` (B, m), then one differentiable solve of the
+    equality-constrained problem on its active set (``Q``, ``q`` carry the graph); entries without
+    a KKT point get the safe fallback (the last projected iterate, or ``safe()`` (B, m) where it is
+    not finite) or ``QPNotConvergedError`` (``on_qp_failure="raise"``; ``what`` names the QP).
+    Returns ``(x (B, m, 1), at_upper, at_lower (B, m) bool, converged (B,) bool, fallbacks)``."""
+    B, m = q.shape
+    with torch.no_grad():
+        sol = box_qp(Q.detach(), q.detach(), lb, ub, v, qp_max_iter)
+        conv = sol.converged
+        n_fail = 0 if sol.iterations < qp_max_iter else int((~conv).sum())
+        if n_fail:
+            if on_qp_failure == "raise":
+                raise QPNotConvergedError(
+                    f"{what}: no KKT point after {qp_max_iter} projected-Newton "
+                    f"iterations for {n_fail} of {B} batch entries; expected convergence (increase "
+                    "qp_max_iter, or on_qp_failure='fallback' for the safe action)")
+            # safe action: the last projected iterate (lowest objective so far); where it is
+            # not finite, the caller's safe point
+            vf = sol.v
+            bad = ~torch.isfinite(vf).all(1, keepdim=True)
+            if bad.any():
+                vf = torch.where(bad, safe(), vf)
+            keep = conv.unsqueeze(1)
+            act_u = torch.where(keep, sol.at_upper, vf >= ub)
+            act_l = torch.where(keep, sol.at_lower, (vf <= lb) & (vf < ub))
+        else:
+            act_u, act_l = sol.at_upper, sol.at_lower
+    # One differentiable solve on the converged active set (fallback entries: on the face of
+    # the bounds the fallback point is at, for the derivative only).
+    A = act_u | act_l
+    In = ~A
+    vb = torch.where(act_u, ub, torch.where(act_l, lb, torch.zeros_like(v)))
+    eye = torch.eye(m, dtype=Q.dtype, device=Q.device)
+    M = Q * (In.unsqueeze(2) & In.unsqueeze(1)) + eye * A.unsqueeze(2)
+    rhs = torch.where(In, q - (Q @ vb.unsqueeze(2)).squeeze(2), vb)
+    if n_fail:
+        rhs = torch.where(bad, torch.zeros_like(rhs), rhs)              # no NaN into the graph
+        vs = spd_solve(M, rhs.unsqueeze(2))
+        # fallback entries: the value of the fallback point, the derivative of that face's solve
+        x = torch.where(conv.view(B, 1, 1), vs, vf.unsqueeze(2) + (vs - vs.detach()))
+    else:
+        x = spd_solve(M, rhs.unsqueeze(2))                               # (B, m, 1)
+    return x, act_u, act_l, conv, n_fail
+
+
 def bounded_solve(K: Tensor, b: Tensor, dU: Tensor, u_prev: Tensor, Cs: Tensor, D: Tensor, lb: Tensor, ub: Tensor,
                   Nu: int, qp_max_iter: int, on_qp_failure: str):
     """The bounded MPC solve (module docstring, "Input bounds"): for the unconstrained solution
@@ -294,45 +342,55 @@ def bounded_solve(K: Tensor, b: Tensor, dU: Tensor, u_prev: Tensor, Cs: Tensor, 
         v = (Cs @ dU.detach()).squeeze(2) + v0.detach()
         if not ((v > ub).any() or (v < lb).any()):
             return dU, torch.zeros(B, Nu, nu, dtype=torch.int8, device=K.device), None, 0
-        Q = D.T @ K.detach() @ D
-        q = (D.T @ b.detach()).squeeze(2) + (Q @ v0.detach().unsqueeze(2)).squeeze(2)
-        sol = box_qp(Q, q, lb, ub, v, qp_max_iter)
-        conv = sol.converged
-        n_fail = 0 if sol.iterations < qp_max_iter else int((~conv).sum())
-        if n_fail:
-            if on_qp_failure == "raise":
-                raise QPNotConvergedError(
-                    f"box-constrained MPC QP: no KKT point after {qp_max_iter} projected-Newton "
-                    f"iterations for {n_fail} of {B} batch entries; expected convergence (increase "
-                    "qp_max_iter, or on_qp_failure='fallback' for the safe action)")
-            # safe action: the last projected iterate (lowest objective so far); where it is
-            # not finite, the held input u_prev projected onto the box
-            vf = sol.v
-            bad = ~torch.isfinite(vf).all(1, keepdim=True)
-            if bad.any():
-                vf = torch.where(bad, torch.minimum(torch.maximum(v0.detach(), lb), ub), vf)
-            keep = conv.unsqueeze(1)
-            act_u = torch.where(keep, sol.at_upper, vf >= ub)
-            act_l = torch.where(keep, sol.at_lower, (vf <= lb) & (vf < ub))
-        else:
-            act_u, act_l = sol.at_upper, sol.at_lower
-    # One differentiable solve on the converged active set (fallback entries: on the face of
-    # the bounds the fallback point is at, for the derivative only).
-    A = act_u | act_l
-    In = ~A
-    vb = torch.where(act_u, ub, torch.where(act_l, lb, torch.zeros_like(v)))
     Q = D.T @ K @ D
     q = (D.T @ b).squeeze(2) + (Q @ v0.unsqueeze(2)).squeeze(2)
-    eye = torch.eye(m, dtype=K.dtype, device=K.device)
-    M = Q * (In.unsqueeze(2) & In.unsqueeze(1)) + eye * A.unsqueeze(2)
-    rhs = torch.where(In, q - (Q @ vb.unsqueeze(2)).squeeze(2), vb)
-    if n_fail:
-        rhs = torch.where(bad, torch.zeros_like(rhs), rhs)              # no NaN into the graph
-        vs = spd_solve(M, rhs.unsqueeze(2))
-        # fallback entries: the value of the fallback point, the derivative of that face's solve
-        v = torch.where(conv.view(B, 1, 1), vs, vf.unsqueeze(2) + (vs - vs.detach()))
-    else:
-        v = spd_solve(M, rhs.unsqueeze(2))                               # (B, m, 1)
+    v, act_u, act_l, conv, n_fail = _active_set_solve(
+        Q, q, lb, ub, v, qp_max_iter, on_qp_failure,
+        lambda: torch.minimum(torch.maximum(v0.detach(), lb), ub), "box-constrained MPC QP")
     dU = D @ (v - v0.unsqueeze(2))
     active = (act_u.to(torch.int8) - act_l.to(torch.int8)).view(B, Nu, nu)
     return dU, active, conv, n_fail
+
+
+def output_constrained_solve(K: Tensor, b: Tensor, dU: Tensor, u_prev: Tensor, Cs: Tensor, D: Tensor, lb: Tensor,
+                             ub: Tensor, Nu: int, Gz: Tensor, zf: Tensor, z_lo: Tensor, z_hi: Tensor, rho: Tensor,
+                             qp_max_iter: int, on_qp_failure: str):
+    """The MPC solve with soft output constraints (module docstring, "Output constraints").
+
+    ``dU = K^-1 b`` (B, m, 1) is the unconstrained solution, ``z = zf + Gz dU`` (``zf`` (B, c),
+    ``Gz`` (B, c, m)) the constrained rows, ``z_lo <= z <= z_hi`` (c,) their soft bounds with the
+    weights ``rho`` (c,) > 0, ``lb <= v <= ub`` (m,) the hard input box on ``v = Cs dU + v0``
+    (infinite without input bounds). The box QP in ``(v, w)`` (``w`` in ``[z_lo, z_hi]``) is solved
+    by :func:`box_qp` and differentiated on its active set (:func:`_active_set_solve`).
+    Returns ``(dU (B, m, 1), active (B, Nu, nu) int8, z_active (B, c) int8, converged (B,) bool or
+    None, fallbacks)``; where ``v`` and ``z`` of the unconstrained solution are inside their bounds
+    in the whole batch, that solution itself (``converged`` None)."""
+    B, m = K.shape[0], K.shape[1]
+    nu, c = m // Nu, zf.shape[1]
+    v0 = u_prev.repeat(1, Nu)                                            # (B, m)
+    with torch.no_grad():
+        v = (Cs @ dU.detach()).squeeze(2) + v0.detach()
+        z = zf.detach() + (Gz.detach() @ dU.detach()).squeeze(2)
+        if not ((v > ub).any() or (v < lb).any() or (z > z_hi).any() or (z < z_lo).any()):
+            return (dU, torch.zeros(B, Nu, nu, dtype=torch.int8, device=K.device),
+                    torch.zeros(B, c, dtype=torch.int8, device=K.device), None, 0)
+    Q = D.T @ K @ D
+    q = (D.T @ b).squeeze(2) + (Q @ v0.unsqueeze(2)).squeeze(2)
+    A = Gz @ D                                                           # z = A v + h
+    h = zf - (A @ v0.unsqueeze(2)).squeeze(2)
+    rA = rho.unsqueeze(1) * A                                            # (B, c, m)
+    H = torch.cat((torch.cat((Q + A.transpose(1, 2) @ rA, -rA.transpose(1, 2)), 2),
+                   torch.cat((-rA, torch.diag(rho).expand(B, c, c)), 2)), 1)
+    qa = torch.cat((q - (rA.transpose(1, 2) @ h.unsqueeze(2)).squeeze(2), rho * h), 1)
+    lo, hi = torch.cat((lb, z_lo)), torch.cat((ub, z_hi))
+
+    def safe():
+        vs = torch.minimum(torch.maximum(v0.detach(), lb), ub)
+        zs = torch.nan_to_num((A.detach() @ vs.unsqueeze(2)).squeeze(2) + h.detach())
+        return torch.cat((vs, torch.minimum(torch.maximum(zs, z_lo), z_hi)), 1)
+
+    x, act_u, act_l, conv, n_fail = _active_set_solve(H, qa, lo, hi, torch.cat((v, z), 1), qp_max_iter,
+                                                      on_qp_failure, safe, "output-constrained MPC QP")
+    dU = D @ (x[:, :m] - v0.unsqueeze(2))
+    act = act_u.to(torch.int8) - act_l.to(torch.int8)
+    return dU, act[:, :m].reshape(B, Nu, nu), act[:, m:], conv, n_fail

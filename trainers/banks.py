@@ -92,6 +92,16 @@ input-output behaviour up to the input rotation; tested). SG members are unchang
 is their rotor). The controller must then see the measured current and apply its rotor voltage in
 the frame that puts the *measured* terminal voltage at ``phi_ref`` (``trainers.controllers``).
 
+Rotor current (beyond the paper; :func:`rotor_current_constraint`). A DFIG member's blocks carry
+``Kr`` (2, nx + ni): the rotor current ``i_r = Kr [x; I_T]`` of ``envs.dfig.dfig_rotor_current``
+(``iqr = -E'd/Xm + (Xm/Xrr) Iq``, ``idr = E'q/Xm + (Xm/Xrr) Id``: linear, so its Jacobian by a
+central difference is exact to rounding), in the member's frame (``Kr' = r Kr blockdiag(T', r')``;
+both parts commute with the rotation, so ``Kr`` is the same in every frame).
+:func:`rotor_current_constraint` turns it into the MPC's soft output constraint
+(``torchmpc.mpc.OutputConstraint``) on a regular polygon of ``sides`` sides inscribed in the
+circle ``|i_r| <= I_max``: ``sides/2`` two-sided rows ``|[cos a_k, sin a_k] i_r| <= I_max cos(pi/sides)``,
+``a_k = 2 pi k / sides``.
+
 Caching: the linearisations (about 0.1-0.5 s each) are cached in this process only
 (``functools.lru_cache`` keyed on the case name, the slip and the generator) when the case is
 given by name; nothing is written to disk. :func:`clear_cache` empties it.
@@ -99,6 +109,7 @@ given by name; nothing is written to disk. :func:`clear_cache` empties it.
 from __future__ import annotations
 
 import functools
+import math
 import warnings
 from dataclasses import dataclass, field
 from typing import Optional, Sequence
@@ -106,7 +117,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 __all__ = ["BankInfo", "LocalModel", "build_bank", "local_model", "clear_cache", "DEFAULT_BANK_SLIPS",
-           "voltage_angle", "rotation", "voltage_frame", "SG_MODELS", "sg_variant"]
+           "voltage_angle", "rotation", "voltage_frame", "SG_MODELS", "sg_variant", "rotor_current_constraint"]
 
 #: The paper's bank slips (Sec. 4.1).
 DEFAULT_BANK_SLIPS = (0.2, 0.1, 0.01, -0.1, -0.2)
@@ -127,7 +138,8 @@ class LocalModel:
     slip_reached : float or None
         For a DFIG ``1 - omega_r0``; None for an SG.
     blocks : dict
-        ``A1, A2, B, C1, C2, M_ii, x0, u0, y0, I_T0, Bd`` (Eq. 9, 18-19; machine base).
+        ``A1, A2, B, C1, C2, M_ii, x0, u0, y0, I_T0, Bd`` (Eq. 9, 18-19; machine base); a DFIG's
+        also ``Kr``, its rotor current on ``[x; I_T]`` (module docstring).
     s_mach : float
         Machine rating, MVA.
     state_names : tuple of str
@@ -259,6 +271,8 @@ def voltage_frame(lm: LocalModel, reference: float = 0.0) -> LocalModel:
     nb = dict(A1=T @ b["A1"] @ T.T, A2=T @ b["A2"] @ r.T, B=T @ b["B"] @ r.T, C1=b["C1"] @ T.T,
               C2=b["C2"] @ r.T, M_ii=r @ b["M_ii"] @ T.T, x0=T @ b["x0"], u0=r @ b["u0"],
               y0=np.array(b["y0"], dtype=float), I_T0=r @ b["I_T0"], Bd=T @ b["Bd"])
+    if "Kr" in b:
+        nb["Kr"] = r @ b["Kr"] @ np.block([[T.T, np.zeros((3, 2))], [np.zeros((2, 3)), r.T]])
     for v in nb.values():
         v.setflags(write=False)
     return dataclasses.replace(lm, blocks=nb, frame_angle=float(lm.frame_angle + phi))
@@ -273,6 +287,56 @@ def _mech_column(kind: str, p, x0, i0, u0, m0: float) -> np.ndarray:
         from envs.sg import sg_derivatives as f
     d = (np.asarray(f(x0, i0, u0, m0 + h, p)) - np.asarray(f(x0, i0, u0, m0 - h, p))) / (2 * h)
     return d.reshape(-1, 1)
+
+
+def _rotor_current_rows(p, x0, i0) -> np.ndarray:
+    """``d i_r / d[x; I_T]`` (2, nx + 2) of ``envs.dfig.dfig_rotor_current`` by central differences
+    (the map is linear: exact to rounding)."""
+    from envs.dfig import dfig_rotor_current
+
+    z0 = np.concatenate([np.asarray(x0, dtype=float), np.asarray(i0, dtype=float)])
+    nx = len(x0)
+    cols = []
+    for k in range(len(z0)):
+        e = np.zeros_like(z0)
+        e[k] = 1e-3
+        zp, zm = z0 + e, z0 - e
+        cols.append((np.asarray(dfig_rotor_current(zp[:nx], zp[nx:], p))
+                     - np.asarray(dfig_rotor_current(zm[:nx], zm[nx:], p))) / 2e-3)
+    return np.stack(cols, 1)
+
+
+def rotor_current_constraint(info, limit: float, sides: int = 8, steps=(), weight=None):
+    """The MPC's soft rotor-current constraint ``|i_r| <= limit`` (module docstring) for the DFIG
+    bank of ``info`` (:class:`BankInfo` of :func:`build_bank`): a ``torchmpc.mpc.OutputConstraint``
+    with the polygon of ``sides`` sides inscribed in the circle, at the prediction ``steps``
+    (empty: every step) with the violation weight ``weight`` (None: the layer's default).
+
+    Raises
+    ------
+    ValueError
+        Not a DFIG bank, members whose rotor-current rows differ, ``limit`` not positive and
+        finite, ``sides`` not an even integer >= 4.
+    """
+    from torchmpc.mpc import OutputConstraint
+
+    if info.kind != "dfig":
+        raise ValueError(f"rotor_current_constraint: expected a DFIG bank, got a {info.kind!r} bank")
+    if not (isinstance(limit, (int, float)) and math.isfinite(limit) and limit > 0):
+        raise ValueError(f"rotor_current_constraint: expected a positive finite current limit (pu), got {limit!r}")
+    if isinstance(sides, bool) or not isinstance(sides, int) or sides < 4 or sides % 2:
+        raise ValueError(f"rotor_current_constraint: expected an even number of sides >= 4, got {sides!r}")
+    Kr = info.models[0].blocks["Kr"]
+    for lm in info.models[1:]:
+        if not np.allclose(lm.blocks["Kr"], Kr, rtol=1e-9, atol=1e-12):
+            raise ValueError("rotor_current_constraint: the members' rotor-current rows differ (members of "
+                             "different machines)")
+    a = 2 * np.pi * np.arange(sides // 2) / sides
+    rows = np.stack([np.cos(a), np.sin(a)], 1) @ Kr
+    bound = float(limit) * math.cos(math.pi / sides)
+    k = sides // 2
+    return OutputConstraint(rows=tuple(map(tuple, rows.tolist())), z_min=(-bound,) * k, z_max=(bound,) * k,
+                            steps=tuple(steps), weight=weight)
 
 
 def _unit(plant, generator: str):
@@ -339,6 +403,8 @@ def _compute_local(case, slip: Optional[float], generator: str) -> LocalModel:
     Bd = _mech_column(kind, unit.p, loc["x0"], loc["I_T0"], loc["u0"], m0)
     blocks = {k: np.array(loc[k], dtype=float) for k in ("A1", "A2", "B", "C1", "C2", "M_ii", "x0", "u0", "y0", "I_T0")}
     blocks["Bd"] = Bd
+    if kind == "dfig":
+        blocks["Kr"] = _rotor_current_rows(unit.p, loc["x0"], loc["I_T0"])
     for v in blocks.values():
         v.setflags(write=False)
     return LocalModel(

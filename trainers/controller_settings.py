@@ -122,6 +122,14 @@ class ControllerSettings:
         (``torchmpc.weighting.BPWeightingNetwork(output_bound=c)``), against the lock-out of the
         weights onto one model under turbulent wind (``trainers/studies/lockout.md``). None: the
         paper's unbounded network.
+    rotor_current_limit_pu : float, "auto" or None
+        DFIG MPC only, beyond the paper: the soft rotor-current constraint ``|i_r| <= limit`` (pu,
+        machine base, stator referred) on the predicted rotor current of every prediction step
+        (``trainers.banks.rotor_current_constraint``: an inscribed octagon; ``torchmpc.mpc``,
+        "Output constraints"). ``"auto"`` (default): the RSC current limit of the plant's fault
+        ride-through (``envs.frt.FRTParams.i_rotor_max``) when its FRT is enabled, else none.
+        None: none. With the constraint the step runs the torch backend (``backend="compiled"``
+        raises).
     backend : str
         The MPC controllers' step, ADM-MPC and BDM-MPC alike (``torchmpc.controller.ControllerConfig.backend``): ``"auto"``
         (default: the compiled kernel where the configuration is supported, else torch),
@@ -159,6 +167,7 @@ class ControllerSettings:
     prior_width: Optional[object] = "auto"
     pll_hz: Optional[object] = "auto"
     output_bound: Optional[float] = 2.0
+    rotor_current_limit_pu: Optional[object] = "auto"
     backend: str = "auto"
 
     def __post_init__(self):
@@ -181,6 +190,10 @@ class ControllerSettings:
             check_output_bound(self.output_bound)
         except ValueError as exc:
             raise ControllerError(str(exc)) from None
+        lim = self.rotor_current_limit_pu
+        if lim is not None and lim != "auto" and not (
+                isinstance(lim, (int, float)) and not isinstance(lim, bool) and math.isfinite(lim) and lim > 0):
+            raise ControllerError(f"rotor_current_limit_pu: expected None, 'auto' or a positive current in pu, got {lim!r}")
         if self.gain_kind not in ("auto", "one_step", "horizon", "dc"):
             raise ControllerError(f"gain_kind: expected auto, one_step, horizon or dc, got {self.gain_kind!r}")
 

@@ -238,13 +238,22 @@ class MPCAdapter(Adapter):
         W_y = tuple(settings.W_y)[:bank.ny]
         W_y = W_y + (0.0,) * (bank.ny - len(W_y))   # extra measured outputs (sg_model="speed"): filter only
         W_u = tuple(settings.W_u)[:nu]
+        oc = None
+        lim_i = settings.rotor_current_limit_pu if self.machine == "dfig" else None
+        if lim_i == "auto":
+            frts = [u.frt for u in plant.dfig_units if u.name in gens]
+            lim_i = min(float(f.i_rotor_max) for f in frts) if all(f.enabled for f in frts) else None
+        if lim_i is not None:
+            from .banks import rotor_current_constraint
+
+            oc = rotor_current_constraint(info, float(lim_i))
         cfg = ControllerConfig(W_y=W_y, W_u=W_u, eta=DEFAULT_ETA if settings.eta is None else settings.eta, alpha=settings.alpha, path=settings.path,
                                W_x=tuple(settings.W_x), x_states=tuple(settings.x_ref_states),
                                n_hidden=settings.n_hidden, gain_kind="one_step",
                                bayes_K=settings.bayes_K, bayes_delta=settings.bayes_delta, seed=settings.seed,
                                prior_width=settings.prior_width if kind == "adm" else None,
                                output_bound=settings.output_bound if kind == "adm" else None,
-                               backend=settings.backend, **bounds)
+                               output_constraint=oc, backend=settings.backend, **bounds)
         self.config = cfg
         noise = NoiseModel(q_machine=settings.q_machine, q_disturbance=settings.q_disturbance, r=settings.r_noise)
         # preallocated buffers shared with torch (torch.from_numpy: no copies per step)
