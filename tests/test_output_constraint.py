@@ -285,3 +285,101 @@ def test_controllers_run_the_constraint_on_torch_and_compiled_refuses(bank):
         torch.testing.assert_close(ref.u, res.u, rtol=0, atol=1e-12)
     with pytest.raises(UnknownOptionError):
         ADMMPC(bank, 1, ControllerConfig(output_constraint=oc, backend="compiled"))
+
+
+# ------------------------------------------------------------------ the DFIG (trainers wiring)
+def test_rotor_current_rows_are_the_plants_rotor_current_in_every_member_frame():
+    """``Kr`` of every member of the voltage-oriented DFIG bank maps ``[x; I_T]`` (its frame) to
+    ``envs.dfig.dfig_rotor_current`` rotated into that frame; the octagon's rows and bounds."""
+    from envs.dfig import dfig_rotor_current
+    from envs.system import Plant
+    from trainers.banks import build_bank, rotation, rotor_current_constraint
+
+    _, info = build_bank("rps", "WF", slips=(0.2, -0.1), Ts=0.01, Np=4, Nu=2, voltage_angle=0.3)
+    p = [u for u in Plant.from_case("rps").dfig_units if u.name == "WF"][0].p
+    rng = np.random.default_rng(0)
+    for lm in info.models:
+        x, i = rng.standard_normal(3), rng.standard_normal(2)
+        r = rotation(-lm.frame_angle)
+        T = np.eye(3)
+        T[1:, 1:] = r
+        np.testing.assert_allclose(lm.blocks["Kr"] @ np.concatenate([T @ x, r @ i]), r @ dfig_rotor_current(x, i, p),
+                                   rtol=1e-9, atol=1e-12)
+    oc = rotor_current_constraint(info, 1.2)
+    a = np.pi * np.arange(4) / 4
+    np.testing.assert_allclose(np.asarray(oc.rows), np.stack([np.cos(a), np.sin(a)], 1) @ info.models[0].blocks["Kr"])
+    assert oc.z_max == (1.2 * np.cos(np.pi / 8),) * 4 and oc.z_min == tuple(-v for v in oc.z_max)
+    with pytest.raises(ValueError, match="sides"):
+        rotor_current_constraint(info, 1.2, sides=5)
+    with pytest.raises(ValueError, match="limit"):
+        rotor_current_constraint(info, 0.0)
+
+
+def test_settings_rotor_current_limit_auto_follows_the_frt():
+    from envs.case import load_case
+    from envs.env import RPSEnv
+    from trainers.controller_settings import ControllerError, ControllerSettings
+    from trainers.controllers import make_controller
+
+    with pytest.raises(ControllerError, match="rotor_current_limit_pu"):
+        ControllerSettings(rotor_current_limit_pu=-1.0)
+    off = make_controller("bdm", RPSEnv("rps", duration=0.1, control_dt=0.01, external=["WF"], slip=0.1),
+                          ControllerSettings(warm_start_s=0.0))
+    assert off.ctrl.mpc.output_constraint is None and off.ctrl.backend == "compiled"
+    on = make_controller("bdm", RPSEnv(load_case("rps", frt=True), duration=0.1, control_dt=0.01, external=["WF"],
+                                       slip=0.1), ControllerSettings(warm_start_s=0.0))
+    oc = on.ctrl.mpc.output_constraint
+    assert oc is not None and on.ctrl.backend == "torch"
+    from envs.frt import FRTParams
+    assert oc.z_max[0] == pytest.approx(FRTParams().i_rotor_max * np.cos(np.pi / 8), rel=1e-15)
+
+
+@pytest.mark.slow
+def test_dfig_fault_rotor_current_constraint_closed_loop():
+    """rps with FRT, BDM-MPC at 1 ms, a 0.02-ohm fault at B3-1 (0.05-0.15 s), limit 1.0 pu.
+    Measured (this test's run): without the constraint the plant's rotor current reaches 1.2 pu in
+    the 10 ms after clearing; with it the plant stays within 1.0 pu from the clearing on, every
+    QP converges, and the predicted rotor current is inside the octagon (to the soft violation) at
+    every sample outside the fault and its clearing transient. In the fault itself the bound is
+    out of reach of the 0.5 pu rotor-voltage box (predicted violations of pu size) and the plant
+    exceeds it in both runs."""
+    from envs.case import load_case
+    from envs.dfig import dfig_rotor_current
+    from envs.env import RPSEnv
+    from envs.faults import BusFault
+    from trainers.controllers import ControllerSettings, make_controller
+
+    n_threads = torch.get_num_threads()
+    torch.set_num_threads(1)      # the reference's small ops crawl with threads on a shared machine
+    try:
+        out = {}
+        for lim in (None, 1.0):
+            env = RPSEnv(load_case("rps", frt=True), events=[BusFault("B3-1", 0.02, t_on=0.05, t_clear=0.15)],
+                         duration=0.3, control_dt=0.001, external=["WF"], slip=0.1)
+            ad = make_controller("bdm", env, ControllerSettings(rotor_current_limit_pu=lim, warm_start_s=0.5))
+            zs = []
+            ad.ctrl.mpc.register_forward_hook(lambda mod, a, res: zs.append(res.z_bar))
+            unit = [u for u in env.plant.dfig_units if u.name == "WF"][0]
+            names = env.observation_names
+            iq, id_ = names.index("WF.Iq"), names.index("WF.Id")
+            obs, _ = env.reset()
+            ts, irs = [], []
+            for _ in range(300):
+                obs, _, term, _, info = env.step(ad.act(obs))
+                assert not term
+                ts.append(info["t"])
+                irs.append(np.hypot(*dfig_rotor_current(info["x"][unit.i_m], np.array([obs[iq], obs[id_]]), unit.p)))
+            out[lim] = (np.array(ts), np.array(irs), zs, ad.ctrl.mpc.qp_fallbacks)
+    finally:
+        torch.set_num_threads(n_threads)
+    ts, ir0, _, _ = out[None]
+    _, ir1, zs, nfail = out[1.0]
+    after = ts > 0.15 + 1e-9
+    assert ir0[after].max() > 1.1
+    assert ir1[after].max() <= 1.0
+    assert nfail == 0 and len(zs) == 300
+    bound = np.cos(np.pi / 8)
+    viol = np.array([float((z.abs() - bound).clamp_min(0).max()) for z in zs])
+    quiet = (ts <= 0.05 + 1e-9) | (ts > 0.17 + 1e-9)
+    assert viol[quiet].max() <= 1e-3
+    assert viol[~quiet].max() > 0.1

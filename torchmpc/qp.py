@@ -280,16 +280,23 @@ def spd_solve(K: Tensor, b: Tensor) -> Tensor:
 
 
 def _active_set_solve(Q: Tensor, q: Tensor, lb: Tensor, ub: Tensor, v: Tensor, qp_max_iter: int,
-                      on_qp_failure: str, safe, what: str):
+                      on_qp_failure: str, safe, what: str, scale: Optional[Tensor] = None):
     """The box QP ``min 1/2 x'Qx - q'x, lb <= x <= ub`` of a bounded solve: :func:`box_qp` on the
     detached data from the start ``v`` (B, m), then one differentiable solve of the
     equality-constrained problem on its active set (``Q``, ``q`` carry the graph); entries without
     a KKT point get the safe fallback (the last projected iterate, or ``safe()`` (B, m) where it is
     not finite) or ``QPNotConvergedError`` (``on_qp_failure="raise"``; ``what`` names the QP).
+    ``scale`` (m,) > 0: :func:`box_qp` iterates on the scaled variables ``scale * x`` (the same
+    problem and solution, other units for its epsilon and Newton scaling).
     Returns ``(x (B, m, 1), at_upper, at_lower (B, m) bool, converged (B,) bool, fallbacks)``."""
     B, m = q.shape
     with torch.no_grad():
-        sol = box_qp(Q.detach(), q.detach(), lb, ub, v, qp_max_iter)
+        if scale is None:
+            sol = box_qp(Q.detach(), q.detach(), lb, ub, v, qp_max_iter)
+        else:
+            sol = box_qp(Q.detach() / (scale.unsqueeze(1) * scale), q.detach() / scale, lb * scale, ub * scale,
+                         v * scale, qp_max_iter)
+            sol = sol._replace(v=sol.v / scale)
         conv = sol.converged
         n_fail = 0 if sol.iterations < qp_max_iter else int((~conv).sum())
         if n_fail:
@@ -389,8 +396,12 @@ def output_constrained_solve(K: Tensor, b: Tensor, dU: Tensor, u_prev: Tensor, C
         zs = torch.nan_to_num((A.detach() @ vs.unsqueeze(2)).squeeze(2) + h.detach())
         return torch.cat((vs, torch.minimum(torch.maximum(zs, z_lo), z_hi)), 1)
 
+    # iterated in Jacobi-scaled variables: the rows' weights rho make the w block's curvature
+    # orders of magnitude above the inputs' (measured on the DFIG in a fault: stalls unscaled,
+    # 3 iterations scaled)
+    scale = torch.diagonal(H.detach(), dim1=1, dim2=2).mean(0).sqrt()
     x, act_u, act_l, conv, n_fail = _active_set_solve(H, qa, lo, hi, torch.cat((v, z), 1), qp_max_iter,
-                                                      on_qp_failure, safe, "output-constrained MPC QP")
+                                                      on_qp_failure, safe, "output-constrained MPC QP", scale)
     dU = D @ (x[:, :m] - v0.unsqueeze(2))
     act = act_u.to(torch.int8) - act_l.to(torch.int8)
     return dU, act[:, :m].reshape(B, Nu, nu), act[:, m:], conv, n_fail
