@@ -6,7 +6,8 @@ Main entry points (see ``torchmpc/README.md``):
 
 * :class:`~torchmpc.interaction.InteractionModel`, :class:`~torchmpc.bank.ModelBank`,
   :class:`~torchmpc.estimation.KalmanBank` -- models, bank, estimation (Eq. 16-28);
-* :class:`~torchmpc.mpc.MultipleModelMPC` -- the weighted multiple-model MPC layer (Eq. 29-31);
+* :class:`~torchmpc.mpc.MultipleModelMPC` -- the weighted multiple-model MPC layer (Eq. 29-31), with
+  :class:`~torchmpc.mpc.OutputConstraint` (soft bounds on predicted outputs, beyond the paper);
 * :mod:`~torchmpc.weighting` -- BP weighting network (Eq. 32-33) and baselines;
 * :mod:`~torchmpc.learning` -- online learning rule and gradient paths (Eq. 34-36);
 * :class:`~torchmpc.controller.ADMMPC`, :class:`~torchmpc.controller.BDMMPC` -- the controllers.
@@ -27,6 +28,7 @@ _EXPORTS = {
     "NoiseModel": "estimation",
     "MultipleModelMPC": "mpc",
     "MPCResult": "mpc",
+    "OutputConstraint": "mpc",
     "BPWeightingNetwork": "weighting",
     "BayesianWeighting": "weighting",
     "FixedWeighting": "weighting",
