@@ -1,9 +1,11 @@
 """Power-system cases: loading, validation and the frozen case objects.
 
 A *case* is the static description of a power system: buses, branches (lines and transformers),
-loads, shunts and generators with their dispatch. It is read from JSON (``envs/cases/*.json``,
-schema in ``envs/cases/README.md``) or from a dict, validated field by field, converted to per
-unit on the system base ``S_BASE = 100`` MVA, and returned as a frozen :class:`Case`.
+loads, shunts, static generators and generators with their dispatch. It is read from JSON
+(``envs/cases/*.json``, schema in ``envs/cases/README.md``) or from a dict, validated field by
+field, converted to per unit on the project's base ``S_BASE = 100`` MVA (from the case's own
+``s_base_mva``), and returned as a frozen :class:`Case`. MATPOWER, pandapower and PSS/E data are
+imported by :mod:`envs.io`.
 
 Public API
 ----------
@@ -35,7 +37,8 @@ listing the built-ins.
 
 Conventions
 -----------
-Per unit on ``S_BASE`` = 100 MVA and each bus's nominal kV for the network; generator ratings
+Per unit on ``S_BASE`` = 100 MVA and each bus's nominal kV for the network (a case's line data in
+pu are on its ``s_base_mva``, default 100, and converted to ``S_BASE``); generator ratings
 (``mva``) are the base of the machine's own per-unit parameters (``params``). Line charging ``b``
 is the *total* shunt susceptance of the pi section (``b/2`` at each end). A transformer's ``r``,
 ``x`` are given on its own rating ``mva`` and converted by ``z_sys = z_own * S_BASE / mva``.
@@ -57,13 +60,14 @@ from typing import Any, Mapping
 
 from envs.case_farm import T1_R, T1_REF_MVA, T1_X, make_farm_case
 from envs.case_model import (BUS_TYPES, CASES_DIR, GEN_KINDS, GENERATOR_BLOCKS, Q_MODES, TURBINE_MVA, TURBINE_MW,
-                             Branch, Bus, Case, FrozenMap, Generator, Load, Shunt, _unknown, nearest_name)
+                             Branch, Bus, Case, FrozenMap, Generator, Load, Shunt, StaticGenerator, _unknown,
+                             nearest_name)
 from envs.case_schema import _is_number, case_from_dict
 from envs.constants import S_BASE
 from envs.errors import CaseError, UnknownNameError
 
 __all__ = ["load_case", "list_cases", "case_from_dict", "make_farm_case", "nearest_name", "Case", "Bus", "Branch",
-           "Load", "Shunt", "Generator", "FrozenMap", "GENERATOR_BLOCKS", "TURBINE_MW", "TURBINE_MVA", "CASES_DIR",
+           "Load", "Shunt", "StaticGenerator", "Generator", "FrozenMap", "GENERATOR_BLOCKS", "TURBINE_MW", "TURBINE_MVA", "CASES_DIR",
            "BUS_TYPES", "GEN_KINDS", "Q_MODES", "S_BASE", "T1_R", "T1_X", "T1_REF_MVA"]
 
 

@@ -183,6 +183,32 @@ class Shunt:
 
 
 @dataclass(frozen=True)
+class StaticGenerator:
+    """A static generator (a converter-interfaced source without a dynamic model, pandapower's
+    ``sgen``, a MATPOWER generator at a PQ bus): a constant power ``mw + j mvar`` injected in the
+    power flow, a constant admittance ``-(P - jQ)/|V|^2`` (a negative load, with V from the power
+    flow) in dynamics.
+
+    Attributes
+    ----------
+    bus : str
+    mw, mvar : float
+        Injected active (MW) and reactive (Mvar, positive = generated) power.
+    name : str
+    """
+
+    bus: str
+    mw: float
+    mvar: float = 0.0
+    name: str = ""
+
+    @property
+    def s_pu(self) -> complex:
+        """Injected complex power in pu on S_BASE."""
+        return complex(self.mw, self.mvar) / S_BASE
+
+
+@dataclass(frozen=True)
 class Generator:
     """A generator: a synchronous machine (``sg``) or a DFIG (``dfig``, one turbine or an
     aggregated group of ``n_turbines`` identical turbines).
@@ -290,13 +316,20 @@ class Case:
     buses, branches, loads, shunts, generators : tuple
         In file order (generator order = the order of every per-generator array).
     s_base : float
-        System base in MVA (always 100: ``envs.constants.S_BASE``).
+        The case's own system base ``s_base_mva`` in MVA: the base of the per-unit line data it
+        was written in (and of its export, :func:`envs.io.to_pandapower`). The objects of the
+        case (branches, ``p_pu``, ...) are in pu on ``envs.constants.S_BASE`` = 100 MVA whatever
+        ``s_base``: the line data are converted when the case is read.
     f_hz : float
-        Nominal frequency in Hz (always 60: ``envs.constants.F_NOMINAL``, the frequency of the
-        plant's models).
+        Nominal frequency in Hz (``frequency_hz``, default 60): converts the physical line data
+        (``l_h_per_km``, ``c_f_per_km``) and is the frequency of the export. The dynamic plant's
+        models are written for ``envs.constants.F_NOMINAL`` = 60 Hz and refuse another
+        (:class:`envs.system.Plant` raises ``CaseError``); the power flow holds at any.
     source : Mapping
         The validated dictionary the case was built from (read-only; ``to_dict()`` gives a
         mutable deep copy).
+    static_generators : tuple[StaticGenerator, ...]
+        Constant-power injections without a dynamic model, in file order.
     """
 
     name: str
@@ -309,6 +342,7 @@ class Case:
     s_base: float = S_BASE
     f_hz: float = F_NOMINAL
     source: Mapping[str, Any] = field(default_factory=FrozenMap, repr=False, compare=False)
+    static_generators: tuple[StaticGenerator, ...] = ()
 
     # ---- look-ups ---------------------------------------------------------------------------
     @property

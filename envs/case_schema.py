@@ -14,7 +14,7 @@ from envs.constants import F_NOMINAL, S_BASE
 from envs.errors import CaseError
 
 from envs.case_model import (BUS_TYPES, GEN_KINDS, GENERATOR_BLOCKS, Q_MODES, TURBINE_MVA, Branch, Bus, Case,
-                             FrozenMap, Generator, Load, Shunt, _freeze, _unknown)
+                             FrozenMap, Generator, Load, Shunt, StaticGenerator, _freeze, _unknown)
 
 
 # --------------------------------------------------------------------------------------------
@@ -178,7 +178,7 @@ def _obj(v: Any, path: str) -> Mapping:
 
 
 _TOP_KEYS = {"name", "description", "s_base_mva", "frequency_hz", "buses", "branches", "loads",
-             "shunts", "generators", "notes"}
+             "shunts", "static_generators", "generators", "notes"}
 _BUS_KEYS = {"name", "kv", "type", "notes"}
 _LINE_PU = ("r", "x", "b")
 _LINE_PU_KM = ("r_per_km", "x_per_km", "b_per_km")
@@ -187,6 +187,7 @@ _BRANCH_KEYS = ({"name", "kind", "from", "to", "length_km", "mva", "mva_of", "ra
                 | set(_LINE_PU) | set(_LINE_PU_KM) | set(_LINE_PHYS))
 _LOAD_KEYS = {"name", "bus", "mw", "mvar", "notes"}
 _SHUNT_KEYS = {"name", "bus", "mvar", "mw", "notes"}
+_SGEN_KEYS = {"name", "bus", "mw", "mvar", "notes"}
 _GEN_KEYS = {"name", "kind", "bus", "mva", "n_turbines", "turbine_mva", "dispatch", "control",
              "notes"}
 _DISPATCH_KEYS = {"p_mw", "p_pu", "v_pu", "q_mode", "pf", "wind_ms", "q_min_mvar", "q_max_mvar"}
@@ -204,14 +205,8 @@ def case_from_dict(d: Mapping[str, Any], *, name: str | None = None) -> Case:
     if not isinstance(description, str):
         raise CaseError(f"description: expected a string, got {description!r}")
     s_base = _num(d, "s_base_mva", "case", kind="positive", default=S_BASE)
-    if s_base != S_BASE:
-        raise CaseError(f"case.s_base_mva: expected {S_BASE:g} (the project's system base, "
-                        f"envs.constants.S_BASE), got {s_base:g}")
     f_hz = _num(d, "frequency_hz", "case", kind="positive", default=F_NOMINAL)
-    if f_hz != F_NOMINAL:
-        raise CaseError(f"case.frequency_hz: expected {F_NOMINAL:g} (the plant's machine, converter "
-                        f"and control models are written for OMEGA0 = 2 pi {F_NOMINAL:g} rad/s, "
-                        f"envs.constants), got {f_hz:g}")
+    z_to_sys = S_BASE / s_base  # line impedance in pu on s_base_mva -> pu on S_BASE (charging: inverse)
 
     # ---- buses --------------------------------------------------------------------------
     buses: list[Bus] = []
@@ -360,16 +355,16 @@ def case_from_dict(d: Mapping[str, Any], *, name: str | None = None) -> Case:
             form = forms[0]
             length = _num(raw, "length_km", p, kind="positive", default=None)
             if form is _LINE_PU:
-                r = _num(raw, "r", p, kind="nonneg")
-                x = _num(raw, "x", p, kind="positive")
-                b = _num(raw, "b", p, kind="nonneg", default=0.0)
+                r = _num(raw, "r", p, kind="nonneg") * z_to_sys
+                x = _num(raw, "x", p, kind="positive") * z_to_sys
+                b = _num(raw, "b", p, kind="nonneg", default=0.0) / z_to_sys
             else:
                 if length is None:
                     raise CaseError(f"{p}.length_km: missing (expected a positive number with per-km data)")
                 if form is _LINE_PU_KM:
-                    r = _num(raw, "r_per_km", p, kind="nonneg") * length
-                    x = _num(raw, "x_per_km", p, kind="positive") * length
-                    b = _num(raw, "b_per_km", p, kind="nonneg", default=0.0) * length
+                    r = _num(raw, "r_per_km", p, kind="nonneg") * length * z_to_sys
+                    x = _num(raw, "x_per_km", p, kind="positive") * length * z_to_sys
+                    b = _num(raw, "b_per_km", p, kind="nonneg", default=0.0) * length / z_to_sys
                 else:
                     zb = kv_of[fb] ** 2 / S_BASE
                     w = 2.0 * math.pi * f_hz
@@ -412,10 +407,22 @@ def case_from_dict(d: Mapping[str, Any], *, name: str | None = None) -> Case:
         _check_keys(raw, _SHUNT_KEYS, p)
         shunts.append(Shunt(bus_ref(raw, "bus", p), _num(raw, "mvar", p), _num(raw, "mw", p, default=0.0),
                             _str(raw, "name", p, default=f"shunt{i}")))
+    sgens = []
+    sgen_names: set[str] = set()
+    for i, raw in enumerate(_list(d, "static_generators", required=False)):
+        p = f"static_generators[{i}]"
+        raw = _obj(raw, p)
+        _check_keys(raw, _SGEN_KEYS, p)
+        sname = _str(raw, "name", p, default=f"sgen{i}")
+        if sname in sgen_names:
+            raise CaseError(f"{p}.name: duplicate static generator name {sname!r}")
+        sgen_names.add(sname)
+        sgens.append(StaticGenerator(bus_ref(raw, "bus", p), _num(raw, "mw", p), _num(raw, "mvar", p, default=0.0),
+                                     sname))
     if not gens:
         raise CaseError("generators: expected at least one generator, got an empty list")
 
     src = copy.deepcopy(dict(d))
     src["name"] = case_name
     return Case(case_name, description, tuple(buses), tuple(branches), tuple(loads), tuple(shunts),
-                tuple(gens), S_BASE, f_hz, _freeze(src))
+                tuple(gens), s_base, f_hz, _freeze(src), tuple(sgens))

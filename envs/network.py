@@ -88,8 +88,8 @@ def assemble_ybus(n_nodes: int, elements: Sequence[SeriesElement],
 
 def shunt_vector(case: Case, load_admittance_from=None, n_nodes: int | None = None) -> np.ndarray:
     """Diagonal shunt admittances per bus (fixed shunts, plus the loads as constant admittances
-    ``(P - jQ)/|V|^2`` at the power-flow voltages when ``load_admittance_from`` is a
-    :class:`envs.powerflow.PowerFlowResult`)."""
+    ``(P - jQ)/|V|^2`` and the static generators as ``-(P - jQ)/|V|^2`` at the power-flow
+    voltages when ``load_admittance_from`` is a :class:`envs.powerflow.PowerFlowResult`)."""
     n = case.n_bus if n_nodes is None else n_nodes
     ysh = np.zeros(n, dtype=complex)
     for s in case.shunts:
@@ -102,6 +102,9 @@ def shunt_vector(case: Case, load_admittance_from=None, n_nodes: int | None = No
         for ld in case.loads:
             k = case.bus_index(ld.bus)
             ysh[k] += np.conj(ld.s_pu) / abs(V[k]) ** 2
+        for sg in case.static_generators:  # a negative constant-admittance load
+            k = case.bus_index(sg.bus)
+            ysh[k] -= np.conj(sg.s_pu) / abs(V[k]) ** 2
     return ysh
 
 

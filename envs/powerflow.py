@@ -9,8 +9,9 @@ Equations
 ---------
 Bus injections ``S = V * conj(Y V)`` with ``Y`` from :func:`envs.network.build_ybus` (lines,
 transformers, fixed shunts; loads are constant power here). Specified injections: at every
-non-slack bus ``P_spec = sum P_gen - P_load``; at PQ buses ``Q_spec = sum Q_gen - Q_load`` (a DFIG
-in ``q_mode = "pf"`` gives ``Q_gen = P tan(acos pf)``). Unknowns: the angles of all non-slack
+non-slack bus ``P_spec = sum P_gen + P_sgen - P_load``; at PQ buses ``Q_spec = sum Q_gen + Q_sgen -
+Q_load`` (a DFIG in ``q_mode = "pf"`` gives ``Q_gen = P tan(acos pf)``; ``sgen``: the static
+generators' constant injections). Unknowns: the angles of all non-slack
 buses and the magnitudes of the PQ buses; the slack bus holds ``|V| = v_pu``, angle 0; PV buses
 hold ``|V| = v_pu``. Newton step ``J dx = [dP; dQ]`` with the analytic Jacobian
 ``dS/dtheta = j diag(V) conj(diag(I) - Y diag(V))``,
@@ -184,15 +185,19 @@ class PowerFlowResult:
         return "\n".join(out)
 
 
-def _specified(case: Case) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Specified net injections P, Q (pu), voltage set points and load per bus."""
+def _specified(case: Case) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Specified net injections P, Q (pu), voltage set points, load and static generation per
+    bus."""
     n = case.n_bus
     P = np.zeros(n)
     Q = np.zeros(n)
     vset = np.ones(n)
     S_load = np.zeros(n, dtype=complex)
+    S_sgen = np.zeros(n, dtype=complex)
     for ld in case.loads:
         S_load[case.bus_index(ld.bus)] += ld.s_pu
+    for sg in case.static_generators:
+        S_sgen[case.bus_index(sg.bus)] += sg.s_pu
     for g in case.generators:
         k = case.bus_index(g.bus)
         P[k] += g.p_pu
@@ -200,7 +205,7 @@ def _specified(case: Case) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarr
             Q[k] += g.q_pf_pu
         else:
             vset[k] = g.v_pu
-    return P - S_load.real, Q - S_load.imag, vset, S_load
+    return P + S_sgen.real - S_load.real, Q + S_sgen.imag - S_load.imag, vset, S_load, S_sgen
 
 
 def _newton(case: Case, Y, types, P_spec, Q_spec, vm, va, tol, max_iter, it0=0):
@@ -280,7 +285,7 @@ def solve_power_flow(case: Case, tol: float = 1e-10, max_iter: int = 30, *,
     if not (isinstance(max_iter, int) and max_iter >= 1):
         raise ValueError(f"max_iter: expected a positive integer, got {max_iter!r}")
     Y = build_ybus(case)
-    P_spec, Q_spec, vset, S_load = _specified(case)
+    P_spec, Q_spec, vset, S_load, S_sgen = _specified(case)
     types = [b.type for b in case.buses]
     vm = np.where([t != "PQ" for t in types], vset, 1.0)
     va = np.zeros(case.n_bus)
@@ -293,12 +298,12 @@ def solve_power_flow(case: Case, tol: float = 1e-10, max_iter: int = 30, *,
             k = case.bus_index(g.bus)
             if types[k] != "PV":
                 continue
-            q_mvar = (S[k].imag + S_load[k].imag) * S_BASE
+            q_mvar = (S[k].imag + S_load[k].imag - S_sgen[k].imag) * S_BASE
             for lim, bad in ((g.q_max_mvar, lambda q, l: q > l + tol * S_BASE),
                              (g.q_min_mvar, lambda q, l: q < l - tol * S_BASE)):
                 if lim is not None and bad(q_mvar, lim):
                     types[k] = "PQ"
-                    Q_spec[k] = lim / S_BASE - S_load[k].imag
+                    Q_spec[k] = lim / S_BASE + S_sgen[k].imag - S_load[k].imag
                     limited.append(g.name)
                     switched = True
                     break
@@ -310,7 +315,7 @@ def solve_power_flow(case: Case, tol: float = 1e-10, max_iter: int = 30, *,
     S_gen = np.empty(case.n_gen, dtype=complex)
     for i, g in enumerate(case.generators):
         k = case.bus_index(g.bus)
-        S_gen[i] = S_bus[k] + S_load[k]
+        S_gen[i] = S_bus[k] + S_load[k] - S_sgen[k]
     fb = np.array([case.bus_index(br.from_bus) for br in case.branches], dtype=int)
     tb = np.array([case.bus_index(br.to_bus) for br in case.branches], dtype=int)
     y = np.array([1.0 / br.z for br in case.branches])

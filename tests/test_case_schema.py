@@ -129,16 +129,6 @@ def test_the_blocks_of_each_kind_are_the_documented_ones():
                                 "dfig": ("params", "rsc", "converter", "frt")}
 
 
-@pytest.mark.parametrize("key, value, msg", [
-    ("frequency_hz", 50, "case.frequency_hz: expected 60"),
-    ("s_base_mva", 50, "case.s_base_mva: expected 100"),
-])
-def test_a_case_at_another_frequency_or_base_is_rejected(rps_dict, key, value, msg):
-    with pytest.raises(CaseError) as exc:
-        case_from_dict({**rps_dict, key: value})
-    assert str(exc.value).startswith(msg) and f"got {value:g}" in str(exc.value)
-
-
 @pytest.mark.parametrize("name", ["rps", "cps", "rps-farm"])
 def test_a_case_pickles_and_builds_the_same_plant_after_the_round_trip(name):
     case = load_case(name)

@@ -107,12 +107,25 @@ def add_bench(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(runner="trainers.benchmarks:cli_bench")
 
 
+def add_import(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("import", help="import a MATPOWER case (.m), with PSS/E dynamic data (.dyr), as a case JSON")
+    p.add_argument("file", help="MATPOWER case file (.m)")
+    p.add_argument("--dyr", metavar="FILE", help="PSS/E .dyr file: GENROU, GENCLS, SEXS, STAB1, TGOV1 records")
+    p.add_argument("--out", required=True, metavar="FILE", help="the case JSON to write")
+    p.add_argument("--name", help="case name (default: the file's stem)")
+    p.add_argument("--frequency", type=float, default=60.0, help="system frequency in Hz (default 60; MATPOWER "
+                   "files do not state it)")
+    p.add_argument("--ignore-saturation", action="store_true", help="drop GENROU saturation (our machine has none) "
+                   "instead of refusing it")
+    p.set_defaults(runner="envs.io:cli_import")
+
+
 def add_list(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("list", help="list the experiments")
     p.set_defaults(runner="trainers.experiments:cli_list")
 
 
-COMMANDS = [add_pflow, add_simulate, add_eig, add_reproduce]
+COMMANDS = [add_pflow, add_simulate, add_eig, add_import, add_reproduce]
 COMMANDS += [add_run, add_list, add_bench]
 
 
