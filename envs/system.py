@@ -187,15 +187,11 @@ class Plant:
         return case
 
     def __init__(self, case, pf, *, external=None, fast: bool = True):
-        from envs.constants import S_BASE
-        from envs.errors import UnknownNameError
+        from envs.constants import F_NOMINAL, S_BASE
+        from envs.errors import CaseError, UnknownNameError
         from envs.turbine import mppt_power
 
-        from envs.constants import F_NOMINAL
-
         if case.f_hz != F_NOMINAL:
-            from envs.errors import CaseError
-
             raise CaseError(f"case {case.name!r}: frequency_hz {case.f_hz:g}: the plant's machine, converter and "
                             f"control models are written for {F_NOMINAL:g} Hz (envs.constants.OMEGA0); its "
                             "power flow and export hold at any frequency, its dynamics only at "

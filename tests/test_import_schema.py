@@ -12,7 +12,7 @@ import pytest
 
 from envs.case import case_from_dict, load_case
 from envs.errors import CaseError
-from envs.io import DYR_MODELS, apply_dyr, import_case, parse_dyr
+from envs.io import DYR_MODELS, apply_dyr, import_case, parse_dyr, parse_matpower
 from envs.network import shunt_vector
 from envs.powerflow import solve_power_flow
 from envs.system import Plant
@@ -159,10 +159,9 @@ def test_torchmpc_import_writes_a_case_that_loads_and_solves(tmp_path, capsys):
     case = load_case(out)
     assert case.name == "case39" and case.n_bus == 39 and case.n_gen == 10 and len(case.branches) == 46
     assert "39 buses" in capsys.readouterr().out
-    from pypower.case39 import case39
-
+    gen = parse_matpower((DATA / "case39.m").read_text())["gen"]
     pf = solve_power_flow(case, tol=1e-12)
-    assert pf.vm[case.bus_index("39")] == pytest.approx(case39()["gen"][9, 5], abs=1e-12)  # its set point
+    assert gen[9, 0] == 39 and pf.vm[case.bus_index("39")] == pytest.approx(gen[9, 5], abs=1e-12)  # its set point
     assert main(["pflow", "--case", str(out)]) == 0
 
 
