@@ -102,6 +102,18 @@ def test_the_dyr_records_map_onto_the_blocks_by_name():
     assert plant.sg_units[0].ep.ka == 200.0 and plant.sg_units[1].p.xdpp == 0.1
 
 
+def test_a_generator_is_rated_at_mbase_with_dyr_data_and_to_carry_pmax_without():
+    """case39 (MBASE 100, up to 1000 MW): without .dyr data the default machine is rated at PMAX,
+    so the plant builds (its governor's valve holds the dispatch); with them, at MBASE."""
+    case = import_case(DATA / "case39.m")
+    assert case.generator("G39").mva == 1100 and case.generator("G30").mva == 1040
+    plant = Plant.from_case(case)
+    assert plant.n_gen == 10
+    case9 = import_case(DATA / "case9.m", dyr=DATA / "case9.dyr")
+    assert [g.mva for g in case9.generators] == [100, 100, 100]
+    assert [g.mva for g in import_case(DATA / "case9.m").generators] == [250, 300, 270]
+
+
 def test_stab1_is_our_pss_transfer_function():
     """STAB1's K s/(1+sT) (1+sT1)/(1+sT3) (1+sT2)/(1+sT4) at a few frequencies against the
     mapped PSSParams' own transfer function."""

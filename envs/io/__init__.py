@@ -74,20 +74,23 @@ def import_case(source: Any, *, dyr: "str | Path | None" = None, name: str | Non
     """
     from envs.case import case_from_dict
 
+    records = read_dyr(dyr) if dyr is not None else []
+    at_mbase = {str(r.bus) for r in records}
     if isinstance(source, (str, Path)):
         path = Path(source)
         if path.suffix.lower() != ".m":
             raise CaseError(f"{path}: expected a MATPOWER case file ending in .m, got {path.suffix or 'no suffix'!r}")
-        d = case_dict_from_ppc(read_matpower(path), name=name or path.stem, f_hz=f_hz, source=str(path))
+        d = case_dict_from_ppc(read_matpower(path), name=name or path.stem, f_hz=f_hz, source=str(path),
+                               rated_at_mbase=at_mbase)
     elif isinstance(source, dict) and "baseMVA" in source:
-        d = case_dict_from_ppc(source, name=name or "case", f_hz=f_hz)
+        d = case_dict_from_ppc(source, name=name or "case", f_hz=f_hz, rated_at_mbase=at_mbase)
     elif hasattr(source, "bus") and hasattr(source, "sn_mva"):
-        d = case_dict_from_pandapower(source, name=name, phase_shift=phase_shift)
+        d = case_dict_from_pandapower(source, name=name, phase_shift=phase_shift, rated_at_mbase=at_mbase)
     else:
         raise TypeError(f"import_case: expected a MATPOWER file path, a PYPOWER case dict or a pandapower "
                         f"network, got {type(source).__name__}")
-    if dyr is not None:
-        d = apply_dyr(d, read_dyr(dyr), ignore_saturation=ignore_saturation)
+    if records:
+        d = apply_dyr(d, records, ignore_saturation=ignore_saturation)
     return case_from_dict(d)
 
 

@@ -14,9 +14,13 @@ bus ``BUS_TYPE`` 3 / 2 / 1        ``slack`` / ``PV`` (``PQ`` when no generator i
                                  there, as MATPOWER does) / ``PQ``; 4 (isolated): error
 bus ``PD``, ``QD``               a load ``L<bus>``
 bus ``GS``, ``BS``               a shunt ``SH<bus>`` (``mw`` = GS, ``mvar`` = BS)
-gen at a PV or slack bus         an ``sg`` generator: ``mva`` = ``MBASE`` (``baseMVA`` when
-                                 absent), ``p_mw`` = ``PG``, ``v_pu`` = ``VG``, reactive limits
-                                 ``QMIN`` < ``QMAX`` when both are finite
+gen at a PV or slack bus         an ``sg`` generator: ``p_mw`` = ``PG``, ``v_pu`` = ``VG``,
+                                 reactive limits ``QMIN`` < ``QMAX`` when both are finite;
+                                 ``mva`` = ``MBASE`` (``baseMVA`` when absent) for a generator
+                                 with ``.dyr`` data (they are on MBASE), else the larger of
+                                 ``MBASE`` and a finite ``PMAX`` below 1e9 (its machine data
+                                 are the per-unit defaults, which then carry ``PMAX`` at 1 pu,
+                                 within the governor's valve limit)
 gen at a PQ bus                  a static generator (``PG``, ``QG``), MATPOWER's meaning
 branch, ``TAP`` 0, equal kV      a line ``r, x, b`` (pu on ``baseMVA``)
 branch, ``TAP`` != 0 or kV       a transformer on ``mva`` = ``baseMVA`` with ``ratio`` = TAP
@@ -38,7 +42,7 @@ from __future__ import annotations
 import math
 import re
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Iterable, Mapping
 
 import numpy as np
 
@@ -48,8 +52,10 @@ __all__ = ["parse_matpower", "read_matpower", "case_dict_from_ppc"]
 
 # MATPOWER column indices (0-based), caseformat.m
 BUS_I, BUS_TYPE, PD, QD, GS, BS, BASE_KV = 0, 1, 2, 3, 4, 5, 9
-GEN_BUS, PG, QG, QMAX, QMIN, VG, MBASE, GEN_STATUS = 0, 1, 2, 3, 4, 5, 6, 7
+GEN_BUS, PG, QG, QMAX, QMIN, VG, MBASE, GEN_STATUS, PMAX = 0, 1, 2, 3, 4, 5, 6, 7, 8
 F_BUS, T_BUS, BR_R, BR_X, BR_B, TAP, SHIFT, BR_STATUS = 0, 1, 2, 3, 4, 8, 9, 10
+_NO_LIMIT = 1e9
+"""A ``PMAX`` at or above this is no limit (pandapower's default for an unset one)."""
 _MIN_COLS = {"bus": BASE_KV + 1, "gen": GEN_STATUS + 1, "branch": BR_STATUS + 1}
 
 _ASSIGN = re.compile(r"mpc\.(\w+)\s*=\s*", re.S)
@@ -152,10 +158,13 @@ def _fmt(v: float) -> "int | float":
 
 
 def case_dict_from_ppc(ppc: Mapping[str, Any], *, name: str = "case", f_hz: float = 60.0,
-                       source: str = "ppc") -> dict:
+                       source: str = "ppc", rated_at_mbase: "Iterable[str]" = ()) -> dict:
     """The case dictionary (schema of ``envs/cases/README.md``) of a PYPOWER/MATPOWER case
     dict, mapped as the module docstring says. ``f_hz``: the system frequency (MATPOWER files
-    do not state it). Raises :class:`CaseError` for what the schema cannot represent."""
+    do not state it). ``rated_at_mbase``: names of the buses whose generators are rated at
+    ``MBASE`` alone (their dynamic data come on it, :func:`envs.io.dyr.apply_dyr`). Raises
+    :class:`CaseError` for what the schema cannot represent."""
+    at_mbase = set(rated_at_mbase)
     base = float(ppc["baseMVA"])
     if not (math.isfinite(base) and base > 0):
         raise CaseError(f"{source}: baseMVA: expected a positive number, got {base!r}")
@@ -216,6 +225,9 @@ def case_dict_from_ppc(ppc: Mapping[str, Any], *, name: str = "case", f_hz: floa
                           "mw": _fmt(row[PG]), "mvar": _fmt(row[QG])})
             continue
         mva = row[MBASE] if math.isfinite(row[MBASE]) and row[MBASE] > 0 else base
+        pmax = float(f"{row[PMAX]:.10g}")  # (pandapower's to_ppc widens its limits by 1e-10)
+        if nm not in at_mbase and pmax < _NO_LIMIT and pmax > mva:
+            mva = pmax
         disp: dict[str, Any] = {"p_mw": _fmt(row[PG]), "v_pu": _fmt(row[VG])}
         if math.isfinite(row[QMIN]) and math.isfinite(row[QMAX]) and row[QMIN] < row[QMAX]:
             disp.update(q_min_mvar=_fmt(row[QMIN]), q_max_mvar=_fmt(row[QMAX]))

@@ -27,7 +27,7 @@ bus names and frequency set. Its power flow (``pandapower.runpp``) equals :func:
 from __future__ import annotations
 
 import copy
-from typing import Any
+from typing import Any, Iterable
 
 import numpy as np
 
@@ -47,7 +47,8 @@ def _require_pandapower():
     return pandapower
 
 
-def case_dict_from_pandapower(net: Any, *, name: str | None = None, phase_shift: str = "error") -> dict:
+def case_dict_from_pandapower(net: Any, *, name: str | None = None, phase_shift: str = "error",
+                              rated_at_mbase: "Iterable[str]" = ()) -> dict:
     """The case dictionary of pandapower network ``net`` (see the module docstring).
 
     Parameters
@@ -58,6 +59,8 @@ def case_dict_from_pandapower(net: Any, *, name: str | None = None, phase_shift:
     phase_shift : str
         ``"error"`` (default): a transformer phase shift is a :class:`CaseError`; ``"ignore"``:
         the shifts are dropped.
+    rated_at_mbase : iterable of str
+        As :func:`envs.io.matpower.case_dict_from_ppc` (a ``gen``'s ``sn_mva`` is its MBASE).
     """
     _require_pandapower()
     from pandapower.converter.pypower.to_ppc import to_ppc
@@ -104,7 +107,8 @@ def case_dict_from_pandapower(net: Any, *, name: str | None = None, phase_shift:
                         f"(star<row>): {sorted(set(ppc['bus_name']) & set(row_name.values()))}")
     case_name = name if name is not None else (net.name if isinstance(getattr(net, "name", None), str)
                                                and net.name else "pandapower")
-    d = case_dict_from_ppc(ppc, name=case_name, f_hz=float(net.f_hz), source="pandapower network")
+    d = case_dict_from_ppc(ppc, name=case_name, f_hz=float(net.f_hz), source="pandapower network",
+                           rated_at_mbase=rated_at_mbase)
     sgens = d.setdefault("static_generators", [])
     for i in net.sgen.index:
         if not bool(net.sgen.at[i, "in_service"]):
