@@ -44,6 +44,8 @@ def single_member_loop(E, settings, slip: float, kick: float, T: float, TS: floa
             if fa.pll:
                 ad._theta[:] = amap.xi_lin[fa.n_ctrl]
                 ad._w_pll[:] = amap.xi_lin[fa.n_ctrl + 1]
+            if fa.pr_filter:
+                ad._pr_f[:] = amap.xi_lin[-1]
             for _ in range(int(round(T / TS))):
                 obs, _, term, _, info = env.step(ad.act(obs).copy())
                 assert not term

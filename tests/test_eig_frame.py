@@ -52,7 +52,8 @@ def setup():
     with E.one_torch_thread():
         ext = linearize("rps", slip=SLIP, external=["WF"])
         idx = E.measurement_index(ext.measurement_names, "WF")
-        s = dataclasses.replace(E.EigConfig(control_dt=TS).settings, pll_hz=None)   # the raw-angle frame
+        # the raw-angle frame; the plant's Ps reference (the frame rotation alone is under test here)
+        s = dataclasses.replace(E.EigConfig(control_dt=TS).settings, pll_hz=None, ps_reference="raw")
         st = {k: E.settle(k, "rps", SLIP, "WF", TS, 0.2, s) for k in ("bdm", "adm")}
         st["bdm-ref0"] = E.settle("bdm", "rps", SLIP, "WF", TS, 0.2, dataclasses.replace(s, voltage_reference=0.0))
     return ext, idx, st
@@ -303,7 +304,8 @@ def test_ringdown_with_the_real_adapter_follows_the_frame_feedback_model(setup, 
 def test_frame_feedback_option_selects_the_linearisation():
     """``frame_feedback=False`` reproduces the controller-only analysis; each run carries the other."""
     cfg = E.EigConfig(slips=(0.1,), extra_slips=(), settle_time=0.05, controllers=("bdm",))
-    cfg = dataclasses.replace(cfg, settings=dataclasses.replace(cfg.settings, pll_hz=None))   # raw angle
+    # raw angle; the plant's Ps reference (no reference-filter state: the frame's states alone)
+    cfg = dataclasses.replace(cfg, settings=dataclasses.replace(cfg.settings, pll_hz=None, ps_reference="raw"))
     on = E.analyse_slip(cfg, 0.1)["bdm"]
     off = E.analyse_slip(dataclasses.replace(cfg, frame_feedback=False), 0.1)["bdm"]
     assert on["frame"] == "adapter" and off["frame"] == "controller"

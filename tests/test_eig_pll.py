@@ -28,7 +28,8 @@ def setup():
     with E.one_torch_thread():
         ext = linearize("rps", slip=SLIP, external=["WF"])
         idx = E.measurement_index(ext.measurement_names, "WF")
-        s = dataclasses.replace(E.EigConfig(control_dt=TS).settings, pll_hz=None)
+        # the plant's Ps reference: no reference-filter state, the PLL's two states alone
+        s = dataclasses.replace(E.EigConfig(control_dt=TS).settings, pll_hz=None, ps_reference="raw")
         st = {"pll": E.settle("bdm", "rps", SLIP, "WF", TS, 0.2, dataclasses.replace(s, pll_hz=2.0)),
               "raw": E.settle("bdm", "rps", SLIP, "WF", TS, 0.2, s)}
     return ext, idx, st
@@ -92,7 +93,9 @@ def test_the_auto_rule_follows_the_measured_stability_at_1_and_10_ms():
 
     assert resolve_pll_hz("auto", 0.01) == 2.0 and resolve_pll_hz("auto", 0.001) is None
     assert resolve_pll_hz(None, 0.01) is None and resolve_pll_hz(5, 0.001) == 5.0
-    base = E.EigConfig().settings
+    # measured with the deadbeat move weight W_u = 0.1 (with the matched weight of tuning.md all
+    # four loops are stable: trainers/tuning.md)
+    base = dataclasses.replace(E.EigConfig().settings, W_u=(0.1, 0.1))
     growth = {}
     for pll in (2.0, None):
         for ts in (0.001, 0.01):

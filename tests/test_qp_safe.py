@@ -193,7 +193,7 @@ def test_closed_loop_counts_qp_fallbacks_in_metrics_and_tensorboard(tmp_path):
 
     env = RPSEnv("rps", duration=0.1, control_dt=0.01, external=["WF"], slip=0.1, wind="turbulent")
     # |Vr| <= 0.05 pu is below the operating rotor voltage (0.11 pu): the bounds bind every sample
-    ad = make_controller("adm", env, ControllerSettings(eta=20.0, v_rotor_max=0.05))
+    ad = make_controller("adm", env, ControllerSettings(eta=20.0, v_rotor_max=0.05, W_u=(0.1, 0.1)))
     ad.ctrl.mpc.qp_max_iter = 1
     logger = RunLogger(tmp_path / "run")
     r = run_episode(env, ad, logger, seed=0, log_every=5, checkpoint_every_s=0)
@@ -208,14 +208,14 @@ def test_closed_loop_counts_qp_fallbacks_in_metrics_and_tensorboard(tmp_path):
 
 
 def test_bounded_solve_converges_on_dfig_bank_hessians_with_saturated_weights():
-    """The QPs of the rps DFIG bank's MPC (default settings) at saturated weights (softmax of
+    """The QPs of the rps DFIG bank's MPC (default settings, the move weight W_u = 0.1) at saturated weights (softmax of
     logits of spread 30, as a locked-out network gives) with u_prev at or inside its 0.5 pu bound:
     every entry converges to the enumerated solution."""
     from envs.env import RPSEnv
     from trainers.controllers import ControllerSettings, make_controller
 
     env = RPSEnv("rps", duration=0.02, control_dt=0.01, external=["WF"], slip=0.1)
-    real = make_controller("adm", env, ControllerSettings(eta=1.0)).ctrl.mpc
+    real = make_controller("adm", env, ControllerSettings(eta=1.0, W_u=(0.1, 0.1))).ctrl.mpc
     assert float(real.ub[0]) == UB and float(real.lb[0]) == LB and real.m == M
     g = torch.Generator().manual_seed(0)
     B = 200

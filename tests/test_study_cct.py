@@ -55,14 +55,16 @@ def test_cct_of_cps_with_avr_pss_on_a_reduced_bracket():
 
 def test_rps_long_fault_is_limited_by_the_dc_link_not_synchronism():
     # the two SGs of rps swing together: a 0.5 s bolted fault at B3-1 does not separate them,
-    # but the isolated farm's DC link collapses (outside the converter model)
+    # but without its fault ride-through the isolated farm's DC link collapses (outside the
+    # converter model); with it (the studies' default) the PI rides through
     ev = [BusFault("B3-1", t_on=0.0, t_clear=0.5)]
     from trainers.studies.fault import run_controlled
 
-    tr = run_controlled("rps", "pi", ev, 1.0, stop_on_instability=True)
+    tr = run_controlled("rps", "pi", ev, 1.0, stop_on_instability=True, frt=False)
     ok, reason = C.classify_run(tr)
     assert not ok and reason.startswith("DC-link collapse")
     assert tr.summary()["max_angle_spread_deg"] < 30.0
+    assert C.classify_run(run_controlled("rps", "pi", ev, 1.0, stop_on_instability=True))[0]
 
 
 def test_bad_config_is_rejected():

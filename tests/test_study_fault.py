@@ -81,10 +81,21 @@ def test_quick_fault_run_writes_documented_metrics_and_figures(tmp_path):
     assert lo["min_terminal_voltage_pu"] < hi["min_terminal_voltage_pu"] < 1.0
     assert lo["eprime_excursion_pu"] > hi["eprime_excursion_pu"] > 0
     assert lo["eprime_vt_frame_excursion_pu"] > hi["eprime_vt_frame_excursion_pu"] > 0
-    # independent: the same fault simulated directly gives the same minimum farm voltage
-    tr = simulate("rps", slip=0.1, duration=0.5,
-                  events=[LineFault("L3-1", 0.5, 0.02, t_on=cfg.t_on, t_clear=cfg.t_on + cfg.fault_duration)])
-    assert lo["min_terminal_voltage_pu"] == pytest.approx(float(tr.measurements["WF"]["Vt"].min()), rel=1e-12)
+    # independent: the same fault on the plant with its FRT in force (the study's default), stepped
+    # by Plant.advance at the control sample, gives the same minimum farm voltage
+    from envs.case import load_case
+    from envs.system import Plant
+
+    assert disk["config"]["frt"] is True and all(r["frt"] is True for r in disk["runs"])
+    ev = LineFault("L3-1", 0.5, 0.02, t_on=cfg.t_on, t_clear=cfg.t_on + cfg.fault_duration)
+    p = Plant.from_case(load_case("rps", frt=True), slip=0.1)
+    p.set_events([ev])
+    x, t, vt = p.x0.copy(), 0.0, [p.measure(0.0, p.x0)["WF"]["Vt"]]
+    for k in range(int(round(cfg.duration / cfg.control_dt))):
+        t, x = p.advance(x, k * cfg.control_dt, (k + 1) * cfg.control_dt, p.checked_step(None))
+        vt.append(p.measure(t, x)["WF"]["Vt"])
+    assert lo["min_terminal_voltage_pu"] == pytest.approx(min(vt), rel=1e-12)
+    tr = simulate("rps", slip=0.1, duration=0.5, events=[ev])
     # the terminal voltage recovered from the measured stator P, Q, I (Eq. 3) has the measured magnitude
     from trainers.studies.fault_report import terminal_voltage_from_power
 

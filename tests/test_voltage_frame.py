@@ -189,7 +189,9 @@ def _wind_step_loop(kind, voltage_oriented, T=20.0, ramp=10.0, dv=1.5):
         return np.array([v1 + dv * 0.5 * (1 - math.cos(math.pi * x))])
 
     env = RPSEnv("rps", duration=T, control_dt=0.01, wind=wind, plant=plant)
-    ad = make_controller(kind, env, ControllerSettings(voltage_oriented=voltage_oriented), case="rps")
+    # the deadbeat move weight and the plant's Ps reference, against which the error is measured
+    ad = make_controller(kind, env, ControllerSettings(voltage_oriented=voltage_oriented, W_u=(0.1, 0.1),
+                                                       ps_reference="raw"), case="rps")
     g = env.observation_slices["WF"]
     mn = plant.measurement_names["WF"]
     ip, ir = g.start + mn.index("Ps"), g.start + mn.index("Psref")

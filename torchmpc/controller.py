@@ -78,8 +78,13 @@ class ADMMPC(BankController):
                                           w_min=config.w_min, n_networks=batch if config.per_generator_networks else 1,
                                           seed=config.seed, dtype=bank.dtype, prior=prior,
                                           output_bound=config.output_bound)
-        gains = one_step_gains(bank, config.gain_kind)
-        self.register_buffer("J_sign", jacobian_sign(gains))
+        if config.jacobian_sign is None:
+            J = jacobian_sign(one_step_gains(bank, config.gain_kind))
+        else:
+            J = torch.tensor(config.jacobian_sign, dtype=bank.dtype)
+            if tuple(J.shape) != (self.ny, self.nu):
+                raise ShapeError(f"config.jacobian_sign: expected ({self.ny}, {self.nu}) (ny, nu), got {tuple(J.shape)}")
+        self.register_buffer("J_sign", J)
         c = config
         object.__setattr__(self, "_fscale", torch.tensor(
             [1 / c.slip_scale] + [1 / c.y_scale] * (2 * self.ny) + [1 / c.innovation_scale] * self.n, dtype=bank.dtype))

@@ -62,6 +62,11 @@ class ControllerConfig:
     gain_kind : str
         Gain whose sign is the plant-Jacobian sign matrix: "one_step" (H G, default), "horizon"
         or "dc" (``torchmpc.learning.one_step_gains``).
+    jacobian_sign : tuple of tuples or None
+        ADM-MPC: the plant-Jacobian sign matrix of Eq. 36 given explicitly, ``ny`` rows of ``nu``
+        entries each -1, 0 or +1 (e.g. a majority sign where the bank's gains share no pattern).
+        None (default): the common sign pattern of the ``gain_kind`` gains
+        (``torchmpc.learning.jacobian_sign``; raises if the members differ).
     slip_scale, y_scale, innovation_scale : float
         Feature normalisation (``weighting_features``), in pu.
     bayes_K : float or None
@@ -117,6 +122,7 @@ class ControllerConfig:
     w_min: float = 0.0
     per_generator_networks: bool = True
     gain_kind: str = "one_step"
+    jacobian_sign: Optional[tuple] = None
     slip_scale: float = 0.2
     y_scale: float = 1.0
     innovation_scale: float = 0.05
@@ -139,6 +145,16 @@ class ControllerConfig:
         if pw is not None and pw != "auto" and not (isinstance(pw, (int, float)) and math.isfinite(pw) and pw > 0):
             raise UnknownOptionError(f"prior_width: expected None, 'auto' or a positive slip, got {pw!r}")
         check_output_bound(self.output_bound)
+        js = self.jacobian_sign
+        if js is not None:
+            try:
+                rows = tuple(tuple(float(v) for v in row) for row in js)
+            except (TypeError, ValueError):
+                rows = None
+            if not rows or any(len(r) != len(rows[0]) or any(v not in (-1.0, 0.0, 1.0) for v in r) for r in rows):
+                raise UnknownOptionError(f"jacobian_sign: expected None or rows of equal length with entries "
+                                         f"-1, 0 or +1, got {js!r}")
+            object.__setattr__(self, "jacobian_sign", rows)
 
 
 class StepResult(NamedTuple):

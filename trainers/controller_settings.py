@@ -4,16 +4,18 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Optional
+from typing import Literal, Optional, Union
 
 from .config import FloatOrInf
 
-__all__ = ["ControllerSettings", "ControllerError", "CONTROLLER_KINDS", "DEFAULT_ETA", "PLL_AUTO_MIN_DT",
+__all__ = ["ControllerSettings", "ControllerError", "CONTROLLER_KINDS", "DEFAULT_ETA", "PLL_AUTO_MIN_DT", "SG_MOVE_WEIGHT",
            "resolve_pll_hz", "external_generators"]
 
 CONTROLLER_KINDS = ("adm", "bdm", "pi", "avr-pss")
 #: the learning rate of ``ControllerSettings(eta=None)`` where no tuning sets it (pu^-2)
 DEFAULT_ETA = 100.0
+#: the move weight of an SG's MPC under ``ControllerSettings(W_u="matched")`` (pu^-2 of field voltage)
+SG_MOVE_WEIGHT = 0.1
 
 
 class ControllerError(ValueError):
@@ -36,8 +38,13 @@ class ControllerSettings:
         Prediction and control horizons, samples.
     W_y : tuple of float
         Output weights on [Ps, Qs] (pu^-2).
-    W_u : tuple of float
-        Move weights on [dVqr, dVdr] (pu^-2); tuning procedure in README "Running experiments".
+    W_u : "matched" or tuple of float
+        Move weights on [dVqr, dVdr] (pu^-2). ``"matched"`` (default; DFIG): the weight, equal on
+        both inputs, whose Ps step rise time at this control sample equals the rotor-side PI's
+        outer power loop, ``1/alpha_o`` (``trainers.move_weight.matched_move_weight`` on the bank
+        member nearest the operating slip; ``trainers/tuning.md``), so every DFIG controller has
+        the same closed-loop speed of the power loop at every sample time. An SG has no PI power
+        loop to match: ``"matched"`` gives it :data:`SG_MOVE_WEIGHT`. A tuple is used as it is.
     v_rotor_max : float
         Box bound on each rotor-voltage component (pu, stator referred); 0 or negative = none.
     eta : float or None
@@ -122,6 +129,13 @@ class ControllerSettings:
         (``torchmpc.weighting.BPWeightingNetwork(output_bound=c)``), against the lock-out of the
         weights onto one model under turbulent wind (``trainers/studies/lockout.md``). None: the
         paper's unbounded network.
+    ps_reference : str
+        DFIG: the MPC's stator active-power reference. ``"pi"`` (default): formed as the
+        rotor-side PI forms its own, ``Psref = Pref - Pr_f`` with the rotor power ``Pr`` through
+        the PI's measurement filter (time constant ``RSCPIParams.t_pr``) discretised at the
+        control sample (``trainers.mpc_adapter``, "Ps reference"). ``"raw"``: the plant's
+        ``Psref = Pref - Pr`` of an external DFIG, with the unfiltered rotor power (which depends
+        on the MPC's own last action).
     backend : str
         The MPC controllers' step, ADM-MPC and BDM-MPC alike (``torchmpc.controller.ControllerConfig.backend``): ``"auto"``
         (default: the compiled kernel where the configuration is supported, else torch),
@@ -134,7 +148,7 @@ class ControllerSettings:
     Np: int = 10
     Nu: int = 3
     W_y: tuple[float, ...] = (1.0, 1.0)
-    W_u: tuple[float, ...] = (0.1, 0.1)
+    W_u: Union[Literal["matched"], tuple[float, ...]] = "matched"
     v_rotor_max: float = 0.5
     eta: Optional[float] = None
     alpha: float = 0.5
@@ -159,6 +173,7 @@ class ControllerSettings:
     prior_width: Optional[object] = "auto"
     pll_hz: Optional[object] = "auto"
     output_bound: Optional[float] = 2.0
+    ps_reference: str = "pi"
     backend: str = "auto"
 
     def __post_init__(self):
@@ -181,6 +196,10 @@ class ControllerSettings:
             check_output_bound(self.output_bound)
         except ValueError as exc:
             raise ControllerError(str(exc)) from None
+        if self.ps_reference not in ("pi", "raw"):
+            raise ControllerError(f"ps_reference: expected 'pi' or 'raw', got {self.ps_reference!r}")
+        if isinstance(self.W_u, str) and self.W_u != "matched":
+            raise ControllerError(f"W_u: expected 'matched' or a tuple of move weights, got {self.W_u!r}")
         if self.gain_kind not in ("auto", "one_step", "horizon", "dc"):
             raise ControllerError(f"gain_kind: expected auto, one_step, horizon or dc, got {self.gain_kind!r}")
 

@@ -57,7 +57,7 @@ from .controllers import ControllerSettings
 
 __all__ = ["Experiment", "RunOptions", "RunRecord", "register", "get", "names", "describe", "load_studies",
            "PlantConfig", "RunConfig", "TuningConfig", "MPPTConfig", "run_mppt", "UnknownExperimentError",
-           "build_env", "run_controller", "check_resume", "STUDY_MODULES"]
+           "build_env", "case_with_frt", "run_controller", "check_resume", "STUDY_MODULES"]
 
 STUDY_MODULES = ("trainers.studies.eig", "trainers.studies.fault", "trainers.studies.cct", "trainers.studies.soak")
 
@@ -174,6 +174,11 @@ class PlantConfig:
     slip0 : float or None
         Initial DFIG slip; None: the first plateau of the paper profile (``wind=paper``) or the
         case dispatch.
+    frt : bool
+        Every DFIG's fault ride-through in force (``envs.frt``: crowbar, chopper, converter
+        limits, rotor voltage limited by Vdc; :func:`case_with_frt`), the same for every
+        controller: a real DFIG always has its protection (``trainers/tuning.md``). False: the
+        case's own ``frt`` block (off in the built-in cases).
     """
 
     case: str = "rps"
@@ -182,6 +187,7 @@ class PlantConfig:
     dt: Optional[float] = None
     wind: str = "paper"
     slip0: Optional[float] = None
+    frt: bool = True
 
     def __post_init__(self):
         if self.wind not in ("paper", "constant", "turbulent"):
@@ -301,7 +307,8 @@ def build_env(plant_cfg: PlantConfig, kind: str, settings: ControllerSettings, *
     ext = external_generators(plant_cfg.case, replace_kind(settings, kind))
     wind = wind or plant_cfg.wind
     slip0 = _start_slip(plant_cfg)
-    plant = Plant.from_case(plant_cfg.case, slip=slip0, external=ext)
+    case = case_with_frt(plant_cfg.case, plant_cfg.frt)
+    plant = Plant.from_case(case, slip=slip0, external=ext)
     if wind == "paper":
         from envs.wind import paper_wind_profile
 
@@ -313,8 +320,20 @@ def build_env(plant_cfg: PlantConfig, kind: str, settings: ControllerSettings, *
         w = wind_fn
     else:
         w = wind
-    return RPSEnv(plant_cfg.case, duration=duration or plant_cfg.duration, control_dt=plant_cfg.control_dt,
+    return RPSEnv(case, duration=duration or plant_cfg.duration, control_dt=plant_cfg.control_dt,
                   dt=plant_cfg.dt, wind=w, plant=plant)
+
+
+def case_with_frt(case, frt: bool = True):
+    """``case`` (a name, path or ``envs.case.Case``) with every DFIG's fault ride-through in force
+    (``envs.case.load_case(case, frt=True)``) when ``frt`` and the case has a DFIG; else ``case``
+    as it is (a case without DFIG, e.g. ``cps``, has nothing to switch on)."""
+    if not frt:
+        return case
+    from envs.case import load_case
+
+    c = load_case(case)
+    return load_case(c, frt=True) if c.dfig_idx else case
 
 
 def replace_kind(settings: ControllerSettings, kind: str) -> ControllerSettings:

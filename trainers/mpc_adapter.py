@@ -40,6 +40,18 @@ PLL is the destabilising choice instead (a 133 Hz mode at S = -0.2) and the raw 
 ``pll_hz="auto"`` (default) therefore uses the PLL at samples of ``PLL_AUTO_MIN_DT`` and longer
 only (``resolve_pll_hz``; the adapter's ``pll_hz`` attribute holds the resolved value).
 
+Ps reference (``ps_reference``). The plant gives an external DFIG ``Psref = Pref - Pr`` with the
+rotor power ``Pr`` unfiltered, which depends on the MPC's own last action (it swings by about
+1 pu within a few ms in a fault). With ``ps_reference="pi"`` (default) the adapter forms the
+reference as the rotor-side PI does (``envs/rsc_pi.py``): ``Psref = Pref - Pr_f``, ``Pr = Pref -
+Psref_plant`` through the PI's first-order filter of time constant ``T_pr`` (``RSCPIParams.t_pr``,
+10 ms), discretised at the control sample ``Ts``::
+
+    Pr_f(k) = a Pr_f(k-1) + (1 - a) Pr(k),    a = exp(-Ts / T_pr)
+
+(pole ``a`` per sample, unit DC gain), starting at the operating point's ``Pr``; ``Pr_f`` is in
+the checkpoint.
+
 Input bounds: box bounds ``|Vqr|, |Vdr| <= v_rotor_max`` (pu, stator referred) over the control
 horizon. Default 0.5 pu: an ASSUMPTION standing for the rotor-side converter's voltage limit (the
 paper gives none; the plant has none). At the bank's slips the steady rotor voltage is
@@ -66,8 +78,8 @@ negative at the other four slips; and ``rps`` in the voltage-oriented frame at 1
 dQs/dVqr is +0.12 at S = 0.2 and negative at the other slips for ``theta_ref`` = 13.6 deg, the
 slip-0.1 operating point: the gains above are those of the fixed frame) the entry-wise majority
 sign of the one-step gains is used
-(``"one_step-majority"``); the sign matrix is written into ``ctrl.J_sign`` after construction
-(the ADMMPC constructor's own check is relaxed to a warning while it runs: ``_LenientSign``).
+(``"one_step-majority"``); the adapter gives the controller the sign matrix it picked
+(``ControllerConfig.jacobian_sign``), so the ADMMPC constructor does not derive its own.
 """
 from __future__ import annotations
 
@@ -107,24 +119,6 @@ def _pick_sign(bank, wanted: str):
     votes = torch.sign(g).sum(0)
     S = torch.where(votes != 0, torch.sign(votes), torch.sign(g.mean(0)))
     return "one_step-majority", S
-
-
-class _LenientSign:
-    """Scoped replacement of ``torchmpc.controller.jacobian_sign`` while the adapter builds an
-    ADMMPC: the constructor's common-pattern check would raise for a bank without one; the
-    adapter then writes its own sign matrix (:func:`_pick_sign`) into ``ctrl.J_sign``."""
-
-    def __enter__(self):
-        import torchmpc.controller as C
-
-        self._C, self._orig = C, C.jacobian_sign
-        orig = self._orig
-        C.jacobian_sign = lambda gains, *a, **k: orig(gains, *a, **{**k, "on_mismatch": "warn"})
-        return self
-
-    def __exit__(self, *exc):
-        self._C.jacobian_sign = self._orig
-        return False
 
 
 class MPCAdapter(Adapter):
@@ -183,6 +177,7 @@ class MPCAdapter(Adapter):
         if self.machine == "dfig":
             self._iy, self._ii, self._ir = idx("Ps", "Qs"), idx("Iq", "Id"), idx("Psref", "Qsref")
             self._iw = idx("omega_r")[:, 0]
+            self._ipref = idx("Pref")[:, 0]
             self._ia = np.array([[an.index(f"{g}.Vqr"), an.index(f"{g}.Vdr")] for g in gens], dtype=np.intp)
         else:
             from .banks import SG_MODELS
@@ -196,6 +191,17 @@ class MPCAdapter(Adapter):
         obs0 = plant.measure_flat(0.0, plant.x0, a0 if a0.size else None)
         B = len(gens)
         self.B = B
+        # the Ps reference formed as the PI's (module docstring, "Ps reference"): the filter pole
+        # per sample (None: the plant's unfiltered reference) and the filtered rotor power
+        self._pr_keep = None
+        self._pr_f = np.zeros(B)
+        if self.machine == "dfig" and settings.ps_reference == "pi":
+            units = {u.name: u for u in plant.dfig_units}
+            t_pr = {float(units[g].rp.t_pr) for g in gens}
+            if len(t_pr) != 1:
+                raise ControllerError(f"one controller needs one Pr filter time constant; got {sorted(t_pr)} for {gens}")
+            self._pr_keep = math.exp(-float(env.control_dt) / t_pr.pop())
+            self._pr_f[:] = obs0[self._ipref] - obs0[self._ir[:, 0]]
         self._rotate = bool(settings.voltage_oriented and self.machine == "dfig")
         if self._rotate:
             from .banks import voltage_angle
@@ -237,14 +243,17 @@ class MPCAdapter(Adapter):
             bounds = dict(u_min=(max(float(e.efd_min) for e in eps),), u_max=(min(float(e.efd_max) for e in eps),))
         W_y = tuple(settings.W_y)[:bank.ny]
         W_y = W_y + (0.0,) * (bank.ny - len(W_y))   # extra measured outputs (sg_model="speed"): filter only
-        W_u = tuple(settings.W_u)[:nu]
+        self.move_weight = self._move_weight(settings, plant, case, gens[0], info, float(obs0[self._iw[0]]),
+                                             float(env.control_dt), nu)
+        W_u = self.move_weight["W_u"]
         cfg = ControllerConfig(W_y=W_y, W_u=W_u, eta=DEFAULT_ETA if settings.eta is None else settings.eta, alpha=settings.alpha, path=settings.path,
                                W_x=tuple(settings.W_x), x_states=tuple(settings.x_ref_states),
                                n_hidden=settings.n_hidden, gain_kind="one_step",
                                bayes_K=settings.bayes_K, bayes_delta=settings.bayes_delta, seed=settings.seed,
                                prior_width=settings.prior_width if kind == "adm" else None,
                                output_bound=settings.output_bound if kind == "adm" else None,
-                               backend=settings.backend, **bounds)
+                               backend=settings.backend, **bounds,
+                               jacobian_sign=None if self.J_sign is None else tuple(map(tuple, self.J_sign.tolist())))
         self.config = cfg
         noise = NoiseModel(q_machine=settings.q_machine, q_disturbance=settings.q_disturbance, r=settings.r_noise)
         # preallocated buffers shared with torch (torch.from_numpy: no copies per step)
@@ -258,6 +267,7 @@ class MPCAdapter(Adapter):
         self._obs_index = [(iy, ii, None if self._ir is None else ir, iw) for iy, ii, ir, iw in zip(
             self._iy.tolist(), self._ii.tolist(), [None] * B if self._ir is None else self._ir.tolist(),
             self._iw.tolist())]
+        self._pref_index = self._ipref.tolist() if self._pr_keep is not None else None
         self._act_index = self._ia.tolist()
         if self._ir is None:   # SG: regulate around the member nearest the case dispatch
             j = int(np.argmin(np.abs(np.asarray(info.slips))))
@@ -270,10 +280,7 @@ class MPCAdapter(Adapter):
             u0a = np.stack((c * u0a[:, 0] + sn * u0a[:, 1], -sn * u0a[:, 0] + c * u0a[:, 1]), 1)
         u0 = torch.from_numpy(u0a)
         if kind == "adm":
-            with warnings.catch_warnings(), _LenientSign():
-                warnings.simplefilter("ignore")
-                self.ctrl = ADMMPC(bank, batch=B, config=cfg, noise=noise, u0=u0)
-            self.ctrl.J_sign.copy_(self.J_sign)
+            self.ctrl = ADMMPC(bank, batch=B, config=cfg, noise=noise, u0=u0)
         else:
             self.ctrl = BDMMPC(bank, batch=B, config=cfg, noise=noise, u0=u0)
         self._torch = torch
@@ -300,6 +307,26 @@ class MPCAdapter(Adapter):
         self.dt = float(env.control_dt)
         self._warm = False
 
+    def _move_weight(self, settings, plant, case, generator, info, omega0: float, Ts: float, nu: int) -> dict:
+        """The move weights (``W_u``, a tuple) and how they were chosen (``ControllerSettings.W_u``):
+        a given tuple as it is; ``"matched"`` on a DFIG the weight whose Ps rise time equals the
+        PI's outer power loop at this sample on the bank member nearest the operating slip
+        ``1 - omega0`` (``trainers.move_weight.matched_move_weight``); on an SG
+        :data:`~trainers.controller_settings.SG_MOVE_WEIGHT`."""
+        from .controller_settings import SG_MOVE_WEIGHT
+
+        if settings.W_u != "matched":
+            return {"W_u": tuple(float(w) for w in settings.W_u)[:nu], "rule": "given"}
+        if self.machine != "dfig":
+            return {"W_u": (SG_MOVE_WEIGHT,) * nu, "rule": "sg-fixed"}
+        from .move_weight import matched_move_weight, pi_power_time_constant
+
+        s0 = 1.0 - omega0
+        member = min((float(s) for s in info.slips), key=lambda s: abs(s - s0))
+        m = matched_move_weight(case, generator, member, Ts, settings.Np, settings.Nu,
+                                pi_power_time_constant(plant, generator))
+        return {**m, "W_u": (m["W_u"],) * nu, "rule": "matched"}
+
     # ------------------------------------------------------------------ hot path
     def _gather(self, obs: np.ndarray) -> None:
         """This sample's controller inputs from the flat observation into the buffers shared with
@@ -315,6 +342,12 @@ class MPCAdapter(Adapter):
             if ir is not None:
                 for j, k in enumerate(ir):
                     r[b, j] = o[k]
+                if self._pref_index is not None:     # Psref = Pref - Pr_f (module docstring)
+                    pref = o[self._pref_index[b]]
+                    keep, prf = self._pr_keep, float(self._pr_f[b])
+                    prf = keep * prf + (1.0 - keep) * (pref - r[b, 0])
+                    self._pr_f[b] = prf
+                    r[b, 0] = pref - prf
             wb = o[iw]
             w[b] = wb
             s[b] = 1.0 - wb
@@ -516,7 +549,8 @@ class MPCAdapter(Adapter):
         counters = {k: self._info[k] for k in ("skipped", "skipped_nonfinite", "skipped_limit", "updates",
                                                 "qp_fallbacks")}
         return {"ctrl": self.ctrl.checkpoint(), "counters": counters, "action": self._action.copy(),
-                "warm": self._warm, "theta": self._theta.copy(), "w_pll": self._w_pll.copy()}
+                "warm": self._warm, "theta": self._theta.copy(), "w_pll": self._w_pll.copy(),
+                "pr_f": self._pr_f.copy()}
 
     def restore(self, state: dict) -> None:
         self.ctrl.restore(state["ctrl"])
@@ -527,3 +561,5 @@ class MPCAdapter(Adapter):
             self._theta[:] = state["theta"]
         if "w_pll" in state:
             self._w_pll[:] = state["w_pll"]
+        if "pr_f" in state:
+            self._pr_f[:] = state["pr_f"]

@@ -168,7 +168,7 @@ def check_settings(settings, case, key: str, kinds: Sequence[str] = ()) -> None:
         check_number(getattr(settings, name), f"{key}.{name}", minimum=0.0)
     check_number(settings.bayes_K, f"{key}.bayes_K", minimum=0.0, low_open=True, none=True)
     for name in ("W_y", "W_u", "W_x"):
-        for i, w in enumerate(getattr(settings, name)):
+        for i, w in enumerate(() if getattr(settings, name) == "matched" else getattr(settings, name)):
             check_number(w, f"{key}.{name}[{i}]", minimum=0.0)
     if not settings.bank_slips:
         raise ConfigError(f"{key}.bank_slips: expected at least one slip, got ()")

@@ -293,7 +293,9 @@ def critical_clearing_time(case: str, controller: str, config: CCTConfig | None 
             from envs.simulate import simulate
 
             tr = cfg.eq38_reference_clearing_s
-            ref = simulate(case, events=[BusFault(cfg.bus, cfg.resistance, t_on=0.0, t_clear=tr)],
+            from trainers.experiments import case_with_frt
+
+            ref = simulate(case_with_frt(case), events=[BusFault(cfg.bus, cfg.resistance, t_on=0.0, t_clear=tr)],
                            duration=tr + cfg.post_fault_window)
             scales = state_scales(ref, gen, states)
     meta: dict = {}

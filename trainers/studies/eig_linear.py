@@ -46,7 +46,8 @@ def pi_modes(case: str, slip: float) -> tuple[ModalAnalysis, object]:
 def measurement_index(names: Sequence[str], generator: str) -> dict:
     """Indices into the flat measurement vector of the controller's signals of ``generator``.
 
-    Returns ``{"y": [Ps, Qs], "i": [Iq, Id], "r": [Psref, Qsref], "omega": omega_r}``.
+    Returns ``{"y": [Ps, Qs], "i": [Iq, Id], "r": [Psref, Qsref], "omega": omega_r, "pref": Pref}``
+    (``Pref`` is read by the adapter's Ps-reference filter, ``ControllerSettings.ps_reference``).
     """
     names = list(names)
 
@@ -58,7 +59,7 @@ def measurement_index(names: Sequence[str], generator: str) -> dict:
         return names.index(key)
 
     return {"y": [ix("Ps"), ix("Qs")], "i": [ix("Iq"), ix("Id")], "r": [ix("Psref"), ix("Qsref")],
-            "omega": ix("omega_r")}
+            "omega": ix("omega_r"), "pref": ix("Pref")}
 
 
 # ----------------------------------------------------------------------------- controller side
@@ -314,6 +315,11 @@ class FrozenAdapter:
         self.n_ctrl = self.xi0.size
         if self.pll:
             self.xi0 = np.concatenate([self.xi0, [float(self.adapter._theta[0]), float(self.adapter._w_pll[0])]])
+        #: the adapter's Ps-reference filter (``ControllerSettings.ps_reference="pi"``) adds its
+        #: state last: ``[..., Pr_f (pu)]``
+        self.pr_filter = getattr(self.adapter, "_pr_keep", None) is not None
+        if self.pr_filter:
+            self.xi0 = np.concatenate([self.xi0, [float(self.adapter._pr_f[0])]])
         return self
 
     def __call__(self, xi: np.ndarray, m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -325,12 +331,16 @@ class FrozenAdapter:
             ad._w_pll[:] = xi[self.n_ctrl + 1]
         else:
             ad._theta[:] = self._theta0
+        if self.pr_filter:
+            ad._pr_f[:] = xi[-1]
         ad._gather(np.asarray(m, dtype=float))
         u = self._fc.step_signals(ad._ty, ad._ti, ad._tr, ad._ts)
         ad._write_action(u.detach().numpy())
         x = controller_state(ad.ctrl)
         if self.pll:
             x = np.concatenate([x, [float(ad._theta[0]), float(ad._w_pll[0])]])
+        if self.pr_filter:
+            x = np.concatenate([x, [float(ad._pr_f[0])]])
         return x, ad._action.copy()
 
     def action_of_state(self, xi: np.ndarray) -> np.ndarray:
@@ -416,8 +426,9 @@ def adapter_linear_map(adapter, m0: np.ndarray, a0: np.ndarray, index: dict, *, 
             rhs = np.concatenate([b0, a0])
             xs, *_ = np.linalg.lstsq(M, rhs, rcond=None)
             eq_res = float(np.max(np.abs(M @ xs - rhs)))
-        # every signal the adapter reads (its _gather also reads omega_r for the slip feature)
-        used = sorted(set(index["y"]) | set(index["i"]) | set(index["r"]) | {index["omega"]})
+        # every signal the adapter reads (its _gather also reads omega_r for the slip feature, and
+        # Pref for the Ps-reference filter)
+        used = sorted(set(index["y"]) | set(index["i"]) | set(index["r"]) | {index["omega"], index["pref"]})
         Gam = np.zeros((nxi, nm))
         D_c = np.zeros((na, nm))
         for j in used:
@@ -433,7 +444,8 @@ def adapter_linear_map(adapter, m0: np.ndarray, a0: np.ndarray, index: dict, *, 
         c_a = a1 - S_u @ x1 - D_c @ m0
         if not adapter._rotate:     # the fixed frame: a = u exactly, no feedthrough (the old closed loop)
             D_c, c_a = None, None
-        names = _state_names(adapter.ctrl) + (("pll.theta", "pll.omega") if f.pll else ())
+        names = (_state_names(adapter.ctrl) + (("pll.theta", "pll.omega") if f.pll else ())
+                 + (("ps_reference.pr_f",) if f.pr_filter else ()))
         return AffineMap(Phi=Phi, Gam=Gam, c=c, S_u=S_u, names=names, affine_error=math.nan,
                          weights=f.weights.copy(), D_c=D_c, c_a=c_a, xi_lin=xs, frame="adapter"), eq_res
 
@@ -457,12 +469,12 @@ def _action_selector(f: "FrozenAdapter", xb: np.ndarray, m0: np.ndarray) -> np.n
     ad = f.adapter
     f(xb, m0)                                  # sets the adapter's cos/sin of phi(m0)
     sel = f.S_u
-    out = np.zeros((ad._action.size, sel.shape[1]))
+    out = np.zeros((ad._action.size, xb.size))         # the adapter's own states after the controller's: no action
     for j in range(sel.shape[0]):
         e = np.zeros((1, sel.shape[0]))
         e[0, j] = 1.0
         ad._write_action(e)
-        out += np.outer(ad._action.copy(), sel[j])
+        out[:, :sel.shape[1]] += np.outer(ad._action.copy(), sel[j])
     return out
 
 

@@ -153,6 +153,9 @@ class FaultConfig:
         resistance at which every controller's run completed, else the largest; fault.md).
     logdir : str
         Root of the run folder (``torchmpc run fault``: ``<logdir>/fault/<stamp>_<controllers>_s0``).
+    frt : bool
+        The DFIG's fault ride-through in force (``envs.frt``), the same for every controller
+        (:func:`run_controlled`; fault.md). False: the case as it is (no protection).
     """
 
     case: str = "rps"
@@ -168,6 +171,7 @@ class FaultConfig:
     dt: float | None = None
     figure_resistance: float | None = None
     logdir: str = "runs"
+    frt: bool = True
 
     def __post_init__(self):
         try:
@@ -259,7 +263,7 @@ def run_fault(config: FaultConfig | None = None, out_dir: str | Path = "runs/fau
                 try:
                     traj = run_controlled(cfg.case, kind, [ev], cfg.duration, slip=sc.slip,
                                           control_dt=cfg.control_dt, dt=cfg.dt, controller_config=controller_config,
-                                          state_scales_pu=scales)
+                                          state_scales_pu=scales, frt=cfg.frt)
                 except ControllerUnavailable as exc:
                     not_run[kind] = str(exc)
                     break
@@ -272,7 +276,11 @@ def run_fault(config: FaultConfig | None = None, out_dir: str | Path = "runs/fau
                 wall = time.perf_counter() - t0
                 m = fault_metrics(traj)
                 m.update(scenario=sc.key, line=sc.line, slip=sc.slip, resistance_pu=float(r), controller=kind,
-                         wall_s=wall)
+                         wall_s=wall, frt=traj.meta["frt"])
+                if kind != "pi":
+                    mw = traj.meta["move_weight"]
+                    m.update(qp_fallbacks=traj.meta["qp_fallbacks"], controller_error=traj.meta["controller_error"],
+                             W_u=list(mw["W_u"]), W_u_rule=mw["rule"], power_rise_time_s=mw.get("tau_s"))
                 if "eq38" in traj.meta:
                     m["eq38"] = traj.meta["eq38"]
                 runs.append(m)

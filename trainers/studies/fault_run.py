@@ -179,7 +179,7 @@ def run_controlled(case: Any, controller: str, events: Sequence[Any], duration: 
                    slip: float | None = None, generator: str | None = None, control_dt: float = 0.001,
                    dt: float | None = None, stop_on_instability: bool = False, controller_config=None,
                    save_every: int = 1, episode_runner: Callable | None = None,
-                   state_scales_pu: Sequence[float] | None = None):
+                   state_scales_pu: Sequence[float] | None = None, frt: bool = True):
     """Simulate ``case`` under ``events`` with ``controller`` on its controlled generator.
 
     Parameters
@@ -221,12 +221,19 @@ def run_controlled(case: Any, controller: str, events: Sequence[Any], duration: 
         Eq. 38 variants: the per-state scales of the weights (``W_x,i = 1/scale_i^2``, in the
         order of :data:`REGULATED_STATES`); default: :func:`state_scales` of the built-in
         controller's run of the same ``events`` (the baseline's excursion of each state).
+    frt : bool
+        Every DFIG's fault ride-through in force (``trainers.experiments.case_with_frt``; the
+        same plant for every controller, fault.md). False: the case as given.
 
     Returns
     -------
     envs.simulate.Trajectory
         Its ``summary()`` gives stability, minimum voltage, peak Vdc and the (not acted on)
-        protection-trip time. ``meta["controller"]`` names the controller.
+        protection-trip time. ``meta["controller"]`` names the controller, ``meta["frt"]`` says
+        whether the ride-through was in force; an MPC run also records ``meta["qp_fallbacks"]``
+        (samples whose box QP found no KKT point and took the safe fallback, ``torchmpc.mpc``),
+        ``meta["controller_error"]`` (the adapter's last error message, None if none) and
+        ``meta["move_weight"]`` (``MPCAdapter.move_weight``: the W_u used and how it was chosen).
 
     Raises
     ------
@@ -235,23 +242,20 @@ def run_controlled(case: Any, controller: str, events: Sequence[Any], duration: 
     ValueError
         Unknown controller.
     """
-    from envs.simulate import Trajectory, simulate
+    from trainers.experiments import case_with_frt
 
+    case = case_with_frt(case, frt)
     name = _case_name(case)
     if controller in ("pi", "avr-pss"):
         expected = BUILTIN_CONTROL.get(name)
         if expected is not None and expected != controller:
             raise ValueError(f"controller {controller!r} is not the built-in control of case {name!r} "
                              f"(that is {expected!r})")
-        traj = simulate(case, events=events, duration=duration, dt=dt, slip=slip,
-                        stop_on_instability=stop_on_instability, save_every=save_every)
-        traj.meta["controller"] = controller
-        return traj
+        return builtin_run(case, controller, events, duration, dt=dt, slip=slip, control_dt=control_dt,
+                           stop_on_instability=stop_on_instability, save_every=save_every, frt=frt)
     if controller not in MPC_KINDS:
         raise ValueError(f"unknown controller {controller!r}; expected one of 'pi', 'avr-pss', "
                          + ", ".join(repr(k) for k in MPC_KINDS))
-    from envs.env import RPSEnv
-
     gen = generator or CONTROLLED_GENERATOR.get(name)
     if gen is None:
         raise ValueError(f"case {name!r}: name the generator the MPC drives (generator=...)")
@@ -280,8 +284,7 @@ def run_controlled(case: Any, controller: str, events: Sequence[Any], duration: 
         states = REGULATED_STATES[machine]
         if state_scales_pu is None:
             builtin = {"dfig": "pi", "sg": "avr-pss"}[machine]
-            ref = simulate(case, events=events, duration=duration, dt=dt, slip=slip, save_every=1)
-            ref.meta["controller"] = builtin
+            ref = builtin_run(case, builtin, events, duration, dt=dt, slip=slip, control_dt=control_dt, frt=frt)
             state_scales_pu = state_scales(ref, gen, states)
         order = ("omega_r", "Eq", "Ed") if machine == "dfig" else SG_MODELS["speed"][0]
         Np = None
@@ -293,8 +296,77 @@ def run_controlled(case: Any, controller: str, events: Sequence[Any], duration: 
         eq38 = {"objective": "eq38", "regulated_states": list(states), "state_scales_pu": list(state_scales_pu),
                 "W_x": list(controller_config.W_x), "W_y": list(controller_config.W_y),
                 "W_u": list(controller_config.W_u), "Np": controller_config.Np, "Nu": controller_config.Nu}
+    state = {}
+
+    def build(clean):
+        adapter = _make_adapter(controller, clean, controller_config)
+        obs_clean, _ = clean.reset(seed=0)
+        adapter.warm_start(obs_clean, int(round(adapter.settings.warm_start_s / adapter.dt)))
+        adapter._warm = True
+        if eq38:
+            eq38["x_ref"] = capture_state_reference(adapter, obs_clean)
+            eq38["W_u"] = list(adapter.move_weight["W_u"])
+        state["adapter"] = adapter
+        return adapter
+
+    traj = _env_trajectory(case, controller, events, duration, control_dt, dt, slip, [gen], build,
+                           stop_on_instability, episode_runner)
+    adapter = state["adapter"]
+    traj.meta.update({"frt": bool(frt), "qp_fallbacks": int(adapter.learn_info.get("qp_fallbacks", 0)),
+                      "controller_error": adapter.last_error,
+                      "move_weight": dict(getattr(adapter, "move_weight", {}) or {}),
+                      **({"eq38": eq38} if eq38 else {})})
+    return traj
+
+
+def _frt_in_force(case) -> bool:
+    """Whether some DFIG of ``case`` has its fault ride-through in force (``envs.frt``)."""
+    from envs.case import load_case
+
+    c = load_case(case)
+    return any(bool((c.generators[k].blocks.get("frt") or {}).get("enabled", False)) for k in c.dfig_idx)
+
+
+def builtin_run(case: Any, controller: str, events: Sequence[Any], duration: float, *, dt: float | None = None,
+                slip: float | None = None, control_dt: float = 0.001, stop_on_instability: bool = False,
+                save_every: int = 1, frt: bool = True):
+    """The plant's built-in control (``pi`` / ``avr-pss``) under ``events``: a ``Trajectory``.
+
+    With a DFIG's fault ride-through in force the plant is stepped by ``Plant.advance`` (through
+    :class:`envs.env.RPSEnv` with no external generator, recorded every ``control_dt``), the path
+    on which the crowbar and chopper switch (``envs.frt``: the switching is decided per
+    integration step of ``plant_advance``; ``envs.simulate.simulate`` integrates ``Plant.rhs``,
+    which holds the switches as they are in the state, so there they would never fire). Without
+    it, :func:`envs.simulate.simulate` at the plant step (``save_every``). The protection trip is
+    not acted on in either (:func:`_without_protection`).
+    """
+    from envs.simulate import simulate
+
+    from trainers.experiments import case_with_frt
+
+    case = case_with_frt(case, frt)
+    if not _frt_in_force(case):
+        traj = simulate(case, events=events, duration=duration, dt=dt, slip=slip,
+                        stop_on_instability=stop_on_instability, save_every=save_every)
+    else:
+        from trainers.controllers import make_controller
+
+        traj = _env_trajectory(case, controller, events, duration, control_dt, dt, slip, [],
+                               lambda env: make_controller(controller, env), stop_on_instability, None)
+    traj.meta["controller"] = controller
+    traj.meta["frt"] = bool(frt)
+    return traj
+
+
+def _env_trajectory(case, controller, events, duration, control_dt, dt, slip, external, build_adapter,
+                    stop_on_instability, episode_runner):
+    """The closed loop over :class:`envs.env.RPSEnv` with the adapter ``build_adapter(clean_env)``
+    (built on the same plant without the events), recorded every control sample: a ``Trajectory``."""
+    from envs.env import RPSEnv
+    from envs.simulate import Trajectory
+
     env = RPSEnv(case, events=events, duration=duration, control_dt=control_dt, dt=dt, slip=slip,
-                 external=[gen], wind="constant")
+                 external=external, wind="constant")
     _without_protection(env.plant, stop_on_instability)
     plant = env.plant
     obs, info = env.reset(seed=0)  # the start (run_episode resets again: same state, constant wind)
@@ -304,13 +376,8 @@ def run_controlled(case: Any, controller: str, events: Sequence[Any], duration: 
     # "on the first (steady-state) measurement") on it. With a later fault (the fault study) the
     # two first observations are identical, and so is everything that follows.
     clean = RPSEnv(case, events=[], duration=duration, control_dt=control_dt, dt=dt, slip=slip,
-                   external=[gen], wind="constant")
-    obs_clean, _ = clean.reset(seed=0)
-    adapter = _make_adapter(controller, clean, controller_config)
-    adapter.warm_start(obs_clean, int(round(adapter.settings.warm_start_s / adapter.dt)))
-    adapter._warm = True
-    if eq38:
-        eq38["x_ref"] = capture_state_reference(adapter, obs_clean)
+                   external=external, wind="constant")
+    adapter = build_adapter(clean)
     ts, xs, obs_list = [info["t"]], [info["x"]], [obs]
 
     def on_step(k, t, o, action, inf):
@@ -337,4 +404,4 @@ def run_controlled(case: Any, controller: str, events: Sequence[Any], duration: 
                       meta={"dt_s": env.dt, "control_dt_s": control_dt, "vdc_trip_v": plant.vdc_trip_v,
                             "slip": [float(s) for s in plant.slip0], "controller": controller,
                             "wind_speed_ms": [float(v) for v in plant.wind_speed],
-                            "stop_reason": reason, **({"eq38": eq38} if eq38 else {})})
+                            "stop_reason": reason})
