@@ -174,3 +174,41 @@ def test_jacobian_sign_given_to_the_controller():
         ControllerConfig(jacobian_sign=((1, 2), (0, 1)))
     with pytest.raises(ShapeError, match="jacobian_sign"):
         ADMMPC(bank, 1, ControllerConfig(jacobian_sign=((1, 1, 1),)))
+
+
+def _corner_ps(settings, T=1.5, dt=0.001):
+    """Ps over the last third of a ``T`` s run of BDM-MPC at the MPPT speed corner (slip -0.205, on
+    the characteristic's steep C-D segment; constant wind), 1 ms control sample, FRT in force."""
+    from envs.env import RPSEnv
+    from trainers.controllers import make_controller
+    from trainers.experiments import case_with_frt
+
+    env = RPSEnv(case_with_frt("rps"), slip=-0.205, control_dt=dt, external=["WF"], wind="constant", duration=T)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ad = make_controller("bdm", env, settings)
+    obs, _ = env.reset(seed=0)
+    ip = list(env.observation_names).index("WF.Ps")
+    ps = []
+    while True:
+        obs, _, term, trunc, _ = env.step(ad.act(obs))
+        ps.append(obs[ip])
+        if term or trunc:
+            break
+    assert not term
+    return np.asarray(ps[-len(ps) // 3:])
+
+
+@pytest.mark.slow
+def test_the_1ms_corner_oscillation_and_its_cause():
+    """The 1 ms oscillation of ``mppt`` at the MPPT speed corner (trainers/tuning.md): with the
+    per-sample deadbeat move weight W_u = 0.1 (a 2 ms Ps rise at 1 ms) and the plant's unfiltered
+    Ps reference, BDM-MPC falls into a sustained Ps oscillation of about 0.3 pu peak to peak; with
+    either the matched weight (the default) or the PI's filtered reference alone the same run is
+    steady (peak to peak below 1e-3 pu)."""
+    from trainers.controllers import ControllerSettings
+
+    assert np.ptp(_corner_ps(ControllerSettings(W_u=(0.1, 0.1), ps_reference="raw"))) > 0.1
+    assert np.ptp(_corner_ps(ControllerSettings())) < 1e-3
+    assert np.ptp(_corner_ps(ControllerSettings(ps_reference="raw"))) < 1e-3
+    assert np.ptp(_corner_ps(ControllerSettings(W_u=(0.1, 0.1)))) < 1e-3

@@ -5,7 +5,8 @@ decreasing step by step" in the middle of line L3-1 (DFIG at slip S = 0.1) and o
 (S = -0.02), cleared after 0.1 s, and overlays the DFIG's active power, DC-link voltage, terminal
 voltage and transient EMF E' = [E'q, E'd] for ADM-MPC, BDM-MPC and the rotor-side PI controller.
 The wind speed is held constant during the transient (the paper says so: the machine dynamics
-are much faster than the wind's), and the DFIG protection is not modelled.
+are much faster than the wind's). The paper does not model the DFIG protection; here the DFIG's
+fault ride-through (``envs.frt``) is in force for every controller (``FaultConfig.frt``; fault.md).
 
 What this module runs, for every scenario (line, slip), fault resistance and controller:
 
@@ -15,14 +16,13 @@ What this module runs, for every scenario (line, slip), fault resistance and con
   100 MVA), on at ``t_on`` and cleared ``fault_duration`` later (the paper's fault is at
   ``t = 0+``; we start it at ``t_on = 0.1 s`` so the figures show the pre-fault steady state: the
   plant is at rest before it, so this only shifts the time axis);
-* the controller: ``pi`` (the plant's built-in rotor-side PI, simulated by
-  :func:`envs.simulate.simulate`), ``bdm`` / ``adm`` (the DFIG external, driven through the
+* the controller: ``pi`` (the plant's built-in rotor-side PI,
+  :func:`~trainers.studies.fault_run.builtin_run`), ``bdm`` / ``adm`` (the DFIG external, driven through the
   trainer's controller adapter ``trainers.controllers.make_controller`` in a closed loop over
   :class:`envs.env.RPSEnv`, see :func:`run_controlled`).
 
-Protection: as in the paper, the DC-link over-voltage trip (1900 V) is *not acted on*; its first
-crossing time is recorded (``protection_trip_time_s``). ``simulate`` never acts on it; for the
-closed loop over ``RPSEnv`` (which terminates on a trip) :func:`run_controlled` replaces the
+Protection trip: as in the paper, the DC-link over-voltage trip (1900 V) is *not acted on*; its
+first crossing time is recorded (``protection_trip_time_s``). For the closed loop over ``RPSEnv`` (which terminates on a trip) :func:`run_controlled` replaces the
 plant instance's termination test by one without the trip (loss of synchronism only when asked,
 and the model-validity check, DC-link collapse, always).
 
@@ -50,7 +50,10 @@ Metrics (``metrics.json``, one entry per run in ``runs`` and the same numbers ne
 ``min_any_terminal_voltage_pu``, ``max_angle_spread_deg``, ``completed``, ``stop_reason``,
 ``t_end_s`` (where the run ended: a run stops early when the DC link collapses, i.e. leaves the
 converter model's validity, and its metrics then cover only the part before), ``wall_s``
-(wall-clock seconds of the run).
+(wall-clock seconds of the run), ``frt`` (the ride-through in force); MPC runs also
+``qp_fallbacks`` (samples whose box QP took the safe fallback), ``controller_error`` (the
+adapter's last error, None if none), ``W_u``, ``W_u_rule`` and ``power_rise_time_s`` (the move
+weight and its rise time, ``trainers/tuning.md``).
 
 Modelling choices and their reasons are in ``trainers/studies/fault.md``.
 """
