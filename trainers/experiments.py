@@ -38,7 +38,8 @@ then a 10 ms horizon).
 ``metrics.json`` keys: those of ``trainers.loop.METRIC_KEYS`` plus ``table1`` (rows ``t``,
 ``setpoint_paper`` (Table 1), ``pref`` (the plant's MPPT set point at that time), ``p_total``
 (``Ps + Pr``, pu machine base), ``p_err`` = ``pref - p_total``), ``tuning`` (what the
-rate-tuning procedure measured and chose), ``bank`` (the bank summary), ``controller``.
+rate-tuning procedure measured and chose), ``bank`` (the bank summary), ``controller``,
+``move_weight`` (MPC runs: the move weight used and how it was chosen, ``trainers/tuning.md``).
 """
 from __future__ import annotations
 
@@ -518,6 +519,8 @@ def run_controller(kind: str, cfg: MPPTConfig, *, experiment: str = "mppt", resu
         m["controller"] = kind
         m["tuning"] = tuning
         m["gain_kind"] = getattr(adapter, "gain_kind", None)
+        if hasattr(adapter, "move_weight"):      # the W_u used and how it was chosen (trainers/tuning.md)
+            m["move_weight"] = {k: list(v) if isinstance(v, tuple) else v for k, v in adapter.move_weight.items()}
         if hasattr(adapter, "bank_info"):
             m["bank"] = adapter.bank_info.summary()
         m["table1"] = _table1(m.get("samples", {}))
