@@ -139,11 +139,14 @@ def test_paper_rule_locks_out_and_the_bounded_rule_does_not():
     from trainers.controllers import ControllerSettings
     from trainers.studies.lockout import trace
 
-    paper = trace(8, sets=("controller.output_bound=null",), max_s=1.2)
+    # measured with the deadbeat move weight, the plant's Ps reference and no FRT (lockout.md); with
+    # the FRT in force the DC link does not collapse in these 1.2 s (trainers/tuning.md)
+    old = ("controller.W_u=[0.1,0.1]", "controller.ps_reference=raw", "plant.frt=false")
+    paper = trace(8, sets=("controller.output_bound=null",) + old, max_s=1.2)
     assert paper["meta"]["reason"] is not None and "DC-link" in paper["meta"]["reason"]
     assert paper["w"][-1].min() < 1e-20 and paper["w"][-1].max() > 1 - 1e-12
     c = ControllerSettings().output_bound
-    fixed = trace(8, max_s=1.2)
+    fixed = trace(8, sets=old, max_s=1.2)
     assert fixed["meta"]["reason"] is None and fixed["meta"]["duration_s"] == pytest.approx(1.2)
     share = torch.softmax(torch.as_tensor(fixed["log_prior"]), 1).numpy()
     assert (fixed["w"] / share).min() >= math.exp(-2 * c) * (1 - 1e-9)
