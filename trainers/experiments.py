@@ -39,7 +39,8 @@ then a 10 ms horizon).
 ``metrics.json`` keys: those of ``trainers.loop.METRIC_KEYS`` plus ``table1`` (rows ``t``,
 ``setpoint_paper`` (Table 1), ``pref`` (the plant's MPPT set point at that time), ``p_total``
 (``Ps + Pr``, pu machine base), ``p_err`` = ``pref - p_total``), ``tuning`` (what the
-rate-tuning procedure measured and chose), ``bank`` (the bank summary), ``controller``.
+rate-tuning procedure measured and chose), ``bank`` (the bank summary), ``controller``,
+``move_weight`` (MPC runs: the move weight used and how it was chosen, ``trainers/tuning.md``).
 """
 from __future__ import annotations
 
@@ -59,7 +60,7 @@ from .registry import (Experiment, UnknownExperimentError, describe, get, load_s
 
 __all__ = ["Experiment", "RunOptions", "RunRecord", "register", "register_study", "get", "names", "describe",
            "load_studies", "PlantConfig", "RunConfig", "TuningConfig", "MPPTConfig", "run_mppt", "UnknownExperimentError",
-           "build_env", "run_controller", "check_resume"]
+           "build_env", "case_with_frt", "run_controller", "check_resume"]
 
 
 @dataclass(frozen=True)
@@ -116,6 +117,11 @@ class PlantConfig:
     slip0 : float or None
         Initial DFIG slip; None: the first plateau of the paper profile (``wind=paper``) or the
         case dispatch.
+    frt : bool
+        Every DFIG's fault ride-through in force (``envs.frt``: crowbar, chopper, converter
+        limits, rotor voltage limited by Vdc; :func:`case_with_frt`), the same for every
+        controller: a real DFIG always has its protection (``trainers/tuning.md``). False: the
+        case's own ``frt`` block (off in the built-in cases).
     """
 
     case: str = "rps"
@@ -124,6 +130,7 @@ class PlantConfig:
     dt: Optional[float] = None
     wind: str = "paper"
     slip0: Optional[float] = None
+    frt: bool = True
 
     def __post_init__(self):
         if self.wind not in ("paper", "constant", "turbulent"):
@@ -243,7 +250,8 @@ def build_env(plant_cfg: PlantConfig, kind: str, settings: ControllerSettings, *
     ext = external_generators(plant_cfg.case, replace_kind(settings, kind))
     wind = wind or plant_cfg.wind
     slip0 = _start_slip(plant_cfg)
-    plant = Plant.from_case(plant_cfg.case, slip=slip0, external=ext)
+    case = case_with_frt(plant_cfg.case, plant_cfg.frt)
+    plant = Plant.from_case(case, slip=slip0, external=ext)
     if wind == "paper":
         from envs.wind import paper_wind_profile
 
@@ -255,8 +263,20 @@ def build_env(plant_cfg: PlantConfig, kind: str, settings: ControllerSettings, *
         w = wind_fn
     else:
         w = wind
-    return RPSEnv(plant_cfg.case, duration=duration or plant_cfg.duration, control_dt=plant_cfg.control_dt,
+    return RPSEnv(case, duration=duration or plant_cfg.duration, control_dt=plant_cfg.control_dt,
                   dt=plant_cfg.dt, wind=w, plant=plant)
+
+
+def case_with_frt(case, frt: bool = True):
+    """``case`` (a name, path or ``envs.case.Case``) with every DFIG's fault ride-through in force
+    (``envs.case.load_case(case, frt=True)``) when ``frt`` and the case has a DFIG; else ``case``
+    as it is (a case without DFIG, e.g. ``cps``, has nothing to switch on)."""
+    if not frt:
+        return case
+    from envs.case import load_case
+
+    c = load_case(case)
+    return load_case(c, frt=True) if c.dfig_idx else case
 
 
 def replace_kind(settings: ControllerSettings, kind: str) -> ControllerSettings:
@@ -441,6 +461,8 @@ def run_controller(kind: str, cfg: MPPTConfig, *, experiment: str = "mppt", resu
         m["controller"] = kind
         m["tuning"] = tuning
         m["gain_kind"] = getattr(adapter, "gain_kind", None)
+        if hasattr(adapter, "move_weight"):      # the W_u used and how it was chosen (trainers/tuning.md)
+            m["move_weight"] = {k: list(v) if isinstance(v, tuple) else v for k, v in adapter.move_weight.items()}
         if hasattr(adapter, "bank_info"):
             m["bank"] = adapter.bank_info.summary()
         m["table1"] = _table1(m.get("samples", {}))

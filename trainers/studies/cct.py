@@ -49,6 +49,7 @@ __all__ = [
     "bisect_clearing_time",
     "CCTConfig",
     "PAPER_CCT",
+    "paper_system",
     "classify_run",
     "critical_clearing_time",
     "run_cct",
@@ -63,6 +64,13 @@ MPC_KINDS = ("bdm", "adm", "bdm-eq38", "adm-eq38", "bdm-trk38", "adm-trk38")
 #: ``-eq38`` row is compared with the same paper number as its plain row)
 PAPER_CCT = {("cps", "avr-pss"): 0.6103, ("cps", "bdm"): 0.6502, ("cps", "adm"): 0.6525,
              ("rps", "pi"): 0.6432, ("rps", "bdm"): 0.6651, ("rps", "adm"): 0.6684}
+
+
+def paper_system(case: str) -> str:
+    """The paper's system a built-in case reconstructs (``"rps"`` or ``"cps"``: its prefix;
+    ``rps-sg2w`` and ``rps-t1`` are readings of the same RPS, ``envs/cases/README.md``), or the
+    name itself for another case (no paper number)."""
+    return case.split("-")[0] if case.split("-")[0] in ("rps", "cps") else case
 
 
 @dataclass(frozen=True)
@@ -161,10 +169,13 @@ class CCTConfig:
     Attributes
     ----------
     runs : tuple of (str, str)
-        (case, controller) pairs: ``cps`` with ``avr-pss`` / ``bdm`` / ``adm`` (MPC on SG3),
-        ``rps`` with ``pi`` / ``bdm`` / ``adm`` (MPC on the DFIG WF); ``bdm-eq38`` / ``adm-eq38``
-        on either: the same MPCs with the Eq. 38 state-regulator objective
-        (``trainers.studies.fault.run_controlled``; cct.md).
+        (case, controller) pairs: a built-in case (``envs.case.list_cases()``) with its built-in
+        control (``pi`` with a DFIG, ``avr-pss`` without: ``trainers.studies.fault_run.builtin_control``)
+        or an MPC on its controlled generator (``controlled_generator``: the DFIG, or SG3 of
+        ``cps``): ``bdm`` / ``adm``, ``bdm-eq38`` / ``adm-eq38`` (the same MPCs with the Eq. 38
+        state-regulator objective), ``bdm-trk38`` / ``adm-trk38`` (``trainers.studies.fault.run_controlled``;
+        cct.md). The rows of every ``rps*`` (``cps*``) case are compared with the paper's RPS
+        (CPS) numbers (:func:`paper_system`).
     bus : str
         Faulted bus (B3-1).
     resistance : float
@@ -196,6 +207,9 @@ class CCTConfig:
         labelled row (a sensitivity, not a result). None: skip.
     logdir : str
         Root of the run folder (``torchmpc run cct``).
+    frt : bool
+        Every DFIG's fault ride-through in force (``envs.frt``), the same for every controller
+        (default on).
     batch : bool
         Run the built-in control's bisection (AVR+PSS / PI) through the batched compiled plant
         (``trainers.studies.fault_run.run_builtin_batch``, one plant built per case and shared by
@@ -221,18 +235,33 @@ class CCTConfig:
     sensitivity_sg3_mw: float | None = 700.0
     logdir: str = "runs"
     batch: bool = True
+    frt: bool = True
 
     def __post_init__(self):
-        if not isinstance(self.batch, bool):
-            raise TypeError(f"CCTConfig.batch: expected a bool, got {self.batch!r}")
+        for name in ("batch", "frt"):
+            if not isinstance(getattr(self, name), bool):
+                raise TypeError(f"CCTConfig.{name}: expected a bool, got {getattr(self, name)!r}")
         try:
             runs = tuple((str(c), str(k)) for c, k in self.runs)
         except (TypeError, ValueError) as exc:
             raise ValueError(f"CCTConfig.runs: expected (case, controller) pairs, got {self.runs!r}") from exc
-        allowed = {("cps", "avr-pss"), ("rps", "pi")} | {(c, k) for c in ("cps", "rps") for k in MPC_KINDS}
-        bad = [r for r in runs if r not in allowed]
+        from envs.case import load_case
+        from envs.errors import CaseError
+
+        from trainers.studies.fault_run import builtin_control
+
+        bad = []
+        for c, k in runs:
+            try:
+                ok = k in MPC_KINDS or k == builtin_control(load_case(c))
+            except (CaseError, OSError, KeyError, ValueError):
+                ok = False
+            if not ok:
+                bad.append((c, k))
         if bad or not runs:
-            raise ValueError(f"CCTConfig.runs: unsupported (case, controller) pairs {bad}; expected some of {sorted(allowed)}")
+            raise ValueError(f"CCTConfig.runs: unsupported (case, controller) pairs {bad}; expected a built-in case "
+                             f"(envs.case.list_cases()) with its built-in control (pi for a case with a DFIG, "
+                             f"avr-pss without) or one of {', '.join(MPC_KINDS)}")
         object.__setattr__(self, "runs", runs)
         for name in ("resistance", "lower", "upper", "tol", "post_fault_window", "control_dt"):
             v = getattr(self, name)
@@ -285,8 +314,8 @@ def critical_clearing_time(case: str, controller: str, config: CCTConfig | None 
         ``protection_trip_time_at_cct_s``, ``max_angle_spread_at_cct_deg``, ``wall_s``, ``paper_cct_s``.
     """
     from envs.faults import BusFault
-    from trainers.studies.fault import (REGULATED_STATES, CONTROLLED_GENERATOR, run_builtin_batch, run_controlled,
-                                        split_kind, state_scales)
+    from trainers.studies.fault import (REGULATED_STATES, builtin_control, controlled_generator, run_builtin_batch,
+                                        run_controlled, split_kind, state_scales)
 
     cfg = config or CCTConfig()
     details: dict[float, dict] = {}
@@ -294,8 +323,8 @@ def critical_clearing_time(case: str, controller: str, config: CCTConfig | None 
     base_kind, objective = split_kind(controller)
     scales = None
     if objective == "eq38" and simulator is None:
-        gen = CONTROLLED_GENERATOR[cname]
-        machine = "sg" if cname == "cps" else "dfig"
+        gen = controlled_generator(case)
+        machine = "dfig" if builtin_control(case) == "pi" else "sg"
         states = REGULATED_STATES[machine]
         if cfg.eq38_scales == "unit":
             scales = (1.0,) * len(states)
@@ -303,7 +332,9 @@ def critical_clearing_time(case: str, controller: str, config: CCTConfig | None 
             from envs.simulate import simulate
 
             tr = cfg.eq38_reference_clearing_s
-            ref = simulate(case, events=[BusFault(cfg.bus, cfg.resistance, t_on=0.0, t_clear=tr)],
+            from trainers.experiments import case_with_frt
+
+            ref = simulate(case_with_frt(case, cfg.frt), events=[BusFault(cfg.bus, cfg.resistance, t_on=0.0, t_clear=tr)],
                            duration=tr + cfg.post_fault_window)
             scales = state_scales(ref, gen, states)
     meta: dict = {}
@@ -316,13 +347,13 @@ def critical_clearing_time(case: str, controller: str, config: CCTConfig | None 
         ev = BusFault(cfg.bus, cfg.resistance, t_on=0.0, t_clear=tc)
         if batched:
             traj = run_builtin_batch(case, controller, [([ev], None)], tc + cfg.post_fault_window, dt=cfg.dt,
-                                     stop_on_instability=True, plants=plants)[0]
+                                     stop_on_instability=True, plants=plants, frt=cfg.frt)[0]
             if isinstance(traj, Exception):
                 raise traj
             return traj
         traj = run_controlled(case, controller, [ev], tc + cfg.post_fault_window, control_dt=cfg.control_dt,
                               dt=cfg.dt, stop_on_instability=True, controller_config=controller_config,
-                              state_scales_pu=scales)
+                              state_scales_pu=scales, frt=cfg.frt)
         if "eq38" in traj.meta and not meta:
             meta.update(traj.meta["eq38"], control_dt_s=traj.meta["control_dt_s"])
         return traj
@@ -353,7 +384,7 @@ def critical_clearing_time(case: str, controller: str, config: CCTConfig | None 
         "max_angle_spread_at_cct_deg": at_cct.get("max_angle_spread_deg"),
         "evaluations": evals, "n_evaluations": len(evals), "wall_s": wall,
         "mean_wall_per_simulation_s": wall / max(1, len(evals)),
-        "paper_cct_s": PAPER_CCT.get((cname, base_kind)),
+        "paper_cct_s": PAPER_CCT.get((paper_system(cname), base_kind)),
         "describe": res.describe(),
         **({"eq38": meta} if meta else {}),
     }

@@ -5,7 +5,8 @@ decreasing step by step" in the middle of line L3-1 (DFIG at slip S = 0.1) and o
 (S = -0.02), cleared after 0.1 s, and overlays the DFIG's active power, DC-link voltage, terminal
 voltage and transient EMF E' = [E'q, E'd] for ADM-MPC, BDM-MPC and the rotor-side PI controller.
 The wind speed is held constant during the transient (the paper says so: the machine dynamics
-are much faster than the wind's), and the DFIG protection is not modelled.
+are much faster than the wind's). The paper does not model the DFIG protection; here the DFIG's
+fault ride-through (``envs.frt``) is in force for every controller (``FaultConfig.frt``; fault.md).
 
 What this module runs, for every scenario (line, slip), fault resistance and controller:
 
@@ -15,14 +16,13 @@ What this module runs, for every scenario (line, slip), fault resistance and con
   100 MVA), on at ``t_on`` and cleared ``fault_duration`` later (the paper's fault is at
   ``t = 0+``; we start it at ``t_on = 0.1 s`` so the figures show the pre-fault steady state: the
   plant is at rest before it, so this only shifts the time axis);
-* the controller: ``pi`` (the plant's built-in rotor-side PI, simulated by
-  :func:`envs.simulate.simulate`), ``bdm`` / ``adm`` (the DFIG external, driven through the
+* the controller: ``pi`` (the plant's built-in rotor-side PI,
+  :func:`~trainers.studies.fault_run.builtin_run`), ``bdm`` / ``adm`` (the DFIG external, driven through the
   trainer's controller adapter ``trainers.controllers.make_controller`` in a closed loop over
   :class:`envs.env.RPSEnv`, see :func:`run_controlled`).
 
-Protection: as in the paper, the DC-link over-voltage trip (1900 V) is *not acted on*; its first
-crossing time is recorded (``protection_trip_time_s``). ``simulate`` never acts on it; for the
-closed loop over ``RPSEnv`` (which terminates on a trip) :func:`run_controlled` replaces the
+Protection trip: as in the paper, the DC-link over-voltage trip (1900 V) is *not acted on*; its
+first crossing time is recorded (``protection_trip_time_s``). For the closed loop over ``RPSEnv`` (which terminates on a trip) :func:`run_controlled` replaces the
 plant instance's termination test by one without the trip (loss of synchronism only when asked,
 and the model-validity check, DC-link collapse, always).
 
@@ -50,7 +50,10 @@ Metrics (``metrics.json``, one entry per run in ``runs`` and the same numbers ne
 ``min_any_terminal_voltage_pu``, ``max_angle_spread_deg``, ``completed``, ``stop_reason``,
 ``t_end_s`` (where the run ended: a run stops early when the DC link collapses, i.e. leaves the
 converter model's validity, and its metrics then cover only the part before), ``wall_s``
-(wall-clock seconds of the run).
+(wall-clock seconds of the run), ``frt`` (the ride-through in force); MPC runs also
+``qp_fallbacks`` (samples whose box QP took the safe fallback), ``controller_error`` (the
+adapter's last error, None if none), ``W_u``, ``W_u_rule`` and ``power_rise_time_s`` (the move
+weight and its rise time, ``trainers/tuning.md``).
 
 Modelling choices and their reasons are in ``trainers/studies/fault.md``.
 """
@@ -63,16 +66,16 @@ from pathlib import Path
 from typing import Any, Callable
 
 from .fault_report import LABELS, _plt, _rkey, fault_metrics, markdown_table, plot_metrics_vs_resistance, plot_responses
-from .fault_run import (BUILTIN_CONTROL, CONTROLLED_GENERATOR, EQ38_SCALES, MPC_KINDS, REGULATED_STATES,
+from .fault_run import (EQ38_SCALES, MPC_KINDS, REGULATED_STATES,
                         SG_EQ38_CONTROL_DT, SG_EQ38_HORIZON_PERIODS, ControllerUnavailable, capture_state_reference,
-                        run_builtin_batch, run_controlled, sg_horizon_steps, split_kind, state_regulator_settings, state_scales)
+                        builtin_control, controlled_generator, run_builtin_batch, run_controlled, sg_horizon_steps, split_kind, state_regulator_settings, state_scales)
 
 __all__ = [
     "FaultConfig",
     "FaultScenario",
     "ControllerUnavailable",
-    "BUILTIN_CONTROL",
-    "CONTROLLED_GENERATOR",
+    "builtin_control",
+    "controlled_generator",
     "run_controlled",
     "run_builtin_batch",
     "fault_metrics",
@@ -159,6 +162,9 @@ class FaultConfig:
         (:func:`trainers.studies.fault_run.run_builtin_batch`; the same trajectories as one run
         after another, ``tests/test_batch.py``; default on: measured faster, ``torchmpc bench
         --only batch``). Each batched run's ``wall_s`` is its share of the batch's time.
+    frt : bool
+        The DFIG's fault ride-through in force (``envs.frt``), the same for every controller
+        (:func:`run_controlled`; fault.md). False: the case as it is (no protection).
     """
 
     case: str = "rps"
@@ -175,6 +181,7 @@ class FaultConfig:
     figure_resistance: float | None = None
     logdir: str = "runs"
     batch: bool = True
+    frt: bool = True
 
     def __post_init__(self):
         if not isinstance(self.batch, bool):
@@ -262,11 +269,11 @@ def run_fault(config: FaultConfig | None = None, out_dir: str | Path = "runs/fau
         return LineFault(sc.line, cfg.location, float(r), t_on=cfg.t_on, t_clear=cfg.t_on + cfg.fault_duration)
 
     batched, batch_wall = {}, 0.0
-    if cfg.batch and "pi" in cfg.controllers and BUILTIN_CONTROL.get(cfg.case) == "pi":
+    if cfg.batch and "pi" in cfg.controllers and builtin_control(cfg.case) == "pi":
         keys = [(sc, float(r)) for sc in cfg.scenario_list for r in cfg.resistances]
         t0 = time.perf_counter()
         trajs = run_builtin_batch(cfg.case, "pi", [([fault_event(sc, r)], sc.slip) for sc, r in keys], cfg.duration,
-                                  dt=cfg.dt)
+                                  dt=cfg.dt, frt=cfg.frt)
         batch_wall = (time.perf_counter() - t0) / len(keys)
         batched = {(sc.key, r): traj for (sc, r), traj in zip(keys, trajs)}
     for sc in cfg.scenario_list:
@@ -284,7 +291,8 @@ def run_fault(config: FaultConfig | None = None, out_dir: str | Path = "runs/fau
                     if traj is None:
                         traj = run_controlled(cfg.case, kind, [ev], cfg.duration, slip=sc.slip,
                                               control_dt=cfg.control_dt, dt=cfg.dt,
-                                              controller_config=controller_config, state_scales_pu=scales)
+                                              controller_config=controller_config, state_scales_pu=scales,
+                                              frt=cfg.frt)
                     else:
                         t0 -= batch_wall
                 except ControllerUnavailable as exc:
@@ -299,7 +307,11 @@ def run_fault(config: FaultConfig | None = None, out_dir: str | Path = "runs/fau
                 wall = time.perf_counter() - t0
                 m = fault_metrics(traj)
                 m.update(scenario=sc.key, line=sc.line, slip=sc.slip, resistance_pu=float(r), controller=kind,
-                         wall_s=wall)
+                         wall_s=wall, frt=traj.meta["frt"])
+                if kind != "pi":
+                    mw = traj.meta["move_weight"]
+                    m.update(qp_fallbacks=traj.meta["qp_fallbacks"], controller_error=traj.meta["controller_error"],
+                             W_u=list(mw["W_u"]), W_u_rule=mw["rule"], power_rise_time_s=mw.get("tau_s"))
                 if "eq38" in traj.meta:
                     m["eq38"] = traj.meta["eq38"]
                 runs.append(m)

@@ -14,10 +14,24 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 
-#: the plant's built-in control of each built-in case's controlled generator
-BUILTIN_CONTROL = {"rps": "pi", "rps-farm": "pi", "cps": "avr-pss"}
-#: the generator that the MPC controllers drive in each built-in case (the farm, or SG3 that replaced it)
-CONTROLLED_GENERATOR = {"rps": "WF", "cps": "SG3"}
+def controlled_generator(case: Any) -> str:
+    """The generator the studies' controllers drive in ``case`` (a name, path or Case): its first
+    DFIG (the farm); in a case without one, its last SG (``cps``: SG3, the machine that replaced
+    the farm)."""
+    from envs.case import load_case
+
+    c = load_case(case)
+    if c.dfig_idx:
+        return c.generators[c.dfig_idx[0]].name
+    return c.generators[-1].name
+
+
+def builtin_control(case: Any) -> str:
+    """The plant's built-in control of :func:`controlled_generator`: ``"pi"`` (the rotor-side PI
+    cascade) for a DFIG, ``"avr-pss"`` for an SG."""
+    from envs.case import load_case
+
+    return "pi" if load_case(case).dfig_idx else "avr-pss"
 
 
 #: the MPC controllers of the studies: the trainer's adapter as configured (output tracking, Eq. 30),
@@ -178,21 +192,26 @@ def _without_protection(plant, stop_on_instability: bool) -> None:
 
 def run_builtin_batch(case: Any, controller: str, runs: Sequence[tuple], duration: float, *,
                       dt: float | None = None, stop_on_instability: bool = False, save_every: int = 1,
-                      plants: dict | None = None) -> list:
+                      plants: dict | None = None, frt: bool = True) -> list:
     """:func:`run_controlled` of the built-in control ``controller`` (``pi`` / ``avr-pss``) for
     every ``(events, slip)`` of ``runs`` at once (``envs.plant_batch.simulate_batch``: one
     compiled call for all, each run's trajectory equal to its sequential one).
 
     One plant is built per distinct slip and shared (``Plant.with_events``); ``plants`` (a dict
     slip -> Plant) keeps them across calls (e.g. the evaluations of a bisection). Returns, per
-    run, the trajectory (``meta["controller"]`` set) or the exception its sequential run raises.
+    run, the trajectory (``meta["controller"]``, ``meta["frt"]`` set) or the exception its
+    sequential run raises. ``frt``: every DFIG's fault ride-through in force, as in :func:`builtin_run`.
     """
     from envs.plant_batch import simulate_batch
     from envs.system import Plant
 
+    from trainers.experiments import case_with_frt
+
+    case = case_with_frt(case, frt)
+
     name = _case_name(case)
-    expected = BUILTIN_CONTROL.get(name)
-    if controller not in ("pi", "avr-pss") or (expected is not None and expected != controller):
+    expected = builtin_control(case)
+    if controller != expected:
         raise ValueError(f"run_builtin_batch: expected the built-in control of case {name!r} "
                          f"({expected or 'pi or avr-pss'!r}), got {controller!r}")
     plants = {} if plants is None else plants
@@ -206,6 +225,7 @@ def run_builtin_batch(case: Any, controller: str, runs: Sequence[tuple], duratio
     for traj in out:
         if not isinstance(traj, Exception):
             traj.meta["controller"] = controller
+            traj.meta["frt"] = bool(frt)
     return out
 
 
@@ -213,7 +233,7 @@ def run_controlled(case: Any, controller: str, events: Sequence[Any], duration: 
                    slip: float | None = None, generator: str | None = None, control_dt: float = 0.001,
                    dt: float | None = None, stop_on_instability: bool = False, controller_config=None,
                    save_every: int = 1, episode_runner: Callable | None = None,
-                   state_scales_pu: Sequence[float] | None = None):
+                   state_scales_pu: Sequence[float] | None = None, frt: bool = True):
     """Simulate ``case`` under ``events`` with ``controller`` on its controlled generator.
 
     Parameters
@@ -239,7 +259,7 @@ def run_controlled(case: Any, controller: str, events: Sequence[Any], duration: 
     slip : float, optional
         DFIG operating slip (wind speed solved for, then held).
     generator : str, optional
-        Generator the MPC drives (default from :data:`CONTROLLED_GENERATOR`).
+        Generator the MPC drives (default :func:`controlled_generator`).
     control_dt, dt : float
         Control interval and plant step, s.
     stop_on_instability : bool
@@ -255,12 +275,19 @@ def run_controlled(case: Any, controller: str, events: Sequence[Any], duration: 
         Eq. 38 variants: the per-state scales of the weights (``W_x,i = 1/scale_i^2``, in the
         order of :data:`REGULATED_STATES`); default: :func:`state_scales` of the built-in
         controller's run of the same ``events`` (the baseline's excursion of each state).
+    frt : bool
+        Every DFIG's fault ride-through in force (``trainers.experiments.case_with_frt``; the
+        same plant for every controller, fault.md). False: the case as given.
 
     Returns
     -------
     envs.simulate.Trajectory
         Its ``summary()`` gives stability, minimum voltage, peak Vdc and the (not acted on)
-        protection-trip time. ``meta["controller"]`` names the controller.
+        protection-trip time. ``meta["controller"]`` names the controller, ``meta["frt"]`` says
+        whether the ride-through was in force; an MPC run also records ``meta["qp_fallbacks"]``
+        (samples whose box QP found no KKT point and took the safe fallback, ``torchmpc.mpc``),
+        ``meta["controller_error"]`` (the adapter's last error message, None if none) and
+        ``meta["move_weight"]`` (``MPCAdapter.move_weight``: the W_u used and how it was chosen).
 
     Raises
     ------
@@ -269,26 +296,21 @@ def run_controlled(case: Any, controller: str, events: Sequence[Any], duration: 
     ValueError
         Unknown controller.
     """
-    from envs.simulate import Trajectory, simulate
+    from trainers.experiments import case_with_frt
 
+    case = case_with_frt(case, frt)
     name = _case_name(case)
     if controller in ("pi", "avr-pss"):
-        expected = BUILTIN_CONTROL.get(name)
-        if expected is not None and expected != controller:
+        expected = builtin_control(case)
+        if expected != controller:
             raise ValueError(f"controller {controller!r} is not the built-in control of case {name!r} "
                              f"(that is {expected!r})")
-        traj = simulate(case, events=events, duration=duration, dt=dt, slip=slip,
-                        stop_on_instability=stop_on_instability, save_every=save_every)
-        traj.meta["controller"] = controller
-        return traj
+        return builtin_run(case, controller, events, duration, dt=dt, slip=slip, control_dt=control_dt,
+                           stop_on_instability=stop_on_instability, save_every=save_every, frt=frt)
     if controller not in MPC_KINDS:
         raise ValueError(f"unknown controller {controller!r}; expected one of 'pi', 'avr-pss', "
                          + ", ".join(repr(k) for k in MPC_KINDS))
-    from envs.env import RPSEnv
-
-    gen = generator or CONTROLLED_GENERATOR.get(name)
-    if gen is None:
-        raise ValueError(f"case {name!r}: name the generator the MPC drives (generator=...)")
+    gen = generator or controlled_generator(case)
     base_kind, objective = split_kind(controller)
     eq38 = {}
     if objective == "trk38":
@@ -314,8 +336,7 @@ def run_controlled(case: Any, controller: str, events: Sequence[Any], duration: 
         states = REGULATED_STATES[machine]
         if state_scales_pu is None:
             builtin = {"dfig": "pi", "sg": "avr-pss"}[machine]
-            ref = simulate(case, events=events, duration=duration, dt=dt, slip=slip, save_every=1)
-            ref.meta["controller"] = builtin
+            ref = builtin_run(case, builtin, events, duration, dt=dt, slip=slip, control_dt=control_dt, frt=frt)
             state_scales_pu = state_scales(ref, gen, states)
         order = ("omega_r", "Eq", "Ed") if machine == "dfig" else SG_MODELS["speed"][0]
         Np = None
@@ -327,8 +348,57 @@ def run_controlled(case: Any, controller: str, events: Sequence[Any], duration: 
         eq38 = {"objective": "eq38", "regulated_states": list(states), "state_scales_pu": list(state_scales_pu),
                 "W_x": list(controller_config.W_x), "W_y": list(controller_config.W_y),
                 "W_u": list(controller_config.W_u), "Np": controller_config.Np, "Nu": controller_config.Nu}
+    state = {}
+
+    def build(clean):
+        adapter = _make_adapter(controller, clean, controller_config)
+        obs_clean, _ = clean.reset(seed=0)
+        adapter.warm_start(obs_clean, int(round(adapter.settings.warm_start_s / adapter.dt)))
+        adapter._warm = True
+        if eq38:
+            eq38["x_ref"] = capture_state_reference(adapter, obs_clean)
+            eq38["W_u"] = list(adapter.move_weight["W_u"])
+        state["adapter"] = adapter
+        return adapter
+
+    traj = _env_trajectory(case, controller, events, duration, control_dt, dt, slip, [gen], build,
+                           stop_on_instability, episode_runner)
+    adapter = state["adapter"]
+    traj.meta.update({"frt": bool(frt), "qp_fallbacks": int(adapter.learn_info.get("qp_fallbacks", 0)),
+                      "controller_error": adapter.last_error,
+                      "move_weight": dict(getattr(adapter, "move_weight", {}) or {}),
+                      **({"eq38": eq38} if eq38 else {})})
+    return traj
+
+
+def builtin_run(case: Any, controller: str, events: Sequence[Any], duration: float, *, dt: float | None = None,
+                slip: float | None = None, control_dt: float = 0.001, stop_on_instability: bool = False,
+                save_every: int = 1, frt: bool = True):
+    """The plant's built-in control (``pi`` / ``avr-pss``) under ``events``: a ``Trajectory`` of
+    :func:`envs.simulate.simulate` (the plant's one stepper, on which the crowbar and chopper of
+    ``envs.frt`` switch), every DFIG's fault ride-through in force with ``frt``, recorded every
+    ``save_every`` plant steps; the protection trip is reported, not acted on. ``control_dt`` is
+    not used (the built-in controls are continuous)."""
+    from envs.simulate import simulate
+
+    from trainers.experiments import case_with_frt
+
+    traj = simulate(case_with_frt(case, frt), events=events, duration=duration, dt=dt, slip=slip,
+                    stop_on_instability=stop_on_instability, save_every=save_every)
+    traj.meta["controller"] = controller
+    traj.meta["frt"] = bool(frt)
+    return traj
+
+
+def _env_trajectory(case, controller, events, duration, control_dt, dt, slip, external, build_adapter,
+                    stop_on_instability, episode_runner):
+    """The closed loop over :class:`envs.env.RPSEnv` with the adapter ``build_adapter(clean_env)``
+    (built on the same plant without the events), recorded every control sample: a ``Trajectory``."""
+    from envs.env import RPSEnv
+    from envs.simulate import Trajectory
+
     env = RPSEnv(case, events=events, duration=duration, control_dt=control_dt, dt=dt, slip=slip,
-                 external=[gen], wind="constant")
+                 external=external, wind="constant")
     _without_protection(env.plant, stop_on_instability)
     plant = env.plant
     obs, info = env.reset(seed=0)  # the start (run_episode resets again: same state, constant wind)
@@ -338,13 +408,8 @@ def run_controlled(case: Any, controller: str, events: Sequence[Any], duration: 
     # "on the first (steady-state) measurement") on it. With a later fault (the fault study) the
     # two first observations are identical, and so is everything that follows.
     clean = RPSEnv(case, events=[], duration=duration, control_dt=control_dt, dt=dt, slip=slip,
-                   external=[gen], wind="constant")
-    obs_clean, _ = clean.reset(seed=0)
-    adapter = _make_adapter(controller, clean, controller_config)
-    adapter.warm_start(obs_clean, int(round(adapter.settings.warm_start_s / adapter.dt)))
-    adapter._warm = True
-    if eq38:
-        eq38["x_ref"] = capture_state_reference(adapter, obs_clean)
+                   external=external, wind="constant")
+    adapter = build_adapter(clean)
     ts, xs, obs_list = [info["t"]], [info["x"]], [obs]
 
     def on_step(k, t, o, action, inf):
@@ -371,4 +436,4 @@ def run_controlled(case: Any, controller: str, events: Sequence[Any], duration: 
                       meta={"dt_s": env.dt, "control_dt_s": control_dt, "vdc_trip_v": plant.vdc_trip_v,
                             "slip": [float(s) for s in plant.slip0], "controller": controller,
                             "wind_speed_ms": [float(v) for v in plant.wind_speed],
-                            "stop_reason": reason, **({"eq38": eq38} if eq38 else {})})
+                            "stop_reason": reason})
