@@ -108,9 +108,12 @@ def test_run_builtin_batch_equals_run_controlled(bases):
     from trainers.studies.fault_run import run_builtin_batch, run_controlled
 
     runs = [(EVENTS[0], 0.1), (EVENTS[1], -0.02)]
-    out = run_builtin_batch("rps", "pi", runs, 0.25, plants=dict(bases))
+    out = run_builtin_batch("rps", "pi", runs, 0.25, plants=dict(bases), frt=False)   # the bases have no FRT
     for (ev, s), bat in zip(runs, out):
-        _assert_same(run_controlled("rps", "pi", ev, 0.25, slip=s), bat)
+        _assert_same(run_controlled("rps", "pi", ev, 0.25, slip=s, frt=False), bat)
+    out = run_builtin_batch("rps", "pi", runs[:1], 0.25)
+    _assert_same(run_controlled("rps", "pi", runs[0][0], 0.25, slip=runs[0][1]), out[0])
+    assert out[0].meta["frt"] is True
     with pytest.raises(ValueError, match="built-in control"):
         run_builtin_batch("rps", "avr-pss", runs, 0.25)
 
