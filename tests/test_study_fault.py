@@ -82,7 +82,7 @@ def test_quick_fault_run_writes_documented_metrics_and_figures(tmp_path):
     assert lo["eprime_excursion_pu"] > hi["eprime_excursion_pu"] > 0
     assert lo["eprime_vt_frame_excursion_pu"] > hi["eprime_vt_frame_excursion_pu"] > 0
     # independent: the same fault on the plant with its FRT in force (the study's default), stepped
-    # by Plant.advance at the control sample, gives the same minimum farm voltage
+    # by Plant.advance one plant step at a time, gives the same minimum farm voltage
     from envs.case import load_case
     from envs.system import Plant
 
@@ -90,9 +90,10 @@ def test_quick_fault_run_writes_documented_metrics_and_figures(tmp_path):
     ev = LineFault("L3-1", 0.5, 0.02, t_on=cfg.t_on, t_clear=cfg.t_on + cfg.fault_duration)
     p = Plant.from_case(load_case("rps", frt=True), slip=0.1)
     p.set_events([ev])
+    h = p.checked_step(None)
     x, t, vt = p.x0.copy(), 0.0, [p.measure(0.0, p.x0)["WF"]["Vt"]]
-    for k in range(int(round(cfg.duration / cfg.control_dt))):
-        t, x = p.advance(x, k * cfg.control_dt, (k + 1) * cfg.control_dt, p.checked_step(None))
+    for k in range(int(round(cfg.duration / h))):
+        t, x = p.advance(x, k * h, (k + 1) * h, h)
         vt.append(p.measure(t, x)["WF"]["Vt"])
     assert lo["min_terminal_voltage_pu"] == pytest.approx(min(vt), rel=1e-12)
     tr = simulate("rps", slip=0.1, duration=0.5, events=[ev])
