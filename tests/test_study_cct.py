@@ -102,7 +102,7 @@ def test_registered_and_runs_from_the_command_line(tmp_path, capsys):
     assert rc == 0
     (folder,) = (tmp_path / "cct").iterdir()
     m = json.loads((folder / "metrics.json").read_text())
-    assert [(r["case"], r["controller"]) for r in m["results"]] == [("cps", "avr-pss")]
+    assert [(r["case"], r["controller"]) for r in m["results"]] == [("cps", "avr-pss"), ("cps-sg2w", "avr-pss")]
     printed = capsys.readouterr().out
     assert C.markdown_table(m) in printed and "| p_rmse |" not in printed
 
@@ -139,3 +139,19 @@ def test_cps_eq38_regulator_is_stable_for_a_short_fault_and_records_its_weights(
     for n, w in zip(("omega", "Eq"), e["W_x"]):
         x = ref.state(f"SG3.{n}")
         assert w == pytest.approx(1.0 / np.max(np.abs(x - x[0])) ** 2, rel=1e-12)
+
+
+def test_runs_take_any_builtin_case_with_its_builtin_control():
+    """A run is a built-in case with its built-in control (PI with a DFIG, AVR+PSS without) or an
+    MPC on its controlled generator; the rows of every RPS/CPS reading are compared with the
+    paper's RPS/CPS numbers."""
+    from trainers.studies.fault_run import builtin_control, controlled_generator
+
+    C.CCTConfig(runs=(("rps-sg2w", "pi"), ("cps-sg2w", "avr-pss"), ("rps-t1", "adm")))
+    for bad in (("rps-sg2w", "avr-pss"), ("cps", "pi"), ("no-such-case", "pi")):
+        with pytest.raises(ValueError, match="unsupported"):
+            C.CCTConfig(runs=(bad,))
+    assert (controlled_generator("cps"), controlled_generator("rps-sg2w")) == ("SG3", "WF")
+    assert (builtin_control("cps-sg2w"), builtin_control("rps-t1")) == ("avr-pss", "pi")
+    assert (C.paper_system("rps-t1-sg2w"), C.paper_system("cps-sg2w"), C.paper_system("kundur-2area")) == \
+        ("rps", "cps", "kundur-2area")

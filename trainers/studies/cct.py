@@ -220,7 +220,10 @@ class CCTConfig:
 
     runs: tuple[tuple[str, str], ...] = (("cps", "avr-pss"), ("cps", "bdm"), ("cps", "adm"), ("cps", "bdm-eq38"), ("cps", "adm-eq38"),
                    ("cps", "bdm-trk38"), ("cps", "adm-trk38"),
-                   ("rps", "pi"), ("rps", "bdm"), ("rps", "adm"), ("rps", "bdm-eq38"), ("rps", "adm-eq38"))
+                   ("rps", "pi"), ("rps", "bdm"), ("rps", "adm"), ("rps", "bdm-eq38"), ("rps", "adm-eq38"),
+                   ("rps-sg2w", "pi"), ("rps-sg2w", "bdm"), ("rps-sg2w", "adm"),
+                   ("rps-t1-sg2w", "pi"), ("rps-t1-sg2w", "bdm"), ("rps-t1-sg2w", "adm"),
+                   ("cps-sg2w", "avr-pss"))
     bus: str = "B3-1"
     resistance: float = 0.0
     lower: float = 0.01
