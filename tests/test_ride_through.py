@@ -57,10 +57,11 @@ def test_bolted_fault_is_ridden_through_and_every_qp_converges(kind, bus):
         assert tr.meta["move_weight"]["rule"] == "matched"
 
 
-#: measured below the band without the MPC's rotor-current constraint (min Vdc, pu): after the
-#: crowbar releases inside the fault (terminal voltage < 0.1 pu) the MPC keeps driving the rotor and
-#: draws 0.05-0.09 pu of rotor power from the DC link (ADM-MPC at B4), which the GSC cannot replace
-#: from the collapsed grid voltage
+#: measured below the band (min Vdc, pu): after the crowbar releases inside the fault (terminal
+#: voltage < 0.1 pu) the MPC keeps driving the rotor and draws 0.05-0.09 pu of rotor power from the
+#: DC link (ADM-MPC at B4), which the GSC cannot replace from the collapsed grid voltage. The MPC's
+#: soft rotor-current constraint does not fix it: ADM-MPC at B4 with rotor_current_limit_pu = 1.5
+#: or 1.0 loses the DC link (Vdc 0.099 pu, the model-validity stop; trainers/tuning.md)
 _BELOW = {("bdm", "B3-1"): 0.794, ("adm", "B4"): 0.732, ("adm", "B3-1"): 0.775}
 
 
@@ -68,7 +69,8 @@ def _band_case(kind, bus):
     if (kind, bus) not in _BELOW:
         return pytest.param(kind, bus)
     return pytest.param(kind, bus, marks=pytest.mark.xfail(strict=True, reason=(
-        f"Vdc dips to {_BELOW[(kind, bus)]} pu (measured): needs the MPC's rotor-current constraint")))
+        f"Vdc dips to {_BELOW[(kind, bus)]} pu (measured): the MPC drives the rotor from the DC link "
+        f"after the crowbar releases inside the fault (open)")))
 
 
 @pytest.mark.slow
