@@ -1,6 +1,7 @@
-"""The study figures of ``reproduce`` have no overlapping text: every tick label, axis label and
-title of every panel is measured in the rendered figure (drawn from the committed reference
-metrics) and no two of their boxes may intersect."""
+"""The study figures of ``reproduce`` have no overlapping text: every tick label, axis label,
+offset text and title of every panel and the figure's own texts (its suptitle) are measured in the
+rendered figure (drawn from the committed reference metrics; the mppt figure from a short run) and
+no two of their boxes may intersect."""
 import json
 from pathlib import Path
 
@@ -23,8 +24,10 @@ def _texts(fig):
                                         (ax.get_yticklabels(), ax.get_yticks(), sorted(ax.get_ylim()))):
             # the labels that are drawn: ticks inside the view interval
             items += [t for t, v in zip(labels, ticks) if t.get_text() and lo <= v <= hi]
-        items += [t for t in (ax.title, ax.xaxis.label, ax.yaxis.label) if t.get_text()]
+        items += [t for t in (ax.title, ax.xaxis.label, ax.yaxis.label, ax.xaxis.get_offset_text(),
+                              ax.yaxis.get_offset_text()) if t.get_text()]
         out += [(t.get_text(), t.get_window_extent(r)) for t in items]
+    out += [(t.get_text(), t.get_window_extent(r)) for t in fig.texts if t.get_text()]   # suptitle, figure texts
     return out
 
 
@@ -57,4 +60,33 @@ def test_fault_metric_figures_have_no_overlapping_text(tmp_path, overlaps):
     table = json.loads((REF / "fault" / "metrics.json").read_text())["table"]
     for scen, by_ctrl in table.items():
         plot_metrics_vs_resistance(by_ctrl, scen, tmp_path / f"{scen}.png")
+    assert not overlaps, overlaps
+
+
+def test_eig_figures_have_no_overlapping_text(tmp_path, overlaps):
+    from trainers.studies.eig_report import plot_eigs
+
+    m = json.loads((REF / "eig" / "metrics.json").read_text())
+    rows = sorted(m["per_slip"], key=lambda r: -r["slip"])
+    for mode in ("dominant", "dfig"):
+        plot_eigs(rows, m["config"]["controllers"], tmp_path / f"eig_{mode}.png", mode, f"{mode} eigenvalue over slip")
+    assert not overlaps, overlaps
+
+
+def test_soak_figure_has_no_overlapping_text(tmp_path, overlaps):
+    from trainers.studies import soak
+
+    m = json.loads((REF / "soak" / "metrics.json").read_text())
+    soak._figure(m["runs"], tuple(m["summary"]), tmp_path / "soak.png")
+    assert not overlaps, overlaps
+
+
+def test_mppt_run_figure_has_no_overlapping_text(tmp_path, overlaps):
+    """The figure of an ADM-MPC run (0.3 s, drawn from the run's own history)."""
+    from trainers.experiments import MPPTConfig, PlantConfig, RunConfig, TuningConfig, run_controller
+
+    cfg = MPPTConfig(plant=PlantConfig(duration=0.3), run=RunConfig(logdir=str(tmp_path), log_every=5, figures=True),
+                     tuning=TuningConfig(enabled=False))
+    rec = run_controller("adm", cfg)
+    assert (rec.run_dir / "figure.png").exists()
     assert not overlaps, overlaps

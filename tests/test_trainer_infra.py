@@ -87,7 +87,7 @@ def test_logged_scalars_read_back_with_every_point(tmp_path):
             log.record("weights/model_1", 0.5 + k)
             if k % 2 == 0:
                 log.record("tracking/p_err", -k)
-            log.dump(k, sim_time=k * 1e-3)
+            log.dump(k)
     scalars = read_scalars(tmp_path)
     assert len(scalars["weights/model_0"]) == n
     assert len(scalars["tracking/p_err"]) == n // 2
@@ -272,3 +272,86 @@ def test_status_file(tmp_path):
     assert st["status"] == "failed" and st["reason"] == "boom" and st["pid"] == os.getpid()
     with pytest.raises(ValueError, match="expected one of running"):
         write_status(tmp_path, "done")
+
+
+def test_truncate_events_cuts_the_sub_runs_too(tmp_path):
+    """A resumed log cuts the paired set-point/output and weight sub-runs at the checkpoint as
+    well: every step of every series once."""
+    def log_steps(log, steps):
+        log.describe_run("adm", 0.01, slips=(-0.2, 0.2))
+        for k in steps:
+            log.record_many({"tracking/p_ref": 1.0 + k, "tracking/p_out": -1.0 - k, "weights/model_0": 0.25,
+                             "weights/model_1": 0.75})
+            log.dump(k)
+
+    with RunLogger(tmp_path) as log:
+        log_steps(log, range(10))
+    with RunLogger(tmp_path, resume_step=4) as log:
+        log_steps(log, range(5, 12))
+    assert read_scalars(tmp_path / "setpoint")["tracking/adm/p"] == [(k, 1.0 + k) for k in range(12)]
+    assert read_scalars(tmp_path / "output")["tracking/adm/p"] == [(k, -1.0 - k) for k in range(12)]
+    assert read_scalars(tmp_path / "model_1_slip_+0.20")["weights/adm"] == [(k, 0.75) for k in range(12)]
+    assert "tracking/adm/q" not in read_scalars(tmp_path / "setpoint")    # only loops whose two tags came
+
+
+def test_describe_run_refuses_a_bad_step(tmp_path):
+    log = RunLogger(tmp_path, tensorboard=False)
+    for bad in (0.0, -0.01, float("nan"), "0.01"):
+        with pytest.raises(ValueError, match="positive simulated seconds per step"):
+            log.describe_run("adm", bad)
+
+
+def test_image_file_adds_the_png_as_it_is(tmp_path):
+    """A saved figure becomes an image event holding the file's bytes and its size; a file that
+    is not a PNG is a ValueError naming it."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    fig, ax = plt.subplots(figsize=(3, 2))
+    ax.plot([0, 1], [1, 0])
+    fig.savefig(tmp_path / "f.png", dpi=50)
+    plt.close(fig)
+    (tmp_path / "not.png").write_text("hello")
+    with RunLogger(tmp_path / "run") as log:
+        log.image_file("figures/f", tmp_path / "f.png")
+        with pytest.raises(ValueError, match="not.png.*expected a PNG"):
+            log.image_file("figures/g", tmp_path / "not.png")
+    acc = EventAccumulator(str(tmp_path / "run"))
+    acc.Reload()
+    (img,) = acc.Images("figures/f")
+    assert img.encoded_image_string == (tmp_path / "f.png").read_bytes()
+    assert (img.width, img.height) == (150, 100)
+
+
+def test_progress_shows_at_once_and_an_eta_from_the_loop_rate():
+    """The bar's line is there when it is made; the ETA is the simulated time left at the rate
+    measured since the loop's first update (1 s of wall time for 0.5 s simulated: 3 s left of
+    2 s), unknown before any progress; a phase names what the run does."""
+    import io
+
+    from trainers.progress import SimProgress, format_eta
+
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+
+    out, now = Tty(), [100.0]
+    bar = SimProgress(2.0, label="mppt/adm", stream=out, clock=lambda: now[0])
+    assert "mppt/adm starting" in out.getvalue()
+    now[0] = 107.0
+    bar.phase("tuning the learning rate")
+    assert "tuning the learning rate (7 s)" in out.getvalue()
+    now[0] = 110.0
+    bar.update(0.0)                       # the loop starts: nothing to measure a rate on yet
+    assert out.getvalue().rstrip().endswith("ETA --:--")
+    assert bar.eta(0.5, now=111.0) == pytest.approx(3.0)
+    now[0] = 111.0
+    bar.update(0.5)
+    assert out.getvalue().rstrip().endswith("0.50/2.00 s sim     0.5x real time  ETA 0:03")
+    assert format_eta(3725) == "1:02:05" and format_eta(float("nan")) == "--:--"
+    now[0] = 114.0
+    bar.update(2.0)
+    assert out.getvalue().rstrip().endswith("ETA 0:00")

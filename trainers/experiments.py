@@ -459,6 +459,7 @@ def run_controller(kind: str, cfg: MPPTConfig, *, experiment: str = "mppt", resu
     from .progress import SimProgress
 
     manifest = None
+    bar = SimProgress(cfg.plant.duration, label=f"{experiment}/{kind}", enabled=progress)
     if resume is not None:
         manifest = read_run_manifest(resume)
         check_resume(manifest, kind, cfg)
@@ -467,8 +468,10 @@ def run_controller(kind: str, cfg: MPPTConfig, *, experiment: str = "mppt", resu
         settings = dataclasses.replace(replace_kind(cfg.controller, kind), eta=manifest["eta"])
     else:
         check_output_dir(cfg.run.logdir, "run.logdir")
+        bar.phase("tuning the learning rate")
         settings, tuning = tune_rate(kind, cfg)
         folder = None
+    bar.phase("building the plant and the controller")
     env = build_env(cfg.plant, kind, settings)
     adapter = make_controller(kind, env, settings, case=cfg.plant.case)
     if folder is None:
@@ -487,9 +490,9 @@ def run_controller(kind: str, cfg: MPPTConfig, *, experiment: str = "mppt", resu
         cfgmod.save_json(used, folder / "config.json")
         logger.write_json("tuning.json", tuning)
         logger.text("config", cfgmod.markdown_table(used), step=0 if manifest is None else manifest["step"])
+        logger.hparams(_flatten(meta["config"]))
         if manifest is None:
             logger.text("tuning", "\n".join(f"- `{k}`: {v}" for k, v in tuning.items()))
-        bar = SimProgress(cfg.plant.duration, label=f"{experiment}/{kind}", enabled=progress)
         result = run_episode(env, adapter, logger, seed=cfg.run.seed, log_every=cfg.run.log_every,
                              checkpoint_every_s=cfg.run.checkpoint_every_s,
                              resume_from=None if manifest is None else manifest["path"],
@@ -557,12 +560,14 @@ def _figure(logger, hist: dict, kind: str, metrics: dict) -> None:
     if "vdc" in hist:
         ax[2].plot(t, hist["vdc"])
         ax[2].set_ylabel("Vdc (V)")
+        ax[2].ticklabel_format(axis="y", useOffset=False, style="plain")   # Vdc in volts, not "+1.15e3"
     if "weights" in hist:
         W = np.asarray(hist["weights"])
+        slips = (metrics.get("bank") or {}).get("slips") or [None] * W.shape[1]
         for j in range(W.shape[1]):
-            ax[3].plot(t[:len(W)], W[:, j], label=f"model {j}")
+            ax[3].plot(t[:len(W)], W[:, j], label=f"model {j}" if slips[j] is None else f"S = {slips[j]:+.2f}")
         ax[3].set_ylabel("weight")
-        ax[3].legend(fontsize=6, ncol=5)
+        ax[3].legend(fontsize=6, ncol=5, title="bank model slip", title_fontsize=6)
     ax[-1].set_xlabel("t (s)")
     fig.suptitle(f"{kind}: p_rmse {metrics['p_rmse']:.2e} pu", fontsize=9)
     fig.tight_layout()

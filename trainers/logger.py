@@ -8,27 +8,50 @@ atomically, :func:`run_dir`) and holds the TensorBoard event file, ``config.json
 prefix             what
 =================  ==========================================================
 ``weights/``       ``weights/model_<j>``: the weight of bank model j
-``tracking/``      set points, outputs and their errors (P and Q)
+``tracking/``      set points, outputs and their errors (P and Q), the RMS errors
 ``model/``         the mismatch E(k) and per-model innovations
 ``plant/``         slip, terminal voltage, Vdc, wind speed
 ``train/``         gradient norm, skipped updates
+``study/``         summary scalars of a study
 =================  ==========================================================
 
 :class:`RunLogger` buffers ``record(tag, value)`` calls and writes them with ``dump(step)``
-(``step`` is the control-sample index; the simulated time is logged as wall time so TensorBoard's
-"relative" axis shows seconds of simulated time). ``add_scalars`` is never used: it makes one run
-directory per key.
+(``step`` is the control-sample index; every event carries the real wall time). ``add_scalars``
+is never used: the run's tags stay in the run folder's own event file, where
+:func:`read_scalars` reads them back.
+
+What TensorBoard shows (:meth:`RunLogger.describe_run`, :func:`custom_scalars_layout`): a
+section titled by the controller (``ADM-MPC``, ``BDM-MPC``, ``PI``, ...) holds, for each loop, the
+set point and the output in one chart as two series of their own colour, and one chart of every
+bank weight, one series per model named by its slip. TensorBoard colours a chart's series by run,
+so these series live in sub-runs of the run folder: ``setpoint/`` and ``output/`` hold the tag
+``tracking/<controller>/<loop>`` (:data:`PAIRS`), ``model_<j>_slip_<s>/`` holds
+``weights/<controller>``. The other sections are shared by every run of a log folder, one
+quantity and unit per chart: tracking errors (pu), terminal voltage (pu), Vdc (V), slip, wind
+(m/s), model mismatch, learning. Each chart title states the step's length in simulated seconds.
+:meth:`RunLogger.hparams` adds the run's configuration as an HParams entry whose metrics are
+:data:`HPARAM_METRICS`, the RMS tracking errors; :meth:`RunLogger.image_file` adds a saved figure
+as an image.
 """
 from __future__ import annotations
 
 import json
 import math
 import os
+import re
 import time
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Iterable, Mapping, Optional, Sequence
 
 TAG_PREFIXES = ("weights/", "tracking/", "model/", "plant/", "train/", "study/")
+
+#: the loops whose set point and output one chart shows: ``loop: (set-point tag, output tag)``
+PAIRS = {"p": ("tracking/p_ref", "tracking/p_out"), "q": ("tracking/q_ref", "tracking/q_out"),
+         "p_mppt": ("plant/pref", "plant/p_total")}
+#: the sub-runs (folders in the run folder) of the paired series
+SETPOINT_RUN, OUTPUT_RUN = "setpoint", "output"
+#: the HParams metrics: the RMS tracking errors of the run (pu), logged at its last step
+HPARAM_METRICS = ("tracking/p_rmse", "tracking/q_rmse")
 
 
 class LogDirError(OSError):
@@ -64,19 +87,57 @@ def run_dir(logdir: str | Path, experiment: str, controller: str, seed: int, sta
                           f"{exc.strerror or exc} (expected a writable directory)") from exc
 
 
-def custom_scalars_layout(n_models: int | None = None) -> dict:
-    """The TensorBoard custom-scalars layout: all model weights on one chart, set point vs output."""
+def controller_label(kind: str) -> str:
+    """The controller's name as tables, figures and TensorBoard sections print it (``adm`` ->
+    ``ADM-MPC``; a kind without a label: the kind itself)."""
+    from trainers.studies.fault_report import LABELS
+
+    return LABELS.get(kind, kind)
+
+
+def weight_run(j: int, slip: float) -> str:
+    """The sub-run of bank model ``j`` at ``slip`` in the weights chart: ``model_<j>_slip_<slip>``
+    (``model_0_slip_-0.20``; a slip with more digits keeps them all)."""
+    text = f"{slip:+.2f}" if abs(slip - round(slip, 2)) < 1e-12 else f"{slip:+g}"
+    return f"model_{j}_slip_{text}"
+
+
+def custom_scalars_layout(controller: str, step_s: float, slips: Sequence[float] = (), dfig: bool = True) -> dict:
+    """The TensorBoard custom-scalars layout of a run of ``controller`` (module docstring).
+
+    ``step_s``: simulated seconds per step (the control interval), stated in every chart title;
+    ``slips``: the bank's model slips (none: no weights chart); ``dfig``: a DFIG run (the MPPT
+    chart, Vdc and wind). The section titled by the controller has one chart per loop of
+    :data:`PAIRS` (set point and output as the sub-runs ``setpoint`` and ``output``) and the
+    weights chart (one sub-run per model, :func:`weight_run`); the other sections are shared by
+    every run of a log folder.
+    """
+    x = f" [step = {step_s:g} s simulated]"
+    esc = re.escape(controller)
+    own = {f"P (pu): set point and output{x}": ["Multiline", [rf"^tracking/{esc}/p$"]],
+           f"Q (pu): set point and output{x}": ["Multiline", [rf"^tracking/{esc}/q$"]]}
+    if dfig:
+        own[f"MPPT (pu): set point Pref and output P = Ps + Pr{x}"] = ["Multiline", [rf"^tracking/{esc}/p_mppt$"]]
+    if len(slips):
+        own[f"weights of the bank models, one series per model slip{x}"] = ["Multiline", [rf"^weights/{esc}$"]]
+    plant = {f"terminal voltage vt (pu){x}": ["Multiline", [r"^plant/vt$"]],
+             f"slip 1 - omega_r (pu){x}": ["Multiline", [r"^plant/slip$"]]}
+    if dfig:
+        plant[f"DC-link voltage Vdc (V){x}"] = ["Multiline", [r"^plant/vdc$"]]
+        plant[f"wind speed (m/s){x}"] = ["Multiline", [r"^plant/wind$"]]
     return {
-        "ADM-MPC": {
-            "model weights": ["Multiline", [r"weights/model_\d+"]],
-            "active power: set point vs output": ["Multiline", [r"tracking/p_(ref|out)$"]],
-            "reactive power: set point vs output": ["Multiline", [r"tracking/q_(ref|out)$"]],
-            "tracking errors": ["Multiline", [r"tracking/.*_err$"]],
-            "model mismatch": ["Multiline", [r"model/.*"]],
+        controller_label(controller): own,
+        "tracking errors, every run": {
+            f"P error Psref - Ps (pu){x}": ["Multiline", [r"^tracking/p_err(_farm)?$"]],
+            f"Q error Qsref - Qs (pu){x}": ["Multiline", [r"^tracking/q_err(_farm)?$"]],
+            f"RMS tracking errors of the run (pu){x}": ["Multiline", [r"^tracking/(p|q)_rmse$"]],
         },
-        "plant": {
-            "slip and speed": ["Multiline", [r"plant/(slip|omega).*"]],
-            "voltages": ["Multiline", [r"plant/v.*"]],
+        "plant, every run": plant,
+        "model and learning, every run": {
+            f"model mismatch E(k){x}": ["Multiline", [r"^model/mismatch(_farm)?$"]],
+            f"innovations ||y - yhat_j|| (pu){x}": ["Multiline", [r"^model/innovation_\d+$"]],
+            f"gradient norm{x}": ["Multiline", [r"^train/grad_norm$"]],
+            f"skipped updates and QP fallbacks (counts){x}": ["Multiline", [r"^train/(skipped|qp_fallback)$"]],
         },
     }
 
@@ -93,9 +154,9 @@ class RunLogger:
         in-memory history are kept (useful in tests).
     resume_step:
         Continue the log of a run resumed from its checkpoint at this step: the event files
-        already in ``path`` are cut to the steps up to ``resume_step`` first
+        already in ``path`` and its sub-runs are cut to the steps up to ``resume_step`` first
         (:func:`truncate_events`), so the resumed run writes every later step exactly once; the
-        custom-scalars layout is already there and is not written again.
+        custom-scalars layout and the HParams entry are already there and are not written again.
     """
 
     def __init__(self, path: str | Path, tensorboard: bool = True, flush_secs: int = 10,
@@ -103,7 +164,12 @@ class RunLogger:
         self.path = Path(path)
         self.path.mkdir(parents=True, exist_ok=True)
         self._pending: dict[str, float] = {}
-        self._writer = None
+        self._writer: Any = None
+        self._subs: dict[str, Any] = {}
+        self._flush_secs = flush_secs
+        self._resuming = resume_step is not None
+        self._controller: Optional[str] = None
+        self._weight_runs: tuple[str, ...] = ()
         self._closed = False
         if tensorboard:
             from torch.utils.tensorboard import SummaryWriter
@@ -113,8 +179,36 @@ class RunLogger:
             # max_queue: a full queue blocks the loop on the writer thread (measured: ~8 % of an mppt run
             # at the default 10); the events still reach the file every flush_secs
             self._writer = SummaryWriter(log_dir=str(self.path), flush_secs=flush_secs, max_queue=1000)
-            if resume_step is None:
-                self._writer.add_custom_scalars(custom_scalars_layout())
+
+    # -- what the run is -----------------------------------------------------------------------
+    def describe_run(self, controller: str, step_s: float, slips: Sequence[float] = (), dfig: bool = True) -> None:
+        """Name the run's controller, its step length (simulated s) and its bank's model slips.
+
+        From now on :meth:`dump` also writes the paired series of :data:`PAIRS` and the weights
+        into their sub-runs (module docstring); a new log gets the custom-scalars layout
+        (:func:`custom_scalars_layout`).
+        """
+        if not (isinstance(step_s, (int, float)) and math.isfinite(step_s) and step_s > 0):
+            raise ValueError(f"step_s: expected the positive simulated seconds per step, got {step_s!r}")
+        self._controller = str(controller)
+        self._weight_runs = tuple(weight_run(j, float(s)) for j, s in enumerate(slips))
+        if self._writer is not None and not self._resuming:
+            self._writer.add_custom_scalars(custom_scalars_layout(self._controller, float(step_s), slips, dfig))
+
+    def hparams(self, values: Mapping[str, Any], metrics: Sequence[str] = HPARAM_METRICS) -> None:
+        """Add the run's HParams entry: ``values`` (flat ``{name: value}``, e.g. the dotted keys of
+        the configuration) and the scalar tags ``metrics`` whose last values TensorBoard shows
+        beside them. Numbers, strings and booleans are kept; anything else (None, lists,
+        infinities) is written as its JSON text. A resumed log has it already."""
+        from torch.utils.tensorboard.summary import hparams as hparams_summaries
+
+        if self._writer is None or self._resuming:
+            return
+        hp = {str(k): _hparam_value(v) for k, v in values.items()}
+        experiment, start, _end = hparams_summaries(hp, {m: math.nan for m in metrics})
+        fw = self._writer.file_writer
+        fw.add_summary(experiment)
+        fw.add_summary(start)
 
     # -- scalars -------------------------------------------------------------------------------
     def record(self, tag: str, value: float) -> None:
@@ -127,23 +221,38 @@ class RunLogger:
         for tag, value in values.items():
             self.record(tag, value)
 
-    def dump(self, step: int, sim_time: float | None = None) -> None:
-        """Write the buffered scalars at ``step``; non-finite values are written as NaN, not dropped."""
+    def dump(self, step: int) -> None:
+        """Write the buffered scalars at ``step`` with the wall time of now; non-finite values are
+        written as NaN, not dropped. After :meth:`describe_run` the paired set points and outputs
+        and the weights go to their sub-runs as well."""
         if self._writer is not None and self._pending:
-            walltime = None if sim_time is None else float(sim_time)
-            vals = [(tag, value if math.isfinite(value) else float("nan")) for tag, value in self._pending.items()]
-            fw = getattr(self._writer, "_get_file_writer", None)
-            if fw is not None:
-                # one event holding every scalar of this step (the format add_scalar writes, one
-                # Summary.Value per tag; ~25x fewer events and protobuf objects than a call per tag)
-                from tensorboard.compat.proto.summary_pb2 import Summary
-
-                summ = Summary(value=[Summary.Value(tag=tag, simple_value=v) for tag, v in vals])
-                fw().add_summary(summ, step, walltime)
-            else:   # pragma: no cover - another SummaryWriter implementation
-                for tag, v in vals:
-                    self._writer.add_scalar(tag, v, step, walltime=walltime)
+            now = time.time()
+            vals = {tag: value if math.isfinite(value) else math.nan for tag, value in self._pending.items()}
+            _add_scalars(self._writer.file_writer, vals, step, now)
+            kind = self._controller
+            if kind is not None:
+                sp, out = {}, {}
+                for loop, (ref_tag, out_tag) in PAIRS.items():
+                    if ref_tag in vals and out_tag in vals:
+                        sp[f"tracking/{kind}/{loop}"] = vals[ref_tag]
+                        out[f"tracking/{kind}/{loop}"] = vals[out_tag]
+                if sp:
+                    _add_scalars(self._sub(SETPOINT_RUN), sp, step, now)
+                    _add_scalars(self._sub(OUTPUT_RUN), out, step, now)
+                for j, run in enumerate(self._weight_runs):
+                    w = vals.get(f"weights/model_{j}")
+                    if w is not None:
+                        _add_scalars(self._sub(run), {f"weights/{kind}": w}, step, now)
         self._pending.clear()
+
+    def _sub(self, name: str) -> Any:
+        """The file writer of the sub-run ``name`` (created on first use)."""
+        fw = self._subs.get(name)
+        if fw is None:
+            from torch.utils.tensorboard.writer import FileWriter
+
+            fw = self._subs[name] = FileWriter(str(self.path / name), max_queue=1000, flush_secs=self._flush_secs)
+        return fw
 
     # -- text, figures, metrics ----------------------------------------------------------------
     def text(self, tag: str, markdown: str, step: int = 0) -> None:
@@ -154,6 +263,26 @@ class RunLogger:
         """Add a matplotlib figure as an image (and close it)."""
         if self._writer is not None:
             self._writer.add_figure(tag, fig, step, close=True)
+
+    def image_file(self, tag: str, path: str | Path, step: int = 0) -> None:
+        """Add a saved PNG figure as an image, its bytes as they are (no second rendering).
+
+        Raises
+        ------
+        ValueError
+            ``path`` is not a PNG file.
+        """
+        data = Path(path).read_bytes()
+        if data[:8] != b"\x89PNG\r\n\x1a\n" or data[12:16] != b"IHDR":
+            raise ValueError(f"{path}: expected a PNG file (signature and IHDR header), got {data[:16]!r}")
+        if self._writer is None:
+            return
+        from tensorboard.compat.proto.summary_pb2 import Summary
+
+        width, height = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+        channels = {0: 1, 2: 3, 3: 3, 4: 2, 6: 4}.get(data[25], 4)
+        img = Summary.Image(height=height, width=width, colorspace=channels, encoded_image_string=data)
+        self._writer.file_writer.add_summary(Summary(value=[Summary.Value(tag=tag, image=img)]), step)
 
     def write_json(self, name: str, data: Mapping[str, Any]) -> Path:
         """Write ``data`` as JSON into the run folder atomically (temp file then rename)."""
@@ -170,21 +299,40 @@ class RunLogger:
     def flush(self) -> None:
         if self._writer is not None:
             self._writer.flush()
+        for fw in self._subs.values():
+            fw.flush()
 
     def close(self) -> None:
-        """Flush and close the event file; safe to call twice."""
+        """Flush and close the event files; safe to call twice."""
         if not self._closed:
             self._pending.clear()
             if self._writer is not None:
                 self._writer.flush()
                 self._writer.close()
+            for fw in self._subs.values():
+                fw.close()
             self._closed = True
 
     def __enter__(self) -> "RunLogger":
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: Any) -> None:
         self.close()
+
+
+def _add_scalars(fw: Any, vals: Mapping[str, float], step: int, walltime: float) -> None:
+    """One event holding every scalar of ``vals`` (the format ``add_scalar`` writes, one
+    ``Summary.Value`` per tag; ~25x fewer events and protobuf objects than a call per tag)."""
+    from tensorboard.compat.proto.summary_pb2 import Summary
+
+    fw.add_summary(Summary(value=[Summary.Value(tag=tag, simple_value=v) for tag, v in vals.items()]), step, walltime)
+
+
+def _hparam_value(v: Any) -> Any:
+    """An HParams value: a bool, finite number or string as it is, anything else as JSON text."""
+    if isinstance(v, (bool, str)) or (isinstance(v, (int, float)) and math.isfinite(v)):
+        return v
+    return json.dumps(jsonable(v)) if not isinstance(v, float) else str(v)
 
 
 #: the values of ``status.json``'s ``status``
@@ -217,7 +365,8 @@ def read_status(folder: str | Path) -> dict:
 
 
 def truncate_events(folder: str | Path, last_step: int) -> int:
-    """Cut the TensorBoard event files in ``folder`` to the summaries at steps ``<= last_step``.
+    """Cut the TensorBoard event files in ``folder`` and its sub-runs (the folders below it) to
+    the summaries at steps ``<= last_step``.
 
     Each file that holds a later summary is rewritten atomically (temporary file, fsync, rename)
     with every other record as it was; a record cut short by a killed writer ends the file.
@@ -230,7 +379,7 @@ def truncate_events(folder: str | Path, last_step: int) -> int:
     from envs.paths import write_atomic
 
     removed = 0
-    for path in sorted(Path(folder).glob("events.out.tfevents.*")):
+    for path in sorted(Path(folder).rglob("events.out.tfevents.*")):
         if not path.is_file() or path.name.endswith(".tmp"):
             continue
         keep, cut = [], 0

@@ -26,10 +26,14 @@ Tags (``trainers.logger``; for a farm, of turbine 0, plus ``*_farm`` means over 
 ``train/grad_norm``          gradient norm of the last online update
 ``train/skipped``            skipped updates so far (NaN / oversized gradients)
 ``train/qp_fallback``        bounded MPC solves so far that took the safe fallback (iteration cap)
+``tracking/p_rmse, q_rmse``  the metrics ``p_rmse``, ``q_rmse`` at the run's last step (the
+                             RunLogger's HParams metrics)
 ==========================  ==============================================================
 
 For a case without DFIGs (an SG controller on ``cps``) the tracking tags are those of the first
-controlled SG: ``p_out = Pe``, ``q_out = Qe``, references = the values at t = 0.
+controlled SG: ``p_out = Pe``, ``q_out = Qe``, references = the values at t = 0. The logger is told the
+controller, the control interval and the bank's slips first (``RunLogger.describe_run``): it draws
+each set point with its output and the weights by slip.
 
 Metrics (``EpisodeResult.metrics``, documented keys, every sample counted): ``p_rmse``,
 ``q_rmse`` (RMS of the tracking errors over all samples and turbines, pu), ``p_max_abs_err``,
@@ -277,6 +281,11 @@ def run_episode(env, adapter, logger=None, *, seed: int = 0, log_every: int = 10
                    "p0": None if sig.p0 is None else (sig.p0.copy(), sig.q0.copy())}
         save_checkpoint(ckdir, k, payload, meta={**(checkpoint_meta or {}), "time": float(env.t)})
 
+    if logger is not None:
+        bank = getattr(adapter, "bank_info", None)
+        logger.describe_run(adapter.kind, dt, slips=bank.slips if bank is not None else (), dfig=sig.dfig)
+    if progress is not None:
+        progress.update(env.t)      # the loop's start: the rate (and so the ETA) is measured from here
     ps_i, pref_i = sig.ps, sig.pref
     ctx = guard if own_guard else _null()
     with ctx:
@@ -310,10 +319,10 @@ def run_episode(env, adapter, logger=None, *, seed: int = 0, log_every: int = 10
                 ep = pr - obs[ps_i]
                 eq = qr - obs[sig.qs]
                 if logger is not None:
-                    _log(logger, sig, obs, pr, qr, ep, eq, li, env, n_models, B, step, t)
+                    _log(logger, sig, obs, pr, qr, ep, eq, li, env, n_models, B, step)
                 if step % history_every == 0 or term or trunc:
                     _hist(hist, sig, obs, pr, qr, li, env, t)
-            if progress is not None and step % 100 == 0:
+            if progress is not None:
                 progress.update(t)
             if ck_steps and step % ck_steps == 0 and not (term or trunc):
                 checkpoint(step)
@@ -342,6 +351,10 @@ def run_episode(env, adapter, logger=None, *, seed: int = 0, log_every: int = 10
         "real_time_factor": float(env._time) / wall if wall > 0 else None,
         "terminated": bool(terminated), "reason": reason, "samples": acc["samples"],
     }
+    if logger is not None:
+        logger.record("tracking/p_rmse", metrics["p_rmse"])
+        logger.record("tracking/q_rmse", metrics["q_rmse"])
+        logger.dump(step)
     history = {k: np.asarray(v) for k, v in hist.items() if len(v)}
     return EpisodeResult(metrics=metrics, history=history, checkpoint_dir=ckdir, final_obs=obs)
 
@@ -354,7 +367,7 @@ class _null:
         return False
 
 
-def _log(logger, sig, obs, pr, qr, ep, eq, li, env, n_models, B, step, t):
+def _log(logger, sig, obs, pr, qr, ep, eq, li, env, n_models, B, step):
     rec = logger.record
     rec("tracking/p_ref", pr[0])
     rec("tracking/p_out", obs[sig.ps[0]])
@@ -391,7 +404,7 @@ def _log(logger, sig, obs, pr, qr, ep, eq, li, env, n_models, B, step, t):
         rec("train/grad_norm", li["grad_norm"])
         rec("train/skipped", li["skipped"])
         rec("train/qp_fallback", li.get("qp_fallbacks", 0))
-    logger.dump(step, t)
+    logger.dump(step)
 
 
 def _hist(hist, sig, obs, pr, qr, li, env, t):
