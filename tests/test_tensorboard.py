@@ -223,3 +223,16 @@ def test_real_tensorboard_serves_the_paired_charts_weights_and_hparams(runs, ten
     for kind, name in (("adm", adm), ("pi", pi)):
         vals = {m["name"]["tag"]: m["value"] for m in by_run[name]["metricValues"]}
         assert vals["tracking/p_rmse"] == pytest.approx(runs["recs"][kind].metrics["p_rmse"], rel=1e-6)
+
+
+def test_study_figures_are_images_of_the_run(tmp_path):
+    """``torchmpc run cct`` (one controller, two evaluations) adds its saved figure as an image
+    holding the PNG file's bytes."""
+    from trainers.cli import main
+
+    rc = main(["run", "cct", "--controller", "avr-pss", "--logdir", str(tmp_path), "--set", "max_evaluations=2",
+               "--set", "post_fault_window=0.5", "--set", "sensitivity_sg3_mw=null"])
+    assert rc == 0
+    (folder,) = (tmp_path / "cct").iterdir()
+    (img,) = _events(folder).Images("cct/cct")
+    assert img.encoded_image_string == (folder / "cct.png").read_bytes()

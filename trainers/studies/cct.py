@@ -526,6 +526,8 @@ def run_experiment(cfg: CCTConfig, opts=None) -> list:
         save_json(cfg, folder / "config.json")
         lg.text("config", cfg_table(cfg))
         metrics = run_cct(cfg, folder, logger=lg)
+        for name in metrics["figures"]:
+            lg.image_file(f"cct/{Path(name).stem}", folder / name)
         table = markdown_table(metrics)
         lg.text("cct/table", table)
     return [RunRecord(label, folder, {"reason": None, "cct": {f"{r['case']}/{r['controller']}": r["cct_s"]

@@ -433,6 +433,8 @@ def run_experiment(cfg: SoakConfig, opts=None) -> list:
         save_json(cfg, folder / "config.json")
         lg.text("config", cfg_table(cfg))
         metrics = run_soak(cfg, folder, logger=lg, progress=print)
+        for name in metrics["figures"]:
+            lg.image_file(f"soak/{Path(name).stem}", folder / name)
     return [RunRecord(label, folder, {"reason": None, **{f"{k}_completed": f"{s['completed']}/{s['runs']}"
                                                          for k, s in metrics["summary"].items()}},
                       summary=markdown_table(metrics))]
