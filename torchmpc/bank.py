@@ -95,7 +95,8 @@ class DisturbanceModel:
     output: tuple = ()
 
 
-def discretise(A, B, E, a, dt: float):
+def discretise(A: np.ndarray, B: np.ndarray, E: np.ndarray, a: np.ndarray, dt: float
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Zero-order-hold discretisation of ``dx/dt = A x + B u + E h + a`` over ``dt`` seconds.
 
     One matrix exponential of the block generator ``[[A, B, E, a], [0, 0, 0, 0]] * dt``
@@ -410,7 +411,7 @@ class ModelBank:
             Aa = np.zeros((nxa, nxa))
             Aa[:nx, :nx] = A
             if nwt:
-                Aa[:nx, nx:nx + nwt] = m.Bd.double().numpy()
+                Aa[:nx, nx:nx + nwt] = m.Bd.double().numpy()  # type: ignore[union-attr]  # nwt > 0: Bd given
             Ba = np.zeros((nxa, nu))
             Ba[:nx] = B
             Ea = np.zeros((nxa, nx))
@@ -465,7 +466,7 @@ class ModelBank:
         def stack(attr):
             return torch.stack([getattr(m, attr).to(dtype) for m in models])
 
-        Bd = (torch.stack([m.Bd.to(dtype) for m in models]) if nwt
+        Bd = (torch.stack([m.Bd.to(dtype) for m in models]) if nwt  # type: ignore[union-attr]  # nwt > 0: Bd given
               else torch.zeros(n, nx, 0, dtype=dtype))
         return cls(F=T(np.stack(Fs)), G=T(np.stack(Gs)), E=T(np.stack(Es)), f=T(np.stack(fs)),
                    H=T(np.stack(Hs)), g=T(np.stack(gs)), Bd=Bd, dt=dt, Np=Np, Nu=Nu,

@@ -83,7 +83,7 @@ def synthetic_bank(n: int = 5, nx: int = 3, nd: int = 2, nu: int = 2, ny: int = 
     B0 = rng.standard_normal((nx, nu)) + 2.0 * np.eye(nx, nu)
     C0 = rng.standard_normal((ny, nx)) + 2.0 * np.eye(ny, nx)
     s = np.linspace(-1.0, 1.0, n)
-    out = {k: [] for k in ("F", "G", "E", "f", "H", "g", "Phi", "Theta", "Lam", "Psi", "c")}
+    out: dict[str, list] = {k: [] for k in ("F", "G", "E", "f", "H", "g", "Phi", "Theta", "Lam", "Psi", "c")}
     for j in range(n):
         A = A0 + spread * s[j] * dA
         F = np.zeros((nxa, nxa))

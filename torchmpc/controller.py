@@ -27,7 +27,7 @@ the run continues bit for bit as if uninterrupted.
 from __future__ import annotations
 
 import math
-from typing import Optional
+from typing import Any, Iterable, Optional
 
 import torch
 from torch import Tensor
@@ -65,6 +65,21 @@ class ADMMPC(BankController):
 
     learns = True
 
+    # registered buffers (nn.Module attributes typed for mypy)
+    J_sign: Tensor
+    p_feat: Tensor
+    p_x: Tensor
+    p_up: Tensor
+    p_hx: Tensor
+    p_hy: Tensor
+    p_R: Tensor
+    p_valid: Tensor
+    u_prev: Tensor
+    # plain attributes set with object.__setattr__ (no nn.Module registration)
+    _fscale: Tensor
+    _net: BPWeightingNetwork
+    _graph: Any                      # (w, res) of the pending prediction, or None
+
     def __init__(self, bank: ModelBank, batch: int = 1, config: ControllerConfig = ControllerConfig(), *,
                  noise: NoiseModel = NoiseModel(), u0: Optional[Tensor] = None):
         super().__init__(bank, batch, config, noise=noise, u0=u0)
@@ -72,7 +87,7 @@ class ADMMPC(BankController):
         self._n_features = M
         prior = None
         if config.prior_width is not None:
-            width = default_prior_width(bank.slips) if config.prior_width == "auto" else float(config.prior_width)
+            width = default_prior_width(bank.slips) if config.prior_width == "auto" else float(config.prior_width)  # type: ignore[arg-type]  # a number or "auto"
             prior = SlipPriorTempering(tuple(float(v) for v in bank.slips), width, 0, config.slip_scale)
         self.network = BPWeightingNetwork(M, config.n_hidden, self.n, hidden=config.hidden, output=config.output,
                                           w_min=config.w_min, n_networks=batch if config.per_generator_networks else 1,
@@ -138,7 +153,7 @@ class ADMMPC(BankController):
         # = weighting_features(slip, y, R[:, 0], e, scales) (tested), in 6 ops
         return torch.cat((slip.unsqueeze(1), y, R[:, 0] - y, torch.linalg.vector_norm(e, dim=2)), 1) * self._fscale
 
-    def init_weights_from_slip(self, slip, y, r, *, kind: str = "linear", mix: float = 0.05) -> None:
+    def init_weights_from_slip(self, slip: Any, y: Any, r: Any, *, kind: str = "linear", mix: float = 0.05) -> None:
         """Initialise the network so that its weights at the operating point equal a slip prior.
 
         The prior is ``(1 - mix) slip_prior(slip) + mix / n`` (kept inside the reachable set),
@@ -191,7 +206,7 @@ class ADMMPC(BankController):
             raise NonFiniteError("y contains NaN or infinity (measurements must be finite)")
         return self._learn(y)
 
-    def learn_guarded(self, y: Tensor, grad_limit: float = math.inf):
+    def learn_guarded(self, y: Tensor, grad_limit: float = math.inf) -> tuple[Optional[Tensor], float, str]:
         """The online update with ``y(k)`` (Eq. 34-35), taken only if its gradient is admissible.
 
         The gradient of the configured path is computed first; the optimiser step is taken only if
@@ -233,7 +248,7 @@ class ADMMPC(BankController):
 
     def _apply_gradient(self, grad: Tensor) -> None:
         """Eq. 35: one momentum step with ``grad`` on theta; the prediction is consumed."""
-        self._net._parameters["theta"].grad = grad
+        self._net._parameters["theta"].grad = grad  # type: ignore[union-attr]  # registered in __init__
         self.optimizer.step()
         self._buffers["p_valid"] = self._false
         self.note_rebind()
@@ -253,7 +268,7 @@ class ADMMPC(BankController):
         self._apply_gradient(grad)
         return _nograd(E)
 
-    def record_gradient_paths(self, paths=()) -> None:
+    def record_gradient_paths(self, paths: Iterable[str] = ()) -> None:
         """Diagnostics: at each online update also form the gradients of ``paths`` (names of
         ``torchmpc.learning.GRADIENT_PATHS``), without applying them; after the update they are in
         :attr:`last_path_gradients` (``{path: dE/dtheta (N, P)}``, the layout of
@@ -279,7 +294,7 @@ class ADMMPC(BankController):
         when there is none (before the first step, or already learned from)."""
         bf = self._buffers
         pv = bf["p_valid"]     # the step sets the shared flags _true/_false: test identity first (no sync)
-        if pv is self._false or (pv is not self._true and not pv.item()):
+        if pv is self._false or (pv is not self._true and not pv.item()):  # type: ignore[union-attr]
             return None
         if self._graph is None:  # after restore: rebuild the graph from the stored inputs
             self._graph = self._predict(self.p_feat, self.p_x, self.p_up, self.p_hx, self.p_hy, self.p_R)
@@ -294,9 +309,10 @@ class ADMMPC(BankController):
         """``(E, dE/dtheta)`` of the prediction ``(w, res)`` through ``path`` (one autograd call)."""
         bf = self._buffers
         ym1 = None if res.y_models is None else res.y_models[:, :, 0]
-        yb1 = torch.bmm(w.detach().unsqueeze(1), ym1.detach()).squeeze(1) if path == "model" else res.y_bar[:, 0]
-        E, cu, cy, cw = path_cotangents(y, yb1, bf["J_sign"], path, y_models1=ym1)
-        theta = self._net._parameters["theta"]
+        # the "model" path solves with the members' predictions (record_gradient_paths): ym1 is set
+        yb1 = torch.bmm(w.detach().unsqueeze(1), ym1.detach()).squeeze(1) if path == "model" else res.y_bar[:, 0]  # type: ignore[union-attr]
+        E, cu, cy, cw = path_cotangents(y, yb1, bf["J_sign"], path, y_models1=ym1)  # type: ignore[arg-type]
+        theta: Tensor = self._net._parameters["theta"]  # type: ignore[assignment]  # registered in __init__
         outs, cots = cotangent_pairs(res.u, res.y_bar, w, cu, cy, cw)
         with torch.enable_grad():   # one autograd call: the path's vector-Jacobian product
             (grad,) = torch.autograd.grad(outs, theta, grad_outputs=cots, retain_graph=retain)

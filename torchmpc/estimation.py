@@ -115,7 +115,8 @@ def _per_model(name: str, M, n: int, shape: tuple) -> np.ndarray:
 
 
 def steady_state_gains(F: np.ndarray, H: np.ndarray, Q: np.ndarray, R: np.ndarray,
-                       margin: float = DEFAULT_STABILITY_MARGIN):
+                       margin: float = DEFAULT_STABILITY_MARGIN
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Steady-state Kalman filter of one model: ``(P, P_post, L, S)`` (float64 numpy).
 
     Accepted only if the filter is stabilising with ``margin``: the pair ``(F, H)`` has no
@@ -150,7 +151,7 @@ def steady_state_gains(F: np.ndarray, H: np.ndarray, Q: np.ndarray, R: np.ndarra
     require_schur_stable((np.eye(F.shape[0]) - L @ H) @ F, margin,
                          "filtering DARE: the filter error dynamics (I - L H) F")
     resid = F @ P @ F.T - F @ L @ S @ L.T @ F.T + Q - P
-    scale = max(1.0, np.linalg.norm(P), np.linalg.norm(Q))
+    scale = max(1.0, float(np.linalg.norm(P)), float(np.linalg.norm(Q)))
     if np.linalg.norm(resid) > 1e-8 * scale:
         raise ModelBankError(f"filtering DARE residual {np.linalg.norm(resid):.3g} too large "
                              f"(relative to {scale:.3g}): ill-conditioned")
@@ -242,6 +243,34 @@ class KalmanBank(RebindCounted):
     loglik : (batch, n)         latest log N(e; 0, S)
     steps : () int64            number of corrections since reset
     """
+
+    # registered buffers (nn.Module attributes typed for mypy)
+    F: Tensor
+    G: Tensor
+    E: Tensor
+    f: Tensor
+    H: Tensor
+    g: Tensor
+    x_op: Tensor
+    i_op: Tensor
+    A2: Tensor
+    C2: Tensor
+    M_ii: Tensor
+    F_est: Tensor
+    H_est: Tensor
+    Q: Tensor
+    R: Tensor
+    P: Tensor
+    P_post: Tensor
+    L: Tensor
+    S: Tensor
+    S_chol: Tensor
+    S_logdet: Tensor
+    x_prior: Tensor
+    x_post: Tensor
+    e: Tensor
+    loglik: Tensor
+    steps: Tensor
 
     def __init__(self, bank: ModelBank, batch: int = 1, noise: NoiseModel = NoiseModel(), *,
                  Q=None, R=None, x0: Optional[Tensor] = None,

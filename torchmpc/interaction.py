@@ -35,7 +35,7 @@ Conventions
 from __future__ import annotations
 
 from dataclasses import dataclass, fields, replace
-from typing import Optional
+from typing import Any, Optional
 
 import numpy as np
 import torch
@@ -46,7 +46,7 @@ from .errors import NonFiniteError, ShapeError
 __all__ = ["InteractionModel", "coupling_terms", "as_tensor"]
 
 
-def as_tensor(name: str, value, dtype: torch.dtype = torch.float64, ndim: Optional[int] = None) -> Tensor:
+def as_tensor(name: str, value: Any, dtype: torch.dtype = torch.float64, ndim: Optional[int] = None) -> Tensor:
     """Convert numpy / torch / nested lists to a torch tensor of ``dtype`` and check it.
 
     Raises
@@ -138,8 +138,8 @@ class InteractionModel:
 
     # ------------------------------------------------------------------ construction
     @classmethod
-    def from_blocks(cls, A1, A2, B, C1, C2, M_ii, *, x_op=None, u_op=None, y_op=None, i_op=None,
-                    Bd=None, dtype: torch.dtype = torch.float64) -> "InteractionModel":
+    def from_blocks(cls, A1: Any, A2: Any, B: Any, C1: Any, C2: Any, M_ii: Any, *, x_op: Any = None,
+                    u_op: Any = None, y_op: Any = None, i_op: Any = None, Bd: Any = None, dtype: torch.dtype = torch.float64) -> "InteractionModel":
         """Build the model from numpy or torch blocks (copied to ``dtype``).
 
         Parameters
@@ -174,7 +174,7 @@ class InteractionModel:
 
     def to(self, dtype: torch.dtype) -> "InteractionModel":
         """A copy with every tensor cast to ``dtype``."""
-        kw = {f.name: (getattr(self, f.name).to(dtype) if getattr(self, f.name) is not None else None)
+        kw: dict[str, Any] = {f.name: (getattr(self, f.name).to(dtype) if getattr(self, f.name) is not None else None)
               for f in fields(self)}
         return replace(self, **kw)
 

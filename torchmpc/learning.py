@@ -72,12 +72,15 @@ controller uses; tested equal).
 from __future__ import annotations
 
 import warnings
-from typing import Optional
+from typing import TYPE_CHECKING, Iterable, Optional
 
 import torch
 from torch import Tensor
 
 from .errors import ModelBankError, ShapeError, UnknownOptionError
+
+if TYPE_CHECKING:
+    from .bank import ModelBank
 
 __all__ = ["GRADIENT_PATHS", "prediction_loss", "path_cotangents", "cotangent_pairs", "jacobian_sign", "one_step_gains", "momentum_sgd", "MomentumSGD",
            "SignPatternWarning"]
@@ -101,7 +104,7 @@ class MomentumSGD(torch.optim.SGD):
         getattr(add, "__wrapped__", add)(self, param_group)
 
 
-def momentum_sgd(params, eta: float, alpha: float) -> torch.optim.SGD:
+def momentum_sgd(params: Iterable[Tensor], eta: float, alpha: float) -> torch.optim.SGD:
     """Eq. 35 as an optimiser: ``SGD(lr=eta, momentum=alpha, dampening=0, nesterov=False)``
     (:class:`MomentumSGD`).
 
@@ -113,7 +116,7 @@ def momentum_sgd(params, eta: float, alpha: float) -> torch.optim.SGD:
     return MomentumSGD(params, lr=eta, momentum=alpha, dampening=0.0, nesterov=False, weight_decay=0.0)
 
 
-def one_step_gains(bank, kind: str = "one_step") -> Tensor:
+def one_step_gains(bank: ModelBank, kind: str = "one_step") -> Tensor:
     """Each model's input-output gain (n, ny, nu) from its prediction matrices.
 
     ``kind="one_step"`` (default): ``d y(k+1|k) / d u(k) = H_j G_j`` (first block of ``Theta``).
@@ -228,7 +231,8 @@ def prediction_loss(y_meas: Tensor, y_bar: Tensor, u: Tensor, J_sign: Tensor, pa
 
 
 def path_cotangents(y_meas: Tensor, y_bar1: Tensor, J_sign: Tensor, path: str, *,
-                    y_models1: Optional[Tensor] = None):
+                    y_models1: Optional[Tensor] = None
+                    ) -> tuple[Tensor, Optional[Tensor], Optional[Tensor], Optional[Tensor]]:
     """The path's gradient as cotangents of the graph outputs (a vector-Jacobian product).
 
     ``dE/dtheta = cu' du/dtheta + cy' dybar(k|k-1)/dtheta + cw' dw/dtheta`` with, for
@@ -263,12 +267,13 @@ def path_cotangents(y_meas: Tensor, y_bar1: Tensor, J_sign: Tensor, path: str, *
 
 
 def cotangent_pairs(u: Tensor, y_bar: Tensor, w: Tensor, cu: Optional[Tensor], cy: Optional[Tensor],
-                    cw: Optional[Tensor]):
+                    cw: Optional[Tensor]) -> tuple[list[Tensor], list[Tensor]]:
     """The graph outputs and their cotangents for one ``torch.autograd.grad`` call from the
     cotangents of :func:`path_cotangents`: ``u`` (B, nu) with ``cu``, the predicted outputs
     ``y_bar`` (B, Np, ny) with ``cy`` on its first step (zeros after), the weights ``w`` with
     ``cw``; the ``None`` ones are left out. Returns ``(outputs, grad_outputs)`` lists."""
-    outs, cots = [], []
+    outs: list[Tensor] = []
+    cots: list[Tensor] = []
     if cu is not None:
         outs.append(u)
         cots.append(cu)

@@ -45,10 +45,10 @@ DEFAULT_STABILITY_MARGIN = 1e-5
 PBH_RANK_RTOL = 1e-9
 
 
-def check_margin(margin) -> float:
+def check_margin(margin: object) -> float:
     """``margin`` as a float in ``(0, 1)``; :class:`ModelBankError` otherwise."""
     try:
-        m = float(margin)
+        m = float(margin)  # type: ignore[arg-type]  # anything float() takes; the rest is refused below
     except (TypeError, ValueError):
         raise ModelBankError(f"stability margin: expected a number in (0, 1), got {margin!r}") from None
     if not (math.isfinite(m) and 0.0 < m < 1.0):

@@ -13,7 +13,7 @@ Shapes are batch first; ``n`` is the number of bank models. float64 by default.
 from __future__ import annotations
 
 import math
-from typing import NamedTuple, Optional, Sequence
+from typing import Any, NamedTuple, Optional, Sequence
 
 import torch
 from torch import Tensor, nn
@@ -68,7 +68,7 @@ def weighting_features(slip: Tensor, y: Tensor, r: Tensor, innovations: Tensor, 
     return torch.cat(((slip / slip_scale).unsqueeze(1), y / y_scale, (r - y) / y_scale, en), 1)
 
 
-def slip_prior(slip: Tensor, bank_slips: Sequence[float], kind: str = "linear",
+def slip_prior(slip: Tensor, bank_slips: Sequence[float] | Tensor, kind: str = "linear",
                width: Optional[float] = None) -> Tensor:
     """A slip-scheduled prior over the bank models, shape (B, n) (rows on the simplex).
 
@@ -129,7 +129,7 @@ class SlipPriorTempering(NamedTuple):
     feature_scale: float = 0.2
 
 
-def check_output_bound(c) -> Optional[float]:
+def check_output_bound(c: object) -> Optional[float]:
     """An ``output_bound`` (:class:`BPWeightingNetwork`) as a float, or None; ``ValueError`` unless
     it is None or a positive finite number."""
     if c is None:
@@ -139,7 +139,7 @@ def check_output_bound(c) -> Optional[float]:
     return float(c)
 
 
-def default_prior_width(bank_slips: Sequence[float]) -> float:
+def default_prior_width(bank_slips: Sequence[float] | Tensor) -> float:
     """Half the mean spacing of the bank slips (the default width of :func:`slip_prior`)."""
     S = sorted(float(v) for v in bank_slips)
     if len(S) < 2:
@@ -254,9 +254,9 @@ class BPWeightingNetwork(RebindCounted):
             self._layout.append((name, off, size, shp))
             off += size
 
-    def unflatten(self, flat: Tensor) -> dict:
+    def unflatten(self, flat: Tensor) -> dict[str, Any]:
         """Split a (N, P) tensor laid out like ``theta`` (e.g. its gradient) into named views."""
-        out = {name: flat[:, o:o + s].view(flat.shape[0], *shp) for name, o, s, shp in self._layout}
+        out: dict[str, Any] = {name: flat[:, o:o + s].view(flat.shape[0], *shp) for name, o, s, shp in self._layout}
         if not self.bias:
             out["b_H"] = out["b_O"] = None
         return out
@@ -264,7 +264,7 @@ class BPWeightingNetwork(RebindCounted):
     def output_layer(self, o_h: Tensor, theta: Optional[Tensor] = None) -> Tensor:
         """The output layer before any bound or prior, ``W^O O^H + b^O`` (B, n), for the hidden
         outputs ``o_h`` (B, Q) (``theta`` as in :meth:`layers`)."""
-        P = self.unflatten(self._parameters["theta"] if theta is None else theta)
+        P = self.unflatten(self._parameters["theta"] if theta is None else theta)  # type: ignore[arg-type]
         if self.N == 1:
             out = o_h @ P["W_O"][0].T
         else:
@@ -303,9 +303,9 @@ class BPWeightingNetwork(RebindCounted):
             return torch.zeros(x.shape[0], self.n, dtype=x.dtype)
         p = self.prior
         slip = x[:, p.feature_index] * p.feature_scale
-        return -0.5 * ((slip.unsqueeze(1) - self._prior_S) / p.width) ** 2
+        return -0.5 * ((slip.unsqueeze(1) - self._prior_S) / p.width) ** 2  # type: ignore[operator]  # set with prior
 
-    def layers(self, x: Tensor, theta: Optional[Tensor] = None):
+    def layers(self, x: Tensor, theta: Optional[Tensor] = None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """Return ``(net^H, O^H, net^O, w)`` for inputs ``x`` (B, M) (Eq. 32-33).
 
         ``theta`` (N, P) replaces the module's parameters if given. ``net^O`` is the argument of
@@ -316,7 +316,7 @@ class BPWeightingNetwork(RebindCounted):
             raise ShapeError(f"network input: expected (B, M={self.M})"
                              + (f" with B = n_networks = {self.N}" if self.N != 1 else "")
                              + f", got {tuple(x.shape)}")
-        P = self.unflatten(self._parameters["theta"] if theta is None else theta)
+        P = self.unflatten(self._parameters["theta"] if theta is None else theta)  # type: ignore[arg-type]
         if self.N == 1:      # one network for the whole batch: plain (B, .) matrix products
             WHT, WOT = P["W_H"][0].T, P["W_O"][0].T
             if self.bias:
@@ -358,9 +358,10 @@ class BPWeightingNetwork(RebindCounted):
         """
         return self.layers(x)[3]
 
-    def weigh(self, features=None, innovations=None, slip=None) -> Tensor:
+    def weigh(self, features: Optional[Tensor] = None, innovations: Optional[Tensor] = None,
+              slip: Optional[Tensor] = None) -> Tensor:
         """Uniform weighting interface: uses ``features``."""
-        return self.forward(features)
+        return self.forward(features)  # type: ignore[arg-type]  # the uniform interface: this weighting's argument is given
 
     @torch.no_grad()
     def init_from_prior(self, x0: Tensor, prior: Tensor) -> None:
@@ -388,7 +389,7 @@ class BPWeightingNetwork(RebindCounted):
             if (p >= 1).any():
                 raise ValueError("raw_g prior entries must be < 1")
             target = torch.logit(p)
-        b_O = self.b_O                      # a view of theta: in-place edits reach theta
+        b_O: Tensor = self.b_O              # type: ignore[assignment]  # a view of theta (bias checked above): in-place edits reach theta
         b_O.zero_()
         x0 = torch.as_tensor(x0, dtype=self.theta.dtype).reshape(-1, self.M)
         _, o_h, net_o, _ = self.layers(x0)
@@ -436,6 +437,10 @@ class BayesianWeighting(RebindCounted):
     floor_tol : float
         Relative tolerance defining "at the floor".
     """
+
+    # registered buffers (nn.Module attributes typed for mypy)
+    K: Tensor
+    log_p: Tensor
 
     def __init__(self, n_models: int, K=1.0, delta: float = 1e-3, batch: int = 1,
                  floor_tol: float = 1e-3, dtype: torch.dtype = DT):
@@ -494,14 +499,18 @@ class BayesianWeighting(RebindCounted):
         """Update with the innovations and return the weights (B, n)."""
         return self.update(innovations)
 
-    def weigh(self, features=None, innovations=None, slip=None) -> Tensor:
+    def weigh(self, features: Optional[Tensor] = None, innovations: Optional[Tensor] = None,
+              slip: Optional[Tensor] = None) -> Tensor:
         """Uniform weighting interface: uses ``innovations``."""
-        return self.update(innovations)
+        return self.update(innovations)  # type: ignore[arg-type]  # the uniform interface: this weighting's argument is given
 
 
 # ---------------------------------------------------------------------- simple baselines
 class FixedWeighting(nn.Module):
     """Constant weights (n,) (normalised to sum one), e.g. a single model or the uniform average."""
+
+    # registered buffers (nn.Module attributes typed for mypy)
+    w: Tensor
 
     def __init__(self, weights, dtype: torch.dtype = DT):
         super().__init__()
@@ -514,7 +523,8 @@ class FixedWeighting(nn.Module):
         """Weights (batch, n)."""
         return self.w.expand(batch, -1)
 
-    def weigh(self, features=None, innovations=None, slip=None) -> Tensor:
+    def weigh(self, features: Optional[Tensor] = None, innovations: Optional[Tensor] = None,
+              slip: Optional[Tensor] = None) -> Tensor:
         """Uniform weighting interface: constant weights for the batch of any given argument."""
         for a in (features, innovations, slip):
             if a is not None:
@@ -530,6 +540,9 @@ class SlipScheduledWeighting(nn.Module):
     of ``width``.
     """
 
+    # registered buffers (nn.Module attributes typed for mypy)
+    slips: Tensor
+
     def __init__(self, bank_slips: Sequence[float], kind: str = "linear", width: Optional[float] = None):
         super().__init__()
         if kind not in ("linear", "gaussian"):
@@ -541,6 +554,7 @@ class SlipScheduledWeighting(nn.Module):
         """Weights (B, n) at slips (B,)."""
         return slip_prior(slip, self.slips, self.kind, self.width)
 
-    def weigh(self, features=None, innovations=None, slip=None) -> Tensor:
+    def weigh(self, features: Optional[Tensor] = None, innovations: Optional[Tensor] = None,
+              slip: Optional[Tensor] = None) -> Tensor:
         """Uniform weighting interface: uses ``slip``."""
-        return self.forward(slip)
+        return self.forward(slip)  # type: ignore[arg-type]  # the uniform interface: this weighting's argument is given
