@@ -81,12 +81,26 @@ def test_soak_figure_has_no_overlapping_text(tmp_path, overlaps):
     assert not overlaps, overlaps
 
 
-def test_mppt_run_figure_has_no_overlapping_text(tmp_path, overlaps):
-    """The figure of an ADM-MPC run (0.3 s, drawn from the run's own history)."""
+def test_mppt_run_figure_has_no_overlapping_text(tmp_path, overlaps, monkeypatch):
+    """The figure of an ADM-MPC run (0.3 s, drawn from the run's own history): no overlapping
+    text, the weight legend names each model's slip, the Vdc axis is in plain volts (no offset)."""
     from trainers.experiments import MPPTConfig, PlantConfig, RunConfig, TuningConfig, run_controller
 
+    seen = []
+    save = Figure.savefig
+
+    def record(self, *a, **k):
+        out = save(self, *a, **k)
+        seen.append({ax.get_ylabel(): ax for ax in self.axes})
+        return out
+
+    monkeypatch.setattr(Figure, "savefig", record)
     cfg = MPPTConfig(plant=PlantConfig(duration=0.3), run=RunConfig(logdir=str(tmp_path), log_every=5, figures=True),
                      tuning=TuningConfig(enabled=False))
     rec = run_controller("adm", cfg)
     assert (rec.run_dir / "figure.png").exists()
     assert not overlaps, overlaps
+    (axes,) = seen
+    slips = rec.metrics["bank"]["slips"]
+    assert [t.get_text() for t in axes["weight"].get_legend().get_texts()] == [f"S = {s:+.2f}" for s in slips]
+    assert axes["Vdc (V)"].yaxis.get_offset_text().get_text() == ""
