@@ -23,17 +23,25 @@ import os
 import statistics
 import time
 from types import SimpleNamespace
-from typing import Callable, NamedTuple
+from typing import TYPE_CHECKING, Any, Callable, NamedTuple, Optional, Sequence
 
 import numpy as np
 import torch
+from torch import Tensor
+
+if TYPE_CHECKING:
+    from .bank import ModelBank
+    from .controller import ADMMPC
+    from .controller_base import ControllerConfig
+    from .mpc import MultipleModelMPC
 
 __all__ = ["synthetic_bank", "prediction_matrices", "synthetic_model_bank", "AffinePlant",
            "synthetic_controller_inputs", "learning_experiment", "layer_problem", "Timing", "time_call",
            "bench_mpc", "cholesky_floor", "bench_controller", "loadavg", "W_Y", "W_U"]
 
 
-def prediction_matrices(F, G, E, f, H, g, Np: int, Nu: int):
+def prediction_matrices(F: np.ndarray, G: np.ndarray, E: np.ndarray, f: np.ndarray, H: np.ndarray, g: np.ndarray,
+                        Np: int, Nu: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Prediction matrices of one affine model by explicit summation (independent of ``bank.py``).
 
     Model: ``x+ = F x + G u + E h_x + f``, ``y = H x + g + h_y``; outputs stacked p = 1..Np;
@@ -66,7 +74,7 @@ def prediction_matrices(F, G, E, f, H, g, Np: int, Nu: int):
 
 
 def synthetic_bank(n: int = 5, nx: int = 3, nd: int = 2, nu: int = 2, ny: int = 2, Np: int = 10,
-                   Nu: int = 3, dt: float = 0.02, seed: int = 0, spread: float = 0.3):
+                   Nu: int = 3, dt: float = 0.02, seed: int = 0, spread: float = 0.3) -> SimpleNamespace:
     """A random, stable, disturbance-augmented bank of ``n`` affine models with a common sign pattern.
 
     The models are ``A_j = A0 + spread * s_j * dA`` (``s_j`` evenly spaced in [-1, 1]) discretised
@@ -110,7 +118,7 @@ def synthetic_bank(n: int = 5, nx: int = 3, nd: int = 2, nu: int = 2, ny: int = 
 
 
 def synthetic_model_bank(n: int = 5, dt: float = 0.01, Np: int = 10, Nu: int = 3, seed: int = 0,
-                         slips=(0.2, 0.1, 0.01, -0.1, -0.2)):
+                         slips: Sequence[float] = (0.2, 0.1, 0.01, -0.1, -0.2)) -> tuple[ModelBank, list]:
     """A :class:`torchmpc.bank.ModelBank` of ``n`` random DFIG-sized interaction models.
 
     nx = 3, nu = 2, ny = 2, ni = 2, one torque disturbance and one output disturbance on output 2
@@ -169,21 +177,22 @@ class AffinePlant:
         return self.amp * torch.tensor([[torch.sin(torch.tensor(3.0 * t)), torch.cos(torch.tensor(2.0 * t))]],
                                        dtype=self.x.dtype).expand(self.B, 2)
 
-    def measure(self):
+    def measure(self) -> tuple[Tensor, Tensor, Tensor]:
         """``(y, i_T, slip)`` at the current step."""
         d = self._delta()
         y = self.x @ self.H.T + self.g + d @ self.C2.T
         i_T = self.i_op + (self.x[:, :self.nx] - self.x_op) @ self.M.T + d
         return y, i_T, torch.full((self.B,), self.slip, dtype=self.x.dtype)
 
-    def step(self, u):
+    def step(self, u: Tensor) -> None:
         """Advance one sampling period with input ``u`` (B, nu)."""
         d = self._delta()
         self.x = self.x @ self.F.T + u @ self.G.T + (d @ self.A2.T) @ self.E.T + self.f
         self.t += 1
 
 
-def synthetic_controller_inputs(N: int, config=None, bank=None):
+def synthetic_controller_inputs(N: int, config: Optional[ControllerConfig] = None, bank: Optional[ModelBank] = None
+                                ) -> tuple[ADMMPC, AffinePlant, dict[str, Tensor]]:
     """An :class:`~torchmpc.controller.ADMMPC` for ``N`` turbines on :func:`synthetic_model_bank`
     (or on ``bank``), a member plant, and one step's inputs (for benchmarks)."""
     from .controller import ADMMPC, ControllerConfig
@@ -198,7 +207,7 @@ def synthetic_controller_inputs(N: int, config=None, bank=None):
 
 
 def learning_experiment(path: str, eta: float, steps: int = 600, true: int = 0, alpha: float = 0.5,
-                        seed: int = 0):
+                        seed: int = 0) -> tuple[Any, Any, Any, Any]:
     """Online learning on :func:`synthetic_model_bank` with the plant = member ``true``.
 
     Square-wave references (period 50 steps, amplitude 0.1 pu on both outputs). Runs the same
@@ -269,7 +278,7 @@ W_U = (0.1, 0.1)
 BOUND = 1.5
 
 
-def layer_problem(B: int, seed: int = 0):
+def layer_problem(B: int, seed: int = 0) -> tuple[SimpleNamespace, dict[str, Tensor]]:
     """``(bank, data)``: :func:`synthetic_bank` and a batch of ``B`` random problems on it.
 
     ``data``: weights ``w`` (B, n) (softmax of normal draws), state estimates ``x`` (B, n, nxa),
@@ -292,7 +301,7 @@ def layer_problem(B: int, seed: int = 0):
     return bank, data
 
 
-def layer_mpc(bank, bounded: bool = False):
+def layer_mpc(bank: SimpleNamespace, bounded: bool = False) -> MultipleModelMPC:
     """The :class:`~torchmpc.mpc.MultipleModelMPC` of the benchmarks on ``bank`` (weights
     :data:`W_Y`, :data:`W_U`; ``bounded``: every cumulative input within +-:data:`BOUND`)."""
     from .mpc import MultipleModelMPC
@@ -301,7 +310,7 @@ def layer_mpc(bank, bounded: bool = False):
     return MultipleModelMPC.from_bank(bank, W_y=list(W_Y), W_u=list(W_U), **kw)
 
 
-def bench_mpc(batches=(1, 64, 1024), reps: int = 200, bounded: bool = False):
+def bench_mpc(batches: Sequence[int] = (1, 64, 1024), reps: int = 200, bounded: bool = False) -> list[tuple]:
     """Forward and forward+backward of the MPC layer per batch size.
 
     Returns rows ``(B, forward Timing, fwd+bwd Timing, fraction of problems with an active bound
@@ -334,7 +343,7 @@ def bench_mpc(batches=(1, 64, 1024), reps: int = 200, bounded: bool = False):
     return rows
 
 
-def cholesky_floor(reps: int = 2000):
+def cholesky_floor(reps: int = 2000) -> tuple[Timing, float]:
     """The bare kernel floor of one unconstrained layer solve at batch 1, in numpy.
 
     The problem of :func:`layer_problem` (B = 1) condensed to its normal equations,
@@ -370,7 +379,8 @@ def cholesky_floor(reps: int = 2000):
 
 
 # --------------------------------------------------------------------------- the controller step
-def bench_controller(turbines=(1, 10, 100), reps: int = 200, config=None):
+def bench_controller(turbines: Sequence[int] = (1, 10, 100), reps: int = 200,
+                     config: Optional[ControllerConfig] = None) -> list[tuple]:
     """The controller step on :func:`synthetic_model_bank` per number of turbines ``N`` (one
     batched controller), called two ways: ``ADMMPC.step`` (input checks, online update, Kalman
     bank, network, MPC) and the trainer adapter's calls ``learn_guarded`` + ``step_trusted`` (the

@@ -39,17 +39,23 @@ from __future__ import annotations
 
 import argparse
 import json
+from types import SimpleNamespace
+from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
 import torch
+from torch import Tensor
 
 from .benchmarks import W_U, W_Y, layer_mpc, layer_problem, time_call
+
+#: ``solve(data, w) -> dU``: one tool's MPC layer on a batch of problems
+Solver = Callable[[dict, Tensor], Tensor]
 
 __all__ = ["torchmpc_solver", "mpcpytorch_solver", "cvxpylayers_solver", "run", "main"]
 
 
 # --------------------------------------------------------------------------- torchmpc
-def torchmpc_solver(bank):
+def torchmpc_solver(bank: SimpleNamespace) -> Solver:
     """``solve(data, w) -> dU`` by :class:`torchmpc.mpc.MultipleModelMPC`."""
     mpc = layer_mpc(bank)
 
@@ -60,7 +66,7 @@ def torchmpc_solver(bank):
 
 
 # --------------------------------------------------------------------------- mpc.pytorch
-def mpcpytorch_solver(bank):
+def mpcpytorch_solver(bank: SimpleNamespace) -> Solver:
     """``solve(data, w) -> dU`` by mpc.pytorch's ``mpc.MPC`` on the stacked system (module docstring)."""
     from mpc import mpc as mpc_mod
     from mpc.mpc import LinDx, QuadCost
@@ -109,7 +115,7 @@ def mpcpytorch_solver(bank):
 
 
 # --------------------------------------------------------------------------- cvxpylayers
-def cvxpylayers_solver(bank):
+def cvxpylayers_solver(bank: SimpleNamespace) -> Solver:
     """``solve(data, w) -> dU`` by a cvxpylayers ``CvxpyLayer`` of the condensed problem (module docstring)."""
     import cvxpy as cp
     from cvxpylayers.torch import CvxpyLayer
@@ -145,7 +151,7 @@ def _available(module: str) -> str | None:
     return None
 
 
-def run(batches=(1, 64, 1024), reps: int = 20, budget_s: float = 2.0):
+def run(batches: Sequence[int] = (1, 64, 1024), reps: int = 20, budget_s: float = 2.0) -> dict[str, Any]:
     """The rows of the comparison: dicts with ``tool, batch, fwd_us, fwd_min_us, fwdbwd_us,
     fwdbwd_min_us, du_diff, grad_diff`` (microseconds per call of the whole batch; differences
     against torchmpc's, 0 for torchmpc), and ``skipped``: ``{tool: reason}`` for peers that are
@@ -176,18 +182,19 @@ def run(batches=(1, 64, 1024), reps: int = 20, budget_s: float = 2.0):
                 return dU
 
             dU = fwdbwd().detach()
-            grad = wg.grad.clone()
+            grad = wg.grad.clone()  # type: ignore[union-attr]  # set by backward()
             if name == "torchmpc":
                 ref_dU, ref_grad = dU, grad
             tf = time_call(fwd, reps, warmup=2, budget_s=budget_s)
             tb = time_call(fwdbwd, reps, warmup=2, budget_s=budget_s)
             rows.append(dict(tool=name, batch=B, fwd_us=tf.median_us, fwd_min_us=tf.min_us,
                              fwdbwd_us=tb.median_us, fwdbwd_min_us=tb.min_us,
-                             du_diff=float((dU - ref_dU).abs().max()), grad_diff=float((grad - ref_grad).abs().max())))
+                             du_diff=float((dU - ref_dU).abs().max()),  # type: ignore[operator]  # torchmpc's row comes first
+                             grad_diff=float((grad - ref_grad).abs().max())))  # type: ignore[operator]
     return {"rows": rows, "skipped": skipped, "torch": torch.__version__, "numpy": np.__version__}
 
 
-def main(argv=None) -> int:
+def main(argv: Optional[Sequence[str]] = None) -> int:
     """Worker entry of ``torchmpc bench``: print :func:`run`'s result as one JSON document."""
     ap = argparse.ArgumentParser(prog="python -m torchmpc.benchmarks_peers", description=__doc__.splitlines()[0])
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 64, 1024])
