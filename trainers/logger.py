@@ -165,7 +165,7 @@ class RunLogger:
         self.path.mkdir(parents=True, exist_ok=True)
         self._pending: dict[str, float] = {}
         self._writer: Any = None
-        self._subs: dict[str, Any] = {}
+        self._subs: dict[str, _EventFile] = {}
         self._flush_secs = flush_secs
         self._resuming = resume_step is not None
         self._controller: Optional[str] = None
@@ -245,13 +245,11 @@ class RunLogger:
                         _add_scalars(self._sub(run), {f"weights/{kind}": w}, step, now)
         self._pending.clear()
 
-    def _sub(self, name: str) -> Any:
-        """The file writer of the sub-run ``name`` (created on first use)."""
+    def _sub(self, name: str) -> "_EventFile":
+        """The event file of the sub-run ``name`` (created on first use)."""
         fw = self._subs.get(name)
         if fw is None:
-            from torch.utils.tensorboard.writer import FileWriter
-
-            fw = self._subs[name] = FileWriter(str(self.path / name), max_queue=1000, flush_secs=self._flush_secs)
+            fw = self._subs[name] = _EventFile(self.path / name, self._flush_secs)
         return fw
 
     # -- text, figures, metrics ----------------------------------------------------------------
@@ -318,6 +316,46 @@ class RunLogger:
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
+
+
+class _EventFile:
+    """A TensorBoard event file written in the caller's thread, for the sub-runs of
+    :class:`RunLogger`: their events are small and many (seven a dump for ADM-MPC), and handed to
+    a writer thread one costs the loop ~100 us, written here ~25 us (measured: an ADM-MPC run
+    logging every 10 samples is ~5 % slower with its sub-runs written here, ~29 % with a writer
+    thread each). Records go through TensorBoard's ``RecordWriter``; the file is named as
+    TensorBoard's writer names its files and flushed every ``flush_secs`` and at :meth:`flush`."""
+
+    _count = 0
+
+    def __init__(self, folder: Path, flush_secs: float):
+        import socket
+
+        from tensorboard.compat.proto.event_pb2 import Event
+        from tensorboard.summary.writer.record_writer import RecordWriter
+
+        folder.mkdir(parents=True, exist_ok=True)
+        _EventFile._count += 1
+        now = time.time()
+        name = f"events.out.tfevents.{int(now):010d}.{socket.gethostname()}.{os.getpid()}.{_EventFile._count}"
+        self._fh = open(folder / name, "wb")
+        self._rw = RecordWriter(self._fh)
+        self._event = Event
+        self._flush_secs, self._flushed = flush_secs, now
+        self._rw.write(Event(wall_time=now, file_version="brain.Event:2").SerializeToString())
+
+    def add_summary(self, summary: Any, step: int, walltime: float) -> None:
+        self._rw.write(self._event(wall_time=walltime, step=int(step), summary=summary).SerializeToString())
+        if walltime - self._flushed >= self._flush_secs:
+            self.flush()
+
+    def flush(self) -> None:
+        self._fh.flush()
+        self._flushed = time.time()
+
+    def close(self) -> None:
+        if not self._fh.closed:
+            self._fh.close()
 
 
 def _add_scalars(fw: Any, vals: Mapping[str, float], step: int, walltime: float) -> None:
