@@ -321,9 +321,9 @@ class RunLogger:
 class _EventFile:
     """A TensorBoard event file written in the caller's thread, for the sub-runs of
     :class:`RunLogger`: their events are small and many (seven a dump for ADM-MPC), and handed to
-    a writer thread one costs the loop ~100 us, written here ~25 us (measured: an ADM-MPC run
-    logging every 10 samples is ~5 % slower with its sub-runs written here, ~29 % with a writer
-    thread each). Records go through TensorBoard's ``RecordWriter``; the file is named as
+    a writer thread one costs the loop ~100 us, written here ~25 us (measured on 10 s of ADM-MPC
+    logging every 10 samples: the sub-runs written here add 5-15 % to the loop's time, with a
+    writer thread each ~30 %). Records go through TensorBoard's ``RecordWriter``; the file is named as
     TensorBoard's writer names its files and flushed every ``flush_secs`` and at :meth:`flush`."""
 
     _count = 0
