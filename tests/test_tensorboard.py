@@ -129,7 +129,7 @@ def test_hparams_entry_is_the_config_with_the_rms_errors(runs):
         acc = _events(rec.run_dir)
         content = acc.PluginTagToContent("hparams")
         start = metadata.parse_session_start_info_plugin_data(content[metadata.SESSION_START_INFO_TAG])
-        assert start.hparams["controller.kind"].string_value == kind
+        assert start.hparams["controller"].string_value == start.hparams["controller.kind"].string_value == kind
         assert start.hparams["plant.duration"].number_value == 0.2
         exp = metadata.parse_experiment_plugin_data(content[metadata.EXPERIMENT_TAG])
         assert [m.name.tag for m in exp.metric_infos] == list(HPARAM_METRICS)
@@ -212,7 +212,8 @@ def test_real_tensorboard_serves_the_paired_charts_weights_and_hparams(runs, ten
         (f"{adm}/{weight_run(j, s)}", "weights/adm") for j, s in enumerate(slips)}
 
     exp = _get(f"{tensorboard}/data/plugin/hparams/experiment", {"experimentName": ""})
-    assert "controller.kind" in {h["name"] for h in exp["hparamInfos"]}
+    names = [h["name"] for h in exp["hparamInfos"]]
+    assert names[0] == "controller" and "controller.kind" in names    # the kind is the first column
     assert [m["name"]["tag"] for m in exp["metricInfos"]] == list(HPARAM_METRICS)
     groups = _get(f"{tensorboard}/data/plugin/hparams/session_groups",
                   {"experimentName": "", "startIndex": 0, "sliceSize": 100,

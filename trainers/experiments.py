@@ -490,7 +490,7 @@ def run_controller(kind: str, cfg: MPPTConfig, *, experiment: str = "mppt", resu
         cfgmod.save_json(used, folder / "config.json")
         logger.write_json("tuning.json", tuning)
         logger.text("config", cfgmod.markdown_table(used), step=0 if manifest is None else manifest["step"])
-        logger.hparams(_flatten(meta["config"]))
+        logger.hparams({"controller": kind, **_flatten(meta["config"])})   # the kind first: HParams shows the first names
         if manifest is None:
             logger.text("tuning", "\n".join(f"- `{k}`: {v}" for k, v in tuning.items()))
         result = run_episode(env, adapter, logger, seed=cfg.run.seed, log_every=cfg.run.log_every,
