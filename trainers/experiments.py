@@ -460,20 +460,24 @@ def run_controller(kind: str, cfg: MPPTConfig, *, experiment: str = "mppt", resu
 
     manifest = None
     bar = SimProgress(cfg.plant.duration, label=f"{experiment}/{kind}", enabled=progress)
-    if resume is not None:
-        manifest = read_run_manifest(resume)
-        check_resume(manifest, kind, cfg)
-        folder = Path(manifest["path"]).parent.parent
-        tuning = manifest["tuning"]
-        settings = dataclasses.replace(replace_kind(cfg.controller, kind), eta=manifest["eta"])
-    else:
-        check_output_dir(cfg.run.logdir, "run.logdir")
-        bar.phase("tuning the learning rate")
-        settings, tuning = tune_rate(kind, cfg)
-        folder = None
-    bar.phase("building the plant and the controller")
-    env = build_env(cfg.plant, kind, settings)
-    adapter = make_controller(kind, env, settings, case=cfg.plant.case)
+    try:
+        if resume is not None:
+            manifest = read_run_manifest(resume)
+            check_resume(manifest, kind, cfg)
+            folder = Path(manifest["path"]).parent.parent
+            tuning = manifest["tuning"]
+            settings = dataclasses.replace(replace_kind(cfg.controller, kind), eta=manifest["eta"])
+        else:
+            check_output_dir(cfg.run.logdir, "run.logdir")
+            bar.phase("tuning the learning rate")
+            settings, tuning = tune_rate(kind, cfg)
+            folder = None
+        bar.phase("building the plant and the controller")
+        env = build_env(cfg.plant, kind, settings)
+        adapter = make_controller(kind, env, settings, case=cfg.plant.case)
+    except BaseException:
+        bar.close()       # the error's message on a line of its own
+        raise
     if folder is None:
         folder = run_dir(cfg.run.logdir, experiment, kind, cfg.run.seed)
     # what the run uses: its own controller kind (``--controller all`` runs one folder per kind)
@@ -509,6 +513,7 @@ def run_controller(kind: str, cfg: MPPTConfig, *, experiment: str = "mppt", resu
         if cfg.run.figures:
             _figure(logger, result.history, kind, m)
     except BaseException as exc:
+        bar.close()
         logger.close()
         write_status(folder, "interrupted" if isinstance(exc, KeyboardInterrupt) else "failed", **ident,
                      reason=f"{type(exc).__name__}: {exc}", time=env.t, checkpoint=_last_checkpoint(folder))
