@@ -306,8 +306,10 @@ def layer_mpc(bank: SimpleNamespace, bounded: bool = False) -> MultipleModelMPC:
     :data:`W_Y`, :data:`W_U`; ``bounded``: every cumulative input within +-:data:`BOUND`)."""
     from .mpc import MultipleModelMPC
 
-    kw = dict(u_min=[-BOUND] * bank.nu, u_max=[BOUND] * bank.nu) if bounded else {}
-    return MultipleModelMPC.from_bank(bank, W_y=list(W_Y), W_u=list(W_U), **kw)
+    if bounded:
+        return MultipleModelMPC.from_bank(bank, W_y=list(W_Y), W_u=list(W_U), u_min=[-BOUND] * bank.nu,
+                                          u_max=[BOUND] * bank.nu)
+    return MultipleModelMPC.from_bank(bank, W_y=list(W_Y), W_u=list(W_U))
 
 
 def bench_mpc(batches: Sequence[int] = (1, 64, 1024), reps: int = 200, bounded: bool = False) -> list[tuple]:
