@@ -137,12 +137,9 @@ def _record(text: str, where: str) -> DyrRecord:
 
 def read_dyr(path: "str | Path") -> list[DyrRecord]:
     """:func:`parse_dyr` of a file; an unreadable file is a :class:`CaseError`."""
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise CaseError(f"{path}: cannot read the .dyr file ({exc.strerror or exc})") from None
-    return parse_dyr(text, source=str(path))
+    from envs.io.text import read_text
+
+    return parse_dyr(read_text(path, ".dyr file"), source=str(path))
 
 
 def _cons(r: DyrRecord, names: str) -> dict[str, float]:

@@ -145,12 +145,9 @@ def parse_matpower(text: str, *, source: str = "MATPOWER text") -> dict:
 
 def read_matpower(path: "str | Path") -> dict:
     """:func:`parse_matpower` of a file; an unreadable file is a :class:`CaseError`."""
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise CaseError(f"{path}: cannot read the MATPOWER file ({exc.strerror or exc})") from None
-    return parse_matpower(text, source=str(path))
+    from envs.io.text import read_text
+
+    return parse_matpower(read_text(path, "MATPOWER file"), source=str(path))
 
 
 def _fmt(v: float) -> "int | float":
