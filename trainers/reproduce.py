@@ -338,8 +338,10 @@ def _eig_section(res: dict, quick: bool, out_dir: Path) -> list[str]:
         lines += _figs(m, "eig", out_dir) + [""]
     lines += ["Where ours differ and why: see `trainers/studies/eig.md` (the study's own write-up). In short, our "
               "`rps` is a reconstruction of the paper's missing Fig. 3; its dominant mode with PI is the SG1-SG2 "
-              "mode with damping 0.24-0.28, well above the paper's 0.08-0.10, so the baseline is already better "
-              "damped than the paper's and the MPCs have less to add.", ""]
+              "swing, damped by the machines' damper windings and PSS well above the paper's 0.08-0.10 (the "
+              "table), and the DFIG's controller does not move it: the same mode with the rotor voltage held at "
+              "its operating value (no rotor-side control at all) has the same eigenvalue where that system is "
+              "stable, and its top participations are the two SG speeds, not the farm's states.", ""]
     return lines
 
 
@@ -516,10 +518,14 @@ def _cct_section(res: dict, quick: bool, out_dir: Path) -> list[str]:
         lines += _figs(m, "cct", out_dir) + [""]
     lines += ["Where ours differ and why (`trainers/studies/cct.md` has the details): the CPS CCT depends strongly on "
               "SG3's pre-fault loading, which the paper does not give (the sensitivity row moves SG3 from our 354 MW "
-              "to SG2's 700 MW); in our RPS the two machines swing together and cannot lose synchronism, so the RPS "
-              "rows are the clearing times at which the farm's DC link collapses (the converter model's validity "
-              "limit), not CCTs comparable with the paper's; an MPC row missing from the table is listed under "
-              "'Not run' with the error it raised. Criterion, window, bracket: `trainers/studies/cct.md`.", ""]
+              "to SG2's 700 MW); in `rps` the two machines sit on one side of the L3 corridor, swing together and "
+              "cannot lose synchronism within the bracket. The readings `rps-sg2w` (SG2 on the wind side of the "
+              "corridor) and `rps-t1-sg2w` (also the paper's T1 as printed and the 7-turbine farm it can carry; "
+              "`envs/cases/README.md`) can; `cps-sg2w` is the conventional system with the same placement. A row "
+              "whose limiting mechanism is the DC link is the clearing time at which the farm's DC link collapses "
+              "in a longer fault (the converter model's validity stop), not a loss of synchronism; an MPC row "
+              "missing from the table is listed under 'Not run' with the error it raised. Criterion, window, "
+              "bracket: `trainers/studies/cct.md`.", ""]
     return lines
 
 
@@ -625,6 +631,11 @@ def render_report(results: dict, *, quick: bool, out_dir: Path, notes: str | Non
              "Coordinated Approach\", J. Electr. Eng. Technol., 2016; its numbers are quoted from the text "
              "(its figures are missing from our copy). Our plant is a reconstruction (`envs/cases/README.md`): "
              "differences in the system explain most differences in the numbers; nothing was tuned to match.", "",
+             "Test bench of these results: the synchronous machines with damper windings (subtransient, "
+             "`envs/components.md` section 2), every DFIG's fault ride-through in force in every study (crowbar, "
+             "DC chopper, converter current limits, rotor voltage limited by Vdc; section 9), and every DFIG "
+             "controller tuned to the PI's power-loop rise time with the PI's Ps reference "
+             "(`trainers/tuning.md`).", "",
              "| study | status | wall (s) |", "|---|---|---|"]
     for name in STUDIES:
         r = results.get(name, {"error": "not run", "wall_s": 0.0})
