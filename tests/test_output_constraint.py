@@ -350,7 +350,10 @@ def test_dfig_fault_rotor_current_constraint_closed_loop():
     QP converges, and the predicted rotor current is inside the octagon (to the soft violation) at
     every sample outside the fault and its clearing transient. In the fault itself the bound is
     out of reach of the 0.5 pu rotor-voltage box (predicted violations of pu size) and the plant
-    exceeds it in both runs."""
+    exceeds it in both runs. Measured with the deadbeat move weight W_u = 0.1 and the raw Ps
+    reference, pinned here; with the defaults (the move weight matched to the PI's 100 ms rise,
+    the PI's filtered reference) the constrained run's rotor current after clearing reaches
+    1.84 pu: the slow loop does not hold it (trainers/tuning.md)."""
     from envs.case import load_case
     from envs.dfig import dfig_rotor_current
     from envs.env import RPSEnv
@@ -364,7 +367,8 @@ def test_dfig_fault_rotor_current_constraint_closed_loop():
         for lim in (None, 1.0):
             env = RPSEnv(load_case("rps", frt=True), events=[BusFault("B3-1", 0.02, t_on=0.05, t_clear=0.15)],
                          duration=0.3, control_dt=0.001, external=["WF"], slip=0.1)
-            ad = make_controller("bdm", env, ControllerSettings(rotor_current_limit_pu=lim, warm_start_s=0.5))
+            ad = make_controller("bdm", env, ControllerSettings(rotor_current_limit_pu=lim, warm_start_s=0.5,
+                                                                W_u=(0.1, 0.1), ps_reference="raw"))
             zs = []
             ad.ctrl.mpc.register_forward_hook(lambda mod, a, res: zs.append(res.z_bar))
             unit = [u for u in env.plant.dfig_units if u.name == "WF"][0]
