@@ -152,3 +152,24 @@ def test_workers_option_is_checked(tmp_path, capsys):
 
     assert main(["reproduce", "--quick", "--out", str(tmp_path), "--only", "soak", "--workers", "0"]) == 2
     assert "--workers" in capsys.readouterr().err and not (tmp_path / "REPORT.md").exists()
+
+
+def test_eig_reading_says_whether_the_dfig_controller_moves_the_dominant_mode():
+    """The report's eig reading is generated from the metrics: the PI's dominant-mode damping
+    range, the farm's largest participation in it, the MPCs' largest shift of it, and an MPC whose
+    dominant mode is one of its own."""
+    from trainers.reproduce import _eig_mode_reading
+
+    def mode(re, im, zeta, dfig=1e-4, ctrl=0.0, f=1.5):
+        return {"dominant": {"eigenvalue": [re, im], "damping": zeta, "dfig_participation": dfig,
+                             "controller_participation": ctrl, "frequency_hz": f}}
+
+    m = {"per_slip": [{"slip": 0.1, "pi": mode(-1.8, 9.5, 0.19), "bdm": mode(-1.81, 9.5, 0.19),
+                       "adm": mode(-1.8, 9.53, 0.19)},
+                      {"slip": -0.1, "pi": mode(-2.0, 9.4, 0.21, dfig=3e-4), "bdm": mode(-1.7, 10.2, 0.17, ctrl=0.4, f=1.62),
+                       "adm": mode(-2.0, 9.4, 0.21)}]}
+    (text, _) = _eig_mode_reading(m)
+    assert "damping 0.190-0.210" in text and "at most 3.0e-04" in text
+    assert "at most 0.03 1/s" in text
+    assert "BDM-MPC at S = -0.10 (1.62 Hz, damping 0.170)" in text
+    assert _eig_mode_reading(None) == [] and _eig_mode_reading({"per_slip": []}) == []

@@ -336,6 +336,7 @@ def _eig_section(res: dict, quick: bool, out_dir: Path) -> list[str]:
             lines += ["(the eig metrics have no per-controller, per-slip table this report can read; see "
                       "`eig/metrics.json`)", ""]
         lines += _figs(m, "eig", out_dir) + [""]
+    lines += _eig_mode_reading(m)
     lines += ["Where ours differ and why: see `trainers/studies/eig.md` (the study's own write-up). In short, our "
               "`rps` is a reconstruction of the paper's missing Fig. 3; its dominant mode with PI is the SG1-SG2 "
               "swing, damped by the machines' damper windings and PSS well above the paper's 0.08-0.10 (the "
@@ -343,6 +344,42 @@ def _eig_section(res: dict, quick: bool, out_dir: Path) -> list[str]:
               "its operating value (no rotor-side control at all) has the same eigenvalue where that system is "
               "stable, and its top participations are the two SG speeds, not the farm's states.", ""]
     return lines
+
+
+def _eig_mode_reading(m: dict | None) -> list[str]:
+    """Generated from the metrics: whether the DFIG controller moves the dominant mode, with the
+    numbers (the PI's dominant mode, the MPCs' change of it, the farm's participation in it)."""
+    try:
+        rows = [e for e in (m or {}).get("per_slip") or [] if e.get("pi", {}).get("dominant")]
+        if not rows:
+            return []
+        pi = [e["pi"]["dominant"] for e in rows]
+        z = [d["damping"] for d in pi]
+        part = max(d.get("dfig_participation", 0.0) for d in pi)
+        same, other = [], []
+        for e in rows:
+            lam_pi = complex(*e["pi"]["dominant"]["eigenvalue"])
+            for k in ("bdm", "adm"):
+                d = (e.get(k) or {}).get("dominant")
+                if not d:
+                    continue
+                if d.get("controller_participation", 0.0) > 0.1:
+                    other.append(f"{k.upper()}-MPC at S = {e['slip']:+.2f} ({d['frequency_hz']:.2f} Hz, damping "
+                                 f"{d['damping']:.3f})")
+                else:
+                    same.append(abs(complex(*d["eigenvalue"]) - lam_pi))
+        text = (f"Does the DFIG controller move the dominant mode? With the PI the dominant mode is the SG1-SG2 "
+                f"swing at every one of the {len(rows)} slips (damping {min(z):.3f}-{max(z):.3f}); the farm's "
+                f"states take at most {part:.1e} of its participation, so no rotor-side controller can move it")
+        if same:
+            text += (f": with BDM-MPC or ADM-MPC in place of the PI it moves by at most {max(same):.2g} 1/s")
+        text += "."
+        if other:
+            text += (" Where an MPC's least-damped mode in the band is one of its own (controller participation "
+                     "above 0.1), it is listed: " + "; ".join(other) + ".")
+        return [text, ""]
+    except Exception:  # a reading must never break the report
+        return []
 
 
 def _eig_rows(m: dict) -> list[str]:
