@@ -628,7 +628,12 @@ def _summary(results: dict) -> list[str]:
         for r in m.get("results") or []:
             mech = r.get("limiting_mechanism")
             val = (f"{r['cct_s']:.4f} s" if r["status"] == "ok" else r["describe"])
-            tag = "" if mech == "loss of synchronism" else f" ({mech or 'unknown limit'}, not comparable)"
+            if mech == "loss of synchronism":
+                tag = ""
+            elif mech is None and r["status"] != "ok":
+                tag = " (stable over the whole bracket: no CCT)"
+            else:
+                tag = f" ({mech or 'unknown limit'}, not comparable)"
             var = f", {r['variant']}" if r.get("variant") else ""
             parts.append(f"{r['case'].upper()} {LABELS.get(r['controller'], r['controller'])}{var} {val}{tag} "
                          f"[paper {r['paper_cct_s']}]")
