@@ -131,7 +131,8 @@ class Plant:
             it there is solved for (``envs.turbine``). Default: the case dispatch, at the speed
             the MPPT characteristic gives for it.
         external : sequence of str, optional
-            Generators driven by actions (default: those whose case control is ``external``).
+            Generators driven by actions, besides those whose case control is ``external``
+            (which have no built-in control and are always external).
         fast : bool
             Run the compiled plant kernel (default), else its Python form (see the class docstring).
         """
@@ -206,10 +207,12 @@ class Plant:
         self.gen_names = tuple(g.name for g in gens)
         self.gen_kinds = tuple(g.kind for g in gens)
         n = self.n_gen = len(gens)
-        ext = {g.name for g in gens if g.control == "external"} if external is None else set(external)
-        unknown = sorted(ext - set(self.gen_names))
+        given = set() if external is None else set(external)
+        unknown = sorted(given - set(self.gen_names))
         if unknown:
             raise UnknownNameError(f"unknown generator(s) {unknown} in external; known: {list(self.gen_names)}")
+        # a generator whose case control is "external" has no built-in control: always external
+        ext = given | {g.name for g in gens if g.control == "external"}
         self.external = tuple(g for g in self.gen_names if g in ext)
         for g in gens:
             allowed = self.BUILTIN_CONTROLS[g.kind]

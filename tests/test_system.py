@@ -399,3 +399,14 @@ def test_advance_reason_gives_the_termination_reason_of_the_state_reached():
     x0[plant.layout.index("WF.vdc")] = 2000.0 / 1150.0       # above the 1900 V trip level
     t, x, why = plant.advance_reason(x0, 0.0, 0.01, 0.002)
     assert t == pytest.approx(0.002) and why == plant.termination_reason(x) and "protection trip" in why
+
+
+def test_a_generator_with_external_control_in_the_case_stays_external_when_others_are_named():
+    """A generator whose case control is ``external`` has no built-in control: naming other
+    external generators (the DFIG an MPC drives) keeps it external instead of failing."""
+    from envs.case import load_case
+
+    case = load_case("rps").replace_generator("SG2", control="external")
+    plant = Plant.from_case(case, external=["WF"])
+    assert set(plant.external) == {"SG2", "WF"}
+    assert Plant.from_case(case).external == ("SG2",)
