@@ -400,9 +400,80 @@ class MPCAdapter(Adapter):
                 for j, k in enumerate(ia):
                     a[k] = ub[j]
 
+    # ------------------------------------------------------------------ the adapter as a map
+    # (the eig study linearises the adapter through these; the fault study's Eq. 38 reference)
+    def observe(self, obs: np.ndarray) -> None:
+        """This sample's controller inputs from the flat observation ``obs`` (the step's first
+        half: the frame's angle or PLL and the Ps-reference filter advance)."""
+        self._gather(obs)
+
+    def signals(self) -> tuple:
+        """The controller inputs of the last :meth:`observe`: ``(y, I_T, r, slip)`` tensors
+        (shared buffers: read, do not keep)."""
+        return self._ty, self._ti, self._tr, self._ts
+
+    def write_action(self, u: np.ndarray) -> np.ndarray:
+        """The controller input ``u`` (B, nu) as the env action (rotated by the frame's last
+        angle); returns a copy of the action."""
+        self._write_action(u)
+        return self._action.copy()
+
+    @property
+    def rotates(self) -> bool:
+        """Whether the controller works in the terminal voltage's frame (``voltage_oriented``)."""
+        return self._rotate
+
+    @property
+    def warmed(self) -> bool:
+        """Whether the Kalman warm start has run (:meth:`warm_start`)."""
+        return self._warm
+
+    def frame_state_names(self) -> tuple:
+        """Names of the adapter's own states (:meth:`frame_state`): the PLL's ``pll.theta``,
+        ``pll.omega`` (with ``pll_hz``) and the Ps-reference filter's ``ps_reference.pr_f`` (with
+        ``ps_reference="pi"``), for the first generator."""
+        return ((("pll.theta", "pll.omega") if self._pll is not None else ())
+                + (("ps_reference.pr_f",) if self._pr_keep is not None else ()))
+
+    def frame_state(self) -> np.ndarray:
+        """The adapter's own states of the first generator, in :meth:`frame_state_names` order."""
+        v = ([float(self._theta[0]), float(self._w_pll[0])] if self._pll is not None else [])
+        return np.array(v + ([float(self._pr_f[0])] if self._pr_keep is not None else []), dtype=float)
+
+    def set_frame_state(self, v) -> None:
+        """Set :meth:`frame_state` (all generators)."""
+        v = np.asarray(v, dtype=float).ravel()
+        names = self.frame_state_names()
+        if v.size != len(names):
+            raise ControllerError(f"set_frame_state: expected {len(names)} values {names}, got {v.size}")
+        k = 0
+        if self._pll is not None:
+            self._theta[:], self._w_pll[:] = v[0], v[1]
+            k = 2
+        if self._pr_keep is not None:
+            self._pr_f[:] = v[k]
+
+    @property
+    def held_angle(self) -> np.ndarray:
+        """A copy of the frame's angle per generator (the held measured angle, or the PLL's)."""
+        return self._theta.copy()
+
+    @held_angle.setter
+    def held_angle(self, theta) -> None:
+        self._theta[:] = theta
+
+    def set_frame_angle(self, phi: float) -> None:
+        """Rotate the next :meth:`write_action` by ``phi`` = ``theta - theta_ref`` (rad)."""
+        self._cos[:], self._sin[:] = math.cos(phi), math.sin(phi)
+
+    def observed_slip(self):
+        """The slip of every generator from the last :meth:`observe` (a tensor copy)."""
+        return self._ts.clone()
+
     def warm_start(self, obs: np.ndarray, steps: int) -> None:
         """Run the Kalman bank ``steps`` times on ``obs`` with the input held (a plant at rest)."""
         if steps <= 0:
+            self._warm = True
             return
         self._gather(obs)
         ctrl = self.ctrl
@@ -511,7 +582,8 @@ class MPCAdapter(Adapter):
             bw = ctrl.weighting
             K = bw.K.clone()
             bw.K.zero_()
-        while not env._done:
+        done = False
+        while not done:
             self._gather(obs)
             if self.kind == "adm":
                 feat = ctrl.p_feat.clone()
@@ -548,7 +620,8 @@ class MPCAdapter(Adapter):
                     bw.K.zero_()
                 out.append(float((w1 - w0).abs().sum(1).mean()))
             self._write_action(res.u.numpy())
-            obs, _, _, _, _ = env.step(self._action)
+            obs, _, terminated, truncated, _ = env.step(self._action)
+            done = bool(terminated or truncated)
         return out
 
     # ------------------------------------------------------------------ checkpoint

@@ -288,42 +288,32 @@ class FrozenAdapter:
 
     def __enter__(self) -> "FrozenAdapter":
         self._ackpt = self.adapter.checkpoint()
-        self._theta0 = self.adapter._theta.copy()
+        self._theta0 = self.adapter.held_angle
         self._fc.__enter__()
         self.xi0, self.S_u, self.weights = self._fc.xi0, self._fc.S_u, self._fc.weights
-        #: the adapter's PLL (``ControllerSettings.pll_hz``) adds its two states to xi:
-        #: ``[..., theta_hat (rad), w_hat (rad/s)]``; ``S_u`` stays the controller's selector of u
-        self.pll = getattr(self.adapter, "_pll", None) is not None
+        #: the adapter's own states (``MPCAdapter.frame_state``) follow the controller's in xi: the
+        #: PLL's ``[theta_hat (rad), w_hat (rad/s)]`` (``ControllerSettings.pll_hz``), then the
+        #: Ps-reference filter's ``Pr_f (pu)`` (``ps_reference="pi"``); ``S_u`` stays the
+        #: controller's selector of u
+        names = self.adapter.frame_state_names()
+        self.frame_names = names
+        self.pll = "pll.theta" in names
+        self.pr_filter = "ps_reference.pr_f" in names
         self.n_ctrl = self.xi0.size
-        if self.pll:
-            self.xi0 = np.concatenate([self.xi0, [float(self.adapter._theta[0]), float(self.adapter._w_pll[0])]])
-        #: the adapter's Ps-reference filter (``ControllerSettings.ps_reference="pi"``) adds its
-        #: state last: ``[..., Pr_f (pu)]``
-        self.pr_filter = getattr(self.adapter, "_pr_keep", None) is not None
-        if self.pr_filter:
-            self.xi0 = np.concatenate([self.xi0, [float(self.adapter._pr_f[0])]])
+        self.xi0 = np.concatenate([self.xi0, self.adapter.frame_state()])
         return self
 
     def __call__(self, xi: np.ndarray, m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         ad = self.adapter
         xi = np.asarray(xi, dtype=float)
         _state_put(ad.ctrl, xi[:self.n_ctrl])
-        if self.pll:
-            ad._theta[:] = xi[self.n_ctrl]
-            ad._w_pll[:] = xi[self.n_ctrl + 1]
-        else:
-            ad._theta[:] = self._theta0
-        if self.pr_filter:
-            ad._pr_f[:] = xi[-1]
-        ad._gather(np.asarray(m, dtype=float))
-        u = self._fc.step_signals(ad._ty, ad._ti, ad._tr, ad._ts)
-        ad._write_action(u.detach().numpy())
-        x = controller_state(ad.ctrl)
-        if self.pll:
-            x = np.concatenate([x, [float(ad._theta[0]), float(ad._w_pll[0])]])
-        if self.pr_filter:
-            x = np.concatenate([x, [float(ad._pr_f[0])]])
-        return x, ad._action.copy()
+        if not self.pll:
+            ad.held_angle = self._theta0
+        ad.set_frame_state(xi[self.n_ctrl:])
+        ad.observe(np.asarray(m, dtype=float))
+        u = self._fc.step_signals(*ad.signals())
+        action = ad.write_action(u.detach().numpy())
+        return np.concatenate([controller_state(ad.ctrl), ad.frame_state()]), action
 
     def action_of_state(self, xi: np.ndarray) -> np.ndarray:
         """The action the adapter applies for the controller state ``xi`` after a step: ``u =
@@ -331,20 +321,18 @@ class FrozenAdapter:
         only, no feedthrough from the measurements)."""
         ad = self.adapter
         xi = np.asarray(xi, dtype=float)
-        phi = float(xi[self.n_ctrl]) - ad.theta_ref
-        ad._cos[0], ad._sin[0] = math.cos(phi), math.sin(phi)
-        ad._write_action((self.S_u @ xi[:self.n_ctrl]).reshape(1, -1))
-        return ad._action.copy()
+        ad.set_frame_angle(float(xi[self.n_ctrl]) - ad.theta_ref)
+        return ad.write_action((self.S_u @ xi[:self.n_ctrl]).reshape(1, -1))
 
     def frame_angle(self) -> float:
         """``theta - theta_ref`` (rad) of the last call (0 without the voltage-oriented frame)."""
         ad = self.adapter
-        return float(ad._theta[0] - ad.theta_ref) if ad._rotate else 0.0
+        return float(ad.held_angle[0] - ad.theta_ref) if ad.rotates else 0.0
 
     def __exit__(self, *exc) -> None:
         self._fc.__exit__(*exc)
         self.adapter.restore(self._ackpt)
-        self.adapter._theta[:] = self._theta0
+        self.adapter.held_angle = self._theta0
 
 
 def adapter_linear_map(adapter, m0: np.ndarray, a0: np.ndarray, index: dict, *, weights=None, features=None,
@@ -424,10 +412,9 @@ def adapter_linear_map(adapter, m0: np.ndarray, a0: np.ndarray, index: dict, *, 
         x1, a1 = f(xs, m0)
         c = x1 - Phi @ xs - Gam @ m0
         c_a = a1 - S_u @ x1 - D_c @ m0
-        if not adapter._rotate:     # the fixed frame: a = u exactly, no feedthrough (the old closed loop)
+        if not adapter.rotates:     # the fixed frame: a = u exactly, no feedthrough
             D_c, c_a = None, None
-        names = (_state_names(adapter.ctrl) + (("pll.theta", "pll.omega") if f.pll else ())
-                 + (("ps_reference.pr_f",) if f.pr_filter else ()))
+        names = _state_names(adapter.ctrl) + tuple(f.frame_names)
         return AffineMap(Phi=Phi, Gam=Gam, c=c, S_u=S_u, names=names, affine_error=math.nan,
                          weights=f.weights.copy(), D_c=D_c, c_a=c_a, xi_lin=xs, frame="adapter"), eq_res
 
@@ -447,16 +434,15 @@ def _action_selector(f: "FrozenAdapter", xb: np.ndarray, m0: np.ndarray) -> np.n
     """``S_u = da(k)/dxi(k)`` at ``m0``: the action is ``R(phi(m0)) S_sel xi(k)`` (the rotation of
     the controller's ``u(k) = S_sel xi(k)``; ``S_sel`` from :class:`FrozenController`). The angle
     ``phi(m0)`` is read from the adapter after a call at ``m0``, and ``R`` is applied to
-    ``S_sel`` the way ``_write_action`` applies it to ``u`` (by calling it on unit inputs)."""
+    ``S_sel`` the way ``MPCAdapter.write_action`` applies it to ``u`` (by calling it on unit inputs)."""
     ad = f.adapter
-    f(xb, m0)                                  # sets the adapter's cos/sin of phi(m0)
+    _, a = f(xb, m0)                           # sets the adapter's rotation to phi(m0)
     sel = f.S_u
-    out = np.zeros((ad._action.size, xb.size))         # the adapter's own states after the controller's: no action
+    out = np.zeros((a.size, xb.size))          # the adapter's own states after the controller's: no action
     for j in range(sel.shape[0]):
         e = np.zeros((1, sel.shape[0]))
         e[0, j] = 1.0
-        ad._write_action(e)
-        out[:, :sel.shape[1]] += np.outer(ad._action.copy(), sel[j])
+        out[:, :sel.shape[1]] += np.outer(ad.write_action(e), sel[j])
     return out
 
 

@@ -140,13 +140,12 @@ def capture_state_reference(adapter, obs) -> list:
     from torchmpc.weighting import slip_prior
 
     ctrl, mpc = adapter.ctrl, adapter.ctrl.mpc
-    if not adapter._warm:
+    if not adapter.warmed:
         adapter.warm_start(obs, int(round(adapter.settings.warm_start_s / adapter.dt)))
-        adapter._warm = True
-    adapter._gather(obs)
+    adapter.observe(obs)
     n = ctrl.n
     if adapter.settings.init_from_slip and n > 1:
-        w = 0.95 * slip_prior(adapter._ts.clone(), ctrl.bank.slips, "linear") + 0.05 / n
+        w = 0.95 * slip_prior(adapter.observed_slip(), ctrl.bank.slips, "linear") + 0.05 / n
     else:
         w = torch.full((adapter.B, n), 1.0 / n, dtype=ctrl.bank.dtype)
     idx = [int(i) for i in adapter.settings.x_ref_states]
@@ -354,7 +353,6 @@ def run_controlled(case: Any, controller: str, events: Sequence[Any], duration: 
         adapter = _make_adapter(controller, clean, controller_config)
         obs_clean, _ = clean.reset(seed=0)
         adapter.warm_start(obs_clean, int(round(adapter.settings.warm_start_s / adapter.dt)))
-        adapter._warm = True
         if eq38:
             eq38["x_ref"] = capture_state_reference(adapter, obs_clean)
             eq38["W_u"] = list(adapter.move_weight["W_u"])
