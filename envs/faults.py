@@ -17,7 +17,10 @@ Public API
     ``schedule.at(t) -> ReducedNetwork``, ``schedule.times`` (sorted switching instants),
     ``schedule.networks`` (one per interval), ``schedule.intervals``.
 ``faulted_nodal_matrix(case, pf, faults=(), tripped=()) -> (Y_full, node_names, grounded)``
-    The nodal matrix with the faults inserted (used by :func:`envs.network.reduce_network`).
+    The nodal matrix with the faults inserted.
+``reduce_network(case, pf, *, faults=(), tripped=()) -> ReducedNetwork``
+    The dynamic network (loads as admittances, optional faults and open lines) reduced to the
+    generator terminal buses in case generator order.
 
 Modelling
 ---------
@@ -287,6 +290,29 @@ class NetworkSchedule:
         return self.times[k] if k < len(self.times) else math.inf
 
 
+def reduce_network(case: Case, pf, *, faults: Sequence = (), tripped: Sequence[str] = (),
+                   description: str = "") -> ReducedNetwork:
+    """The dynamic network of ``case`` (loads as constant admittances at the voltages of the
+    power flow ``pf``) reduced to the generator terminal buses in case generator order.
+
+    Parameters
+    ----------
+    case : Case
+    pf : PowerFlowResult
+        Supplies the load admittances ``(P - jQ)/|V|^2``.
+    faults : sequence of envs.faults.LineFault / BusFault
+        Faults applied simultaneously (see :func:`faulted_nodal_matrix`).
+    tripped : sequence of str
+        Names of open branches.
+    description : str
+        Stored in the result.
+    """
+    Y_full, names, grounded = faulted_nodal_matrix(case, pf, faults=faults, tripped=tripped)
+    if not description:
+        description = _describe(tuple(faults), tuple(tripped))
+    return reduce_nodal(Y_full, case.gen_bus_idx, names, grounded=grounded, description=description)
+
+
 def network_schedule(case: Case, pf, events: Sequence = ()) -> NetworkSchedule:
     """Precompute the reduced network for every interval between switching events.
 
@@ -325,8 +351,6 @@ def network_schedule(case: Case, pf, events: Sequence = ()) -> NetworkSchedule:
                                 if isinstance(ev, LineFault) and ev.trip_line and t >= ev.t_clear}))
         key = (on, tripped)
         if key not in cache:
-            Y, names, grounded = faulted_nodal_matrix(case, pf, faults=active, tripped=tripped)
-            cache[key] = reduce_nodal(Y, case.gen_bus_idx, names, grounded=grounded,
-                                      description=_describe(active, tripped))
+            cache[key] = reduce_network(case, pf, faults=active, tripped=tripped)
         networks.append(cache[key])
     return NetworkSchedule(times, tuple(networks), events)

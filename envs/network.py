@@ -12,9 +12,6 @@ Public API
 ``kron_reduce(Y, keep_idx) -> np.ndarray``
     ``Y_kk - Y_ke Y_ee^{-1} Y_ek`` (the network seen from the kept nodes when the others carry no
     injected current).
-``reduce_network(case, pf, *, faults=(), tripped=()) -> ReducedNetwork``
-    The dynamic network (loads as admittances, optional faults and open lines) reduced to the
-    generator terminal buses in case generator order.
 ``ReducedNetwork``
     ``Y_red`` (complex, ``I_inj = Y_red @ V_T``, currents injected *into* the network by the
     generators), ``Y_xy`` (its real form), ``Z_F`` (``inv(Y_xy)`` or None),
@@ -23,8 +20,10 @@ Public API
     The interleaved real form ``[X1, Y1, X2, Y2, ...]`` with 2x2 blocks ``[[G, -B], [B, G]]``
     (``envs/README.md``, the paper's Eq. 7 layout).
 
-The fault machinery (splitting a line at a fault point) lives in :mod:`envs.faults`, which calls
-:func:`assemble_ybus` with the modified element list.
+The fault machinery (splitting a line at a fault point) and :func:`envs.faults.reduce_network`
+(the dynamic network, optionally faulted, reduced to the generator terminals) live in
+:mod:`envs.faults`, which calls :func:`assemble_ybus` with the modified element list and
+:func:`reduce_nodal`.
 """
 from __future__ import annotations
 
@@ -313,26 +312,3 @@ def reduce_nodal(Y_full: np.ndarray, gen_nodes: Sequence[int], node_names: Seque
                           description, W, elim)
 
 
-def reduce_network(case: Case, pf, *, faults: Sequence = (), tripped: Sequence[str] = (),
-                   description: str = "") -> ReducedNetwork:
-    """The dynamic network of ``case`` (loads as constant admittances at the voltages of the
-    power flow ``pf``) reduced to the generator terminal buses in case generator order.
-
-    Parameters
-    ----------
-    case : Case
-    pf : PowerFlowResult
-        Supplies the load admittances ``(P - jQ)/|V|^2``.
-    faults : sequence of envs.faults.LineFault / BusFault
-        Faults applied simultaneously (see :func:`envs.faults.faulted_nodal_matrix`).
-    tripped : sequence of str
-        Names of open branches.
-    description : str
-        Stored in the result.
-    """
-    from envs.faults import _describe, faulted_nodal_matrix  # the fault geometry lives there
-
-    Y_full, names, grounded = faulted_nodal_matrix(case, pf, faults=faults, tripped=tripped)
-    if not description:
-        description = _describe(tuple(faults), tuple(tripped))
-    return reduce_nodal(Y_full, case.gen_bus_idx, names, grounded=grounded, description=description)

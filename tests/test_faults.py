@@ -6,7 +6,8 @@ import pytest
 from envs.case import load_case
 from envs.errors import SingularNetworkError, UnknownNameError
 from envs.faults import BusFault, LineFault, network_schedule
-from envs.network import build_ybus, kron_reduce, reduce_network
+from envs.faults import reduce_network
+from envs.network import build_ybus, kron_reduce
 from envs.powerflow import solve_power_flow
 
 

@@ -4,8 +4,8 @@ import pytest
 
 from envs.case import case_from_dict, load_case
 from envs.errors import SingularNetworkError
-from envs.network import (build_ybus, complex_to_real, complex_vec_to_real, kron_reduce,
-                          real_to_complex_vec, reduce_network)
+from envs.faults import reduce_network
+from envs.network import build_ybus, complex_to_real, complex_vec_to_real, kron_reduce, real_to_complex_vec
 from envs.powerflow import solve_power_flow
 from test_powerflow import independent_ybus
 
