@@ -239,8 +239,8 @@ def test_gains_one_step_and_dc(models, bank):
 
 
 def test_agrees_with_the_mpc_sides_independent_prediction_matrices(bank):
-    """Contract check with helper MPC's explicit-summation construction (torchmpc.benchmarks)."""
-    from torchmpc.benchmarks import prediction_matrices
+    """Contract check with helper MPC's explicit-summation construction (torchmpc.testing)."""
+    from torchmpc.testing import prediction_matrices
 
     for j in range(bank.n):
         ref = prediction_matrices(*(getattr(bank, k)[j].numpy() for k in ("F", "G", "E", "f", "H", "g")),

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchmpc.benchmarks import AffinePlant, synthetic_model_bank
+from torchmpc.testing import AffinePlant, synthetic_model_bank
 from torchmpc.controller import ADMMPC, BDMMPC, ControllerConfig
 from torchmpc.errors import NonFiniteError, ShapeError
 

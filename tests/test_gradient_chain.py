@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchmpc.benchmarks import synthetic_bank
+from torchmpc.testing import synthetic_bank
 from torchmpc.learning import GRADIENT_PATHS, jacobian_sign, one_step_gains, prediction_loss
 from torchmpc.mpc import MultipleModelMPC
 from torchmpc.weighting import BPWeightingNetwork

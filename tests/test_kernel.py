@@ -1,6 +1,6 @@
 """The compiled controller kernel (``torchmpc.kernel``) equals the torch reference (``backend="torch"``).
 
-One closed loop per configuration on the synthetic bank (``torchmpc.benchmarks``), both backends
+One closed loop per configuration on the synthetic bank (``torchmpc.testing``), both backends
 side by side on the same plant inputs: the inputs, weights, innovations, predictions, network
 parameters, momentum buffers and filter states agree to 1e-12 relative (to each quantity's own
 magnitude over the run) at every sample. The run visits active input bounds and samples without,
@@ -18,7 +18,7 @@ import math
 import pytest
 import torch
 
-from torchmpc.benchmarks import AffinePlant, synthetic_model_bank
+from torchmpc.testing import AffinePlant, synthetic_model_bank
 from torchmpc.controller import ADMMPC, BDMMPC, ControllerConfig
 from torchmpc.errors import UnknownOptionError
 

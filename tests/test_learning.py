@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchmpc.benchmarks import synthetic_bank
+from torchmpc.testing import synthetic_bank
 from torchmpc.errors import ModelBankError, UnknownOptionError
 from torchmpc.learning import (GRADIENT_PATHS, SignPatternWarning, jacobian_sign, momentum_sgd,
                                one_step_gains, prediction_loss)

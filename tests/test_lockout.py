@@ -12,7 +12,7 @@ import math
 import pytest
 import torch
 
-from torchmpc.benchmarks import AffinePlant, synthetic_model_bank
+from torchmpc.testing import AffinePlant, synthetic_model_bank
 from torchmpc.controller import ADMMPC, ControllerConfig
 from torchmpc.errors import UnknownOptionError
 from torchmpc.weighting import BPWeightingNetwork, SlipPriorTempering

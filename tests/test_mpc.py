@@ -6,7 +6,7 @@ import pytest
 import scipy.linalg
 import torch
 
-from torchmpc.benchmarks import synthetic_bank
+from torchmpc.testing import synthetic_bank
 from torchmpc.errors import NonFiniteError, ShapeError, SingularProblemError
 from torchmpc.mpc import MultipleModelMPC
 
@@ -263,7 +263,7 @@ def test_bounded_gradient_is_active_set_problem_gradient(bank):
 
 def test_from_model_bank_predictions_equal_bank_predict_stack():
     """Contract with torchmpc.bank: the layer's per-model predictions are ModelBank.predict_stack."""
-    from torchmpc.benchmarks import synthetic_model_bank
+    from torchmpc.testing import synthetic_model_bank
 
     mb, _ = synthetic_model_bank()
     mpc = MultipleModelMPC.from_bank(mb, W_y=W_Y, W_u=W_U)

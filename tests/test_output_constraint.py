@@ -6,7 +6,7 @@ import pytest
 import scipy.optimize
 import torch
 
-from torchmpc.benchmarks import synthetic_model_bank
+from torchmpc.testing import synthetic_model_bank
 from torchmpc.controller import ADMMPC, BDMMPC, ControllerConfig
 from torchmpc.errors import ShapeError, UnknownOptionError
 from torchmpc.mpc import MultipleModelMPC, OutputConstraint, QPNotConvergedError

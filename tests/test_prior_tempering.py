@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from torchmpc.controller import ADMMPC, ControllerConfig
-from torchmpc.benchmarks import synthetic_model_bank
+from torchmpc.testing import synthetic_model_bank
 from torchmpc.errors import ShapeError, UnknownOptionError
 from torchmpc.weighting import BPWeightingNetwork, SlipPriorTempering, default_prior_width
 

@@ -19,7 +19,7 @@ import pytest
 import torch
 
 from envs.env import RPSEnv
-from torchmpc.benchmarks import AffinePlant, synthetic_model_bank
+from torchmpc.testing import AffinePlant, synthetic_model_bank
 from torchmpc.controller import ADMMPC, ControllerConfig
 from torchmpc.errors import NonFiniteError
 from trainers.controllers import ControllerSettings, make_controller

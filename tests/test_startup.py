@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_compiled_controller_does_not_import_dynamo():
     """A compiled ADM-MPC built, stepped and updated online in a fresh interpreter."""
     code = ("import sys, torch\n"
-            "from torchmpc.benchmarks import synthetic_controller_inputs\n"
+            "from torchmpc.testing import synthetic_controller_inputs\n"
             "ctrl, _, inp = synthetic_controller_inputs(1)\n"
             "assert ctrl.backend == 'compiled'\n"
             "for k in range(3):\n"

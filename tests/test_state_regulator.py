@@ -14,7 +14,7 @@ import scipy.linalg
 import scipy.optimize
 import torch
 
-from torchmpc.benchmarks import synthetic_model_bank
+from torchmpc.testing import synthetic_model_bank
 from torchmpc.controller import ADMMPC, BDMMPC, ControllerConfig
 from torchmpc.errors import NonFiniteError, ShapeError, SingularProblemError
 from torchmpc.mpc import MultipleModelMPC

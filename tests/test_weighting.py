@@ -207,7 +207,7 @@ def test_bdm_freeze_weights_steps_with_the_held_weights_on_torch():
     """``BDMMPC.freeze_weights``: every step returns the held weights (the compiled kernel, which
     computes the Bayesian update, is not used meanwhile: ``backend`` torch, and assigning
     "compiled" is refused); ``unfreeze_weights`` returns to the configured backend and update."""
-    from torchmpc.benchmarks import AffinePlant, synthetic_model_bank
+    from torchmpc.testing import AffinePlant, synthetic_model_bank
     from torchmpc.controller import BDMMPC
 
     bank, _ = synthetic_model_bank()

@@ -12,7 +12,7 @@ The command runs this module there (``python -m torchmpc.benchmarks_peers``, whi
 source folder on ``PYTHONPATH``) and prints its rows; :func:`run` returns them.
 
 The problem is :func:`torchmpc.benchmarks.layer_problem` on
-:func:`torchmpc.benchmarks.synthetic_bank` (n = 5 models, 5 augmented states, 2 inputs,
+:func:`torchmpc.testing.synthetic_bank` (n = 5 models, 5 augmented states, 2 inputs,
 2 outputs, Np = 10, Nu = 3), with random weights, state estimates, previous input, coupling
 terms and references. It is given to each tool in that tool's own form, so that all solve the
 *same* optimisation problem:
