@@ -17,6 +17,7 @@ import math
 
 import numpy as np
 import torch
+from torch import Tensor
 
 from . import kernel
 from .errors import NonFiniteError, ShapeError
@@ -47,6 +48,9 @@ def binding(ctrl) -> "KernelBinding":
 class KernelBinding:
     """The kernel's views of one controller's state (ADM-MPC or BDM-MPC), its constants, options
     and outputs."""
+
+    #: the last step's outputs ``(u, y_pred, weights, innovations, dU, y_bar)``, views of the output storage
+    views: tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]
 
     def __init__(self, ctrl):
         m = ctrl._modules
@@ -129,14 +133,14 @@ class KernelBinding:
         self.inputs = [None] * 8     # the caller's y, i_T, slip, R and their numpy views (kept while the same)
 
     @staticmethod
-    def _views(out, o, dims):
+    def _views(out, o, dims) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
         B, nu, n, ny, Np, Nu = dims
         f = torch.from_numpy
         yb = out[o[4]:o[5]].reshape(B, Np, ny)
         return (f(out[:o[1]].reshape(B, nu)), f(yb[:, 0]), f(out[o[1]:o[2]].reshape(B, n)),
                 f(out[o[2]:o[3]].reshape(B, n, ny)), f(out[o[3]:o[4]].reshape(B, Nu, nu)), f(yb))
 
-    def output_copies(self) -> tuple:
+    def output_copies(self) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
         """Copies of the last step's outputs ``(u, y_pred, weights, innovations, dU, y_bar)``."""
         return self._views(self.out.copy(), self._o, self._dims)
 
@@ -180,7 +184,7 @@ class KernelBinding:
             np.copyto(self.p_feat, features.numpy())
         c = self._input_views(y, i_T, self.zero_slip if slip is None else slip, R)
         np.copyto(self.p_R, c[7])                           # the reference of this step
-        return kernel.adm_step(c[1], c[3], c[5], self.k, *self.pre, *self.post, self.out)
+        return kernel.adm_step(c[1], c[3], c[5], self.k, *self.pre, *self.post, self.out)  # type: ignore[call-arg]  # mypy counts positionals after *args as surplus on numba's ParamSpec Dispatcher
 
     def learn(self, y, grad_limit: float, opt, record: tuple):
         """``kernel.adm_learn`` on the bound state with the optimiser's hyper-parameters and
@@ -210,9 +214,9 @@ class KernelBinding:
                 io = iopt.copy()
                 io[1] = kernel.PATH_CODES[path]
                 g = np.empty(self.theta_shape)
-                kernel.adm_learn(yn, 0.0, 0.0, 0.0, True, False, *ops, *args, io, fopt, *pending, buf, g, E)
+                kernel.adm_learn(yn, 0.0, 0.0, 0.0, True, False, *ops, *args, io, fopt, *pending, buf, g, E)  # type: ignore[call-arg]  # as in step
                 rec[path] = torch.from_numpy(g)
-        status, gn = kernel.adm_learn(yn, float(grad_limit), float(group["lr"]), float(group["momentum"]), first,
+        status, gn = kernel.adm_learn(yn, float(grad_limit), float(group["lr"]), float(group["momentum"]), first,  # type: ignore[call-arg]  # as in step
                                       True, *ops, *args, iopt, fopt, *pending, buf, grad, E)
         if status == 0:
             return None, math.nan, "none", rec

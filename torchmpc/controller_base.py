@@ -11,7 +11,7 @@ from __future__ import annotations
 import copy
 import math
 from dataclasses import dataclass
-from typing import NamedTuple, Optional
+from typing import NamedTuple, Optional, cast
 
 import torch
 from torch import Tensor
@@ -21,7 +21,7 @@ from .bank import ModelBank
 from .errors import NonFiniteError, ShapeError, UnknownOptionError
 from .estimation import KalmanBank, NoiseModel
 from .learning import GRADIENT_PATHS
-from .mpc import MultipleModelMPC, OutputConstraint
+from .mpc import MPCResult, MultipleModelMPC, OutputConstraint
 from .storage import RebindCounted
 from .weighting import BayesianWeighting, check_output_bound
 
@@ -198,6 +198,16 @@ class BankController(RebindCounted):
     learns = False
     _n_features = 0
 
+    # registered submodules and buffers (nn.Module attributes typed for mypy)
+    _buffers: dict[str, Tensor]  # type: ignore[assignment]  # no buffer of these modules is registered as None
+    kalman: KalmanBank
+    mpc: MultipleModelMPC
+    u_prev: Tensor
+    h_x_prev: Tensor
+    k: Tensor
+    _Hc: Tensor
+    _Mall: Tensor
+
     def __init__(self, bank: ModelBank, batch: int = 1, config: ControllerConfig = ControllerConfig(),
                  *, noise: NoiseModel = NoiseModel(), u0: Optional[Tensor] = None):
         super().__init__()
@@ -276,7 +286,7 @@ class BankController(RebindCounted):
         from ``I_T(k)`` and ``x_{k|k}``. Returns ``(h_x, h_y, x_{k|k}, e_k)``; the step counter and
         ``h_x_prev`` are the caller's (:meth:`filter_step`, :meth:`step`).
         """
-        kb = self._modules["kalman"]
+        kb = cast(KalmanBank, self._modules["kalman"])     # (direct access: see _shape)
         if int(self._buffers["k"]) > 0:
             kb.predict(self._buffers["u_prev"], self._buffers["h_x_prev"])
         _, h_y_prior = kb.coupling(i_T, posterior=False)
@@ -329,11 +339,16 @@ class BankController(RebindCounted):
         HH[:, :, K1:K1 + ni] += Hc[:, :, :ni]
         return torch.cat((XP, EE, XQ, HH), 1)
 
-    def _weights(self, y, R, slip, e):  # pragma: no cover - abstract
+    def _decide(self, y: Tensor, R: Tensor, slip: Optional[Tensor], e: Tensor, x: Tensor, h_x: Tensor,
+                h_y: Tensor, features: Optional[Tensor] = None,
+                i_T: Optional[Tensor] = None) -> tuple[Tensor, Optional[Tensor], MPCResult]:  # pragma: no cover - abstract
+        """The weights and the MPC's decision of the torch step: ``(w (B, n), the network's features
+        or None, MPCResult)``."""
         raise NotImplementedError
 
-    def _after(self, w, res, feat, x, h_x, h_y, R):
-        pass
+    def _learn(self, y: Tensor) -> Optional[Tensor]:  # pragma: no cover - abstract
+        """The online update with ``y(k)`` of a controller that :attr:`learns`: ``E(k)`` or None."""
+        raise NotImplementedError
 
     def step(self, y, i_T, r, slip=None, *, learn: bool = True, features=None) -> StepResult:
         """One sampling step (module docstring).
@@ -361,7 +376,7 @@ class BankController(RebindCounted):
                 raise NonFiniteError("features contain NaN or infinity")
         loss = self._learn(y) if (learn and self.learns) else None
         res = self._step_core(y, i_T, R, slip, features, loss)
-        kb = self.__dict__.get("_kbind")
+        kb: Optional[compiled.KernelBinding] = self.__dict__.get("_kbind")
         if kb is not None and res.u is kb.views[0]:     # the compiled step's persistent views: copies
             res = StepResult(*kb.output_copies(), loss)
         return res
@@ -465,8 +480,9 @@ class BankController(RebindCounted):
             bf["p_valid"] = torch.zeros((), dtype=torch.bool)
         self.note_rebind()
         self._graph = None
-        if isinstance(getattr(self, "weighting", None), BayesianWeighting):
-            self.weighting.reset()
+        weighting = getattr(self, "weighting", None)
+        if isinstance(weighting, BayesianWeighting):
+            weighting.reset()
 
     # ------------------------------------------------------------------ checkpoint
     def _optimizers(self):

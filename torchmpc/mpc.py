@@ -318,6 +318,33 @@ class MultipleModelMPC(RebindCounted):
         float64 by default.
     """
 
+    # registered buffers (nn.Module attributes typed for mypy); W_y, W_u are parameters with
+    # learn_cost; lb, ub, Cs, D exist with bounds or an output constraint, Zz_c ... z_rho with the
+    # constraint, _wy_full and _Wu_diag without learn_cost
+    _buffers: dict[str, Tensor]  # type: ignore[assignment]  # no buffer of this module is registered as None
+    Z: Tensor
+    c: Tensor
+    Zc: Tensor
+    _one: Tensor
+    Theta: Tensor
+    Theta_flat: Tensor
+    W_x: Tensor
+    _wx_full: Tensor
+    _xr: Tensor
+    W_y: Tensor
+    W_u: Tensor
+    _wy_full: Tensor
+    _Wu_diag: Tensor
+    lb: Tensor
+    ub: Tensor
+    Cs: Tensor
+    D: Tensor
+    Zz_c: Tensor
+    Theta_z_flat: Tensor
+    z_lo: Tensor
+    z_hi: Tensor
+    z_rho: Tensor
+
     def __init__(self, Phi, Theta, Lam, Psi, c, E, *, Np: int, Nu: int, W_y, W_u,
                  u_min=None, u_max=None, learn_cost: bool = False, qp_max_iter: int = 50,
                  on_qp_failure: str = "fallback", state_prediction=None, W_x=None, x_ref=None,
