@@ -189,7 +189,7 @@ def run(batches: Sequence[int] = (1, 64, 1024), reps: int = 20, budget_s: float 
             tb = time_call(fwdbwd, reps, warmup=2, budget_s=budget_s)
             rows.append(dict(tool=name, batch=B, fwd_us=tf.median_us, fwd_min_us=tf.min_us,
                              fwdbwd_us=tb.median_us, fwdbwd_min_us=tb.min_us,
-                             du_diff=float((dU - ref_dU).abs().max()),  # type: ignore[operator]  # torchmpc's row comes first
+                             du_diff=float((dU - ref_dU).abs().max()),  # torchmpc's row comes first
                              grad_diff=float((grad - ref_grad).abs().max())))  # type: ignore[operator]
     return {"rows": rows, "skipped": skipped, "torch": torch.__version__, "numpy": np.__version__}
 

@@ -308,7 +308,7 @@ class ADMMPC(BankController):
         when there is none (before the first step, or already learned from)."""
         bf = self._buffers
         pv = bf["p_valid"]     # the step sets the shared flags _true/_false: test identity first (no sync)
-        if pv is self._false or (pv is not self._true and not pv.item()):  # type: ignore[union-attr]
+        if pv is self._false or (pv is not self._true and not pv.item()):
             return None
         if self._graph is None:  # after restore: rebuild the graph from the stored inputs
             self._graph = self._predict(self.p_feat, self.p_x, self.p_up, self.p_hx, self.p_hy, self.p_R,
@@ -326,7 +326,7 @@ class ADMMPC(BankController):
         ym1 = None if res.y_models is None else res.y_models[:, :, 0]
         # the "model" path solves with the members' predictions (record_gradient_paths): ym1 is set
         yb1 = torch.bmm(w.detach().unsqueeze(1), ym1.detach()).squeeze(1) if path == "model" else res.y_bar[:, 0]  # type: ignore[union-attr]
-        E, cu, cy, cw = path_cotangents(y, yb1, bf["J_sign"], path, y_models1=ym1)  # type: ignore[arg-type]
+        E, cu, cy, cw = path_cotangents(y, yb1, bf["J_sign"], path, y_models1=ym1)
         theta: Tensor = self._net._parameters["theta"]  # type: ignore[assignment]  # registered in __init__
         outs, cots = cotangent_pairs(res.u, res.y_bar, w, cu, cy, cw)
         with torch.enable_grad():   # one autograd call: the path's vector-Jacobian product

@@ -45,7 +45,7 @@ class ControllerConfig:
         Box bounds on the inputs over the control horizon (pu); None = unbounded.
     eta : float
         Learning rate of Eq. 35 (per unit^-2 of output error). Default 100: on the synthetic bank
-        (``benchmarks.synthetic_model_bank``) the one-step prediction errors are ~1e-3 pu, so
+        (``torchmpc.testing.synthetic_model_bank``) the one-step prediction errors are ~1e-3 pu, so
         E(k) ~ 1e-6 and smaller rates barely move the weights; retune on the plant.
     alpha : float
         Momentum factor of Eq. 35.
