@@ -63,6 +63,16 @@ def test_fault_metric_figures_have_no_overlapping_text(tmp_path, overlaps):
     assert not overlaps, overlaps
 
 
+def test_fault_response_figures_have_no_overlapping_text(tmp_path, overlaps):
+    """The fault responses, the full run and the zoomed transient, from a short PI run."""
+    from trainers.studies import fault as F
+
+    cfg = F.FaultConfig(scenarios=(("L3-1", 0.1),), resistances=(0.02,), duration=0.6, controllers=("pi",))
+    m = F.run_fault(cfg, tmp_path)
+    assert {"fault_L3-1_S+0.10.png", "fault_L3-1_S+0.10_zoom.png"} <= set(m["figures"])
+    assert not overlaps, overlaps
+
+
 def test_eig_figures_have_no_overlapping_text(tmp_path, overlaps):
     from trainers.studies.eig_report import plot_eigs
 

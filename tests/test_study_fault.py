@@ -75,7 +75,7 @@ def test_quick_fault_run_writes_documented_metrics_and_figures(tmp_path):
     for name in disk["figures"]:
         size = (tmp_path / name).stat().st_size
         assert 0 < size < 150_000
-    assert len(disk["figures"]) == 2
+    assert len(disk["figures"]) == 3 and "fault_L3-1_S+0.10_zoom.png" in disk["figures"]
     # physics: a lower fault resistance is a more severe fault (deeper dip, larger E' excursion)
     hi, lo = (disk["table"]["L3-1_S+0.10"]["pi"][k] for k in ("0.1", "0.02"))
     assert lo["min_terminal_voltage_pu"] < hi["min_terminal_voltage_pu"] < 1.0
@@ -240,3 +240,28 @@ def test_dfig_state_regulator_reference_is_the_controllers_rest_point():
     x0 = env.plant.x0
     ref = [x0[env.plant.layout.index(f"WF.{n}")] for n in ("omega_r", "Eq", "Ed")]
     np.testing.assert_allclose(x_ref, ref, atol=0.02)
+
+
+def test_the_zoomed_panels_show_the_window_at_the_scale_of_its_data():
+    """``zoom_axes`` limits every panel to the time window and its y range to the data inside it
+    (a 3 s run whose fault transient is a few pixels wide on the full axis)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from trainers.studies.fault_report import zoom_axes
+
+    t = np.linspace(0.0, 3.0, 3001)
+    y = np.where((t > 0.1) & (t < 0.2), 0.5, 1.0) + 10.0 * (t > 2.0)     # a dip, then a late jump
+    fig, axes = plt.subplots(1, 2, sharex=True)
+    for ax in axes:
+        ax.plot(t, y)
+    zoom_axes(axes, (0.05, 0.5))
+    for ax in axes:
+        assert ax.get_xlim() == pytest.approx((0.05, 0.5))
+        lo, hi = ax.get_ylim()
+        assert lo == pytest.approx(0.475) and hi == pytest.approx(1.025)     # the late jump is not in view
+    with pytest.raises(ValueError, match="t0 < t1"):
+        zoom_axes(axes, (0.5, 0.1))
+    plt.close(fig)

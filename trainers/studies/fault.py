@@ -324,8 +324,14 @@ def run_fault(config: FaultConfig | None = None, out_dir: str | Path = "runs/fau
         fig_r = _figure_resistance(cfg, trajs_by_r)
         if fig_r is not None:
             fig_rs[sc.key] = fig_r
-            p = plot_responses(trajs_by_r[fig_r], f"fault mid-line {sc.line}, S = {sc.slip:g}, R = {fig_r:g} pu, "
-                               f"cleared after {cfg.fault_duration:g} s", out / f"fault_{sc.key}.png")
+            title = (f"fault mid-line {sc.line}, S = {sc.slip:g}, R = {fig_r:g} pu, cleared after "
+                     f"{cfg.fault_duration:g} s")
+            p = plot_responses(trajs_by_r[fig_r], title, out / f"fault_{sc.key}.png")
+            figures.append(p.name)
+            # the transient at a readable scale: 50 ms before the fault to 300 ms after clearing
+            t_clear = cfg.t_on + cfg.fault_duration
+            p = plot_responses(trajs_by_r[fig_r], title + " (zoom)", out / f"fault_{sc.key}_zoom.png",
+                               window=(max(0.0, cfg.t_on - 0.05), min(cfg.duration, t_clear + 0.3)))
             figures.append(p.name)
         del trajs_by_r
         if table[sc.key]:

@@ -97,8 +97,29 @@ def _plt():
     return plt
 
 
-def plot_responses(trajs: dict[str, Any], title: str, path: Path, generator: str | None = None, dpi: int = 70):
-    """Fig. 6-7 analogue: P, Vdc, Vt, E'q, E'd, |E'| of the DFIG, one line per controller."""
+def zoom_axes(axes, window: tuple[float, float], margin: float = 0.05) -> None:
+    """Limit every axis to the time ``window`` (s) and its y range to the data inside it (plus
+    ``margin`` of the range on each side): the fault transient at a readable scale."""
+    t0, t1 = float(window[0]), float(window[1])
+    if not t1 > t0:
+        raise ValueError(f"zoom window: expected t0 < t1, got {window!r}")
+    for ax in np.ravel(axes):
+        ax.set_xlim(t0, t1)
+        ys = [np.asarray(ln.get_ydata(), dtype=float)[(np.asarray(ln.get_xdata(), dtype=float) >= t0)
+                                                       & (np.asarray(ln.get_xdata(), dtype=float) <= t1)]
+              for ln in ax.get_lines()]
+        ys = [y[np.isfinite(y)] for y in ys if y.size]
+        ys = [y for y in ys if y.size]
+        if ys:
+            lo, hi = min(float(y.min()) for y in ys), max(float(y.max()) for y in ys)
+            pad = margin * (hi - lo) if hi > lo else max(abs(hi), 1.0) * margin
+            ax.set_ylim(lo - pad, hi + pad)
+
+
+def plot_responses(trajs: dict[str, Any], title: str, path: Path, generator: str | None = None, dpi: int = 70,
+                   window: tuple[float, float] | None = None):
+    """Fig. 6-7 analogue: P, Vdc, Vt, E'q, E'd, |E'| of the DFIG, one line per controller; with
+    ``window`` (s) every panel shows only that time window (:func:`zoom_axes`)."""
     plt = _plt()
     fig, axes = plt.subplots(3, 2, figsize=(9, 7.2), sharex=True)
     panels = [("Ps", "(a) stator active power Ps (pu)"), ("Vdc", "(b) DC-link voltage (V)"),
@@ -119,6 +140,8 @@ def plot_responses(trajs: dict[str, Any], title: str, path: Path, generator: str
         ax.ticklabel_format(axis="y", useOffset=False, style="plain")   # Vdc in volts, not "+1.15e3"
     for ax in axes[-1]:
         ax.set_xlabel("t (s)", fontsize=8)
+    if window is not None:
+        zoom_axes(axes, window)
     axes[0, 0].legend(fontsize=8)
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
