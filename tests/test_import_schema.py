@@ -177,6 +177,21 @@ def test_torchmpc_import_writes_a_case_that_loads_and_solves(tmp_path, capsys):
     assert main(["pflow", "--case", str(out)]) == 0
 
 
+def test_the_imported_case39_runs_torchmpc_run(tmp_path, capsys):
+    """``torchmpc import case39.m`` then ``torchmpc run cct`` on it (AVR+PSS on its machines, a
+    bolted fault at bus 16): the study runs and brackets a clearing time by loss of synchronism."""
+    out = tmp_path / "case39.json"
+    assert main(["import", str(DATA / "case39.m"), "--out", str(out)]) == 0
+    rc = main(["run", "cct", "--logdir", str(tmp_path / "runs"), "--set", f'runs=[["{out}","avr-pss"]]',
+               "--set", 'bus="16"', "--set", "max_evaluations=3", "--set", "sensitivity_sg3_mw=null",
+               "--set", "post_fault_window=2"])
+    assert rc == 0
+    (folder,) = (tmp_path / "runs" / "cct").iterdir()
+    (res,) = json.loads((folder / "metrics.json").read_text())["results"]
+    assert res["controller"] == "avr-pss" and len(res["evaluations"]) == 3
+    assert any(e["reason"] == "loss of synchronism" for e in res["evaluations"])
+
+
 @pytest.mark.parametrize("args, msg", [
     (["case39.raw"], "expected a MATPOWER case file ending in .m"),
     ([str(DATA / "case9.m"), "--dyr", str(DATA / "missing.dyr")], "cannot read the .dyr file"),

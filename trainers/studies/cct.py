@@ -169,7 +169,8 @@ class CCTConfig:
     Attributes
     ----------
     runs : tuple of (str, str)
-        (case, controller) pairs: a built-in case (``envs.case.list_cases()``) with its built-in
+        (case, controller) pairs: a built-in case (``envs.case.list_cases()``) or a case file
+        (e.g. one written by ``torchmpc import``) with its built-in
         control (``pi`` with a DFIG, ``avr-pss`` without: ``trainers.studies.fault_run.builtin_control``)
         or an MPC on its controlled generator (``controlled_generator``: the DFIG, or SG3 of
         ``cps``): ``bdm`` / ``adm``, ``bdm-eq38`` / ``adm-eq38`` (the same MPCs with the Eq. 38
@@ -263,7 +264,7 @@ class CCTConfig:
                 bad.append((c, k))
         if bad or not runs:
             raise ValueError(f"CCTConfig.runs: unsupported (case, controller) pairs {bad}; expected a built-in case "
-                             f"(envs.case.list_cases()) with its built-in control (pi for a case with a DFIG, "
+                             f"(envs.case.list_cases()) or a case file with its built-in control (pi for a case with a DFIG, "
                              f"avr-pss without) or one of {', '.join(MPC_KINDS)}")
         object.__setattr__(self, "runs", runs)
         for name in ("resistance", "lower", "upper", "tol", "post_fault_window", "control_dt"):
