@@ -84,16 +84,16 @@ def test_seed_option_seeds_the_network_too():
     import argparse
 
     from trainers.config import apply_overrides
-    from trainers.experiments import MPPTConfig, _cli_overrides
+    from trainers.experiments import MPPTConfig, cli_overrides
 
     args = argparse.Namespace(case=None, duration=None, seed=3, logdir=None)
-    cfg = apply_overrides(MPPTConfig(), _cli_overrides(MPPTConfig(), args))
+    cfg = apply_overrides(MPPTConfig(), cli_overrides(MPPTConfig(), args))
     assert cfg.run.seed == 3 and cfg.controller.seed == 3
-    cfg = apply_overrides(MPPTConfig(), _cli_overrides(MPPTConfig(), args) + ["controller.seed=7"])
+    cfg = apply_overrides(MPPTConfig(), cli_overrides(MPPTConfig(), args) + ["controller.seed=7"])
     assert cfg.run.seed == 3 and cfg.controller.seed == 7
     args.seed = None
     assert MPPTConfig().controller.seed == 0
-    assert apply_overrides(MPPTConfig(), _cli_overrides(MPPTConfig(), args)).controller.seed == 0
+    assert apply_overrides(MPPTConfig(), cli_overrides(MPPTConfig(), args)).controller.seed == 0
 
 
 def test_logdir_that_is_a_file_is_a_clean_error(tmp_path, capsys):

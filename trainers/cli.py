@@ -96,6 +96,34 @@ def add_run(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(runner="trainers.experiments:cli_run")
 
 
+def add_sweep(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("sweep", help="a sweep of an experiment's configuration on Ray Tune (extra 'sweep'), "
+                                     "with early stopping; one table and TensorBoard's HParams view")
+    p.add_argument("experiment", help="experiment name, e.g. mppt")
+    p.add_argument("--param", action="append", default=[], metavar="PATH=SPEC",
+                   help="a swept field: loguniform(a,b), uniform(a,b), choice(x,y,...), grid(x,y,...) or a value, "
+                        "e.g. controller.eta=loguniform(1e3,1e6) (repeatable; trainers/README.md 'Sweeps')")
+    p.add_argument("--samples", type=int, default=4, help="trials (for a grid: repetitions of it; default 4)")
+    p.add_argument("--scheduler", default="asha", help="asha (early stopping, default) or fifo")
+    p.add_argument("--metric", default="p_rmse", help="the metric the scheduler compares (default p_rmse)")
+    p.add_argument("--mode", default="min", help="min (default) or max")
+    p.add_argument("--max-concurrent", type=int, default=1, help="trials at a time (default 1)")
+    p.add_argument("--address", help="a Ray cluster's address (default: a Ray instance on this machine)")
+    p.add_argument("--controller", metavar="KIND", help="the controller of every trial (default: the experiment's)")
+    p.add_argument("--case", help="built-in case (rps, cps, rps-farm) or a JSON file")
+    p.add_argument("--duration", type=float, help="simulated time of each trial in s")
+    p.add_argument("--seed", type=int, help="seed of the search and of every trial (default 0)")
+    p.add_argument("--logdir", help="root folder; the sweep folder is <logdir>/sweeps/<stamp>_<experiment> "
+                                    "(default runs)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="a configuration value of every trial (repeatable)")
+    p.add_argument("--report-every", type=float, default=1.0, help="simulated seconds between reports to the "
+                   "scheduler (default 1)")
+    p.add_argument("--grace-period", type=float, default=None, help="ASHA's grace period in simulated seconds "
+                   "(default: a quarter of the duration)")
+    p.set_defaults(runner="trainers.sweep:cli_sweep")
+
+
 def add_bench(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench", help="the speed benchmark: every figure of issue 9 beside its target")
     p.add_argument("--quick", action="store_true", help="seconds instead of minutes (a smoke test, not the measurement)")
@@ -129,7 +157,7 @@ def add_list(sub: argparse._SubParsersAction) -> None:
 
 
 COMMANDS = [add_pflow, add_simulate, add_eig, add_import, add_reproduce]
-COMMANDS += [add_run, add_list, add_bench]
+COMMANDS += [add_run, add_sweep, add_list, add_bench]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -60,7 +60,7 @@ from .registry import (Experiment, UnknownExperimentError, describe, get, load_s
 
 __all__ = ["Experiment", "RunOptions", "RunRecord", "register", "register_study", "get", "names", "describe",
            "load_studies", "PlantConfig", "RunConfig", "TuningConfig", "MPPTConfig", "run_mppt", "UnknownExperimentError",
-           "build_env", "case_with_frt", "run_controller", "check_resume"]
+           "build_env", "case_with_frt", "run_controller", "check_resume", "cli_overrides"]
 
 
 @dataclass(frozen=True)
@@ -76,11 +76,20 @@ class RunOptions:
         A run folder (or checkpoint file) to resume (``--resume``).
     progress : bool or None
         Progress bar on/off (None: only when standard error is a terminal).
+    on_report : callable or None
+        ``on_report(t, metrics)`` with the running tracking errors every ``report_every_s``
+        simulated seconds of each closed-loop run (``trainers.loop.run_episode``); it may raise
+        ``trainers.loop.StopEpisode`` to end the run early (status ``stopped``). ``trainers.sweep``
+        reports to Ray Tune through it.
+    report_every_s : float
+        Simulated seconds between ``on_report`` calls.
     """
 
     controllers: tuple = ()
     resume: Optional[str] = None
     progress: Optional[bool] = None
+    on_report: Optional[Callable] = None
+    report_every_s: float = 1.0
 
 
 @dataclass
@@ -395,7 +404,8 @@ def _last_checkpoint(folder: Path) -> Optional[dict]:
 
 
 def run_controller(kind: str, cfg: MPPTConfig, *, experiment: str = "mppt", resume: Optional[str] = None,
-                   progress: Optional[bool] = None, sample_times=(), on_step: Optional[Callable] = None) -> RunRecord:
+                   progress: Optional[bool] = None, sample_times=(), on_step: Optional[Callable] = None,
+                   on_report: Optional[Callable] = None, report_every_s: float = 1.0) -> RunRecord:
     """One closed-loop run of ``kind`` with logging, checkpoints, metrics, figure and status file.
 
     Nothing is written before the inputs are checked and the plant and controller are built: a
@@ -405,12 +415,15 @@ def run_controller(kind: str, cfg: MPPTConfig, *, experiment: str = "mppt", resu
     the learning rate the run uses (``trainers.checkpoint.read_run_manifest``). The folder's
     ``status.json`` says ``running`` during the run, then ``completed``, ``interrupted`` or
     ``failed`` (with the reason, the last simulated time and the newest checkpoint; the events
-    written so far are flushed and kept).
+    written so far are flushed and kept), or ``stopped`` when ``on_step`` or ``on_report`` ended
+    the run with ``trainers.loop.StopEpisode`` (reason: its message; logs, metrics and a
+    checkpoint kept).
 
     ``resume``: a run folder or checkpoint file; the run continues from its newest checkpoint
     with the checkpoint's learning rate, after :func:`check_resume` (same kind and configuration;
     ``plant.duration`` may be longer). Its TensorBoard log is cut to the checkpoint's step first,
-    so every step is logged once. ``on_step`` is passed to ``trainers.loop.run_episode``.
+    so every step is logged once. ``on_step``, ``on_report`` and ``report_every_s`` are passed to
+    ``trainers.loop.run_episode``.
     """
     from . import config as cfgmod
     from .checkpoint import read_run_manifest
@@ -462,7 +475,8 @@ def run_controller(kind: str, cfg: MPPTConfig, *, experiment: str = "mppt", resu
         result = run_episode(env, adapter, logger, seed=cfg.run.seed, log_every=cfg.run.log_every,
                              checkpoint_every_s=cfg.run.checkpoint_every_s,
                              resume_from=None if manifest is None else manifest["path"],
-                             sample_times=sample_times, progress=bar, on_step=on_step, checkpoint_meta=meta)
+                             sample_times=sample_times, progress=bar, on_step=on_step, checkpoint_meta=meta,
+                             on_report=on_report, report_every_s=report_every_s)
         bar.close()
         m = dict(result.metrics)
         m["controller"] = kind
@@ -483,7 +497,8 @@ def run_controller(kind: str, cfg: MPPTConfig, *, experiment: str = "mppt", resu
                      reason=f"{type(exc).__name__}: {exc}", time=env.t, checkpoint=_last_checkpoint(folder))
         raise
     logger.close()
-    write_status(folder, "interrupted" if m["reason"] == "interrupted" else "completed", **ident,
+    status = "interrupted" if m["reason"] == "interrupted" else "stopped" if result.stopped else "completed"
+    write_status(folder, status, **ident,
                  reason=m["reason"], terminated=m["terminated"], time=m["duration_s"], steps=m["steps"],
                  checkpoint=_last_checkpoint(folder))
     return RunRecord(kind, folder, m, result.history)
@@ -602,7 +617,8 @@ def run_mppt(cfg: MPPTConfig, opts: RunOptions = RunOptions()) -> list:
     cfg, kinds = _validated(cfg, opts)
     times = [t for t in TABLE1_TIMES if t <= cfg.plant.duration + 1e-9] if cfg.plant.wind == "paper" else []
     return [run_controller(k, cfg, experiment="mppt", resume=opts.resume, progress=opts.progress,
-                           sample_times=times) for k in kinds]
+                           sample_times=times, on_report=opts.on_report, report_every_s=opts.report_every_s)
+            for k in kinds]
 
 
 register("mppt", "600 s of the paper wind profile on rps: ADM-MPC (or --controller all: every registered DFIG "
@@ -610,7 +626,7 @@ register("mppt", "600 s of the paper wind profile on rps: ADM-MPC (or --controll
 
 
 # ============================================================================ command line
-def _cli_overrides(cfg, args) -> list:
+def cli_overrides(cfg, args) -> list:
     """``--case/--duration/--seed/--logdir`` as dotted overrides onto whichever field exists."""
     from .config import to_dict
 
@@ -713,7 +729,7 @@ def cli_run(args) -> int:
             cfg = cfgmod.load_json(exp.config_cls, args.config)
         else:
             cfg = exp.config_cls()
-        cfg = cfgmod.apply_overrides(cfg, _cli_overrides(cfg, args) + list(args.set or []))
+        cfg = cfgmod.apply_overrides(cfg, cli_overrides(cfg, args) + list(args.set or []))
         opts = RunOptions(controllers=tuple(args.controller or ()), resume=args.resume,
                           progress=False if args.no_progress else None)
         exp.validate(cfg, opts)

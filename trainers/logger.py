@@ -374,7 +374,7 @@ def _hparam_value(v: Any) -> Any:
 
 
 #: the values of ``status.json``'s ``status``
-RUN_STATUSES = ("running", "completed", "failed", "interrupted")
+RUN_STATUSES = ("running", "completed", "failed", "interrupted", "stopped")
 
 
 def write_status(folder: str | Path, status: str, **fields: Any) -> Path:
@@ -383,7 +383,9 @@ def write_status(folder: str | Path, status: str, **fields: Any) -> Path:
 
     ``status`` is one of :data:`RUN_STATUSES`: ``running`` (written when the run starts; a run
     killed without a chance to clean up keeps it), ``completed``, ``failed`` (an error ended the
-    run; ``reason`` names it) or ``interrupted`` (Ctrl-C; resumable from its checkpoint).
+    run; ``reason`` names it), ``interrupted`` (Ctrl-C; resumable from its checkpoint) or
+    ``stopped`` (a callback of the loop ended it early, e.g. a sweep's scheduler; ``reason`` says
+    who; logs and checkpoint kept).
     """
     if status not in RUN_STATUSES:
         raise ValueError(f"run status {status!r}: expected one of {', '.join(RUN_STATUSES)}")

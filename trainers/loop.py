@@ -43,7 +43,7 @@ took the safe fallback at the QP's iteration cap, ``torchmpc.mpc``; 0 without an
 ``mean_mismatch`` (mean E(k) of the
 updates), ``final_weights`` (list per turbine, or None), ``duration_s`` (simulated), ``steps``,
 ``wall_s``, ``real_time_factor`` (simulated / wall), ``terminated``, ``reason`` (None,
-``"interrupted"`` or the plant's termination reason), ``samples`` (values at requested times).
+``"interrupted"``, the plant's termination reason or the message of a callback's ``StopEpisode``), ``samples`` (values at requested times).
 
 Checkpoints (``trainers.checkpoint``) hold everything the rest of the run depends on: the plant
 state, time and step counter, the env's random generator state, the last observation, the
@@ -70,7 +70,7 @@ import numpy as np
 
 from .checkpoint import CHECKPOINT_SUBDIR, InterruptGuard, load_checkpoint, save_checkpoint
 
-__all__ = ["EpisodeResult", "run_episode", "METRIC_KEYS"]
+__all__ = ["EpisodeResult", "run_episode", "METRIC_KEYS", "StopEpisode", "RUNNING_METRIC_KEYS"]
 
 METRIC_KEYS = ("p_rmse", "q_rmse", "p_max_abs_err", "q_max_abs_err", "vdc_max_v", "vdc_min_v", "vt_min",
                "skipped_updates", "skipped_nonfinite", "skipped_limit", "updates", "qp_fallbacks", "mean_mismatch",
@@ -78,16 +78,34 @@ METRIC_KEYS = ("p_rmse", "q_rmse", "p_max_abs_err", "q_max_abs_err", "vdc_max_v"
                "samples")
 
 
+#: the metrics ``on_report`` receives during the episode (the same as at its end, over the samples so far)
+RUNNING_METRIC_KEYS = ("p_rmse", "q_rmse", "p_max_abs_err", "q_max_abs_err")
+
+
+class StopEpisode(Exception):
+    """Raised by an ``on_step`` or ``on_report`` callback of :func:`run_episode` to end the
+    episode cleanly after this sample: a checkpoint is written and ``metrics["reason"]`` is the
+    exception's message (for example a Tune scheduler stopping a trial, ``trainers.sweep``)."""
+
+
+def _running(acc: dict) -> dict:
+    n = max(acc["n"], 1)
+    return {"p_rmse": math.sqrt(acc["sp2"] / n), "q_rmse": math.sqrt(acc["sq2"] / n),
+            "p_max_abs_err": acc["pmax"], "q_max_abs_err": acc["qmax"]}
+
+
 @dataclass
 class EpisodeResult:
     """What :func:`run_episode` returns: ``metrics`` (documented keys), the decimated ``history``
     (numpy arrays keyed ``t, p_ref, p_out, q_ref, q_out, p_total, pref, vdc, vt, slip, wind``,
-    ``weights`` (N, n) when the controller has them), and the checkpoint folder."""
+    ``weights`` (N, n) when the controller has them), the checkpoint folder, and whether a
+    callback's :class:`StopEpisode` ended the episode (``stopped``)."""
 
     metrics: dict
     history: dict
     checkpoint_dir: Optional[Path] = None
     final_obs: Optional[np.ndarray] = None
+    stopped: bool = False
 
 
 class _Signals:
@@ -183,7 +201,8 @@ def run_episode(env, adapter, logger=None, *, seed: int = 0, log_every: int = 10
                 checkpoint_dir: Optional[str | Path] = None, resume_from: Optional[str | Path] = None,
                 sample_times: Sequence[float] = (), progress=None, guard: Optional[InterruptGuard] = None,
                 max_steps: Optional[int] = None, history_every: Optional[int] = None,
-                on_step: Optional[Callable] = None, checkpoint_meta: Optional[dict] = None) -> EpisodeResult:
+                on_step: Optional[Callable] = None, checkpoint_meta: Optional[dict] = None,
+                on_report: Optional[Callable] = None, report_every_s: float = 1.0) -> EpisodeResult:
     """Run the closed loop to the end of the env's scenario (module docstring).
 
     Parameters
@@ -221,6 +240,13 @@ def run_episode(env, adapter, logger=None, *, seed: int = 0, log_every: int = 10
         Decimation of the figure history (default ``log_every``).
     on_step : callable, optional
         ``on_step(k, t, obs, action, info)`` after every env step (studies that record more).
+        It may raise :class:`StopEpisode` to end the episode after this sample.
+    on_report : callable, optional
+        ``on_report(t, metrics)`` every ``report_every_s`` simulated seconds and at the last
+        sample, with the running metrics (:data:`RUNNING_METRIC_KEYS`, over the samples so far;
+        e.g. a sweep reporting to its scheduler). It may raise :class:`StopEpisode`.
+    report_every_s : float
+        Simulated seconds between ``on_report`` calls (positive).
 
     Returns
     -------
@@ -228,6 +254,10 @@ def run_episode(env, adapter, logger=None, *, seed: int = 0, log_every: int = 10
     """
     if log_every < 1:
         raise ValueError(f"log_every must be a positive number of samples, got {log_every!r}")
+    if on_report is not None and not (isinstance(report_every_s, (int, float)) and report_every_s > 0
+                                      and math.isfinite(report_every_s)):
+        raise ValueError(f"report_every_s: expected a positive finite number of simulated seconds, "
+                         f"got {report_every_s!r}")
     history_every = history_every or log_every
     ckdir = Path(checkpoint_dir) if checkpoint_dir is not None else (
         Path(logger.path) / CHECKPOINT_SUBDIR if logger is not None else None)
@@ -256,6 +286,7 @@ def run_episode(env, adapter, logger=None, *, seed: int = 0, log_every: int = 10
         if payload["env"]["done"]:
             terminated = done = True
     dt = base.control_dt
+    report_steps = max(1, int(round(report_every_s / dt))) if on_report is not None else 0
     ck_steps = int(round(checkpoint_every_s / dt)) if (checkpoint_every_s and math.isfinite(checkpoint_every_s)) else 0
     pending_samples = sorted(float(t) for t in sample_times if str(float(t)) not in acc["samples"])
     n_models = getattr(adapter, "n_models", 0)
@@ -264,6 +295,7 @@ def run_episode(env, adapter, logger=None, *, seed: int = 0, log_every: int = 10
     own_guard = guard is None
     guard = guard or InterruptGuard()
     steps_here = 0
+    stop_requested = False
     info = {}
 
     def checkpoint(k):
@@ -305,8 +337,15 @@ def run_episode(env, adapter, logger=None, *, seed: int = 0, log_every: int = 10
                     rec.update(pref=obs[pref_i].tolist(), psref=obs[sig.psref].tolist(),
                                p_total=(obs[ps_i] + obs[pref_i] - obs[sig.psref]).tolist())
                 acc["samples"][str(ts)] = rec
-            if on_step is not None:
-                on_step(step, t, obs, action, info)
+            try:
+                if on_step is not None:
+                    on_step(step, t, obs, action, info)
+                if report_steps and (step % report_steps == 0 or done):
+                    on_report(t, _running(acc))
+            except StopEpisode as exc:
+                if not done:        # at the last sample the episode has ended anyway
+                    reason = str(exc) or "stopped"
+                    stop_requested = True
             # ---- logging
             if step % log_every == 0 or term or trunc:
                 pr, qr = sig.refs(obs)
@@ -323,16 +362,17 @@ def run_episode(env, adapter, logger=None, *, seed: int = 0, log_every: int = 10
             if term:
                 terminated = True
                 reason = info.get("reason")
+            if stop_requested and not done:
+                checkpoint(step)
+                break
     wall = wall_before + time.perf_counter() - t_wall0
     acc["wall"] = wall
     if progress is not None:
         progress.update(base.t)
     li = adapter.learn_info
-    n = max(acc["n"], 1)
     w = li.get("weights")
     metrics = {
-        "p_rmse": math.sqrt(acc["sp2"] / n), "q_rmse": math.sqrt(acc["sq2"] / n),
-        "p_max_abs_err": acc["pmax"], "q_max_abs_err": acc["qmax"],
+        **_running(acc),
         "vdc_max_v": acc["vdc_max"] if math.isfinite(acc["vdc_max"]) else None,
         "vdc_min_v": acc["vdc_min"] if math.isfinite(acc["vdc_min"]) else None,
         "vt_min": acc["vt_min"] if math.isfinite(acc["vt_min"]) else None,
@@ -350,7 +390,7 @@ def run_episode(env, adapter, logger=None, *, seed: int = 0, log_every: int = 10
         logger.record("tracking/q_rmse", metrics["q_rmse"])
         logger.dump(step)
     history = {k: np.asarray(v) for k, v in hist.items() if len(v)}
-    return EpisodeResult(metrics=metrics, history=history, checkpoint_dir=ckdir, final_obs=obs)
+    return EpisodeResult(metrics=metrics, history=history, checkpoint_dir=ckdir, final_obs=obs, stopped=stop_requested)
 
 
 class _null:
