@@ -20,7 +20,7 @@ from envs.errors import CaseError, UnknownNameError
 from trainers.checkpoint import CheckpointError
 from trainers.cli import main
 from trainers.config import ConfigError, from_dict, save_json
-from trainers.controllers import DEFAULT_ETA, ControllerError, ControllerSettings
+from trainers.controller_factory import DEFAULT_ETA, ControllerError, ControllerSettings
 from trainers.experiments import (MPPTConfig, PlantConfig, RunConfig, RunOptions, TuningConfig,
                                   UnknownExperimentError, get, tune_rate)
 from trainers.logger import LogDirError

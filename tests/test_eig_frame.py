@@ -1,6 +1,6 @@
 """The eig study's linearisation of the whole adapter (controller + voltage-oriented frame).
 
-``trainers.controllers.MPCAdapter`` rotates the measured current by ``-(theta - theta_ref)``
+``trainers.mpc_adapter.MPCAdapter`` rotates the measured current by ``-(theta - theta_ref)``
 before the controller and the controller's input by ``+(theta - theta_ref)`` into the plant
 action, with ``theta`` reconstructed from the measurements at every sample. The eig study's
 ``adapter_linear_map`` linearises that map (feedthrough ``D_c``) and ``closed_loop_matrix`` carries

@@ -89,7 +89,7 @@ def test_the_auto_rule_follows_the_measured_stability_at_1_and_10_ms():
     1 ms)."""
     from ringdown import single_member_loop
 
-    from trainers.controllers import resolve_pll_hz
+    from trainers.controller_factory import resolve_pll_hz
 
     assert resolve_pll_hz("auto", 0.01) == 2.0 and resolve_pll_hz("auto", 0.001) is None
     assert resolve_pll_hz(None, 0.01) is None and resolve_pll_hz(5, 0.001) == 5.0

@@ -13,7 +13,7 @@ torch = pytest.importorskip("torch")
 
 
 def _bank(Ts, slips=(0.1,), **kw):
-    from trainers.banks import build_bank
+    from trainers.plant_banks import build_bank
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -71,7 +71,7 @@ def test_step_rise_time_equals_a_one_model_bdm_mpc_on_its_own_model():
 
 def test_default_settings_match_the_pi_and_a_given_weight_is_kept():
     from envs.env import RPSEnv
-    from trainers.controllers import ControllerError, ControllerSettings, make_controller
+    from trainers.controller_factory import ControllerError, ControllerSettings, make_controller
     from trainers.move_weight import matched_move_weight
 
     env = RPSEnv("rps", duration=0.05, control_dt=0.01, external=["WF"], wind="constant")
@@ -94,7 +94,7 @@ def test_ps_reference_is_filtered_as_the_pis():
     unfiltered ``Pref - Pr``. A step of the measured rotor power passes ``1 - exp(-Ts/T_pr)`` of
     itself in the first sample and all of it in the end."""
     from envs.env import RPSEnv
-    from trainers.controllers import ControllerSettings, make_controller
+    from trainers.controller_factory import ControllerSettings, make_controller
 
     Ts = 0.001
     env = RPSEnv("rps", duration=0.05, control_dt=Ts, external=["WF"], wind="constant")
@@ -180,7 +180,7 @@ def _corner_ps(settings, T=1.5, dt=0.001):
     """Ps over the last third of a ``T`` s run of BDM-MPC at the MPPT speed corner (slip -0.205, on
     the characteristic's steep C-D segment; constant wind), 1 ms control sample, FRT in force."""
     from envs.env import RPSEnv
-    from trainers.controllers import make_controller
+    from trainers.controller_factory import make_controller
     from trainers.experiments import case_with_frt
 
     env = RPSEnv(case_with_frt("rps"), slip=-0.205, control_dt=dt, external=["WF"], wind="constant", duration=T)
@@ -206,7 +206,7 @@ def test_the_1ms_corner_oscillation_and_its_cause():
     Ps reference, BDM-MPC falls into a sustained Ps oscillation of about 0.3 pu peak to peak; with
     either the matched weight (the default) or the PI's filtered reference alone the same run is
     steady (peak to peak below 1e-3 pu)."""
-    from trainers.controllers import ControllerSettings
+    from trainers.controller_factory import ControllerSettings
 
     assert np.ptp(_corner_ps(ControllerSettings(W_u=(0.1, 0.1), ps_reference="raw"))) > 0.1
     assert np.ptp(_corner_ps(ControllerSettings())) < 1e-3

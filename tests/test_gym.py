@@ -74,7 +74,7 @@ def test_reset_seeds_np_random_like_gymnasium_seeding():
 
 
 def _loop_run(wrap):
-    from trainers.controllers import ControllerSettings, make_controller
+    from trainers.controller_factory import ControllerSettings, make_controller
     from trainers.loop import run_episode
 
     env = RPSGymEnv("rps", duration=0.3, control_dt=0.01, external=["WF"], slip=0.1, wind="turbulent")

@@ -94,7 +94,7 @@ def test_bounded_init_from_prior_and_errors():
             BPWeightingNetwork(6, 4, 5, output_bound=bad)
     with pytest.raises(UnknownOptionError, match="softmax"):
         BPWeightingNetwork(6, 4, 5, output="normalized_g", output_bound=1.0)
-    from trainers.controllers import ControllerError, ControllerSettings
+    from trainers.controller_factory import ControllerError, ControllerSettings
 
     assert ControllerSettings().output_bound == 2.0 and ControllerSettings(output_bound=None).output_bound is None
     for bad in (0.0, -1.0, math.inf, math.nan, True):
@@ -136,7 +136,7 @@ def test_paper_rule_locks_out_and_the_bounded_rule_does_not():
     network (``output_bound`` None) saturates on one model -- the others below 1e-20 -- and the
     DC link collapses; with the default bound the run goes on and every weight keeps at least
     ``e^{-2c}`` of its prior share."""
-    from trainers.controllers import ControllerSettings
+    from trainers.controller_factory import ControllerSettings
     from trainers.studies.lockout import trace
 
     # measured with the deadbeat move weight, the plant's Ps reference and no FRT (lockout.md); with

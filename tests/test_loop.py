@@ -11,7 +11,7 @@ import torch
 
 from envs.env import RPSEnv
 from trainers.checkpoint import load_checkpoint
-from trainers.controllers import ControllerSettings, make_controller
+from trainers.controller_factory import ControllerSettings, make_controller
 from trainers.logger import RunLogger, read_scalars
 from trainers.loop import METRIC_KEYS, run_episode
 

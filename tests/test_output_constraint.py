@@ -293,7 +293,7 @@ def test_rotor_current_rows_are_the_plants_rotor_current_in_every_member_frame()
     ``envs.dfig.dfig_rotor_current`` rotated into that frame; the octagon's rows and bounds."""
     from envs.dfig import dfig_rotor_current
     from envs.system import Plant
-    from trainers.banks import build_bank, rotation, rotor_current_constraint
+    from trainers.plant_banks import build_bank, rotation, rotor_current_constraint
 
     _, info = build_bank("rps", "WF", slips=(0.2, -0.1), Ts=0.01, Np=4, Nu=2, voltage_angle=0.3)
     p = [u for u in Plant.from_case("rps").dfig_units if u.name == "WF"][0].p
@@ -321,7 +321,7 @@ def test_settings_rotor_current_limit_auto_follows_the_frt():
     from envs.case import load_case
     from envs.env import RPSEnv
     from trainers.controller_settings import ControllerError, ControllerSettings
-    from trainers.controllers import make_controller
+    from trainers.controller_factory import make_controller
 
     with pytest.raises(ControllerError, match="rotor_current_limit_pu"):
         ControllerSettings(rotor_current_limit_pu=-1.0)
@@ -358,7 +358,7 @@ def test_dfig_fault_rotor_current_constraint_closed_loop():
     from envs.dfig import dfig_rotor_current
     from envs.env import RPSEnv
     from envs.faults import BusFault
-    from trainers.controllers import ControllerSettings, make_controller
+    from trainers.controller_factory import ControllerSettings, make_controller
 
     n_threads = torch.get_num_threads()
     torch.set_num_threads(1)      # the reference's small ops crawl with threads on a shared machine

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 from envs.env import RPSEnv
-from trainers.banks import rotation
-from trainers.controllers import ControllerError, ControllerSettings, make_controller
+from trainers.plant_banks import rotation
+from trainers.controller_factory import ControllerError, ControllerSettings, make_controller
 
 warnings.filterwarnings("ignore", category=UserWarning)
 

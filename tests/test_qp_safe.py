@@ -187,7 +187,7 @@ def test_closed_loop_counts_qp_fallbacks_in_metrics_and_tensorboard(tmp_path):
     the run ends normally, ``qp_fallbacks`` in the metrics equals the layer's count and is > 0,
     and ``train/qp_fallback`` is logged."""
     from envs.env import RPSEnv
-    from trainers.controllers import ControllerSettings, make_controller
+    from trainers.controller_factory import ControllerSettings, make_controller
     from trainers.logger import RunLogger, read_scalars
     from trainers.loop import METRIC_KEYS, run_episode
 
@@ -212,7 +212,7 @@ def test_bounded_solve_converges_on_dfig_bank_hessians_with_saturated_weights():
     logits of spread 30, as a locked-out network gives) with u_prev at or inside its 0.5 pu bound:
     every entry converges to the enumerated solution."""
     from envs.env import RPSEnv
-    from trainers.controllers import ControllerSettings, make_controller
+    from trainers.controller_factory import ControllerSettings, make_controller
 
     env = RPSEnv("rps", duration=0.02, control_dt=0.01, external=["WF"], slip=0.1)
     real = make_controller("adm", env, ControllerSettings(eta=1.0, W_u=(0.1, 0.1))).ctrl.mpc

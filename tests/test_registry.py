@@ -12,7 +12,7 @@ import pytest
 from trainers import registry
 from trainers.adapter import Adapter
 from trainers.cli import main
-from trainers.controllers import ControllerError, ControllerSettings
+from trainers.controller_factory import ControllerError, ControllerSettings
 
 
 class HoldAdapter(Adapter):
@@ -130,7 +130,7 @@ def test_studies_are_found_in_the_studies_package():
 
 def test_make_controller_builds_the_registered_kind(hold):
     from envs.env import RPSEnv
-    from trainers.controllers import make_controller
+    from trainers.controller_factory import make_controller
 
     env = RPSEnv("rps", duration=0.02, control_dt=0.01, external=["WF"])
     ad = make_controller("hold", env)
@@ -153,7 +153,7 @@ def test_fixed_controller_is_bdm_mpc_with_uniform_weights_held():
     import warnings
 
     from envs.env import RPSEnv
-    from trainers.controllers import make_controller
+    from trainers.controller_factory import make_controller
     from trainers.loop import run_episode
 
     with warnings.catch_warnings():

@@ -22,7 +22,7 @@ from envs.env import RPSEnv
 from torchmpc.testing import AffinePlant, synthetic_model_bank
 from torchmpc.controller import ADMMPC, ControllerConfig
 from torchmpc.errors import NonFiniteError
-from trainers.controllers import ControllerSettings, make_controller
+from trainers.controller_factory import ControllerSettings, make_controller
 
 warnings.filterwarnings("ignore", category=UserWarning)
 

@@ -179,7 +179,7 @@ def test_figure_resistance_is_the_most_severe_fault_all_controllers_survive():
 
 
 def test_state_regulator_settings_follow_the_documented_rule():
-    from trainers.controllers import ControllerSettings
+    from trainers.controller_factory import ControllerSettings
 
     assert F.split_kind("adm-eq38") == ("adm", "eq38") and F.split_kind("bdm") == ("bdm", "tracking")
     st = F.state_regulator_settings("dfig", (0.5, 0.25, 2.0), ControllerSettings(W_u=(0.3, 0.4)), x_indices=(0, 1, 2))

@@ -233,7 +233,7 @@ def test_truncated_or_foreign_checkpoint_is_a_checkpoint_error(tmp_path):
 def test_run_configs_pickle():
     import pickle
 
-    from trainers.controllers import ControllerSettings
+    from trainers.controller_factory import ControllerSettings
     from trainers.experiments import MPPTConfig, PlantConfig
     from trainers.studies.cct import CCTConfig
     from trainers.studies.eig import EigConfig

@@ -1,4 +1,4 @@
-"""The voltage-oriented controller frame (trainers/banks.py ``voltage_frame``, trainers/controllers.py
+"""The voltage-oriented controller frame (trainers/plant_banks.py ``voltage_frame``, trainers/controller_factory.py
 ``voltage_oriented``): the DFIG equations are rotation equivariant, the member change of frame is a
 similarity, the reconstructed angle is the plant's terminal-voltage angle, the adapter is
 equivariant under a rotation of every measured phasor, and a closed loop whose phasors rotate by
@@ -15,8 +15,8 @@ import torch
 from envs.dfig import dfig_derivatives, dfig_outputs, dfig_terminal_voltage
 from envs.env import RPSEnv
 from envs.system import Plant
-from trainers.banks import build_bank, local_model, rotation, voltage_angle, voltage_frame
-from trainers.controllers import ControllerSettings, make_controller
+from trainers.plant_banks import build_bank, local_model, rotation, voltage_angle, voltage_frame
+from trainers.controller_factory import ControllerSettings, make_controller
 
 warnings.filterwarnings("ignore", category=UserWarning)
 
@@ -255,7 +255,7 @@ def test_voltage_reference_setting():
     """voltage_reference=0: V_T on the controller's q axis; the start is still bumpless (u0 rotated
     into that frame), the bank is built at that angle, and the ADM sign matrix is that frame's
     majority pattern (dQs/dVqr > 0 for S = 0.2, 0.1, 0.01 at 10 ms). NaN is rejected."""
-    from trainers.controllers import ControllerError
+    from trainers.controller_factory import ControllerError
 
     env = RPSEnv("rps", duration=0.1, control_dt=0.01, external=["WF"], slip=0.1)
     ad = make_controller("adm", env, ControllerSettings(voltage_reference=0.0))

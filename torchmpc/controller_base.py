@@ -387,7 +387,7 @@ class BankController(RebindCounted):
         No shape, dtype or finiteness checks: ``y (B, ny)``, ``i_T (B, ni)``, ``R (B, Np, ny)`` (a
         held reference: an expanded view is fine, it is copied where it is stored), ``slip (B,)``,
         all finite, of the bank's dtype and without autograd history. For a caller that validated
-        its buffers once and checks finiteness itself (``trainers.controllers.MPCAdapter``); the
+        its buffers once and checks finiteness itself (``trainers.mpc_adapter.MPCAdapter``); the
         arithmetic is that of :meth:`step` (the same code after the checks), so the results are
         identical. On the compiled backend the returned tensors are views of the controller's
         output storage, overwritten by the next step (:mod:`torchmpc.compiled`; copy what you keep);

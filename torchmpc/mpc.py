@@ -106,7 +106,7 @@ member's predicted machine state and stator current, at the prediction steps ``p
 interaction model (Eq. 20: the measured current plus the response of its own state, the other
 machines' part held over the horizon as ``h_x``, ``h_y`` are), so ``z_j(k|k)`` is
 ``T_x x_j(k|k) + T_i i_meas`` exactly. For the DFIG the rotor current ``i_r = [-E'd/Xm + (Xm/Xrr)
-Iq, E'q/Xm + (Xm/Xrr) Id]`` is such a combination (``trainers.banks.rotor_current_constraint``:
+Iq, E'q/Xm + (Xm/Xrr) Id]`` is such a combination (``trainers.plant_banks.rotor_current_constraint``:
 a polygon inscribed in ``|i_r| <= I_max``). ``zbar = Zfree_bar + Gz dU`` is affine in ``dU`` with
 the members' state prediction (``ModelBank.state_prediction``) mapped by the rows.
 

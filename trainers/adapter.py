@@ -1,5 +1,5 @@
 """The adapter interface of the closed loop (``Adapter``) and the built-in controls' adapter
-(``BuiltinAdapter``); ``trainers.controllers`` documents both and re-exports them."""
+(``BuiltinAdapter``); ``trainers.controller_factory`` documents both and re-exports them."""
 from __future__ import annotations
 
 import math
@@ -12,7 +12,7 @@ __all__ = ["Adapter", "BuiltinAdapter"]
 
 
 class Adapter:
-    """Common interface (``trainers.controllers``).
+    """Common interface (``trainers.controller_factory``).
 
     Attributes
     ----------

@@ -144,7 +144,7 @@ class Bench:
 
     def settings(self, **values):
         """The trainer's ``ControllerSettings`` with ``values`` and the ``--backend`` option."""
-        from .controllers import ControllerSettings
+        from .controller_factory import ControllerSettings
 
         return ControllerSettings(**values, **backend_kwargs(ControllerSettings, self.a.backend))
 
@@ -249,7 +249,7 @@ class Bench:
     # ------------------------------------------------------------------ loop
     def run_loop(self, case_name: str, n_dfig: int | None, control_dt: float, kind: str) -> dict:
         """The best (shortest wall time) of ``--repeat`` closed-loop runs of ``--seconds`` simulated."""
-        from .controllers import make_controller
+        from .controller_factory import make_controller
         from .loop import run_episode
 
         case, env = self.env(case_name, n_dfig, control_dt, external=kind != "pi")
@@ -416,7 +416,7 @@ class Bench:
 def first_step(backend: str | None = None) -> None:
     """The main job's start: the ``rps`` plant at a 1 ms control interval, the ADM-MPC adapter,
     one closed-loop step (what ``startup`` times in a fresh process)."""
-    from .controllers import ControllerSettings, make_controller
+    from .controller_factory import ControllerSettings, make_controller
     from .loop import run_episode
 
     from envs.case import load_case
@@ -461,7 +461,7 @@ def run(args, out=None) -> int:
     if args.backend:       # the configurations the chosen sections use must have the option
         from torchmpc.controller import ControllerConfig
 
-        from .controllers import ControllerSettings
+        from .controller_factory import ControllerSettings
 
         if "controller" in sections:
             backend_kwargs(ControllerConfig, args.backend)

@@ -1,5 +1,5 @@
 """The controller settings of a run (``ControllerSettings``), the controller kinds and the
-generators a controller drives (``trainers.controllers`` re-exports every name)."""
+generators a controller drives (``trainers.controller_factory`` re-exports every name)."""
 from __future__ import annotations
 
 import math
@@ -84,15 +84,15 @@ class ControllerSettings:
         entry of ``x_ref_states``, pu^-2. Empty (default): no state term.
     x_ref_states : tuple of int
         Indices into the bank's state of the regulated states, in the bank's state order (DFIG
-        ``[omega_r, E'q, E'd]`` = 0, 1, 2; SG: ``trainers.banks.SG_MODELS``); their reference
+        ``[omega_r, E'q, E'd]`` = 0, 1, 2; SG: ``trainers.plant_banks.SG_MODELS``); their reference
         defaults to the mean of the bank members' operating points
         (``ctrl.mpc.set_state_reference`` changes it).
     sg_model : str
         Synchronous machine only: the bank member's states and outputs
-        (``trainers.banks.SG_MODELS``): ``"electrical"`` (default; ``x = [E'q]``, ``y = [Pe, Qe]``),
+        (``trainers.plant_banks.SG_MODELS``): ``"electrical"`` (default; ``x = [E'q]``, ``y = [Pe, Qe]``),
         ``"speed"`` (``x = [E'q, omega]``, ``y = [Pe, Qe, omega]``: the measured rotor speed is
         gathered as a third output, with output weight 0 unless ``W_y`` has a third entry) or ``"full"`` (``x = [delta, E'q, omega]``; its filter DARE has
-        no stabilising solution, ``trainers/banks.py``).
+        no stabilising solution, ``trainers/plant_banks.py``).
     efd_limits : str
         Synchronous machine only: ``"exciter"`` (default) bounds the MPC's field voltage to the
         machine's own exciter limits ``Efd_min <= Efd <= Efd_max`` (``envs.sg_controls``: the
@@ -131,7 +131,7 @@ class ControllerSettings:
     rotor_current_limit_pu : float, "auto" or None
         DFIG MPC only, beyond the paper: the soft rotor-current constraint ``|i_r| <= limit`` (pu,
         machine base, stator referred) on the predicted rotor current of every prediction step
-        (``trainers.banks.rotor_current_constraint``: an inscribed octagon; ``torchmpc.mpc``,
+        (``trainers.plant_banks.rotor_current_constraint``: an inscribed octagon; ``torchmpc.mpc``,
         "Output constraints"). ``"auto"``: the RSC current limit of the plant's fault
         ride-through (``envs.frt.FRTParams.i_rotor_max``) when its FRT is enabled, else none.
         None (default): none. With the constraint the step runs the torch backend

@@ -54,7 +54,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from .config import FloatOrInf
-from .controllers import ControllerSettings
+from .controller_factory import ControllerSettings
 from .registry import (Experiment, UnknownExperimentError, describe, get, load_studies, names, register,
                        register_study)
 
@@ -187,7 +187,7 @@ class TuningConfig:
         Tune the ADM learning rate ``eta`` before the run when ``controller.eta`` is not given
         (None). A given ``controller.eta`` is used as it is and the tuning is skipped (``tuning.json``
         says so); with ``enabled`` false and no ``controller.eta``,
-        ``trainers.controllers.DEFAULT_ETA``.
+        ``trainers.controller_factory.DEFAULT_ETA``.
     target : float
         Wanted median of ``||dw||_1`` of one update (fraction of the unit weight sum).
     seconds : float
@@ -254,7 +254,7 @@ def build_env(plant_cfg: PlantConfig, kind: str, settings: ControllerSettings, *
     from envs.env import RPSEnv
     from envs.system import Plant
 
-    from .controllers import external_generators
+    from .controller_factory import external_generators
 
     ext = external_generators(plant_cfg.case, replace_kind(settings, kind))
     wind = wind or plant_cfg.wind
@@ -305,7 +305,7 @@ def tune_rate(kind: str, cfg: MPPTConfig) -> tuple[ControllerSettings, dict]:
     (``S_j^-1``), not tuned down; the same calibration episode measures its median first-update
     change ``||dw||_1`` for the report (so the two rates can be compared).
     """
-    from .controllers import DEFAULT_ETA, make_controller
+    from .controller_factory import DEFAULT_ETA, make_controller
 
     settings = replace_kind(cfg.controller, kind)
     report: dict = {"procedure": "median first-update weight change = target", "target": cfg.tuning.target}
@@ -427,7 +427,7 @@ def run_controller(kind: str, cfg: MPPTConfig, *, experiment: str = "mppt", resu
     """
     from . import config as cfgmod
     from .checkpoint import read_run_manifest
-    from .controllers import make_controller
+    from .controller_factory import make_controller
     from .logger import RunLogger, run_dir, write_status
     from .validation import check_output_dir
     from .loop import run_episode
@@ -576,7 +576,7 @@ def _validated(cfg: MPPTConfig, opts: RunOptions) -> tuple:
     """:func:`validate_mppt`'s checks; returns the checked configuration and the controllers."""
     from .checkpoint import read_run_manifest
     from .config import check
-    from .controllers import ControllerError
+    from .controller_factory import ControllerError
     from .registry import controller_names
     from .validation import (check_case, check_number, check_output_dir, check_resume_folder, check_settings,
                              check_slip, expand_controllers)
@@ -708,7 +708,7 @@ def cli_run(args) -> int:
 
     from . import config as cfgmod
     from .checkpoint import CheckpointError
-    from .controllers import ControllerError
+    from .controller_factory import ControllerError
     from .validation import check_resume_folder
 
     try:

@@ -3,7 +3,7 @@
 Per control sample ``k`` (``run_episode``)::
 
     a(k) = adapter.act(obs(k))      # ADM-MPC: online update with y(k) first (E(k), Eq. 34-36),
-                                    # then Kalman bank, weights, MPC (trainers.controllers)
+                                    # then Kalman bank, weights, MPC (trainers.controller_factory)
     obs(k+1), ... = env.step(a(k))  # the plant integrated over one control interval, a held
     accumulate metrics; every ``log_every`` samples record the tag scheme; every
     ``checkpoint_every_s`` simulated seconds write a checkpoint
@@ -212,7 +212,7 @@ def run_episode(env, adapter, logger=None, *, seed: int = 0, log_every: int = 10
         ``gymnasium.wrappers.RecordEpisodeStatistics``): the loop steps it through ``reset`` and
         ``step`` and reads the rest from ``env.unwrapped`` (its layout, ``t``, ``get_state``,
         ``set_state``).
-    adapter : trainers.controllers.Adapter
+    adapter : trainers.adapter.Adapter
     logger : trainers.logger.RunLogger, optional
         Receives the tags every ``log_every`` samples (None: no logging).
     seed : int

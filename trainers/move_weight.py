@@ -131,7 +131,7 @@ def pi_power_time_constant(plant, generator: str | None = None) -> float:
 def _matched(case, generator: str, slip: float, Ts: float, Np: int, Nu: int, target: float) -> tuple:
     import warnings
 
-    from .banks import build_bank
+    from .plant_banks import build_bank
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

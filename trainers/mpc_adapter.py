@@ -1,5 +1,5 @@
 """``MPCAdapter``: ADM-MPC / BDM-MPC on the env's external generators, batched in one controller
-call (the interface and the signals: ``trainers.controllers``).
+call (the interface and the signals: ``trainers.controller_factory``).
 
 Voltage-oriented frame (``voltage_oriented=True``, default; DFIG only). The plant's [q, d] frame
 is fixed at 60 Hz while the ``rps`` system frequency settles off 60 Hz with the farm's power (SG
@@ -7,10 +7,10 @@ droop governors, no secondary control), so every DFIG phasor keeps rotating in i
 after tens of degrees (README "Running experiments"). The adapter therefore works in the frame
 of the measured terminal voltage: every sample it reconstructs, per DFIG, the angle
 ``theta(k) = atan2(Vd, Vq)`` from its local measurements ``Ps, Qs, Iq, Id``
-(``trainers.banks.voltage_angle``, the inverse of Eq. 3; held at its last value while
+(``trainers.plant_banks.voltage_angle``, the inverse of Eq. 3; held at its last value while
 ``sqrt(Ps^2 + Qs^2) = |V_T||I_T| < S_MIN = 1e-3`` pu, where the inverse is singular), feeds the
 controller the current ``R(-(theta - theta_ref)) I_T`` and applies ``R(+(theta - theta_ref)) u``
-(``R`` as in ``trainers.banks.rotation``). The bank is built with every member in its own
+(``R`` as in ``trainers.plant_banks.rotation``). The bank is built with every member in its own
 voltage-oriented frame with its operating voltage at ``theta_ref`` (``build_bank(...,
 voltage_angle=theta_ref)``), so the members and the controller frame agree on where the
 terminal voltage is. ``theta_ref`` is ``ControllerSettings.voltage_reference`` if given (0 = V_T on
@@ -68,7 +68,7 @@ run goes on.
 Sign matrix of the plant Jacobian (Eq. 36): ``torchmpc.learning.jacobian_sign`` requires one sign
 pattern over the bank. On ``rps`` at a 1 ms sample the one-step gains ``H_j G_j`` do NOT share
 one: ``dQs/dVqr`` changes sign at S = -0.2 (-0.108 ... -0.014 for S = 0.2 ... -0.1, +0.030 at
--0.2; ``tests/test_banks.py``); the 10 ms step response (``horizon``, Np = 10) shares
+-0.2; ``tests/test_plant_banks.py``); the 10 ms step response (``horizon``, Np = 10) shares
 ``[[+, +], [-, +]]``, and at a 10 ms sample the one-step gains share it too. (The DC gains of the
 members with a right-half-plane mode, S = -0.1 and -0.2, have other signs.) ``gain_kind="auto"``
 (default) takes the first of ``one_step``, ``horizon``, ``dc`` whose pattern is common to the
@@ -143,7 +143,7 @@ class MPCAdapter(Adapter):
         from torchmpc.controller import ADMMPC, BDMMPC, ControllerConfig
         from torchmpc.estimation import NoiseModel
 
-        from .banks import build_bank
+        from .plant_banks import build_bank
 
         self.kind = kind
         self.settings = settings
@@ -180,7 +180,7 @@ class MPCAdapter(Adapter):
             self._ipref = idx("Pref")[:, 0]
             self._ia = np.array([[an.index(f"{g}.Vqr"), an.index(f"{g}.Vdr")] for g in gens], dtype=np.intp)
         else:
-            from .banks import SG_MODELS
+            from .plant_banks import SG_MODELS
 
             self._iy = idx("Pe", "Qe", *SG_MODELS[settings.sg_model][1])   # + measured omega ("speed")
             self._ii, self._ir = idx("Iq", "Id"), None
@@ -204,7 +204,7 @@ class MPCAdapter(Adapter):
             self._pr_f[:] = obs0[self._ipref] - obs0[self._ir[:, 0]]
         self._rotate = bool(settings.voltage_oriented and self.machine == "dfig")
         if self._rotate:
-            from .banks import voltage_angle
+            from .plant_banks import voltage_angle
 
             ps, qs = obs0[self._iy[:, 0]], obs0[self._iy[:, 1]]
             iq, id_ = obs0[self._ii[:, 0]], obs0[self._ii[:, 1]]
@@ -252,7 +252,7 @@ class MPCAdapter(Adapter):
             frts = [u.frt for u in plant.dfig_units if u.name in gens]
             lim_i = min(float(f.i_rotor_max) for f in frts) if all(f.enabled for f in frts) else None
         if lim_i is not None:
-            from .banks import rotor_current_constraint
+            from .plant_banks import rotor_current_constraint
 
             oc = rotor_current_constraint(info, float(lim_i))
         cfg = ControllerConfig(W_y=W_y, W_u=W_u, eta=DEFAULT_ETA if settings.eta is None else settings.eta, alpha=settings.alpha, path=settings.path,
@@ -380,7 +380,7 @@ class MPCAdapter(Adapter):
             self._theta[b] = pred + kp * e
             self._w_pll[b] += ki * e
         elif ok:
-            self._theta[b] = math.atan2(id_ * ps - iq * qs, iq * ps + id_ * qs)    # trainers.banks.voltage_angle
+            self._theta[b] = math.atan2(id_ * ps - iq * qs, iq * ps + id_ * qs)    # trainers.plant_banks.voltage_angle
         phi = float(self._theta[b]) - self.theta_ref
         c, sn = math.cos(phi), math.sin(phi)
         self._cos[b], self._sin[b] = c, sn

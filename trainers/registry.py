@@ -2,7 +2,7 @@
 
 Everything that lists controllers or studies reads them from here: the command line
 (``torchmpc run --controller``, its ``--help``, ``torchmpc list``), ``--controller all``,
-``ControllerSettings.kind``, ``trainers.controllers.make_controller`` and the report of
+``ControllerSettings.kind``, ``trainers.controller_factory.make_controller`` and the report of
 ``torchmpc reproduce``.
 
 Controllers
@@ -14,7 +14,7 @@ controller drives the generators of ``settings.generators`` (default: every DFIG
 ``machines``: the generator kinds it can drive (``"dfig"``, ``"sg"``); an experiment's
 ``--controller all`` is every registered controller for its machines
 (:func:`controller_names`). The built-in controllers (``adm``, ``bdm``, ``pi``, ``avr-pss``) are
-registered in ``trainers.controllers``; another package's controllers are found through the
+registered in ``trainers.controller_factory``; another package's controllers are found through the
 entry-point group ``torchmpc.controllers`` (each entry names a module that registers them).
 
 Studies
@@ -110,8 +110,8 @@ def _load_once(what: str, modules: Callable[[], list]) -> None:
 
 
 def _load_controllers() -> None:
-    # the built-in controllers first (trainers.controllers registers them), then other packages'
-    _load_once("controllers", lambda: ["trainers.controllers"] + _entry_point_modules(CONTROLLER_ENTRY_POINTS))
+    # the built-in controllers first (trainers.controller_factory registers them), then other packages'
+    _load_once("controllers", lambda: ["trainers.controller_factory"] + _entry_point_modules(CONTROLLER_ENTRY_POINTS))
 
 
 def controller_names(machine: Optional[str] = None) -> tuple:

@@ -97,7 +97,7 @@ def expand_controllers(requested: Sequence[str], *, default: Sequence[str], ever
     ControllerError
         A name neither ``all`` nor in ``allowed`` (default ``every``): the nearest and the list.
     """
-    from .controllers import ControllerError
+    from .controller_factory import ControllerError
 
     allowed = tuple(every if allowed is None else allowed)
     out: list = []
@@ -150,10 +150,10 @@ def check_slip(value: Any, key: str) -> float:
 
 def check_settings(settings, case, key: str, kinds: Sequence[str] = ()) -> None:
     """The ranges and names of a ``ControllerSettings`` for ``case``; ``kinds`` are the controllers
-    the run builds (each must fit the case: ``trainers.controllers.external_generators``)."""
+    the run builds (each must fit the case: ``trainers.controller_factory.external_generators``)."""
     import dataclasses
 
-    from .controllers import external_generators
+    from .controller_factory import external_generators
 
     from torchmpc.learning import GRADIENT_PATHS
 

@@ -42,7 +42,7 @@ the equilibrium) this gives::
 whose eigenvalues ``z`` map to ``s = ln(z)/Ts`` (``envs.modal.discrete_to_continuous``).
 
 **The voltage-oriented frame (default, ``EigConfig.frame_feedback=True``).** The trainer does not
-feed the plant's signals to the controller directly: ``trainers.controllers.MPCAdapter``
+feed the plant's signals to the controller directly: ``trainers.mpc_adapter.MPCAdapter``
 reconstructs at every sample the terminal-voltage angle from the local measurements (the inverse
 of Eq. 3)::
 
@@ -95,7 +95,7 @@ controller.
 
 **Weights.** Each MPC is first run in closed loop on the nonlinear plant at the operating slip
 (constant wind, ``envs.env.RPSEnv`` with the trainer's controller adapter
-``trainers.controllers.make_controller``, from the adapter's bumpless start at the plant's
+``trainers.controller_factory.make_controller``, from the adapter's bumpless start at the plant's
 operating action) for ``settle_time`` seconds; the weights reached are then frozen:
 
 * BDM-MPC: the Bayesian probabilities after the run (reference-data.md sec. 6 recursion, with its
@@ -201,7 +201,7 @@ class EigConfig:
     affine_tol : float
         Largest admitted relative error of the affine map at a far random point (checks that no
         bound or nonlinearity is active); beyond it :class:`EigStudyError`.
-    settings : trainers.controllers.ControllerSettings
+    settings : trainers.controller_settings.ControllerSettings
         The MPC settings (horizons, cost weights, learning rate, Bayesian parameters), those of
         the other experiments.
     sg_control : str or None
@@ -253,13 +253,13 @@ class EigConfig:
 
 
 def _default_settings():
-    from trainers.controllers import ControllerSettings
+    from trainers.controller_factory import ControllerSettings
 
     return ControllerSettings()
 
 
 try:  # annotation for the config machinery (trainers.config resolves type hints)
-    from trainers.controllers import ControllerSettings  # noqa: E402,F401
+    from trainers.controller_factory import ControllerSettings  # noqa: E402,F401
 except ImportError:  # pragma: no cover - TRAIN's module is a hard dependency at run time
     ControllerSettings = object  # type: ignore
 

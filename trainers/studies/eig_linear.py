@@ -275,7 +275,7 @@ class FrozenAdapter:
 
     Parameters
     ----------
-    adapter : trainers.controllers.MPCAdapter with one controlled generator (batch 1), float64
+    adapter : trainers.mpc_adapter.MPCAdapter with one controlled generator (batch 1), float64
     index : dict from :func:`measurement_index` (of the env's observation names)
     weights, features : as :class:`FrozenController`
     """

@@ -31,7 +31,7 @@ class SettleResult:
 
     Attributes
     ----------
-    adapter : trainers.controllers.MPCAdapter   the controller after the run
+    adapter : trainers.mpc_adapter.MPCAdapter   the controller after the run
     weights : (n,)   the weights of the last step
     features : (M,) or None   ADM-MPC: the network inputs of the last step
     weights_history : (K, n)   weights at every step
@@ -52,13 +52,13 @@ def settle(kind: str, case: str, slip: float, generator: str, control_dt: float,
     """Run the trainer's ``kind`` controller on the nonlinear plant at ``slip`` (constant wind).
 
     The env is ``RPSEnv(case, slip=slip, external=[generator], control_dt=control_dt)``; the
-    controller is ``trainers.controllers.make_controller(kind, env, settings)`` (bumpless start at
+    controller is ``trainers.controller_factory.make_controller(kind, env, settings)`` (bumpless start at
     the plant's operating action; ADM-MPC from the slip prior when ``settings.init_from_slip``).
     """
     import torch
 
     from envs.env import RPSEnv
-    from trainers.controllers import make_controller
+    from trainers.controller_factory import make_controller
 
     env = RPSEnv(case, slip=slip, external=[generator], control_dt=control_dt, duration=duration + control_dt)
     with warnings.catch_warnings():

@@ -18,7 +18,7 @@ What this module runs, for every scenario (line, slip), fault resistance and con
   plant is at rest before it, so this only shifts the time axis);
 * the controller: ``pi`` (the plant's built-in rotor-side PI,
   :func:`~trainers.studies.fault_run.builtin_run`), ``bdm`` / ``adm`` (the DFIG external, driven through the
-  trainer's controller adapter ``trainers.controllers.make_controller`` in a closed loop over
+  trainer's controller adapter ``trainers.controller_factory.make_controller`` in a closed loop over
   :class:`envs.env.RPSEnv`, see :func:`run_controlled`).
 
 Protection trip: as in the paper, the DC-link over-voltage trip (1900 V) is *not acted on*; its

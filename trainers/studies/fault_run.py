@@ -92,7 +92,7 @@ def sg_horizon_steps(case, generator: str, dt: float, periods: float = SG_EQ38_H
     (``x = [delta, E'q, omega]``, the network seen through ``M_ii``: the swing against the rest
     of the system); ``Np = round(periods * 2 pi / |Im lambda| / dt)``.
     """
-    from trainers.banks import local_model
+    from trainers.plant_banks import local_model
 
     b = local_model(case, None, generator).blocks
     lam = np.linalg.eigvals(b["A1"] + b["A2"] @ b["M_ii"])
@@ -113,7 +113,7 @@ def state_regulator_settings(machine: str, scales: Sequence[float], base=None, *
     """
     from dataclasses import replace
 
-    from trainers.controllers import ControllerSettings
+    from trainers.controller_factory import ControllerSettings
 
     base = base if base is not None else ControllerSettings()
     ny = 3 if machine == "sg" else 2
@@ -156,13 +156,13 @@ def capture_state_reference(adapter, obs) -> list:
 
 
 def _make_adapter(kind: str, env, controller_config=None):
-    """The trainer's controller adapter for ``kind`` on ``env`` (``trainers.controllers``)."""
+    """The trainer's controller adapter for ``kind`` on ``env`` (``trainers.controller_factory``)."""
     try:
-        from trainers.controllers import make_controller
+        from trainers.controller_factory import make_controller
     except ImportError as exc:  # the trainer's adapters are a separate part of the project
-        raise ControllerUnavailable(f"controller {kind!r} needs trainers.controllers.make_controller, "
+        raise ControllerUnavailable(f"controller {kind!r} needs trainers.controller_factory.make_controller, "
                                     f"which cannot be imported: {exc}") from exc
-    from trainers.controllers import ControllerError
+    from trainers.controller_factory import ControllerError
 
     base, objective = split_kind(kind)
     try:
@@ -170,7 +170,7 @@ def _make_adapter(kind: str, env, controller_config=None):
                 env.action_names[0].split(".")[0])] == "sg":
             from dataclasses import replace
 
-            from trainers.controllers import ControllerSettings
+            from trainers.controller_factory import ControllerSettings
 
             st = replace(controller_config or ControllerSettings(), kind=base, sg_model="speed", efd_limits="exciter")
             return make_controller(base, env, st)
@@ -317,7 +317,7 @@ def run_controlled(case: Any, controller: str, events: Sequence[Any], duration: 
 
         from envs.system import Plant
 
-        from trainers.controllers import ControllerSettings
+        from trainers.controller_factory import ControllerSettings
 
         probe = Plant.from_case(case, slip=slip)
         if dict(zip(probe.gen_names, probe.gen_kinds))[gen] == "sg":
@@ -328,7 +328,7 @@ def run_controlled(case: Any, controller: str, events: Sequence[Any], duration: 
     if objective == "eq38":
         from envs.system import Plant
 
-        from trainers.banks import SG_MODELS
+        from trainers.plant_banks import SG_MODELS
 
         probe = Plant.from_case(case, slip=slip)
         machine = dict(zip(probe.gen_names, probe.gen_kinds))[gen]

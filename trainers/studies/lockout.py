@@ -51,7 +51,7 @@ def trace(seed: int, *, sets: tuple = (), max_s: Optional[float] = None) -> dict
     ``meta`` (eta, tuning, end reason)."""
     import torch
 
-    from trainers.controllers import make_controller
+    from trainers.controller_factory import make_controller
     from trainers.experiments import build_env, tune_rate
     from trainers.loop import run_episode
 

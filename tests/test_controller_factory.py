@@ -1,4 +1,4 @@
-"""trainers/controllers.py: action order, farm batching, skipped updates, typed errors."""
+"""trainers/controller_factory.py: action order, farm batching, skipped updates, typed errors."""
 from __future__ import annotations
 
 import math
@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from envs.env import RPSEnv
-from trainers.controllers import ControllerError, ControllerSettings, make_controller
+from trainers.controller_factory import ControllerError, ControllerSettings, make_controller
 
 warnings.filterwarnings("ignore", category=UserWarning)
 
@@ -133,8 +133,8 @@ def test_move_weight_procedure_rise_time():
     """The W_u procedure's measurement: on the S = 0.1 member at 10 ms, the Ps step rise time is
     one sample for small move weights and grows monotonically with W_u; the 100 ms of the PI's
     outer loop (alpha_o = 10 rad/s) is met nearest at W_u = 1e4 (110 ms with the subtransient SGs)."""
-    from trainers.banks import build_bank
-    from trainers.controllers import step_time_constant, tune_move_weight
+    from trainers.plant_banks import build_bank
+    from trainers.controller_factory import step_time_constant, tune_move_weight
 
     bank, _ = build_bank("rps", "WF", slips=(0.1,), Ts=0.01)
     taus = [step_time_constant(bank, 0, (w, w)) for w in (1e-2, 1e2, 1e3, 1e4, 3e4)]
@@ -150,7 +150,7 @@ def test_sg_adapter_settings_speed_model_and_exciter_limits():
     import warnings
 
     from envs.env import RPSEnv
-    from trainers.controllers import ControllerError, ControllerSettings, make_controller
+    from trainers.controller_factory import ControllerError, ControllerSettings, make_controller
 
     env = RPSEnv("cps", duration=0.2, control_dt=0.001, external=["SG3"])
     ep = [u for u in env.plant.sg_units if u.name == "SG3"][0].ep

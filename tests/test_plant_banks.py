@@ -1,4 +1,4 @@
-"""trainers/banks.py on the real plant: the bank's one-step prediction against the nonlinear plant,
+"""trainers/plant_banks.py on the real plant: the bank's one-step prediction against the nonlinear plant,
 the disturbance column against the swing equation, the plant-Jacobian sign pattern over slip."""
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pytest
 
 from envs.env import RPSEnv
 from envs.system import Plant
-from trainers.banks import build_bank, local_model
+from trainers.plant_banks import build_bank, local_model
 
 
 def _bank(*args, **kw):
@@ -83,7 +83,7 @@ def test_jacobian_sign_pattern_over_slip():
     slips shares one sign pattern: at a 1 ms sample dQs/dVqr of the one-step gains H_j G_j changes
     sign between S = -0.1 and -0.2, that of the 10 ms step response ('horizon', Np = 10) and of
     the one-step gains at a 10 ms sample between S = 0.2 and 0.1 (S = 0.2 is slightly positive);
-    the entry-wise majority of the one-step gains is [[+, +], [-, +]] (what controllers.py uses,
+    the entry-wise majority of the one-step gains is [[+, +], [-, +]] (what the MPC adapter uses,
     ``gain_kind="auto"``). The DC gains of the members with a right-half-plane mode (S = -0.1,
     -0.2) have other signs (a DC gain of an unstable model is not a steady state); those of the
     others share the majority pattern."""

@@ -26,7 +26,7 @@ dispatch (``BankInfo.y_op`` of the member nearest to slip 0, a regulator around 
 point) and the feature is ``1 - omega``.
 
 One bank for all turbines of a farm: the bank is built for the first controlled generator
-(``trainers.banks.build_bank``); the turbines of ``rps-farm`` are identical machines on a
+(``trainers.plant_banks.build_bank``); the turbines of ``rps-farm`` are identical machines on a
 symmetric collector, so their local blocks differ only through the network diagonal ``M_ii``
 (by well under a percent): the per-turbine differences enter through the measured currents
 (Eq. 23). Stated here because it is an approximation.

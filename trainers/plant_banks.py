@@ -62,7 +62,7 @@ No disturbance model can fix that (the unobservable modes are the machine's own)
 ``"electrical"`` and ``"speed"`` have no unobservable unit-circle mode on either pair (PBH test);
 their DAREs have stabilising solutions at 1 ms and 10 ms and the filter's error dynamics with the
 measured current are strictly stable; ``"full"`` fails the PBH test on the measured-current pair
-(``tests/test_banks.py``).
+(``tests/test_plant_banks.py``).
 
 Operating points of an SG bank: the slips move the DFIG dispatch of the case (so an SG of ``rps``
 sees different loadings of the wind area); a case without DFIGs has a single operating point
@@ -90,7 +90,7 @@ In its frame every member's operating terminal voltage lies at the same angle ``
 (``phi_ref = 0``: along the q axis). The transform is a similarity (same eigenvalues, same
 input-output behaviour up to the input rotation; tested). SG members are unchanged (their frame
 is their rotor). The controller must then see the measured current and apply its rotor voltage in
-the frame that puts the *measured* terminal voltage at ``phi_ref`` (``trainers.controllers``).
+the frame that puts the *measured* terminal voltage at ``phi_ref`` (``trainers.controller_factory``).
 
 Rotor current (beyond the paper; :func:`rotor_current_constraint`). A DFIG member's blocks carry
 ``Kr`` (2, nx + ni): the rotor current ``i_r = Kr [x; I_T]`` of ``envs.dfig.dfig_rotor_current``
