@@ -21,9 +21,10 @@ from trainers.checkpoint import CheckpointError
 from trainers.cli import main
 from trainers.config import ConfigError, from_dict, save_json
 from trainers.controller_factory import DEFAULT_ETA, ControllerError, ControllerSettings
-from trainers.experiments import (MPPTConfig, PlantConfig, RunConfig, RunOptions, TuningConfig,
-                                  UnknownExperimentError, get, tune_rate)
+from trainers.experiments import (PlantConfig, RunConfig, RunOptions, TuningConfig, UnknownExperimentError, get,
+                                  tune_rate)
 from trainers.logger import LogDirError
+from trainers.studies.mppt import MPPTConfig
 
 warnings.filterwarnings("ignore", category=UserWarning)
 

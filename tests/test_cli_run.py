@@ -84,7 +84,8 @@ def test_seed_option_seeds_the_network_too():
     import argparse
 
     from trainers.config import apply_overrides
-    from trainers.experiments import MPPTConfig, cli_overrides
+    from trainers.experiments import cli_overrides
+    from trainers.studies.mppt import MPPTConfig
 
     args = argparse.Namespace(case=None, duration=None, seed=3, logdir=None)
     cfg = apply_overrides(MPPTConfig(), cli_overrides(MPPTConfig(), args))

@@ -94,7 +94,8 @@ def test_soak_figure_has_no_overlapping_text(tmp_path, overlaps):
 def test_mppt_run_figure_has_no_overlapping_text(tmp_path, overlaps, monkeypatch):
     """The figure of an ADM-MPC run (0.3 s, drawn from the run's own history): no overlapping
     text, the weight legend names each model's slip, the Vdc axis is in plain volts (no offset)."""
-    from trainers.experiments import MPPTConfig, PlantConfig, RunConfig, TuningConfig, run_controller
+    from trainers.experiments import PlantConfig, RunConfig, TuningConfig, run_controller
+    from trainers.studies.mppt import MPPTConfig
 
     seen = []
     save = Figure.savefig

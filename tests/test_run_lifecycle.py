@@ -13,7 +13,8 @@ import torch
 
 from trainers.checkpoint import ResumeError, read_run_manifest
 from trainers.cli import main
-from trainers.experiments import MPPTConfig, PlantConfig, RunConfig, TuningConfig, run_controller
+from trainers.experiments import PlantConfig, RunConfig, TuningConfig, run_controller
+from trainers.studies.mppt import MPPTConfig
 from trainers.logger import LogDirError, read_scalars, read_status
 
 warnings.filterwarnings("ignore", category=UserWarning)

@@ -63,7 +63,8 @@ def test_stop_episode_from_on_report_ends_the_run_cleanly(tmp_path):
     """A callback's StopEpisode ends the run at that sample: status 'stopped' with the message,
     metrics and a checkpoint at the stop; the reports carry the running errors of the same
     accumulation as the final metrics."""
-    from trainers.experiments import MPPTConfig, RunOptions, run_mppt
+    from trainers.experiments import RunOptions
+    from trainers.studies.mppt import MPPTConfig, run_mppt
     from trainers.config import apply_overrides
     from trainers.logger import read_status
     from trainers.loop import StopEpisode

@@ -18,7 +18,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from trainers.experiments import MPPTConfig, PlantConfig, RunConfig, TuningConfig, run_controller
+from trainers.experiments import PlantConfig, RunConfig, TuningConfig, run_controller
+from trainers.studies.mppt import MPPTConfig
 from trainers.logger import HPARAM_METRICS, OUTPUT_RUN, SETPOINT_RUN, read_scalars, weight_run
 
 warnings.filterwarnings("ignore", category=UserWarning)

@@ -234,7 +234,8 @@ def test_run_configs_pickle():
     import pickle
 
     from trainers.controller_factory import ControllerSettings
-    from trainers.experiments import MPPTConfig, PlantConfig
+    from trainers.experiments import PlantConfig
+    from trainers.studies.mppt import MPPTConfig
     from trainers.studies.cct import CCTConfig
     from trainers.studies.eig import EigConfig
     from trainers.studies.fault import FaultConfig

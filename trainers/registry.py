@@ -22,8 +22,8 @@ Studies
 ``@register_study(name, description, config_cls, validate)`` on the run function
 ``run_fn(cfg, opts) -> list[RunRecord]`` (``trainers.experiments`` documents the contract);
 ``register(name, description, config_cls, run_fn, validate)`` is the same as a call. The studies
-are found by :func:`load_studies`: the ``mppt`` experiment (``trainers.experiments``), every module
-of the package ``trainers.studies`` and every module named by an installed package's entry point
+are found by :func:`load_studies`: every module of the package ``trainers.studies`` (among them the
+``mppt`` experiment, ``trainers.studies.mppt``) and every module named by an installed package's entry point
 of the group ``torchmpc.studies``. A new study is one file in ``trainers/studies/`` with one
 decorator (``trainers/README.md``, "Adding a controller or a study").
 """
@@ -202,7 +202,7 @@ def register_study(name: str, description: str, config_cls: type, validate: Call
 def _study_modules() -> list:
     import trainers.studies as pkg
 
-    mods = ["trainers.experiments"] + [f"{pkg.__name__}.{m.name}" for m in pkgutil.iter_modules(pkg.__path__)]
+    mods = [f"{pkg.__name__}.{m.name}" for m in pkgutil.iter_modules(pkg.__path__)]
     return mods + _entry_point_modules(STUDY_ENTRY_POINTS)
 
 

@@ -6,8 +6,7 @@
 study    runner                                       paper
 =======  ===========================================  ============================================
 eig      ``trainers.studies.eig.run_eig``             Fig. 4 (Sec. 4.1): dominant eigenvalues
-mppt     the ``mppt`` experiment of                   Table 1 (Sec. 4.2): 600 s MPPT tracking
-         ``trainers.experiments``
+mppt     ``trainers.studies.mppt.run_mppt``           Table 1 (Sec. 4.2): 600 s MPPT tracking
 fault    ``trainers.studies.fault.run_fault``         Figs. 6-7 (Sec. 4.3, Case 1)
 cct      ``trainers.studies.cct.run_cct``             Tables 2-3 (Sec. 4.3, Case 2)
 soak     ``trainers.studies.soak.run_soak``           not in the paper: every DFIG controller over
@@ -83,8 +82,9 @@ def _run_mppt(out: Path, quick: bool) -> dict:
     import shutil
 
     from trainers import experiments as E
+    from trainers.studies.mppt import MPPTConfig, run_mppt
 
-    cfg = E.MPPTConfig()
+    cfg = MPPTConfig()
     work = _work_dir(out)
     run = dataclasses.replace(cfg.run, logdir=str(work), checkpoint_every_s=0.0)
     plant = cfg.plant
@@ -93,7 +93,7 @@ def _run_mppt(out: Path, quick: bool) -> dict:
         plant = dataclasses.replace(plant, duration=2.0)
         tuning = dataclasses.replace(tuning, seconds=0.5)
     cfg = dataclasses.replace(cfg, run=run, plant=plant, tuning=tuning)
-    records = E.run_mppt(cfg, E.RunOptions(controllers=("adm", "bdm"), progress=False))
+    records = run_mppt(cfg, E.RunOptions(controllers=("adm", "bdm"), progress=False))
     runs, figures = {}, []
     for rec in records:
         m = dict(rec.metrics)
@@ -475,7 +475,7 @@ def _mppt_section(res: dict, quick: bool, out_dir: Path) -> list[str]:
               "plant's MPPT set point equals Table 1's on each plateau at steady state; at the sample times, 75 s "
               "after a ramp, the rotor speed (slow MPPT mode) has not fully settled, so `Pref` is up to 0.01 pu "
               "below the paper's set point (the row above); the controllers' rows are what the closed loop gave. The experiment's choices (10 ms control sample, "
-              "rate tuning) are documented in `trainers/experiments.py`.", ""]
+              "rate tuning) are documented in `trainers/studies/mppt.py`.", ""]
     return lines
 
 

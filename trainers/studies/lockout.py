@@ -37,7 +37,7 @@ PATHS = ("paper", "model", "full")
 
 def _config(seed: int, sets: tuple = ()):
     from trainers.config import apply_overrides
-    from trainers.experiments import MPPTConfig
+    from trainers.studies.mppt import MPPTConfig
 
     cfg = MPPTConfig()
     cfg = apply_overrides(cfg, ["plant.wind=turbulent", "run.figures=false", "run.tensorboard=false",

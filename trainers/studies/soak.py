@@ -150,7 +150,7 @@ def weight_statistics(weights, slip, member_slips) -> dict:
 def _mppt_config(cfg: SoakConfig, kind: str, seed: int, work: Path, eta: Optional[float]):
     """The ``mppt`` configuration of one run of the study."""
     from trainers.config import apply_overrides
-    from trainers.experiments import MPPTConfig
+    from trainers.studies.mppt import MPPTConfig
 
     sets = [f"plant.case={cfg.case}", f"plant.duration={cfg.duration!r}", f"plant.control_dt={cfg.control_dt!r}",
             "plant.wind=turbulent", f"run.seed={seed}", f"controller.seed={seed}", f"run.logdir={work}",
