@@ -233,8 +233,9 @@ def test_truncated_or_foreign_checkpoint_is_a_checkpoint_error(tmp_path):
 def test_run_configs_pickle():
     import pickle
 
-    from trainers.controllers import ControllerSettings
-    from trainers.experiments import MPPTConfig, PlantConfig
+    from trainers.controller_factory import ControllerSettings
+    from trainers.experiments import PlantConfig
+    from trainers.studies.mppt import MPPTConfig
     from trainers.studies.cct import CCTConfig
     from trainers.studies.eig import EigConfig
     from trainers.studies.fault import FaultConfig

@@ -2,7 +2,7 @@
 
 Everything that lists controllers or studies reads them from here: the command line
 (``torchmpc run --controller``, its ``--help``, ``torchmpc list``), ``--controller all``,
-``ControllerSettings.kind``, ``trainers.controllers.make_controller`` and the report of
+``ControllerSettings.kind``, ``trainers.controller_factory.make_controller`` and the report of
 ``torchmpc reproduce``.
 
 Controllers
@@ -14,7 +14,7 @@ controller drives the generators of ``settings.generators`` (default: every DFIG
 ``machines``: the generator kinds it can drive (``"dfig"``, ``"sg"``); an experiment's
 ``--controller all`` is every registered controller for its machines
 (:func:`controller_names`). The built-in controllers (``adm``, ``bdm``, ``pi``, ``avr-pss``) are
-registered in ``trainers.controllers``; another package's controllers are found through the
+registered in ``trainers.controller_factory``; another package's controllers are found through the
 entry-point group ``torchmpc.controllers`` (each entry names a module that registers them).
 
 Studies
@@ -22,8 +22,8 @@ Studies
 ``@register_study(name, description, config_cls, validate)`` on the run function
 ``run_fn(cfg, opts) -> list[RunRecord]`` (``trainers.experiments`` documents the contract);
 ``register(name, description, config_cls, run_fn, validate)`` is the same as a call. The studies
-are found by :func:`load_studies`: the ``mppt`` experiment (``trainers.experiments``), every module
-of the package ``trainers.studies`` and every module named by an installed package's entry point
+are found by :func:`load_studies`: every module of the package ``trainers.studies`` (among them the
+``mppt`` experiment, ``trainers.studies.mppt``) and every module named by an installed package's entry point
 of the group ``torchmpc.studies``. A new study is one file in ``trainers/studies/`` with one
 decorator (``trainers/README.md``, "Adding a controller or a study").
 """
@@ -110,8 +110,8 @@ def _load_once(what: str, modules: Callable[[], list]) -> None:
 
 
 def _load_controllers() -> None:
-    # the built-in controllers first (trainers.controllers registers them), then other packages'
-    _load_once("controllers", lambda: ["trainers.controllers"] + _entry_point_modules(CONTROLLER_ENTRY_POINTS))
+    # the built-in controllers first (trainers.controller_factory registers them), then other packages'
+    _load_once("controllers", lambda: ["trainers.controller_factory"] + _entry_point_modules(CONTROLLER_ENTRY_POINTS))
 
 
 def controller_names(machine: Optional[str] = None) -> tuple:
@@ -202,7 +202,7 @@ def register_study(name: str, description: str, config_cls: type, validate: Call
 def _study_modules() -> list:
     import trainers.studies as pkg
 
-    mods = ["trainers.experiments"] + [f"{pkg.__name__}.{m.name}" for m in pkgutil.iter_modules(pkg.__path__)]
+    mods = [f"{pkg.__name__}.{m.name}" for m in pkgutil.iter_modules(pkg.__path__)]
     return mods + _entry_point_modules(STUDY_ENTRY_POINTS)
 
 

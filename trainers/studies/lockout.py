@@ -37,7 +37,7 @@ PATHS = ("paper", "model", "full")
 
 def _config(seed: int, sets: tuple = ()):
     from trainers.config import apply_overrides
-    from trainers.experiments import MPPTConfig
+    from trainers.studies.mppt import MPPTConfig
 
     cfg = MPPTConfig()
     cfg = apply_overrides(cfg, ["plant.wind=turbulent", "run.figures=false", "run.tensorboard=false",
@@ -51,7 +51,7 @@ def trace(seed: int, *, sets: tuple = (), max_s: Optional[float] = None) -> dict
     ``meta`` (eta, tuning, end reason)."""
     import torch
 
-    from trainers.controllers import make_controller
+    from trainers.controller_factory import make_controller
     from trainers.experiments import build_env, tune_rate
     from trainers.loop import run_episode
 
