@@ -224,3 +224,26 @@ def test_compiled_outputs_step_copies_step_trusted_views():
     t2 = c.step_trusted(y - 0.01, i_T, R, slip)
     assert torch.equal(r1.u, u1)                                  # step's result: not overwritten
     assert t2.u is t1.u and not torch.equal(t1.u, tu)             # step_trusted's: the same storage, overwritten
+
+
+def test_compiled_restore_loads_the_constants_of_the_checkpoint(one_thread):
+    """``restore`` of a checkpoint whose state reference differs from the controller's: the
+    compiled step (whose binding packs the constants as copies) uses the checkpoint's, as the
+    torch reference does."""
+    B, _, _, cfg = CONFIGS["full-shared"]
+    bank, _ = synthetic_model_bank()
+    ctrls = [ADMMPC(bank, batch=B, config=ControllerConfig(**cfg, backend=be)) for be in ("torch", "compiled")]
+    plant = AffinePlant(bank, [0, 0, 1.0, 0, 0], batch=B)
+    y, i_T, slip = plant.measure()
+    r = _reference(0, B)
+    outs = []
+    for ctrl in ctrls:
+        ctrl.mpc.set_state_reference(torch.tensor([0.2, -0.1], dtype=torch.float64))
+        ckpt = ctrl.checkpoint()
+        ctrl.mpc.set_state_reference(torch.tensor([-3.0, 4.0], dtype=torch.float64))
+        ctrl.step(y, i_T, r, slip, learn=False)         # the compiled binding derived with the second reference
+        ctrl.restore(ckpt)
+        outs.append(ctrl.step(y, i_T, r, slip, learn=False).dU)
+    assert float(ctrls[1].mpc.reference_rows[0, 0]) == 0.2
+    err = float((outs[0] - outs[1]).abs().max())
+    assert err <= 1e-12 * float(outs[0].abs().max()), err

@@ -1,10 +1,14 @@
 """The compiled backend of the controllers: :mod:`torchmpc.kernel` bound to a controller's storage.
 
-:class:`KernelBinding` holds numpy views of the controller's own parameter and buffer tensors
-(``Tensor.numpy()`` shares memory), the kernel's constants and options, the caller's input views
-and preallocated outputs, so that one call costs the kernel and the argument passing only. It is
-derived again when a bound tensor was assigned anew (:class:`torchmpc.storage.RebindCounted`:
-the modules' rebinding counts are compared at each call, :func:`binding`).
+:class:`KernelBinding` holds numpy views of the controller's own parameter and state tensors
+(``Tensor.numpy()`` shares memory), the kernel's constants (operators, bounds, scales, the
+state reference and the float options: copies, packed in one vector, :data:`torchmpc.kernel.CONSTS`)
+and int options, the caller's input views and preallocated outputs, so that one call costs the
+kernel and the argument passing only (numba's call costs per array argument). It is derived
+again when a bound tensor was assigned anew (:class:`torchmpc.storage.RebindCounted`: the
+modules' rebinding counts are compared at each call, :func:`binding`) and after
+``BankController.restore``; an in-place write to a constant buffer outside ``restore`` is not
+seen by the compiled backend.
 
 The outputs of a compiled step (:class:`KernelBinding.step`) and of a compiled update
 (``E``) are persistent views of the binding's storage: the next call overwrites them.
@@ -81,7 +85,7 @@ class KernelBinding:
         self.mpc = mpc = m["mpc"]
         xr = mpc.reference_rows.numpy()
         ops = mpc.kernel_operators()
-        iopt = np.zeros(13, dtype=np.int64)
+        iopt = np.zeros(kernel.N_IOPT + 4 * len(kernel.CONSTS), dtype=np.int64)
         fopt = np.zeros(6)
         iopt[4] = mpc.bounded
         iopt[5] = mpc.qp_max_iter
@@ -106,18 +110,20 @@ class KernelBinding:
             iopt[12] = wmod.K.dim()
             fopt[4:] = (wmod.delta, wmod.floor_tol)
             prior_S, theta, fscale, self.theta_p = np.zeros(n), np.zeros((1, 0)), np.zeros(0), None
-        self.iopt, self.fopt = iopt, fopt
+        self.iopt = iopt
         kal = m["kalman"]
         a = lambda t: t.detach().contiguous().numpy()  # noqa: E731
         T = lambda x: np.ascontiguousarray(x.transpose(0, 2, 1))  # noqa: E731  (inner loops over outputs)
         bf = ctrl._buffers
-        const = (T(a(bf["_Mall"])), a(bf["_Hc"]), a(kal.H), a(kal.g), a(kal.L), fscale)
-        self.mpc_ops = mpc_ops = (T(ops["Z"]), ops["c"], ops["Theta"], ops["wy"], ops["wu"], ops["lb"], ops["ub"], xr)
+        consts = (T(a(bf["_Mall"])), a(bf["_Hc"]), a(kal.H), a(kal.g), a(kal.L), fscale, T(ops["Z"]), ops["c"],
+                  ops["Theta"], ops["wy"], ops["wu"], ops["lb"], ops["ub"], xr, prior_S,
+                  bf["J_sign"].numpy() if adm else np.zeros((0, 0)), fopt)
+        self.C = self._pack(consts, iopt)
+        self.theta = theta
         self.theta_shape = theta.shape
-        self.pre = const + mpc_ops + (theta, prior_S, Kb, iopt, fopt)
+        self.Kb = Kb
         self.post = (st[0], st[1], st[2], st[4], st[5], st[3], st[7], st[8], st[9], st[10], st[11], st[12], st[13],
                      st[14])
-        self.learn_args = (bf["J_sign"].numpy(), theta, prior_S) if adm else None
         self.pending = self.post[6:13]
         # preallocated outputs: u, w, e, dU, ybar concatenated over the batch, and their tensor views
         sizes = (B * nu, B * n, B * n * ny, B * mpc.m, B * mpc.P)
@@ -131,6 +137,20 @@ class KernelBinding:
         self._opt_views = [None] * 4
         self._y_shape, self._i_shape, self._none = (B, ny), (B, ctrl.ni), np.empty(0)
         self.inputs = [None] * 8     # the caller's y, i_T, slip, R and their numpy views (kept while the same)
+
+    @staticmethod
+    def _pack(consts, iopt) -> np.ndarray:
+        """The constants of :data:`torchmpc.kernel.CONSTS` copied into one float64 vector, their
+        layout written to ``iopt[kernel.N_IOPT:]`` (offset and dimensions of each)."""
+        off = 0
+        for j, ((name, ndim), x) in enumerate(zip(kernel.CONSTS, consts)):
+            if x.ndim != ndim:
+                raise ValueError(f"kernel constant {name}: expected {ndim} dimensions, got shape {x.shape}")
+            i = kernel.N_IOPT + 4 * j
+            iopt[i] = off
+            iopt[i + 1:i + 1 + ndim] = x.shape
+            off += x.size
+        return np.concatenate([np.ravel(x).astype(np.float64, copy=False) for x in consts])
 
     @staticmethod
     def _views(out, o, dims) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
@@ -172,7 +192,7 @@ class KernelBinding:
             c[:4] = [y, y.detach().numpy(), i_T, i_T.detach().numpy()]
         if not kernel.all_finite(c[1], c[3], self._none, self._none):
             raise NonFiniteError("y or i_T contains NaN or infinity (measurements must be finite)")
-        kernel.filter_step(c[1], c[3], self.k, *self.pre[:5], *self.post[:6])
+        kernel.filter_step(c[1], c[3], self.k, self.C, self.iopt, *self.post[:6])
 
     def step(self, y, i_T, R, slip, features) -> int:
         """``kernel.adm_step`` on the bound state (outputs in :attr:`views`); its return code."""
@@ -184,14 +204,14 @@ class KernelBinding:
             np.copyto(self.p_feat, features.numpy())
         c = self._input_views(y, i_T, self.zero_slip if slip is None else slip, R)
         np.copyto(self.p_R, c[7])                           # the reference of this step
-        return kernel.adm_step(c[1], c[3], c[5], self.k, *self.pre, *self.post, self.out)  # type: ignore[call-arg]  # mypy counts positionals after *args as surplus on numba's ParamSpec Dispatcher
+        return kernel.adm_step(c[1], c[3], c[5], self.k, self.C, self.theta, self.Kb, iopt, *self.post, self.out)  # type: ignore[call-arg]  # mypy counts positionals after *args as surplus on numba's ParamSpec Dispatcher
 
     def learn(self, y, grad_limit: float, opt, record: tuple):
         """``kernel.adm_learn`` on the bound state with the optimiser's hyper-parameters and
         momentum buffer: ``(E view or None, grad_norm, status, recorded gradients or None)``."""
         if not self.p_valid[0]:                  # no pending prediction
             return None, math.nan, "none", None
-        iopt, fopt = self.iopt, self.fopt
+        iopt = self.iopt
         iopt[5] = self.mpc.qp_max_iter
         theta_p = self.theta_p
         state = opt.state[theta_p]
@@ -206,7 +226,7 @@ class KernelBinding:
         group = opt.param_groups[0]
         c = self.inputs
         yn = c[1] if c[0] is y else y.numpy()
-        E, ops, args, pending = self.E, self.mpc_ops, self.learn_args, self.pending
+        E, C, theta, pending = self.E, self.C, self.theta, self.pending
         rec = None
         if record:        # diagnostics: each recorded path's gradient, not applied
             rec = {}
@@ -214,10 +234,10 @@ class KernelBinding:
                 io = iopt.copy()
                 io[1] = kernel.PATH_CODES[path]
                 g = np.empty(self.theta_shape)
-                kernel.adm_learn(yn, 0.0, 0.0, 0.0, True, False, *ops, *args, io, fopt, *pending, buf, g, E)  # type: ignore[call-arg]  # as in step
+                kernel.adm_learn(yn, 0.0, 0.0, 0.0, True, False, C, theta, io, *pending, buf, g, E)  # type: ignore[call-arg]  # as in step
                 rec[path] = torch.from_numpy(g)
         status, gn = kernel.adm_learn(yn, float(grad_limit), float(group["lr"]), float(group["momentum"]), first,  # type: ignore[call-arg]  # as in step
-                                      True, *ops, *args, iopt, fopt, *pending, buf, grad, E)
+                                      True, C, theta, iopt, *pending, buf, grad, E)
         if status == 0:
             return None, math.nan, "none", rec
         if status == 2:

@@ -498,7 +498,7 @@ class BankController(RebindCounted):
         bf = self._buffers
         if "p_valid" in bf:   # the step aliases it to shared flag tensors: never load into those
             bf["p_valid"] = bf["p_valid"].clone()
-            self.note_rebind()
+        self.note_rebind()    # the compiled binding copies the constant buffers: derive it again after the load
         self.load_state_dict(ckpt["module"])
         for k, o in self._optimizers().items():
             o.load_state_dict(copy.deepcopy(ckpt["optimizers"][k]))

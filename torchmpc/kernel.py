@@ -54,7 +54,7 @@ import numpy as np
 
 from .qp import ARMIJO_SIGMA, EPS_BIND, KKT_RTOL, N_ALPHA
 
-__all__ = ["adm_step", "adm_learn", "filter_step", "all_finite", "PATH_CODES", "STATUS"]
+__all__ = ["adm_step", "adm_learn", "filter_step", "all_finite", "PATH_CODES", "STATUS", "CONSTS", "N_IOPT"]
 
 #: gradient path -> code of the kernel
 PATH_CODES = {"paper": 0, "paper-literal": 1, "full": 2, "model": 3}
@@ -67,7 +67,52 @@ STATUS = {0: "none", 1: "updated", 2: "nonfinite", 3: "limit"}
 # float options (fopt): 0 output bound c (0 = none), 1 w_min, 2 prior width, 3 prior feature scale, 4 Bayesian
 # floor delta, 5 its floor tolerance
 
+#: the constant arrays of the entry points, packed in this order in one float64 vector ``C``
+#: (:class:`torchmpc.compiled.KernelBinding`), each with its number of dimensions; ``iopt[N_IOPT:]``
+#: holds their layout, four integers per array: the offset in ``C`` and up to three dimensions
+#: (one argument for all of them: numba's call costs per array argument)
+CONSTS = (("MallT", 3), ("Hc", 3), ("H", 3), ("g", 2), ("L", 3), ("fscale", 1), ("ZT", 3), ("c", 2), ("Theta", 3),
+          ("wy", 1), ("wu", 1), ("lb", 1), ("ub", 1), ("xr", 2), ("prior_S", 1), ("J_sign", 2), ("fopt", 1))
+#: the number of int options before the constants' layout in ``iopt``
+N_IOPT = 13
+
 _RTOL = max(KKT_RTOL, 64 * float(np.finfo(np.float64).eps))     # box_qp's tolerance in float64
+
+
+@numba.njit(cache=True)
+def _c1(C, iopt, j):
+    """The constant ``j`` of :data:`CONSTS` (one dimension): a view of ``C``."""
+    o = iopt[N_IOPT + 4 * j]
+    return C[o:o + iopt[N_IOPT + 4 * j + 1]]
+
+
+@numba.njit(cache=True)
+def _c2(C, iopt, j):
+    """The constant ``j`` of :data:`CONSTS` (two dimensions): a view of ``C``."""
+    i = N_IOPT + 4 * j
+    d0, d1 = iopt[i + 1], iopt[i + 2]
+    return C[iopt[i]:iopt[i] + d0 * d1].reshape((d0, d1))
+
+
+@numba.njit(cache=True)
+def _c3(C, iopt, j):
+    """The constant ``j`` of :data:`CONSTS` (three dimensions): a view of ``C``."""
+    i = N_IOPT + 4 * j
+    d0, d1, d2 = iopt[i + 1], iopt[i + 2], iopt[i + 3]
+    return C[iopt[i]:iopt[i] + d0 * d1 * d2].reshape((d0, d1, d2))
+
+
+@numba.njit(cache=True)
+def _filter_consts(C, iopt):
+    """``MallT, Hc, H, g, L`` of :data:`CONSTS`."""
+    return _c3(C, iopt, 0), _c3(C, iopt, 1), _c3(C, iopt, 2), _c2(C, iopt, 3), _c3(C, iopt, 4)
+
+
+@numba.njit(cache=True)
+def _mpc_consts(C, iopt):
+    """``ZT, c, Theta, wy, wu, lb, ub, xr, prior_S, fopt`` of :data:`CONSTS`."""
+    return (_c3(C, iopt, 6), _c2(C, iopt, 7), _c3(C, iopt, 8), _c1(C, iopt, 9), _c1(C, iopt, 10), _c1(C, iopt, 11),
+            _c1(C, iopt, 12), _c2(C, iopt, 13), _c1(C, iopt, 14), _c1(C, iopt, 16))
 
 
 @numba.njit(cache=True)
@@ -697,9 +742,11 @@ def _commit_filter(est, first, x_post, x_prior, e, h_x_prev):
 
 
 @numba.njit(cache=True)
-def filter_step(y, iT, k, MallT, Hc, H, g, L, x_post, x_prior, e, u_prev, h_x_prev, steps):
+def filter_step(y, iT, k, C, iopt, x_post, x_prior, e, u_prev, h_x_prev, steps):
     """The filter bank alone for one sample with the input held (``BankController.filter_step``):
-    :func:`_estimate`, its state written, the step counters advanced."""
+    :func:`_estimate`, its state written, the step counters advanced (``C, iopt``: the packed
+    constants and their layout, :data:`CONSTS`)."""
+    MallT, Hc, H, g, L = _filter_consts(C, iopt)
     first = k[0] == 0
     est = _estimate(y, iT, first, MallT, Hc, H, g, L, x_post, x_prior, u_prev, h_x_prev)
     _commit_filter(est, first, x_post, x_prior, e, h_x_prev)
@@ -708,10 +755,10 @@ def filter_step(y, iT, k, MallT, Hc, H, g, L, x_post, x_prior, e, u_prev, h_x_pr
 
 
 @numba.njit(cache=True)
-def adm_step(y, iT, slip, k, MallT, Hc, H, g, L, fscale, ZT, c, Theta, wy, wu, lb, ub, xr, theta, prior_S,
-             K, iopt, fopt, x_post, x_prior, e, u_prev, h_x_prev, steps, p_feat, p_x, p_up, p_hx, p_hy, p_R,
-             p_valid, log_p, out):
-    """One ADM-MPC step (without learning) for the batch, in place (module docstring).
+def adm_step(y, iT, slip, k, C, theta, K, iopt, x_post, x_prior, e, u_prev, h_x_prev, steps, p_feat, p_x, p_up,
+             p_hx, p_hy, p_R, p_valid, log_p, out):
+    """One ADM-MPC step (without learning) for the batch, in place (module docstring); ``C, iopt``:
+    the packed constants and their layout (:data:`CONSTS`).
 
     ``p_R`` (B, Np*ny) holds the reference of this step on entry (and ``p_feat`` the features if
     ``iopt[8]``). ``out`` receives, per entry
@@ -720,6 +767,9 @@ def adm_step(y, iT, slip, k, MallT, Hc, H, g, L, fscale, ZT, c, Theta, wy, wu, l
     of safe fallbacks of the box QP, or -1 (a system not positive definite: the caller's
     reference path raises the error), or -2 (a fallback with ``iopt[9]`` = raise on fallback).
     """
+    MallT, Hc, H, g, L = _filter_consts(C, iopt)
+    fscale = _c1(C, iopt, 5)
+    ZT, c, Theta, wy, wu, lb, ub, xr, prior_S, fopt = _mpc_consts(C, iopt)
     B, n, nxa = x_post.shape
     ny, nu, nx = y.shape[1], u_prev.shape[1], h_x_prev.shape[2]
     Pi, m = Theta.shape[1], Theta.shape[2]
@@ -818,9 +868,10 @@ def adm_step(y, iT, slip, k, MallT, Hc, H, g, L, fscale, ZT, c, Theta, wy, wu, l
 
 
 @numba.njit(cache=True)
-def adm_learn(y, grad_limit, lr, mom, first_buf, apply, ZT, c, Theta, wy, wu, lb, ub, xr, J_sign, theta, prior_S,
-              iopt, fopt, p_feat, p_x, p_up, p_hx, p_hy, p_R, p_valid, buf, grad, E):
-    """Eq. 34-36 with ``y(k)`` (B, ny) against the pending prediction, guarded (module docstring).
+def adm_learn(y, grad_limit, lr, mom, first_buf, apply, C, theta, iopt, p_feat, p_x, p_up, p_hx, p_hy, p_R, p_valid,
+              buf, grad, E):
+    """Eq. 34-36 with ``y(k)`` (B, ny) against the pending prediction, guarded (module docstring);
+    ``C, iopt``: the packed constants and their layout (:data:`CONSTS`).
 
     Writes ``E`` (B,); on an update ``grad``, ``buf`` (the momentum buffer; ``first_buf``: it
     holds no step yet, so ``buf = g``) and ``theta`` in place and clears ``p_valid``. With
@@ -830,6 +881,8 @@ def adm_learn(y, grad_limit, lr, mom, first_buf, apply, ZT, c, Theta, wy, wu, lb
     """
     if not p_valid[0]:
         return 0, np.nan
+    ZT, c, Theta, wy, wu, lb, ub, xr, prior_S, fopt = _mpc_consts(C, iopt)
+    J_sign = _c2(C, iopt, 15)
     B, n = p_x.shape[0], p_x.shape[1]
     ny, nu = y.shape[1], p_up.shape[1]
     Pi, m = Theta.shape[1], Theta.shape[2]
