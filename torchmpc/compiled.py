@@ -1,10 +1,12 @@
 """The compiled backend of the controllers: :mod:`torchmpc.kernel` bound to a controller's storage.
 
 :class:`KernelBinding` holds numpy views of the controller's own parameter and state tensors
-(``Tensor.numpy()`` shares memory), the kernel's constants (operators, bounds, scales, the
-state reference and the float options: copies, packed in one vector, :data:`torchmpc.kernel.CONSTS`)
-and int options, the caller's input views and preallocated outputs, so that one call costs the
-kernel and the argument passing only (numba's call costs per array argument). It is derived
+(``Tensor.numpy()`` shares memory; the float64 state buffers, :data:`torchmpc.kernel.STATE`,
+are made views of one storage, passed as one argument), the kernel's constants (operators,
+bounds, scales, the state reference and the float options: copies, packed in one vector,
+:data:`torchmpc.kernel.CONSTS`) and int options (with the layout of both), the caller's input
+views and preallocated outputs, so that one call costs the kernel and the argument passing only
+(numba's call costs per array argument). It is derived
 again when a bound tensor was assigned anew (:class:`torchmpc.storage.RebindCounted`: the
 modules' rebinding counts are compared at each call, :func:`binding`) and after
 ``BankController.restore``; an in-place write to a constant buffer outside ``restore`` is not
@@ -66,15 +68,23 @@ class KernelBinding:
         f64 = torch.float64
         scratch = {"p_feat": (B, 0), "p_x": (B, n, nxa), "p_up": (B, nu), "p_hx": (B, n, nx), "p_hy": (B, n, ny),
                    "p_R": (B, Np, ny), "p_valid": (), "log_p": (B, n), "K": ()}
-        st = []
-        for mod, name in _STATE:
-            d = dicts[mod]
-            if name in d:       # own, contiguous storage (a torch step may leave aliases and views)
-                t = d[name]
-                d[name] = t = torch.empty(t.shape, dtype=t.dtype).copy_(t)
-            else:               # what this controller does not have: scratch storage for the kernel
-                t = torch.zeros(scratch[name], dtype=torch.bool if name == "p_valid" else f64)
-            st.append(t.numpy())
+        src = [dicts[mod][name] if name in dicts[mod] else      # scratch: what this controller does not have
+               torch.zeros(scratch[name], dtype=torch.bool if name == "p_valid" else f64) for mod, name in _STATE]
+        where = {name: i for i, (_, name) in enumerate(_STATE)}
+        packed = [where[name] for name, _ in kernel.STATE]
+        S = torch.empty(sum(src[i].numel() for i in packed), dtype=f64)
+        off = 0
+        for i, (mod, name) in enumerate(_STATE):   # own, contiguous storage (a torch step may leave aliases and views)
+            t = src[i]
+            if i in packed:                        # a view of the one float64 state storage S
+                new = S[off:off + t.numel()].view(t.shape).copy_(t)
+                off += t.numel()
+            else:
+                new = torch.empty(t.shape, dtype=t.dtype).copy_(t)
+            if name in dicts[mod]:
+                dicts[mod][name] = new
+            src[i] = new
+        st = [t.numpy() for t in src]
         self.key = _key(self.mods)
         for i in (3, 6, 13):                                   # 0-dim counters and flag as (1,) views
             st[i] = st[i].reshape(1)
@@ -85,7 +95,7 @@ class KernelBinding:
         self.mpc = mpc = m["mpc"]
         xr = mpc.reference_rows.numpy()
         ops = mpc.kernel_operators()
-        iopt = np.zeros(kernel.N_IOPT + 4 * len(kernel.CONSTS), dtype=np.int64)
+        iopt = np.zeros(kernel.N_IOPT + 4 * (len(kernel.CONSTS) + len(kernel.STATE)), dtype=np.int64)
         fopt = np.zeros(6)
         iopt[4] = mpc.bounded
         iopt[5] = mpc.qp_max_iter
@@ -118,13 +128,14 @@ class KernelBinding:
         consts = (T(a(bf["_Mall"])), a(bf["_Hc"]), a(kal.H), a(kal.g), a(kal.L), fscale, T(ops["Z"]), ops["c"],
                   ops["Theta"], ops["wy"], ops["wu"], ops["lb"], ops["ub"], xr, prior_S,
                   bf["J_sign"].numpy() if adm else np.zeros((0, 0)), fopt)
-        self.C = self._pack(consts, iopt)
+        self._layout(kernel.CONSTS, consts, iopt, 0)
+        self.C = np.concatenate([np.ravel(x).astype(np.float64, copy=False) for x in consts])
+        self._layout(kernel.STATE, [st[i] for i in packed], iopt, len(kernel.CONSTS))
+        self.S = S.numpy()
         self.theta = theta
         self.theta_shape = theta.shape
         self.Kb = Kb
-        self.post = (st[0], st[1], st[2], st[4], st[5], st[3], st[7], st[8], st[9], st[10], st[11], st[12], st[13],
-                     st[14])
-        self.pending = self.post[6:13]
+        self.steps = st[3]
         # preallocated outputs: u, w, e, dU, ybar concatenated over the batch, and their tensor views
         sizes = (B * nu, B * n, B * n * ny, B * mpc.m, B * mpc.P)
         o = np.cumsum((0,) + sizes)
@@ -139,18 +150,17 @@ class KernelBinding:
         self.inputs = [None] * 8     # the caller's y, i_T, slip, R and their numpy views (kept while the same)
 
     @staticmethod
-    def _pack(consts, iopt) -> np.ndarray:
-        """The constants of :data:`torchmpc.kernel.CONSTS` copied into one float64 vector, their
-        layout written to ``iopt[kernel.N_IOPT:]`` (offset and dimensions of each)."""
+    def _layout(specs, arrays, iopt, j0) -> None:
+        """The layout of ``arrays`` (:data:`torchmpc.kernel.CONSTS` or ``STATE``), consecutive in one
+        float64 vector, written to ``iopt`` from the slot ``j0`` on: offset and dimensions of each."""
         off = 0
-        for j, ((name, ndim), x) in enumerate(zip(kernel.CONSTS, consts)):
+        for j, ((name, ndim), x) in enumerate(zip(specs, arrays), j0):
             if x.ndim != ndim:
-                raise ValueError(f"kernel constant {name}: expected {ndim} dimensions, got shape {x.shape}")
+                raise ValueError(f"kernel array {name}: expected {ndim} dimensions, got shape {x.shape}")
             i = kernel.N_IOPT + 4 * j
             iopt[i] = off
             iopt[i + 1:i + 1 + ndim] = x.shape
             off += x.size
-        return np.concatenate([np.ravel(x).astype(np.float64, copy=False) for x in consts])
 
     @staticmethod
     def _views(out, o, dims) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
@@ -192,7 +202,7 @@ class KernelBinding:
             c[:4] = [y, y.detach().numpy(), i_T, i_T.detach().numpy()]
         if not kernel.all_finite(c[1], c[3], self._none, self._none):
             raise NonFiniteError("y or i_T contains NaN or infinity (measurements must be finite)")
-        kernel.filter_step(c[1], c[3], self.k, self.C, self.iopt, *self.post[:6])
+        kernel.filter_step(c[1], c[3], self.k, self.steps, self.C, self.S, self.iopt)
 
     def step(self, y, i_T, R, slip, features) -> int:
         """``kernel.adm_step`` on the bound state (outputs in :attr:`views`); its return code."""
@@ -204,7 +214,8 @@ class KernelBinding:
             np.copyto(self.p_feat, features.numpy())
         c = self._input_views(y, i_T, self.zero_slip if slip is None else slip, R)
         np.copyto(self.p_R, c[7])                           # the reference of this step
-        return kernel.adm_step(c[1], c[3], c[5], self.k, self.C, self.theta, self.Kb, iopt, *self.post, self.out)  # type: ignore[call-arg]  # mypy counts positionals after *args as surplus on numba's ParamSpec Dispatcher
+        return kernel.adm_step(c[1], c[3], c[5], self.k, self.steps, self.C, self.S, self.theta, self.Kb, iopt,
+                               self.p_valid, self.out)
 
     def learn(self, y, grad_limit: float, opt, record: tuple):
         """``kernel.adm_learn`` on the bound state with the optimiser's hyper-parameters and
@@ -226,7 +237,7 @@ class KernelBinding:
         group = opt.param_groups[0]
         c = self.inputs
         yn = c[1] if c[0] is y else y.numpy()
-        E, C, theta, pending = self.E, self.C, self.theta, self.pending
+        E, C, S, theta, p_valid = self.E, self.C, self.S, self.theta, self.p_valid
         rec = None
         if record:        # diagnostics: each recorded path's gradient, not applied
             rec = {}
@@ -234,10 +245,10 @@ class KernelBinding:
                 io = iopt.copy()
                 io[1] = kernel.PATH_CODES[path]
                 g = np.empty(self.theta_shape)
-                kernel.adm_learn(yn, 0.0, 0.0, 0.0, True, False, C, theta, io, *pending, buf, g, E)  # type: ignore[call-arg]  # as in step
+                kernel.adm_learn(yn, 0.0, 0.0, 0.0, True, False, C, S, theta, io, p_valid, buf, g, E)
                 rec[path] = torch.from_numpy(g)
-        status, gn = kernel.adm_learn(yn, float(grad_limit), float(group["lr"]), float(group["momentum"]), first,  # type: ignore[call-arg]  # as in step
-                                      True, C, theta, iopt, *pending, buf, grad, E)
+        status, gn = kernel.adm_learn(yn, float(grad_limit), float(group["lr"]), float(group["momentum"]), first,
+                                      True, C, S, theta, iopt, p_valid, buf, grad, E)
         if status == 0:
             return None, math.nan, "none", rec
         if status == 2:

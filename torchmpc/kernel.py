@@ -54,7 +54,7 @@ import numpy as np
 
 from .qp import ARMIJO_SIGMA, EPS_BIND, KKT_RTOL, N_ALPHA
 
-__all__ = ["adm_step", "adm_learn", "filter_step", "all_finite", "PATH_CODES", "STATUS", "CONSTS", "N_IOPT"]
+__all__ = ["adm_step", "adm_learn", "filter_step", "all_finite", "PATH_CODES", "STATUS", "CONSTS", "STATE", "N_IOPT"]
 
 #: gradient path -> code of the kernel
 PATH_CODES = {"paper": 0, "paper-literal": 1, "full": 2, "model": 3}
@@ -73,7 +73,12 @@ STATUS = {0: "none", 1: "updated", 2: "nonfinite", 3: "limit"}
 #: (one argument for all of them: numba's call costs per array argument)
 CONSTS = (("MallT", 3), ("Hc", 3), ("H", 3), ("g", 2), ("L", 3), ("fscale", 1), ("ZT", 3), ("c", 2), ("Theta", 3),
           ("wy", 1), ("wu", 1), ("lb", 1), ("ub", 1), ("xr", 2), ("prior_S", 1), ("J_sign", 2), ("fopt", 1))
-#: the number of int options before the constants' layout in ``iopt``
+#: the float64 state of the entry points, views of one storage ``S`` (the controller's buffers are
+#: views of it, :class:`torchmpc.compiled.KernelBinding`), in this order, with their number of
+#: dimensions (``p_R`` as (B, Np*ny)); their layout follows that of :data:`CONSTS` in ``iopt``
+STATE = (("x_post", 3), ("x_prior", 3), ("e", 3), ("u_prev", 2), ("h_x_prev", 3), ("p_feat", 2), ("p_x", 3),
+         ("p_up", 2), ("p_hx", 3), ("p_hy", 3), ("p_R", 2), ("log_p", 2))
+#: the number of int options before the layout of the constants and the state in ``iopt``
 N_IOPT = 13
 
 _RTOL = max(KKT_RTOL, 64 * float(np.finfo(np.float64).eps))     # box_qp's tolerance in float64
@@ -81,14 +86,15 @@ _RTOL = max(KKT_RTOL, 64 * float(np.finfo(np.float64).eps))     # box_qp's toler
 
 @numba.njit(cache=True)
 def _c1(C, iopt, j):
-    """The constant ``j`` of :data:`CONSTS` (one dimension): a view of ``C``."""
+    """The array ``j`` of :data:`CONSTS` + :data:`STATE` (one dimension): a view of ``C`` (the
+    constants' or the state's vector)."""
     o = iopt[N_IOPT + 4 * j]
     return C[o:o + iopt[N_IOPT + 4 * j + 1]]
 
 
 @numba.njit(cache=True)
 def _c2(C, iopt, j):
-    """The constant ``j`` of :data:`CONSTS` (two dimensions): a view of ``C``."""
+    """As :func:`_c1`, two dimensions."""
     i = N_IOPT + 4 * j
     d0, d1 = iopt[i + 1], iopt[i + 2]
     return C[iopt[i]:iopt[i] + d0 * d1].reshape((d0, d1))
@@ -96,10 +102,25 @@ def _c2(C, iopt, j):
 
 @numba.njit(cache=True)
 def _c3(C, iopt, j):
-    """The constant ``j`` of :data:`CONSTS` (three dimensions): a view of ``C``."""
+    """As :func:`_c1`, three dimensions."""
     i = N_IOPT + 4 * j
     d0, d1, d2 = iopt[i + 1], iopt[i + 2], iopt[i + 3]
     return C[iopt[i]:iopt[i] + d0 * d1 * d2].reshape((d0, d1, d2))
+
+
+@numba.njit(cache=True)
+def _filter_state(S, iopt):
+    """``x_post, x_prior, e, u_prev, h_x_prev`` of :data:`STATE`."""
+    j = len(CONSTS)
+    return _c3(S, iopt, j), _c3(S, iopt, j + 1), _c3(S, iopt, j + 2), _c2(S, iopt, j + 3), _c3(S, iopt, j + 4)
+
+
+@numba.njit(cache=True)
+def _pending_state(S, iopt):
+    """``p_feat, p_x, p_up, p_hx, p_hy, p_R`` of :data:`STATE` (the stored prediction inputs)."""
+    j = len(CONSTS) + 5
+    return (_c2(S, iopt, j), _c3(S, iopt, j + 1), _c2(S, iopt, j + 2), _c3(S, iopt, j + 3), _c3(S, iopt, j + 4),
+            _c2(S, iopt, j + 5))
 
 
 @numba.njit(cache=True)
@@ -742,11 +763,12 @@ def _commit_filter(est, first, x_post, x_prior, e, h_x_prev):
 
 
 @numba.njit(cache=True)
-def filter_step(y, iT, k, C, iopt, x_post, x_prior, e, u_prev, h_x_prev, steps):
+def filter_step(y, iT, k, steps, C, S, iopt):
     """The filter bank alone for one sample with the input held (``BankController.filter_step``):
-    :func:`_estimate`, its state written, the step counters advanced (``C, iopt``: the packed
-    constants and their layout, :data:`CONSTS`)."""
+    :func:`_estimate`, its state written, the step counters advanced (``C, S, iopt``: the packed
+    constants, the state and their layout, :data:`CONSTS`, :data:`STATE`)."""
     MallT, Hc, H, g, L = _filter_consts(C, iopt)
+    x_post, x_prior, e, u_prev, h_x_prev = _filter_state(S, iopt)
     first = k[0] == 0
     est = _estimate(y, iT, first, MallT, Hc, H, g, L, x_post, x_prior, u_prev, h_x_prev)
     _commit_filter(est, first, x_post, x_prior, e, h_x_prev)
@@ -755,10 +777,9 @@ def filter_step(y, iT, k, C, iopt, x_post, x_prior, e, u_prev, h_x_prev, steps):
 
 
 @numba.njit(cache=True)
-def adm_step(y, iT, slip, k, C, theta, K, iopt, x_post, x_prior, e, u_prev, h_x_prev, steps, p_feat, p_x, p_up,
-             p_hx, p_hy, p_R, p_valid, log_p, out):
-    """One ADM-MPC step (without learning) for the batch, in place (module docstring); ``C, iopt``:
-    the packed constants and their layout (:data:`CONSTS`).
+def adm_step(y, iT, slip, k, steps, C, S, theta, K, iopt, p_valid, out):
+    """One ADM-MPC step (without learning) for the batch, in place (module docstring); ``C, S,
+    iopt``: the packed constants, the state and their layout (:data:`CONSTS`, :data:`STATE`).
 
     ``p_R`` (B, Np*ny) holds the reference of this step on entry (and ``p_feat`` the features if
     ``iopt[8]``). ``out`` receives, per entry
@@ -770,6 +791,9 @@ def adm_step(y, iT, slip, k, C, theta, K, iopt, x_post, x_prior, e, u_prev, h_x_
     MallT, Hc, H, g, L = _filter_consts(C, iopt)
     fscale = _c1(C, iopt, 5)
     ZT, c, Theta, wy, wu, lb, ub, xr, prior_S, fopt = _mpc_consts(C, iopt)
+    x_post, x_prior, e, u_prev, h_x_prev = _filter_state(S, iopt)
+    p_feat, p_x, p_up, p_hx, p_hy, p_R = _pending_state(S, iopt)
+    log_p = _c2(S, iopt, len(CONSTS) + 11)
     B, n, nxa = x_post.shape
     ny, nu, nx = y.shape[1], u_prev.shape[1], h_x_prev.shape[2]
     Pi, m = Theta.shape[1], Theta.shape[2]
@@ -868,10 +892,9 @@ def adm_step(y, iT, slip, k, C, theta, K, iopt, x_post, x_prior, e, u_prev, h_x_
 
 
 @numba.njit(cache=True)
-def adm_learn(y, grad_limit, lr, mom, first_buf, apply, C, theta, iopt, p_feat, p_x, p_up, p_hx, p_hy, p_R, p_valid,
-              buf, grad, E):
+def adm_learn(y, grad_limit, lr, mom, first_buf, apply, C, S, theta, iopt, p_valid, buf, grad, E):
     """Eq. 34-36 with ``y(k)`` (B, ny) against the pending prediction, guarded (module docstring);
-    ``C, iopt``: the packed constants and their layout (:data:`CONSTS`).
+    ``C, S, iopt``: the packed constants, the state and their layout (:data:`CONSTS`, :data:`STATE`).
 
     Writes ``E`` (B,); on an update ``grad``, ``buf`` (the momentum buffer; ``first_buf``: it
     holds no step yet, so ``buf = g``) and ``theta`` in place and clears ``p_valid``. With
@@ -883,6 +906,7 @@ def adm_learn(y, grad_limit, lr, mom, first_buf, apply, C, theta, iopt, p_feat, 
         return 0, np.nan
     ZT, c, Theta, wy, wu, lb, ub, xr, prior_S, fopt = _mpc_consts(C, iopt)
     J_sign = _c2(C, iopt, 15)
+    p_feat, p_x, p_up, p_hx, p_hy, p_R = _pending_state(S, iopt)
     B, n = p_x.shape[0], p_x.shape[1]
     ny, nu = y.shape[1], p_up.shape[1]
     Pi, m = Theta.shape[1], Theta.shape[2]
